@@ -1,0 +1,64 @@
+"""The one interface every guidance source implements (mesh, splat, text).
+
+The trainer asks a guidance for target images of a batch of cameras at training progress
+``p`` in [0, 1], and the visibility module asks it for a depth map of any camera. A guidance
+may own state that it optimises itself (the text guidance's Gaussians): it steps that state
+inside ``targets`` because the same diffusion evaluation serves both branches.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+import torch
+
+from ..camera import Camera
+
+__all__ = ["Guidance", "fit_unit_sphere"]
+
+
+class Guidance(ABC):
+    """Where target images and depth come from. ``style`` is 'sketch' or 'icon'."""
+
+    style: str = "sketch"
+
+    @abstractmethod
+    def targets(self, cameras: list[Camera], progress: float) -> torch.Tensor:
+        """Target images ``(B, 3, H, W)`` in [0, 1] on a white background."""
+
+    @abstractmethod
+    def depth(self, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(depth, alpha)``, each ``(H, W)``: camera depth where alpha > 0, 0 elsewhere."""
+
+    @abstractmethod
+    def initial_points(self, n: int, generator: torch.Generator) -> np.ndarray:
+        """``(n, 3)`` points on or inside the object, where curves are seeded."""
+
+    @property
+    def gaussians(self):
+        """The Gaussians this guidance renders or optimises, or None."""
+        return None
+
+    def state_dict(self) -> dict:
+        """Optimised state for checkpoints (empty when the guidance is fixed)."""
+        return {}
+
+    def load_state_dict(self, state: dict) -> None:
+        if state:
+            raise ValueError(f"{type(self).__name__} has no state to restore")
+
+
+def fit_unit_sphere(points: np.ndarray, margin: float = 1.0) -> tuple[np.ndarray, float]:
+    """Centre and scale that map ``points`` into the unit sphere: ``(p - centre) / scale``.
+
+    The centre is the bounding-box centre (stable under re-sampling, unlike the centroid).
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0:
+        raise ValueError("cannot normalise an empty point set")
+    centre = 0.5 * (pts.min(0) + pts.max(0))
+    radius = float(np.linalg.norm(pts - centre, axis=1).max())
+    if radius < 1e-12:
+        raise ValueError("the object has no extent (all points coincide)")
+    return centre, radius / margin
