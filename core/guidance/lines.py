@@ -1,0 +1,199 @@
+"""Line drawings from G-buffers: silhouettes, creases, luminance edges, and soft ink.
+
+Edges live between 4-neighbour pixel pairs; each edge is drawn on the nearer pixel of its
+pair (a miss counts as infinitely far), so outlines sit on the object's side and every
+line is 1 px wide. Kinds of edge:
+
+- silhouette: hit next to miss, or a depth discontinuity (occluding contour). A pair is
+  discontinuous when neither pixel's tangent plane predicts the other's depth within
+  ``depth_tol`` (relative): this follows slanted surfaces exactly, so steep but continuous
+  surfaces draw no lines, where a plain depth-difference threshold would.
+- crease: both hits, normals (turned to face the viewer) more than ``crease_angle`` apart.
+- luminance: Sobel edges of a shaded image after non-maximum suppression.
+
+Images are numpy ``(H, W)`` arrays; pixels x right, y down (``core.camera``).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy import ndimage
+
+from ..camera import Camera
+from .raycast import Hits, camera_rays, raycast
+
+__all__ = [
+    "silhouette_lines", "crease_cosines", "crease_lines", "mark_nearer", "luminance_lines", "reference_lines", "hits_from_depth",
+    "ink", "DEPTH_TOL",
+]
+
+# Relative depth error (of the tangent-plane prediction) that makes a depth discontinuity.
+DEPTH_TOL = 0.02
+
+
+def _pairs(a: np.ndarray):
+    """(horizontal, vertical) neighbour views: left/right and top/bottom members of pairs."""
+    return (a[:, :-1], a[:, 1:]), (a[:-1, :], a[1:, :])
+
+
+def mark_nearer(edge_h: np.ndarray, edge_v: np.ndarray, depth: np.ndarray,
+                mask: np.ndarray) -> np.ndarray:
+    """(H, W) bool: each edge of a pair drawn on its nearer pixel (misses are farthest).
+
+    ``edge_h`` (H, W-1) flags pairs (x, x+1); ``edge_v`` (H-1, W) flags pairs (y, y+1).
+    """
+    far = np.where(mask, depth, np.inf)
+    out = np.zeros(depth.shape, dtype=bool)
+    (l, r), (t, b) = _pairs(far)
+    out[:, :-1] |= edge_h & (l <= r)
+    out[:, 1:] |= edge_h & (r < l)
+    out[:-1, :] |= edge_v & (t <= b)
+    out[1:, :] |= edge_v & (b < t)
+    return out
+
+
+def _plane_error(eye: np.ndarray, i, j) -> np.ndarray:
+    """Relative error of predicting j's depth from i's tangent plane (inf where it fails)."""
+    (pi, ni), (rj, dj) = i, j
+    num = np.einsum("...k,...k", ni, pi - eye)
+    den = np.einsum("...k,...k", ni, rj)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pred = num / den
+        err = np.abs(pred - dj) / np.maximum(dj, 1e-12)
+    return np.where(np.isfinite(err) & (pred > 0), err, np.inf)
+
+
+def silhouette_lines(hits: Hits, eye, depth_tol: float = DEPTH_TOL) -> np.ndarray:
+    """(H, W) bool: outlines against the background and occluding contours."""
+    eye = np.asarray(eye, dtype=np.float64)
+    mask = hits.mask
+    edges = []
+    for (ma, mb), (pa, pb), (na, nb), (ra, rb), (da, db) in zip(
+            _pairs(mask), _pairs(hits.points), _pairs(hits.normal), _pairs(hits.rays),
+            _pairs(hits.depth)):
+        both = ma & mb
+        err = np.minimum(_plane_error(eye, (pa, na), (rb, db)),
+                         _plane_error(eye, (pb, nb), (ra, da)))
+        edges.append((ma != mb) | (both & (err > depth_tol)))
+    return mark_nearer(edges[0], edges[1], hits.depth, mask)
+
+
+def crease_cosines(hits: Hits) -> tuple[np.ndarray, np.ndarray]:
+    """Cosines of the normal turn across horizontal (H, W-1) and vertical (H-1, W) pairs.
+
+    Normals are first turned to face the viewer, so flipped faces of a badly wound mesh do
+    not read as creases; pairs with a miss get cosine 1 (no crease).
+    """
+    facing = np.where((np.einsum("...k,...k", hits.normal, hits.rays) > 0)[..., None],
+                      -hits.normal, hits.normal)
+    return tuple(np.where(ma & mb, np.einsum("...k,...k", na, nb), 1.0)
+                 for (ma, mb), (na, nb) in zip(_pairs(hits.mask), _pairs(facing)))
+
+
+def crease_lines(hits: Hits, crease_angle: float = 30.0, cosines=None) -> np.ndarray:
+    """(H, W) bool: pixels where the surface normal turns by more than ``crease_angle`` deg.
+
+    ``cosines`` may pass precomputed ``crease_cosines(hits)`` to threshold at many angles.
+    """
+    cos_h, cos_v = crease_cosines(hits) if cosines is None else cosines
+    cos_max = math.cos(math.radians(crease_angle))
+    return mark_nearer(cos_h < cos_max, cos_v < cos_max, hits.depth, hits.mask)
+
+
+def luminance_lines(rgb: np.ndarray, threshold: float = 0.1) -> np.ndarray:
+    """(H, W) bool: thin edges of an image ``(3, H, W)`` or ``(H, W, 3)`` in [0, 1].
+
+    ``threshold`` is the luminance step (in [0, 1]) an edge must have. Sobel gradients,
+    then non-maximum suppression across the edge keeps a 1-px line.
+    """
+    img = np.asarray(rgb, dtype=np.float64)
+    if img.ndim != 3 or 3 not in (img.shape[0], img.shape[-1]):
+        raise ValueError(f"expected an rgb image (3, H, W) or (H, W, 3), got {img.shape}")
+    if img.shape[0] == 3 and img.shape[-1] != 3:
+        img = np.moveaxis(img, 0, -1)
+    lum = img @ np.array([0.2126, 0.7152, 0.0722])
+    # Sobel's response to a unit step is 4 (1 + 2 + 1), hence the scale.
+    gx = ndimage.sobel(lum, axis=1, mode="nearest") / 4.0
+    gy = ndimage.sobel(lum, axis=0, mode="nearest") / 4.0
+    mag = np.hypot(gx, gy)
+    # Quantise the gradient direction to 0/45/90/135 deg and keep local maxima along it.
+    angle = (np.round(np.arctan2(gy, gx) / (np.pi / 4)).astype(int)) % 4
+    pad = np.pad(mag, 1, mode="constant")
+    h, w = mag.shape
+    keep = np.zeros_like(mag, dtype=bool)
+    for k, (dy, dx) in enumerate(((0, 1), (1, 1), (1, 0), (1, -1))):
+        fwd = pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+        bwd = pad[1 - dy:1 - dy + h, 1 - dx:1 - dx + w]
+        keep |= (angle == k) & (mag >= fwd) & (mag > bwd)
+    return keep & (mag > threshold)
+
+
+def reference_lines(mesh, camera: Camera, crease_angle: float = 30.0,
+                    depth_tol: float = DEPTH_TOL) -> np.ndarray:
+    """(H, W) bool: the exact 1-px line drawing (silhouettes + creases) of a mesh by ray cast.
+
+    This is the reference line drawing the metrics compare against.
+    """
+    hits = raycast(mesh, camera)
+    return silhouette_lines(hits, camera.eye, depth_tol) | crease_lines(hits, crease_angle)
+
+
+def hits_from_depth(depth: np.ndarray, mask: np.ndarray, camera: Camera) -> Hits:
+    """G-buffers rebuilt from a depth map (viewing-axis depth, ``mask`` = valid pixels).
+
+    Normals come from one-sided differences of the back-projected points, choosing per axis
+    the side whose depth is closer, so they do not smear across depth jumps. ``face`` is 0
+    on every valid pixel (there are no triangles) and -1 elsewhere.
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    mask = np.asarray(mask, dtype=bool)
+    if depth.shape != (camera.height, camera.width) or mask.shape != depth.shape:
+        raise ValueError(f"depth {depth.shape} and mask {mask.shape} must be the camera's "
+                         f"(H, W) = {(camera.height, camera.width)}")
+    rays = camera_rays(camera)
+    depth = np.where(mask, depth, 0.0)
+    points = camera.eye + depth[..., None] * rays
+    far = np.where(mask, depth, np.inf)
+
+    def tangent(axis):
+        pad = [(1, 1) if k == axis else (0, 0) for k in range(2)]
+        p = np.pad(points, pad + [(0, 0)], mode="edge")
+        f = np.pad(far, pad, mode="constant", constant_values=np.inf)
+        cut = [slice(None), slice(None)]
+        prev, cur, nxt = ([*cut[:axis], slice(a, a + depth.shape[axis]), *cut[axis + 1:]]
+                          for a in (0, 1, 2))
+        with np.errstate(invalid="ignore"):  # inf - inf where both are misses
+            gap_fwd = np.nan_to_num(np.abs(f[tuple(nxt)] - f[tuple(cur)]), nan=np.inf)
+            gap_bwd = np.nan_to_num(np.abs(f[tuple(cur)] - f[tuple(prev)]), nan=np.inf)
+        fwd = p[tuple(nxt)] - p[tuple(cur)]
+        bwd = p[tuple(cur)] - p[tuple(prev)]
+        return np.where((gap_fwd <= gap_bwd)[..., None], fwd, bwd)
+
+    n = np.cross(tangent(1), tangent(0))
+    length = np.linalg.norm(n, axis=-1, keepdims=True)
+    normal = np.where(mask[..., None] & (length > 0), n / np.maximum(length, 1e-300), 0.0)
+    # x right and y down make cross(dx, dy) point away from the viewer: turn it to face them.
+    normal = np.where((np.einsum("...k,...k", normal, rays) > 0)[..., None], -normal, normal)
+    return Hits(depth=depth, points=points * mask[..., None], normal=normal,
+                face=np.where(mask, 0, -1), mask=mask, rays=rays)
+
+
+def ink(lines: np.ndarray, width: float, sigma: float = 0.0) -> np.ndarray:
+    """(H, W) ink coverage in [0, 1]: 1-px ``lines`` drawn ``width`` px wide, then blurred.
+
+    Coverage falls off linearly over one pixel at the line's border (anti-aliasing). A blur
+    of ``sigma`` px is renormalised by the peak it leaves on a straight line of that width,
+    so coarse lines stay fully dark in their middle instead of fading.
+    """
+    lines = np.asarray(lines, dtype=bool)
+    if width <= 0:
+        raise ValueError(f"line width must be positive, got {width}")
+    if not lines.any():
+        return np.zeros(lines.shape)
+    dist = ndimage.distance_transform_edt(~lines)
+    out = np.clip(0.5 * width + 0.5 - dist, 0.0, 1.0)
+    if sigma > 0:
+        out = ndimage.gaussian_filter(out, sigma, mode="constant")
+        out = np.clip(out / math.erf(max(width, 1.0) / (2.0 * math.sqrt(2.0) * sigma)), 0.0, 1.0)
+    return out

@@ -1,0 +1,140 @@
+"""Guidance from a mesh the user already has: exact depth, line drawings and flat icons.
+
+Everything comes from an exact ray cast (embree) of the mesh after normalising it into the
+unit sphere. Sketch targets are black line drawings on white (silhouettes + creases, coarse
+to fine, see ``core.guidance.targets``); icon targets are flat-shaded colour images with a
+few posterised shade levels, as a flat vector icon would be filled.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import trimesh
+
+from ..camera import Camera
+from .base import Guidance, fit_unit_sphere
+from .lines import DEPTH_TOL, crease_cosines, luminance_lines, silhouette_lines
+from .raycast import Hits, MeshCaster, check_mesh, raycast
+from .targets import (CoarseToFine, ViewBuffers, ViewCache, check_cameras, check_count,
+                      check_progress, icon_target, palette, sample_seed, sketch_target, stack)
+
+__all__ = ["MeshGuidance", "flat_shade", "DEFAULT_COLOR"]
+
+# Fill colour of a mesh without colours (a mid blue that keeps its shade levels apart).
+DEFAULT_COLOR = (0.30, 0.55, 0.85)
+# Light direction in the OpenCV camera frame (x right, y down, z forward): from upper left.
+_LIGHT_CV = np.array([-0.45, -0.65, -0.6]) / np.linalg.norm([-0.45, -0.65, -0.6])
+
+
+def _face_colors(mesh: trimesh.Trimesh) -> np.ndarray | None:
+    """(F, 3) colours in [0, 1] from face/vertex colours or a texture, None when undefined."""
+    visual = mesh.visual
+    if getattr(visual, "kind", None) == "texture":
+        try:
+            visual = visual.to_color()
+        except Exception:  # a texture without an image or UVs: fall back to the default
+            return None
+    if getattr(visual, "kind", None) not in ("face", "vertex"):
+        return None
+    return np.asarray(visual.face_colors[:, :3], dtype=np.float64) / 255.0
+
+
+def flat_shade(hits: Hits, camera: Camera, face_color: np.ndarray, levels: int,
+               ambient: float = 0.45) -> np.ndarray:
+    """(H, W, 3) posterised Lambert shading of the hit faces, composited on white.
+
+    The light sits at the camera's upper left, so every view is lit alike; the diffuse
+    term ``max(0, n.l)`` is rounded up to a multiple of ``1 / levels`` and the colour is
+    scaled by ``ambient + (1 - ambient) * diffuse``.
+    """
+    light = (camera.c2w[:3, :3] * np.array([1.0, -1.0, -1.0])) @ _LIGHT_CV
+    n = hits.normal
+    n = np.where((np.einsum("...k,...k", n, hits.rays) > 0)[..., None], -n, n)
+    lambert = np.clip(n @ light, 0.0, 1.0)
+    shade = ambient + (1.0 - ambient) * np.ceil(lambert * levels - 1e-9) / levels
+    color = face_color[np.maximum(hits.face, 0)] * shade[..., None]
+    return np.where(hits.mask[..., None], color, 1.0)
+
+
+class MeshGuidance(Guidance):
+    """Targets and exact depth from a ``trimesh.Trimesh``.
+
+    The mesh is normalised into the unit sphere (bounding-box centre, farthest vertex at
+    radius 1): ``.mesh`` is the normalised copy and ``.transform`` (4, 4) maps normalised
+    coordinates back to the mesh's original frame. Cameras are in normalised space.
+
+    ``style`` 'sketch' or 'icon'; ``crease_angle`` (deg) the finest crease threshold;
+    ``luminance`` adds colour-boundary lines to sketches; ``levels`` shade levels and
+    ``palette_size`` colours of icons; ``cache_size`` views whose buffers are kept.
+    """
+
+    def __init__(self, mesh: trimesh.Trimesh, style: str = "sketch", crease_angle: float = 30.0,
+                 schedule: CoarseToFine | None = None, luminance: bool = False, levels: int = 3,
+                 palette_size: int = 6, depth_tol: float = DEPTH_TOL, cache_size: int = 16):
+        if style not in ("sketch", "icon"):
+            raise ValueError(f"style must be 'sketch' or 'icon', got {style!r}")
+        if not (0.0 < crease_angle < 180.0):
+            raise ValueError(f"crease_angle must be in (0, 180) degrees, got {crease_angle}")
+        if levels < 1:
+            raise ValueError(f"levels must be >= 1, got {levels}")
+        check_mesh(mesh)
+        self.style = style
+        self.crease_angle = float(crease_angle)
+        self.schedule = schedule or CoarseToFine()
+        self.luminance = bool(luminance)
+        self.levels = int(levels)
+        self.depth_tol = float(depth_tol)
+        centre, scale = fit_unit_sphere(mesh.vertices)
+        self.transform = np.eye(4)
+        self.transform[:3, :3] *= scale
+        self.transform[:3, 3] = centre
+        self.mesh = mesh.copy()
+        self.mesh.apply_transform(np.linalg.inv(self.transform))
+        self._caster = MeshCaster(self.mesh)
+        colors = _face_colors(mesh)
+        if colors is None:
+            colors = np.tile(np.asarray(DEFAULT_COLOR), (len(mesh.faces), 1))
+        self._face_color = palette(colors, self.mesh.area_faces, palette_size)
+        self._views = ViewCache(self._build, cache_size)
+
+    def hits(self, camera: Camera) -> Hits:
+        """The full ray-cast G-buffers of ``camera`` (not cached).
+
+        Icons shade with normals smoothed across edges flatter than ``crease_angle``, so
+        curved parts get smooth shade bands rather than the tessellation's facets.
+        """
+        smooth = self.crease_angle if self.style == "icon" else None
+        return raycast(self._caster, camera, smooth_angle=smooth)
+
+    def _build(self, camera: Camera) -> ViewBuffers:
+        hits = self.hits(camera)
+        color = detail = None
+        if self.style == "icon":
+            color = flat_shade(hits, camera, self._face_color, self.levels).astype(np.float32)
+        elif self.luminance:
+            flat = np.where(hits.mask[..., None], self._face_color[np.maximum(hits.face, 0)], 1.0)
+            detail = luminance_lines(flat) & hits.mask
+        return ViewBuffers(
+            depth=hits.depth.astype(np.float32), mask=hits.mask,
+            silhouette=silhouette_lines(hits, camera.eye, self.depth_tol),
+            crease_cos=tuple(c.astype(np.float32) for c in crease_cosines(hits)),
+            color=color, detail=detail)
+
+    def targets(self, cameras, progress: float) -> torch.Tensor:
+        """(B, 3, H, W) float32 in [0, 1], white background, for ``progress`` in [0, 1]."""
+        cams = check_cameras(cameras)
+        p = check_progress(progress)
+        if self.style == "icon":
+            return stack([icon_target(self._views(c), p, self.schedule) for c in cams])
+        return stack([sketch_target(self._views(c), p, self.crease_angle, self.schedule)
+                      for c in cams])
+
+    def depth(self, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+        """(depth, alpha), float32 (H, W): exact viewing-axis depth, alpha 1 on the mesh."""
+        return self._views(camera).depth_alpha()
+
+    def initial_points(self, n: int, generator: torch.Generator) -> np.ndarray:
+        """(n, 3) area-uniform samples of the normalised mesh's surface."""
+        points, _ = trimesh.sample.sample_surface(self.mesh, check_count(n),
+                                                  seed=sample_seed(generator))
+        return np.asarray(points, dtype=np.float64)

@@ -1,0 +1,210 @@
+"""Target images from per-view buffers, coarse to fine, shared by mesh and splat guidance.
+
+The schedule mirrors the paper's progressive guidance (large diffusion time early = smooth
+images, small time late = detail) with geometric means instead of a diffusion model. With
+``c = 1 - min(1, p / fine_at)`` the coarseness at training progress ``p``:
+
+- sketches: line width ``lerp(width_fine, width_coarse, c)`` and Gaussian blur
+  ``sigma_coarse * c`` (both in px at a ``reference_width`` = 512 px wide image, scaled to
+  the actual width; 3 px fine lines match the strokes' width). Only silhouettes (outlines
+  and occluding contours) before ``crease_start``; from there creases enter, first only the
+  sharp ones: the crease threshold falls from ``crease_angle_coarse`` to the guidance's
+  ``crease_angle`` between ``crease_start`` and ``crease_full``. Luminance edges (detail)
+  follow the creases.
+- icons: the flat-shaded colour image blurred by ``icon_sigma_coarse * c`` down to
+  ``icon_sigma_fine`` (a half-pixel blur that anti-aliases the single-sample edges).
+
+All images are float arrays in [0, 1] on a white background.
+"""
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy import ndimage
+from scipy.cluster.vq import kmeans2
+
+from ..camera import Camera
+from .lines import ink, mark_nearer
+
+__all__ = ["CoarseToFine", "ViewBuffers", "ViewCache", "sketch_target", "icon_target",
+           "check_progress", "check_cameras", "check_count", "sample_seed",
+           "palette", "stack"]
+
+
+@dataclass(frozen=True)
+class CoarseToFine:
+    """The coarse-to-fine schedule of targets (see the module docstring)."""
+
+    fine_at: float = 0.8
+    reference_width: int = 512
+    width_fine: float = 3.0
+    width_coarse: float = 6.0
+    sigma_coarse: float = 4.0
+    crease_start: float = 0.2
+    crease_full: float = 0.6
+    crease_angle_coarse: float = 80.0
+    icon_sigma_coarse: float = 8.0
+    icon_sigma_fine: float = 0.5
+
+    def coarseness(self, progress: float) -> float:
+        return 1.0 - min(1.0, progress / self.fine_at) if self.fine_at > 0 else 0.0
+
+    def _px(self, value: float, width: int) -> float:
+        return value * width / self.reference_width
+
+    def line_width(self, progress: float, width: int) -> float:
+        c = self.coarseness(progress)
+        return self._px(self.width_fine + (self.width_coarse - self.width_fine) * c, width)
+
+    def line_sigma(self, progress: float, width: int) -> float:
+        return self._px(self.sigma_coarse * self.coarseness(progress), width)
+
+    def icon_sigma(self, progress: float, width: int) -> float:
+        c = self.coarseness(progress)
+        return self._px(self.icon_sigma_fine + (self.icon_sigma_coarse - self.icon_sigma_fine) * c,
+                        width)
+
+    def crease_threshold(self, progress: float, crease_angle: float) -> float | None:
+        """Crease angle (deg) in force at ``progress``, or None before creases enter."""
+        if progress < self.crease_start:
+            return None
+        span = max(self.crease_full - self.crease_start, 1e-12)
+        u = min(1.0, (progress - self.crease_start) / span)
+        return self.crease_angle_coarse + (crease_angle - self.crease_angle_coarse) * u
+
+
+@dataclass(frozen=True)
+class ViewBuffers:
+    """What one view's targets are made from (compact enough to cache).
+
+    ``depth`` (H, W) float32 viewing-axis depth (0 off the object), ``mask`` (H, W) bool,
+    ``silhouette`` (H, W) bool 1-px outline and occluding contours, ``crease_cos`` the
+    normal-turn cosines of horizontal (H, W-1) and vertical (H-1, W) pixel pairs,
+    ``color`` (H, W, 3) float32 object colour composited on white (or None), ``detail``
+    (H, W) bool luminance edges (or None), ``alpha`` (H, W) float32 soft coverage (None:
+    ``mask`` is the coverage).
+    """
+
+    depth: np.ndarray
+    mask: np.ndarray
+    silhouette: np.ndarray
+    crease_cos: tuple
+    color: np.ndarray | None = None
+    detail: np.ndarray | None = None
+    alpha: np.ndarray | None = None
+
+    def depth_alpha(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """float32 tensors (H, W): depth where the coverage is > 0 (0 elsewhere), coverage."""
+        alpha = self.mask if self.alpha is None else self.alpha
+        depth = np.where(alpha > 0, self.depth, 0.0)
+        return (torch.from_numpy(depth.astype(np.float32)),
+                torch.from_numpy(np.asarray(alpha, dtype=np.float32)))
+
+
+def _camera_key(camera: Camera) -> tuple:
+    return camera.c2w.tobytes(), camera.fov, camera.width, camera.height
+
+
+class ViewCache:
+    """Least-recently-used buffers per camera (same pose, fov and size = same key)."""
+
+    def __init__(self, build, size: int = 16):
+        self._build = build
+        self._size = int(size)
+        self._items: OrderedDict = OrderedDict()
+
+    def __call__(self, camera: Camera) -> ViewBuffers:
+        key = _camera_key(camera)
+        buf = self._items.pop(key, None)
+        if buf is None:
+            buf = self._build(camera)
+        if self._size > 0:
+            self._items[key] = buf
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
+        return buf
+
+
+def check_cameras(cameras) -> list[Camera]:
+    cams = list(cameras) if not isinstance(cameras, Camera) else [cameras]
+    if not cams:
+        raise ValueError("targets need at least one camera")
+    if not all(isinstance(c, Camera) for c in cams):
+        raise ValueError("cameras must be core.camera.Camera objects")
+    if len({(c.width, c.height) for c in cams}) != 1:
+        raise ValueError("all cameras of a batch must share one image size")
+    return cams
+
+
+def sample_seed(generator: torch.Generator) -> int:
+    """A numpy seed drawn from a torch generator (same generator state, same seed)."""
+    if not isinstance(generator, torch.Generator):
+        raise ValueError("initial_points needs a torch.Generator")
+    return int(torch.randint(0, 2**62, (1,), generator=generator).item())
+
+
+def check_count(n) -> int:
+    if not isinstance(n, (int, np.integer)) or n <= 0:
+        raise ValueError(f"the number of points must be a positive integer, got {n!r}")
+    return int(n)
+
+
+def check_progress(progress) -> float:
+    p = float(progress)
+    if not np.isfinite(p) or p < 0.0 or p > 1.0:
+        raise ValueError(f"progress must be in [0, 1], got {progress!r}")
+    return p
+
+
+def sketch_target(buf: ViewBuffers, progress: float, crease_angle: float,
+                  schedule: CoarseToFine) -> np.ndarray:
+    """(H, W, 3) black lines on white for one view at ``progress``."""
+    width = buf.mask.shape[1]
+    lines = buf.silhouette.copy()
+    angle = schedule.crease_threshold(progress, crease_angle)
+    if angle is not None:
+        cos_max = np.cos(np.radians(angle))
+        cos_h, cos_v = buf.crease_cos
+        lines |= mark_nearer(cos_h < cos_max, cos_v < cos_max, buf.depth, buf.mask)
+        if buf.detail is not None:
+            lines |= buf.detail
+    coverage = ink(lines, schedule.line_width(progress, width), schedule.line_sigma(progress, width))
+    return np.repeat((1.0 - coverage)[..., None], 3, axis=-1)
+
+
+def icon_target(buf: ViewBuffers, progress: float, schedule: CoarseToFine) -> np.ndarray:
+    """(H, W, 3) the view's flat colour image on white, blurred for ``progress``."""
+    if buf.color is None:
+        raise ValueError("these view buffers hold no colour image")
+    sigma = schedule.icon_sigma(progress, buf.mask.shape[1])
+    img = buf.color.astype(np.float64)
+    if sigma > 0:
+        # Blur against the white page: cval 1 keeps the border from darkening.
+        img = ndimage.gaussian_filter(img, (sigma, sigma, 0), mode="constant", cval=1.0)
+    return np.clip(img, 0.0, 1.0)
+
+
+def palette(colors: np.ndarray, weights: np.ndarray, k: int) -> np.ndarray:
+    """``colors (N, 3)`` snapped to at most ``k`` weighted k-means centres (deterministic).
+
+    Flat vector icons fill with a few colours; textures and splats have many.
+    """
+    if k < 1:
+        raise ValueError(f"a palette needs at least one colour, got {k}")
+    if len(np.unique(np.round(colors, 3), axis=0)) <= k:
+        return colors
+    rng = np.random.default_rng(0)
+    total = float(np.sum(weights))
+    p = np.asarray(weights, dtype=np.float64) / total if total > 0 else None
+    sample = colors[rng.choice(len(colors), size=min(4096, 8 * len(colors)), p=p)]
+    centres, _ = kmeans2(sample, k, minit="++", seed=rng)
+    nearest = np.argmin(((colors[:, None] - centres[None]) ** 2).sum(-1), axis=1)
+    return centres[nearest]
+
+
+def stack(images: list[np.ndarray]) -> torch.Tensor:
+    """List of (H, W, 3) arrays -> (B, 3, H, W) float32 tensor."""
+    return torch.from_numpy(np.stack(images).astype(np.float32)).permute(0, 3, 1, 2).contiguous()

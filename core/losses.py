@@ -1,0 +1,530 @@
+"""Losses of the vector branch: a weight-free structure loss and the paper's perceptual ones.
+
+Images are float tensors ``(B, 3, H, W)`` in [0, 1] on a white background (ARCHITECTURE.md).
+Every loss maps ``(render, target, progress)`` to a dict of named scalar tensors; ``progress``
+``p`` in [0, 1] is the training progress that drives the coarse-to-fine schedule.
+
+- ``StructureLoss`` (default, needs no weights): multi-scale L2 between image pyramids of the
+  ink (``1 - luminance`` for sketches, ``1 - rgb`` for icons), each level normalised by the
+  target's energy so all levels count alike; coarse levels dominate early, fine ones late.
+  For sketches a one-sided distance-field term (mean distance of the rendered ink to the
+  nearest target line) gives fresh strokes a gradient wherever they are, not only within a
+  blur radius of a line.
+- ``ClipLoss``: cosine distance of CLIP image embeddings over 1 plain + 4 augmented pairs
+  (RandomPerspective 0.5, RandomResizedCrop at scale 0.8), the authors' setting: the
+  attention-pool output of a CLIP ResNet (RN101 by default) or the projected output of a
+  ViT CLIP in the Hugging Face layout.
+- ``VGGLoss``: distance of channel-normalised VGG16 features, the outputs of the 5 blocks'
+  last convolutions before their ReLU (weight 0.01 in the authors' code).
+
+Perceptual models are built here and load a local state dict found by ``core.weights``;
+nothing is ever downloaded, a missing model raises ``WeightsMissing``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["LOSS_KINDS", "ink", "gaussian_blur", "scale_weights", "StructureLoss", "ClipLoss",
+           "VGGLoss", "ModifiedResNet", "VGG16Features", "augment_pairs", "load_clip", "load_vgg16",
+           "build_loss", "CompositeLoss"]
+
+LOSS_KINDS = ("structure", "clip", "clip+vgg")
+_LUMA = (0.2126, 0.7152, 0.0722)  # Rec. 709
+
+
+def _check_pair(render: torch.Tensor, target: torch.Tensor) -> None:
+    if render.dim() != 4 or render.shape[1] != 3:
+        raise ValueError(f"render must be (B, 3, H, W), got {tuple(render.shape)}")
+    if tuple(render.shape) != tuple(target.shape):
+        raise ValueError(f"render {tuple(render.shape)} and target {tuple(target.shape)} differ in shape")
+
+
+def ink(images: torch.Tensor, colour: bool = False) -> torch.Tensor:
+    """How much is drawn: ``1 - luminance`` ``(B, 1, H, W)``, or ``1 - rgb`` when ``colour``."""
+    if colour:
+        return 1.0 - images
+    w = images.new_tensor(_LUMA).view(1, 3, 1, 1)
+    return 1.0 - (images * w).sum(1, keepdim=True)
+
+
+def _gaussian_kernel(sigma: float, dtype, device) -> torch.Tensor:
+    radius = max(1, int(math.ceil(3.0 * sigma)))
+    x = torch.arange(-radius, radius + 1, dtype=dtype, device=device)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    return k / k.sum()
+
+
+def gaussian_blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Separable Gaussian blur of ``(B, C, H, W)`` with zero padding (ink is 0 off the canvas)."""
+    if sigma <= 0:
+        return x
+    k = _gaussian_kernel(sigma, x.dtype, x.device)
+    c, r = x.shape[1], k.numel() // 2
+    x = F.conv2d(x, k.view(1, 1, 1, -1).expand(c, 1, 1, -1), padding=(0, r), groups=c)
+    return F.conv2d(x, k.view(1, 1, -1, 1).expand(c, 1, -1, 1), padding=(r, 0), groups=c)
+
+
+def scale_weights(levels: int, progress: float, spread: float = 1.0, floor: float = 0.1) -> torch.Tensor:
+    """Weights ``(levels,)`` summing to 1 over pyramid levels (0 = finest).
+
+    A Gaussian bump centred on the coarsest level at p = 0 that slides to the finest at
+    p = 1, plus a floor so no level is ever switched off.
+    """
+    p = float(min(1.0, max(0.0, progress)))
+    centre = (levels - 1) * (1.0 - p)
+    lv = torch.arange(levels, dtype=torch.float64)
+    w = torch.exp(-0.5 * ((lv - centre) / spread) ** 2) + floor
+    return (w / w.sum()).to(torch.float32)
+
+
+def _line_distance(target_ink: torch.Tensor, threshold: float = 0.5) -> torch.Tensor:
+    """Euclidean distance (in units of the larger image side) of each pixel to the nearest
+    target pixel with ink > threshold; ``(B, 1, H, W)``, no gradient. An image with no line
+    gets zeros (the term then has nothing to pull towards)."""
+    from scipy.ndimage import distance_transform_edt
+
+    lines = (target_ink.detach() > threshold).cpu().numpy()
+    out = np.zeros(lines.shape, dtype=np.float32)
+    side = float(max(lines.shape[-2:]))
+    for b in range(lines.shape[0]):
+        mask = lines[b].any(0)
+        if mask.any():
+            out[b, 0] = distance_transform_edt(~mask) / side
+    return torch.from_numpy(out).to(device=target_ink.device, dtype=target_ink.dtype)
+
+
+class StructureLoss(nn.Module):
+    """Multi-scale ink comparison plus (sketches) a distance-to-line term; needs no weights.
+
+    ``levels`` pyramid levels, each a 2x average pooling of the last, blurred with ``sigma``
+    pixels of its own level (so level l acts at about ``2**l * sigma`` full-resolution px).
+    ``distance_weight`` scales the distance term, whose value is the mean distance of the
+    rendered ink to the nearest target line in units of the image side.
+    """
+
+    def __init__(self, levels: int = 5, sigma: float = 1.0, colour: bool = False,
+                 distance_weight: float = 1.0, spread: float = 1.0, floor: float = 0.1):
+        super().__init__()
+        if levels < 1:
+            raise ValueError(f"levels must be >= 1, got {levels}")
+        self.levels, self.sigma, self.colour = int(levels), float(sigma), bool(colour)
+        self.distance_weight, self.spread, self.floor = float(distance_weight), float(spread), float(floor)
+
+    def pyramid(self, x: torch.Tensor) -> list[torch.Tensor]:
+        out = []
+        for lv in range(self.levels):
+            if lv:
+                if min(x.shape[-2:]) < 2:
+                    break
+                x = F.avg_pool2d(x, 2, ceil_mode=True)
+            out.append(gaussian_blur(x, self.sigma))
+        return out
+
+    def forward(self, render: torch.Tensor, target: torch.Tensor, progress: float = 0.0) -> dict:
+        _check_pair(render, target)
+        r_ink, t_ink = ink(render, self.colour), ink(target.detach(), self.colour)
+        pr, pt = self.pyramid(r_ink), self.pyramid(t_ink)
+        w = scale_weights(len(pr), progress, self.spread, self.floor).to(render.device)
+        total = render.new_zeros(())
+        for lv, (a, b) in enumerate(zip(pr, pt)):
+            energy = (b * b).mean(dim=(1, 2, 3)) + 1e-4
+            err = ((a - b) ** 2).mean(dim=(1, 2, 3)) / energy
+            total = total + w[lv] * err.mean()
+        parts = {"multiscale": total}
+        if self.distance_weight > 0 and not self.colour:
+            dist = _line_distance(t_ink)
+            drawn = r_ink.clamp_min(0)
+            per = (drawn * dist).sum(dim=(1, 2, 3)) / (drawn.sum(dim=(1, 2, 3)) + 1e-6)
+            parts["line_distance"] = self.distance_weight * per.mean()
+        return parts
+
+
+# -- augmentations (plain torch: the same random warp for render and target) ---------------
+
+def _homography(src: torch.Tensor, dst: torch.Tensor) -> torch.Tensor:
+    """3x3 H with H @ [src, 1] ~ [dst, 1] for 4 point pairs ``(4, 2)`` (float64)."""
+    rows, rhs = [], []
+    for (x, y), (u, v) in zip(src.tolist(), dst.tolist()):
+        rows.append([x, y, 1, 0, 0, 0, -u * x, -u * y])
+        rows.append([0, 0, 0, x, y, 1, -v * x, -v * y])
+        rhs += [u, v]
+    h = torch.linalg.solve(torch.tensor(rows, dtype=torch.float64), torch.tensor(rhs, dtype=torch.float64))
+    return torch.cat([h, h.new_ones(1)]).view(3, 3)
+
+
+def _perspective_grid(h: int, w: int, distortion: float, generator: torch.Generator) -> torch.Tensor:
+    """Sampling grid ``(h, w, 2)`` in [-1, 1] for a random perspective warp: each image corner
+    moves inwards by up to ``distortion`` of half the image size (torchvision's rule)."""
+    half_w, half_h = w / 2.0, h / 2.0
+    r = torch.rand(8, generator=generator, dtype=torch.float64)
+    dx, dy = distortion * half_w * r[:4], distortion * half_h * r[4:]
+    corners = torch.tensor([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], dtype=torch.float64)
+    inward = torch.tensor([[1, 1], [-1, 1], [-1, -1], [1, -1]], dtype=torch.float64)
+    moved = corners + inward * torch.stack([dx, dy], 1)
+    out_to_in = _homography(moved, corners)  # output pixel -> input pixel
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64),
+                            indexing="ij")
+    pts = torch.stack([xs, ys, torch.ones_like(xs)], -1) @ out_to_in.T
+    src = pts[..., :2] / pts[..., 2:]
+    return torch.stack([src[..., 0] / (w - 1) * 2 - 1, src[..., 1] / (h - 1) * 2 - 1], -1)
+
+
+def _crop_grid(size: int, scale: float, generator: torch.Generator) -> torch.Tensor:
+    """Grid ``(size, size, 2)`` of a square crop covering ``scale`` of the area at a random place."""
+    side = math.sqrt(scale)
+    ox, oy = (torch.rand(2, generator=generator, dtype=torch.float64) * (1.0 - side)).tolist()
+    t = torch.linspace(0.0, 1.0, size, dtype=torch.float64)
+    xs = (ox + side * t) * 2 - 1
+    ys = (oy + side * t) * 2 - 1
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([gx, gy], -1)
+
+
+def _warp(images: torch.Tensor, grid: torch.Tensor, fill: float = 1.0) -> torch.Tensor:
+    g = grid.to(images.dtype).to(images.device).expand(images.shape[0], -1, -1, -1)
+    # Sample (image - fill) with zero padding, so what falls outside reads as the fill colour.
+    return F.grid_sample(images - fill, g, mode="bilinear", padding_mode="zeros", align_corners=True) + fill
+
+
+def augment_pairs(render: torch.Tensor, target: torch.Tensor, n_aug: int, size: int,
+                  generator: torch.Generator, distortion: float = 0.5, crop_scale: float = 0.8):
+    """``1 + n_aug`` pairs ``(render_i, target_i)`` at ``size`` px: the plain pair, then pairs
+    warped alike by a random perspective (white fill) followed by a random square crop."""
+    pairs = [(F.interpolate(render, size=(size, size), mode="bilinear", align_corners=False),
+              F.interpolate(target, size=(size, size), mode="bilinear", align_corners=False))]
+    h, w = render.shape[-2:]
+    for _ in range(n_aug):
+        persp = _perspective_grid(h, w, distortion, generator)
+        crop = _crop_grid(size, crop_scale, generator)
+        pairs.append(tuple(_warp(_warp(x, persp), crop) for x in (render, target)))
+    return pairs
+
+
+# -- CLIP ResNet (OpenAI's ModifiedResNet layout, so its state dicts load) -----------------
+
+class _Bottleneck(nn.Module):
+    expansion = 4
+
+    def __init__(self, inplanes: int, planes: int, stride: int = 1):
+        super().__init__()
+        self.conv1 = nn.Conv2d(inplanes, planes, 1, bias=False)
+        self.bn1 = nn.BatchNorm2d(planes)
+        self.conv2 = nn.Conv2d(planes, planes, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(planes)
+        self.avgpool = nn.AvgPool2d(stride) if stride > 1 else nn.Identity()
+        self.conv3 = nn.Conv2d(planes, planes * 4, 1, bias=False)
+        self.bn3 = nn.BatchNorm2d(planes * 4)
+        self.downsample = None
+        if stride > 1 or inplanes != planes * 4:
+            # Anti-aliased downsampling: average pool first, then a 1x1 conv (stride 1).
+            self.downsample = nn.Sequential(OrderedDict([
+                ("-1", nn.AvgPool2d(stride)),
+                ("0", nn.Conv2d(inplanes, planes * 4, 1, bias=False)),
+                ("1", nn.BatchNorm2d(planes * 4))]))
+
+    def forward(self, x):
+        out = F.relu(self.bn1(self.conv1(x)))
+        out = F.relu(self.bn2(self.conv2(out)))
+        out = self.bn3(self.conv3(self.avgpool(out)))
+        identity = x if self.downsample is None else self.downsample(x)
+        return F.relu(out + identity)
+
+
+class _AttentionPool(nn.Module):
+    """Single-query multi-head attention: the mean token attends over all spatial tokens."""
+
+    def __init__(self, spacial: int, embed_dim: int, heads: int, output_dim: int):
+        super().__init__()
+        self.positional_embedding = nn.Parameter(torch.randn(spacial * spacial + 1, embed_dim) / embed_dim ** 0.5)
+        self.k_proj = nn.Linear(embed_dim, embed_dim)
+        self.q_proj = nn.Linear(embed_dim, embed_dim)
+        self.v_proj = nn.Linear(embed_dim, embed_dim)
+        self.c_proj = nn.Linear(embed_dim, output_dim)
+        self.heads = heads
+
+    def forward(self, x):
+        b, c = x.shape[:2]
+        tokens = x.flatten(2).transpose(1, 2)                      # (B, HW, C)
+        tokens = torch.cat([tokens.mean(1, keepdim=True), tokens], 1)
+        tokens = tokens + self.positional_embedding.to(tokens.dtype)
+        d = c // self.heads
+        q = self.q_proj(tokens[:, :1]).view(b, 1, self.heads, d).transpose(1, 2)
+        k = self.k_proj(tokens).view(b, -1, self.heads, d).transpose(1, 2)
+        v = self.v_proj(tokens).view(b, -1, self.heads, d).transpose(1, 2)
+        att = F.scaled_dot_product_attention(q, k, v)              # (B, heads, 1, d)
+        return self.c_proj(att.transpose(1, 2).reshape(b, c))
+
+
+class ModifiedResNet(nn.Module):
+    """CLIP's image ResNet: 3-conv stem, anti-aliased bottlenecks, attention pooling.
+
+    RN101 is ``layers=(3, 4, 23, 3), width=64, output_dim=512, heads=32, image_size=224``.
+    Input: ``(B, 3, image_size, image_size)`` already normalised with ``CLIP_MEAN/STD``.
+    """
+
+    mean = (0.48145466, 0.4578275, 0.40821073)
+    std = (0.26862954, 0.26130258, 0.27577711)
+
+    def __init__(self, layers=(3, 4, 23, 3), width: int = 64, output_dim: int = 512,
+                 heads: int = 32, image_size: int = 224):
+        super().__init__()
+        if image_size % 32:
+            raise ValueError(f"CLIP ResNet image size must be a multiple of 32, got {image_size}")
+        self.image_size = image_size
+        self.conv1 = nn.Conv2d(3, width // 2, 3, stride=2, padding=1, bias=False)
+        self.bn1 = nn.BatchNorm2d(width // 2)
+        self.conv2 = nn.Conv2d(width // 2, width // 2, 3, padding=1, bias=False)
+        self.bn2 = nn.BatchNorm2d(width // 2)
+        self.conv3 = nn.Conv2d(width // 2, width, 3, padding=1, bias=False)
+        self.bn3 = nn.BatchNorm2d(width)
+        inplanes = width
+        for i, blocks in enumerate(layers):
+            planes, stride = width * 2 ** i, 1 if i == 0 else 2
+            mods = [_Bottleneck(inplanes, planes, stride)]
+            inplanes = planes * 4
+            mods += [_Bottleneck(inplanes, planes) for _ in range(1, blocks)]
+            setattr(self, f"layer{i + 1}", nn.Sequential(*mods))
+        self.attnpool = _AttentionPool(image_size // 32, width * 32, heads, output_dim)
+
+    def forward(self, x):
+        x = F.relu(self.bn1(self.conv1(x)))
+        x = F.relu(self.bn2(self.conv2(x)))
+        x = F.avg_pool2d(F.relu(self.bn3(self.conv3(x))), 2)
+        for i in range(1, 5):
+            x = getattr(self, f"layer{i}")(x)
+        return self.attnpool(x)
+
+    @staticmethod
+    def from_state_dict(state: dict) -> "ModifiedResNet":
+        """Build the architecture that ``state`` (OpenAI/open_clip keys, with or without the
+        ``visual.`` prefix) describes and load it strictly."""
+        state = {k[len("visual."):] if k.startswith("visual.") else k: v for k, v in state.items()
+                 if not k.startswith(("transformer.", "token_embedding", "ln_final", "text_projection",
+                                      "positional_embedding", "logit_scale"))}
+        if "attnpool.c_proj.weight" not in state:
+            raise ValueError("not a CLIP ResNet state dict (no attnpool.c_proj.weight)")
+        layers = tuple(len({int(m.group(1)) for k in state for m in [re.match(rf"layer{i}\.(\d+)\.", k)] if m})
+                       for i in range(1, 5))
+        width = state["layer1.0.conv1.weight"].shape[0]
+        tokens = state["attnpool.positional_embedding"].shape[0]
+        model = ModifiedResNet(layers, width, state["attnpool.c_proj.weight"].shape[0],
+                               heads=max(1, width * 32 // 64),
+                               image_size=round(math.sqrt(tokens - 1)) * 32)
+        model.load_state_dict(state, strict=True)
+        return model
+
+
+class _HFClipVision(nn.Module):
+    """A ViT CLIP from a Hugging Face folder: the projected image embedding."""
+
+    def __init__(self, folder: Path):
+        super().__init__()
+        from transformers import CLIPConfig, CLIPVisionModelWithProjection
+
+        full = CLIPConfig.from_pretrained(str(folder), local_files_only=True)
+        vision = full.vision_config
+        vision.projection_dim = full.projection_dim  # lives on the top-level config of a CLIPModel
+        self.model = CLIPVisionModelWithProjection.from_pretrained(str(folder), config=vision,
+                                                                   local_files_only=True)
+        cfg = self.model.config
+        self.image_size = int(cfg.image_size)
+        pre = folder / "preprocessor_config.json"
+        stats = json.loads(pre.read_text()) if pre.exists() else {}
+        self.mean = tuple(stats.get("image_mean", ModifiedResNet.mean))
+        self.std = tuple(stats.get("image_std", ModifiedResNet.std))
+
+    def forward(self, x):
+        return self.model(pixel_values=x).image_embeds
+
+
+def _read_state_dict(path: Path) -> dict:
+    """A state dict from .safetensors, a TorchScript archive (OpenAI's .pt) or a pickled dict."""
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+        return load_file(str(path))
+    try:
+        return dict(torch.jit.load(str(path), map_location="cpu").state_dict())
+    except (RuntimeError, ValueError):  # not TorchScript: a pickled state dict
+        pass
+    state = torch.load(str(path), map_location="cpu", weights_only=True)
+    for key in ("state_dict", "model"):
+        if isinstance(state, dict) and key in state and isinstance(state[key], dict):
+            state = state[key]
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} holds no state dict")
+    return state
+
+
+def _resolve(name_or_path: str | None, kind: str) -> Path:
+    from .weights import resolve_model
+    return Path(resolve_model(name_or_path, kind))
+
+
+def _clip_kind(name_or_path: str | None) -> str:
+    """'clip-vit' for a Hugging Face CLIP folder or a ViT hub id, else 'clip-rn101'."""
+    if name_or_path is None:
+        return "clip-rn101"
+    local = Path(name_or_path).expanduser()
+    if local.is_dir():
+        return "clip-vit" if (local / "config.json").exists() else "clip-rn101"
+    return "clip-vit" if "vit" in str(name_or_path).lower() else "clip-rn101"
+
+
+def load_clip(name_or_path: str | None = None) -> nn.Module:
+    """A frozen CLIP image encoder, resolved through ``core.weights`` (raises WeightsMissing).
+
+    None means the authors' RN101. A Hugging Face CLIP folder (or ViT hub id) gives a ViT
+    (``transformers``); anything else is read as a CLIP ResNet state dict (OpenAI's .pt,
+    open_clip's files).
+    """
+    kind = _clip_kind(name_or_path)
+    path = _resolve(name_or_path, kind)
+    if kind == "clip-vit":
+        model = _HFClipVision(path)
+    else:
+        model = ModifiedResNet.from_state_dict(_read_state_dict(path))
+    return model.eval().requires_grad_(False)
+
+
+# -- VGG16 features (torchvision's layout of `features`, so its state dicts load) ----------
+
+_VGG16_CONVS = (0, 2, 5, 7, 10, 12, 14, 17, 19, 21, 24, 26, 28)
+_VGG16_TAPS = (2, 7, 14, 21, 28)  # last conv of each block: its output before the ReLU
+
+
+class VGG16Features(nn.Module):
+    """VGG16's 13 convolutions; ``forward`` returns the 5 block outputs before their ReLU.
+
+    ``channels`` are the 5 block widths ((64, 128, 256, 512, 512) for the real network).
+    Input: ``(B, 3, H, W)`` normalised with the ImageNet mean/std.
+    """
+
+    mean = (0.485, 0.456, 0.406)
+    std = (0.229, 0.224, 0.225)
+
+    def __init__(self, channels=(64, 128, 256, 512, 512)):
+        super().__init__()
+        per_block = (2, 2, 3, 3, 3)
+        layers, c_in, idx = OrderedDict(), 3, 0
+        for block, (n, c_out) in enumerate(zip(per_block, channels)):
+            if block:
+                layers[str(idx)] = nn.MaxPool2d(2)
+                idx += 1
+            for _ in range(n):
+                layers[str(idx)] = nn.Conv2d(c_in, c_out, 3, padding=1)
+                layers[str(idx + 1)] = nn.ReLU()
+                c_in, idx = c_out, idx + 2
+        self.features = nn.Sequential(layers)
+
+    def forward(self, x):
+        taps = []
+        for i, layer in enumerate(self.features):
+            x = layer(x)
+            if i in _VGG16_TAPS:
+                taps.append(x)
+                if len(taps) == len(_VGG16_TAPS):
+                    break
+        return taps
+
+    @staticmethod
+    def from_state_dict(state: dict) -> "VGG16Features":
+        state = {k: v for k, v in state.items() if k.startswith("features.")}
+        if f"features.{_VGG16_CONVS[-1]}.weight" not in state:
+            raise ValueError("not a VGG16 state dict (no features.28.weight)")
+        channels = tuple(state[f"features.{i}.weight"].shape[0] for i in _VGG16_TAPS)
+        model = VGG16Features(channels)
+        model.load_state_dict(state, strict=True)
+        return model
+
+
+def load_vgg16(name_or_path: str | None = None) -> VGG16Features:
+    """Frozen VGG16 features, resolved through ``core.weights`` (raises WeightsMissing).
+
+    Reads torchvision's or timm's VGG16 state dicts (the ``features.*`` entries)."""
+    path = _resolve(name_or_path, "vgg16")
+    return VGG16Features.from_state_dict(_read_state_dict(path)).eval().requires_grad_(False)
+
+
+def _normalise(x: torch.Tensor, mean, std) -> torch.Tensor:
+    return (x - x.new_tensor(mean).view(1, 3, 1, 1)) / x.new_tensor(std).view(1, 3, 1, 1)
+
+
+class ClipLoss(nn.Module):
+    """Mean cosine distance ``1 - cos`` of CLIP embeddings over 1 plain + ``n_aug`` warped pairs."""
+
+    def __init__(self, model: nn.Module, n_aug: int = 4, seed: int = 0):
+        super().__init__()
+        self.model, self.n_aug = model, int(n_aug)
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def forward(self, render, target, progress: float = 0.0) -> dict:
+        _check_pair(render, target)
+        size = self.model.image_size
+        pairs = augment_pairs(render, target.detach(), self.n_aug, size, self.generator)
+        r = torch.cat([a for a, _ in pairs])
+        with torch.no_grad():
+            t = self.model(_normalise(torch.cat([b for _, b in pairs]), self.model.mean, self.model.std))
+        e = self.model(_normalise(r, self.model.mean, self.model.std))
+        dist = 1.0 - F.cosine_similarity(e, t, dim=-1)
+        return {"clip": dist.mean()}
+
+
+class VGGLoss(nn.Module):
+    """Sum over the 5 taps of the mean squared difference of unit-normalised feature vectors."""
+
+    def __init__(self, model: VGG16Features, weight: float = 0.01):
+        super().__init__()
+        self.model, self.weight = model, float(weight)
+
+    def forward(self, render, target, progress: float = 0.0) -> dict:
+        _check_pair(render, target)
+        fr = self.model(_normalise(render, VGG16Features.mean, VGG16Features.std))
+        with torch.no_grad():
+            ft = self.model(_normalise(target.detach(), VGG16Features.mean, VGG16Features.std))
+        total = render.new_zeros(())
+        for a, b in zip(fr, ft):
+            a = a / (a.norm(dim=1, keepdim=True) + 1e-10)
+            b = b / (b.norm(dim=1, keepdim=True) + 1e-10)
+            total = total + ((a - b) ** 2).sum(1).mean()
+        return {"vgg": self.weight * total}
+
+
+class CompositeLoss(nn.Module):
+    """Sum of several losses: returns ``(total, parts)`` with every named part."""
+
+    def __init__(self, losses: list[nn.Module]):
+        super().__init__()
+        self.losses = nn.ModuleList(losses)
+
+    def forward(self, render, target, progress: float = 0.0):
+        parts = {}
+        for loss in self.losses:
+            parts.update(loss(render, target, progress))
+        total = sum(parts.values())
+        return total, parts
+
+
+def build_loss(kind: str = "structure", style: str = "sketch", clip_model: str | None = None,
+               vgg_model: str | None = None, seed: int = 0, **structure) -> CompositeLoss:
+    """The vector branch's loss by name: 'structure' (no weights), 'clip', 'clip+vgg'.
+
+    The perceptual kinds load their models through ``core.weights`` and raise
+    ``WeightsMissing`` when they are absent. ``structure`` keywords go to ``StructureLoss``.
+    """
+    if kind not in LOSS_KINDS:
+        raise ValueError(f"loss must be one of {LOSS_KINDS}, got {kind!r}")
+    if kind == "structure":
+        return CompositeLoss([StructureLoss(colour=(style == "icon"), **structure)])
+    losses = [ClipLoss(load_clip(clip_model), seed=seed)]
+    if kind == "clip+vgg":
+        losses.append(VGGLoss(load_vgg16(vgg_model)))
+    return CompositeLoss(losses)

@@ -1,0 +1,419 @@
+"""Differentiable rasteriser of the exact perspective projection of 3D Bézier paths.
+
+Pure PyTorch (CPU, CUDA, MPS), no compiled extension. Each 3D cubic is sampled densely (the
+number of samples per cubic adapts to its projected size and bend, so the chord error stays
+near ``CHORD_TOL_PX``) and the *samples* are projected with the camera; the control points
+are never projected as a 2D Bézier, so depth changes along a curve are drawn exactly.
+
+Conventions
+- Images are ``(3, H, W)`` / ``(B, 3, H, W)`` float in [0, 1]; pixels x right, y down, pixel
+  centres at +0.5 (``core.camera``).
+- Strokes (``style="sketch"``) are ``art.stroke_width`` pixels wide in total, with round caps
+  and joins: a pixel's coverage is the 1D box-filter overlap of a 1 px pixel with the band
+  ``|d| <= width/2`` around the path (d = distance of the pixel centre to the projected
+  polyline), i.e. a 1 px linear anti-aliasing ramp. diffvg's ``stroke_width`` is the
+  half-width: diffvg 1.5 draws what ours draws at 3.0.
+- Fills (``style="icon"``) use the even-odd rule; the edge is anti-aliased by the signed
+  distance to the boundary (coverage ``clamp(0.5 + sd, 0, 1)``).
+- A path's alpha is ``coverage * colors[:, 3] * opacity``; paths are composited with the
+  over operator onto ``background`` (white by default): strokes in path order (path 0 at the
+  bottom, like SVG document order), icons far-to-near by the mean camera depth of each path
+  in each view (``path_depths``).
+- Points with camera depth below ``NEAR_CLIP`` are clipped away: polyline edges that cross
+  the near plane are cut where they meet it, edges behind it are dropped, and closed paths
+  are closed again along the near plane, so nothing explodes (finite values and gradients).
+- Art with 0 paths renders the background.
+
+Algorithm: for each view, polyline edges are binned into ``TILE`` x ``TILE`` pixel tiles by
+their bounding boxes; only (edge, tile) pairs are evaluated, without autograd, to find for
+every (path, pixel) the nearest edge. Even-odd parity comes from per-row crossing counts
+(one sort, two ``searchsorted``). Only pixels a path covers become "fragments"; their
+coverage is recomputed with autograd from the nearest edge alone, and the fragments are
+composited by a segmented suffix sum of ``log(1 - alpha)`` (a log-space cumulative product
+of transmittance), so memory grows with the covered pixels, not with paths x pixels.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from .camera import Camera, project_many
+from .paths import VectorArt, bezier
+
+__all__ = ["render", "render_batch", "path_depths", "sample_polylines",
+           "NEAR_CLIP", "CHORD_TOL_PX", "TILE"]
+
+NEAR_CLIP = 1e-2          # camera units; edges closer than this to the camera are clipped
+CHORD_TOL_PX = 0.1        # target distance of the polyline chords from the projected curve
+MIN_SUBDIV, MAX_SUBDIV = 4, 64  # polyline edges per cubic (>= 4 so inner control points get gradients)
+TILE = 8                  # pixel tile edge used to pair edges with pixels
+_CHUNK = 1 << 21          # (pair x pixel) elements evaluated at once in the no-grad search
+_ALPHA_MAX = 1.0 - 1e-6   # keeps log(1 - alpha) finite while passing gradients at alpha = 1
+
+
+# -- inputs -----------------------------------------------------------------------------------
+
+def _background(background, dtype, device) -> torch.Tensor:
+    bg = torch.as_tensor(background, dtype=dtype, device=device).reshape(-1)
+    if bg.numel() == 1:
+        bg = bg.expand(3)
+    if bg.numel() != 3 or not bool(torch.isfinite(bg).all()):
+        raise ValueError(f"background must be a finite grey level or RGB triple, got {background!r}")
+    return bg
+
+
+def _opacity(opacity, n_views: int, n_paths: int, dtype, device) -> torch.Tensor:
+    if opacity is None:
+        return torch.ones((n_views, n_paths), dtype=dtype, device=device)
+    op = opacity if torch.is_tensor(opacity) else torch.as_tensor(np.asarray(opacity))
+    op = op.to(device=device, dtype=dtype)
+    if op.dim() == 1 and op.shape[0] == n_paths:
+        op = op.expand(n_views, n_paths)
+    if tuple(op.shape) != (n_views, n_paths):
+        raise ValueError(f"opacity must be ({n_paths},) or ({n_views}, {n_paths}) for {n_paths} "
+                         f"paths and {n_views} views, got {tuple(op.shape)}")
+    if not bool(torch.isfinite(op).all()):
+        raise ValueError("opacity contains NaN or Inf")
+    return op
+
+
+def _check_art(art: VectorArt, cameras) -> None:
+    if not isinstance(art, VectorArt):
+        raise TypeError(f"art must be a VectorArt, got {type(art).__name__}")
+    if len(cameras) == 0:
+        raise ValueError("render_batch needs at least one camera")
+    for cam in cameras:
+        if not isinstance(cam, Camera):
+            raise TypeError(f"cameras must be core.camera.Camera objects, got {type(cam).__name__}")
+    if not bool(torch.isfinite(art.points).all()):
+        raise ValueError("control points contain NaN or Inf")
+    if not bool(torch.isfinite(art.colors).all()):
+        raise ValueError("colors contain NaN or Inf")
+    if not (art.stroke_width > 0 and math.isfinite(art.stroke_width)):
+        raise ValueError(f"stroke width must be positive, got {art.stroke_width}")
+
+
+# -- sampling --------------------------------------------------------------------------------
+
+def _subdivisions(art: VectorArt, cameras, near: float) -> torch.Tensor:
+    """Polyline edges per cubic for each path, ``(n_paths,)`` long, from the projected bend.
+
+    A chord over a parameter step h deviates from the curve by about h^2 |C''| / 8, with C''
+    the second derivative of the projected curve (estimated by second differences of 9
+    projected samples); paths reaching behind the near plane in any view get the maximum.
+    """
+    with torch.no_grad():
+        segs = art.segments().detach()
+        t = torch.linspace(0.0, 1.0, 9, dtype=segs.dtype, device=segs.device)
+        xy, z = project_many(cameras, bezier(segs, t))            # (B, n, s, 9, 2), (B, n, s, 9)
+        second = (xy[..., 2:, :] - 2 * xy[..., 1:-1, :] + xy[..., :-2, :]).norm(dim=-1)
+        bend = second.amax(-1) * 64.0                              # |C''| with h = 1/8
+        length = (xy[..., 1:, :] - xy[..., :-1, :]).norm(dim=-1).sum(-1)
+        k = torch.maximum(torch.sqrt(bend / (8.0 * CHORD_TOL_PX)), length / 16.0)
+        k = torch.nan_to_num(k, nan=MAX_SUBDIV, posinf=MAX_SUBDIV)
+        k = k.amax(dim=(0, 2))
+        behind = (z < near).flatten(2).any(-1).any(0)
+        k = torch.where(behind, torch.full_like(k, MAX_SUBDIV), k)
+        return k.ceil().clamp(MIN_SUBDIV, MAX_SUBDIV).long()
+
+
+def sample_polylines(art: VectorArt, subdiv: torch.Tensor):
+    """World-space polyline of every path: ``points (N, 3)`` (differentiable in art.points),
+    ``edges (E, 2)`` point indices in path order (closed paths wrap around) and
+    ``edge_path (E,)``. Path p has ``subdiv[p]`` edges per cubic at uniform parameters.
+    """
+    segs = art.segments()                                          # (n, s, 4, 3)
+    device = segs.device
+    n, s = art.n_paths, art.n_segments
+    subdiv = subdiv.to(device)
+    count = subdiv * s + (0 if art.closed else 1)                  # points per path
+    offset = torch.cumsum(count, 0) - count
+    path = torch.repeat_interleave(torch.arange(n, device=device), count)
+    local = torch.arange(path.numel(), device=device) - offset[path]
+    k = subdiv[path]
+    seg = torch.div(local, k, rounding_mode="floor").clamp(max=s - 1)
+    t = ((local - seg * k).to(segs.dtype) / k.to(segs.dtype))[:, None]
+    points = bezier(segs[path, seg][:, None], t[:, None]).reshape(-1, 3)
+    n_edges = count if art.closed else count - 1
+    e_path = torch.repeat_interleave(torch.arange(n, device=device), n_edges)
+    e_local = torch.arange(e_path.numel(), device=device) - (torch.cumsum(n_edges, 0) - n_edges)[e_path]
+    start = offset[e_path]
+    edges = torch.stack([start + e_local, start + (e_local + 1) % count[e_path]], -1)
+    return points, edges, e_path
+
+
+def path_depths(art: VectorArt, cameras, k: int = 32) -> torch.Tensor:
+    """Mean camera depth of each path in each view, ``(B, n_paths)`` (no gradient).
+
+    The far-to-near order of icons in ``render_batch`` and in ``core.export.to_svg``.
+    """
+    with torch.no_grad():
+        _, z = project_many(cameras, art.detach().sample(k))
+        return z.mean(-1)
+
+
+# -- near-plane clipping ------------------------------------------------------------------
+
+def _clip_view(points, xy, z, edges, e_path, camera: Camera, closed: bool, near: float):
+    """2D edge end points ``a, b (E', 2)`` of one view after near-plane clipping, ``e_path``."""
+    za, zb = z[edges[:, 0]], z[edges[:, 1]]
+    front_a, front_b = za >= near, zb >= near
+    keep = front_a | front_b
+    a, b = xy[edges[:, 0]], xy[edges[:, 1]]
+    cross = (front_a ^ front_b).nonzero().flatten()
+    if cross.numel() == 0:
+        return a[keep], b[keep], e_path[keep]
+    e0, e1 = edges[cross, 0], edges[cross, 1]
+    s = ((near - za[cross]) / (zb[cross] - za[cross]))[:, None]   # where the edge meets the plane
+    hit, _ = camera.project(points[e0] + s * (points[e1] - points[e0]))
+    fa = front_a[cross, None]
+    a = a.index_put((cross,), torch.where(fa, a[cross], hit))
+    b = b.index_put((cross,), torch.where(fa, hit, b[cross]))
+    a, b, path = [a[keep]], [b[keep]], [e_path[keep]]
+    if closed:  # walk each loop: join every exit from the front half-space to the next entry
+        exits = front_a[cross].tolist()
+        owner = e_path[cross].tolist()
+        by_path: dict[int, list[int]] = {}
+        for i, p in enumerate(owner):
+            by_path.setdefault(p, []).append(i)
+        join_a, join_b, join_p = [], [], []
+        for p, idx in by_path.items():
+            first = next(j for j, i in enumerate(idx) if exits[i])
+            idx = idx[first:] + idx[:first]
+            for j in range(0, len(idx) - 1, 2):
+                join_a.append(idx[j])
+                join_b.append(idx[j + 1])
+                join_p.append(p)
+        if join_a:
+            a.append(hit[join_a])
+            b.append(hit[join_b])
+            path.append(torch.as_tensor(join_p, device=e_path.device))
+    return torch.cat(a), torch.cat(b), torch.cat(path)
+
+
+# -- per-view rasterisation -----------------------------------------------------------------
+
+def _distance2(px, py, ax, ay, bx, by):
+    """Squared distance of points (px, py) to segments a-b (all broadcast together)."""
+    dx, dy = bx - ax, by - ay
+    qx, qy = px - ax, py - ay
+    len2 = dx * dx + dy * dy
+    t = ((qx * dx + qy * dy) / len2.clamp_min(1e-12)).clamp(0.0, 1.0)
+    ex, ey = qx - t * dx, qy - t * dy
+    return ex * ex + ey * ey
+
+
+def _tile_ranges(lo, hi, n_tx: int, n_ty: int, W: int, H: int):
+    """Inclusive tile index ranges of boxes [lo, hi] (pixels) clipped to the image, and counts."""
+    inside = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] <= W) & (lo[:, 1] <= H)
+    tx0 = (lo[:, 0] / TILE).floor().clamp(0, n_tx - 1).long()
+    ty0 = (lo[:, 1] / TILE).floor().clamp(0, n_ty - 1).long()
+    tx1 = (hi[:, 0] / TILE).floor().clamp(0, n_tx - 1).long()
+    ty1 = (hi[:, 1] / TILE).floor().clamp(0, n_ty - 1).long()
+    count = torch.where(inside, (tx1 - tx0 + 1) * (ty1 - ty0 + 1), torch.zeros_like(tx0))
+    return tx0, ty0, tx1, count
+
+
+def _expand_tiles(tx0, ty0, tx1, count, n_tx: int):
+    """(owner, tile) for every tile of every owner's range."""
+    owner = torch.repeat_interleave(torch.arange(count.numel(), device=count.device), count)
+    local = torch.arange(owner.numel(), device=count.device) - (torch.cumsum(count, 0) - count)[owner]
+    width = (tx1 - tx0 + 1)[owner]
+    tx = tx0[owner] + local % width
+    ty = ty0[owner] + torch.div(local, width, rounding_mode="floor")
+    return owner, ty * n_tx + tx
+
+
+_PIX = {}
+
+
+def _tile_pixels(device):
+    """Offsets (x, y) of the pixels inside a tile, ``(TILE*TILE,)`` each."""
+    if device not in _PIX:
+        i = torch.arange(TILE * TILE, device=device)
+        _PIX[device] = (i % TILE, torch.div(i, TILE, rounding_mode="floor"))
+    return _PIX[device]
+
+
+def _nearest_edges(a, b, e_path, entry_key, pair_edge, pair_tile, n_tiles, n_tx, n_pix):
+    """For every (entry, pixel): squared distance to the nearest paired edge of the entry's
+    path, and that edge's index (-1 where none). No gradient.
+
+    Packs (float32 bits of d^2, edge index) into one int64, so a single ``scatter_reduce``
+    amin finds the minimum and its (lowest) argmin at once.
+    """
+    device = a.device
+    ox, oy = _tile_pixels(device)
+    best = torch.full((entry_key.numel() * n_pix,), 0x7F800000 << 32, dtype=torch.int64, device=device)
+    pair_entry = torch.searchsorted(entry_key, e_path[pair_edge] * n_tiles + pair_tile)
+    step = max(1, _CHUNK // n_pix)
+    for lo in range(0, pair_edge.numel(), step):
+        e = pair_edge[lo:lo + step]
+        tile = pair_tile[lo:lo + step, None]
+        px = ((tile % n_tx) * TILE + ox).to(a.dtype) + 0.5
+        py = (torch.div(tile, n_tx, rounding_mode="floor") * TILE + oy).to(a.dtype) + 0.5
+        d2 = _distance2(px, py, a[e, 0, None], a[e, 1, None], b[e, 0, None], b[e, 1, None])
+        bits = d2.float().view(torch.int32).to(torch.int64)
+        packed = (bits << 32) | e[:, None]
+        index = pair_entry[lo:lo + step, None] * n_pix + torch.arange(n_pix, device=device)
+        best.scatter_reduce_(0, index.flatten(), packed.flatten(), reduce="amin")
+    d2 = (best >> 32).to(torch.int32).view(torch.float32)
+    edge = (best & 0xFFFFFFFF)
+    return d2.reshape(-1, n_pix), torch.where(torch.isinf(d2), -1, edge).reshape(-1, n_pix)
+
+
+def _parity(a, b, e_path, path, px, py, W: int, H: int):
+    """Even-odd inside test of pixels (px, py) (integer pixel indices) for their ``path``.
+
+    A pixel is inside when an odd number of its path's edges cross the ray from its centre
+    towards +x. Edges are split into (edge, row) crossings; for each crossing, pixel
+    columns ``< j`` are left of it, so a pixel's count is the number of crossings in its
+    (path, row) with j > x: two ``searchsorted`` in the sorted crossing keys.
+    """
+    ya, yb = a[:, 1], b[:, 1]
+    ymin, ymax = torch.minimum(ya, yb), torch.maximum(ya, yb)
+    r0 = torch.ceil(ymin - 0.5).clamp(0, H).long()
+    r1 = torch.ceil(ymax - 0.5).clamp(0, H).long()               # rows r0..r1-1 have centres in [ymin, ymax)
+    count = (r1 - r0).clamp_min(0)
+    edge = torch.repeat_interleave(torch.arange(count.numel(), device=a.device), count)
+    row = r0[edge] + torch.arange(edge.numel(), device=a.device) - (torch.cumsum(count, 0) - count)[edge]
+    yc = row.to(a.dtype) + 0.5
+    w = (yc - ya[edge]) / (yb[edge] - ya[edge])
+    x_cross = a[edge, 0] + w * (b[edge, 0] - a[edge, 0])
+    j = torch.ceil(x_cross - 0.5).clamp(0, W).long()
+    keys, _ = torch.sort((e_path[edge] * H + row) * (W + 1) + j)
+    base = (path * H + py) * (W + 1)
+    right = torch.searchsorted(keys, base + W, right=True) - torch.searchsorted(keys, base + px, right=True)
+    return (right & 1).bool()
+
+
+def _composite(pix, rank, rgb, alpha, n_pixels: int, background):
+    """Over-composite fragments (pixel, rank, rgb (F,3), alpha (F,)) bottom-up by rank onto
+    ``background``: ``(n_pixels, 3)``. Transmittance above each fragment is
+    ``exp(sum log(1 - alpha))`` over the higher-ranked fragments of its pixel, a segmented
+    suffix sum done in float64 (on the CPU for MPS, which has no float64).
+    """
+    dtype = alpha.dtype
+    order = torch.argsort(pix * (int(rank.max()) + 1 if rank.numel() else 1) + rank)
+    pix, alpha, rgb = pix[order], alpha[order], rgb[order]
+    log_t = torch.log1p(-alpha.clamp(0.0, 1.0) * _ALPHA_MAX)
+    work = torch.device("cpu") if log_t.device.type == "mps" else log_t.device
+    log_t = log_t.to(work, torch.float64)
+    pix_w = pix.to(work)
+    inclusive = torch.cumsum(log_t, 0)
+    last = torch.ones_like(pix_w, dtype=torch.bool)
+    last[:-1] = pix_w[1:] != pix_w[:-1]
+    group = torch.cumsum(last.long(), 0) - last.long()            # group index of each fragment
+    total = inclusive[last]                                       # inclusive sum at each group end
+    before = torch.cat([total.new_zeros(1), total[:-1]])
+    above = (total[group] - inclusive).to(alpha.device, dtype)   # sum over fragments above
+    group_total = (total - before).to(alpha.device, dtype)
+    trans = torch.ones(n_pixels, dtype=dtype, device=alpha.device)
+    trans = trans.index_put((pix[last.to(alpha.device)],), torch.exp(group_total))
+    color = torch.zeros((n_pixels, 3), dtype=dtype, device=alpha.device)
+    color = color.index_add(0, pix, rgb * (alpha * torch.exp(above))[:, None])
+    return color + trans[:, None] * background
+
+
+def _render_view(a, b, e_path, rank, rgb, alpha_scale, H: int, W: int, closed: bool,
+                 half_width: float, background):
+    """One view: edges ``a, b (E, 2)`` in pixels owned by ``e_path``; ``(3, H, W)``."""
+    device = a.device
+    n_tx, n_ty = -(-W // TILE), -(-H // TILE)
+    n_tiles, n_pix = n_tx * n_ty, TILE * TILE
+    reach = (0.5 if closed else half_width + 0.5) + 1e-3         # farthest pixel centre with coverage
+    with torch.no_grad():
+        ad, bd = a.detach(), b.detach()
+        lo, hi = torch.minimum(ad, bd) - reach, torch.maximum(ad, bd) + reach
+        tx0, ty0, tx1, count = _tile_ranges(lo, hi, n_tx, n_ty, W, H)
+        pair_edge, pair_tile = _expand_tiles(tx0, ty0, tx1, count, n_tx)
+        if closed:  # every tile in a path's box may lie inside it
+            n_paths = int(rgb.shape[0])
+            init = torch.full((n_paths, 2), math.inf, dtype=ad.dtype, device=device)
+            plo = init.scatter_reduce(0, e_path[:, None].expand(-1, 2), lo, "amin")
+            phi = (-init).scatter_reduce(0, e_path[:, None].expand(-1, 2), hi, "amax")
+            has = torch.isfinite(plo[:, 0])
+            plo, phi = torch.where(has[:, None], plo, -1.0), torch.where(has[:, None], phi, -1.0)
+            ptx0, pty0, ptx1, pcount = _tile_ranges(plo, phi, n_tx, n_ty, W, H)
+            owner, tile = _expand_tiles(ptx0, pty0, ptx1, pcount, n_tx)
+            entry_key = owner * n_tiles + tile                    # already sorted and unique
+        else:
+            entry_key = torch.unique(e_path[pair_edge] * n_tiles + pair_tile)
+        d2, nearest = _nearest_edges(ad, bd, e_path, entry_key, pair_edge, pair_tile, n_tiles, n_tx, n_pix)
+        entry_path = torch.div(entry_key, n_tiles, rounding_mode="floor")
+        entry_tile = entry_key % n_tiles
+        ox, oy = _tile_pixels(device)
+        px = (entry_tile % n_tx * TILE)[:, None] + ox
+        py = (torch.div(entry_tile, n_tx, rounding_mode="floor") * TILE)[:, None] + oy
+        in_image = (px < W) & (py < H)
+        if closed:
+            inside = _parity(ad, bd, e_path, entry_path[:, None].expand_as(px), px, py, W, H)
+            frag = in_image & (inside | (d2 < 0.25))
+        else:
+            frag = in_image & (d2 < (half_width + 0.5) ** 2)
+        ent, pxl = frag.nonzero(as_tuple=True)
+        path = entry_path[ent]
+        fx, fy = px[ent, pxl], py[ent, pxl]
+        edge = nearest[ent, pxl]
+        frag_inside = inside[ent, pxl] if closed else None
+    has_edge = edge >= 0
+    e = edge.clamp_min(0)
+    dist = torch.sqrt(_distance2(fx.to(a.dtype) + 0.5, fy.to(a.dtype) + 0.5,
+                                 a[e, 0], a[e, 1], b[e, 0], b[e, 1]) + 1e-12)
+    if closed:
+        signed = torch.where(frag_inside, dist, -dist)
+        cover = torch.where(has_edge, (0.5 + signed).clamp(0.0, 1.0), torch.ones_like(dist))
+    else:  # overlap of the pixel's 1 px box filter with the band |d| <= half_width
+        cover = (torch.minimum(dist + 0.5, dist.new_tensor(half_width))
+                 - torch.maximum(dist - 0.5, dist.new_tensor(-half_width))).clamp(0.0, 1.0)
+    alpha = cover * alpha_scale[path]
+    image = _composite(fy * W + fx, rank[path], rgb[path], alpha, H * W, background)
+    return image.reshape(H, W, 3).permute(2, 0, 1)
+
+
+# -- public API -----------------------------------------------------------------------------
+
+def render_batch(art: VectorArt, cameras, opacity=None, background=1.0, near: float = NEAR_CLIP) -> torch.Tensor:
+    """Render ``art`` from every camera: ``(B, 3, H, W)`` (all cameras share one size).
+
+    ``opacity`` is None (all 1), ``(n_paths,)`` or ``(B, n_paths)``; ``background`` a grey
+    level or an RGB triple. Differentiable in ``art.points``, ``art.colors`` and ``opacity``.
+    See the module docstring for widths, anti-aliasing, order and clipping.
+    """
+    cameras = list(cameras)
+    _check_art(art, cameras)
+    if len({(c.width, c.height) for c in cameras}) != 1:
+        raise ValueError("all cameras of a batch must share one image size")
+    H, W = cameras[0].height, cameras[0].width
+    dtype = art.points.dtype if art.points.is_floating_point() else torch.float32
+    device = art.points.device
+    bg = _background(background, dtype, device)
+    op = _opacity(opacity, len(cameras), art.n_paths, dtype, device)
+    if art.n_paths == 0:
+        return bg[None, :, None, None].expand(len(cameras), 3, H, W).clone()
+    colors = art.colors.to(dtype)
+    points, edges, e_path = sample_polylines(art, _subdivisions(art, cameras, near))
+    xy, z = project_many(cameras, points)
+    if art.closed:  # far (rank 0) to near
+        order = torch.argsort(path_depths(art, cameras), dim=1, descending=True)
+        ranks = torch.empty_like(order).scatter_(1, order, torch.arange(art.n_paths, device=device).expand_as(order))
+    else:
+        ranks = torch.arange(art.n_paths, device=device).expand(len(cameras), -1)
+    images = []
+    for i, cam in enumerate(cameras):
+        a, b, path = _clip_view(points, xy[i], z[i], edges, e_path, cam, art.closed, near)
+        images.append(_render_view(a, b, path, ranks[i], colors[:, :3], colors[:, 3] * op[i], H, W,
+                                   art.closed, 0.5 * float(art.stroke_width), bg))
+    return torch.stack(images)
+
+
+def render(art: VectorArt, camera: Camera, opacity=None, background=1.0, near: float = NEAR_CLIP) -> torch.Tensor:
+    """Render ``art`` from one camera: ``(3, H, W)``; ``opacity`` is None or ``(n_paths,)``."""
+    if opacity is not None:
+        op = opacity if torch.is_tensor(opacity) else torch.as_tensor(np.asarray(opacity))
+        if op.dim() != 1:
+            raise ValueError(f"opacity for one view must be (n_paths,), got {tuple(op.shape)}")
+        opacity = op
+    return render_batch(art, [camera], opacity, background, near)[0]

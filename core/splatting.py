@@ -1,0 +1,372 @@
+"""Differentiable 3D Gaussian splatting (3DGS) in pure torch, fast enough on a CPU.
+
+``render(gaussians, camera)`` follows the 3DGS rasterizer (Kerbl et al. 2023, as gsplat
+implements it):
+
+1. EWA projection: the world covariance R S S^T R^T goes to pixels through the view
+   rotation and the Jacobian of the perspective projection at the mean; 0.3 px^2 is added
+   to the 2D covariance (the usual low-pass dilation; opacity is not renormalised).
+2. Culling: behind the near plane (0.01), opacity below 1/255, footprint off screen.
+3. Footprint: the ellipse where opacity * G(d) >= 1/255, i.e. Mahalanobis radius
+   sqrt(2 ln(255 opacity)) <= 3.33 sigma; pixels outside it get alpha 0 exactly, so the
+   result does not depend on the tiling.
+4. Tile binning (16x16 px): every (Gaussian, tile) pair of overlapping footprints, sorted
+   by tile and camera depth of the mean.
+5. Per tile, front to back: alpha_i = min(0.99, opacity_i G_i(pixel)) (0 below 1/255),
+   T_i = prod_{j<i} (1 - alpha_j) by a cumulative sum of log(1 - alpha), and a Gaussian that
+   would bring T below 1e-4 ends the list (as in 3DGS). Tiles are processed in chunks of
+   similar list length, padded to the chunk's longest list; the Gaussian exponent of all
+   (pair, pixel) combinations is one matrix product of per-pair quadratic coefficients with
+   a fixed basis [1, u, v, u^2, uv, v^2] of tile-local pixel centres.
+
+Outputs: ``rgb`` (3,H,W) composited over ``background``, ``alpha`` (H,W) = 1 - final
+transmittance, ``depth`` (H,W) = sum(w_i z_i) / max(alpha, 1e-4) where w_i = alpha_i T_i and
+z_i is the camera depth of the mean (so depth is the alpha-normalised expected depth where
+alpha >= 1e-4 and fades to 0 on the empty background; never undefined).
+
+Camera convention: ``Camera.view_matrix_cv()`` (OpenCV: x right, y down, +z forward) and
+``Camera.intrinsics()``; pixel (row i, column j) has its centre at (j + 0.5, i + 0.5).
+When the Gaussians live on a CUDA device and gsplat is importable, gsplat's
+``rasterization`` does the same computation on the GPU.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["render", "sh_colors", "project"]
+
+NEAR_PLANE = 0.01
+DILATION = 0.3            # px^2 added to the projected covariance
+ALPHA_MIN = 1.0 / 255.0   # alpha below this is dropped (3DGS)
+ALPHA_MAX = 0.99          # alpha clamp (3DGS)
+T_MIN = 1e-4              # a pixel's list ends where transmittance would fall below this
+DEPTH_ALPHA_EPS = 1e-4    # depth = accumulated depth / max(alpha, this)
+LOG_ALPHA_MAX = math.log(ALPHA_MAX)
+LOG_T_MIN = math.log(T_MIN)
+TILE = 16                 # tile side in pixels
+BLOCK = 32                # list slots composited at once (early-stop granularity)
+CHUNK_SLOTS = 1 << 16     # (tile, slot) pairs per chunk of tiles with similar list lengths
+
+_SH_C1 = 0.4886025119029199
+_SH_C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005,
+          -1.0925484305920792, 0.5462742152960396)
+_SH_C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
+          -0.4570457994644658, 1.445305721320277, -0.5900435899266435)
+
+
+def sh_colors(g, eye) -> torch.Tensor:
+    """RGB (N, 3) seen from ``eye`` (world (3,)): real SH up to the stored degree, + 0.5,
+    clamped at 0 (the 3DGS convention; the basis signs and order of its ``eval_sh``)."""
+    if g.sh_rest is None:
+        return g.colors()
+    from .gaussians import SH_C0
+    d = g.means - torch.as_tensor(eye, dtype=g.means.dtype, device=g.means.device)
+    x, y, z = (d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)).detach().unbind(1)
+    basis = [-_SH_C1 * y, _SH_C1 * z, -_SH_C1 * x]
+    if g.sh_degree >= 2:
+        xx, yy, zz = x * x, y * y, z * z
+        basis += [_SH_C2[0] * x * y, _SH_C2[1] * y * z, _SH_C2[2] * (2 * zz - xx - yy),
+                  _SH_C2[3] * x * z, _SH_C2[4] * (xx - yy)]
+    if g.sh_degree >= 3:
+        basis += [_SH_C3[0] * y * (3 * xx - yy), _SH_C3[1] * x * y * z,
+                  _SH_C3[2] * y * (4 * zz - xx - yy), _SH_C3[3] * z * (2 * zz - 3 * xx - 3 * yy),
+                  _SH_C3[4] * x * (4 * zz - xx - yy), _SH_C3[5] * z * (xx - yy),
+                  _SH_C3[6] * x * (xx - 3 * yy)]
+    rest = (torch.stack(basis, 1)[:, :, None] * g.sh_rest).sum(1)
+    return (SH_C0 * g.sh_dc + rest + 0.5).clamp_min(0.0)
+
+
+def _background(background, dtype, device) -> torch.Tensor:
+    bg = torch.as_tensor(background, dtype=dtype, device=device)
+    if bg.ndim == 0:
+        bg = bg.expand(3)
+    if bg.shape != (3,):
+        raise ValueError(f"background must be a float or 3 values, got shape {tuple(bg.shape)}")
+    return bg
+
+
+def project(g, camera):
+    """EWA projection of all Gaussians (no culling).
+
+    Returns camera-space depth ``z`` (N,), pixel means ``xy`` (N, 2) and the dilated 2D
+    covariances ``cov2d`` (N, 2, 2) in px^2, all differentiable.
+    """
+    dtype, device = g.means.dtype, g.means.device
+    view = torch.as_tensor(camera.view_matrix_cv(), dtype=dtype, device=device)
+    k = camera.intrinsics()
+    fx, fy, cx, cy = float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
+    pc = g.means @ view[:3, :3].T + view[:3, 3]
+    z = pc[:, 2]
+    zs = z.clamp_min(NEAR_PLANE)
+    xy = torch.stack([fx * pc[:, 0] / zs + cx, fy * pc[:, 1] / zs + cy], 1)
+    # The Jacobian is evaluated with x/z clamped to 1.3x the half field of view (3DGS):
+    # far off-screen the linearisation is meaningless and would blow up the footprint.
+    lim_x, lim_y = 1.3 * cx / fx, 1.3 * cy / fy
+    tx = (pc[:, 0] / zs).clamp(-lim_x, lim_x)
+    ty = (pc[:, 1] / zs).clamp(-lim_y, lim_y)
+    zero = torch.zeros_like(z)
+    jac = torch.stack([torch.stack([fx / zs, zero, -fx * tx / zs], 1),
+                       torch.stack([zero, fy / zs, -fy * ty / zs], 1)], 1)  # (N, 2, 3)
+    from .gaussians import quat_to_matrix
+    rs = quat_to_matrix(g.quats) * torch.exp(g.log_scales)[:, None, :]
+    a = jac @ (view[:3, :3] @ rs)  # (N, 2, 3): cov2d = a a^T
+    cov2d = a @ a.transpose(1, 2) + DILATION * torch.eye(2, dtype=dtype, device=device)
+    return z, xy, cov2d
+
+
+def render(g, camera, background=1.0, sh=True, backend="auto") -> dict:
+    """Render Gaussians ``g`` seen by ``camera`` (see the module doc for the exact model).
+
+    ``background``: float or (3,) RGB in [0,1]. ``sh``: use the view-dependent SH colours
+    when the Gaussians have higher degrees (else the DC colour). ``backend``: 'auto' (gsplat
+    on CUDA when importable, else torch), 'torch' or 'gsplat'.
+
+    Returns a dict: ``rgb`` (3,H,W), ``alpha`` (H,W), ``depth`` (H,W), and for densification
+    ``viewspace_points`` (N, 2) (a zero tensor added to the pixel means: after backward its
+    ``.grad`` is dL/d(pixel mean); None when no gradient is recorded), ``radii`` (N,) pixel
+    radius of the footprint (0 where culled).
+    """
+    if backend not in ("auto", "torch", "gsplat"):
+        raise ValueError(f"unknown backend {backend!r}")
+    dtype, device = g.means.dtype, g.means.device
+    bg = _background(background, dtype, device)
+    eye = camera.eye
+    colors = sh_colors(g, eye) if sh else g.colors()
+    track = torch.is_grad_enabled() and any(t.requires_grad for t in g.parameters())
+    probe = torch.zeros((g.n, 2), dtype=dtype, device=device, requires_grad=True) if track else None
+    if backend == "gsplat" or (backend == "auto" and device.type == "cuda" and _gsplat() is not None):
+        out = _render_gsplat(g, camera, colors, bg)
+    else:
+        out = _render_torch(g, camera, colors, bg, probe)
+    out["viewspace_points"] = probe
+    return out
+
+
+def _gsplat():
+    try:
+        import gsplat
+    except ImportError:
+        return None
+    return gsplat
+
+
+def _render_gsplat(g, camera, colors, bg) -> dict:
+    """gsplat's CUDA rasterizer with the same conventions (the mapping is one to one)."""
+    gs = _gsplat()
+    if gs is None or g.means.device.type != "cuda":
+        raise RuntimeError("the gsplat backend needs CUDA and the gsplat package")
+    dev, dt = g.means.device, g.means.dtype
+    view = torch.as_tensor(camera.view_matrix_cv(), dtype=dt, device=dev)[None]
+    ks = torch.as_tensor(camera.intrinsics(), dtype=dt, device=dev)[None]
+    img, alphas, meta = gs.rasterization(
+        g.means, g.quats, g.scales(), g.opacities(), colors, view, ks, camera.width,
+        camera.height, near_plane=NEAR_PLANE, eps2d=DILATION, render_mode="RGB+ED",
+        tile_size=TILE)
+    alpha = alphas[0, ..., 0]
+    expected_depth = img[0, ..., 3]  # gsplat divides by alpha.clamp(1e-10)
+    return {"rgb": (img[0, ..., :3] + (1 - alpha)[..., None] * bg).permute(2, 0, 1),
+            "alpha": alpha,
+            "depth": expected_depth * alpha / alpha.clamp_min(DEPTH_ALPHA_EPS),
+            "radii": meta["radii"][0].float().reshape(g.n, -1).amax(1)}
+
+
+def _tile_basis(dtype, device) -> torch.Tensor:
+    """(6, TILE*TILE): 1, u, v, u^2, uv, v^2 at the tile's pixel centres, raster order."""
+    c = torch.arange(TILE, dtype=dtype, device=device) + 0.5
+    v, u = torch.meshgrid(c, c, indexing="ij")
+    u, v = u.reshape(-1), v.reshape(-1)
+    return torch.stack([torch.ones_like(u), u, v, u * u, u * v, v * v])
+
+
+def _render_torch(g, camera, colors, bg, probe) -> dict:
+    width, height = camera.width, camera.height
+    dtype, device = g.means.dtype, g.means.device
+    ntx, nty = -(-width // TILE), -(-height // TILE)
+    radii = torch.zeros(g.n, dtype=dtype, device=device)
+
+    z, xy, cov2d = project(g, camera)
+    if probe is not None:
+        xy = xy + probe
+    log_opacity = F.logsigmoid(g.opacity_logits)
+    with torch.no_grad():
+        keep = (z > NEAR_PLANE) & (log_opacity > math.log(ALPHA_MIN))
+        # Mahalanobis radius of the alpha >= 1/255 footprint; exact axis-aligned box of it.
+        k2 = 2.0 * (log_opacity - math.log(ALPHA_MIN)).clamp_min(0.0)
+        half = torch.sqrt(k2[:, None] * torch.stack([cov2d[:, 0, 0], cov2d[:, 1, 1]], 1))
+        # Columns j whose centre j + 0.5 lies in [x - half, x + half].
+        lo = torch.ceil(xy - half - 0.5)
+        hi = torch.floor(xy + half - 0.5)
+        size = torch.tensor([width, height], dtype=dtype, device=device)
+        keep &= (hi >= 0).all(1) & (lo <= size - 1).all(1) & (hi >= lo).all(1)
+        keep &= torch.isfinite(xy).all(1) & torch.isfinite(half).all(1)
+        vis = torch.nonzero(keep).squeeze(1)
+        vis = vis[torch.argsort(z[vis], stable=True)]  # front to back
+        radii[vis] = half[vis].amax(1)
+        lo = (lo[vis].clamp(min=0) // TILE).long()
+        hi = torch.minimum(hi[vis] // TILE, torch.tensor([ntx - 1, nty - 1], dtype=dtype,
+                                                           device=device)).long()
+    if len(vis) == 0:
+        # Nothing visible: the background, still attached to the graph for callers' backward.
+        zero = g.means.sum() * 0 if g.means.requires_grad else 0.0
+        rgb = bg[:, None, None].expand(3, height, width) + zero
+        blank = torch.zeros((height, width), dtype=dtype, device=device) + zero
+        return {"rgb": rgb, "alpha": blank, "depth": blank.clone(), "radii": radii}
+
+    # Per visible Gaussian (depth order): pixel mean, conic, log opacity, features.
+    cov = cov2d[vis]
+    det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
+    ca, cb, cc = cov[:, 1, 1] / det, -cov[:, 0, 1] / det, cov[:, 0, 0] / det  # conic
+    mx, my = xy[vis, 0], xy[vis, 1]
+    lo_op = log_opacity[vis]
+    ones = torch.ones_like(mx)
+    feats = torch.cat([colors[vis], z[vis, None], ones[:, None]], 1)  # (M, 5): rgb, z, 1
+
+    with torch.no_grad():
+        pair_gauss, tile_counts, tile_offsets = _bin(lo, hi, ntx, nty)
+    basis = _tile_basis(dtype, device)
+    tile_ids, tile_out = [], []
+    for tiles, length in _chunks(tile_counts):
+        counts = tile_counts[tiles]
+        slot = torch.arange(length, device=device)
+        valid = slot[None, :] < counts[:, None]
+        gi = pair_gauss[torch.where(valid, tile_offsets[tiles][:, None] + slot, 0)]
+        ox = ((tiles % ntx) * TILE).to(dtype)[:, None]
+        oy = ((tiles // ntx) * TILE).to(dtype)[:, None]
+        dx, dy = mx[gi] - ox, my[gi] - oy  # means in tile-local pixel coordinates
+        a, b, c = ca[gi], cb[gi], cc[gi]
+        # Exponent at tile-local pixel (u, v) = coef . [1, u, v, u^2, uv, v^2].
+        const = lo_op[gi] - 0.5 * (a * dx * dx + 2 * b * dx * dy + c * dy * dy)
+        const = torch.where(valid, const, torch.full_like(const, -1e4))  # padding: alpha 0
+        rest = torch.stack([a * dx + b * dy, b * dx + c * dy, -0.5 * a, -b, -0.5 * c], -1)
+        coef = torch.cat([const[..., None], rest * valid[..., None]], -1)
+        tile_out.append(_Composite.apply(coef, feats[gi], basis, counts))
+        tile_ids.append(tiles)
+    out = torch.zeros((ntx * nty, TILE * TILE, 5), dtype=dtype, device=device)
+    out = out.index_copy(0, torch.cat(tile_ids), torch.cat(tile_out))
+    img = out.reshape(nty, ntx, TILE, TILE, 5).permute(0, 2, 1, 3, 4)
+    img = img.reshape(nty * TILE, ntx * TILE, 5)[:height, :width]
+    alpha = img[..., 4]
+    rgb = img[..., :3] + (1.0 - alpha)[..., None] * bg
+    return {"rgb": rgb.permute(2, 0, 1), "alpha": alpha,
+            "depth": img[..., 3] / alpha.clamp_min(DEPTH_ALPHA_EPS), "radii": radii}
+
+
+def _block_weights(coef, basis, log_t):
+    """Alpha and transmittance of one block of lists.
+
+    coef (T, b, 6) exponent coefficients, basis (6, P), log_t (T, P) log-transmittance in
+    front of the block. Returns alpha (T, b, P), the exclusive transmittance T_i (0 where
+    the early stop excludes slot i), the inclusive log-transmittance and the mask of
+    alphas below the 0.99 clamp.
+    """
+    power = coef @ basis
+    unclamped = power < LOG_ALPHA_MAX
+    alpha = power.clamp_(max=LOG_ALPHA_MAX).exp_()
+    alpha.masked_fill_(alpha < ALPHA_MIN, 0.0)
+    log_1m = torch.log1p(alpha.neg())
+    log_t_incl = log_1m.cumsum(1).add_(log_t[:, None])
+    # The clamp only keeps exp() out of denormals: such slots are cut by the T_MIN test.
+    trans = log_1m.neg_().add_(log_t_incl).clamp_min_(-30.0).exp_()
+    trans.masked_fill_(log_t_incl < LOG_T_MIN, 0.0)
+    return alpha, trans, log_t_incl, unclamped
+
+
+class _Composite(torch.autograd.Function):
+    """Front-to-back compositing of per-tile depth-sorted lists, with the 3DGS early stop.
+
+    Inputs: coef (T, L, 6) exponent coefficients per (tile, slot), feats (T, L, C) features
+    (rgb, depth, 1), basis (6, P) tile-local pixel monomials, counts (T,) list lengths.
+    Output: (T, P, C) = sum_i alpha_i T_i feats_i per pixel. Lists are walked in blocks of
+    BLOCK slots and a tile stops once every pixel's transmittance is below T_MIN, so opaque
+    content costs only its front layers. Backward recomputes the blocks (nothing of size
+    T x L x P is stored) using sum_{k>i} w_k s_k = (out . grad) - sum_{k<=i} w_k s_k.
+    """
+
+    @staticmethod
+    def forward(ctx, coef, feats, basis, counts):
+        n_tiles, length = coef.shape[:2]
+        out = coef.new_zeros((n_tiles, basis.shape[1], feats.shape[2]))
+        log_t = coef.new_zeros((n_tiles, basis.shape[1]))
+        used = torch.zeros(n_tiles, dtype=torch.long, device=coef.device)
+        active = torch.arange(n_tiles, device=coef.device)
+        for start in range(0, length, BLOCK):
+            alive = (counts[active] > start) & (log_t[active].amax(1) >= LOG_T_MIN)
+            active = active[alive]
+            if len(active) == 0:
+                break
+            end = min(start + BLOCK, length)
+            alpha, w, log_t_incl, _ = _block_weights(coef[active, start:end], basis,
+                                                     log_t[active])
+            w.mul_(alpha)
+            out[active] += w.transpose(1, 2) @ feats[active, start:end]
+            log_t[active] = log_t_incl[:, -1]
+            used[active] = end
+        ctx.save_for_backward(coef, feats, basis, used, out)
+        return out
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        coef, feats, basis, used, out = ctx.saved_tensors
+        d_coef, d_feats = torch.zeros_like(coef), torch.zeros_like(feats)
+        total = (out * grad_out).sum(-1)  # sum over all i of w_i s_i, per pixel
+        log_t = torch.zeros_like(total)
+        acc = torch.zeros_like(total)
+        for start in range(0, coef.shape[1], BLOCK):
+            active = torch.nonzero(used > start).squeeze(1)
+            if len(active) == 0:
+                break
+            end = min(start + BLOCK, coef.shape[1])
+            alpha, trans, log_t_incl, unclamped = _block_weights(coef[active, start:end], basis,
+                                                                 log_t[active])
+            w = trans * alpha
+            g = grad_out[active]
+            fb = feats[active, start:end]
+            s = fb @ g.transpose(1, 2)  # (T, b, P): feats_i . grad
+            acc_incl = (w * s).cumsum(1).add_(acc[active][:, None])
+            # d out / d alpha_i = T_i s_i - (sum_{k>i} w_k s_k) / (1 - alpha_i), included i only
+            suffix = (total[active][:, None] - acc_incl).div_(1.0 - alpha).mul_(trans > 0)
+            d_alpha = (trans * s).sub_(suffix)
+            d_power = d_alpha.mul_(alpha).mul_(unclamped)
+            d_coef[active, start:end] = d_power @ basis.T
+            d_feats[active, start:end] = w @ g
+            log_t[active] = log_t_incl[:, -1]
+            acc[active] = acc_incl[:, -1]
+        return d_coef, d_feats, None, None
+
+
+def _bin(lo: torch.Tensor, hi: torch.Tensor, ntx: int, nty: int):
+    """(Gaussian, tile) pairs of the tile rectangles [lo, hi] (M, 2) of depth-sorted Gaussians.
+
+    Returns the Gaussian index of each pair sorted by tile (depth order within a tile), the
+    pair count of each tile and each tile's offset into that list.
+    """
+    n_tx = hi[:, 0] - lo[:, 0] + 1
+    n_ty = hi[:, 1] - lo[:, 1] + 1
+    counts = n_tx * n_ty
+    gauss = torch.repeat_interleave(torch.arange(len(lo), device=lo.device), counts)
+    first = torch.cumsum(counts, 0) - counts
+    local = torch.arange(len(gauss), device=lo.device) - first[gauss]
+    tx = lo[gauss, 0] + local % n_tx[gauss]
+    ty = lo[gauss, 1] + local // n_tx[gauss]
+    tile = ty * ntx + tx
+    tile_sorted, order = torch.sort(tile, stable=True)
+    tile_counts = torch.bincount(tile_sorted, minlength=ntx * nty)
+    return gauss[order], tile_counts, torch.cumsum(tile_counts, 0) - tile_counts
+
+
+def _chunks(tile_counts: torch.Tensor):
+    """Groups of non-empty tiles of similar list length, ~CHUNK_SLOTS (tile, slot) pairs each.
+
+    Yields (tile ids, padded length)."""
+    nonempty = torch.nonzero(tile_counts).squeeze(1)
+    order = nonempty[torch.argsort(tile_counts[nonempty], descending=True)]
+    counts = tile_counts[order].tolist()
+    start = 0
+    while start < len(order):
+        length = counts[start]
+        n_tiles = max(1, CHUNK_SLOTS // length)
+        yield order[start:start + n_tiles], length
+        start += n_tiles

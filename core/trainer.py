@@ -1,0 +1,377 @@
+"""The joint optimisation loop of the vector branch: config, events, cancel, NaN guard, checkpoints.
+
+``generate(config, guidance)`` seeds paths on ``guidance.initial_points``, then each step
+samples a batch of training cameras (``core.camera.CameraSampler``), asks the guidance for
+its targets at progress ``p = step / steps`` (a text guidance steps its own Gaussians there),
+renders the paths with the training opacity of the visibility module (curves the importance
+field deems unimportant are drawn with their importance as opacity) and takes one Adam step
+on the control points, the icon fills and the importance field.
+
+Reproducibility: every random draw comes from generators seeded by ``config.seed`` (init,
+cameras, loss augmentations) plus torch's global RNG, which is seeded at the start and saved
+in checkpoints; on CPU the same seed gives the same result and a resumed checkpoint continues
+on the same trajectory as an uninterrupted run.
+"""
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+
+from .camera import CameraSampler, orbit_camera
+from .export import Artifact
+from .losses import LOSS_KINDS, build_loss
+from .paths import STYLES, VectorArt, init_from_points
+from .raster import render_batch
+from .visibility import ImportanceField, curve_visibility, training_opacity
+
+__all__ = ["GenerateConfig", "Event", "TrainingDiverged", "generate", "CHECKPOINT_VERSION"]
+
+CHECKPOINT_VERSION = 1
+_CAMERA_FIELDS = {f.name for f in dataclasses.fields(CameraSampler)} - {"extra"}
+_DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
+
+
+@dataclass
+class GenerateConfig:
+    """Everything one generation depends on. Lengths are in the normalised object space
+    (the object fits the unit sphere); ``stroke_width`` and ``resolution`` are in pixels.
+
+    ``camera`` overrides fields of ``CameraSampler``; ``camera_every`` (None: a quarter of
+    the steps, the authors' 500 of 2000) is how often its ranges shrink. ``init_scale``
+    enlarges fresh strokes/loops (``core.paths.init_from_points``). ``lr_decay`` is the
+    factor the learning rates reach at the last step (exponential decay).
+    """
+
+    style: str = "sketch"
+    n_paths: int = 64
+    steps: int = 1000
+    batch: int = 4
+    resolution: int = 224
+    seed: int = 0
+    lr_points: float = 0.01
+    lr_colors: float = 0.01
+    lr_field: float = 1e-3
+    lr_decay: float = 0.1
+    tau_alpha: float = 0.75
+    a: float = 0.25
+    vote_fraction: float = 0.75
+    hidden_opacity: float = 0.2
+    camera: dict = field(default_factory=dict)
+    camera_every: int | None = None
+    guidance: str = "mesh"
+    loss: str = "structure"
+    clip_model: str | None = None
+    vgg_model: str | None = None
+    device: str = "cpu"
+    stroke_width: float = 2.0
+    init_scale: float = 4.0
+    init_points: int = 4096
+    event_every: int = 10
+    preview_size: int = 128
+    checkpoint_every: int = 0
+    checkpoint_path: str | None = None
+    max_recoveries: int = 3
+
+    def __post_init__(self):
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad setting."""
+        if self.style not in STYLES:
+            raise ValueError(f"style must be one of {sorted(STYLES)}, got {self.style!r}")
+        if self.loss not in LOSS_KINDS:
+            raise ValueError(f"loss must be one of {LOSS_KINDS}, got {self.loss!r}")
+        if not isinstance(self.device, str) or not _DEVICE.match(self.device):
+            raise ValueError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'mps', got {self.device!r}")
+        for name, low in (("n_paths", 1), ("steps", 1), ("batch", 1), ("resolution", 16),
+                          ("event_every", 1), ("preview_size", 16), ("init_points", 1),
+                          ("checkpoint_every", 0), ("max_recoveries", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        if self.camera_every is not None and (not isinstance(self.camera_every, (int, np.integer))
+                                              or self.camera_every < 1):
+            raise ValueError(f"camera_every must be None or an integer >= 1, got {self.camera_every!r}")
+        for name in ("lr_points", "lr_colors", "lr_field", "stroke_width", "init_scale"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        for name, lo, hi in (("lr_decay", 1e-6, 1.0), ("tau_alpha", 0.0, 1.0), ("vote_fraction", 0.0, 1.0),
+                             ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf)):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and lo <= value <= hi):
+                raise ValueError(f"{name} must be in [{lo}, {hi}], got {value!r}")
+        unknown = set(self.camera) - _CAMERA_FIELDS
+        if unknown:
+            raise ValueError(f"unknown camera settings {sorted(unknown)}; known: {sorted(_CAMERA_FIELDS)}")
+        if self.checkpoint_every and not self.checkpoint_path:
+            raise ValueError("checkpoint_every needs a checkpoint_path")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "GenerateConfig":
+        known = {f.name for f in dataclasses.fields(GenerateConfig)}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown GenerateConfig settings {sorted(unknown)}")
+        d = dict(d)
+        if "camera" in d:  # JSON turns the sampler's tuples into lists
+            d["camera"] = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(d["camera"]).items()}
+        return GenerateConfig(**d)
+
+    def sampler(self) -> CameraSampler:
+        every = self.camera_every if self.camera_every is not None else max(1, self.steps // 4)
+        return CameraSampler(**{"every": every, **self.camera})
+
+
+@dataclass
+class Event:
+    """Progress of a running generation, posted every ``event_every`` steps and at the end.
+
+    ``art`` is ``VectorArt.to_numpy()``; ``preview`` an ``(h, w, 3)`` uint8 render of a fixed
+    view with visible strokes opaque and hidden ones at ``hidden_opacity``.
+    """
+
+    step: int
+    total: int
+    losses: dict
+    art: dict
+    preview: np.ndarray
+    elapsed_s: float
+    eta_s: float
+    gaussians: dict | None = None
+
+
+class TrainingDiverged(RuntimeError):
+    """The loss or the parameters stayed non-finite after every allowed recovery."""
+
+
+def _cancelled(cancel) -> bool:
+    if cancel is None:
+        return False
+    if isinstance(cancel, threading.Event) or hasattr(cancel, "is_set"):
+        return bool(cancel.is_set())
+    return bool(cancel())
+
+
+class _Run:
+    """The optimised state (paths, fills, field, Adam) and what resuming needs (RNG, step)."""
+
+    def __init__(self, cfg: GenerateConfig, guidance, loss_fn, device: torch.device):
+        self.cfg, self.guidance, self.loss_fn, self.device = cfg, guidance, loss_fn, device
+        init_gen = torch.Generator().manual_seed(cfg.seed)
+        cloud = np.asarray(guidance.initial_points(cfg.init_points, init_gen), dtype=np.float64)
+        art = init_from_points(cloud, cfg.n_paths, cfg.style, generator=init_gen, scale=cfg.init_scale,
+                               stroke_width=cfg.stroke_width)
+        self.initial = art.detach()
+        self.points = art.points.to(device).clone().requires_grad_(True)
+        self.colors = art.colors.to(device).clone().requires_grad_(cfg.style == "icon")
+        self.field = ImportanceField(seed=cfg.seed).to(device)
+        groups = [{"params": [self.points], "lr": cfg.lr_points, "base_lr": cfg.lr_points},
+                  {"params": list(self.field.parameters()), "lr": cfg.lr_field, "base_lr": cfg.lr_field}]
+        if cfg.style == "icon":
+            groups.append({"params": [self.colors], "lr": cfg.lr_colors, "base_lr": cfg.lr_colors})
+        self.optimizer = torch.optim.Adam(groups)
+        self.camera_gen = torch.Generator().manual_seed(cfg.seed + 1)
+        self.step = 0
+        self.lr_scale = 1.0
+        self.recoveries = 0
+        self.history: list[dict] = []
+        self.elapsed = 0.0
+
+    def art(self) -> VectorArt:
+        return VectorArt(self.points, self.cfg.style, self.colors, self.cfg.stroke_width)
+
+    def set_lr(self) -> None:
+        decay = self.cfg.lr_decay ** (self.step / max(1, self.cfg.steps - 1))
+        for g in self.optimizer.param_groups:
+            g["lr"] = g["base_lr"] * self.lr_scale * decay
+
+    def finite(self) -> bool:
+        tensors = [self.points, self.colors, *self.field.parameters()]
+        return all(bool(torch.isfinite(t).all()) for t in tensors)
+
+    # -- snapshots (NaN guard) and checkpoints ------------------------------------------
+    def snapshot(self) -> dict:
+        return {"points": self.points.detach().clone(), "colors": self.colors.detach().clone(),
+                "field": copy.deepcopy(self.field.state_dict()),
+                "optimizer": copy.deepcopy(self.optimizer.state_dict())}
+
+    def restore(self, snap: dict) -> None:
+        with torch.no_grad():
+            self.points.copy_(snap["points"])
+            self.colors.copy_(snap["colors"])
+        self.field.load_state_dict(snap["field"])
+        self.optimizer.load_state_dict(copy.deepcopy(snap["optimizer"]))
+
+    def save_checkpoint(self, path: str) -> None:
+        state = {"version": CHECKPOINT_VERSION, "config": self.cfg.to_dict(), "step": self.step,
+                 "lr_scale": self.lr_scale, "recoveries": self.recoveries, "history": self.history,
+                 "elapsed": self.elapsed, **self.snapshot(),
+                 "camera_rng": self.camera_gen.get_state(), "torch_rng": torch.get_rng_state(),
+                 "loss_rng": [g.get_state() for g in self._loss_generators()],
+                 "guidance": self.guidance.state_dict()}
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)  # never leave a half-written checkpoint behind
+
+    def load_checkpoint(self, path) -> None:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"checkpoint {path} does not exist")
+        try:
+            state = torch.load(path, map_location=self.device, weights_only=False)
+        except Exception as exc:  # torch raises several types for a truncated/corrupt file
+            raise ValueError(f"checkpoint {path} cannot be read: {exc}") from exc
+        if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
+            raise ValueError(f"{path} is not a dream3dvg checkpoint of version {CHECKPOINT_VERSION}")
+        saved = state["config"]
+        for key in ("style", "n_paths", "steps", "batch", "resolution", "seed", "loss"):
+            if saved.get(key) != getattr(self.cfg, key):
+                raise ValueError(f"checkpoint {path} was made with {key}={saved.get(key)!r}, "
+                                 f"this run has {key}={getattr(self.cfg, key)!r}")
+        self.restore(state)
+        self.step, self.lr_scale, self.recoveries = state["step"], state["lr_scale"], state["recoveries"]
+        self.history, self.elapsed = list(state["history"]), float(state["elapsed"])
+        self.camera_gen.set_state(state["camera_rng"])
+        torch.set_rng_state(state["torch_rng"])
+        for g, s in zip(self._loss_generators(), state["loss_rng"]):
+            g.set_state(s)
+        self.guidance.load_state_dict(state["guidance"])
+
+    def _loss_generators(self) -> list[torch.Generator]:
+        """The generators of the losses' random augmentations, in module order."""
+        return [m.generator for m in self.loss_fn.modules() if isinstance(getattr(m, "generator", None),
+                                                                          torch.Generator)]
+
+
+def _device(name: str) -> torch.device:
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {name!r} was asked for but CUDA is not available")
+    if name == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise ValueError("device 'mps' was asked for but MPS is not available")
+    return torch.device(name)
+
+
+def _preview(run: _Run, camera) -> np.ndarray:
+    """The fixed preview view with inference opacities (visible 1, hidden ``hidden_opacity``)."""
+    cfg = run.cfg
+    with torch.no_grad():
+        art = run.art().detach()
+        vis = curve_visibility(art, camera, field=run.field, depth_fn=run.guidance.depth,
+                               tau_alpha=cfg.tau_alpha, a=cfg.a, vote_fraction=cfg.vote_fraction)
+        visible = torch.as_tensor(np.asarray(vis.visible), device=art.points.device)
+        opacity = torch.where(visible, torch.ones_like(visible, dtype=art.points.dtype),
+                              torch.full_like(visible, cfg.hidden_opacity, dtype=art.points.dtype))
+        img = render_batch(art, [camera], opacity=opacity[None])[0]
+    return (img.clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def _gaussians(guidance) -> dict | None:
+    g = guidance.gaussians
+    return None if g is None else g.to_numpy()
+
+
+def _artifact(run: _Run, cancelled: bool) -> Artifact:
+    art = run.art().detach().to("cpu")
+    transform = getattr(run.guidance, "transform", None)
+    transform = np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)
+    return Artifact(art=art, field=run.field.to_dict(),
+                    gaussians=_gaussians(run.guidance), config=run.cfg.to_dict(), step=run.step,
+                    history=list(run.history), transform=transform,
+                    extra={"cancelled": cancelled, "recoveries": run.recoveries, "lr_scale": run.lr_scale,
+                           "elapsed_s": run.elapsed, "initial_points": run.initial.points.numpy()})
+
+
+def generate(config: GenerateConfig, guidance, on_event: Callable[[Event], None] | None = None,
+             cancel=None, resume=None) -> "Artifact":
+    """Optimise ``config.n_paths`` paths against ``guidance``; returns an ``Artifact``.
+
+    ``cancel``: a ``threading.Event`` or a callable, checked before every step; when set the
+    last good state comes back with ``extra["cancelled"] = True`` and ``step < steps``.
+    ``resume``: a checkpoint path written by an earlier run of the same config.
+    Raises ``TrainingDiverged`` when the loss or parameters stay non-finite after
+    ``max_recoveries`` restores of the last good state (each halving the learning rates).
+    """
+    if isinstance(config, dict):
+        config = GenerateConfig.from_dict(config)
+    config.validate()
+    if guidance.style != config.style:
+        raise ValueError(f"guidance style {guidance.style!r} differs from config style {config.style!r}")
+    device = _device(config.device)
+    loss_fn = build_loss(config.loss, config.style, config.clip_model, config.vgg_model, seed=config.seed + 2)
+    # Our own seeded global RNG for whatever draws from it; the caller's stays as it was.
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        torch.manual_seed(config.seed + 3)
+        run = _Run(config, guidance, loss_fn, device)
+        if resume is not None:
+            run.load_checkpoint(resume)
+        return _train(run, on_event, cancel)
+
+
+def _train(run: _Run, on_event, cancel) -> Artifact:
+    config, guidance, device = run.cfg, run.guidance, run.device
+    sampler = config.sampler()
+    preview_cam = orbit_camera(3.5, 30.0, 65.0, 0.55, config.preview_size, config.preview_size)
+    last_good = run.snapshot()
+    started = time.perf_counter() - run.elapsed
+
+    while run.step < config.steps:
+        if _cancelled(cancel):
+            return _artifact(run, cancelled=True)
+        step, p = run.step, run.step / config.steps
+        run.set_lr()
+        cameras = sampler.sample(config.batch, step, run.camera_gen, config.resolution, config.resolution)
+        targets = guidance.targets(cameras, p).to(device)
+        art = run.art()
+        opacity = training_opacity(art, cameras, run.field, tau_alpha=config.tau_alpha)
+        total, parts = run.loss_fn(render_batch(art, cameras, opacity=opacity), targets, p)
+        ok = bool(torch.isfinite(total))
+        if ok:
+            run.optimizer.zero_grad(set_to_none=True)
+            total.backward()
+            grads = [t.grad for g in run.optimizer.param_groups for t in g["params"] if t.grad is not None]
+            ok = all(bool(torch.isfinite(gr).all()) for gr in grads)
+        if ok:
+            run.optimizer.step()
+            if config.style == "icon":
+                with torch.no_grad():
+                    run.colors.clamp_(0.0, 1.0)
+            ok = run.finite()
+        if ok:
+            last_good = run.snapshot()
+        else:
+            run.restore(last_good)
+            run.recoveries += 1
+            run.lr_scale *= 0.5
+            if run.recoveries > config.max_recoveries:
+                raise TrainingDiverged(
+                    f"loss or parameters became non-finite at step {step} and stayed so after "
+                    f"{config.max_recoveries} restores of the last good state (learning rates x{run.lr_scale:.3g})")
+        run.step += 1
+        run.elapsed = time.perf_counter() - started
+        record = {"step": run.step, "total": float(total) if ok else float("nan"),
+                  **{k: float(v) for k, v in parts.items()}, "elapsed_s": run.elapsed}
+        run.history.append(record)
+        if config.checkpoint_every and run.step % config.checkpoint_every == 0:
+            run.save_checkpoint(config.checkpoint_path)
+        if on_event is not None and (run.step % config.event_every == 0 or run.step == config.steps):
+            eta = run.elapsed / run.step * (config.steps - run.step)
+            losses = {k: v for k, v in record.items() if k not in ("step", "elapsed_s")}
+            on_event(Event(run.step, config.steps, losses, run.art().to_numpy(), _preview(run, preview_cam),
+                           run.elapsed, eta, _gaussians(guidance)))
+    return _artifact(run, cancelled=False)

@@ -1,0 +1,561 @@
+"""View-dependent visibility of 3D paths: the importance field and the depth votes.
+
+Method (METHOD.md section 6, with the changes measured in the README):
+
+* ``ImportanceField`` f(p, v) = sigmoid(MLP(gamma(p), view features)) scores how much a point
+  matters from a view. A curve's importance is the mean over its ``k`` samples; curves with
+  importance < ``tau_alpha`` form the non-important set D.
+* Curves in D are sent to a depth test of their samples; a curve is visible if it is
+  important or at least ``vote_fraction`` of its samples pass. ``rule="antipodal"`` is the
+  paper's antipodal-depth vote exactly; ``rule="default"`` is a depth test with a tolerance
+  that adapts to the local depth variation (far more accurate, see ``DEFAULT_TOLERANCE``);
+  ``rule="plain"`` is a depth test with a fixed tolerance (for comparison). A ``RayOccluder``
+  replaces depth maps by rays cast from the eye to each sample (the fast path of the
+  Blender driver, and exact for a guidance mesh).
+* Per-sample verdicts are kept, so a curve can be split where its visibility changes
+  (``VisibilityResult.intervals``), which lifts the paper's all-or-nothing limitation.
+
+Conventions: points in the normalised object space of the guidance (object in the unit
+sphere), cameras of ``core.camera``, depth = distance along the viewing axis. A sample's
+verdict concerns occlusion only: a sample outside the image is not occluded (visible); a
+sample at or behind the camera's near plane cannot be drawn and counts as hidden.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from .camera import NEAR, Camera
+from .paths import VectorArt
+
+__all__ = [
+    "positional_encoding", "ImportanceField", "VisibilityResult", "VisibilityEvaluator",
+    "RayOccluder", "curve_visibility", "training_opacity", "sample_parameters", "RULES",
+    "DEFAULT_TOLERANCE",
+]
+
+RULES = ("default", "antipodal", "plain")
+
+# The default rule's tolerance in normalised units (object radius 1): a sample counts as in
+# front when d_z <= D_far + abs + rel * d_z, D_far being the largest depth of the object in
+# the 3x3 pixels around the sample (the slope term: a grazing surface changes depth fast
+# within one pixel). ``abs`` forgives strokes sunk slightly under a fuzzy surface.
+DEFAULT_TOLERANCE = {"abs": 0.02, "rel": 0.0, "slope": 1.5}
+PLAIN_TOLERANCE = 0.04  # the fixed tolerance of rule="plain" (2% of the object's diameter)
+
+
+# -- the importance field -----------------------------------------------------------------
+
+def positional_encoding(x: torch.Tensor, n_freqs: int = 6) -> torch.Tensor:
+    """NeRF encoding: ``x (..., D)`` -> ``(..., D * (1 + 2 n_freqs))``.
+
+    The input followed by sin and cos of ``2^i x`` for i = 0..n_freqs-1, as in the authors'
+    code (no factor pi): 39 features for a 3D point with 6 frequencies.
+    """
+    if n_freqs < 0:
+        raise ValueError(f"n_freqs must be >= 0, got {n_freqs}")
+    feats = [x]
+    for i in range(n_freqs):
+        scaled = x * (2.0 ** i)
+        feats += [torch.sin(scaled), torch.cos(scaled)]
+    return torch.cat(feats, -1)
+
+
+class ImportanceField(nn.Module):
+    """f(p, v) in (0, 1): the importance of point ``p`` seen from the camera eye ``v``.
+
+    Inputs: gamma(p) (``n_freqs`` frequencies) and the view features, the encoding of the
+    unit direction from the point to the eye (``view_freqs``) and of the log distance
+    (``distance_freqs``); unlike the authors' depth-only input, two views at the same
+    distance are told apart. MLP ``hidden`` (128 -> 64) -> 1 with LayerNorm: the authors'
+    BatchNorm makes eval differ from train and couples the samples of a batch (tiny or
+    single-camera batches give different, non-deterministic outputs); LayerNorm normalises
+    each point alone, so the same point and view always score the same. The last layer
+    starts small with its bias at logit(``init_importance``), so all curves start important
+    (drawn) and become unimportant only as the losses ask.
+
+    The first layer is split into a point part and a view part (one linear map of the
+    concatenated features), so the point part of fixed samples can be cached across views.
+    """
+
+    def __init__(self, n_freqs: int = 6, view_freqs: int = 4, distance_freqs: int = 2,
+                 hidden=(128, 64), init_importance: float = 0.9, seed: int = 0):
+        super().__init__()
+        hidden = [int(h) for h in hidden]
+        if not hidden or min(hidden) < 1:
+            raise ValueError(f"hidden sizes must be positive, got {hidden}")
+        if not 0.0 < init_importance < 1.0:
+            raise ValueError(f"init_importance must be in (0, 1), got {init_importance}")
+        self._config = {"n_freqs": int(n_freqs), "view_freqs": int(view_freqs),
+                        "distance_freqs": int(distance_freqs), "hidden": hidden,
+                        "init_importance": float(init_importance), "seed": int(seed)}
+        point_dim = 3 * (1 + 2 * n_freqs)
+        view_dim = 3 * (1 + 2 * view_freqs) + (1 + 2 * distance_freqs)
+        with torch.random.fork_rng(devices=[]):  # the same seed gives the same weights
+            torch.manual_seed(seed)
+            self.point_in = nn.Linear(point_dim, hidden[0])
+            self.view_in = nn.Linear(view_dim, hidden[0], bias=False)
+            layers: list[nn.Module] = [nn.LayerNorm(hidden[0]), nn.ReLU()]
+            for a, b in zip(hidden[:-1], hidden[1:]):
+                layers += [nn.Linear(a, b), nn.LayerNorm(b), nn.ReLU()]
+            out = nn.Linear(hidden[-1], 1)
+            nn.init.normal_(out.weight, std=0.01)
+            nn.init.constant_(out.bias, math.log(init_importance / (1.0 - init_importance)))
+            self.head = nn.Sequential(*layers, out)
+
+    # -- features -------------------------------------------------------------------------
+    def point_part(self, points: torch.Tensor) -> torch.Tensor:
+        """The camera-independent first-layer term of ``points (..., 3)``: ``(..., hidden[0])``."""
+        return self.point_in(positional_encoding(points, self._config["n_freqs"]))
+
+    def view_features(self, points: torch.Tensor, eye) -> torch.Tensor:
+        """Encoded unit direction point -> eye and log distance, broadcast over ``points``."""
+        eye = torch.as_tensor(eye, dtype=points.dtype, device=points.device)
+        offset = eye - points
+        dist = offset.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        c = self._config
+        return torch.cat([positional_encoding(offset / dist, c["view_freqs"]),
+                          positional_encoding(dist.log(), c["distance_freqs"])], -1)
+
+    def from_point_part(self, point_part: torch.Tensor, points: torch.Tensor, eye) -> torch.Tensor:
+        """Importance from a cached ``point_part`` (see ``point_part``) and the view."""
+        h = point_part + self.view_in(self.view_features(points, eye))
+        return torch.sigmoid(self.head(h)).squeeze(-1)
+
+    def forward(self, points: torch.Tensor, eye) -> torch.Tensor:
+        """``points (..., 3)``, ``eye (3,)`` or broadcastable ``(..., 3)`` -> importance ``(...)``."""
+        if points.shape[-1] != 3:
+            raise ValueError(f"points must have shape (..., 3), got {tuple(points.shape)}")
+        dtype = self.point_in.weight.dtype
+        points = points.to(dtype)
+        eye = torch.as_tensor(eye, dtype=dtype, device=points.device)
+        points, eye = torch.broadcast_tensors(points, eye.expand_as(points) if eye.dim() == 1 else eye)
+        return self.from_point_part(self.point_part(points), points, eye)
+
+    # -- storage --------------------------------------------------------------------------
+    def config(self) -> dict:
+        """A json-able dict that ``from_config`` rebuilds the (untrained) field from."""
+        return {k: (list(v) if isinstance(v, list) else v) for k, v in self._config.items()}
+
+    @classmethod
+    def from_config(cls, config: dict) -> "ImportanceField":
+        return cls(**config)
+
+    def to_dict(self) -> dict:
+        """``{"config": ..., "state": {name: np.ndarray}}``, the Artifact's ``field`` entry."""
+        return {"config": self.config(),
+                "state": {k: v.detach().cpu().numpy() for k, v in self.state_dict().items()}}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ImportanceField":
+        if not isinstance(d, dict) or "config" not in d or "state" not in d:
+            raise ValueError("an importance field dict needs 'config' and 'state' entries")
+        field = cls.from_config(d["config"])
+        field.load_state_dict({k: torch.as_tensor(np.asarray(v)) for k, v in d["state"].items()})
+        return field
+
+
+# -- occluders for the ray-cast fast path --------------------------------------------------
+
+def _icosahedron() -> tuple[np.ndarray, np.ndarray]:
+    g = (1.0 + 5.0 ** 0.5) / 2.0
+    v = np.array([[-1, g, 0], [1, g, 0], [-1, -g, 0], [1, -g, 0], [0, -1, g], [0, 1, g],
+                  [0, -1, -g], [0, 1, -g], [g, 0, -1], [g, 0, 1], [-g, 0, -1], [-g, 0, 1]], float)
+    f = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+                  [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
+                  [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]])
+    # Unit circumradius scaled by 1.1: the faces (inradius 0.79) and vertices straddle the
+    # ellipsoid, so the proxy is neither systematically inside nor outside it.
+    return 1.1 * v / np.linalg.norm(v, axis=1, keepdims=True), f
+
+
+def _gaussian_arrays(gaussians):
+    """means, scales, rotation matrices and opacities of a ``Gaussians`` or its ``to_numpy`` dict."""
+    def get(name):
+        v = gaussians[name] if isinstance(gaussians, dict) else getattr(gaussians, name)
+        return np.asarray(v.detach().cpu() if torch.is_tensor(v) else v, dtype=np.float64)
+
+    means, log_scales, quats, logits = (get(k) for k in ("means", "log_scales", "quats", "opacity_logits"))
+    n = len(means)
+    if means.shape != (n, 3) or log_scales.shape != (n, 3) or quats.shape != (n, 4) or logits.shape != (n,):
+        raise ValueError("gaussians need means (N,3), log_scales (N,3), quats (N,4), opacity_logits (N,)")
+    q = quats / np.linalg.norm(quats, axis=1, keepdims=True).clip(1e-12)
+    w, x, y, z = q.T
+    rot = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+                    2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+                    2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(n, 3, 3)
+    return means, np.exp(log_scales), rot, 1.0 / (1.0 + np.exp(-logits))
+
+
+class RayOccluder:
+    """Occlusion by rays from the eye to each sample against one embree BVH (built once).
+
+    A sample is hidden when the first hit along the ray from the eye lies closer than the
+    sample by more than ``tolerance`` (normalised units), which forgives strokes drawn a
+    hair under the surface. Build it from the guidance mesh (exact) or, for a splat, from
+    ``from_gaussians`` (a proxy mesh of the Gaussians' alpha-0.5 ellipsoids).
+    """
+
+    def __init__(self, mesh, tolerance: float = 0.01):
+        import trimesh
+
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise ValueError("RayOccluder needs a non-empty trimesh.Trimesh")
+        if not (tolerance >= 0.0 and np.isfinite(tolerance)):
+            raise ValueError(f"tolerance must be >= 0, got {tolerance}")
+        self.mesh = mesh
+        self.tolerance = float(tolerance)
+        self._ray = mesh.ray
+        self._triangles = np.asarray(mesh.triangles, dtype=np.float64)
+        self._normals = np.asarray(mesh.face_normals, dtype=np.float64)
+        # Build the BVH now rather than on the first camera change.
+        self._ray.intersects_first(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))
+
+    @classmethod
+    def from_gaussians(cls, gaussians, level: float = 0.5, tolerance: float = 0.02) -> "RayOccluder":
+        """Each Gaussian of peak opacity o > ``level`` becomes a 20-face ellipsoid where its
+        own alpha falls to ``level`` (Mahalanobis radius sqrt(2 ln(o / level))); all merged
+        into one mesh. Gaussians that never reach ``level`` alone are left out."""
+        import trimesh
+
+        means, scales, rot, opacity = _gaussian_arrays(gaussians)
+        keep = opacity > level
+        if not keep.any():
+            raise ValueError(f"no Gaussian reaches opacity {level}: nothing can occlude")
+        means, scales, rot, opacity = means[keep], scales[keep], rot[keep], opacity[keep]
+        radius = np.sqrt(2.0 * np.log(opacity / level))
+        v, f = _icosahedron()
+        axes = rot * (scales * radius[:, None])[:, None, :]       # columns scaled: R diag(s r)
+        verts = np.einsum("nij,vj->nvi", axes, v) + means[:, None]
+        faces = f[None] + (np.arange(len(means)) * len(v))[:, None, None]
+        mesh = trimesh.Trimesh(verts.reshape(-1, 3), faces.reshape(-1, 3), process=False)
+        return cls(mesh, tolerance)
+
+    def visible(self, points, eye) -> np.ndarray:
+        """``points (N, 3)`` world/normalised, ``eye (3,)`` -> ``(N,)`` bool: not occluded."""
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        eye = np.asarray(eye, dtype=np.float64).reshape(3)
+        offset = pts - eye
+        dist = np.linalg.norm(offset, axis=1)
+        dirs = offset / dist.clip(1e-12)[:, None]
+        tri = self._ray.intersects_first(np.broadcast_to(eye, pts.shape), dirs)
+        hit = tri >= 0
+        # Distance to the hit along the ray: the ray-plane intersection of the hit triangle.
+        t = np.full(len(pts), np.inf)
+        n = self._normals[tri[hit]]
+        t[hit] = np.einsum("ij,ij->i", self._triangles[tri[hit], 0] - eye, n) / \
+            np.einsum("ij,ij->i", dirs[hit], n)
+        return t >= dist - self.tolerance
+
+
+# -- depth maps -----------------------------------------------------------------------------
+
+def _map(x, name: str) -> np.ndarray:
+    arr = np.asarray(x.detach().cpu() if torch.is_tensor(x) else x, dtype=np.float64)
+    arr = np.squeeze(arr)
+    if arr.ndim != 2 or arr.size == 0:
+        raise ValueError(f"{name} map must be (H, W), got shape {np.shape(x)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} map contains NaN or Inf")
+    return arr
+
+
+def _depth_maps(depth_fn, camera: Camera):
+    out = depth_fn(camera)
+    if not isinstance(out, (tuple, list)) or len(out) != 2:
+        raise ValueError("depth_fn(camera) must return (depth, alpha)")
+    depth, alpha = _map(out[0], "depth"), _map(out[1], "alpha")
+    if depth.shape != alpha.shape:
+        raise ValueError(f"depth {depth.shape} and alpha {alpha.shape} maps differ in shape")
+    return depth, alpha
+
+
+def _pixel_coords(camera: Camera, shape, xy: np.ndarray) -> np.ndarray:
+    """Pixel coordinates in a map of ``shape`` (the camera's image, possibly resampled)."""
+    h, w = shape
+    return xy * np.array([w / camera.width, h / camera.height])
+
+
+def _nearest(img: np.ndarray, xy: np.ndarray, fill: float):
+    """Nearest-pixel lookup at continuous pixel coords ``xy (N, 2)``; ``fill`` outside."""
+    h, w = img.shape
+    col, row = np.floor(xy[:, 0]).astype(np.int64), np.floor(xy[:, 1]).astype(np.int64)
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    out = np.full(len(xy), fill, dtype=np.float64)
+    out[inside] = img[row[inside], col[inside]]
+    return out, inside
+
+
+def _bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Bilinear lookup (pixel centres at +0.5), clamped at the border like grid_sample."""
+    h, w = img.shape
+    x = np.clip(xy[:, 0] - 0.5, 0.0, w - 1.0)
+    y = np.clip(xy[:, 1] - 0.5, 0.0, h - 1.0)
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
+    fx, fy = x - x0, y - y0
+    top = img[y0, x0] * (1 - fx) + img[y0, x1] * fx
+    bottom = img[y1, x0] * (1 - fx) + img[y1, x1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def _depth_slope(depth: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """Depth change per pixel: per axis the smaller of the one-sided differences to covered
+    neighbours, so a smooth slope counts fully and a step (an occluding edge) does not."""
+    def axis_slope(d, c):
+        diff = np.abs(np.diff(d, axis=1))
+        diff[~(c[:, 1:] & c[:, :-1])] = np.inf
+        pad = np.full((d.shape[0], 1), np.inf)
+        one_sided = np.minimum(np.hstack([pad, diff]), np.hstack([diff, pad]))
+        return np.where(np.isfinite(one_sided), one_sided, 0.0)
+
+    gx = axis_slope(depth, covered)
+    gy = axis_slope(depth.T, covered.T).T
+    return np.hypot(gx, gy)
+
+
+def _front_default(camera, depth, alpha, xy, z, tol) -> np.ndarray:
+    pix = _pixel_coords(camera, depth.shape, xy)
+    covered = alpha >= 0.5                        # alpha < 0.5: empty space, nothing occludes
+    d, inside = _nearest(depth, pix, 0.0)
+    cov, _ = _nearest(covered.astype(np.float64), pix, 0.0)
+    slope, _ = _nearest(_depth_slope(depth, covered), pix, 0.0)
+    allowed = tol["abs"] + tol["rel"] * z + tol["slope"] * slope
+    return (cov < 0.5) | (z <= d + allowed) | ~inside
+
+
+def _front_plain(camera, depth, alpha, xy, z, tol: float) -> np.ndarray:
+    pix = _pixel_coords(camera, depth.shape, xy)
+    d, inside = _nearest(depth, pix, 0.0)
+    a, _ = _nearest(alpha, pix, 0.0)
+    return (a < 0.5) | (z <= d + tol) | ~inside
+
+
+def _front_antipodal(camera, back_camera, maps, back_maps, points, xy, z, a: float) -> np.ndarray:
+    """The paper's vote: |d_z - D(d_xy)| - tau_d < |d-_z - D-(d-_xy)|, tau_d = a |D - D-|."""
+    xyb, zb = back_camera.project(points)
+    d = _bilinear(maps[0], _pixel_coords(camera, maps[0].shape, xy))
+    db = _bilinear(back_maps[0], _pixel_coords(back_camera, back_maps[0].shape, xyb))
+    tau = a * np.abs(d - db)
+    return np.abs(z - d) - tau < np.abs(zb - db)
+
+
+# -- results -----------------------------------------------------------------------------
+
+def sample_parameters(k: int, n_segments: int, closed: bool) -> np.ndarray:
+    """The global parameters in [0, n_segments] of ``VectorArt.sample(k)``."""
+    if closed:
+        return np.arange(k) / k * n_segments
+    return np.linspace(0.0, float(n_segments), k)
+
+
+@dataclass
+class VisibilityResult:
+    """Verdicts of one view. Arrays are numpy: ``importance (n,)`` float (0 without a field),
+    ``important (n,)``, ``sample_front (n, k)`` (the depth test), ``in_frame (n, k)`` (inside
+    the image, in front of the camera), ``sample_visible (n, k)`` (important or front),
+    ``front_fraction (n,)`` (front share of the in-frame samples) and ``visible (n,)``."""
+
+    importance: np.ndarray
+    important: np.ndarray
+    sample_front: np.ndarray
+    in_frame: np.ndarray
+    sample_visible: np.ndarray
+    front_fraction: np.ndarray
+    visible: np.ndarray
+    n_segments: int
+    closed: bool
+
+    @property
+    def k(self) -> int:
+        return self.sample_visible.shape[1]
+
+    def smoothed(self, min_run: int = 2) -> np.ndarray:
+        """``sample_visible`` with runs shorter than ``min_run`` samples flipped to their
+        neighbours' verdict (one-sample flickers are noise, not a visibility change)."""
+        out = self.sample_visible.copy()
+        if min_run <= 1:
+            return out
+        for row in out:
+            changed = True
+            while changed:
+                changed = False
+                runs = _runs(row, self.closed)
+                if len(runs) < 2:
+                    break
+                for start, length, value in sorted(runs, key=lambda r: r[1]):
+                    if length < min_run:
+                        idx = (start + np.arange(length)) % len(row)
+                        row[idx] = not value
+                        changed = True
+                        break
+        return out
+
+    def intervals(self, min_run: int = 1) -> list[list[tuple[float, float, bool]]]:
+        """Per curve, ``(u0, u1, visible)`` pieces covering its parameter range [0, n_segments]
+        in order; a piece boundary lies halfway between two samples of different verdicts.
+        Closed curves are cut at u = 0, so a run across the seam gives two pieces."""
+        verdicts = self.smoothed(min_run)
+        u = sample_parameters(self.k, self.n_segments, self.closed)
+        end = float(self.n_segments)
+        out = []
+        for row in verdicts:
+            cuts, values = [0.0], [bool(row[0])]
+            for i in np.nonzero(row[1:] != row[:-1])[0]:
+                cuts.append(0.5 * (u[i] + u[i + 1]))
+                values.append(bool(row[i + 1]))
+            if self.closed and row[-1] != row[0]:  # sample 0 also owns the end of the loop
+                cuts.append(end - 0.5 * end / self.k)
+                values.append(bool(row[0]))
+            cuts.append(end)
+            out.append([(cuts[i], cuts[i + 1], values[i]) for i in range(len(values))])
+        return out
+
+
+def _runs(row: np.ndarray, closed: bool) -> list[tuple[int, int, bool]]:
+    """(start, length, value) runs of equal values; on a closed curve the wrap joins runs."""
+    change = np.nonzero(row[1:] != row[:-1])[0] + 1
+    starts = np.concatenate([[0], change])
+    lengths = np.diff(np.concatenate([starts, [len(row)]]))
+    runs = [(int(s), int(n), bool(row[s])) for s, n in zip(starts, lengths)]
+    if closed and len(runs) > 1 and runs[0][2] == runs[-1][2]:
+        last = runs.pop()
+        runs[0] = (last[0], last[1] + runs[0][1], last[2])
+    return runs
+
+
+# -- evaluation -------------------------------------------------------------------------------
+
+class VisibilityEvaluator:
+    """Visibility of one art from any camera, caching what does not depend on the camera.
+
+    Built once per art (the samples, and the field's point part of the first layer), then
+    called per camera: ``evaluator(camera) -> VisibilityResult``. Give either ``occluder``
+    (a ``RayOccluder``: rays from the eye to the samples) or ``depth_fn(camera) -> (depth,
+    alpha)`` (maps torch or numpy (H, W), depth along the viewing axis, alpha in [0, 1]).
+    ``field=None`` sends every curve to the depth test (importance reported as 0).
+    """
+
+    def __init__(self, art: VectorArt, field: ImportanceField | None = None, depth_fn=None,
+                 occluder: RayOccluder | None = None, tau_alpha: float = 0.75, a: float = 0.25,
+                 vote_fraction: float = 0.75, k: int = 32, rule: str = "default",
+                 tolerance: dict | float | None = None, center=(0.0, 0.0, 0.0)):
+        if rule not in RULES:
+            raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+        if (depth_fn is None) == (occluder is None):
+            raise ValueError("give exactly one of depth_fn and occluder")
+        if occluder is not None and rule == "antipodal":
+            raise ValueError("the antipodal rule votes on depth maps: give depth_fn, not occluder")
+        if not 0.0 <= vote_fraction <= 1.0:
+            raise ValueError(f"vote_fraction must be in [0, 1], got {vote_fraction}")
+        if art.n_paths == 0:
+            raise ValueError("the art has no paths")
+        if k < 1:
+            raise ValueError(f"k must be >= 1, got {k}")
+        self.art_shape = (art.n_paths, art.n_segments, art.closed)
+        self.field, self.depth_fn, self.occluder = field, depth_fn, occluder
+        self.tau_alpha, self.a, self.vote_fraction, self.k, self.rule = tau_alpha, a, vote_fraction, k, rule
+        self.center = np.asarray(center, dtype=np.float64)
+        if tolerance is None:
+            tolerance = DEFAULT_TOLERANCE if rule == "default" else PLAIN_TOLERANCE
+        self.tolerance = dict(tolerance) if isinstance(tolerance, dict) else float(tolerance)
+        with torch.no_grad():
+            samples = art.sample(k).detach()
+            self.samples = samples.to(torch.float64).cpu().numpy().reshape(-1, 3)
+            if field is not None:
+                dtype = field.point_in.weight.dtype
+                self._field_points = samples.to(dtype).reshape(-1, 3)
+                self._point_part = field.point_part(self._field_points)
+
+    def importance(self, camera: Camera) -> np.ndarray:
+        n = self.art_shape[0]
+        if self.field is None:
+            return np.zeros(n)
+        with torch.no_grad():
+            f = self.field.from_point_part(self._point_part, self._field_points, camera.eye)
+        return f.reshape(n, self.k).mean(1).double().numpy()
+
+    def front(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
+        """``(n*k,)`` bools: the samples that pass the depth (or ray) test, and those that
+        fall inside the image in front of the near plane (the ones the view can draw)."""
+        pts = self.samples
+        xy, z = camera.project(pts)
+        in_frame = (xy[:, 0] >= 0) & (xy[:, 0] < camera.width) & (xy[:, 1] >= 0) & \
+            (xy[:, 1] < camera.height) & (z > NEAR)
+        if self.occluder is not None:
+            front = self.occluder.visible(pts, camera.eye)
+        else:
+            maps = _depth_maps(self.depth_fn, camera)
+            if self.rule == "antipodal":
+                back = camera.antipodal(self.center)
+                front = _front_antipodal(camera, back, maps, _depth_maps(self.depth_fn, back),
+                                         pts, xy, z, self.a)
+            elif self.rule == "plain":
+                front = _front_plain(camera, *maps, xy, z, self.tolerance)
+            else:
+                front = _front_default(camera, *maps, xy, z, self.tolerance)
+        return front & (z > NEAR), in_frame
+
+    def __call__(self, camera: Camera) -> VisibilityResult:
+        n, n_segments, closed = self.art_shape
+        importance = self.importance(camera)
+        important = importance >= self.tau_alpha if self.field is not None else np.zeros(n, bool)
+        front, in_frame = (v.reshape(n, self.k) for v in self.front(camera))
+        # The vote counts the samples the view can draw; a curve wholly out of frame votes
+        # with all its samples (so it is visible: nothing in the view occludes it).
+        counted = np.where(in_frame.any(1, keepdims=True), in_frame, True)
+        fraction = (front & counted).sum(1) / counted.sum(1)
+        return VisibilityResult(
+            importance=importance, important=important, sample_front=front, in_frame=in_frame,
+            sample_visible=front | important[:, None], front_fraction=fraction,
+            visible=important | (fraction >= self.vote_fraction - 1e-9),
+            n_segments=n_segments, closed=closed)
+
+
+def curve_visibility(art: VectorArt, camera: Camera, field: ImportanceField | None = None,
+                     depth_fn=None, tau_alpha: float = 0.75, a: float = 0.25,
+                     vote_fraction: float = 0.75, k: int = 32, rule: str = "default",
+                     occluder: RayOccluder | None = None, tolerance=None,
+                     center=(0.0, 0.0, 0.0)) -> VisibilityResult:
+    """Visibility of every curve of ``art`` from ``camera`` (see ``VisibilityEvaluator``).
+
+    A curve is visible if its importance is >= ``tau_alpha`` or at least ``vote_fraction``
+    of its ``k`` samples pass the depth test of ``rule``; ``a`` is the antipodal rule's
+    threshold factor; ``center`` the object centre the antipodal camera is reflected through.
+    """
+    return VisibilityEvaluator(art, field, depth_fn, occluder, tau_alpha, a, vote_fraction, k,
+                               rule, tolerance, center)(camera)
+
+
+def training_opacity(art: VectorArt, cameras: list[Camera], field: ImportanceField,
+                     tau_alpha: float = 0.75, k: int = 32, straight_through: bool = True) -> torch.Tensor:
+    """``(B, n)`` opacity of each curve in each training view, for the rasterizer.
+
+    Curves in D (importance < ``tau_alpha``) are drawn with their importance as opacity, the
+    others with 1. Gradients: the loss reaches the field's parameters through the opacity.
+    With ``straight_through`` (default) an important curve's opacity is ``1`` in value but
+    passes its gradient to its importance, so a curve that starts important (the field's
+    init) can still learn to become unimportant; without it, important curves get no
+    gradient and stay important for ever. The samples enter the field detached: the field
+    learns when a stroke matters, it does not pull strokes towards where it scores high
+    (the geometry learns from the rendering alone).
+    """
+    if field is None:
+        raise ValueError("training_opacity needs an ImportanceField")
+    if not cameras:
+        raise ValueError("training_opacity needs at least one camera")
+    dtype = field.point_in.weight.dtype
+    samples = art.sample(k).detach().to(dtype)                                # (n, k, 3)
+    eyes = torch.as_tensor(np.stack([c.eye for c in cameras]), dtype=dtype)   # (B, 3)
+    pts = samples[None].expand(len(cameras), -1, -1, -1)
+    importance = field(pts, eyes[:, None, None, :].expand_as(pts)).mean(-1)   # (B, n)
+    in_d = importance < tau_alpha
+    if straight_through:
+        high = importance + (1.0 - importance).detach()
+    else:
+        high = torch.ones_like(importance)
+    return torch.where(in_d, importance, high)

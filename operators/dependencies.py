@@ -1,0 +1,253 @@
+"""Which Python packages the add-on needs, whether they import, and installing them.
+
+Blender bundles numpy but not torch & co. The **Install dependencies** button pip-installs
+the pinned packages with Blender's own Python into the extension's user directory
+(``bpy.utils.extension_path_user(<package>, path="site-packages")``), which ``register()``
+appends to ``sys.path`` (appended, so Blender's bundled numpy keeps precedence; numpy is also
+constrained to the bundled version so pip never brings a second one in).
+"""
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+from collections import deque
+
+import bpy
+
+# import name -> (pip name, pinned version, why). Pins match requirements.txt (a test checks).
+REQUIRED = {
+    "torch": ("torch", "2.13.0", "the optimiser and renderers"),
+    "trimesh": ("trimesh", "5.2.5", "mesh guidance and ray casting"),
+    "scipy": ("scipy", "1.17.1", "nearest neighbours and linear algebra"),
+    "plyfile": ("plyfile", "1.0.3", "PLY splats"),
+    "fpsample": ("fpsample", "1.0.2", "farthest-point seeding of the paths"),
+}
+OPTIONAL = {
+    "embreex": ("embreex", "4.4.0.post1", "fast ray casting (Embree)"),
+}
+TEXT = {
+    "diffusers": ("diffusers", "0.43.0", "text prompts (Stable Diffusion)"),
+    "transformers": ("transformers", "5.27.1", "text prompts (CLIP text encoder)"),
+    "safetensors": ("safetensors", "0.8.0", "loading model weights"),
+    "huggingface_hub": ("huggingface_hub", "2.7.0", "locating model weights"),
+}
+
+TORCH_INDEX = {
+    "CPU": "https://download.pytorch.org/whl/cpu",
+    "CUDA": "https://download.pytorch.org/whl/cu128",
+}
+
+_status_cache: dict[str, bool] = {}
+_added_paths: list[str] = []  # what add_site_packages put on sys.path, removed at unregister
+
+
+def importable(name: str) -> bool:
+    """Whether ``name`` can be imported (cached; ``refresh()`` after an install)."""
+    if name not in _status_cache:
+        try:
+            _status_cache[name] = importlib.util.find_spec(name) is not None
+        except (ImportError, ValueError):
+            _status_cache[name] = False
+    return _status_cache[name]
+
+
+def refresh() -> None:
+    _status_cache.clear()
+    importlib.invalidate_caches()
+
+
+def missing(group: dict = REQUIRED) -> list[str]:
+    """Import names of ``group`` that do not import."""
+    return [name for name in group if not importable(name)]
+
+
+def missing_message(names: list[str]) -> str:
+    return ("Missing Python packages: " + ", ".join(names)
+            + ". Install them in Preferences > Add-ons > Dream3DVG (Install dependencies).")
+
+
+def site_packages(package: str, create: bool = False) -> str | None:
+    """The extension's private site-packages folder, or None when not loaded as an extension."""
+    try:
+        return bpy.utils.extension_path_user(package, path="site-packages", create=create)
+    except (ValueError, RuntimeError, TypeError):
+        return None
+
+
+def add_site_packages(package: str) -> None:
+    """Append the private site-packages (when it exists) to sys.path."""
+    path = site_packages(package)
+    if path and os.path.isdir(path) and path not in sys.path:
+        sys.path.append(path)
+        _added_paths.append(path)
+        refresh()
+
+
+def remove_site_packages() -> None:
+    """Undo ``add_site_packages`` (modules already imported from there stay imported)."""
+    while _added_paths:
+        path = _added_paths.pop()
+        if path in sys.path:
+            sys.path.remove(path)
+    refresh()
+
+
+def pip_commands(target: str, torch_variant: str, with_text: bool, constraints: str,
+                 python: str | None = None) -> list[list[str]]:
+    """The pip runs that install the pinned packages into ``target``.
+
+    torch comes from the PyTorch index of ``torch_variant`` ('CPU' or 'CUDA') in a run of its
+    own (mixing indexes would let pip pick either build); the rest comes from PyPI.
+    ``constraints`` is a pip constraints file (it pins numpy to Blender's bundled version).
+    """
+    if torch_variant not in TORCH_INDEX:
+        raise ValueError(f"torch variant must be one of {sorted(TORCH_INDEX)}, got {torch_variant!r}")
+    base = [python or sys.executable, "-m", "pip", "install", "--disable-pip-version-check",
+            "--no-input", "--upgrade", "--target", target, "--constraint", constraints]
+    torch_name, torch_version, _ = REQUIRED["torch"]
+    rest = {**REQUIRED, **OPTIONAL, **(TEXT if with_text else {})}
+    pins = [f"{pip}=={version}" for name, (pip, version, _) in rest.items() if name != "torch"]
+    return [
+        base + ["--index-url", TORCH_INDEX[torch_variant], f"{torch_name}=={torch_version}"],
+        base + pins,
+    ]
+
+
+class Installer:
+    """Runs the pip commands in a thread; keeps the last lines of output for the UI."""
+
+    def __init__(self, max_lines: int = 400):
+        self.log: deque[str] = deque(maxlen=max_lines)
+        self.state = "idle"  # idle | running | done | failed
+        self._thread: threading.Thread | None = None
+
+    @property
+    def running(self) -> bool:
+        return self.state == "running"
+
+    def start(self, commands: list[list[str]], log_path: str | None = None, blocking: bool = False) -> None:
+        if self.running:
+            raise RuntimeError("an installation is already running")
+        self.log.clear()
+        self.state = "running"
+        self._thread = threading.Thread(target=self._run, args=(commands, log_path), daemon=True)
+        self._thread.start()
+        if blocking:
+            self._thread.join()
+
+    def _run(self, commands, log_path) -> None:
+        env = dict(os.environ, PYTHONNOUSERSITE="1", PIP_NO_INPUT="1")
+        sink = open(log_path, "w", encoding="utf-8") if log_path else None
+        try:
+            for cmd in commands:
+                self._line("$ " + " ".join(cmd), sink)
+                proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                        text=True, env=env)
+                for line in proc.stdout:
+                    self._line(line.rstrip(), sink)
+                if proc.wait() != 0:
+                    self._line(f"pip failed with exit code {proc.returncode}", sink)
+                    self.state = "failed"
+                    return
+            self.state = "done"
+            self._line("Done. The packages are importable now.", sink)
+        except OSError as ex:
+            self._line(f"could not run pip: {ex}", sink)
+            self.state = "failed"
+        finally:
+            if sink:
+                sink.close()
+
+    def _line(self, text: str, sink) -> None:
+        self.log.append(text)
+        if sink:
+            sink.write(text + "\n")
+            sink.flush()
+
+
+INSTALLER = Installer()
+
+
+def _root_package() -> str:
+    return __package__.rsplit(".", 1)[0]
+
+
+def _redraw_preferences() -> float | None:
+    for window in bpy.context.window_manager.windows:
+        for area in window.screen.areas:
+            if area.type == "PREFERENCES":
+                area.tag_redraw()
+    if INSTALLER.running:
+        return 0.5
+    refresh()
+    return None
+
+
+class DREAM3DVG_OT_install_dependencies(bpy.types.Operator):
+    """Install torch, trimesh, scipy, plyfile, fpsample (and the text-mode packages) into
+    this extension's own folder with pip"""
+
+    bl_idname = "dream3dvg.install_dependencies"
+    bl_label = "Install Dependencies"
+    bl_options = {"REGISTER", "INTERNAL"}
+
+    def execute(self, context):
+        if not bpy.app.online_access:
+            self.report({"ERROR"}, "Online access is disabled (Preferences > System > Network > "
+                                   "Allow Online Access): enable it to install, or install the "
+                                   "packages yourself")
+            return {"CANCELLED"}
+        if INSTALLER.running:
+            self.report({"WARNING"}, "An installation is already running")
+            return {"CANCELLED"}
+        package = _root_package()
+        target = site_packages(package, create=True)
+        if target is None:
+            self.report({"ERROR"}, "Not loaded as an extension: no user directory to install into")
+            return {"CANCELLED"}
+        prefs = context.preferences.addons[package].preferences
+        import numpy
+        constraints = os.path.join(tempfile.mkdtemp(prefix="dream3dvg-pip-"), "constraints.txt")
+        with open(constraints, "w", encoding="utf-8") as fh:
+            fh.write(f"numpy=={numpy.__version__}\n")
+        commands = pip_commands(target, prefs.torch_variant, prefs.install_text_packages, constraints)
+        log_path = os.path.join(os.path.dirname(target), "install.log")
+        INSTALLER.start(commands, log_path, blocking=bpy.app.background)
+        if bpy.app.background:
+            refresh()
+            add_site_packages(package)
+            return {"FINISHED"} if INSTALLER.state == "done" else {"CANCELLED"}
+        bpy.app.timers.register(_redraw_preferences, first_interval=0.5)
+        add_site_packages_later(package)
+        return {"FINISHED"}
+
+
+def add_site_packages_later(package: str) -> None:
+    """Put the private site-packages on sys.path once the installation has finished."""
+    def poll():
+        if INSTALLER.running:
+            return 0.5
+        if INSTALLER.state == "done":
+            add_site_packages(package)
+        return None
+    bpy.app.timers.register(poll, first_interval=0.5)
+
+
+class DREAM3DVG_OT_refresh_dependencies(bpy.types.Operator):
+    """Check again which Python packages import"""
+
+    bl_idname = "dream3dvg.refresh_dependencies"
+    bl_label = "Check Again"
+    bl_options = {"INTERNAL"}
+
+    def execute(self, context):
+        refresh()
+        return {"FINISHED"}
+
+
+CLASSES = (DREAM3DVG_OT_install_dependencies, DREAM3DVG_OT_refresh_dependencies)

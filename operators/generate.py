@@ -1,0 +1,451 @@
+"""Generate and Cancel: one generation at a time, in a worker thread, with a live result.
+
+The main thread reads the scene into plain arrays (``scene.read``), a worker thread builds
+the guidance and runs ``core.trainer.generate``, posting events to a queue. A
+``bpy.app.timers`` tick drains the queue on the main thread (only the newest snapshot is
+applied: older ones are dropped), rewrites the result curve and the progress, and at the end
+writes the final curves, the Gaussians point cloud and the importance-field weights.
+
+Blender data is only ever touched on the main thread and only looked up by name at each
+tick, so saving mid-run, renaming nothing and deleting the result object are all safe (a
+deleted result is created again by the next snapshot). In background mode
+(``bpy.app.background``) timers never fire, so the operator drives the same tick in a loop
+until the worker is done.
+"""
+from __future__ import annotations
+
+import dataclasses
+import queue
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+
+from ..scene import read
+from . import dependencies
+
+_TICK_S = 0.1
+_JOB: "Job | None" = None
+_TEXT_MODEL_KIND = "stable-diffusion"
+
+
+class InputError(ValueError):
+    """The scene or the settings cannot start a generation (message shown to the user)."""
+
+
+@dataclass
+class Inputs:
+    """Everything the worker needs, as plain data (no Blender references)."""
+
+    source: str  # MESH | SPLAT | TEXT
+    style: str
+    source_name: str = ""
+    vertices: np.ndarray | None = None
+    faces: np.ndarray | None = None
+    gaussians: dict | None = None
+    prompt: str = ""
+    negative_prompt: str = ""
+    model_path: str | None = None
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+# -- reading the scene (main thread) -------------------------------------------------------
+
+def text_weights_problem(prefs) -> str | None:
+    """None when the text-mode model resolves locally, else the WeightsMissing message."""
+    try:
+        from ..core.weights import WeightsMissing, resolve_model
+    except ImportError as ex:
+        return f"Text prompts are unavailable: {ex}"
+    try:
+        resolve_text_model(prefs, resolve_model)
+    except WeightsMissing as ex:
+        return str(ex)
+    return None
+
+
+def resolve_text_model(prefs, resolve_model):
+    import os
+    folder = prefs.weights_folder if (prefs and prefs.weights_source == "FOLDER") else None
+    cache = prefs.hf_cache if (prefs and prefs.weights_source == "HF_CACHE") else ""
+    previous = os.environ.get("HF_HUB_CACHE")
+    if cache:
+        os.environ["HF_HUB_CACHE"] = bpy.path.abspath(cache)
+    try:
+        return resolve_model(None, _TEXT_MODEL_KIND, weights_dir=folder or None,
+                             online_access=bpy.app.online_access)
+    finally:
+        if cache:
+            if previous is None:
+                os.environ.pop("HF_HUB_CACHE", None)
+            else:
+                os.environ["HF_HUB_CACHE"] = previous
+
+
+def gather_inputs(context, settings, prefs) -> Inputs:
+    """Read what the settings point at into ``Inputs``; raises InputError with a message."""
+    missing = dependencies.missing(dependencies.REQUIRED)
+    if missing:
+        raise InputError(dependencies.missing_message(missing))
+    base = Inputs(source=settings.source, style=settings.style,
+                  origin=read.cursor_location(context.scene))
+    try:
+        if settings.source == "MESH":
+            obj = settings.mesh_object or context.active_object
+            if obj is None or obj.type != "MESH":
+                raise InputError("Select a mesh object (or pick one in the Mesh field) to draw")
+            vertices, faces = read.mesh_arrays(obj, context.evaluated_depsgraph_get())
+            return dataclasses.replace(base, source_name=obj.name, vertices=vertices, faces=faces)
+        if settings.source == "SPLAT":
+            obj = settings.splat_object or context.active_object
+            if obj is None:
+                raise InputError("Select a splat point cloud (import one with Import PLY)")
+            return dataclasses.replace(base, source_name=obj.name, gaussians=read.read_splat(obj))
+    except read.MeshError as ex:
+        raise InputError(str(ex)) from None
+    if not settings.prompt.strip():
+        raise InputError("Type a prompt to draw")
+    missing = dependencies.missing(dependencies.TEXT)
+    if missing:
+        raise InputError(dependencies.missing_message(missing))
+    from ..core.weights import WeightsMissing, resolve_model
+    try:
+        path = resolve_text_model(prefs, resolve_model)
+    except WeightsMissing as ex:
+        raise InputError(str(ex)) from None
+    return dataclasses.replace(base, source_name="prompt", prompt=settings.prompt.strip(),
+                               negative_prompt=settings.negative_prompt, model_path=str(path))
+
+
+def config_values(settings, device: str = "AUTO") -> dict:
+    """GenerateConfig settings from the scene settings (the device is resolved later)."""
+    steps = int(settings.steps)
+    return {
+        "style": settings.style, "n_paths": int(settings.n_paths), "steps": steps,
+        "resolution": int(settings.resolution), "seed": int(settings.seed),
+        "tau_alpha": float(settings.tau_alpha), "a": float(settings.vote_a),
+        "hidden_opacity": float(settings.hidden_opacity), "guidance": settings.source.lower(),
+        # Live updates every few steps; short runs still show a few.
+        "event_every": max(1, min(10, steps // 20)),
+        "device": device,
+    }
+
+
+# -- the worker (no bpy in here) -----------------------------------------------------------
+
+def resolve_device(choice: str) -> str:
+    import torch
+
+    choice = choice.upper()
+    mps = getattr(torch.backends, "mps", None)
+    if choice == "AUTO":
+        if torch.cuda.is_available():
+            return "cuda"
+        return "mps" if (mps and mps.is_available()) else "cpu"
+    return choice.lower()
+
+
+def build_guidance(inputs: Inputs):
+    if inputs.source == "MESH":
+        import trimesh
+        from ..core.guidance import MeshGuidance
+        mesh = trimesh.Trimesh(vertices=inputs.vertices, faces=inputs.faces, process=False)
+        return MeshGuidance(mesh, style=inputs.style)
+    if inputs.source == "SPLAT":
+        from ..core.gaussians import Gaussians
+        from ..core.guidance import SplatGuidance
+        return SplatGuidance(Gaussians.from_numpy(inputs.gaussians), style=inputs.style)
+    from ..core.guidance.text import TextGuidance
+    return TextGuidance(inputs.prompt, negative_prompt=inputs.negative_prompt, style=inputs.style,
+                        model=inputs.model_path)
+
+
+def placement(inputs: Inputs, transform: np.ndarray) -> np.ndarray:
+    """World matrix of the result: the guidance's normalised -> world map; text results (no
+    object to overlay) are centred on the 3D cursor."""
+    m = np.asarray(transform, dtype=np.float64).copy()
+    if inputs.source == "TEXT":
+        m[:3, 3] += inputs.origin
+    return m
+
+
+class Job:
+    """One generation: worker thread, event queue, cancel flag, and the main-thread state."""
+
+    def __init__(self, inputs: Inputs, config: dict, scene_name: str, result_name: str,
+                 options: dict | None = None):
+        self.inputs, self.config = inputs, dict(config)
+        self.scene_name, self.result_name = scene_name, result_name
+        self.options = dict(options or {})  # visibility defaults for the scene writers
+        self.events: queue.Queue = queue.Queue()
+        self.cancel = threading.Event()
+        self.state = "starting"  # starting | running | done | cancelled | failed
+        self.step, self.total = 0, int(config["steps"])
+        self.losses: dict = {}
+        self.elapsed_s, self.eta_s = 0.0, None
+        self.message = ""
+        self.matrix: np.ndarray | None = None
+        self.artifact = None
+        self.applied_step = -1
+        self.discard = False  # set when a file load leaves the result nowhere to go
+        self.tick_ms: list[float] = []
+        self._thread: threading.Thread | None = None
+
+    @property
+    def running(self) -> bool:
+        return self.state in ("starting", "running")
+
+    @property
+    def progress(self) -> float:
+        return self.step / self.total if self.total else 0.0
+
+    # worker side
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._work, name="dream3dvg-generate", daemon=True)
+        self._thread.start()
+
+    def _work(self) -> None:
+        try:
+            from ..core.trainer import GenerateConfig, generate
+
+            cfg = dict(self.config, device=resolve_device(self.config["device"]))
+            config = GenerateConfig(**cfg)
+            guidance = build_guidance(self.inputs)
+            self.events.put(("matrix", placement(self.inputs, guidance.transform)))
+            artifact = generate(config, guidance, on_event=lambda e: self.events.put(("event", e)),
+                                cancel=self.cancel)
+            self.events.put(("done", artifact))
+        except Exception as ex:  # shown in the panel; the traceback goes to the console
+            traceback.print_exc()
+            self.events.put(("failed", f"{type(ex).__name__}: {ex}"))
+
+    def join(self, timeout: float | None = None) -> None:
+        if self._thread is not None:
+            self._thread.join(timeout)
+
+    # main-thread side
+    def tick(self) -> bool:
+        """Drain the queue, apply the newest snapshot; returns whether the job still runs."""
+        t0 = time.perf_counter()
+        latest, final = None, None
+        while True:
+            try:
+                kind, payload = self.events.get_nowait()
+            except queue.Empty:
+                break
+            if kind == "matrix":
+                self.matrix = payload
+                self.state = "running" if self.state == "starting" else self.state
+            elif kind == "event":
+                latest = payload
+            else:
+                final = (kind, payload)
+        if latest is not None:
+            self.step, self.total = int(latest.step), int(latest.total)
+            self.losses = dict(latest.losses)
+            self.elapsed_s, self.eta_s = float(latest.elapsed_s), float(latest.eta_s)
+            if not self.discard and final is None:  # the final result supersedes this snapshot
+                self._apply_snapshot(latest.art)
+        if final is not None:
+            self._finish(*final)
+        self.tick_ms.append(1000.0 * (time.perf_counter() - t0))
+        return self.running
+
+    def wait(self, poll_s: float = 0.02) -> None:
+        """Tick until the worker is done (background mode, scripts, tests)."""
+        while self.tick():
+            time.sleep(poll_s)
+
+    def scene(self):
+        return bpy.data.scenes.get(self.scene_name) or bpy.context.scene
+
+    def _apply_snapshot(self, art: dict) -> None:
+        write_live(self, art)
+        self.applied_step = self.step
+
+    def _finish(self, kind: str, payload) -> None:
+        if kind == "failed":
+            self.state, self.message = "failed", f"Failed: {payload}"
+        else:
+            artifact = payload
+            self.artifact = artifact
+            self.step = int(artifact.step)
+            cancelled = bool(artifact.extra.get("cancelled"))
+            self.state = "cancelled" if cancelled else "done"
+            self.matrix = placement(self.inputs, artifact.transform)
+            if not self.discard:
+                write_final(self, artifact)
+                self.applied_step = self.step
+            verb = f"Cancelled at step {self.step}" if cancelled else "Done"
+            self.message = (f"{verb}: {artifact.art.n_paths} paths, {self.step}/{self.total} steps "
+                            f"in {float(artifact.extra.get('elapsed_s', self.elapsed_s)):.1f} s")
+        if not self.discard:
+            settings = getattr(self.scene(), "dream3dvg", None)
+            if settings is not None:
+                settings.status = self.message
+        _redraw()
+
+
+# -- the scene writers (scene.curves / scene.points / scene.store) ----------------------------
+
+def write_live(job: Job, art: dict) -> None:
+    """A live snapshot: only the curves (the cheapest thing that shows progress)."""
+    from ..scene import curves
+    curves.write_curves(job.result_name, art, job.matrix, scene=job.scene(), options=job.options)
+
+
+def write_final(job: Job, artifact) -> None:
+    """The end result: curves, the Gaussians point cloud (when the guidance has one) and the
+    importance field, stored with the curve object so a saved file keeps working."""
+    from ..scene import curves, points, store
+    obj = curves.write_curves(job.result_name, artifact.art, job.matrix, scene=job.scene(),
+                              options=job.options)
+    if artifact.gaussians is not None:
+        points.write_points(f"{job.result_name} gaussians", artifact.gaussians, job.matrix,
+                            scene=job.scene())
+    store.store_artifact(obj, artifact, options=job.options)
+
+
+def current_job() -> "Job | None":
+    return _JOB
+
+
+def start_job(context, settings=None, prefs=None) -> Job:
+    """Read the scene and start a worker (does not wait). Raises InputError / RuntimeError."""
+    global _JOB
+    if _JOB is not None and _JOB.running:
+        raise RuntimeError("A generation is already running: cancel it or wait for it to finish")
+    settings = settings or context.scene.dream3dvg
+    inputs = gather_inputs(context, settings, prefs)
+    device = prefs.device if prefs else "AUTO"
+    result_name = _result_name(inputs)
+    options = {"tau_alpha": settings.tau_alpha, "a": settings.vote_a,
+               "hidden_opacity": settings.hidden_opacity, "split_segments": settings.split_segments,
+               "driver_enabled": settings.driver_enabled}
+    job = Job(inputs, config_values(settings, device), context.scene.name, result_name, options)
+    settings.result_name = result_name
+    settings.status = "Running"
+    _JOB = job
+    job.start()
+    return job
+
+
+def _result_name(inputs: Inputs) -> str:
+    return f"{inputs.source_name or 'Dream3DVG'} {inputs.style}"
+
+
+def _redraw() -> None:
+    wm = getattr(bpy.context, "window_manager", None)
+    if wm is None:
+        return
+    for window in wm.windows:
+        for area in window.screen.areas:
+            if area.type == "VIEW_3D":
+                area.tag_redraw()
+
+
+def _timer() -> float | None:
+    job = _JOB
+    if job is None:
+        return None
+    still = job.tick()
+    _redraw()
+    return _TICK_S if still else None
+
+
+# -- operators ------------------------------------------------------------------------------
+
+def _preferences(context):
+    from ..panels.preferences import get_preferences
+    return get_preferences(context)
+
+
+class DREAM3DVG_OT_generate(bpy.types.Operator):
+    """Draw the chosen mesh, splat or prompt as 3D vector art (runs in the background; the
+    result updates live)"""
+
+    bl_idname = "dream3dvg.generate"
+    bl_label = "Generate"
+    bl_options = {"REGISTER"}
+
+    def execute(self, context):
+        try:
+            job = start_job(context, prefs=_preferences(context))
+        except RuntimeError as ex:
+            self.report({"ERROR"}, str(ex))
+            return {"CANCELLED"}
+        except InputError as ex:
+            self.report({"ERROR"}, str(ex))
+            return {"CANCELLED"}
+        if bpy.app.background:
+            job.wait()
+            if job.state == "failed":
+                self.report({"ERROR"}, job.message)
+                return {"CANCELLED"}
+            self.report({"INFO"}, job.message)
+            return {"FINISHED"}
+        if not bpy.app.timers.is_registered(_timer):
+            bpy.app.timers.register(_timer, first_interval=_TICK_S, persistent=True)
+        self.report({"INFO"}, f"Generating {job.config['n_paths']} paths ({job.total} steps)")
+        return {"FINISHED"}
+
+
+class DREAM3DVG_OT_cancel(bpy.types.Operator):
+    """Stop the running generation; the last result stays in the scene"""
+
+    bl_idname = "dream3dvg.cancel"
+    bl_label = "Cancel"
+    bl_options = {"REGISTER"}
+
+    @classmethod
+    def poll(cls, context):
+        return _JOB is not None and _JOB.running
+
+    def execute(self, context):
+        _JOB.cancel.set()
+        if bpy.app.background:
+            _JOB.wait()
+        return {"FINISHED"}
+
+
+@bpy.app.handlers.persistent
+def _on_load_pre(*_args) -> None:
+    """Opening another file mid-run: stop the run, its result has nowhere to go."""
+    if _JOB is not None and _JOB.running:
+        _JOB.discard = True
+        _JOB.cancel.set()
+
+
+@bpy.app.handlers.persistent
+def _on_load_post(*_args) -> None:
+    """A file saved mid-run says 'Running' in its status: say what really happened."""
+    for scene in bpy.data.scenes:
+        settings = getattr(scene, "dream3dvg", None)
+        if settings is not None and settings.status == "Running" and not (_JOB and _JOB.running):
+            settings.status = "Interrupted: the file was saved during a generation"
+
+
+CLASSES = (DREAM3DVG_OT_generate, DREAM3DVG_OT_cancel)
+
+
+def register() -> None:
+    bpy.app.handlers.load_pre.append(_on_load_pre)
+    bpy.app.handlers.load_post.append(_on_load_post)
+
+
+def unregister() -> None:
+    global _JOB
+    for handlers, fn in ((bpy.app.handlers.load_pre, _on_load_pre),
+                         (bpy.app.handlers.load_post, _on_load_post)):
+        if fn in handlers:
+            handlers.remove(fn)
+    if bpy.app.timers.is_registered(_timer):
+        bpy.app.timers.unregister(_timer)
+    if _JOB is not None and _JOB.running:
+        _JOB.discard = True
+        _JOB.cancel.set()
+        _JOB.join(timeout=5.0)
+    _JOB = None

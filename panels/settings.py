@@ -1,0 +1,71 @@
+"""The settings of a generation, stored in the scene as ``bpy.types.Scene.dream3dvg``.
+
+Scripts drive the add-on through these names (``scene.dream3dvg.n_paths = 64``, then
+``bpy.ops.dream3dvg.generate()``). Visibility options are the defaults a new result object
+gets; the driver keeps its own copy per object.
+"""
+from __future__ import annotations
+
+import bpy
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
+                       StringProperty)
+
+
+def _is_mesh(_self, obj) -> bool:
+    return obj.type == "MESH"
+
+
+class Dream3DVGSettings(bpy.types.PropertyGroup):
+    style: EnumProperty(
+        name="Style",
+        items=[("sketch", "Sketch", "Open 3D Bézier strokes, black lines"),
+               ("icon", "Icon", "Closed, filled 3D Bézier loops in colour")],
+        default="sketch")
+    n_paths: IntProperty(name="Paths", description="Number of curves", default=32, min=1, soft_max=512,
+                         max=4096)
+    steps: IntProperty(name="Steps", description="Optimisation steps", default=500, min=1, soft_max=4000)
+    resolution: IntProperty(name="Resolution", description="Training image size in pixels",
+                            default=224, min=32, max=1024, subtype="PIXEL")
+    seed: IntProperty(name="Seed", description="The same seed gives the same result", default=0, min=0)
+
+    source: EnumProperty(
+        name="Guidance",
+        items=[("MESH", "Mesh", "Draw a mesh object (evaluated with its modifiers)", "MESH_DATA", 0),
+               ("SPLAT", "Splat", "Draw a Gaussian splat point cloud (imported PLY)", "POINTCLOUD_DATA", 1),
+               ("TEXT", "Text", "Draw what a text prompt describes (needs diffusion model weights)",
+                "FONT_DATA", 2)],
+        default="MESH")
+    mesh_object: PointerProperty(name="Mesh", type=bpy.types.Object, poll=_is_mesh,
+                                 description="Mesh to draw (empty: the active object)")
+    splat_object: PointerProperty(name="Splat", type=bpy.types.Object, poll=_is_mesh,
+                                  description="Splat point cloud to draw (empty: the active object)")
+    prompt: StringProperty(name="Prompt", description="What to draw", default="")
+    negative_prompt: StringProperty(name="Negative", description="What to avoid", default="")
+
+    tau_alpha: FloatProperty(name="Importance Threshold", description="tau_alpha: a curve whose "
+                             "importance reaches this is visible without a depth vote",
+                             default=0.75, min=0.0, max=1.0)
+    vote_a: FloatProperty(name="Depth Tolerance", description="a: the antipodal depth vote's "
+                          "tolerance as a fraction of the front-back depth gap", default=0.25, min=0.0,
+                          soft_max=1.0)
+    hidden_opacity: FloatProperty(name="Hidden Opacity", description="Opacity of hidden strokes "
+                                  "(0 culls them)", default=0.2, min=0.0, max=1.0, subtype="FACTOR")
+    split_segments: BoolProperty(name="Split Per Segment", description="Split curves where their "
+                                 "visibility changes instead of one verdict per curve", default=False)
+    driver_enabled: BoolProperty(name="Live Visibility", description="Update visible/hidden strokes "
+                                 "when the camera moves", default=True)
+
+    result_name: StringProperty(name="Result", description="The curve object of the last generation",
+                                default="")
+    status: StringProperty(name="Status", description="Outcome of the last generation", default="")
+
+
+CLASSES = (Dream3DVGSettings,)
+
+
+def register() -> None:
+    bpy.types.Scene.dream3dvg = PointerProperty(type=Dream3DVGSettings)
+
+
+def unregister() -> None:
+    del bpy.types.Scene.dream3dvg

@@ -1,0 +1,154 @@
+"""Generate on Suzanne headless: the result lands in the scene; one generation at a time;
+cancel, deleting the result and saving mid-run all leave a consistent scene; the headless
+script runs with the bpy module (or the Blender running these tests)."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+
+import bpy
+import mathutils
+import numpy as np
+import pytest
+
+from dream3dvg_testing import ROOT, addon_module
+
+TINY = {"n_paths": 8, "steps": 10, "resolution": 64, "seed": 1}
+
+
+def _configure(obj, **values):
+    settings = bpy.context.scene.dream3dvg
+    settings.source, settings.mesh_object, settings.style = "MESH", obj, "sketch"
+    for key, value in {**TINY, **values}.items():
+        setattr(settings, key, value)
+    return settings
+
+
+def _tick_until(job, condition, timeout_s=120.0):
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        assert job.running, f"job ended early: {job.state} {job.message}"
+        assert time.monotonic() < deadline, "timed out waiting for the worker"
+        job.tick()
+        time.sleep(0.01)
+
+
+def _world_points(obj) -> np.ndarray:
+    m = np.array(obj.matrix_world)
+    pts = np.array([p.co[:] for s in obj.data.splines for p in s.bezier_points])
+    return pts @ m[:3, :3].T + m[:3, 3]
+
+
+def _bbox(obj):
+    corners = np.array([obj.matrix_world @ mathutils.Vector(c) for c in obj.bound_box])
+    return corners.min(0), corners.max(0)
+
+
+@pytest.fixture
+def gen(addon):
+    module = addon_module(addon, "operators.generate")
+    yield module
+    job = module.current_job()
+    if job is not None and job.running:
+        job.cancel.set()
+        job.wait()
+
+
+def test_generate_on_suzanne(gen, suzanne):
+    settings = _configure(suzanne)
+    assert bpy.ops.dream3dvg.generate() == {"FINISHED"}
+    job = gen.current_job()
+    assert job.state == "done" and job.step == TINY["steps"], job.message
+    result = bpy.data.objects[settings.result_name]
+    assert result.type == "CURVE"
+    assert len(result.data.splines) == TINY["n_paths"]
+    assert all(s.type == "BEZIER" and len(s.bezier_points) == 2 for s in result.data.splines)
+    # Placed over the mesh: the artifact's normalised -> world map is the object's matrix.
+    np.testing.assert_allclose(np.array(result.matrix_world), job.artifact.transform, atol=1e-5)
+    lo, hi = _bbox(suzanne)
+    margin = 0.5 * np.linalg.norm(hi - lo)  # strokes hug the mesh, within its bounding sphere
+    pts = _world_points(result)
+    assert np.all(pts > lo - margin) and np.all(pts < hi + margin)
+    assert settings.status.startswith("Done")
+    # Main-thread work per tick stays small (target 5 ms; generous here on a loaded machine).
+    assert np.median(job.tick_ms) < 50.0
+
+
+def test_second_generate_is_refused_while_one_runs(gen, suzanne):
+    _configure(suzanne, steps=2000)
+    job = gen.start_job(bpy.context)  # non-blocking: the worker runs, nobody ticks yet
+    assert job.running
+    with pytest.raises(RuntimeError, match="already running"):
+        bpy.ops.dream3dvg.generate()
+    assert gen.current_job() is job and job.running
+    job.cancel.set()
+    job.wait()
+    assert job.state == "cancelled"
+
+
+def test_cancel_mid_run_keeps_a_consistent_result(gen, suzanne):
+    settings = _configure(suzanne, steps=2000)
+    job = gen.start_job(bpy.context)
+    _tick_until(job, lambda: job.applied_step > 0)
+    assert bpy.ops.dream3dvg.cancel() == {"FINISHED"}  # background mode: waits for the worker
+    assert job.state == "cancelled" and 0 < job.step < 2000
+    result = bpy.data.objects[settings.result_name]
+    assert len(result.data.splines) == TINY["n_paths"]
+    pts = _world_points(result)
+    assert np.all(np.isfinite(pts))
+    np.testing.assert_allclose(np.array(result.matrix_world), job.artifact.transform, atol=1e-5)
+    assert settings.status.startswith(f"Cancelled at step {job.step}")
+
+
+def test_result_deleted_mid_run_is_written_again(gen, suzanne):
+    settings = _configure(suzanne, steps=2000)
+    job = gen.start_job(bpy.context)
+    _tick_until(job, lambda: job.applied_step > 0)
+    bpy.data.objects.remove(bpy.data.objects[settings.result_name])
+    deleted_at = job.applied_step
+    _tick_until(job, lambda: job.applied_step > deleted_at)  # a later live snapshot
+    assert settings.result_name in bpy.data.objects
+    job.cancel.set()
+    job.wait()
+    assert len(bpy.data.objects[settings.result_name].data.splines) == TINY["n_paths"]
+
+
+def test_file_saved_mid_run_opens_with_the_snapshot(gen, suzanne, tmp_path):
+    settings = _configure(suzanne, steps=2000)
+    job = gen.start_job(bpy.context)
+    _tick_until(job, lambda: job.applied_step > 0)
+    name = settings.result_name
+    path = str(tmp_path / "mid.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    job.cancel.set()
+    job.wait()
+    bpy.ops.wm.open_mainfile(filepath=path)
+    assert len(bpy.data.objects[name].data.splines) == TINY["n_paths"]
+    assert bpy.context.scene.dream3dvg.status.startswith("Interrupted")
+
+
+def test_missing_mesh_is_a_message(gen):
+    settings = bpy.context.scene.dream3dvg
+    settings.source = "MESH"
+    with pytest.raises(RuntimeError, match="Select a mesh object"):
+        bpy.ops.dream3dvg.generate()
+    assert gen.current_job() is None or not gen.current_job().running
+
+
+def test_headless_script_saves_the_file(tmp_path):
+    out = tmp_path / "out.blend"
+    script = os.path.join(ROOT, "scripts", "generate_headless.py")
+    args = ["--paths", "4", "--steps", "4", "--resolution", "64", "--out", str(out)]
+    if bpy.app.binary_path:  # a real Blender runs the same script after '--'
+        cmd = [bpy.app.binary_path, "-b", "--factory-startup", "--python", script, "--", *args]
+    else:
+        cmd = [sys.executable, script, *args]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    report = json.loads([line for line in proc.stdout.splitlines() if line.startswith("{")][-1])
+    assert report["ok"] and report["splines"] == 4
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    assert len(bpy.data.objects[report["object"]].data.splines) == 4

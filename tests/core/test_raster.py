@@ -1,0 +1,182 @@
+"""core.raster against closed forms (widths, areas, even-odd, compositing), gradcheck and
+clipping. SVG fidelity against resvg lives in test_export.py."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from core.camera import Camera, orbit_camera
+from core.paths import VectorArt, random_init
+from core.raster import render, render_batch
+
+# A camera on +Y looking at the origin: world x maps to image x, world z to image -y.
+CAM = Camera.look_at((0.0, -4.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.5, 64, 64)
+
+
+def px_per_unit(cam=CAM, depth=4.0):
+    return cam.focal / depth
+
+
+def line(x0, x1, z=0.0, y=0.0):
+    """A straight open cubic from (x0, y, z) to (x1, y, z), control points evenly spaced."""
+    xs = np.linspace(x0, x1, 4)
+    return np.stack([xs, np.full(4, y), np.full(4, z)], -1)
+
+
+def square_loop(half, y=0.0, cx=0.0, cz=0.0, turns=1):
+    """A closed path of 4 straight cubics around a square of half-size ``half`` (in the
+    x-z plane at depth 4 - y); ``turns=2`` goes around twice in the same 4 segments."""
+    corners = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=np.float64) * half
+    corners += [cx, cz]
+    if turns == 2:  # each segment spans half the square: corner -> opposite corner via a side
+        corners = corners[[0, 2, 0, 2]]
+        mids = np.array([[1, -1], [-1, 1], [1, -1], [-1, 1]], dtype=np.float64) * half + [cx, cz]
+        pts = []
+        for i in range(4):
+            a, m, b = corners[i], mids[i], corners[(i + 1) % 4]
+            pts += [a, m, m]  # a cubic a -> m -> b with doubled middle control points
+        pts = np.asarray(pts)
+    else:
+        pts = []
+        for i in range(4):
+            a, b = corners[i], corners[(i + 1) % 4]
+            pts += [a, a + (b - a) / 3, a + 2 * (b - a) / 3]
+        pts = np.asarray(pts)
+    return np.stack([pts[:, 0], np.full(len(pts), y), pts[:, 1]], -1)
+
+
+def coverage(img):
+    return 1.0 - img.mean(0)
+
+
+def test_stroke_width_matches_the_requested_pixels():
+    for width in (1.0, 3.0, 6.0):
+        art = VectorArt(torch.tensor(line(-0.5, 0.5)[None], dtype=torch.float64), "sketch", stroke_width=width)
+        img = render(art, CAM)
+        cross = coverage(img)[:, 32]  # a column through the middle of the horizontal line
+        assert cross.sum().item() == pytest.approx(width, abs=0.02)
+        # length: the line spans 1 world unit plus round caps of the half-width on both ends
+        assert coverage(img).sum().item() == pytest.approx(width * px_per_unit() + math.pi * width ** 2 / 4, rel=0.05)
+
+
+def test_fill_area_and_even_odd_rule():
+    half = 0.5
+    art = VectorArt(torch.tensor(square_loop(half)[None]), "icon",
+                    torch.tensor([[0.0, 0.0, 0.0, 1.0]]))
+    area = coverage(render(art, CAM)).sum().item()
+    side = 2 * half * px_per_unit()
+    assert area == pytest.approx(side * side, rel=0.01)
+    # the same square traced twice: every inner point is crossed twice, so even-odd leaves it empty
+    twice = VectorArt(torch.tensor(square_loop(half, turns=2)[None]), "icon",
+                      torch.tensor([[0.0, 0.0, 0.0, 1.0]]))
+    assert coverage(render(twice, CAM))[20:44, 20:44].max().item() < 1e-6
+
+
+def test_later_strokes_are_on_top_and_nearer_icons_are_on_top():
+    pts = torch.tensor(np.stack([line(-0.5, 0.5), line(-0.5, 0.5)[:, [2, 1, 0]]]))
+    colors = torch.tensor([[1.0, 0, 0, 1], [0, 0, 1.0, 1]])
+    img = render(VectorArt(pts, "sketch", colors, 5.0), CAM)
+    assert img[:, 32, 32].tolist() == pytest.approx([0.0, 0.0, 1.0], abs=1e-3)
+    img = render(VectorArt(pts.flip(0), "sketch", colors, 5.0), CAM)
+    assert img[:, 32, 32].tolist() == pytest.approx([1.0, 0.0, 0.0], abs=1e-3)
+    near, far = square_loop(0.3, y=-1.0), square_loop(0.5, y=1.0)
+    for first, second, expect in (((near, far), (1, 0), [1, 0, 0]), ((far, near), (0, 1), [0, 0, 1])):
+        art = VectorArt(torch.tensor(np.stack(first)), "icon", colors[list(second)])
+        # path order differs, the near square (red in both) must win
+        assert render(art, CAM)[:, 32, 32].tolist() == pytest.approx([1.0, 0.0, 0.0], abs=1e-3)
+
+
+def test_opacity_and_colour_alpha_blend_over_the_background():
+    art = VectorArt(torch.tensor(line(-0.5, 0.5)[None]), "sketch",
+                    torch.tensor([[0.2, 0.4, 0.6, 0.8]]), 5.0)
+    img = render(art, CAM, opacity=torch.tensor([0.5]), background=(1.0, 0.5, 0.0))
+    a = 0.8 * 0.5
+    expect = [a * c + (1 - a) * b for c, b in zip((0.2, 0.4, 0.6), (1.0, 0.5, 0.0))]
+    assert img[:, 32, 32].tolist() == pytest.approx(expect, abs=1e-4)
+    assert img[:, 2, 2].tolist() == pytest.approx([1.0, 0.5, 0.0], abs=1e-6)
+
+
+def test_batch_matches_single_views_and_per_view_opacity():
+    art = random_init(20, "icon", torch.Generator().manual_seed(2), scale=3.0)
+    cams = [orbit_camera(3.5, az, 70, 0.55, 48, 40) for az in (0, 120, 240)]
+    op = torch.rand((3, 20), generator=torch.Generator().manual_seed(3))
+    batch = render_batch(art, cams, op)
+    assert batch.shape == (3, 3, 40, 48)
+    for i, cam in enumerate(cams):
+        assert torch.allclose(batch[i], render(art, cam, op[i]), atol=1e-6)
+
+
+def test_empty_art_renders_the_background():
+    art = VectorArt(torch.zeros((0, 4, 3)), "sketch")
+    img = render_batch(art, [CAM, CAM], background=0.25)
+    assert img.shape == (2, 3, 64, 64) and torch.all(img == 0.25)
+
+
+def test_paths_crossing_or_behind_the_camera_stay_finite():
+    cam = Camera.look_at((0.0, -1.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.8, 32, 32)
+    # one stroke from in front of the camera to far behind it, one fully behind
+    through = torch.tensor([[[0.1, 2.0, 0.05], [0.1, 0.0, 0.05], [0.1, -2.0, 0.05], [0.1, -4.0, 0.05]],
+                            [[0.0, -2.0, 0.0], [0.1, -2.5, 0.0], [0.2, -3.0, 0.0], [0.3, -3.0, 0.1]]],
+                           dtype=torch.float64, requires_grad=True)
+    img = render(VectorArt(through, "sketch"), cam)
+    img.sum().backward()
+    assert torch.isfinite(img).all() and torch.isfinite(through.grad).all()
+    assert coverage(img).sum() > 1.0  # the front part is drawn
+    behind_only = render(VectorArt(through.detach()[1:], "sketch"), cam)
+    assert torch.all(behind_only == 1.0)
+    # a loop around the camera: the clipped fill is closed along the near plane
+    loop = torch.tensor(square_loop(2.0, y=-1.0)[None] * [1, 1, 1], requires_grad=True)
+    img = render(VectorArt(loop, "icon"), cam)
+    img.sum().backward()
+    assert torch.isfinite(img).all() and torch.isfinite(loop.grad).all()
+    assert loop.grad.abs().max() < 1e6
+
+
+def test_gradcheck_points_colours_opacity():
+    cam = Camera.look_at((0.0, -4.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.5, 12, 12)
+    pts = torch.tensor([[[-0.2, 0.0, -0.1], [-0.05, 0.1, 0.2], [0.1, -0.1, 0.1], [0.22, 0.0, -0.13]],
+                        [[-0.15, 0.2, 0.17], [0.0, 0.0, 0.0], [0.07, 0.1, -0.1], [0.19, 0.0, -0.21]]],
+                       dtype=torch.float64, requires_grad=True)
+    colors = torch.tensor([[0.2, 0.3, 0.4, 0.9], [0.6, 0.1, 0.5, 0.7]], dtype=torch.float64, requires_grad=True)
+    opacity = torch.tensor([0.8, 0.6], dtype=torch.float64, requires_grad=True)
+
+    def f(p, c, o):
+        return render(VectorArt(p, "sketch", c, 2.3), cam, o)
+
+    assert torch.autograd.gradcheck(f, (pts, colors, opacity), eps=1e-6, atol=1e-5)
+    loop = torch.tensor(square_loop(0.2)[None], dtype=torch.float64)
+    loop = (loop + 0.01 * torch.randn(loop.shape, generator=torch.Generator().manual_seed(0),
+                                      dtype=torch.float64)).requires_grad_(True)
+    fill = torch.tensor([[0.3, 0.5, 0.7, 0.8]], dtype=torch.float64, requires_grad=True)
+    op1 = torch.tensor([0.9], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda p, c, o: render(VectorArt(p, "icon", c), cam, o),
+                                    (loop, fill, op1), eps=1e-6, atol=1e-5)
+
+
+def test_bad_input_is_refused_with_a_clear_error():
+    art = VectorArt(torch.tensor(line(-0.5, 0.5)[None]), "sketch")
+    with pytest.raises(ValueError, match="opacity"):
+        render(art, CAM, opacity=torch.ones(3))
+    with pytest.raises(ValueError, match="opacity"):
+        render_batch(art, [CAM], opacity=torch.ones((2, 1)))
+    with pytest.raises(ValueError, match="NaN"):
+        render(art, CAM, opacity=torch.tensor([float("nan")]))
+    with pytest.raises(ValueError, match="at least one camera"):
+        render_batch(art, [])
+    with pytest.raises(ValueError, match="one image size"):
+        render_batch(art, [CAM, CAM.with_size(32, 64)])
+    with pytest.raises(ValueError, match="image size"):
+        render(art, CAM.with_size(0, 64))
+    art.points.data[0, 1, 0] = float("nan")  # e.g. an optimiser step that diverged
+    with pytest.raises(ValueError, match="NaN"):
+        render(art, CAM)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_matches_cpu():
+    art = random_init(30, "sketch", torch.Generator().manual_seed(4), scale=20.0)
+    cam = orbit_camera(3.5, 10, 80, 0.55, 96, 96)
+    cpu = render(art, cam)
+    gpu = render(art.to("cuda"), cam)
+    assert torch.allclose(cpu, gpu.cpu(), atol=1e-4)

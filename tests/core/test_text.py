@@ -1,0 +1,269 @@
+"""TextGuidance on tiny random-weight SD models saved in the real diffusers layout and loaded
+through core.weights, the loader users hit."""
+import json
+import socket
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from core import weights as W
+from core.camera import orbit_camera
+from core.guidance import diffusion as dm
+from core.guidance.text import TextGuidance
+
+RES = 32  # tiny VAE halves, tiny UNet halves once: latents 16 x 16
+
+
+def _byte_chars():
+    """CLIP's byte -> unicode table (GPT-2's), so every prompt tokenises without unknowns."""
+    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
+    cs, n = bs[:], 0
+    for b in range(256):
+        if b not in bs:
+            bs.append(b)
+            cs.append(256 + n)
+            n += 1
+    return [chr(c) for c in cs]
+
+
+def build_tiny_sd(root):
+    from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
+    torch.manual_seed(0)
+    chars = _byte_chars()
+    merges = ["a </w>", "t h", "th e</w>", "v i", "vi e", "vie w</w>"]
+    vocab = {c: i for i, c in enumerate(chars + [c + "</w>" for c in chars])}
+    for m in merges:
+        vocab.setdefault(m.replace(" ", ""), len(vocab))
+    vocab["<|startoftext|>"], vocab["<|endoftext|>"] = len(vocab), len(vocab) + 1
+    raw = root / "raw_tokenizer"
+    raw.mkdir(parents=True)
+    (raw / "vocab.json").write_text(json.dumps(vocab))
+    (raw / "merges.txt").write_text("#version: 0.2\n" + "\n".join(merges) + "\n")
+    tok = CLIPTokenizer(str(raw / "vocab.json"), str(raw / "merges.txt"), model_max_length=77)
+    sd = root / "tiny-sd"
+    UNet2DConditionModel(sample_size=8, block_out_channels=(32, 64), layers_per_block=1,
+                         down_block_types=("CrossAttnDownBlock2D", "DownBlock2D"),
+                         up_block_types=("UpBlock2D", "CrossAttnUpBlock2D"), cross_attention_dim=32,
+                         attention_head_dim=8, norm_num_groups=32).save_pretrained(sd / "unet")
+    AutoencoderKL(block_out_channels=(32, 32), latent_channels=4, layers_per_block=1, norm_num_groups=32,
+                  down_block_types=("DownEncoderBlock2D",) * 2, up_block_types=("UpDecoderBlock2D",) * 2,
+                  sample_size=RES).save_pretrained(sd / "vae")
+    CLIPTextModel(CLIPTextConfig(vocab_size=len(vocab), hidden_size=32, intermediate_size=37, num_hidden_layers=2,
+                                 num_attention_heads=4, max_position_embeddings=77, projection_dim=32,
+                                 bos_token_id=vocab["<|startoftext|>"], eos_token_id=vocab["<|endoftext|>"],
+                                 pad_token_id=vocab["<|endoftext|>"])).save_pretrained(sd / "text_encoder")
+    tok.save_pretrained(sd / "tokenizer")
+    DDIMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012,
+                  clip_sample=False, set_alpha_to_one=False).save_pretrained(sd / "scheduler")
+    (sd / "model_index.json").write_text(json.dumps({
+        "_class_name": "StableDiffusionPipeline", "_diffusers_version": "0.43.0",
+        "unet": ["diffusers", "UNet2DConditionModel"], "vae": ["diffusers", "AutoencoderKL"],
+        "text_encoder": ["transformers", "CLIPTextModel"], "tokenizer": ["transformers", "CLIPTokenizer"],
+        "scheduler": ["diffusers", "DDIMScheduler"], "safety_checker": [None, None],
+        "feature_extractor": [None, None]}))
+    return sd
+
+
+@pytest.fixture(scope="session")
+def tiny_weights(tmp_path_factory):
+    """A user weights folder holding the tiny model under the default hub id's name."""
+    root = tmp_path_factory.mktemp("weights")
+    sd = build_tiny_sd(root)
+    named = root / "stabilityai" / "stable-diffusion-2-1-base"
+    named.parent.mkdir()
+    sd.rename(named)
+    return root
+
+
+@pytest.fixture
+def no_network(monkeypatch):
+    def refuse(*args, **kwargs):
+        raise AssertionError(f"network access attempted: {args!r}")
+    monkeypatch.setattr(socket.socket, "connect", refuse)
+    monkeypatch.setattr(socket, "create_connection", refuse)
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+
+
+def make(tiny_weights, **kw):
+    args = dict(weights_dir=tiny_weights, device="cpu", resolution=RES, n_gaussians=300, seed=0)
+    args.update(kw)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return TextGuidance("a cat", **args)
+
+
+def cams(n=2, size=RES, az0=0.0):
+    return [orbit_camera(4.0, az0 + 90.0 * i, 75.0, 0.5, size, size) for i in range(n)]
+
+
+def test_loads_through_weights_and_gives_targets(tiny_weights, no_network):
+    g = make(tiny_weights)
+    assert g.models.unet.config.cross_attention_dim == 32  # the tiny model, not something else
+    before = {k: v.detach().clone() for k, v in g.gaussians.tensors().items()}
+    with pytest.warns(RuntimeWarning, match=r"on the CPU: \d+\.\d s per step measured"):
+        out = g.targets(cams(2, size=48), 0.0)
+    assert out.shape == (2, 3, 48, 48) and out.dtype == torch.float32
+    assert float(out.min()) >= 0 and float(out.max()) <= 1
+    assert 700 <= g.last_step["t"] <= 900 and g.last_step["s"] == g.last_step["t"] - 80
+    moved = [k for k, v in g.gaussians.tensors().items() if not torch.equal(v.detach(), before[k])]
+    assert "means" in moved and "sh_dc" in moved
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the CPU warning comes once
+        g.targets(cams(1), 0.5)
+    assert 300 <= g.last_step["t"] <= 540
+    depth, alpha = g.depth(cams(1)[0])
+    assert depth.shape == alpha.shape == (RES, RES) and float(alpha.max()) > 0
+    pts = g.initial_points(50, torch.Generator().manual_seed(0))
+    assert pts.shape == (50, 3) and np.all(np.linalg.norm(pts, axis=1) <= 1.0)
+
+
+def test_non_square_cameras_get_the_centre_crop(tiny_weights):
+    g = make(tiny_weights, bg_augment=0.0)
+    wide = [orbit_camera(4.0, 30.0, 75.0, 0.5, 40, 24)]
+    assert g.targets(wide, 0.2).shape == (1, 3, 24, 40)
+    with pytest.raises(ValueError, match="one image size"):
+        g.targets([wide[0], cams(1)[0]], 0.2)
+
+
+def test_bad_input(tiny_weights):
+    for prompt in ("", "   "):
+        with pytest.raises(ValueError, match="non-empty prompt"):
+            TextGuidance(prompt, weights_dir=tiny_weights, device="cpu")
+    with pytest.raises(ValueError, match="style"):
+        make(tiny_weights, style="oil")
+    with pytest.raises(ValueError, match="multiple of 4"):
+        make(tiny_weights, resolution=30)
+    with pytest.raises(ValueError, match="mode"):
+        make(tiny_weights, mode="both")
+
+
+def test_offline_without_weights_no_network(tmp_path, monkeypatch, no_network):
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
+    monkeypatch.delenv("DREAM3DVG_WEIGHTS", raising=False)
+    with pytest.raises(W.WeightsMissing) as err:
+        TextGuidance("a cat", device="cpu", allow_download=True)
+    assert str(err.value).startswith("Stable Diffusion (diffusers format) "
+                                     "'stabilityai/stable-diffusion-2-1-base' is not available offline.")
+    assert "hf download stabilityai/stable-diffusion-2-1-base" in str(err.value)
+
+
+def test_corrupt_real_layout_is_detected(tiny_weights, tmp_path):
+    import shutil
+    sd = tmp_path / "sd"
+    shutil.copytree(tiny_weights / "stabilityai" / "stable-diffusion-2-1-base", sd)
+    assert W.resolve_model(sd, "stable-diffusion") == sd
+    weights = sd / "unet" / "diffusion_pytorch_model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:-1000])
+    with pytest.raises(W.WeightsCorrupt, match="diffusion_pytorch_model.safetensors is truncated"):
+        TextGuidance("a cat", model=str(sd), device="cpu")
+    shutil.copy(tiny_weights / "stabilityai" / "stable-diffusion-2-1-base" / "unet" / weights.name, weights)
+    (sd / "unet" / "config.json").unlink()
+    with pytest.raises(W.WeightsCorrupt, match="unet/config.json is missing"):
+        TextGuidance("a cat", model=str(sd), device="cpu")
+
+
+def test_view_prompts_follow_azimuth(tiny_weights):
+    g = make(tiny_weights)
+    front = orbit_camera(4.0, g.front_azimuth_deg, 75.0, 0.5, RES, RES)
+    back = orbit_camera(4.0, g.front_azimuth_deg + 180.0, 75.0, 0.5, RES, RES)
+    side = orbit_camera(4.0, g.front_azimuth_deg + 90.0, 75.0, 0.5, RES, RES)
+    e = g.view_embeddings([front, side, back], g.emb_views)
+    for i in range(3):
+        assert torch.allclose(e[i], g.emb_views[i], atol=1e-6)
+    assert not torch.allclose(g.emb_views[0], g.emb_views[2])
+
+
+def test_state_dict_round_trip_continues_identically(tiny_weights):
+    a = make(tiny_weights)
+    a.targets(cams(2), 0.1)
+    state = a.state_dict()
+    b = make(tiny_weights, seed=5)
+    b.load_state_dict(state)
+    for k, v in a.gaussians.tensors().items():
+        assert torch.equal(v.detach(), getattr(b.gaussians, k).detach())
+    ta, tb = a.targets(cams(2, az0=10.0), 0.2), b.targets(cams(2, az0=10.0), 0.2)
+    assert torch.allclose(ta, tb, atol=1e-5)
+    for k, v in a.gaussians.tensors().items():
+        assert torch.allclose(v.detach(), getattr(b.gaussians, k).detach(), atol=1e-6)
+
+
+def test_sequential_mode_pretrains_then_keeps_gaussians(tiny_weights):
+    g = make(tiny_weights, mode="sequential", pretrain_steps=2)
+    start = g.gaussians.means.detach().clone()
+    g.targets(cams(1), 0.0)
+    assert g.pretrained and g.step_count == 2
+    after = g.gaussians.means.detach().clone()
+    assert not torch.equal(start, after)
+    g.targets(cams(1), 0.5)
+    assert torch.equal(after, g.gaussians.means.detach()) and g.step_count == 2
+
+
+def test_mesh_init(tiny_weights):
+    import trimesh
+    mesh = trimesh.creation.box(extents=(2.0, 1.0, 0.5))
+    mesh.apply_translation((5.0, 0, 0))
+    g = make(tiny_weights, init=mesh)
+    assert np.allclose(g.transform[:3, 3], (5.0, 0, 0))
+    assert float(g.gaussians.means.detach().norm(dim=1).max()) <= 1.0
+    assert torch.allclose(g.gaussians.opacities(), torch.full((g.gaussians.n,), 0.1), atol=1e-5)
+
+
+def test_joint_run_with_the_trainer_uses_x0_star(tiny_weights, monkeypatch):
+    trainer = pytest.importorskip("core.trainer")
+    g = make(tiny_weights, bg_augment=0.0)
+    returned, x0_stars, loss_targets = [], [], []
+    real_targets, real_x0 = g.targets, dm.scheduled_x0
+
+    def spy_targets(cameras, p):
+        out = real_targets(cameras, p)
+        returned.append(out)
+        return out
+
+    def spy_x0(*a, **k):
+        x = real_x0(*a, **k)
+        x0_stars.append(x)
+        return x
+
+    real_build = trainer.build_loss
+
+    def spy_build(*a, **k):
+        fn = real_build(*a, **k)
+
+        def wrapped(render, target, p):
+            loss_targets.append(target)
+            return fn(render, target, p)
+        return wrapped
+
+    initial = []
+    real_init = trainer.init_from_points
+
+    def spy_init(*a, **k):
+        art = real_init(*a, **k)
+        initial.append(art.points.detach().clone())
+        return art
+
+    monkeypatch.setattr(g, "targets", spy_targets)
+    monkeypatch.setattr(dm, "scheduled_x0", spy_x0)
+    monkeypatch.setattr(trainer, "build_loss", spy_build)
+    monkeypatch.setattr(trainer, "init_from_points", spy_init)
+    g_before = g.gaussians.means.detach().clone()
+    config = trainer.GenerateConfig(steps=5, batch=2, resolution=RES, n_paths=4, init_points=64,
+                                    event_every=5, preview_size=16)
+    result = trainer.generate(config, g)
+    assert result.step == 5 and len(returned) == 5 and len(loss_targets) == 5
+    assert not torch.equal(g_before, g.gaussians.means.detach())  # the Gaussians moved
+    final = torch.as_tensor(np.asarray(result.art.points), dtype=initial[0].dtype)
+    assert float((final - initial[0]).abs().max()) > 1e-6  # ... and so did the curves
+    assert result.gaussians is not None and result.gaussians["means"].shape[0] == g.gaussians.n
+    for target, out, x0 in zip(loss_targets, returned, x0_stars):
+        assert target is out  # the curves' loss sees exactly what targets() returned ...
+        assert torch.allclose(out, g._decode(x0), atol=1e-5)  # ... the decoded x0* (white bg)
+    # ... which is not the raw Gaussian render of those views.
+    from core.gaussians import render
+    views = cams(2)
+    with torch.no_grad():
+        raw = torch.stack([render(g.gaussians, c)["rgb"] for c in views])
+    assert float((g.targets(views, 1.0) - raw).abs().mean()) > 1e-3
