@@ -46,7 +46,7 @@ T_MIN = 1e-4              # a pixel's list ends where transmittance would fall b
 DEPTH_ALPHA_EPS = 1e-4    # depth = accumulated depth / max(alpha, this)
 LOG_ALPHA_MAX = math.log(ALPHA_MAX)
 LOG_T_MIN = math.log(T_MIN)
-TILE = 16                 # tile side in pixels
+TILE = 8                  # tile side in pixels
 BLOCK = 32                # list slots composited at once (early-stop granularity)
 CHUNK_SLOTS = 1 << 16     # (tile, slot) pairs per chunk of tiles with similar list lengths
 

@@ -128,8 +128,8 @@ def config_values(settings, device: str = "AUTO") -> dict:
         "resolution": int(settings.resolution), "seed": int(settings.seed),
         "tau_alpha": float(settings.tau_alpha), "a": float(settings.vote_a),
         "hidden_opacity": float(settings.hidden_opacity), "guidance": settings.source.lower(),
-        # Live updates every few steps; short runs still show a few.
-        "event_every": max(1, min(10, steps // 20)),
+        # Live updates every few steps (every step for short runs).
+        "event_every": max(1, min(10, steps // 100)),
         "device": device,
     }
 
@@ -148,7 +148,7 @@ def resolve_device(choice: str) -> str:
     return choice.lower()
 
 
-def build_guidance(inputs: Inputs):
+def build_guidance(inputs: Inputs, device: str = "cpu"):
     if inputs.source == "MESH":
         import trimesh
         from ..core.guidance import MeshGuidance
@@ -159,8 +159,8 @@ def build_guidance(inputs: Inputs):
         from ..core.guidance import SplatGuidance
         return SplatGuidance(Gaussians.from_numpy(inputs.gaussians), style=inputs.style)
     from ..core.guidance.text import TextGuidance
-    return TextGuidance(inputs.prompt, negative_prompt=inputs.negative_prompt, style=inputs.style,
-                        model=inputs.model_path)
+    return TextGuidance(inputs.prompt, negative_prompt=inputs.negative_prompt, model=inputs.model_path,
+                        style=inputs.style, device=device)
 
 
 def placement(inputs: Inputs, transform: np.ndarray) -> np.ndarray:
@@ -211,9 +211,9 @@ class Job:
         try:
             from ..core.trainer import GenerateConfig, generate
 
-            cfg = dict(self.config, device=resolve_device(self.config["device"]))
-            config = GenerateConfig(**cfg)
-            guidance = build_guidance(self.inputs)
+            device = resolve_device(self.config["device"])
+            config = GenerateConfig(**dict(self.config, device=device))
+            guidance = build_guidance(self.inputs, device)
             self.events.put(("matrix", placement(self.inputs, guidance.transform)))
             artifact = generate(config, guidance, on_event=lambda e: self.events.put(("event", e)),
                                 cancel=self.cancel)

@@ -12,11 +12,10 @@ import torch
 import trimesh
 
 from ..camera import Camera
-from .base import Guidance, fit_unit_sphere
+from .base import fit_unit_sphere
 from .lines import DEPTH_TOL, crease_cosines, luminance_lines, silhouette_lines
 from .raycast import Hits, MeshCaster, check_mesh, raycast
-from .targets import (CoarseToFine, ViewBuffers, ViewCache, check_cameras, check_count,
-                      check_progress, icon_target, palette, sample_seed, sketch_target, stack)
+from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, palette, sample_seed
 
 __all__ = ["MeshGuidance", "flat_shade", "DEFAULT_COLOR"]
 
@@ -56,7 +55,7 @@ def flat_shade(hits: Hits, camera: Camera, face_color: np.ndarray, levels: int,
     return np.where(hits.mask[..., None], color, 1.0)
 
 
-class MeshGuidance(Guidance):
+class MeshGuidance(BufferedGuidance):
     """Targets and exact depth from a ``trimesh.Trimesh``.
 
     The mesh is normalised into the unit sphere (bounding-box centre, farthest vertex at
@@ -71,16 +70,10 @@ class MeshGuidance(Guidance):
     def __init__(self, mesh: trimesh.Trimesh, style: str = "sketch", crease_angle: float = 30.0,
                  schedule: CoarseToFine | None = None, luminance: bool = False, levels: int = 3,
                  palette_size: int = 6, depth_tol: float = DEPTH_TOL, cache_size: int = 16):
-        if style not in ("sketch", "icon"):
-            raise ValueError(f"style must be 'sketch' or 'icon', got {style!r}")
-        if not (0.0 < crease_angle < 180.0):
-            raise ValueError(f"crease_angle must be in (0, 180) degrees, got {crease_angle}")
         if levels < 1:
             raise ValueError(f"levels must be >= 1, got {levels}")
         check_mesh(mesh)
-        self.style = style
-        self.crease_angle = float(crease_angle)
-        self.schedule = schedule or CoarseToFine()
+        self._setup(style, crease_angle, schedule, cache_size)
         self.luminance = bool(luminance)
         self.levels = int(levels)
         self.depth_tol = float(depth_tol)
@@ -95,7 +88,6 @@ class MeshGuidance(Guidance):
         if colors is None:
             colors = np.tile(np.asarray(DEFAULT_COLOR), (len(mesh.faces), 1))
         self._face_color = palette(colors, self.mesh.area_faces, palette_size)
-        self._views = ViewCache(self._build, cache_size)
 
     def hits(self, camera: Camera) -> Hits:
         """The full ray-cast G-buffers of ``camera`` (not cached).
@@ -119,19 +111,6 @@ class MeshGuidance(Guidance):
             silhouette=silhouette_lines(hits, camera.eye, self.depth_tol),
             crease_cos=tuple(c.astype(np.float32) for c in crease_cosines(hits)),
             color=color, detail=detail)
-
-    def targets(self, cameras, progress: float) -> torch.Tensor:
-        """(B, 3, H, W) float32 in [0, 1], white background, for ``progress`` in [0, 1]."""
-        cams = check_cameras(cameras)
-        p = check_progress(progress)
-        if self.style == "icon":
-            return stack([icon_target(self._views(c), p, self.schedule) for c in cams])
-        return stack([sketch_target(self._views(c), p, self.crease_angle, self.schedule)
-                      for c in cams])
-
-    def depth(self, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
-        """(depth, alpha), float32 (H, W): exact viewing-axis depth, alpha 1 on the mesh."""
-        return self._views(camera).depth_alpha()
 
     def initial_points(self, n: int, generator: torch.Generator) -> np.ndarray:
         """(n, 3) area-uniform samples of the normalised mesh's surface."""

@@ -27,9 +27,10 @@ from scipy import ndimage
 from scipy.cluster.vq import kmeans2
 
 from ..camera import Camera
+from .base import Guidance
 from .lines import ink, mark_nearer
 
-__all__ = ["CoarseToFine", "ViewBuffers", "ViewCache", "sketch_target", "icon_target",
+__all__ = ["BufferedGuidance", "CoarseToFine", "ViewBuffers", "ViewCache", "sketch_target", "icon_target",
            "check_progress", "check_cameras", "check_count", "sample_seed",
            "palette", "stack"]
 
@@ -208,3 +209,41 @@ def palette(colors: np.ndarray, weights: np.ndarray, k: int) -> np.ndarray:
 def stack(images: list[np.ndarray]) -> torch.Tensor:
     """List of (H, W, 3) arrays -> (B, 3, H, W) float32 tensor."""
     return torch.from_numpy(np.stack(images).astype(np.float32)).permute(0, 3, 1, 2).contiguous()
+
+
+class BufferedGuidance(Guidance):
+    """A guidance whose targets and depth come from cached per-view ``ViewBuffers``.
+
+    Subclasses call ``_setup`` and implement ``_build(camera) -> ViewBuffers``.
+    """
+
+    def _setup(self, style: str, crease_angle: float, schedule: CoarseToFine | None,
+               cache_size: int) -> None:
+        if style not in ("sketch", "icon"):
+            raise ValueError(f"style must be 'sketch' or 'icon', got {style!r}")
+        if not (0.0 < crease_angle < 180.0):
+            raise ValueError(f"crease_angle must be in (0, 180) degrees, got {crease_angle}")
+        self.style = style
+        self.crease_angle = float(crease_angle)
+        self.schedule = schedule or CoarseToFine()
+        self._views = ViewCache(self._build, cache_size)
+
+    def _build(self, camera: Camera) -> ViewBuffers:
+        raise NotImplementedError
+
+    def buffers(self, camera: Camera) -> ViewBuffers:
+        """The (cached) buffers of one view."""
+        return self._views(camera)
+
+    def targets(self, cameras, progress: float) -> torch.Tensor:
+        """(B, 3, H, W) float32 in [0, 1], white background, for ``progress`` in [0, 1]."""
+        cams = check_cameras(cameras)
+        p = check_progress(progress)
+        if self.style == "icon":
+            return stack([icon_target(self._views(c), p, self.schedule) for c in cams])
+        return stack([sketch_target(self._views(c), p, self.crease_angle, self.schedule)
+                      for c in cams])
+
+    def depth(self, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
+        """(depth, alpha) float32 (H, W): viewing-axis depth where alpha > 0, else 0."""
+        return self._views(camera).depth_alpha()

@@ -16,7 +16,7 @@ import pytest
 
 from dream3dvg_testing import ROOT, addon_module
 
-TINY = {"n_paths": 8, "steps": 10, "resolution": 64, "seed": 1}
+TINY = {"n_paths": 8, "steps": 4, "resolution": 64, "seed": 1}
 
 
 def _configure(obj, **values):
@@ -77,55 +77,34 @@ def test_generate_on_suzanne(gen, suzanne):
     assert np.median(job.tick_ms) < 50.0
 
 
-def test_second_generate_is_refused_while_one_runs(gen, suzanne):
-    _configure(suzanne, steps=2000)
-    job = gen.start_job(bpy.context)  # non-blocking: the worker runs, nobody ticks yet
+def test_one_run_refuses_a_second_survives_save_and_delete_and_cancels_cleanly(gen, suzanne, tmp_path):
+    """One mid-run scenario (a single worker keeps the test fast)."""
+    settings = _configure(suzanne, steps=300)
+    job = gen.start_job(bpy.context)  # non-blocking: the worker runs, we tick by hand
     assert job.running
     with pytest.raises(RuntimeError, match="already running"):
         bpy.ops.dream3dvg.generate()
     assert gen.current_job() is job and job.running
-    job.cancel.set()
-    job.wait()
-    assert job.state == "cancelled"
 
+    _tick_until(job, lambda: job.applied_step > 0)  # a live snapshot is in the scene
+    name = settings.result_name
+    saved = str(tmp_path / "mid.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=saved)
 
-def test_cancel_mid_run_keeps_a_consistent_result(gen, suzanne):
-    settings = _configure(suzanne, steps=2000)
-    job = gen.start_job(bpy.context)
-    _tick_until(job, lambda: job.applied_step > 0)
+    bpy.data.objects.remove(bpy.data.objects[name])  # the user deletes the live result
+    deleted_at = job.applied_step
+    _tick_until(job, lambda: job.applied_step > deleted_at)
+    assert len(bpy.data.objects[name].data.splines) == TINY["n_paths"]
+
     assert bpy.ops.dream3dvg.cancel() == {"FINISHED"}  # background mode: waits for the worker
-    assert job.state == "cancelled" and 0 < job.step < 2000
-    result = bpy.data.objects[settings.result_name]
+    assert job.state == "cancelled" and 0 < job.step < 300
+    result = bpy.data.objects[name]
     assert len(result.data.splines) == TINY["n_paths"]
-    pts = _world_points(result)
-    assert np.all(np.isfinite(pts))
+    assert np.all(np.isfinite(_world_points(result)))
     np.testing.assert_allclose(np.array(result.matrix_world), job.artifact.transform, atol=1e-5)
     assert settings.status.startswith(f"Cancelled at step {job.step}")
 
-
-def test_result_deleted_mid_run_is_written_again(gen, suzanne):
-    settings = _configure(suzanne, steps=2000)
-    job = gen.start_job(bpy.context)
-    _tick_until(job, lambda: job.applied_step > 0)
-    bpy.data.objects.remove(bpy.data.objects[settings.result_name])
-    deleted_at = job.applied_step
-    _tick_until(job, lambda: job.applied_step > deleted_at)  # a later live snapshot
-    assert settings.result_name in bpy.data.objects
-    job.cancel.set()
-    job.wait()
-    assert len(bpy.data.objects[settings.result_name].data.splines) == TINY["n_paths"]
-
-
-def test_file_saved_mid_run_opens_with_the_snapshot(gen, suzanne, tmp_path):
-    settings = _configure(suzanne, steps=2000)
-    job = gen.start_job(bpy.context)
-    _tick_until(job, lambda: job.applied_step > 0)
-    name = settings.result_name
-    path = str(tmp_path / "mid.blend")
-    bpy.ops.wm.save_as_mainfile(filepath=path)
-    job.cancel.set()
-    job.wait()
-    bpy.ops.wm.open_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=saved)  # the file saved mid-run opens with its snapshot
     assert len(bpy.data.objects[name].data.splines) == TINY["n_paths"]
     assert bpy.context.scene.dream3dvg.status.startswith("Interrupted")
 

@@ -33,7 +33,7 @@ def build_tiny_sd(root):
     from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
     torch.manual_seed(0)
     chars = _byte_chars()
-    merges = ["a </w>", "t h", "th e</w>", "v i", "vi e", "vie w</w>"]
+    merges = ["c a", "t h", "th e</w>", "v i", "vi e", "vie w</w>"]
     vocab = {c: i for i, c in enumerate(chars + [c + "</w>" for c in chars])}
     for m in merges:
         vocab.setdefault(m.replace(" ", ""), len(vocab))

@@ -1,0 +1,125 @@
+"""Guidance from a Gaussian splat (a 3DGS capture): renders give targets and depth.
+
+The splat is rendered with ``core.gaussians.render``. Sketch targets are line drawings
+made from the render: silhouettes from alpha (> ``alpha_threshold``) and from depth jumps,
+creases from normals estimated from the rendered depth, and luminance edges of the colour
+render (the detail a photo-like capture has and a bare depth map lacks). Icon targets are
+the colour render on white, snapped to a small palette. Both go coarse to fine as in
+``core.guidance.targets``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from scipy import ndimage
+
+from ..camera import Camera
+from .base import fit_unit_sphere
+from .lines import DEPTH_TOL, crease_cosines, hits_from_depth, luminance_lines, silhouette_lines
+from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, palette
+
+__all__ = ["SplatGuidance", "normalise_gaussians"]
+
+
+def _fit_points(g, min_opacity: float, keep_fraction: float) -> np.ndarray:
+    """Means that define the object's extent: opaque ones, without the farthest floaters."""
+    means = g.means.detach().cpu().double().numpy()
+    opaque = g.opacities().detach().cpu().numpy() >= min_opacity
+    pts = means[opaque] if opaque.any() else means
+    if len(pts) >= 100 and keep_fraction < 1.0:
+        r = np.linalg.norm(pts - np.median(pts, axis=0), axis=1)
+        pts = pts[r <= np.quantile(r, keep_fraction)]
+    return pts
+
+
+def normalise_gaussians(g, min_opacity: float = 0.05, keep_fraction: float = 0.99):
+    """(normalised Gaussians, transform (4, 4) normalised -> original frame).
+
+    The extent is fitted to the means of Gaussians with opacity >= ``min_opacity``, minus
+    the ``1 - keep_fraction`` farthest from the median (captures carry stray floaters that
+    would otherwise shrink the object). Means are translated and scaled, log-scales shifted
+    by -log(scale); rotations, opacities and colours are unchanged.
+    """
+    from ..gaussians import Gaussians
+    if not isinstance(g, Gaussians):
+        raise ValueError(f"expected core.gaussians.Gaussians, got {type(g).__name__}")
+    if g.n == 0:
+        raise ValueError("the splat has no Gaussians")
+    g.check_finite()
+    centre, scale = fit_unit_sphere(_fit_points(g, min_opacity, keep_fraction))
+    transform = np.eye(4)
+    transform[:3, :3] *= scale
+    transform[:3, 3] = centre
+    g = g.detach()
+    c = torch.as_tensor(centre, dtype=g.means.dtype, device=g.means.device)
+    tensors = g.tensors()
+    tensors["means"] = (g.means - c) / scale
+    tensors["log_scales"] = g.log_scales - math.log(scale)
+    return Gaussians(**tensors), transform
+
+
+class SplatGuidance(BufferedGuidance):
+    """Targets and depth from a Gaussian splat (``core.gaussians.Gaussians``).
+
+    ``.gaussians`` are the normalised Gaussians (inside the unit sphere) and ``.transform``
+    (4, 4) maps normalised coordinates back to the splat's frame. ``alpha_threshold`` is the
+    coverage that counts as the object for lines; ``luminance_threshold`` the luminance step
+    of colour edges (None: no colour edges); other options as in ``MeshGuidance``.
+    """
+
+    def __init__(self, gaussians, style: str = "sketch", crease_angle: float = 30.0,
+                 schedule: CoarseToFine | None = None, alpha_threshold: float = 0.5,
+                 luminance_threshold: float | None = 0.1, palette_size: int = 6,
+                 depth_tol: float = DEPTH_TOL, cache_size: int = 16):
+        if not (0.0 < alpha_threshold < 1.0):
+            raise ValueError(f"alpha_threshold must be in (0, 1), got {alpha_threshold}")
+        self._setup(style, crease_angle, schedule, cache_size)
+        self.alpha_threshold = float(alpha_threshold)
+        self.luminance_threshold = luminance_threshold
+        self.palette_size = int(palette_size)
+        self.depth_tol = float(depth_tol)
+        self._gaussians, self.transform = normalise_gaussians(gaussians)
+
+    @property
+    def gaussians(self):
+        return self._gaussians
+
+    def render(self, camera: Camera) -> dict:
+        """``core.gaussians.render`` of the normalised splat on white, without gradients."""
+        from ..gaussians import render
+        with torch.no_grad():
+            return render(self._gaussians, camera, background=1.0)
+
+    def _build(self, camera: Camera) -> ViewBuffers:
+        out = self.render(camera)
+        rgb = out["rgb"].permute(1, 2, 0).double().cpu().numpy().clip(0.0, 1.0)
+        alpha = out["alpha"].double().cpu().numpy()
+        depth = out["depth"].double().cpu().numpy()
+        mask = alpha > self.alpha_threshold
+        hits = hits_from_depth(depth, mask, camera)
+        color = detail = None
+        if self.style == "icon":
+            flat = palette(rgb.reshape(-1, 3), alpha.ravel(), self.palette_size).reshape(rgb.shape)
+            # Keep the soft edge of the coverage, in palette colours, over the white page.
+            a = alpha[..., None]
+            color = (np.where(a > 0, flat, 1.0) * a + (1.0 - a)).astype(np.float32)
+        elif self.luminance_threshold is not None:
+            # Only inside the object: at its border the outline is a silhouette already.
+            inner = ndimage.binary_erosion(mask, iterations=2)
+            detail = luminance_lines(rgb, self.luminance_threshold) & inner
+        return ViewBuffers(
+            depth=depth.astype(np.float32), mask=mask,
+            silhouette=silhouette_lines(hits, camera.eye, self.depth_tol),
+            crease_cos=tuple(c.astype(np.float32) for c in crease_cosines(hits)),
+            color=color, detail=detail, alpha=alpha.astype(np.float32))
+
+    def initial_points(self, n: int, generator: torch.Generator) -> np.ndarray:
+        """(n, 3) Gaussian means drawn with probability proportional to opacity."""
+        n = check_count(n)
+        if not isinstance(generator, torch.Generator):
+            raise ValueError("initial_points needs a torch.Generator")
+        weights = self._gaussians.opacities().detach().double().cpu()
+        idx = torch.multinomial(weights, n, replacement=True, generator=generator)
+        return self._gaussians.means.detach()[idx].double().cpu().numpy()

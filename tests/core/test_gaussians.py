@@ -1,0 +1,340 @@
+"""The Gaussian renderer against closed forms, ray casts and gradcheck; density control.
+
+Oracles: the closed-form projected 2D Gaussian (Jacobian by finite differences of
+Camera.project, rotations by scipy), analytic ray-plane / ray-sphere depth, trimesh+embree
+ray casts of meshes, torch.autograd.gradcheck.
+"""
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+from scipy.ndimage import binary_erosion
+from scipy.spatial.transform import Rotation
+
+from core.camera import Camera
+from core.camera import test_views as sixteen_views
+from core.gaussians import (SH_C0, GradientStats, Gaussians, densify_and_prune, from_mesh,
+                            prune, render, reset_opacity)
+
+
+def _gaussians(means, scales, rotations, opacity, rgb, dtype=torch.float32):
+    """Gaussians from plain values: scales (N,3) sigmas, rotations a scipy Rotation."""
+    xyzw = rotations.as_quat()
+    n = len(means)
+    return Gaussians.from_numpy({
+        "means": np.asarray(means), "log_scales": np.log(np.asarray(scales)),
+        "quats": xyzw[:, [3, 0, 1, 2]],
+        "opacity_logits": np.full(n, math.log(opacity / (1 - opacity))),
+        "sh_dc": (np.broadcast_to(np.asarray(rgb, float), (n, 3)) - 0.5) / SH_C0}, dtype=dtype)
+
+
+def _pixel_rays(cam):
+    """World ray directions (H, W, 3) through pixel centres, scaled to unit camera depth."""
+    k = cam.intrinsics()
+    j, i = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    d_cv = np.stack([(j - k[0, 2]) / k[0, 0], (i - k[1, 2]) / k[1, 1], np.ones_like(j)], -1)
+    rot_cv = cam.view_matrix_cv()[:3, :3]  # world -> cv camera
+    return d_cv @ rot_cv  # (rot_cv^T d)^T
+
+
+# -- a single Gaussian ------------------------------------------------------------------------
+
+def test_single_gaussian_matches_closed_form():
+    cam = Camera.look_at([0.3, -4.0, 0.8], [0.05, 0.0, -0.02], [0, 0, 1], 0.5, 96, 80)
+    rot = Rotation.from_euler("xyz", [[30, -20, 50]], degrees=True)
+    scales = np.array([[0.12, 0.05, 0.08]])
+    mean = np.array([[0.05, 0.02, -0.03]])
+    opacity, rgb = 0.8, np.array([0.9, 0.3, 0.1])
+    g = _gaussians(mean, scales, rot, opacity, rgb, dtype=torch.float64)
+    out = render(g, cam, background=(0.0, 0.5, 1.0))
+
+    # Closed form: mean by projection, cov = J W S W^T J^T + 0.3 I with J by finite differences.
+    xy0, _ = cam.project(mean)
+    eps = 1e-6
+    jac = np.stack([(cam.project(mean + eps * e)[0] - cam.project(mean - eps * e)[0])[0] / (2 * eps)
+                    for e in np.eye(3)], 1)  # (2, 3) d pixel / d world
+    sigma3 = rot.as_matrix()[0] @ np.diag(scales[0] ** 2) @ rot.as_matrix()[0].T
+    cov2 = jac @ sigma3 @ jac.T + 0.3 * np.eye(2)
+
+    alpha = out["alpha"].numpy()
+    j, i = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    d = np.stack([j - xy0[0, 0], i - xy0[0, 1]], -1)
+    closed = opacity * np.exp(-0.5 * np.einsum("hwi,ij,hwj->hw", d, np.linalg.inv(cov2), d))
+    assert alpha.max() == pytest.approx(closed.max(), rel=0.01)
+
+    # Image moments. The renderer drops alpha < 1/255, i.e. truncates the Gaussian at
+    # Mahalanobis^2 = 2U, U = ln(255 o): the truncated second moment is cov * c(U).
+    u = math.log(255 * opacity)
+    c = (1 - (1 + u) * math.exp(-u)) / (1 - math.exp(-u))
+    mass = alpha.sum()
+    centre = np.einsum("hw,hwi->i", alpha, np.stack([j, i], -1)) / mass
+    dc = np.stack([j, i], -1) - centre
+    moments = np.einsum("hw,hwi,hwj->ij", alpha, dc, dc) / mass
+    assert np.abs(centre - xy0[0]).max() < 0.01 * math.sqrt(cov2[0, 0])
+    assert np.abs(moments - c * cov2).max() < 0.01 * np.abs(cov2).max()
+    assert mass == pytest.approx(opacity * 2 * math.pi * math.sqrt(np.linalg.det(cov2))
+                                 * (1 - math.exp(-u)), rel=0.01)
+    # Colour over the background, depth = the mean's camera depth wherever alpha > 0.
+    bg = np.array([0.0, 0.5, 1.0])[:, None, None]
+    assert np.allclose(out["rgb"].numpy(), rgb[:, None, None] * alpha + bg * (1 - alpha), atol=1e-9)
+    z = (cam.view_matrix_cv() @ np.append(mean[0], 1.0))[2]
+    assert np.allclose(out["depth"].numpy()[alpha > 1e-3], z, rtol=1e-9)
+    assert np.all(out["depth"].numpy()[alpha == 0] == 0)
+
+
+# -- depth of Gaussians on analytic surfaces ---------------------------------------------------
+
+def _disc_rotations(normals):
+    """Rotations taking local z to each normal (scipy)."""
+    return Rotation.concatenate([Rotation.align_vectors([nv], [[0.0, 0.0, 1.0]])[0]
+                                 for nv in normals])
+
+
+def _fibonacci_sphere(n, radius):
+    k = np.arange(n) + 0.5
+    phi = np.arccos(1 - 2 * k / n)
+    theta = math.pi * (1 + 5 ** 0.5) * k
+    unit = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
+    return radius * unit, unit
+
+
+SIZE = 80
+
+
+def _check_depth(g, hit_depth_fn, min_views=16):
+    checked = 0
+    for cam in sixteen_views(SIZE, SIZE):
+        out = render(g, cam)
+        alpha, depth = out["alpha"].numpy(), out["depth"].numpy()
+        truth = hit_depth_fn(cam)  # NaN where the ray misses
+        sel = (alpha > 0.5) & np.isfinite(truth)
+        assert sel.sum() > 50
+        rel = np.abs(depth[sel] - truth[sel]) / truth[sel]
+        assert rel.max() < 0.01, f"view {checked}: depth off by {rel.max():.3%}"
+        checked += 1
+    assert checked >= min_views
+
+
+def test_depth_of_gaussians_on_a_sphere():
+    radius, n = 1.0, 6000
+    pts, normals = _fibonacci_sphere(n, radius)
+    sigma = 1.0 * math.sqrt(4 * math.pi * radius ** 2 / n)
+    g = _gaussians(pts, np.tile([sigma, sigma, 0.05 * sigma], (n, 1)), _disc_rotations(normals),
+                   0.95, [0.6, 0.6, 0.6])
+
+    def sphere_depth(cam):
+        d = _pixel_rays(cam)  # unit camera depth per ray: t is the camera depth
+        o = cam.eye
+        a = np.einsum("hwi,hwi->hw", d, d)
+        b = 2 * d @ o
+        c = o @ o - radius ** 2
+        disc = b * b - 4 * a * c
+        with np.errstate(invalid="ignore"):
+            return np.where(disc > 0, (-b - np.sqrt(disc)) / (2 * a), np.nan)
+
+    _check_depth(g, sphere_depth)
+
+
+def test_depth_of_gaussians_on_a_plane():
+    # A tilted square patch; its normal is chosen so that no test view sees it edge-on.
+    normal = np.array([0.35, 0.55, 0.76])
+    normal /= np.linalg.norm(normal)
+    cos = [abs(normal @ (cam.eye / np.linalg.norm(cam.eye))) for cam in sixteen_views(8, 8)]
+    assert min(cos) > 0.15
+    t1 = np.cross(normal, [1.0, 0.0, 0.0])
+    t1 /= np.linalg.norm(t1)
+    t2 = np.cross(normal, t1)
+    side, m = 2.0, 90
+    rng = np.random.default_rng(0)
+    uv = (np.stack(np.meshgrid(np.arange(m), np.arange(m)), -1).reshape(-1, 2) + 0.5
+          + rng.uniform(-0.3, 0.3, (m * m, 2))) / m * side - side / 2
+    pts = uv[:, :1] * t1 + uv[:, 1:] * t2
+    sigma = 1.0 * side / m
+    g = _gaussians(pts, np.tile([sigma, sigma, 0.05 * sigma], (m * m, 1)),
+                   _disc_rotations(np.tile(normal, (m * m, 1))), 0.95, [0.2, 0.4, 0.8])
+
+    def plane_depth(cam):
+        d = _pixel_rays(cam)
+        t = -(cam.eye @ normal) / (d @ normal)
+        hit = cam.eye + t[..., None] * d
+        inside = (np.abs(hit @ t1) < side / 2 - 2 * sigma) & (np.abs(hit @ t2) < side / 2 - 2 * sigma)
+        return np.where(inside & (t > 0), t, np.nan)
+
+    _check_depth(g, plane_depth)
+
+
+# -- Gaussians from meshes ---------------------------------------------------------------------
+
+MESHES = {
+    "icosphere": lambda: trimesh.creation.icosphere(subdivisions=3, radius=1.0),
+    "box": lambda: trimesh.creation.box(extents=(1.4, 1.0, 1.2)),
+    "torus": lambda: trimesh.creation.torus(major_radius=0.9, minor_radius=0.35),
+}
+
+
+def _raycast_depth(mesh, cam):
+    d = _pixel_rays(cam).reshape(-1, 3)
+    origins = np.tile(cam.eye, (len(d), 1))
+    loc, ray, _ = mesh.ray.intersects_location(origins, d / np.linalg.norm(d, axis=1, keepdims=True),
+                                               multiple_hits=False)
+    depth = np.full(len(d), np.nan)
+    depth[ray] = (loc - cam.eye) @ cam.forward
+    return depth.reshape(cam.height, cam.width)
+
+
+@pytest.mark.parametrize("name", sorted(MESHES))
+def test_gaussians_from_mesh_match_raycast(name):
+    mesh = MESHES[name]()
+    g = from_mesh(mesh, n=6000, generator=torch.Generator().manual_seed(1))
+    size = float(np.linalg.norm(mesh.extents))
+    covered = []
+    for cam in sixteen_views(SIZE, SIZE):
+        out = render(g, cam)
+        alpha, depth = out["alpha"].numpy(), out["depth"].numpy()
+        truth = _raycast_depth(mesh, cam)
+        hit = np.isfinite(truth)
+        both = hit & (alpha > 0.5)
+        assert np.median(np.abs(depth[both] - truth[both])) < 0.01 * size
+        interior = binary_erosion(hit, iterations=2)
+        covered.append((alpha[interior] > 0.95).mean())
+        assert covered[-1] >= 0.99, f"{name}: only {covered[-1]:.2%} of the silhouette covered"
+
+
+def test_from_mesh_colours_and_errors():
+    mesh = trimesh.creation.box()
+    mesh.visual.vertex_colors = np.tile([255, 0, 0, 255], (len(mesh.vertices), 1))
+    g = from_mesh(mesh, n=200)
+    assert torch.allclose(g.colors(), torch.tensor([1.0, 0.0, 0.0]).expand(200, 3), atol=1e-5)
+    assert torch.allclose(from_mesh(trimesh.creation.box(), n=50).colors(),
+                          torch.tensor([0.7, 0.7, 0.7]).expand(50, 3), atol=1e-5)
+    # Same seed, same Gaussians; the disc normal is the face normal.
+    a = from_mesh(mesh, n=300, generator=torch.Generator().manual_seed(3))
+    b = from_mesh(mesh, n=300, generator=torch.Generator().manual_seed(3))
+    assert torch.equal(a.means, b.means)
+    normals = a.rotations()[:, :, 2].numpy()
+    _, _, faces = mesh.nearest.on_surface(a.means.numpy())
+    assert np.allclose(np.abs(np.einsum("ni,ni->n", normals, mesh.face_normals[faces])), 1, atol=1e-4)
+    with pytest.raises(ValueError, match="no faces"):
+        from_mesh(trimesh.Trimesh(vertices=np.zeros((3, 3)), faces=np.zeros((0, 3), int)))
+    with pytest.raises(ValueError, match="n must be positive"):
+        from_mesh(mesh, n=0)
+
+
+# -- gradients ---------------------------------------------------------------------------------
+
+def test_gradcheck_all_parameters():
+    torch.manual_seed(0)
+    n = 5
+    cam = Camera.look_at([0.2, -3.0, 0.5], [0, 0, 0], [0, 0, 1], 0.6, 11, 9)
+    params = [torch.randn(n, 3) * 0.3, torch.log(torch.rand(n, 3) * 0.2 + 0.1), torch.randn(n, 4),
+              torch.randn(n) * 0.5 + 0.5, torch.randn(n, 3) * 0.5]
+    params = [p.double().requires_grad_() for p in params]
+    bg = torch.tensor([0.2, 0.5, 0.9], dtype=torch.float64)
+
+    def fn(*p):
+        out = render(Gaussians(*p), cam, background=bg)
+        return out["rgb"], out["alpha"], out["depth"]
+
+    assert render(Gaussians(*params), cam)["alpha"].max() > 0.5  # a non-trivial scene
+    assert torch.autograd.gradcheck(fn, params, eps=1e-6, atol=1e-6, rtol=1e-4)
+
+
+def test_viewspace_gradient_is_the_pixel_mean_gradient():
+    g = _gaussians([[0.0, 0.0, 0.0]], [[0.1, 0.1, 0.1]], Rotation.identity(1), 0.7, [0.5] * 3,
+                   dtype=torch.float64).requires_grad_()
+    cam = Camera.look_at([0, -3, 0], [0, 0, 0], [0, 0, 1], 0.6, 32, 32)
+    weight = torch.linspace(0, 1, 32, dtype=torch.float64)[None, :]
+    out = render(g, cam)
+    (out["alpha"] * weight).sum().backward()  # more alpha to the right pays
+    grad = out["viewspace_points"].grad
+    assert grad[0, 0] > 0 and abs(grad[0, 1]) < 1e-6 * abs(grad[0, 0])
+    assert out["radii"][0] > 0
+
+
+# -- density control ---------------------------------------------------------------------------
+
+def _scene(n=40, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    g = Gaussians(torch.randn(n, 3, generator=gen) * 0.4, torch.full((n, 3), math.log(0.05)),
+                  torch.randn(n, 4, generator=gen), torch.full((n,), 2.0), torch.zeros(n, 3),
+                  torch.zeros(n, 3, 3)).requires_grad_()
+    opt = torch.optim.Adam([{"params": [p], "lr": 1e-3} for p in g.parameters()])
+    return g, opt
+
+
+def test_densify_clones_splits_prunes_and_keeps_adam_state():
+    g, opt = _scene()
+    cam = Camera.look_at([0, -3, 0], [0, 0, 0], [0, 0, 1], 0.6, 48, 48)
+    stats = GradientStats.new(g.n)
+    for _ in range(2):
+        out = render(g, cam, background=0.0)
+        opt.zero_grad()
+        ((out["rgb"] - 1.0) ** 2).mean().backward()
+        stats.update(out, cam)
+        opt.step()
+    n0 = g.n
+    grad = stats.mean_grad()
+    with torch.no_grad():  # make the roles explicit: big ones split, small ones clone
+        g.log_scales[: n0 // 2] = math.log(0.2)
+        g.opacity_logits[-3:] = -8.0
+    threshold = float(grad[grad > 0].median())
+    hot = grad >= threshold
+    big = g.scales().amax(1) > 0.01 * 10.0
+    old_means = g.means.detach().clone()
+    old_state = opt.state[g.means]["exp_avg"].clone()
+    counts = densify_and_prune(g, opt, stats, grad_threshold=threshold, extent=10.0,
+                               generator=torch.Generator().manual_seed(0))
+    low = torch.zeros(n0, dtype=torch.bool)
+    low[-3:] = True
+    assert counts["cloned"] == int((hot & ~big).sum()) > 0
+    assert counts["split"] == int((hot & big).sum()) > 0
+    survivors = ~(hot & big) & ~low
+    expected = int(survivors.sum()) + int((hot & ~big & ~low).sum()) + 2 * counts["split"]
+    assert g.n == counts["n"] == expected
+    # Optimiser holds exactly g's tensors, with per-row state of the new length.
+    held = [p for group in opt.param_groups for p in group["params"]]
+    assert all(a is b for a, b in zip(held, g.parameters()))
+    for p in g.parameters():
+        assert p.is_leaf and p.requires_grad
+        assert opt.state[p]["exp_avg"].shape == p.shape == opt.state[p]["exp_avg_sq"].shape
+    # Surviving rows keep their values and Adam moments, in order, at the front.
+    k = int(survivors.sum())
+    assert torch.equal(g.means[:k].detach(), old_means[survivors])
+    assert torch.equal(opt.state[g.means]["exp_avg"][:k], old_state[survivors])
+    assert torch.all(opt.state[g.means]["exp_avg"][k:] == 0)
+    # Split children are smaller than the parent by 1 / (0.8 * 2).
+    assert torch.allclose(g.scales()[-1], torch.full((3,), 0.2 / 1.6))
+    assert stats.grad_sum.shape == (g.n,) and torch.all(stats.count == 0)
+    # Training goes on.
+    out = render(g, cam, background=0.0)
+    opt.zero_grad()
+    out["rgb"].mean().backward()
+    opt.step()
+
+
+def test_prune_and_reset_opacity():
+    g, opt = _scene(n=10)
+    g.opacities().sum().backward()
+    opt.step()
+    assert prune(g, opt, torch.arange(10) < 4) == 4
+    assert g.n == 6 and opt.state[g.sh_rest]["exp_avg"].shape == (6, 3, 3)
+    reset_opacity(g, opt, 0.01)
+    assert torch.all(g.opacities() <= 0.01 + 1e-6)
+    assert torch.all(opt.state[g.opacity_logits]["exp_avg_sq"] == 0)
+    with pytest.raises(ValueError, match="mask"):
+        prune(g, opt, torch.ones(3, dtype=torch.bool))
+
+
+def test_render_edge_cases():
+    cam = Camera.look_at([0, -3, 0], [0, 0, 0], [0, 0, 1], 0.6, 16, 12)
+    behind = _gaussians([[0.0, -5.0, 0.0]], [[0.1] * 3], Rotation.identity(1), 0.9, [0, 0, 0])
+    out = render(behind, cam, background=(0.1, 0.2, 0.3))
+    assert torch.all(out["alpha"] == 0) and torch.all(out["depth"] == 0)
+    assert torch.allclose(out["rgb"][:, 0, 0], torch.tensor([0.1, 0.2, 0.3]))
+    with pytest.raises(ValueError, match="background"):
+        render(behind, cam, background=(1.0, 1.0))
+    with pytest.raises(ValueError, match="shape"):
+        Gaussians(torch.zeros(2, 3), torch.zeros(2, 3), torch.zeros(3, 4), torch.zeros(2),
+                  torch.zeros(2, 3))
