@@ -205,6 +205,19 @@ def _distance2(px, py, ax, ay, bx, by):
     return ex * ex + ey * ey
 
 
+def _distance2_inplace(px, py, a, b):
+    """``_distance2`` of pixel centres ``(P, T*T)`` to edges ``a, b (P, 2)``, without
+    autograd and with few temporaries (the hot loop of the nearest-edge search)."""
+    d = b - a
+    inv = 1.0 / (d * d).sum(-1).clamp_min(1e-12)
+    qx, qy = px - a[:, :1], py - a[:, 1:]
+    t = qx * d[:, :1]
+    t.addcmul_(qy, d[:, 1:]).mul_(inv[:, None]).clamp_(0.0, 1.0)
+    qx.addcmul_(t, d[:, :1], value=-1.0)
+    qy.addcmul_(t, d[:, 1:], value=-1.0)
+    return qx.mul_(qx).addcmul_(qy, qy)
+
+
 def _tile_ranges(lo, hi, n_tx: int, n_ty: int, W: int, H: int):
     """Inclusive tile index ranges of boxes [lo, hi] (pixels) clipped to the image, and counts."""
     inside = (hi[:, 0] >= 0) & (hi[:, 1] >= 0) & (lo[:, 0] <= W) & (lo[:, 1] <= H)
@@ -254,7 +267,7 @@ def _nearest_edges(a, b, e_path, entry_key, pair_edge, pair_tile, n_tiles, n_tx,
         tile = pair_tile[lo:lo + step, None]
         px = ((tile % n_tx) * TILE + ox).to(a.dtype) + 0.5
         py = (torch.div(tile, n_tx, rounding_mode="floor") * TILE + oy).to(a.dtype) + 0.5
-        d2 = _distance2(px, py, a[e, 0, None], a[e, 1, None], b[e, 0, None], b[e, 1, None])
+        d2 = _distance2_inplace(px, py, a[e], b[e])
         bits = d2.float().view(torch.int32).to(torch.int64)
         packed = (bits << 32) | e[:, None]
         index = pair_entry[lo:lo + step, None] * n_pix + torch.arange(n_pix, device=device)
@@ -264,42 +277,60 @@ def _nearest_edges(a, b, e_path, entry_key, pair_edge, pair_tile, n_tiles, n_tx,
     return d2.reshape(-1, n_pix), torch.where(torch.isinf(d2), -1, edge).reshape(-1, n_pix)
 
 
-def _parity(a, b, e_path, path, px, py, W: int, H: int):
-    """Even-odd inside test of pixels (px, py) (integer pixel indices) for their ``path``.
+def _parity(a, b, e_path, entry_key, n_tiles: int, n_tx: int, W: int, H: int):
+    """Even-odd inside test of every pixel of every (path, tile) entry: ``(n_entries, T*T)``.
 
     A pixel is inside when an odd number of its path's edges cross the ray from its centre
-    towards +x. Edges are split into (edge, row) crossings; for each crossing, pixel
-    columns ``< j`` are left of it, so a pixel's count is the number of crossings in its
-    (path, row) with j > x: two ``searchsorted`` in the sorted crossing keys.
+    towards +x. Edges are split into (edge, row) crossings; a crossing at column boundary j
+    lies right of the pixel columns ``< j``. Per entry row, the crossings right of the whole
+    tile are counted by two ``searchsorted`` in the sorted crossing keys; those inside the
+    tile go into a small per-entry histogram whose suffix sums finish the count.
     """
+    device = a.device
     ya, yb = a[:, 1], b[:, 1]
-    ymin, ymax = torch.minimum(ya, yb), torch.maximum(ya, yb)
-    r0 = torch.ceil(ymin - 0.5).clamp(0, H).long()
-    r1 = torch.ceil(ymax - 0.5).clamp(0, H).long()               # rows r0..r1-1 have centres in [ymin, ymax)
+    r0 = torch.ceil(torch.minimum(ya, yb) - 0.5).clamp(0, H).long()
+    r1 = torch.ceil(torch.maximum(ya, yb) - 0.5).clamp(0, H).long()  # rows r0..r1-1: centres in [ymin, ymax)
     count = (r1 - r0).clamp_min(0)
-    edge = torch.repeat_interleave(torch.arange(count.numel(), device=a.device), count)
-    row = r0[edge] + torch.arange(edge.numel(), device=a.device) - (torch.cumsum(count, 0) - count)[edge]
-    yc = row.to(a.dtype) + 0.5
-    w = (yc - ya[edge]) / (yb[edge] - ya[edge])
+    edge = torch.repeat_interleave(torch.arange(count.numel(), device=device), count)
+    row = r0[edge] + torch.arange(edge.numel(), device=device) - (torch.cumsum(count, 0) - count)[edge]
+    w = (row.to(a.dtype) + 0.5 - ya[edge]) / (yb[edge] - ya[edge])
     x_cross = a[edge, 0] + w * (b[edge, 0] - a[edge, 0])
     j = torch.ceil(x_cross - 0.5).clamp(0, W).long()
-    keys, _ = torch.sort((e_path[edge] * H + row) * (W + 1) + j)
-    base = (path * H + py) * (W + 1)
-    right = torch.searchsorted(keys, base + W, right=True) - torch.searchsorted(keys, base + px, right=True)
-    return (right & 1).bool()
+    path = e_path[edge]
+    keys, _ = torch.sort((path * H + row) * (W + 1) + j)
+    # crossings right of each entry's tile, per tile row
+    n_entries = entry_key.numel()
+    tile = entry_key % n_tiles
+    y = (torch.div(tile, n_tx, rounding_mode="floor") * TILE)[:, None] + torch.arange(TILE, device=device)
+    x_end = (tile % n_tx * TILE + TILE)[:, None]
+    base = (torch.div(entry_key, n_tiles, rounding_mode="floor")[:, None] * H + y) * (W + 1)
+    right = torch.searchsorted(keys, base + W, right=True) - torch.searchsorted(keys, base + x_end - 1, right=True)
+    # crossings inside a tile toggle its pixels left of them
+    inner = (j % TILE != 0) & (j > 0)
+    path, row, j = path[inner], row[inner], j[inner]
+    key = path * n_tiles + torch.div(row, TILE, rounding_mode="floor") * n_tx + torch.div(j - 1, TILE, rounding_mode="floor")
+    slot = torch.searchsorted(entry_key, key).clamp_max(max(n_entries - 1, 0))
+    found = entry_key[slot] == key if n_entries else torch.zeros_like(key, dtype=torch.bool)
+    flat = (slot * TILE + row % TILE) * TILE + (j - 1) % TILE
+    hist = torch.zeros(n_entries * TILE * TILE, dtype=torch.int32, device=device)
+    hist.index_add_(0, flat[found], torch.ones_like(flat[found], dtype=torch.int32))
+    inside_tile = hist.reshape(n_entries, TILE, TILE).flip(-1).cumsum(-1).flip(-1)
+    return ((right[:, :, None] + inside_tile) & 1).bool().reshape(n_entries, TILE * TILE)
 
 
-def _composite(pix, rank, rgb, alpha, n_pixels: int, background):
-    """Over-composite fragments (pixel, rank, rgb (F,3), alpha (F,)) bottom-up by rank onto
-    ``background``: ``(n_pixels, 3)``. Transmittance above each fragment is
-    ``exp(sum log(1 - alpha))`` over the higher-ranked fragments of its pixel, a segmented
-    suffix sum done in float64 (on the CPU for MPS, which has no float64).
+def _composite(pix, rgb, alpha, n_pixels: int, background):
+    """Over-composite fragments onto ``background``: ``(n_pixels, 3)``.
+
+    ``pix (F,)`` must be sorted, and within a pixel the fragments go bottom to top. The
+    transmittance above each fragment is ``exp(sum log(1 - alpha))`` over the fragments
+    after it in its pixel: a segmented suffix sum, done in float64 (on the CPU for MPS,
+    which has no float64) so one long cumulative sum keeps its precision.
     """
-    dtype = alpha.dtype
-    order = torch.argsort(pix * (int(rank.max()) + 1 if rank.numel() else 1) + rank)
-    pix, alpha, rgb = pix[order], alpha[order], rgb[order]
+    dtype, device = alpha.dtype, alpha.device
+    color = torch.zeros((n_pixels, 3), dtype=dtype, device=device)
+    trans = torch.ones(n_pixels, dtype=dtype, device=device)
     log_t = torch.log1p(-alpha.clamp(0.0, 1.0) * _ALPHA_MAX)
-    work = torch.device("cpu") if log_t.device.type == "mps" else log_t.device
+    work = torch.device("cpu") if device.type == "mps" else device
     log_t = log_t.to(work, torch.float64)
     pix_w = pix.to(work)
     inclusive = torch.cumsum(log_t, 0)
@@ -308,18 +339,19 @@ def _composite(pix, rank, rgb, alpha, n_pixels: int, background):
     group = torch.cumsum(last.long(), 0) - last.long()            # group index of each fragment
     total = inclusive[last]                                       # inclusive sum at each group end
     before = torch.cat([total.new_zeros(1), total[:-1]])
-    above = (total[group] - inclusive).to(alpha.device, dtype)   # sum over fragments above
-    group_total = (total - before).to(alpha.device, dtype)
-    trans = torch.ones(n_pixels, dtype=dtype, device=alpha.device)
-    trans = trans.index_put((pix[last.to(alpha.device)],), torch.exp(group_total))
-    color = torch.zeros((n_pixels, 3), dtype=dtype, device=alpha.device)
+    above = (total.index_select(0, group) - inclusive).to(device, dtype)
+    trans = trans.index_put((pix[last.to(device)],), torch.exp((total - before).to(device, dtype)))
     color = color.index_add(0, pix, rgb * (alpha * torch.exp(above))[:, None])
     return color + trans[:, None] * background
 
 
-def _render_view(a, b, e_path, rank, rgb, alpha_scale, H: int, W: int, closed: bool,
+def _render_view(a, b, e_path, rgb, alpha_scale, H: int, W: int, closed: bool,
                  half_width: float, background):
-    """One view: edges ``a, b (E, 2)`` in pixels owned by ``e_path``; ``(3, H, W)``."""
+    """One view: edges ``a, b (E, 2)`` in pixels owned by ``e_path``; ``(3, H, W)``.
+
+    Paths are numbered in stacking order here (path 0 at the bottom); ``rgb (n, 3)`` and
+    ``alpha_scale (n,)`` follow that numbering.
+    """
     device = a.device
     n_tx, n_ty = -(-W // TILE), -(-H // TILE)
     n_tiles, n_pix = n_tx * n_ty, TILE * TILE
@@ -340,36 +372,43 @@ def _render_view(a, b, e_path, rank, rgb, alpha_scale, H: int, W: int, closed: b
             owner, tile = _expand_tiles(ptx0, pty0, ptx1, pcount, n_tx)
             entry_key = owner * n_tiles + tile                    # already sorted and unique
         else:
-            entry_key = torch.unique(e_path[pair_edge] * n_tiles + pair_tile)
+            entry_key = torch.unique(e_path.index_select(0, pair_edge) * n_tiles + pair_tile)
         d2, nearest = _nearest_edges(ad, bd, e_path, entry_key, pair_edge, pair_tile, n_tiles, n_tx, n_pix)
-        entry_path = torch.div(entry_key, n_tiles, rounding_mode="floor")
         entry_tile = entry_key % n_tiles
         ox, oy = _tile_pixels(device)
         px = (entry_tile % n_tx * TILE)[:, None] + ox
         py = (torch.div(entry_tile, n_tx, rounding_mode="floor") * TILE)[:, None] + oy
-        in_image = (px < W) & (py < H)
+        frag = (px < W) & (py < H)
         if closed:
-            inside = _parity(ad, bd, e_path, entry_path[:, None].expand_as(px), px, py, W, H)
-            frag = in_image & (inside | (d2 < 0.25))
+            inside = _parity(ad, bd, e_path, entry_key, n_tiles, n_tx, W, H)
+            frag &= inside | (d2 < 0.25)
         else:
-            frag = in_image & (d2 < (half_width + 0.5) ** 2)
-        ent, pxl = frag.nonzero(as_tuple=True)
-        path = entry_path[ent]
-        fx, fy = px[ent, pxl], py[ent, pxl]
-        edge = nearest[ent, pxl]
-        frag_inside = inside[ent, pxl] if closed else None
+            frag &= d2 < (half_width + 0.5) ** 2
+        flat = frag.flatten().nonzero().squeeze(1)
+        pix = (py * W + px).flatten().index_select(0, flat).int()
+        # entries run by path (= stacking order), so a stable sort by pixel keeps each
+        # pixel's fragments bottom to top
+        pix, order = torch.sort(pix, stable=True)
+        flat = flat.index_select(0, order)
+        path = torch.div(entry_key.index_select(0, torch.div(flat, n_pix, rounding_mode="floor")),
+                         n_tiles, rounding_mode="floor")
+        edge = nearest.flatten().index_select(0, flat)
+        frag_inside = inside.flatten().index_select(0, flat) if closed else None
+        pix = pix.long()
+        fx = (pix % W).to(a.dtype) + 0.5
+        fy = torch.div(pix, W, rounding_mode="floor").to(a.dtype) + 0.5
     has_edge = edge >= 0
     e = edge.clamp_min(0)
-    dist = torch.sqrt(_distance2(fx.to(a.dtype) + 0.5, fy.to(a.dtype) + 0.5,
-                                 a[e, 0], a[e, 1], b[e, 0], b[e, 1]) + 1e-12)
+    ea, eb = a.index_select(0, e), b.index_select(0, e)
+    dist = torch.sqrt(_distance2(fx, fy, ea[:, 0], ea[:, 1], eb[:, 0], eb[:, 1]) + 1e-12)
     if closed:
         signed = torch.where(frag_inside, dist, -dist)
         cover = torch.where(has_edge, (0.5 + signed).clamp(0.0, 1.0), torch.ones_like(dist))
     else:  # overlap of the pixel's 1 px box filter with the band |d| <= half_width
         cover = (torch.minimum(dist + 0.5, dist.new_tensor(half_width))
                  - torch.maximum(dist - 0.5, dist.new_tensor(-half_width))).clamp(0.0, 1.0)
-    alpha = cover * alpha_scale[path]
-    image = _composite(fy * W + fx, rank[path], rgb[path], alpha, H * W, background)
+    alpha = cover * alpha_scale.index_select(0, path)
+    image = _composite(pix, rgb.index_select(0, path), alpha, H * W, background)
     return image.reshape(H, W, 3).permute(2, 0, 1)
 
 
@@ -396,16 +435,18 @@ def render_batch(art: VectorArt, cameras, opacity=None, background=1.0, near: fl
     colors = art.colors.to(dtype)
     points, edges, e_path = sample_polylines(art, _subdivisions(art, cameras, near))
     xy, z = project_many(cameras, points)
-    if art.closed:  # far (rank 0) to near
-        order = torch.argsort(path_depths(art, cameras), dim=1, descending=True)
-        ranks = torch.empty_like(order).scatter_(1, order, torch.arange(art.n_paths, device=device).expand_as(order))
+    arange = torch.arange(art.n_paths, device=device)
+    if art.closed:  # stacking order: far to near
+        stack = torch.argsort(path_depths(art, cameras), dim=1, descending=True)
     else:
-        ranks = torch.arange(art.n_paths, device=device).expand(len(cameras), -1)
+        stack = arange.expand(len(cameras), -1)
     images = []
     for i, cam in enumerate(cameras):
         a, b, path = _clip_view(points, xy[i], z[i], edges, e_path, cam, art.closed, near)
-        images.append(_render_view(a, b, path, ranks[i], colors[:, :3], colors[:, 3] * op[i], H, W,
-                                   art.closed, 0.5 * float(art.stroke_width), bg))
+        level = torch.empty_like(arange).scatter_(0, stack[i], arange)   # path -> stacking level
+        images.append(_render_view(a, b, level.index_select(0, path), colors[stack[i], :3],
+                                   colors[stack[i], 3] * op[i, stack[i]], H, W, art.closed,
+                                   0.5 * float(art.stroke_width), bg))
     return torch.stack(images)
 
 

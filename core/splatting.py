@@ -40,6 +40,7 @@ __all__ = ["render", "sh_colors", "project"]
 
 NEAR_PLANE = 0.01
 DILATION = 0.3            # px^2 added to the projected covariance
+SLOPE_EPS = 0.03          # px^2 regulariser of the depth regression on the pixel offset
 ALPHA_MIN = 1.0 / 255.0   # alpha below this is dropped (3DGS)
 ALPHA_MAX = 0.99          # alpha clamp (3DGS)
 T_MIN = 1e-4              # a pixel's list ends where transmittance would fall below this
@@ -91,8 +92,10 @@ def _background(background, dtype, device) -> torch.Tensor:
 def project(g, camera):
     """EWA projection of all Gaussians (no culling).
 
-    Returns camera-space depth ``z`` (N,), pixel means ``xy`` (N, 2) and the dilated 2D
-    covariances ``cov2d`` (N, 2, 2) in px^2, all differentiable.
+    Returns camera-space depth ``z`` (N,), pixel means ``xy`` (N, 2), the dilated 2D
+    covariances ``cov2d`` (N, 2, 2) in px^2 and ``slope`` (N, 2): d depth / d pixel of the
+    Gaussian's conditional mean depth along pixel rays, E[z | u, v] = z + slope . ((u,v) - xy)
+    (for a flat disc: the depth of its plane), all differentiable.
     """
     dtype, device = g.means.dtype, g.means.device
     view = torch.as_tensor(camera.view_matrix_cv(), dtype=dtype, device=device)
@@ -112,16 +115,28 @@ def project(g, camera):
                        torch.stack([zero, fy / zs, -fy * ty / zs], 1)], 1)  # (N, 2, 3)
     from .gaussians import quat_to_matrix
     rs = quat_to_matrix(g.quats) * torch.exp(g.log_scales)[:, None, :]
-    a = jac @ (view[:3, :3] @ rs)  # (N, 2, 3): cov2d = a a^T
-    cov2d = a @ a.transpose(1, 2) + DILATION * torch.eye(2, dtype=dtype, device=device)
-    return z, xy, cov2d
+    cam_rs = view[:3, :3] @ rs  # camera covariance = cam_rs cam_rs^T
+    a = jac @ cam_rs  # (N, 2, 3): cov2d = a a^T
+    eye2 = torch.eye(2, dtype=dtype, device=device)
+    cov2d = a @ a.transpose(1, 2) + DILATION * eye2
+    # Linearised (u, v, z) space: cov(z, uv) = (cam cov)_z J^T; regression of z on (u, v).
+    # The undilated covariance gives the exact plane of a disc; SLOPE_EPS keeps edge-on
+    # discs finite (by Cauchy-Schwarz the depth then stays within ~5.5 sigma_z of the
+    # centre over the footprint).
+    cov_z_uv = (a @ cam_rs[:, 2, :, None])[..., 0]
+    slope = torch.linalg.solve(cov2d + (SLOPE_EPS - DILATION) * eye2, cov_z_uv)
+    return z, xy, cov2d, slope
 
 
-def render(g, camera, background=1.0, sh=True, backend="auto") -> dict:
+def render(g, camera, background=1.0, sh=True, depth_mode="surface", backend="auto") -> dict:
     """Render Gaussians ``g`` seen by ``camera`` (see the module doc for the exact model).
 
     ``background``: float or (3,) RGB in [0,1]. ``sh``: use the view-dependent SH colours
-    when the Gaussians have higher degrees (else the DC colour). ``backend``: 'auto' (gsplat
+    when the Gaussians have higher degrees (else the DC colour). ``depth_mode``: 'surface'
+    (each Gaussian contributes its conditional mean depth along the pixel's ray, the depth of
+    a disc's plane: exact on flat surfaces) or 'mean' (the depth of its centre, as in 3DGS and
+    gsplat's expected depth, biased towards the camera on slanted surfaces by up to the
+    footprint radius times the depth slope). ``backend``: 'auto' (gsplat
     on CUDA when importable, else torch), 'torch' or 'gsplat'.
 
     Returns a dict: ``rgb`` (3,H,W), ``alpha`` (H,W), ``depth`` (H,W), and for densification
@@ -131,16 +146,23 @@ def render(g, camera, background=1.0, sh=True, backend="auto") -> dict:
     """
     if backend not in ("auto", "torch", "gsplat"):
         raise ValueError(f"unknown backend {backend!r}")
+    if depth_mode not in ("surface", "mean"):
+        raise ValueError(f"unknown depth_mode {depth_mode!r}")
     dtype, device = g.means.dtype, g.means.device
     bg = _background(background, dtype, device)
     eye = camera.eye
     colors = sh_colors(g, eye) if sh else g.colors()
     track = torch.is_grad_enabled() and any(t.requires_grad for t in g.parameters())
     probe = torch.zeros((g.n, 2), dtype=dtype, device=device, requires_grad=True) if track else None
+    z, xy, cov2d, slope = project(g, camera)
+    if probe is not None:
+        xy = xy + probe
+    if depth_mode == "mean":
+        slope = torch.zeros_like(slope)
     if backend == "gsplat" or (backend == "auto" and device.type == "cuda" and _gsplat() is not None):
-        out = _render_gsplat(g, camera, colors, bg)
+        out = _render_gsplat(g, camera, colors, bg, z, xy, slope)
     else:
-        out = _render_torch(g, camera, colors, bg, probe)
+        out = _render_torch(g, camera, colors, bg, z, xy, cov2d, slope)
     out["viewspace_points"] = probe
     return out
 
@@ -153,24 +175,30 @@ def _gsplat():
     return gsplat
 
 
-def _render_gsplat(g, camera, colors, bg) -> dict:
-    """gsplat's CUDA rasterizer with the same conventions (the mapping is one to one)."""
+def _render_gsplat(g, camera, colors, bg, z, xy, slope) -> dict:
+    """gsplat's CUDA rasterizer with the same conventions (the mapping is one to one).
+
+    The per-pixel depth z + slope . (p - xy) is affine in the pixel p, so it is composited as
+    three extra colour channels (constant, d/du, d/dv) and combined per pixel afterwards.
+    """
     gs = _gsplat()
     if gs is None or g.means.device.type != "cuda":
         raise RuntimeError("the gsplat backend needs CUDA and the gsplat package")
     dev, dt = g.means.device, g.means.dtype
     view = torch.as_tensor(camera.view_matrix_cv(), dtype=dt, device=dev)[None]
     ks = torch.as_tensor(camera.intrinsics(), dtype=dt, device=dev)[None]
+    depth0 = z - (slope * xy).sum(1)
+    channels = torch.cat([colors, depth0[:, None], slope], 1)
     img, alphas, meta = gs.rasterization(
-        g.means, g.quats, g.scales(), g.opacities(), colors, view, ks, camera.width,
-        camera.height, near_plane=NEAR_PLANE, eps2d=DILATION, render_mode="RGB+ED",
-        tile_size=TILE)
-    alpha = alphas[0, ..., 0]
-    expected_depth = img[0, ..., 3]  # gsplat divides by alpha.clamp(1e-10)
-    return {"rgb": (img[0, ..., :3] + (1 - alpha)[..., None] * bg).permute(2, 0, 1),
-            "alpha": alpha,
-            "depth": expected_depth * alpha / alpha.clamp_min(DEPTH_ALPHA_EPS),
-            "radii": meta["radii"][0].float().reshape(g.n, -1).amax(1)}
+        g.means, g.quats, g.scales(), g.opacities(), channels, view, ks, camera.width,
+        camera.height, near_plane=NEAR_PLANE, eps2d=DILATION, render_mode="RGB", tile_size=16)
+    img, alpha = img[0], alphas[0, ..., 0]
+    v, u = torch.meshgrid(torch.arange(camera.height, dtype=dt, device=dev) + 0.5,
+                          torch.arange(camera.width, dtype=dt, device=dev) + 0.5, indexing="ij")
+    depth = img[..., 3] + u * img[..., 4] + v * img[..., 5]
+    return {"rgb": (img[..., :3] + (1 - alpha)[..., None] * bg).permute(2, 0, 1),
+            "alpha": alpha, "depth": depth / alpha.clamp_min(DEPTH_ALPHA_EPS),
+            "radii": meta["radii"][0].to(dt).reshape(g.n, -1).amax(1)}
 
 
 def _tile_basis(dtype, device) -> torch.Tensor:
@@ -181,15 +209,12 @@ def _tile_basis(dtype, device) -> torch.Tensor:
     return torch.stack([torch.ones_like(u), u, v, u * u, u * v, v * v])
 
 
-def _render_torch(g, camera, colors, bg, probe) -> dict:
+def _render_torch(g, camera, colors, bg, z, xy, cov2d, slope) -> dict:
     width, height = camera.width, camera.height
     dtype, device = g.means.dtype, g.means.device
     ntx, nty = -(-width // TILE), -(-height // TILE)
     radii = torch.zeros(g.n, dtype=dtype, device=device)
 
-    z, xy, cov2d = project(g, camera)
-    if probe is not None:
-        xy = xy + probe
     log_opacity = F.logsigmoid(g.opacity_logits)
     with torch.no_grad():
         keep = (z > NEAR_PLANE) & (log_opacity > math.log(ALPHA_MIN))
@@ -221,8 +246,8 @@ def _render_torch(g, camera, colors, bg, probe) -> dict:
     ca, cb, cc = cov[:, 1, 1] / det, -cov[:, 0, 1] / det, cov[:, 0, 0] / det  # conic
     mx, my = xy[vis, 0], xy[vis, 1]
     lo_op = log_opacity[vis]
-    ones = torch.ones_like(mx)
-    feats = torch.cat([colors[vis], z[vis, None], ones[:, None]], 1)  # (M, 5): rgb, z, 1
+    zv, sx, sy = z[vis], slope[vis, 0], slope[vis, 1]
+    rgb1 = torch.cat([colors[vis], torch.ones_like(mx)[:, None]], 1)
 
     with torch.no_grad():
         pair_gauss, tile_counts, tile_offsets = _bin(lo, hi, ntx, nty)
@@ -242,16 +267,23 @@ def _render_torch(g, camera, colors, bg, probe) -> dict:
         const = torch.where(valid, const, torch.full_like(const, -1e4))  # padding: alpha 0
         rest = torch.stack([a * dx + b * dy, b * dx + c * dy, -0.5 * a, -b, -0.5 * c], -1)
         coef = torch.cat([const[..., None], rest * valid[..., None]], -1)
-        tile_out.append(_Composite.apply(coef, feats[gi], basis, counts))
+        # Features: rgb, 1 (-> alpha) and the depth z + slope.(p - mean) as its tile-local
+        # constant and the two slopes, combined with (u, v) after compositing.
+        depth0 = zv[gi] - sx[gi] * dx - sy[gi] * dy
+        feats = torch.cat([rgb1[gi], torch.stack([depth0, sx[gi], sy[gi]], -1)], -1)
+        tile_out.append(_Composite.apply(coef, feats, basis, counts))
         tile_ids.append(tiles)
-    out = torch.zeros((ntx * nty, TILE * TILE, 5), dtype=dtype, device=device)
+    out = torch.zeros((ntx * nty, TILE * TILE, 7), dtype=dtype, device=device)
     out = out.index_copy(0, torch.cat(tile_ids), torch.cat(tile_out))
-    img = out.reshape(nty, ntx, TILE, TILE, 5).permute(0, 2, 1, 3, 4)
+    u, v = basis[1], basis[2]
+    depth = out[..., 4] + u * out[..., 5] + v * out[..., 6]
+    img = torch.cat([out[..., :4], depth[..., None]], -1)  # rgb, alpha, depth
+    img = img.reshape(nty, ntx, TILE, TILE, 5).permute(0, 2, 1, 3, 4)
     img = img.reshape(nty * TILE, ntx * TILE, 5)[:height, :width]
-    alpha = img[..., 4]
+    alpha = img[..., 3]
     rgb = img[..., :3] + (1.0 - alpha)[..., None] * bg
     return {"rgb": rgb.permute(2, 0, 1), "alpha": alpha,
-            "depth": img[..., 3] / alpha.clamp_min(DEPTH_ALPHA_EPS), "radii": radii}
+            "depth": img[..., 4] / alpha.clamp_min(DEPTH_ALPHA_EPS), "radii": radii}
 
 
 def _block_weights(coef, basis, log_t):

@@ -44,7 +44,11 @@ _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
 @dataclass
 class GenerateConfig:
     """Everything one generation depends on. Lengths are in the normalised object space
-    (the object fits the unit sphere); ``stroke_width`` and ``resolution`` are in pixels.
+    (the object fits the unit sphere); ``stroke_width`` and ``resolution`` are in pixels of
+    the training renders. ``stroke_width=None`` is the paper's 3 px at 512 px scaled to
+    ``resolution``, which is also the width of the mesh guidance's fine lines: the ink of a
+    stroke lying on a target line then matches the line's, so the structure loss has no
+    reason to shorten or lengthen strokes that sit on lines.
 
     ``camera`` overrides fields of ``CameraSampler``; ``camera_every`` (None: a quarter of
     the steps, the authors' 500 of 2000) is how often its ranges shrink. ``init_scale``
@@ -73,7 +77,7 @@ class GenerateConfig:
     clip_model: str | None = None
     vgg_model: str | None = None
     device: str = "cpu"
-    stroke_width: float = 2.0
+    stroke_width: float | None = None
     init_scale: float = 4.0
     init_points: int = 4096
     event_every: int = 10
@@ -102,7 +106,10 @@ class GenerateConfig:
         if self.camera_every is not None and (not isinstance(self.camera_every, (int, np.integer))
                                               or self.camera_every < 1):
             raise ValueError(f"camera_every must be None or an integer >= 1, got {self.camera_every!r}")
-        for name in ("lr_points", "lr_colors", "lr_field", "stroke_width", "init_scale"):
+        if self.stroke_width is not None and not (isinstance(self.stroke_width, (int, float))
+                                                  and math.isfinite(self.stroke_width) and self.stroke_width > 0):
+            raise ValueError(f"stroke_width must be None or a positive number, got {self.stroke_width!r}")
+        for name in ("lr_points", "lr_colors", "lr_field", "init_scale"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
@@ -130,6 +137,10 @@ class GenerateConfig:
         if "camera" in d:  # JSON turns the sampler's tuples into lists
             d["camera"] = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(d["camera"]).items()}
         return GenerateConfig(**d)
+
+    def stroke_px(self) -> float:
+        """The stroke width of the training renders in pixels."""
+        return float(self.stroke_width) if self.stroke_width is not None else 3.0 * self.resolution / 512
 
     def sampler(self) -> CameraSampler:
         every = self.camera_every if self.camera_every is not None else max(1, self.steps // 4)
@@ -174,7 +185,7 @@ class _Run:
         init_gen = torch.Generator().manual_seed(cfg.seed)
         cloud = np.asarray(guidance.initial_points(cfg.init_points, init_gen), dtype=np.float64)
         art = init_from_points(cloud, cfg.n_paths, cfg.style, generator=init_gen, scale=cfg.init_scale,
-                               stroke_width=cfg.stroke_width)
+                               stroke_width=cfg.stroke_px())
         self.initial = art.detach()
         self.points = art.points.to(device).clone().requires_grad_(True)
         self.colors = art.colors.to(device).clone().requires_grad_(cfg.style == "icon")
@@ -192,7 +203,7 @@ class _Run:
         self.elapsed = 0.0
 
     def art(self) -> VectorArt:
-        return VectorArt(self.points, self.cfg.style, self.colors, self.cfg.stroke_width)
+        return VectorArt(self.points, self.cfg.style, self.colors, self.cfg.stroke_px())
 
     def set_lr(self) -> None:
         decay = self.cfg.lr_decay ** (self.step / max(1, self.cfg.steps - 1))
@@ -364,8 +375,8 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
                     f"{config.max_recoveries} restores of the last good state (learning rates x{run.lr_scale:.3g})")
         run.step += 1
         run.elapsed = time.perf_counter() - started
-        record = {"step": run.step, "total": float(total) if ok else float("nan"),
-                  **{k: float(v) for k, v in parts.items()}, "elapsed_s": run.elapsed}
+        record = {"step": run.step, "total": float(total.detach()) if ok else None,
+                  **{k: float(v.detach()) if ok else None for k, v in parts.items()}, "elapsed_s": run.elapsed}
         run.history.append(record)
         if config.checkpoint_every and run.step % config.checkpoint_every == 0:
             run.save_checkpoint(config.checkpoint_path)

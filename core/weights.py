@@ -384,7 +384,7 @@ def resolve_model(name_or_path: str | os.PathLike | None, kind: str, *, weights_
         except Exception as err:  # network errors of any library: report them in the one message
             looked.append(f"download attempt ({type(err).__name__}: {err})")
     raise WeightsMissing(
-        f"{spec.title} '{name}' is not available offline. Looked in: " + "; ".join(looked or ["(nowhere: no weights folder set)"])
+        f"{spec.title} '{name}' is not available locally. Looked in: " + "; ".join(looked or ["(nowhere: no weights folder set)"])
         + ". " + _how_to_get(spec, name, offline, online_access, allow_download))
 
 

@@ -118,74 +118,83 @@ def pip_commands(target: str, torch_variant: str, with_text: bool, constraints: 
     ]
 
 
-class Installer:
-    """Runs the pip commands in a thread; keeps the last lines of output for the UI."""
+class BackgroundTask:
+    """One long job at a time in a thread (a pip install, a model download), with the last
+    lines of its log kept for the UI and the whole log optionally written to a file.
+
+    ``work(log)`` does the job, calls ``log(line)`` as it goes and returns whether it worked.
+    """
 
     def __init__(self, max_lines: int = 400):
         self.log: deque[str] = deque(maxlen=max_lines)
         self.state = "idle"  # idle | running | done | failed
+        self.title = ""
         self._thread: threading.Thread | None = None
 
     @property
     def running(self) -> bool:
         return self.state == "running"
 
-    def start(self, commands: list[list[str]], log_path: str | None = None, blocking: bool = False) -> None:
+    def start(self, title: str, work, log_path: str | None = None, blocking: bool = False) -> None:
         if self.running:
-            raise RuntimeError("an installation is already running")
+            raise RuntimeError(f"{self.title} is still running")
         self.log.clear()
-        self.state = "running"
-        self._thread = threading.Thread(target=self._run, args=(commands, log_path), daemon=True)
+        self.title, self.state = title, "running"
+        self._thread = threading.Thread(target=self._run, args=(work, log_path), daemon=True)
         self._thread.start()
         if blocking:
             self._thread.join()
 
-    def _run(self, commands, log_path) -> None:
-        env = dict(os.environ, PYTHONNOUSERSITE="1", PIP_NO_INPUT="1")
+    def _run(self, work, log_path) -> None:
         sink = open(log_path, "w", encoding="utf-8") if log_path else None
+
+        def log(text: str) -> None:
+            self.log.append(text)
+            if sink:
+                sink.write(text + "\n")
+                sink.flush()
         try:
-            for cmd in commands:
-                self._line("$ " + " ".join(cmd), sink)
-                proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                        text=True, env=env)
-                for line in proc.stdout:
-                    self._line(line.rstrip(), sink)
-                if proc.wait() != 0:
-                    self._line(f"pip failed with exit code {proc.returncode}", sink)
-                    self.state = "failed"
-                    return
-            self.state = "done"
-            self._line("Done. The packages are importable now.", sink)
-        except OSError as ex:
-            self._line(f"could not run pip: {ex}", sink)
-            self.state = "failed"
+            ok = bool(work(log))
+        except Exception as ex:  # the log is the place for it: the UI shows it
+            log(f"{type(ex).__name__}: {ex}")
+            ok = False
         finally:
             if sink:
                 sink.close()
-
-    def _line(self, text: str, sink) -> None:
-        self.log.append(text)
-        if sink:
-            sink.write(text + "\n")
-            sink.flush()
+        self.state = "done" if ok else "failed"
 
 
-INSTALLER = Installer()
+def run_commands(commands: list[list[str]]):
+    """A ``BackgroundTask`` job running ``commands`` one after the other (stops at a failure)."""
+    env = dict(os.environ, PYTHONNOUSERSITE="1", PIP_NO_INPUT="1")
+
+    def work(log) -> bool:
+        for cmd in commands:
+            log("$ " + " ".join(cmd))
+            proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+            for line in proc.stdout:
+                log(line.rstrip())
+            if proc.wait() != 0:
+                log(f"failed with exit code {proc.returncode}")
+                return False
+        log("Done.")
+        return True
+    return work
+
+
+TASK = BackgroundTask()  # the one install or download running, shown in the preferences
 
 
 def _root_package() -> str:
     return __package__.rsplit(".", 1)[0]
 
 
-def _redraw_preferences() -> float | None:
-    for window in bpy.context.window_manager.windows:
+def _redraw_preferences() -> None:
+    wm = getattr(bpy.context, "window_manager", None)
+    for window in (wm.windows if wm else ()):
         for area in window.screen.areas:
             if area.type == "PREFERENCES":
                 area.tag_redraw()
-    if INSTALLER.running:
-        return 0.5
-    refresh()
-    return None
 
 
 class DREAM3DVG_OT_install_dependencies(bpy.types.Operator):
@@ -202,8 +211,8 @@ class DREAM3DVG_OT_install_dependencies(bpy.types.Operator):
                                    "Allow Online Access): enable it to install, or install the "
                                    "packages yourself")
             return {"CANCELLED"}
-        if INSTALLER.running:
-            self.report({"WARNING"}, "An installation is already running")
+        if TASK.running:
+            self.report({"WARNING"}, f"{TASK.title} is still running")
             return {"CANCELLED"}
         package = _root_package()
         target = site_packages(package, create=True)
@@ -217,25 +226,27 @@ class DREAM3DVG_OT_install_dependencies(bpy.types.Operator):
             fh.write(f"numpy=={numpy.__version__}\n")
         commands = pip_commands(target, prefs.torch_variant, prefs.install_text_packages, constraints)
         log_path = os.path.join(os.path.dirname(target), "install.log")
-        INSTALLER.start(commands, log_path, blocking=bpy.app.background)
-        if bpy.app.background:
-            refresh()
-            add_site_packages(package)
-            return {"FINISHED"} if INSTALLER.state == "done" else {"CANCELLED"}
-        bpy.app.timers.register(_redraw_preferences, first_interval=0.5)
-        add_site_packages_later(package)
-        return {"FINISHED"}
+        TASK.start("Installing dependencies", run_commands(commands), log_path,
+                   blocking=bpy.app.background)
+        when_done(lambda: add_site_packages(package))
+        return {"FINISHED"} if TASK.state != "failed" else {"CANCELLED"}
 
 
-def add_site_packages_later(package: str) -> None:
-    """Put the private site-packages on sys.path once the installation has finished."""
+def when_done(then) -> None:
+    """Call ``then()`` once TASK has succeeded (now in background mode, else from a timer
+    that also redraws the preferences while it runs)."""
     def poll():
-        if INSTALLER.running:
+        _redraw_preferences()
+        if TASK.running:
             return 0.5
-        if INSTALLER.state == "done":
-            add_site_packages(package)
+        refresh()
+        if TASK.state == "done":
+            then()
         return None
-    bpy.app.timers.register(poll, first_interval=0.5)
+    if bpy.app.background:
+        poll()
+    else:
+        bpy.app.timers.register(poll, first_interval=0.5)
 
 
 class DREAM3DVG_OT_refresh_dependencies(bpy.types.Operator):

@@ -15,10 +15,12 @@ until the worker is done.
 from __future__ import annotations
 
 import dataclasses
+import os
 import queue
 import threading
 import time
 import traceback
+from collections import deque
 from dataclasses import dataclass, field
 
 import bpy
@@ -28,6 +30,9 @@ from ..scene import read
 from . import dependencies
 
 _TICK_S = 0.1
+# A live snapshot rewrites every spline (a few ms for 128 paths); showing one at most every
+# half second keeps Blender responsive without making the preview feel stale.
+_LIVE_INTERVAL_S = 0.5
 _JOB: "Job | None" = None
 _TEXT_MODEL_KIND = "stable-diffusion"
 
@@ -54,35 +59,35 @@ class Inputs:
 
 # -- reading the scene (main thread) -------------------------------------------------------
 
+def resolve_text_model(prefs) -> str:
+    """Path of the text mode's diffusion model where the preferences say weights live;
+    raises ``core.weights.WeightsMissing`` (one message: what, where we looked, how to get it)."""
+    from ..core.weights import resolve_model
+
+    folder = prefs.weights_folder if (prefs and prefs.weights_source == "FOLDER") else ""
+    cache = prefs.hf_cache if (prefs and prefs.weights_source == "HF_CACHE") else ""
+    saved = os.environ.get("HF_HUB_CACHE")
+    if cache:  # core.weights reads the cache location from the environment at call time
+        os.environ["HF_HUB_CACHE"] = bpy.path.abspath(cache)
+    try:
+        return str(resolve_model(None, _TEXT_MODEL_KIND, weights_dir=bpy.path.abspath(folder) or None,
+                                 online_access=bpy.app.online_access))
+    finally:
+        if cache and saved is None:
+            os.environ.pop("HF_HUB_CACHE", None)
+        elif cache:
+            os.environ["HF_HUB_CACHE"] = saved
+
+
 def text_weights_problem(prefs) -> str | None:
-    """None when the text-mode model resolves locally, else the WeightsMissing message."""
+    """None when the text model resolves locally, else the WeightsMissing message."""
+    from ..core.weights import WeightsMissing
+
     try:
-        from ..core.weights import WeightsMissing, resolve_model
-    except ImportError as ex:
-        return f"Text prompts are unavailable: {ex}"
-    try:
-        resolve_text_model(prefs, resolve_model)
+        resolve_text_model(prefs)
     except WeightsMissing as ex:
         return str(ex)
     return None
-
-
-def resolve_text_model(prefs, resolve_model):
-    import os
-    folder = prefs.weights_folder if (prefs and prefs.weights_source == "FOLDER") else None
-    cache = prefs.hf_cache if (prefs and prefs.weights_source == "HF_CACHE") else ""
-    previous = os.environ.get("HF_HUB_CACHE")
-    if cache:
-        os.environ["HF_HUB_CACHE"] = bpy.path.abspath(cache)
-    try:
-        return resolve_model(None, _TEXT_MODEL_KIND, weights_dir=folder or None,
-                             online_access=bpy.app.online_access)
-    finally:
-        if cache:
-            if previous is None:
-                os.environ.pop("HF_HUB_CACHE", None)
-            else:
-                os.environ["HF_HUB_CACHE"] = previous
 
 
 def gather_inputs(context, settings, prefs) -> Inputs:
@@ -111,13 +116,13 @@ def gather_inputs(context, settings, prefs) -> Inputs:
     missing = dependencies.missing(dependencies.TEXT)
     if missing:
         raise InputError(dependencies.missing_message(missing))
-    from ..core.weights import WeightsMissing, resolve_model
+    from ..core.weights import WeightsMissing
     try:
-        path = resolve_text_model(prefs, resolve_model)
+        path = resolve_text_model(prefs)
     except WeightsMissing as ex:
         raise InputError(str(ex)) from None
     return dataclasses.replace(base, source_name="prompt", prompt=settings.prompt.strip(),
-                               negative_prompt=settings.negative_prompt, model_path=str(path))
+                               negative_prompt=settings.negative_prompt, model_path=path)
 
 
 def config_values(settings, device: str = "AUTO") -> dict:
@@ -190,8 +195,10 @@ class Job:
         self.matrix: np.ndarray | None = None
         self.artifact = None
         self.applied_step = -1
+        self._applied_at = -float("inf")
+        self._pending: dict | None = None  # newest snapshot not yet in the scene
         self.discard = False  # set when a file load leaves the result nowhere to go
-        self.tick_ms: list[float] = []
+        self.tick_ms: deque = deque(maxlen=2000)  # main-thread ms per tick, newest last
         self._thread: threading.Thread | None = None
 
     @property
@@ -247,8 +254,10 @@ class Job:
             self.step, self.total = int(latest.step), int(latest.total)
             self.losses = dict(latest.losses)
             self.elapsed_s, self.eta_s = float(latest.elapsed_s), float(latest.eta_s)
-            if not self.discard and final is None:  # the final result supersedes this snapshot
-                self._apply_snapshot(latest.art)
+            self._pending = latest.art
+        due = t0 - self._applied_at >= _LIVE_INTERVAL_S
+        if self._pending is not None and due and not self.discard and final is None:
+            self._apply_snapshot(self._pending)  # (the final result supersedes a snapshot)
         if final is not None:
             self._finish(*final)
         self.tick_ms.append(1000.0 * (time.perf_counter() - t0))
@@ -265,6 +274,8 @@ class Job:
     def _apply_snapshot(self, art: dict) -> None:
         write_live(self, art)
         self.applied_step = self.step
+        self._applied_at = time.perf_counter()
+        self._pending = None
 
     def _finish(self, kind: str, payload) -> None:
         if kind == "failed":
@@ -303,10 +314,11 @@ def write_final(job: Job, artifact) -> None:
     from ..scene import curves, points, store
     obj = curves.write_curves(job.result_name, artifact.art, job.matrix, scene=job.scene(),
                               options=job.options)
+    points_name = f"{job.result_name} gaussians"
     if artifact.gaussians is not None:
-        points.write_points(f"{job.result_name} gaussians", artifact.gaussians, job.matrix,
-                            scene=job.scene())
-    store.store_artifact(obj, artifact, options=job.options)
+        points.write_points(points_name, artifact.gaussians, job.matrix, scene=job.scene())
+    store.store_artifact(obj, artifact, options=dict(job.options, points_name=points_name,
+                                                     source_name=job.inputs.source_name))
 
 
 def current_job() -> "Job | None":

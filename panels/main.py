@@ -11,6 +11,7 @@ import time
 import bpy
 
 from ..operators import dependencies, generate
+from ..scene import points
 from .preferences import get_preferences
 
 _WRAP = 52
@@ -47,8 +48,8 @@ def _source_problem(context, settings, prefs) -> str | None:
         if obj is None or obj.type != "MESH":
             return "Select a mesh object, or pick one above"
     elif settings.source == "SPLAT":
-        if (settings.splat_object or context.active_object) is None:
-            return "Select a splat point cloud (File > Import > Gaussian Splat PLY)"
+        if not points.is_splat(settings.splat_object or context.active_object):
+            return "Select a splat point cloud (import one with Import PLY below)"
     else:
         if not settings.prompt.strip():
             return "Type a prompt"
@@ -59,12 +60,43 @@ def _source_problem(context, settings, prefs) -> str | None:
     return None
 
 
-class VIEW3D_PT_dream3dvg(bpy.types.Panel):
-    bl_idname = "VIEW3D_PT_dream3dvg"
-    bl_label = "Dream3DVG"
+def draw_progress(layout, job) -> None:
+    text = f"Step {job.step}/{job.total}" if job.state == "running" else "Preparing guidance"
+    if hasattr(layout, "progress"):  # Blender 4.0+
+        layout.progress(factor=job.progress, type="BAR", text=text)
+    else:
+        layout.label(text=f"{text} ({100 * job.progress:.0f}%)")
+    if job.losses:
+        losses = "  ".join(f"{k} {v:.4g}" for k, v in list(job.losses.items())[:3])
+        layout.label(text=losses, icon="GRAPH")
+    layout.label(text=f"Elapsed {_format_duration(job.elapsed_s)}, ETA {_format_duration(job.eta_s)}",
+                 icon="TIME")
+
+
+class _Sidebar:
+    """The sidebar tab every panel of the add-on lives in."""
+
     bl_space_type = "VIEW_3D"
     bl_region_type = "UI"
     bl_category = "Dream3DVG"
+
+
+class _SubPanel(_Sidebar):
+    bl_parent_id = "VIEW3D_PT_dream3dvg"
+
+
+def draw_props(layout, data, names):
+    """One property per row, label left of the value."""
+    col = layout.column()
+    col.use_property_split = True
+    for name in names:
+        col.prop(data, name)
+    return col
+
+
+class VIEW3D_PT_dream3dvg(_Sidebar, bpy.types.Panel):
+    bl_idname = "VIEW3D_PT_dream3dvg"
+    bl_label = "Dream3DVG"
 
     def draw(self, context):
         layout = self.layout
@@ -98,7 +130,7 @@ class VIEW3D_PT_dream3dvg(bpy.types.Panel):
             draw_message(layout.box(), problem)
 
         if running:
-            self._draw_progress(layout, job)
+            draw_progress(layout, job)
             layout.operator("dream3dvg.cancel", icon="CANCEL")
         else:
             row = layout.row()
@@ -108,38 +140,63 @@ class VIEW3D_PT_dream3dvg(bpy.types.Panel):
             if settings.status:
                 draw_message(layout, settings.status, icon="INFO")
 
-    @staticmethod
-    def _draw_progress(layout, job) -> None:
-        text = f"Step {job.step}/{job.total}" if job.state == "running" else "Preparing guidance"
-        if hasattr(layout, "progress"):  # Blender 4.0+
-            layout.progress(factor=job.progress, type="BAR", text=text)
-        else:
-            layout.label(text=f"{text} ({100 * job.progress:.0f}%)")
-        if job.losses:
-            losses = "  ".join(f"{k} {v:.4g}" for k, v in list(job.losses.items())[:3])
-            layout.label(text=losses, icon="GRAPH")
-        layout.label(text=f"Elapsed {_format_duration(job.elapsed_s)}, ETA {_format_duration(job.eta_s)}",
-                     icon="TIME")
 
+class VIEW3D_PT_dream3dvg_visibility(_SubPanel, bpy.types.Panel):
+    """Defaults a new result starts with (each result keeps its own copy)."""
 
-class VIEW3D_PT_dream3dvg_visibility(bpy.types.Panel):
     bl_idname = "VIEW3D_PT_dream3dvg_visibility"
     bl_label = "Visibility"
-    bl_space_type = "VIEW_3D"
-    bl_region_type = "UI"
-    bl_category = "Dream3DVG"
-    bl_parent_id = "VIEW3D_PT_dream3dvg"
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
-        settings = context.scene.dream3dvg
-        col = self.layout.column()
-        col.use_property_split = True
-        col.prop(settings, "tau_alpha")
-        col.prop(settings, "vote_a")
-        col.prop(settings, "hidden_opacity")
-        col.prop(settings, "split_segments")
-        col.prop(settings, "driver_enabled")
+        draw_props(self.layout, context.scene.dream3dvg,
+                   ("tau_alpha", "vote_a", "hidden_opacity", "split_segments", "driver_enabled"))
 
 
-CLASSES = (VIEW3D_PT_dream3dvg, VIEW3D_PT_dream3dvg_visibility)
+def _result_of(context):
+    """The active object's result curve object (the object itself, or its fill's parent)."""
+    obj = context.active_object
+    settings = getattr(obj, "dream3dvg", None) if obj is not None else None
+    if settings is None or settings.role == "NONE":
+        return None
+    if settings.role in ("FILL", "SPLIT") and obj.parent is not None:
+        return obj.parent
+    return obj if settings.is_result else None
+
+
+class VIEW3D_PT_dream3dvg_result(_SubPanel, bpy.types.Panel):
+    """The selected result's own visibility settings (kept with the object in the .blend)."""
+
+    bl_idname = "VIEW3D_PT_dream3dvg_result"
+    bl_label = "Selected Result"
+
+    @classmethod
+    def poll(cls, context):
+        return _result_of(context) is not None
+
+    def draw(self, context):
+        obj = _result_of(context)
+        settings = obj.dream3dvg
+        self.layout.label(text=obj.name, icon="CURVE_DATA")
+        col = draw_props(self.layout, settings, ("driver_enabled", "follow_viewport", "hidden_opacity",
+                                                 "split_segments", "tau_alpha", "samples", "occluder"))
+        if settings.baked:
+            col.label(text="Visibility is baked to keyframes", icon="KEYFRAME")
+
+
+class VIEW3D_PT_dream3dvg_export(_SubPanel, bpy.types.Panel):
+    bl_idname = "VIEW3D_PT_dream3dvg_export"
+    bl_label = "Export"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        col = self.layout.column(align=True)
+        col.operator("dream3dvg.export_svg", icon="EXPORT")
+        col.operator("dream3dvg.bake_visibility", icon="KEYFRAME")
+        col.separator()
+        col.operator("dream3dvg.import_ply", icon="IMPORT")
+        col.operator("dream3dvg.export_ply", icon="EXPORT")
+
+
+CLASSES = (VIEW3D_PT_dream3dvg, VIEW3D_PT_dream3dvg_visibility, VIEW3D_PT_dream3dvg_result,
+           VIEW3D_PT_dream3dvg_export)

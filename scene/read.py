@@ -2,14 +2,14 @@
 
 World space throughout (Blender's: right-handed, Z up, metres). Nothing here keeps a
 reference to Blender data, so the results can go to a worker thread. The module imports
-only numpy at load time (torch and trimesh lazily), so the add-on registers without them.
+only numpy at load time (torch lazily), so the add-on registers without them.
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["MeshError", "mesh_arrays", "read_mesh", "read_splat", "cursor_location",
-           "camera_from_object", "SPLAT_ATTRIBUTES"]
+__all__ = ["MeshError", "mesh_arrays", "read_splat", "cursor_location",
+           "camera_from_object"]
 
 
 class MeshError(ValueError):
@@ -45,52 +45,15 @@ def mesh_arrays(obj, depsgraph) -> tuple[np.ndarray, np.ndarray]:
     return vertices, tris.reshape(-1, 3).astype(np.int64)
 
 
-def read_mesh(obj, depsgraph):
-    """``trimesh.Trimesh`` of the evaluated mesh in world space (vertex order kept)."""
-    import trimesh  # optional dependency: imported only when a mesh is really read
-
-    vertices, faces = mesh_arrays(obj, depsgraph)
-    return trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
-
-
-# Point attribute -> (Gaussians field, components): the layout scene/points.py writes.
-SPLAT_ATTRIBUTES = {
-    "log_scale": ("log_scales", 3),
-    "rotation": ("quats", 4),
-    "opacity_logit": ("opacity_logits", 1),
-    "sh_dc": ("sh_dc", 3),
-}
-
-
 def read_splat(obj) -> dict:
-    """The Gaussians of a splat point-cloud object as ``Gaussians.to_numpy()`` arrays, means
-    in world space (scales follow the object's uniform scale; rotation ignores the object's
-    rotation unless it is identity, so apply transforms for rotated splats)."""
-    if obj is None or obj.type != "MESH":
-        raise MeshError(f"{getattr(obj, 'name', obj)!r} is not a splat point-cloud object")
-    mesh = obj.data
-    n = len(mesh.vertices)
-    if n == 0:
-        raise MeshError(f"splat object {obj.name!r} has no points")
-    absent = [name for name in SPLAT_ATTRIBUTES if name not in mesh.attributes]
-    if absent:
-        raise MeshError(f"object {obj.name!r} is not a splat: no attribute(s) {', '.join(absent)} "
-                        "(import a PLY with Dream3DVG > Import PLY)")
-    co = np.empty(n * 3, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    out = {"means": _world(obj.matrix_world, co.reshape(-1, 3).astype(np.float64)).astype(np.float32)}
-    for name, (field, width) in SPLAT_ATTRIBUTES.items():
-        attr = mesh.attributes[name]
-        key = "vector" if attr.data_type in {"FLOAT_VECTOR", "FLOAT_COLOR", "QUATERNION"} else "value"
-        if attr.data_type == "FLOAT_COLOR":
-            key = "color"
-        values = np.empty(n * width, dtype=np.float32)
-        attr.data.foreach_get(key, values)
-        out[field] = values.reshape(n, width) if width > 1 else values
-    scale = float(np.cbrt(abs(np.linalg.det(np.array(obj.matrix_world, dtype=np.float64)[:3, :3]))))
-    if scale > 0:
-        out["log_scales"] = (out["log_scales"] + np.log(scale)).astype(np.float32)
-    return out
+    """The Gaussians of a splat point-cloud object (scene.points layout) as
+    ``Gaussians.to_numpy()`` arrays carried into world space by the object's transform."""
+    from .points import PointsError, read_points
+
+    try:
+        return read_points(obj, world=True)
+    except PointsError as ex:
+        raise MeshError(str(ex)) from None
 
 
 def cursor_location(scene) -> np.ndarray:

@@ -21,10 +21,11 @@ import numpy as np
 from scipy import ndimage
 
 from ..camera import Camera
-from .raycast import Hits, camera_rays, raycast
+from .raycast import Hits, camera_rays, caster_for, raycast
 
 __all__ = [
-    "silhouette_lines", "crease_cosines", "crease_lines", "mark_nearer", "luminance_lines", "reference_lines", "hits_from_depth",
+    "silhouette_lines", "crease_map", "crease_map_central", "crease_lines", "mark_nearer",
+    "luminance_lines", "reference_lines", "hits_from_depth", "smooth_depth", "drop_specks",
     "ink", "DEPTH_TOL",
 ]
 
@@ -64,41 +65,89 @@ def _plane_error(eye: np.ndarray, i, j) -> np.ndarray:
     return np.where(np.isfinite(err) & (pred > 0), err, np.inf)
 
 
-def silhouette_lines(hits: Hits, eye, depth_tol: float = DEPTH_TOL) -> np.ndarray:
-    """(H, W) bool: outlines against the background and occluding contours."""
+def silhouette_lines(hits: Hits, eye, depth_tol: float = DEPTH_TOL, connected=None) -> np.ndarray:
+    """(H, W) bool: outlines against the background and occluding contours.
+
+    ``connected(face_a, face_b) -> bool array`` (e.g. ``MeshCaster.connected``) may say
+    which hit faces are joined on the mesh: such pairs are never a discontinuity, however
+    steeply the surface turns away (a crease next to a face seen edge-on).
+    """
     eye = np.asarray(eye, dtype=np.float64)
     mask = hits.mask
     edges = []
-    for (ma, mb), (pa, pb), (na, nb), (ra, rb), (da, db) in zip(
+    for (ma, mb), (pa, pb), (na, nb), (ra, rb), (da, db), (fa, fb) in zip(
             _pairs(mask), _pairs(hits.points), _pairs(hits.normal), _pairs(hits.rays),
-            _pairs(hits.depth)):
+            _pairs(hits.depth), _pairs(hits.face)):
         both = ma & mb
         err = np.minimum(_plane_error(eye, (pa, na), (rb, db)),
                          _plane_error(eye, (pb, nb), (ra, da)))
-        edges.append((ma != mb) | (both & (err > depth_tol)))
+        jump = both & (err > depth_tol)
+        if connected is not None and jump.any():
+            jump[jump] = ~connected(fa[jump], fb[jump])
+        edges.append((ma != mb) | jump)
     return mark_nearer(edges[0], edges[1], hits.depth, mask)
 
 
-def crease_cosines(hits: Hits) -> tuple[np.ndarray, np.ndarray]:
-    """Cosines of the normal turn across horizontal (H, W-1) and vertical (H-1, W) pairs.
+def _facing(hits: Hits) -> np.ndarray:
+    """Normals turned to face the viewer, so flipped faces of a badly wound mesh do not read
+    as creases."""
+    return np.where((np.einsum("...k,...k", hits.normal, hits.rays) > 0)[..., None],
+                    -hits.normal, hits.normal)
 
-    Normals are first turned to face the viewer, so flipped faces of a badly wound mesh do
-    not read as creases; pairs with a miss get cosine 1 (no crease).
+
+def crease_map(hits: Hits) -> np.ndarray:
+    """(H, W) cosine of the sharpest normal turn drawn on each pixel (1 = none).
+
+    A pixel carries the turn to each 4-neighbour it is nearer than (the nearer-pixel rule),
+    so ``crease_map(hits) < cos(angle)`` are the crease lines at any angle.
     """
-    facing = np.where((np.einsum("...k,...k", hits.normal, hits.rays) > 0)[..., None],
-                      -hits.normal, hits.normal)
-    return tuple(np.where(ma & mb, np.einsum("...k,...k", na, nb), 1.0)
-                 for (ma, mb), (na, nb) in zip(_pairs(hits.mask), _pairs(facing)))
+    facing = _facing(hits)
+    far = np.where(hits.mask, hits.depth, np.inf)
+    out = np.ones(hits.mask.shape)
+    for axis in (1, 0):
+        a = [slice(None)] * 2
+        b = [slice(None)] * 2
+        a[axis], b[axis] = slice(None, -1), slice(1, None)
+        a, b = tuple(a), tuple(b)
+        cos = np.where(hits.mask[a] & hits.mask[b], np.einsum("...k,...k", facing[a], facing[b]), 1.0)
+        out[a] = np.minimum(out[a], np.where(far[a] <= far[b], cos, 1.0))
+        out[b] = np.minimum(out[b], np.where(far[b] < far[a], cos, 1.0))
+    return out
 
 
-def crease_lines(hits: Hits, crease_angle: float = 30.0, cosines=None) -> np.ndarray:
-    """(H, W) bool: pixels where the surface normal turns by more than ``crease_angle`` deg.
+def crease_map_central(hits: Hits) -> np.ndarray:
+    """(H, W) like ``crease_map`` for normals estimated from depth: the turn between the two
+    neighbours on either side of a pixel (x-1 vs x+1, y-1 vs y+1).
 
-    ``cosines`` may pass precomputed ``crease_cosines(hits)`` to threshold at many angles.
+    Depth-derived normals change over two pixels at a crease, so adjacent pixels see only
+    part of the turn; the neighbours on both sides see all of it, and the line stays 1 px.
     """
-    cos_h, cos_v = crease_cosines(hits) if cosines is None else cosines
-    cos_max = math.cos(math.radians(crease_angle))
-    return mark_nearer(cos_h < cos_max, cos_v < cos_max, hits.depth, hits.mask)
+    facing = _facing(hits)
+    out = np.ones(hits.mask.shape)
+    for axis in (1, 0):
+        c, a, b = [slice(None)] * 2, [slice(None)] * 2, [slice(None)] * 2
+        c[axis], a[axis], b[axis] = slice(1, -1), slice(None, -2), slice(2, None)
+        c, a, b = tuple(c), tuple(a), tuple(b)
+        valid = hits.mask[c] & hits.mask[a] & hits.mask[b]
+        cos = np.where(valid, np.einsum("...k,...k", facing[a], facing[b]), 1.0)
+        out[c] = np.minimum(out[c], cos)
+    return out
+
+
+def crease_lines(hits: Hits, crease_angle: float = 30.0) -> np.ndarray:
+    """(H, W) bool: pixels where the surface normal turns by more than ``crease_angle`` deg."""
+    return crease_map(hits) < math.cos(math.radians(crease_angle))
+
+
+def drop_specks(lines: np.ndarray, min_size: int) -> np.ndarray:
+    """``lines`` without 8-connected pieces of fewer than ``min_size`` pixels (noise)."""
+    labels, count = ndimage.label(lines, structure=np.ones((3, 3)))
+    if count == 0:
+        return lines
+    sizes = np.bincount(labels.ravel())
+    keep = sizes >= min_size
+    keep[0] = False
+    return keep[labels]
 
 
 def luminance_lines(rgb: np.ndarray, threshold: float = 0.1) -> np.ndarray:
@@ -135,8 +184,24 @@ def reference_lines(mesh, camera: Camera, crease_angle: float = 30.0,
 
     This is the reference line drawing the metrics compare against.
     """
-    hits = raycast(mesh, camera)
-    return silhouette_lines(hits, camera.eye, depth_tol) | crease_lines(hits, crease_angle)
+    caster = caster_for(mesh)
+    hits = raycast(caster, camera)
+    return (silhouette_lines(hits, camera.eye, depth_tol, caster.connected)
+            | crease_lines(hits, crease_angle))
+
+
+def smooth_depth(depth: np.ndarray, mask: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian-smoothed depth over the ``mask`` only (normalised convolution), 0 elsewhere.
+
+    Splat depth carries pixel-scale bumps (each Gaussian adds its own mean's depth) that
+    would otherwise read as creases. Depth jumps are blurred too, but by well under
+    ``depth_tol`` of their size only next to the jump.
+    """
+    if sigma <= 0:
+        return np.where(mask, depth, 0.0)
+    weight = ndimage.gaussian_filter(mask.astype(np.float64), sigma, mode="constant")
+    total = ndimage.gaussian_filter(np.where(mask, depth, 0.0), sigma, mode="constant")
+    return np.where(mask, total / np.maximum(weight, 1e-12), 0.0)
 
 
 def hits_from_depth(depth: np.ndarray, mask: np.ndarray, camera: Camera) -> Hits:

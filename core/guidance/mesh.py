@@ -13,7 +13,7 @@ import trimesh
 
 from ..camera import Camera
 from .base import fit_unit_sphere
-from .lines import DEPTH_TOL, crease_cosines, luminance_lines, silhouette_lines
+from .lines import DEPTH_TOL, crease_map, luminance_lines, silhouette_lines
 from .raycast import Hits, MeshCaster, check_mesh, raycast
 from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, palette, sample_seed
 
@@ -108,8 +108,8 @@ class MeshGuidance(BufferedGuidance):
             detail = luminance_lines(flat) & hits.mask
         return ViewBuffers(
             depth=hits.depth.astype(np.float32), mask=hits.mask,
-            silhouette=silhouette_lines(hits, camera.eye, self.depth_tol),
-            crease_cos=tuple(c.astype(np.float32) for c in crease_cosines(hits)),
+            silhouette=silhouette_lines(hits, camera.eye, self.depth_tol, self._caster.connected),
+            crease_cos=crease_map(hits).astype(np.float32),
             color=color, detail=detail)
 
     def initial_points(self, n: int, generator: torch.Generator) -> np.ndarray:

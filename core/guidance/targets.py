@@ -28,7 +28,7 @@ from scipy.cluster.vq import kmeans2
 
 from ..camera import Camera
 from .base import Guidance
-from .lines import ink, mark_nearer
+from .lines import ink
 
 __all__ = ["BufferedGuidance", "CoarseToFine", "ViewBuffers", "ViewCache", "sketch_target", "icon_target",
            "check_progress", "check_cameras", "check_count", "sample_seed",
@@ -82,8 +82,8 @@ class ViewBuffers:
     """What one view's targets are made from (compact enough to cache).
 
     ``depth`` (H, W) float32 viewing-axis depth (0 off the object), ``mask`` (H, W) bool,
-    ``silhouette`` (H, W) bool 1-px outline and occluding contours, ``crease_cos`` the
-    normal-turn cosines of horizontal (H, W-1) and vertical (H-1, W) pixel pairs,
+    ``silhouette`` (H, W) bool 1-px outline and occluding contours, ``crease_cos`` (H, W)
+    float32 cosine of the sharpest normal turn drawn on each pixel (``lines.crease_map``),
     ``color`` (H, W, 3) float32 object colour composited on white (or None), ``detail``
     (H, W) bool luminance edges (or None), ``alpha`` (H, W) float32 soft coverage (None:
     ``mask`` is the coverage).
@@ -92,7 +92,7 @@ class ViewBuffers:
     depth: np.ndarray
     mask: np.ndarray
     silhouette: np.ndarray
-    crease_cos: tuple
+    crease_cos: np.ndarray
     color: np.ndarray | None = None
     detail: np.ndarray | None = None
     alpha: np.ndarray | None = None
@@ -167,9 +167,7 @@ def sketch_target(buf: ViewBuffers, progress: float, crease_angle: float,
     lines = buf.silhouette.copy()
     angle = schedule.crease_threshold(progress, crease_angle)
     if angle is not None:
-        cos_max = np.cos(np.radians(angle))
-        cos_h, cos_v = buf.crease_cos
-        lines |= mark_nearer(cos_h < cos_max, cos_v < cos_max, buf.depth, buf.mask)
+        lines |= buf.crease_cos < np.cos(np.radians(angle))
         if buf.detail is not None:
             lines |= buf.detail
     coverage = ink(lines, schedule.line_width(progress, width), schedule.line_sigma(progress, width))
@@ -181,11 +179,11 @@ def icon_target(buf: ViewBuffers, progress: float, schedule: CoarseToFine) -> np
     if buf.color is None:
         raise ValueError("these view buffers hold no colour image")
     sigma = schedule.icon_sigma(progress, buf.mask.shape[1])
-    img = buf.color.astype(np.float64)
+    # Blur the darkness against the white page, so the page stays exactly white.
+    dark = 1.0 - buf.color.astype(np.float64)
     if sigma > 0:
-        # Blur against the white page: cval 1 keeps the border from darkening.
-        img = ndimage.gaussian_filter(img, (sigma, sigma, 0), mode="constant", cval=1.0)
-    return np.clip(img, 0.0, 1.0)
+        dark = ndimage.gaussian_filter(dark, (sigma, sigma, 0), mode="constant")
+    return np.clip(1.0 - dark, 0.0, 1.0)
 
 
 def palette(colors: np.ndarray, weights: np.ndarray, k: int) -> np.ndarray:

@@ -29,6 +29,7 @@ camera on -Y, Blender's Front view).
 """
 from __future__ import annotations
 
+import copy
 import logging
 import math
 import time
@@ -45,7 +46,8 @@ from ..camera import Camera
 from . import diffusion as dm
 from .base import Guidance, fit_unit_sphere
 
-__all__ = ["TextGuidance", "DiffusionModels", "STYLE_SUFFIX", "DEFAULT_MODEL", "load_diffusion"]
+__all__ = ["TextGuidance", "DiffusionModels", "STYLE_SUFFIX", "DEFAULT_MODEL", "load_diffusion",
+           "random_models", "save_models", "byte_level_tokenizer"]
 
 log = logging.getLogger(__name__)
 
@@ -144,8 +146,8 @@ def _tv(x: torch.Tensor) -> torch.Tensor:
 class TextGuidance(Guidance):
     """Stable Diffusion ISM guidance that owns and optimises 3D Gaussians (see module doc).
 
-    ``init``: "sphere" (default) or "ellipsoid" (random points in a ball / an ellipsoid of
-    radii ``init_radii``), "shap-e" (diffusers ShapEPipeline from the prompt; needs its
+    ``init``: "sphere" (default) or "ellipsoid" (random points in a ball of ``init_radius`` /
+    an ellipsoid of semi-axes ``init_radii`` along x, y, z), "shap-e" (diffusers ShapEPipeline from the prompt; needs its
     weights), a ``trimesh.Trimesh`` or a ``core.gaussians.Gaussians`` (normalised into the
     unit sphere; ``.transform`` maps back). ``mode``: "joint" (both branches every step) or
     "sequential" (``pretrain(pretrain_steps)`` runs first, then the Gaussians stay fixed).
@@ -159,7 +161,7 @@ class TextGuidance(Guidance):
                  mode: str = "joint", resolution: int | None = None, guidance_scale: float = 7.5,
                  l0: float = 1.0, l1: float = 7.5, delta_t: int = 80, inversion_stride: int = 200,
                  style_suffix: bool = True, bg_augment: float = 0.5, n_gaussians: int = 4096,
-                 init_radii=(0.5, 0.5, 0.5), front_azimuth_deg: float = -90.0, lambda_tv: float = 1.0,
+                 init_radius: float = 0.5, init_radii=(0.4, 0.4, 0.6), front_azimuth_deg: float = -90.0, lambda_tv: float = 1.0,
                  lambda_scale: float = 1.0, densify_every: int = 100, densify_until: float = 0.75,
                  densify_grad: float = 7.5e-4, prune_opacity: float = 0.005, opacity_reset_every: int = 300,
                  pretrain_steps: int = 1000, seed: int = 0, dtype: torch.dtype | None = None,
@@ -211,7 +213,7 @@ class TextGuidance(Guidance):
         self._encode_prompts()
 
         self.transform = np.eye(4)
-        self._gaussians = self._initial_gaussians(init, int(n_gaussians), init_radii, weights_dir, online_access)
+        self._gaussians = self._initial_gaussians(init, int(n_gaussians), init_radius, init_radii, weights_dir, online_access)
         self._build_optimizer()
 
     # -- prompts ------------------------------------------------------------------------------
@@ -240,12 +242,12 @@ class TextGuidance(Guidance):
         return torch.einsum("bv,vld->bld", w, table)
 
     # -- Gaussians ----------------------------------------------------------------------------
-    def _initial_gaussians(self, init, n, radii, weights_dir, online_access):
+    def _initial_gaussians(self, init, n, radius, radii, weights_dir, online_access):
         from .. import gaussians as gs
         if isinstance(init, gs.Gaussians):
             return self._normalised_gaussians(init)
         if isinstance(init, str) and init in ("sphere", "ellipsoid"):
-            r = np.asarray(radii if init == "ellipsoid" else (radii[0],) * 3, dtype=np.float64)
+            r = np.asarray(radii if init == "ellipsoid" else (radius,) * 3, dtype=np.float64)
             return self._random_gaussians(n, r)
         if isinstance(init, str) and init == "shap-e":
             init = self._shap_e_mesh(weights_dir, online_access)
@@ -399,7 +401,7 @@ class TextGuidance(Guidance):
             scale = self._gaussians.scales().mean()
             total = ism + self.lambda_tv * tv + self.lambda_scale * scale
             self._optimise(total, outs, progress)
-            losses = {"ism": float(ism) / b, "tv": float(tv), "scale": float(scale)}
+            losses = {"ism": float(ism.detach()) / b, "tv": float(tv.detach()), "scale": float(scale.detach())}
         self.last_step = {"t": t, "s": pts.s, "unet_calls": pts.calls + 1, **losses}
         if not want_targets:
             return None
@@ -465,7 +467,7 @@ class TextGuidance(Guidance):
         if len(sizes) != 1:
             raise ValueError(f"all cameras of a batch must share one image size, got {sorted(sizes)}")
         if self.mode == "sequential" and not self.pretrained:
-            self.pretrain()
+            self.pretrain(batch=len(cameras))
         optimise = self.mode == "joint"
         chunks = [cameras[i:i + self.max_batch] for i in range(0, len(cameras), self.max_batch)]
         imgs = self._timed(lambda: torch.cat([self._step(c, progress, optimise, True) for c in chunks]))
@@ -479,7 +481,9 @@ class TextGuidance(Guidance):
 
     # -- checkpoints --------------------------------------------------------------------------
     def state_dict(self) -> dict:
-        return {"gaussians": self._gaussians.to_numpy(), "optimizer": self.optimizer.state_dict(),
+        # Deep copies: torch's optimiser state dicts alias the live moment tensors, and a
+        # loaded copy would keep aliasing them (two guidances stepping the same buffers).
+        return {"gaussians": self._gaussians.to_numpy(), "optimizer": copy.deepcopy(self.optimizer.state_dict()),
                 "step_count": self.step_count, "pretrained": self.pretrained,
                 "transform": self.transform.copy(), "generator": self.generator.get_state()}
 
@@ -490,10 +494,72 @@ class TextGuidance(Guidance):
             raise ValueError(f"TextGuidance state lacks {sorted(missing)}")
         self._gaussians = gs.Gaussians.from_numpy(state["gaussians"], device=self.device)
         self._build_optimizer()
-        self.optimizer.load_state_dict(state["optimizer"])
+        self.optimizer.load_state_dict(copy.deepcopy(state["optimizer"]))
         self.step_count = int(state.get("step_count", 0))
         self.pretrained = bool(state.get("pretrained", False))
         if "transform" in state:
             self.transform = np.asarray(state["transform"], dtype=np.float64)
         if "generator" in state:
             self.generator.set_state(state["generator"])
+
+
+# -- random-weight models (tests and benchmarks: an architecture's shapes and speed) --------
+
+def _byte_chars() -> list[str]:
+    """CLIP's (GPT-2's) byte -> printable unicode table, so any text tokenises."""
+    keep = [*range(ord("!"), ord("~") + 1), *range(ord("¡"), ord("¬") + 1), *range(ord("®"), ord("ÿ") + 1)]
+    extra = [b for b in range(256) if b not in keep]
+    return [chr(c) for c in keep] + [chr(256 + i) for i in range(len(extra))]
+
+
+def byte_level_tokenizer(folder, merges=("t h", "th e</w>", "c a", "ca t</w>")):
+    """A CLIPTokenizer whose vocabulary is the 256 byte symbols (+ end-of-word forms), a few
+    merges and the two special tokens: written to ``folder`` (vocab.json, merges.txt)."""
+    import json
+    from transformers import CLIPTokenizer
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    chars = _byte_chars()
+    vocab = {c: i for i, c in enumerate(chars + [c + "</w>" for c in chars])}
+    for m in merges:
+        vocab.setdefault(m.replace(" ", ""), len(vocab))
+    for special in ("<|startoftext|>", "<|endoftext|>"):
+        vocab[special] = len(vocab)
+    (folder / "vocab.json").write_text(json.dumps(vocab), encoding="utf-8")
+    (folder / "merges.txt").write_text("#version: 0.2\n" + "\n".join(merges) + "\n", encoding="utf-8")
+    return CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=77)
+
+
+def random_models(unet_config: dict, vae_config: dict, text_config: dict, tokenizer_dir,
+                  device="cpu", dtype=torch.float32, seed: int = 0) -> DiffusionModels:
+    """:class:`DiffusionModels` of the given architecture with random weights and SD's
+    scaled-linear DDIM schedule; the text config's vocabulary must cover the byte tokenizer."""
+    from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
+    from transformers import CLIPTextConfig, CLIPTextModel
+    torch.manual_seed(seed)
+    tok = byte_level_tokenizer(tokenizer_dir)
+    ids = {"bos_token_id": tok.bos_token_id, "eos_token_id": tok.eos_token_id, "pad_token_id": tok.pad_token_id}
+    text_config = {"vocab_size": max(len(tok), text_config.get("vocab_size", 0)), **text_config, **ids}
+    dev = torch.device(device)
+    with dev:  # build in place: the SD 2.1 UNet is 865M parameters
+        unet, vae = UNet2DConditionModel(**unet_config), AutoencoderKL(**vae_config)
+        text = CLIPTextModel(CLIPTextConfig(**text_config))
+    scheduler = DDIMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012,
+                              clip_sample=False, set_alpha_to_one=False)
+    for m in (unet, vae, text):
+        m.to(dev, dtype).eval().requires_grad_(False)
+    return DiffusionModels(unet, vae, text, tok, scheduler, dev, dtype)
+
+
+def save_models(models: DiffusionModels, folder) -> Path:
+    """Write ``models`` in the diffusers folder layout (what ``load_diffusion`` reads)."""
+    import json
+    folder = Path(folder)
+    for name in ("unet", "vae", "text_encoder", "tokenizer", "scheduler"):
+        getattr(models, name).save_pretrained(folder / name)
+    (folder / "model_index.json").write_text(json.dumps({
+        "_class_name": "StableDiffusionPipeline", "unet": ["diffusers", "UNet2DConditionModel"],
+        "vae": ["diffusers", "AutoencoderKL"], "text_encoder": ["transformers", "CLIPTextModel"],
+        "tokenizer": ["transformers", "CLIPTokenizer"], "scheduler": ["diffusers", "DDIMScheduler"],
+        "safety_checker": [None, None], "feature_extractor": [None, None]}), encoding="utf-8")
+    return folder

@@ -76,20 +76,33 @@ def test_single_gaussian_matches_closed_form():
     assert np.abs(moments - c * cov2).max() < 0.01 * np.abs(cov2).max()
     assert mass == pytest.approx(opacity * 2 * math.pi * math.sqrt(np.linalg.det(cov2))
                                  * (1 - math.exp(-u)), rel=0.01)
-    # Colour over the background, depth = the mean's camera depth wherever alpha > 0.
+    # Colour over the background.
     bg = np.array([0.0, 0.5, 1.0])[:, None, None]
     assert np.allclose(out["rgb"].numpy(), rgb[:, None, None] * alpha + bg * (1 - alpha), atol=1e-9)
+    # Depth: 'mean' mode gives the centre's camera depth wherever alpha > 0; 'surface' mode
+    # the depth of the density maximum along each pixel's ray (exact for the 3D Gaussian:
+    # t = d^T S^-1 (mu - o) / d^T S^-1 d with d scaled to unit camera depth).
     z = (cam.view_matrix_cv() @ np.append(mean[0], 1.0))[2]
-    assert np.allclose(out["depth"].numpy()[alpha > 1e-3], z, rtol=1e-9)
-    assert np.all(out["depth"].numpy()[alpha == 0] == 0)
+    flat = render(g, cam, depth_mode="mean")["depth"].numpy()
+    assert np.allclose(flat[alpha > 1e-3], z, rtol=1e-9)
+    assert np.all(flat[alpha == 0] == 0) and np.all(out["depth"].numpy()[alpha == 0] == 0)
+    rays = _pixel_rays(cam)
+    prec = np.linalg.inv(sigma3)
+    t = (rays @ prec @ (mean[0] - cam.eye)) / np.einsum("hwi,ij,hwj->hw", rays, prec, rays)
+    sel = alpha > 0.05
+    depth_extent = 3 * math.sqrt(cam.view_matrix_cv()[2, :3] @ sigma3 @ cam.view_matrix_cv()[2, :3])
+    assert np.abs(out["depth"].numpy()[sel] - t[sel]).max() < 0.05 * depth_extent
+    assert np.abs(t[sel] - z).max() > 0.3 * depth_extent  # the surface depth does vary
 
 
 # -- depth of Gaussians on analytic surfaces ---------------------------------------------------
 
 def _disc_rotations(normals):
-    """Rotations taking local z to each normal (scipy)."""
-    return Rotation.concatenate([Rotation.align_vectors([nv], [[0.0, 0.0, 1.0]])[0]
-                                 for nv in normals])
+    """Rotations (scipy) whose local z is each unit normal."""
+    helper = np.where(np.abs(normals[:, 2:]) < 0.9, [[0.0, 0.0, 1.0]], [[1.0, 0.0, 0.0]])
+    x = np.cross(helper, normals)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    return Rotation.from_matrix(np.stack([x, np.cross(normals, x), normals], 2))
 
 
 def _fibonacci_sphere(n, radius):
@@ -118,7 +131,7 @@ def _check_depth(g, hit_depth_fn, min_views=16):
 
 
 def test_depth_of_gaussians_on_a_sphere():
-    radius, n = 1.0, 6000
+    radius, n = 0.8, 6000
     pts, normals = _fibonacci_sphere(n, radius)
     sigma = 1.0 * math.sqrt(4 * math.pi * radius ** 2 / n)
     g = _gaussians(pts, np.tile([sigma, sigma, 0.05 * sigma], (n, 1)), _disc_rotations(normals),
@@ -132,17 +145,21 @@ def test_depth_of_gaussians_on_a_sphere():
         c = o @ o - radius ** 2
         disc = b * b - 4 * a * c
         with np.errstate(invalid="ignore"):
-            return np.where(disc > 0, (-b - np.sqrt(disc)) / (2 * a), np.nan)
+            t = (-b - np.sqrt(disc)) / (2 * a)
+        # Leave out the grazing rim (ray more than 66 deg off the normal), where one pixel
+        # spans a large depth range and any splat's depth is a mixture.
+        cos = np.abs(np.einsum("hwi,hwi->hw", (o + t[..., None] * d) / radius, d)) / np.sqrt(a)
+        return np.where((disc > 0) & (cos > 0.4), t, np.nan)
 
     _check_depth(g, sphere_depth)
 
 
 def test_depth_of_gaussians_on_a_plane():
     # A tilted square patch; its normal is chosen so that no test view sees it edge-on.
-    normal = np.array([0.35, 0.55, 0.76])
+    normal = np.array([0.92, 0.38, 0.0])
     normal /= np.linalg.norm(normal)
     cos = [abs(normal @ (cam.eye / np.linalg.norm(cam.eye))) for cam in sixteen_views(8, 8)]
-    assert min(cos) > 0.15
+    assert min(cos) > 0.3
     t1 = np.cross(normal, [1.0, 0.0, 0.0])
     t1 /= np.linalg.norm(t1)
     t2 = np.cross(normal, t1)

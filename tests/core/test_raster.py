@@ -131,11 +131,18 @@ def test_paths_crossing_or_behind_the_camera_stay_finite():
     behind_only = render(VectorArt(through.detach()[1:], "sketch"), cam)
     assert torch.all(behind_only == 1.0)
     # a loop around the camera: the clipped fill is closed along the near plane
-    loop = torch.tensor(square_loop(2.0, y=-1.0)[None] * [1, 1, 1], requires_grad=True)
+    flat = square_loop(2.0)  # x-z square; turned into the x-y plane around the camera
+    loop = torch.tensor(np.stack([flat[:, 0], flat[:, 2] - 1.0, np.full(12, 0.1)], -1)[None], requires_grad=True)
     img = render(VectorArt(loop, "icon"), cam)
     img.sum().backward()
     assert torch.isfinite(img).all() and torch.isfinite(loop.grad).all()
     assert loop.grad.abs().max() < 1e6
+    assert coverage(img).sum() > 10.0  # the part in front is filled
+    # nothing in view: the image is the background, and still differentiable (zero gradient)
+    gone = torch.tensor(line(-0.5, 0.5, y=-3.0)[None], requires_grad=True)
+    img = render(VectorArt(gone, "sketch"), cam)
+    img.sum().backward()
+    assert torch.all(img == 1.0) and torch.all(gone.grad == 0)
 
 
 def test_gradcheck_points_colours_opacity():

@@ -1,6 +1,5 @@
 """TextGuidance on tiny random-weight SD models saved in the real diffusers layout and loaded
 through core.weights, the loader users hit."""
-import json
 import socket
 import warnings
 
@@ -11,71 +10,38 @@ import torch
 from core import weights as W
 from core.camera import orbit_camera
 from core.guidance import diffusion as dm
-from core.guidance.text import TextGuidance
+from core.guidance.text import TextGuidance, random_models, save_models
 
 RES = 32  # tiny VAE halves, tiny UNet halves once: latents 16 x 16
 
 
-def _byte_chars():
-    """CLIP's byte -> unicode table (GPT-2's), so every prompt tokenises without unknowns."""
-    bs = list(range(ord("!"), ord("~") + 1)) + list(range(ord("¡"), ord("¬") + 1)) + list(range(ord("®"), ord("ÿ") + 1))
-    cs, n = bs[:], 0
-    for b in range(256):
-        if b not in bs:
-            bs.append(b)
-            cs.append(256 + n)
-            n += 1
-    return [chr(c) for c in cs]
-
-
-def build_tiny_sd(root):
-    from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
-    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTokenizer
-    torch.manual_seed(0)
-    chars = _byte_chars()
-    merges = ["c a", "t h", "th e</w>", "v i", "vi e", "vie w</w>"]
-    vocab = {c: i for i, c in enumerate(chars + [c + "</w>" for c in chars])}
-    for m in merges:
-        vocab.setdefault(m.replace(" ", ""), len(vocab))
-    vocab["<|startoftext|>"], vocab["<|endoftext|>"] = len(vocab), len(vocab) + 1
-    raw = root / "raw_tokenizer"
-    raw.mkdir(parents=True)
-    (raw / "vocab.json").write_text(json.dumps(vocab))
-    (raw / "merges.txt").write_text("#version: 0.2\n" + "\n".join(merges) + "\n")
-    tok = CLIPTokenizer(str(raw / "vocab.json"), str(raw / "merges.txt"), model_max_length=77)
-    sd = root / "tiny-sd"
-    UNet2DConditionModel(sample_size=8, block_out_channels=(32, 64), layers_per_block=1,
-                         down_block_types=("CrossAttnDownBlock2D", "DownBlock2D"),
-                         up_block_types=("UpBlock2D", "CrossAttnUpBlock2D"), cross_attention_dim=32,
-                         attention_head_dim=8, norm_num_groups=32).save_pretrained(sd / "unet")
-    AutoencoderKL(block_out_channels=(32, 32), latent_channels=4, layers_per_block=1, norm_num_groups=32,
-                  down_block_types=("DownEncoderBlock2D",) * 2, up_block_types=("UpDecoderBlock2D",) * 2,
-                  sample_size=RES).save_pretrained(sd / "vae")
-    CLIPTextModel(CLIPTextConfig(vocab_size=len(vocab), hidden_size=32, intermediate_size=37, num_hidden_layers=2,
-                                 num_attention_heads=4, max_position_embeddings=77, projection_dim=32,
-                                 bos_token_id=vocab["<|startoftext|>"], eos_token_id=vocab["<|endoftext|>"],
-                                 pad_token_id=vocab["<|endoftext|>"])).save_pretrained(sd / "text_encoder")
-    tok.save_pretrained(sd / "tokenizer")
-    DDIMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012,
-                  clip_sample=False, set_alpha_to_one=False).save_pretrained(sd / "scheduler")
-    (sd / "model_index.json").write_text(json.dumps({
-        "_class_name": "StableDiffusionPipeline", "_diffusers_version": "0.43.0",
-        "unet": ["diffusers", "UNet2DConditionModel"], "vae": ["diffusers", "AutoencoderKL"],
-        "text_encoder": ["transformers", "CLIPTextModel"], "tokenizer": ["transformers", "CLIPTokenizer"],
-        "scheduler": ["diffusers", "DDIMScheduler"], "safety_checker": [None, None],
-        "feature_extractor": [None, None]}))
-    return sd
+TINY_UNET = dict(sample_size=8, block_out_channels=(32, 64), layers_per_block=1,
+                 down_block_types=("CrossAttnDownBlock2D", "DownBlock2D"),
+                 up_block_types=("UpBlock2D", "CrossAttnUpBlock2D"), cross_attention_dim=32,
+                 attention_head_dim=8, norm_num_groups=32)
+TINY_VAE = dict(block_out_channels=(32, 32), latent_channels=4, layers_per_block=1, norm_num_groups=32,
+                down_block_types=("DownEncoderBlock2D",) * 2, up_block_types=("UpDecoderBlock2D",) * 2,
+                sample_size=RES)
+TINY_TEXT = dict(hidden_size=32, intermediate_size=37, num_hidden_layers=2, num_attention_heads=4,
+                 max_position_embeddings=77, projection_dim=32)
 
 
 @pytest.fixture(scope="session")
 def tiny_weights(tmp_path_factory):
     """A user weights folder holding the tiny model under the default hub id's name."""
     root = tmp_path_factory.mktemp("weights")
-    sd = build_tiny_sd(root)
-    named = root / "stabilityai" / "stable-diffusion-2-1-base"
-    named.parent.mkdir()
-    sd.rename(named)
+    models = random_models(TINY_UNET, TINY_VAE, TINY_TEXT, root / "raw_tokenizer")
+    save_models(models, root / "stabilityai" / "stable-diffusion-2-1-base")
     return root
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tiny models: one thread is ~20x faster than two on a shared, loaded CPU (OpenMP spin)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.fixture
@@ -146,7 +112,7 @@ def test_offline_without_weights_no_network(tmp_path, monkeypatch, no_network):
     with pytest.raises(W.WeightsMissing) as err:
         TextGuidance("a cat", device="cpu", allow_download=True)
     assert str(err.value).startswith("Stable Diffusion (diffusers format) "
-                                     "'stabilityai/stable-diffusion-2-1-base' is not available offline.")
+                                     "'stabilityai/stable-diffusion-2-1-base' is not available locally.")
     assert "hf download stabilityai/stable-diffusion-2-1-base" in str(err.value)
 
 
@@ -267,3 +233,19 @@ def test_joint_run_with_the_trainer_uses_x0_star(tiny_weights, monkeypatch):
     with torch.no_grad():
         raw = torch.stack([render(g.gaussians, c)["rgb"] for c in views])
     assert float((g.targets(views, 1.0) - raw).abs().mean()) > 1e-3
+
+
+def test_sphere_ellipsoid_and_gaussian_inits(tiny_weights):
+    sphere = make(tiny_weights, init="sphere", init_radius=0.5).gaussians.means.detach()
+    assert float(sphere.norm(dim=1).max()) <= 0.5 + 1e-6 and float(sphere.norm(dim=1).max()) > 0.45
+    ell = make(tiny_weights, init="ellipsoid", init_radii=(0.2, 0.3, 0.6)).gaussians.means.detach()
+    assert float((ell / torch.tensor([0.2, 0.3, 0.6])).norm(dim=1).max()) <= 1 + 1e-6
+    assert float(ell[:, 2].abs().max()) > 0.5 and float(ell[:, 0].abs().max()) <= 0.2 + 1e-6
+    far = make(tiny_weights).gaussians.clone()
+    far.means = far.means * 10 + 3.0
+    g = make(tiny_weights, init=far)
+    assert float(g.gaussians.means.detach().norm(dim=1).max()) == pytest.approx(0.9, abs=1e-4)
+    back = g.gaussians.means.detach().double().numpy() @ g.transform[:3, :3].T + g.transform[:3, 3]
+    assert np.allclose(back, far.means.double().numpy(), atol=1e-4)
+    with pytest.raises(ValueError, match="init must be"):
+        make(tiny_weights, init="cube")

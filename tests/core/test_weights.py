@@ -69,7 +69,7 @@ def test_offline_missing_gives_one_exact_message(clean_env, no_network):
         W.resolve_model(SD, "stable-diffusion", allow_download=True, online_access=False)
     cache = clean_env / "hf"
     assert str(err.value) == (
-        "Stable Diffusion (diffusers format) 'stabilityai/stable-diffusion-2-1-base' is not available offline. "
+        "Stable Diffusion (diffusers format) 'stabilityai/stable-diffusion-2-1-base' is not available locally. "
         f"Looked in: the Hugging Face cache {cache}/models--stabilityai--stable-diffusion-2-1-base. "
         "Nothing was downloaded (HF_HUB_OFFLINE is set; Blender's online access is off). "
         "To get it: run `hf download stabilityai/stable-diffusion-2-1-base` (older huggingface_hub: "

@@ -1,0 +1,64 @@
+"""Benchmark of generation from a mesh: prints ONE JSON line.
+
+A 64-stroke sketch of Suzanne (224 px, batch 4, 1000 steps; target <= 10 min on 2 cores,
+mean test-view chamfer clearly below the untrained initialisation, visibility accuracy
+>= 95%) and a 128-path icon of Suzanne (target <= 15 min). ``--quick`` runs a few steps of
+each to check that the benchmark works.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+
+from core.guidance.mesh import MeshGuidance  # noqa: E402
+from core.metrics import evaluate  # noqa: E402
+from core.paths import VectorArt  # noqa: E402
+from core.trainer import GenerateConfig, generate  # noqa: E402
+from core.visibility import ImportanceField  # noqa: E402
+from scripts.demo import suzanne  # noqa: E402
+
+
+def run(style: str, n_paths: int, steps: int, mesh) -> dict:
+    guidance = MeshGuidance(mesh, style=style)
+    config = GenerateConfig(style=style, n_paths=n_paths, steps=steps, batch=4, resolution=224,
+                            event_every=steps + 1)
+    started = time.perf_counter()
+    artifact = generate(config, guidance)
+    wall = time.perf_counter() - started
+    out = {"paths": n_paths, "steps": steps, "wall_s": round(wall, 1), "s_per_step": round(wall / steps, 3)}
+    if style == "sketch":
+        initial = VectorArt(torch.as_tensor(artifact.extra["initial_points"]), style,
+                            stroke_width=artifact.art.stroke_width)
+        after = evaluate(artifact.art, guidance.mesh, field=ImportanceField.from_dict(artifact.field))
+        before = evaluate(initial, guidance.mesh)
+        out.update(chamfer_px_init=round(before["mean"]["chamfer_px"], 2),
+                   chamfer_px=round(after["mean"]["chamfer_px"], 2),
+                   visibility_accuracy=round(after["mean"]["visibility_accuracy"], 4),
+                   curve_accuracy=round(after["mean"]["curve_accuracy"], 4))
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="a few steps only (checks the benchmark runs)")
+    args = parser.parse_args()
+    torch.set_num_threads(2)
+    mesh = suzanne()
+    steps_sketch, steps_icon = (10, 5) if args.quick else (1000, 1000)
+    result = {"bench": "generate", "quick": args.quick, "threads": torch.get_num_threads(),
+              "sketch": run("sketch", 64, steps_sketch, mesh), "icon": run("icon", 128, steps_icon, mesh)}
+    result["targets"] = {"sketch_wall_s": 600, "icon_wall_s": 900, "visibility_accuracy": 0.95}
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

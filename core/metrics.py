@@ -1,0 +1,326 @@
+"""How good a 3D sketch is, measured on the 16 test views against a mesh.
+
+Weight-free metrics (always available, need the guidance mesh):
+
+* ``chamfer_px``: symmetric chamfer distance in pixels between the ink of our drawing of the
+  visible curves and the mesh's reference line drawing (exact silhouettes + creases,
+  ``core.guidance.reference_lines``): the mean of the two directed mean distances from
+  each drawing's ink pixels to the other's nearest ink pixel (``distance_transform_edt``).
+* ``visibility_accuracy``: the fraction of in-frame curve samples whose verdict matches
+  exact ray-cast visibility against the mesh (``point_visibility``), and ``curve_accuracy``
+  for the per-curve verdicts (the oracle votes over its samples with the same fraction).
+* Adjacent-view consistency over neighbouring test views (azimuth steps of 45 degrees in
+  each ring): ``adjacent_chamfer_px`` between the two drawings, beside the same number for
+  the reference drawings (how much the object's own lines move: a sketch cannot be more
+  stable than that and stay faithful), and ``flip_rate``, the fraction of curves whose
+  verdict changes between the two views, beside the oracle's ``oracle_flip_rate``.
+
+With weights (found locally through ``core.weights``, never downloaded): ``clip_text``, the
+cosine similarity of CLIP ViT-B/32 embeddings of each view and of the prompt + the style
+suffix (METHOD.md section 5; we report the plain cosine), and ``alpips``, AlexNet LPIPS
+between adjacent views (LPIPS v0.1: torchvision's AlexNet + the linear heads ``alex.pth``).
+Missing weights leave the value None and say why under ``unavailable``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .camera import Camera, test_views
+from .paths import VectorArt
+from .visibility import ImportanceField, VisibilityEvaluator, VisibilityResult
+
+__all__ = [
+    "ink_mask", "chamfer_px", "visibility_agreement", "adjacent_pairs", "AlexLPIPS",
+    "load_alex_lpips", "ClipTextScore", "STYLE_SUFFIX", "evaluate",
+]
+
+STYLE_SUFFIX = {"sketch": "minimal 2d line drawing, on a white background, black and white",
+                "icon": "minimal 2d vector art, linear color"}
+
+
+# -- images ----------------------------------------------------------------------------------
+
+def ink_mask(image, threshold: float = 0.5) -> np.ndarray:
+    """``(H, W)`` bool: pixels darker than ``threshold`` in an image ``(3, H, W)`` or ``(H, W)``
+    in [0, 1] on white (luminance, Rec. 709 weights)."""
+    img = np.asarray(image.detach().cpu() if torch.is_tensor(image) else image, dtype=np.float64)
+    if img.ndim == 3 and img.shape[0] == 3:
+        img = np.tensordot([0.2126, 0.7152, 0.0722], img, axes=1)
+    if img.ndim != 2:
+        raise ValueError(f"image must be (3, H, W) or (H, W), got shape {img.shape}")
+    return img < threshold
+
+
+def chamfer_px(a, b) -> float:
+    """Symmetric chamfer distance in pixels between two ink masks ``(H, W)`` bool.
+
+    0.5 * (mean over a's ink of the distance to b's nearest ink + the same from b to a).
+    Both empty: 0. One empty: the image diagonal (nothing drawn is as far as it gets).
+    """
+    from scipy.ndimage import distance_transform_edt
+
+    a, b = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
+    if a.shape != b.shape or a.ndim != 2:
+        raise ValueError(f"masks must be two (H, W) arrays of one shape, got {a.shape} and {b.shape}")
+    if not a.any() and not b.any():
+        return 0.0
+    if not a.any() or not b.any():
+        return float(math.hypot(*a.shape))
+    to_b = distance_transform_edt(~b)
+    to_a = distance_transform_edt(~a)
+    return float(0.5 * (to_b[a].mean() + to_a[b].mean()))
+
+
+# -- visibility ------------------------------------------------------------------------------
+
+def visibility_agreement(result: VisibilityResult, truth, vote_fraction: float = 0.75) -> dict:
+    """Agreement of ``result`` with true per-sample visibility ``truth (n, k)`` bool.
+
+    ``sample``: the share of in-frame samples whose depth verdict (``sample_front``)
+    matches; ``curve``: the share of curves whose ``visible`` matches the truth's own vote
+    (over the same in-frame samples, with ``vote_fraction``). Curves drawn whole from their
+    importance keep their verdict: pass a result computed without a field to judge depth.
+    """
+    truth = np.asarray(truth, dtype=bool)
+    if truth.shape != result.sample_front.shape:
+        raise ValueError(f"truth {truth.shape} must match the samples {result.sample_front.shape}")
+    inf = result.in_frame
+    sample = float((result.sample_front == truth)[inf].mean()) if inf.any() else 1.0
+    counted = np.where(inf.any(1, keepdims=True), inf, True)
+    truth_curve = (truth & counted).sum(1) / counted.sum(1) >= vote_fraction - 1e-9
+    return {"sample": sample, "curve": float((result.visible == truth_curve).mean()),
+            "truth_curve": truth_curve}
+
+
+def adjacent_pairs(cameras: list[Camera]) -> list[tuple[int, int]]:
+    """Neighbouring views: each view and the next one by azimuth in its ring (same polar
+    angle, same distance from the origin), wrapping around the ring."""
+    rings: dict[tuple, list[tuple[float, int]]] = {}
+    for i, cam in enumerate(cameras):
+        eye = cam.eye
+        r = float(np.linalg.norm(eye))
+        polar = math.degrees(math.acos(np.clip(eye[2] / max(r, 1e-12), -1, 1)))
+        rings.setdefault((round(polar, 3), round(r, 3)), []).append((math.atan2(eye[1], eye[0]), i))
+    pairs = []
+    for members in rings.values():
+        order = [i for _, i in sorted(members)]
+        if len(order) > 1:
+            pairs += [(order[j], order[(j + 1) % len(order)]) for j in range(len(order))
+                      if len(order) > 2 or j == 0]
+    return pairs
+
+
+# -- ALPIPS ----------------------------------------------------------------------------------
+
+_ALEX_CONVS = ((0, 3, 64, 11, 4, 2), (3, 64, 192, 5, 1, 2), (6, 192, 384, 3, 1, 1),
+               (8, 384, 256, 3, 1, 1), (10, 256, 256, 3, 1, 1))  # torchvision index, in, out, k, s, p
+
+
+class AlexLPIPS(nn.Module):
+    """LPIPS v0.1 with the AlexNet backbone (Zhang et al. 2018), without torchvision.
+
+    ``features`` mirrors torchvision's ``alexnet().features`` (so its state dict loads);
+    the five ReLU outputs are unit-normalised over channels, their squared differences
+    weighted by the non-negative 1x1 heads ``lin0..lin4``, averaged over space and summed.
+    Input: images ``(B, 3, H, W)`` in [0, 1].
+    """
+
+    shift = (-0.030, -0.088, -0.188)
+    scale = (0.458, 0.448, 0.450)
+
+    def __init__(self):
+        super().__init__()
+        self.convs = nn.ModuleList([nn.Conv2d(i, o, k, s, p) for _, i, o, k, s, p in _ALEX_CONVS])
+        self.lins = nn.ModuleList([nn.Conv2d(o, 1, 1, bias=False) for _, _, o, *_ in _ALEX_CONVS])
+
+    def features(self, x: torch.Tensor) -> list[torch.Tensor]:
+        x = (2.0 * x - 1.0 - x.new_tensor(self.shift).view(1, 3, 1, 1)) / x.new_tensor(self.scale).view(1, 3, 1, 1)
+        taps = []
+        for j, conv in enumerate(self.convs):
+            if j in (1, 2):  # max-pools after the first two ReLUs, as in AlexNet
+                x = F.max_pool2d(x, 3, 2)
+            x = F.relu(conv(x))
+            taps.append(x)
+        return taps
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``(B,)`` LPIPS distances between ``x`` and ``y``."""
+        if x.shape != y.shape or x.dim() != 4 or x.shape[1] != 3:
+            raise ValueError(f"LPIPS needs two (B, 3, H, W) batches of one shape, got {tuple(x.shape)}, {tuple(y.shape)}")
+        total = x.new_zeros(x.shape[0])
+        for fx, fy, lin in zip(self.features(x), self.features(y), self.lins):
+            nx = fx / (fx.pow(2).sum(1, keepdim=True).sqrt() + 1e-10)
+            ny = fy / (fy.pow(2).sum(1, keepdim=True).sqrt() + 1e-10)
+            total = total + lin((nx - ny) ** 2).mean((1, 2, 3))
+        return total
+
+    @classmethod
+    def from_state_dicts(cls, alexnet: dict, heads: dict) -> "AlexLPIPS":
+        """From torchvision's AlexNet state dict and LPIPS' ``alex.pth`` (``linL.model.1.weight``)."""
+        model = cls()
+        state = {}
+        for j, (idx, *_rest) in enumerate(_ALEX_CONVS):
+            for name in ("weight", "bias"):
+                key = f"features.{idx}.{name}"
+                if key not in alexnet:
+                    raise ValueError(f"not a torchvision AlexNet state dict (no {key})")
+                state[f"convs.{j}.{name}"] = alexnet[key]
+            head = [v for k, v in heads.items() if k.startswith(f"lin{j}.") and k.endswith("weight")]
+            if len(head) != 1:
+                raise ValueError(f"not an LPIPS AlexNet head file (no single lin{j} weight)")
+            state[f"lins.{j}.weight"] = head[0]
+        model.load_state_dict(state, strict=True)
+        return model.eval().requires_grad_(False)
+
+
+def _load_pickled_state(path) -> dict:
+    state = torch.load(str(path), map_location="cpu", weights_only=True)
+    if not isinstance(state, dict):
+        raise ValueError(f"{path} holds no state dict")
+    return state
+
+
+def load_alex_lpips(alexnet=None, heads=None) -> AlexLPIPS:
+    """AlexNet LPIPS from local weights (``core.weights`` kinds 'alexnet' and 'lpips-alex');
+    raises ``WeightsMissing`` naming the missing file."""
+    from .weights import resolve_model
+
+    return AlexLPIPS.from_state_dicts(_load_pickled_state(resolve_model(alexnet, "alexnet")),
+                                      _load_pickled_state(resolve_model(heads, "lpips-alex")))
+
+
+# -- CLIP^text --------------------------------------------------------------------------------
+
+class ClipTextScore:
+    """Cosine similarity of CLIP embeddings of images and a text (transformers CLIPModel)."""
+
+    mean = (0.48145466, 0.4578275, 0.40821073)
+    std = (0.26862954, 0.26130258, 0.27577711)
+
+    def __init__(self, folder):
+        from transformers import CLIPModel, CLIPTokenizer
+
+        self.model = CLIPModel.from_pretrained(str(folder), local_files_only=True).eval()
+        self.tokenizer = CLIPTokenizer.from_pretrained(str(folder), local_files_only=True)
+        self.size = int(self.model.config.vision_config.image_size)
+
+    @classmethod
+    def load(cls, name_or_path=None) -> "ClipTextScore":
+        """ViT-B/32 by default, found through ``core.weights`` (raises ``WeightsMissing``)."""
+        from .weights import resolve_model
+
+        return cls(resolve_model(name_or_path, "clip-vit"))
+
+    @torch.no_grad()
+    def __call__(self, images: torch.Tensor, text: str) -> torch.Tensor:
+        """``images (B, 3, H, W)`` in [0, 1] -> ``(B,)`` cosine similarities with ``text``."""
+        x = F.interpolate(images.float(), size=(self.size, self.size), mode="bicubic",
+                          align_corners=False, antialias=True).clamp(0, 1)
+        x = (x - x.new_tensor(self.mean).view(1, 3, 1, 1)) / x.new_tensor(self.std).view(1, 3, 1, 1)
+        tokens = self.tokenizer([text], padding=True, return_tensors="pt")
+        img = self.model.get_image_features(pixel_values=x)
+        txt = self.model.get_text_features(**tokens)
+        return F.cosine_similarity(img, txt.expand_as(img), dim=-1)
+
+
+# -- the whole evaluation ----------------------------------------------------------------------
+
+def _mesh_depth_fn(mesh):
+    from .guidance.raycast import caster_for, raycast
+
+    caster = caster_for(mesh)
+
+    def depth(camera: Camera):
+        hits = raycast(caster, camera)
+        return hits.depth, hits.mask.astype(np.float64)
+    return depth
+
+
+def _mean(values) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
+
+
+def evaluate(art: VectorArt, mesh, field: ImportanceField | None = None, cameras=None,
+             resolution: int = 256, depth_fn=None, occluder=None, rule: str = "default",
+             tau_alpha: float = 0.75, a: float = 0.25, vote_fraction: float = 0.75, k: int = 32,
+             prompt: str | None = None, clip_model=None, lpips_weights=(None, None)) -> dict:
+    """Metrics of ``art`` (normalised object space of ``mesh``) over the test views.
+
+    ``cameras`` default to the 16 test views at ``resolution``; the verdicts come from
+    ``depth_fn`` or ``occluder`` when given, else from the mesh's exact depth with ``rule``.
+    ``prompt`` enables CLIP^text (with ``clip_model``, a name or folder for
+    ``core.weights``); ``lpips_weights`` = (alexnet, heads) names or paths for ALPIPS.
+    Returns a json-able dict: ``views`` (per view), ``mean`` (over views), ``adjacent``
+    (consistency over neighbouring views), ``clip_text``, ``alpips`` and ``unavailable``.
+    """
+    from .guidance.lines import reference_lines
+    from .guidance.raycast import caster_for, point_visibility
+    from .raster import render
+
+    cameras = list(cameras) if cameras is not None else test_views(resolution, resolution)
+    if not cameras:
+        raise ValueError("evaluate needs at least one camera")
+    caster = caster_for(mesh)
+    if depth_fn is None and occluder is None:
+        depth_fn = _mesh_depth_fn(caster)
+    evaluator = VisibilityEvaluator(art, field, depth_fn, occluder, tau_alpha, a, vote_fraction, k, rule)
+    depth_only = VisibilityEvaluator(art, None, depth_fn, occluder, tau_alpha, a, vote_fraction, k, rule) \
+        if field is not None else evaluator
+    art_eval = art.detach()
+    views, drawings, references, verdicts, truths, images = [], [], [], [], [], []
+    for cam in cameras:
+        res = evaluator(cam)
+        judged = depth_only(cam) if depth_only is not evaluator else res
+        truth = point_visibility(caster, evaluator.samples, cam.eye).reshape(res.sample_front.shape)
+        agree = visibility_agreement(judged, truth, vote_fraction)
+        with torch.no_grad():
+            image = render(art_eval, cam, opacity=torch.as_tensor(res.visible, dtype=art_eval.points.dtype))
+        ink = ink_mask(image)
+        ref = reference_lines(caster.mesh, cam)
+        views.append({"chamfer_px": chamfer_px(ink, ref), "visibility_accuracy": agree["sample"],
+                      "curve_accuracy": agree["curve"], "visible_curves": int(res.visible.sum())})
+        drawings.append(ink), references.append(ref), images.append(image)
+        verdicts.append(res.visible), truths.append(agree["truth_curve"])
+    pairs = adjacent_pairs(cameras)
+    adjacent = {
+        "pairs": [list(p) for p in pairs],
+        "adjacent_chamfer_px": _mean(chamfer_px(drawings[i], drawings[j]) for i, j in pairs),
+        "reference_adjacent_chamfer_px": _mean(chamfer_px(references[i], references[j]) for i, j in pairs),
+        "flip_rate": _mean(float((verdicts[i] != verdicts[j]).mean()) for i, j in pairs),
+        "oracle_flip_rate": _mean(float((truths[i] != truths[j]).mean()) for i, j in pairs),
+    }
+    out = {"views": views, "mean": {key: _mean(v[key] for v in views) for key in views[0]},
+           "adjacent": adjacent, "clip_text": None, "alpips": None, "unavailable": {}}
+    batch = torch.stack(images).float()
+    _weighted_metrics(out, batch, pairs, art.style, prompt, clip_model, lpips_weights)
+    return out
+
+
+def _weighted_metrics(out: dict, batch, pairs, style, prompt, clip_model, lpips_weights) -> None:
+    from .weights import WeightsMissing
+
+    if prompt is None:
+        out["unavailable"]["clip_text"] = "no prompt given"
+    else:
+        try:
+            scorer = ClipTextScore.load(clip_model)
+            out["clip_text"] = float(scorer(batch, f"{prompt}, {STYLE_SUFFIX[style]}").mean())
+        except WeightsMissing as exc:
+            out["unavailable"]["clip_text"] = str(exc)
+    if not pairs:
+        out["unavailable"]["alpips"] = "no adjacent views"
+        return
+    try:
+        lpips = load_alex_lpips(*lpips_weights)
+    except WeightsMissing as exc:
+        out["unavailable"]["alpips"] = str(exc)
+        return
+    i, j = (list(t) for t in zip(*pairs))
+    with torch.no_grad():
+        out["alpips"] = float(lpips(batch[i], batch[j]).mean())

@@ -1,0 +1,469 @@
+"""VectorArt -> a Blender Curve object (and, for icons, its filled Coons patches), and back.
+
+Transform: the object's ``matrix_world`` IS the normalised -> world transform, and the curve
+data holds the raw normalised control points, so ``matrix_world @ point == transform @
+control point`` exactly (up to float32 storage) and moving the object moves the art. The
+driver and the exporters read the points back with ``read_curves`` (user edits count).
+
+Handles: a path of s cubic segments is one BEZIER spline. Open (sketch): s + 1 points,
+point j has ``co = P[3j]``, ``handle_right = P[3j+1]``, ``handle_left = P[3j-1]``; the two
+outer handles that no segment uses mirror the first/last inner handle. Closed (icon): a
+cyclic spline of s points with the same rule, indices mod 3s. All handles are FREE, so
+Blender never moves them.
+
+Rendering: strokes get a round bevel whose radius is half the stroke width at the reference
+view (``PIXEL_SIZE``); icons have no stroke (bevel 0): their fill is a child mesh object of
+Coons patches (``<name> fill``) with the colour in a ``Col`` attribute. Two material slots on
+each: 0 ``visible``, 1 ``hidden`` (alpha = the hidden opacity; 0 draws nothing). The driver
+sets per-spline / per-face material indices.
+"""
+from __future__ import annotations
+
+import math
+
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+__all__ = ["CurveError", "write_curves", "read_curves", "read_art", "coons_patches",
+           "ensure_materials", "ensure_materials_of", "set_hidden_opacity", "bezier_arrays", "set_path_visibility", "fill_object",
+           "stroke_material", "PIXEL_SIZE", "COONS_GRID"]
+
+# One pixel at the reference view (the 16 test views: radius 3.5, fov 0.55, 512 px) in
+# normalised units at the object centre: stroke widths in pixels become bevel radii.
+PIXEL_SIZE = 2.0 * 3.5 * math.tan(0.5 * 0.55) / 512.0
+COONS_GRID = 8  # quads per side of an icon's fill patch
+VISIBLE, HIDDEN = 0, 1
+
+
+class CurveError(ValueError):
+    """A curve object that does not hold Dream3DVG paths (wrong spline types or counts)."""
+
+
+# -- art in -------------------------------------------------------------------------------
+
+def _art_arrays(art) -> tuple[np.ndarray, str, np.ndarray, float]:
+    """(points (n, m, 3) float64, style, colors (n, 4), stroke_width) of a VectorArt or its dict."""
+    from ..core.paths import STYLES
+
+    if isinstance(art, dict):
+        points, style = np.asarray(art["points"], dtype=np.float64), str(art["style"])
+        colors, width = art.get("colors"), float(art.get("stroke_width", 3.0))
+    else:
+        points = art.points.detach().cpu().double().numpy()
+        style, colors, width = art.style, art.colors.detach().cpu().numpy(), float(art.stroke_width)
+    if style not in STYLES:
+        raise CurveError(f"style must be one of {sorted(STYLES)}, got {style!r}")
+    if points.ndim != 3 or points.shape[-1] != 3 or points.shape[0] == 0:
+        raise CurveError(f"points must be (n_paths > 0, n_points, 3), got {points.shape}")
+    closed = STYLES[style][0]
+    m = points.shape[1]
+    if (closed and (m < 3 or m % 3)) or (not closed and (m < 4 or (m - 1) % 3)):
+        raise CurveError(f"a {style} path cannot have {m} control points")
+    if not np.all(np.isfinite(points)):
+        raise CurveError("control points contain NaN or Inf")
+    if colors is None:
+        colors = np.tile([0.5, 0.5, 0.5, 1.0] if closed else [0.0, 0.0, 0.0, 1.0], (len(points), 1))
+    colors = np.asarray(colors, dtype=np.float32)
+    if colors.shape != (len(points), 4):
+        raise CurveError(f"colors must be ({len(points)}, 4), got {colors.shape}")
+    return points, style, colors, width
+
+
+def _closed(style: str) -> bool:
+    from ..core.paths import STYLES
+    return STYLES[style][0]
+
+
+# -- control points <-> bezier points ---------------------------------------------------------
+
+def bezier_arrays(points: np.ndarray, closed: bool):
+    """(co, handle_left, handle_right), each (n, n_bezier_points, 3), of control points (n, m, 3)."""
+    if closed:
+        co = points[:, 0::3]
+        right = points[:, 1::3]
+        left = np.roll(points[:, 2::3], 1, axis=1)      # point j's left handle is P[3j - 1]
+        return co, left, right
+    co = points[:, 0::3]
+    right = np.concatenate([points[:, 1::3], 2 * co[:, -1:] - points[:, -2:-1]], 1)
+    left = np.concatenate([2 * co[:, :1] - points[:, 1:2], points[:, 2::3]], 1)
+    return co, left, right
+
+
+def _from_bezier(co: np.ndarray, left: np.ndarray, right: np.ndarray, closed: bool) -> np.ndarray:
+    n, k = co.shape[:2]
+    segs = k if closed else k - 1
+    out = np.empty((n, 3 * segs + (0 if closed else 1), 3), dtype=co.dtype)
+    out[:, 0::3] = co[:, :segs + (0 if closed else 1)]
+    out[:, 1::3] = right[:, :segs]
+    out[:, 2::3] = np.roll(left, -1, axis=1)[:, :segs] if closed else left[:, 1:]
+    return out
+
+
+def _spline_shape(points: np.ndarray, closed: bool) -> tuple[int, int]:
+    m = points.shape[1]
+    return points.shape[0], (m // 3 if closed else (m - 1) // 3 + 1)
+
+
+def _matches(cu, n: int, k: int, closed: bool) -> bool:
+    if len(cu.splines) != n:
+        return False
+    return all(s.type == "BEZIER" and len(s.bezier_points) == k and s.use_cyclic_u == closed
+               for s in cu.splines)
+
+
+def _rebuild_splines(cu, n: int, k: int, closed: bool) -> None:
+    cu.splines.clear()
+    for _ in range(n):
+        spline = cu.splines.new("BEZIER")
+        spline.bezier_points.add(k - 1)
+        spline.use_cyclic_u = closed
+        spline.resolution_u = 12
+        for p in spline.bezier_points:
+            p.handle_left_type = p.handle_right_type = "FREE"
+
+
+def _set_points(cu, points: np.ndarray, closed: bool) -> None:
+    co, left, right = (a.astype(np.float32) for a in bezier_arrays(points, closed))
+    for i, spline in enumerate(cu.splines):
+        bp = spline.bezier_points
+        bp.foreach_set("co", co[i].ravel())
+        bp.foreach_set("handle_left", left[i].ravel())
+        bp.foreach_set("handle_right", right[i].ravel())
+    cu.update_tag()
+
+
+def read_curves(obj) -> np.ndarray:
+    """Control points ``(n, m, 3)`` float64 in normalised (object-local) space: the inverse
+    of ``write_curves``, so edits made to the splines are honoured."""
+    if obj is None or obj.type != "CURVE":
+        raise CurveError(f"{getattr(obj, 'name', obj)!r} is not a curve object")
+    splines = obj.data.splines
+    if len(splines) == 0:
+        raise CurveError(f"curve {obj.name!r} has no splines")
+    k = len(splines[0].bezier_points)
+    closed = bool(splines[0].use_cyclic_u)
+    for j, s in enumerate(splines):
+        if s.type != "BEZIER" or len(s.bezier_points) != k or bool(s.use_cyclic_u) != closed:
+            raise CurveError(f"curve {obj.name!r}: spline {j} differs from spline 0 (all paths "
+                             f"must be BEZIER splines of {k} points, cyclic={closed})")
+    if k < (1 if closed else 2):
+        raise CurveError(f"curve {obj.name!r}: splines have too few points ({k})")
+    n = len(splines)
+    arrays = {name: np.empty((n, k * 3), dtype=np.float32) for name in ("co", "handle_left", "handle_right")}
+    for i, s in enumerate(splines):
+        for name, arr in arrays.items():
+            s.bezier_points.foreach_get(name, arr[i])
+    co, left, right = (arrays[x].reshape(n, k, 3).astype(np.float64)
+                       for x in ("co", "handle_left", "handle_right"))
+    return _from_bezier(co, left, right, closed)
+
+
+def read_art(obj):
+    """The ``VectorArt`` of a result object: its splines plus the stored style and colours
+    (paths the user added take the first path's colour)."""
+    import torch
+
+    from ..core.paths import VectorArt
+    from .store import load_art_meta
+
+    meta = load_art_meta(obj)
+    points = read_curves(obj)
+    colors = np.asarray(meta["colors"], dtype=np.float32)
+    if len(colors) != len(points):
+        colors = np.resize(colors if len(colors) else np.array([[0, 0, 0, 1]], np.float32),
+                           (len(points), 4))
+    if _closed(meta["style"]) != bool(obj.data.splines[0].use_cyclic_u):
+        raise CurveError(f"curve {obj.name!r}: splines do not fit the stored style {meta['style']!r}")
+    return VectorArt(torch.as_tensor(points, dtype=torch.float32), meta["style"],
+                     torch.as_tensor(colors), meta["stroke_width"])
+
+
+# -- materials ----------------------------------------------------------------------------------
+
+def _blend_settings(mat) -> None:
+    # EEVEE (4.2+: surface_render_method, older: blend_method) must blend, not clip, alpha.
+    if hasattr(mat, "surface_render_method"):
+        mat.surface_render_method = "BLENDED"
+    if hasattr(mat, "blend_method"):
+        mat.blend_method = "BLEND"
+    mat.use_backface_culling = False
+
+
+def stroke_material(name: str, rgba, alpha: float, color_attribute: str | None = None):
+    """A flat (emission) material of ``rgba`` faded by ``alpha`` (a Mix with Transparent);
+    with ``color_attribute`` the colour and alpha come from that attribute (fills). An
+    existing material of that name only gets its values updated."""
+    mat = bpy.data.materials.get(name)
+    if mat is None or not mat.use_nodes or mat.node_tree.nodes.get("Opacity") is None:
+        mat = mat or bpy.data.materials.new(name)
+        _build_fade_nodes(mat, color_attribute)
+    nodes = mat.node_tree.nodes
+    nodes["Opacity"].inputs[1].default_value = float(alpha)
+    if not color_attribute:
+        nodes["Emission"].inputs["Color"].default_value = (*[float(c) for c in rgba[:3]], 1.0)
+        nodes["Opacity"].inputs[0].default_value = float(rgba[3])
+    # Workbench (and the solid viewport) draws the viewport colour, alpha included.
+    mat.diffuse_color = (*[float(c) for c in rgba[:3]], float(rgba[3]) * float(alpha))
+    mat["dream3dvg_rgba"] = [float(c) for c in rgba]
+    return mat
+
+
+def _build_fade_nodes(mat, color_attribute: str | None) -> None:
+    mat.use_nodes = True
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    nodes.clear()
+    out = nodes.new("ShaderNodeOutputMaterial")
+    emit = nodes.new("ShaderNodeEmission")
+    emit.name = "Emission"
+    clear = nodes.new("ShaderNodeBsdfTransparent")
+    mix = nodes.new("ShaderNodeMixShader")
+    fade = nodes.new("ShaderNodeMath")
+    fade.name = fade.label = "Opacity"
+    fade.operation = "MULTIPLY"
+    if color_attribute:
+        attr = nodes.new("ShaderNodeAttribute")
+        attr.attribute_name = color_attribute
+        links.new(attr.outputs["Color"], emit.inputs["Color"])
+        links.new(attr.outputs["Alpha"], fade.inputs[0])
+    links.new(fade.outputs[0], mix.inputs["Fac"])
+    links.new(clear.outputs[0], mix.inputs[1])
+    links.new(emit.outputs[0], mix.inputs[2])
+    links.new(mix.outputs[0], out.inputs["Surface"])
+    _blend_settings(mat)
+
+
+def _material_names(obj_name: str, fill: bool) -> tuple[str, str]:
+    kind = "fill " if fill else ""
+    return f"{obj_name} {kind}visible", f"{obj_name} {kind}hidden"
+
+
+def ensure_materials(obj, rgba, hidden_opacity: float, fill: bool = False) -> None:
+    """Exactly two slots on ``obj``: 0 visible (alpha 1), 1 hidden (alpha ``hidden_opacity``)."""
+    names = _material_names(obj.name, fill)
+    attribute = "Col" if fill else None
+    mats = [stroke_material(names[0], rgba, 1.0, attribute),
+            stroke_material(names[1], rgba, hidden_opacity, attribute)]
+    data = obj.data
+    if [m.name if m else None for m in data.materials] != list(names):
+        data.materials.clear()
+        for m in mats:
+            data.materials.append(m)
+
+
+def ensure_materials_of(obj) -> None:
+    """The two standard slots on a result and its fill (e.g. again after a bake)."""
+    from .store import load_art_meta
+
+    fill = fill_object(obj)
+    ok = [m.name if m else None for m in obj.data.materials] == list(_material_names(obj.name, False))
+    if ok and (fill is None or [m.name if m else None for m in fill.data.materials]
+               == list(_material_names(obj.name, True))):
+        return
+    meta = load_art_meta(obj)
+    closed = _closed(meta["style"])
+    hidden = obj.dream3dvg.hidden_opacity
+    ensure_materials(obj, (0.0, 0.0, 0.0, 1.0) if closed else meta["colors"][0], hidden)
+    if fill is not None:
+        ensure_materials(fill, (1.0, 1.0, 1.0, 1.0), hidden, fill=True)
+
+
+def set_hidden_opacity(obj, alpha: float) -> None:
+    """Fade of the hidden material(s) of a result (its curves and its fill)."""
+    for target, fill in ((obj, False), (fill_object(obj), True)):
+        if target is None or len(target.data.materials) < 2 or target.data.materials[1] is None:
+            continue
+        mat = target.data.materials[1]
+        node = mat.node_tree.nodes.get("Opacity") if mat.node_tree else None
+        if node is not None:
+            node.inputs[1].default_value = float(alpha)
+        rgba = list(mat.get("dream3dvg_rgba", mat.diffuse_color))
+        mat.diffuse_color = (*rgba[:3], float(rgba[3]) * float(alpha))
+
+
+# -- icon fills: Coons patches -----------------------------------------------------------------
+
+def _cubic(ctrl: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Cubics ``ctrl (..., 4, 3)`` at ``t (K,)`` -> (..., K, 3)."""
+    s = 1.0 - t
+    w = np.stack([s ** 3, 3 * s * s * t, 3 * s * t * t, t ** 3], -1)  # (K, 4)
+    return np.einsum("kj,...jd->...kd", w, ctrl)
+
+
+def coons_patches(points: np.ndarray, grid: int = COONS_GRID) -> tuple[np.ndarray, np.ndarray]:
+    """Bilinearly blended Coons patches of closed 4-segment paths ``(n, 12, 3)``.
+
+    Boundaries: bottom = segment 0 (u), right = segment 1 (v), top = segment 2 reversed,
+    left = segment 3 reversed. Returns vertices ``(n, (grid+1)^2, 3)`` and quads
+    ``(n * grid^2, 4)`` (indices into the flattened vertices, counter-clockwise in (u, v)).
+    """
+    n, m, _ = points.shape
+    if m != 12:
+        raise CurveError(f"Coons fills need closed paths of 4 cubic segments (12 points), got {m}")
+    loop = np.concatenate([points, points[:, :1]], 1)
+    segs = np.stack([loop[:, 3 * j:3 * j + 4] for j in range(4)], 1)     # (n, 4, 4, 3)
+    t = np.linspace(0.0, 1.0, grid + 1)
+    bottom, right = _cubic(segs[:, 0], t), _cubic(segs[:, 1], t)
+    top, left = _cubic(segs[:, 2], t)[:, ::-1], _cubic(segs[:, 3], t)[:, ::-1]
+    u, v = t[None, :, None, None], t[None, None, :, None]                  # index [i=u, j=v]
+    p00, p10 = bottom[:, None, None, 0], bottom[:, None, None, -1]
+    p01, p11 = top[:, None, None, 0], top[:, None, None, -1]
+    surface = ((1 - v) * bottom[:, :, None] + v * top[:, :, None]
+               + (1 - u) * left[:, None, :] + u * right[:, None, :]
+               - ((1 - u) * (1 - v) * p00 + u * (1 - v) * p10 + (1 - u) * v * p01 + u * v * p11))
+    verts = surface.reshape(n, (grid + 1) ** 2, 3)                         # vertex i*(g+1)+j
+    i, j = np.meshgrid(np.arange(grid), np.arange(grid), indexing="ij")
+    a = (i * (grid + 1) + j).ravel()
+    quad = np.stack([a, a + grid + 1, a + grid + 2, a + 1], 1)             # (u,v)->(u+1,v)->...
+    quads = (quad[None] + (np.arange(n) * (grid + 1) ** 2)[:, None, None]).reshape(-1, 4)
+    return verts, quads
+
+
+def fill_object(obj):
+    """The icon fill child of a result curve object, or None."""
+    if obj is None:
+        return None
+    for child in obj.children:
+        if child.type == "MESH" and child.dream3dvg.role == "FILL":
+            return child
+    return None
+
+
+def _write_fill(obj, points: np.ndarray, colors: np.ndarray, hidden_opacity: float):
+    verts, quads = coons_patches(points)
+    n, per = verts.shape[:2]
+    child = fill_object(obj)
+    me = child.data if child is not None else None
+    if me is None or len(me.vertices) != n * per:
+        new = bpy.data.meshes.new(f"{obj.name} fill")
+        new.from_pydata(verts.reshape(-1, 3).tolist(), [], quads.tolist())
+        new.update()
+        if child is None:
+            child = bpy.data.objects.new(f"{obj.name} fill", new)
+            for coll in obj.users_collection:
+                coll.objects.link(child)
+            child.parent = obj
+            child.dream3dvg.role = "FILL"
+            child.hide_select = True
+        else:
+            old, child.data = child.data, new
+            bpy.data.meshes.remove(old)
+        me = new
+    else:
+        me.vertices.foreach_set("co", verts.reshape(-1).astype(np.float32))
+        me.update()
+    attr = me.color_attributes.get("Col") or me.color_attributes.new("Col", "FLOAT_COLOR", "POINT")
+    attr.data.foreach_set("color", np.repeat(colors, per, axis=0).astype(np.float32).ravel())
+    child.matrix_parent_inverse.identity()
+    child.matrix_basis.identity()
+    ensure_materials(child, (1.0, 1.0, 1.0, 1.0), hidden_opacity, fill=True)
+    return child
+
+
+# -- the writer -------------------------------------------------------------------------------------
+
+def _collection(scene, collection):
+    if collection is not None:
+        return collection
+    return (scene or bpy.context.scene).collection
+
+
+def _apply_options(obj, options: dict) -> None:
+    s = obj.dream3dvg
+    for key, attr in (("tau_alpha", "tau_alpha"), ("a", "vote_a"), ("hidden_opacity", "hidden_opacity"),
+                      ("split_segments", "split_segments"), ("driver_enabled", "driver_enabled"),
+                      ("samples", "samples")):
+        if key in options:
+            setattr(s, attr, options[key])
+    source = bpy.data.objects.get(options.get("source_name") or "")
+    if source is not None:
+        s.occluder = source
+
+
+def write_curves(name: str, art, transform, scene=None, options: dict | None = None,
+                 collection=None):
+    """Create or update the result curve object ``name`` from ``art`` (a ``VectorArt`` or
+    ``VectorArt.to_numpy()``); ``transform`` (4, 4) normalised -> world becomes its
+    ``matrix_world`` when the object is new or the transform changed. Updating keeps the
+    splines and writes their points in place when the path count and shape match (cheap:
+    what the live preview does); otherwise the splines are rebuilt. ``options`` (tau_alpha,
+    a, hidden_opacity, split_segments, driver_enabled, source_name) set the object's
+    visibility settings when it is created. Returns the object."""
+    from .store import store_art_meta
+
+    points, style, colors, width = _art_arrays(art)
+    closed = _closed(style)
+    matrix = np.asarray(transform if transform is not None else np.eye(4), dtype=np.float64)
+    if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
+        raise CurveError(f"transform must be a finite 4x4 matrix, got shape {matrix.shape}")
+    obj = bpy.data.objects.get(name)
+    if obj is not None and (obj.type != "CURVE" or not obj.dream3dvg.is_result):
+        raise CurveError(f"an object named {name!r} exists and is not a Dream3DVG result")
+    created = obj is None
+    if created:
+        cu = bpy.data.curves.new(name, "CURVE")
+        cu.dimensions = "3D"
+        obj = bpy.data.objects.new(name, cu)
+        _collection(scene, collection).objects.link(obj)
+        obj.dream3dvg.is_result = True
+        obj.dream3dvg.role = "CURVES"
+        _apply_options(obj, options or {})
+    cu = obj.data
+    if created or not np.allclose(obj.dream3dvg.transform, matrix.ravel(), rtol=1e-6, atol=1e-7):
+        obj.matrix_world = Matrix(matrix.tolist())  # rows, as numpy
+        obj.dream3dvg.transform = tuple(matrix.ravel())
+    n, k = _spline_shape(points, closed)
+    if not _matches(cu, n, k, closed):
+        _rebuild_splines(cu, n, k, closed)
+    _set_points(cu, points, closed)
+    cu.bevel_depth = 0.0 if closed else 0.5 * width * PIXEL_SIZE
+    cu.bevel_resolution = 2
+    cu.use_fill_caps = True
+    store_art_meta(obj, style, colors, width)
+    hidden = obj.dream3dvg.hidden_opacity
+    ensure_materials(obj, colors[0] if not closed else (0.0, 0.0, 0.0, 1.0), hidden)
+    if closed and points.shape[1] == 12:
+        _write_fill(obj, points, colors, hidden)
+    from . import driver
+    driver.curves_written(obj)
+    return obj
+
+
+def set_path_visibility(obj, visible: np.ndarray) -> bool:
+    """Material slot per path (0 visible, 1 hidden) on the splines and the fill faces;
+    writes only when something changed. Returns whether it wrote."""
+    visible = np.asarray(visible, dtype=bool)
+    cu = obj.data
+    if len(visible) != len(cu.splines):
+        raise CurveError(f"{len(visible)} verdicts for {len(cu.splines)} splines of {obj.name!r}")
+    want = np.where(visible, VISIBLE, HIDDEN).astype(np.int32)
+    have = np.empty(len(want), dtype=np.int32)
+    cu.splines.foreach_get("material_index", have)
+    wrote = False
+    if not np.array_equal(have, want):
+        cu.splines.foreach_set("material_index", want)
+        cu.update_tag()
+        wrote = True
+    fill = fill_object(obj)
+    if fill is not None:
+        me = fill.data
+        faces = np.repeat(want, COONS_GRID * COONS_GRID)
+        if len(faces) == len(me.polygons):
+            have_f = np.empty(len(faces), dtype=np.int32)
+            me.polygons.foreach_get("material_index", have_f)
+            if not np.array_equal(have_f, faces):
+                me.polygons.foreach_set("material_index", faces)
+                me.update_tag()
+                wrote = True
+    return wrote
+
+
+CLASSES = ()
+
+
+def register() -> None:
+    pass
+
+
+def unregister() -> None:
+    pass

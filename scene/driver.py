@@ -1,0 +1,479 @@
+"""The view-dependent driver: which strokes the current camera sees, kept up to date.
+
+When the scene camera moves (``depsgraph_update_post``: its matrix, lens or the render size
+changed) or the frame changes (``frame_change_post``), every result object with the driver
+on gets ``core.visibility`` verdicts for that camera and its per-spline (and per fill face)
+material slots set: 0 visible, 1 hidden. Objects with ``follow_viewport`` take the 3D
+viewport's view instead, read by a timer at most every ``VIEWPORT_INTERVAL_S``.
+
+Per object the camera-independent work is cached (``VisibilityEvaluator``: the curve
+samples and the field's point features; the occluder's embree BVH, shared by key); the cache
+is dropped when the curve data changes (a depsgraph geometry update that is not our own
+material write) or a visibility setting changes. A camera change then costs the view part
+of the field, one ray per sample and a foreach_set, written only when a verdict changed.
+
+Frames: curves live in the object's normalised space (``scene.curves``), so a world camera
+is carried into it by the inverse of the object's ``matrix_world``; the occluder (the
+guidance mesh, or a proxy of the Gaussians) is carried into the same space.
+
+Re-entrancy: our own writes tag the curve for an update, which calls the handler again; the
+cached view key makes that call a no-op, and ``_self_written`` keeps it from reading the
+curve back. Handlers are ``@persistent`` and re-attach after a file load.
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import bpy
+import numpy as np
+from bpy.app.handlers import persistent
+
+__all__ = ["evaluate", "update_object", "update_scene", "object_camera", "scene_camera",
+           "viewport_camera", "results", "settings_changed", "curves_written", "clear_cache",
+           "split_object", "sub_path", "VIEWPORT_INTERVAL_S", "stats"]
+
+VIEWPORT_INTERVAL_S = 0.1
+
+
+class _Entry:
+    """The cache of one result object (keyed by ``session_uid``)."""
+
+    def __init__(self):
+        self.dirty = True          # the curve points must be read again
+        self.points = None         # control points the evaluator was built from
+        self.evaluator = None
+        self.evaluator_key = None  # settings + occluder key the evaluator was built with
+        self.view_key = None       # camera + object matrix of the verdicts written last
+        self.split_key = None      # intervals of the split object written last
+
+
+_entries: dict[int, _Entry] = {}
+_occluders: dict[tuple, object] = {}
+_self_written: set[int] = set()
+_busy = False
+stats = {"updates": 0, "writes": 0, "last_ms": 0.0}
+
+
+def clear_cache() -> None:
+    _entries.clear()
+    _occluders.clear()
+    _self_written.clear()
+
+
+def _entry(obj) -> _Entry:
+    return _entries.setdefault(obj.session_uid, _Entry())
+
+
+def curves_written(obj) -> None:
+    """``scene.curves`` rewrote the splines: re-read them next time."""
+    _entry(obj).dirty = True
+    _entry(obj).view_key = None
+
+
+def settings_changed(obj) -> None:
+    """A visibility setting of ``obj`` changed: rebuild and, when on, update now."""
+    entry = _entries.get(obj.session_uid)
+    if entry is not None:
+        entry.evaluator_key = entry.view_key = entry.split_key = None
+    s = obj.dream3dvg
+    if not s.split_segments or not s.driver_enabled:
+        _remove_split(obj)
+    scene = bpy.context.scene
+    if s.is_result and s.driver_enabled and not s.baked and scene is not None:
+        camera = scene_camera(scene)
+        if camera is not None and not s.follow_viewport:
+            update_object(obj, camera)
+
+
+# -- cameras ----------------------------------------------------------------------------------
+
+def scene_camera(scene):
+    """The scene camera as a ``core.camera.Camera`` at the render size, or None."""
+    from .read import camera_from_object
+
+    cam = scene.camera
+    if cam is None or cam.type != "CAMERA" or cam.data.type != "PERSP":
+        return None
+    return camera_from_object(cam, scene)
+
+
+def viewport_camera(region, region_3d):
+    """The view of a 3D viewport region as a Camera (perspective views only, else None):
+    c2w = the inverse view matrix, fov from the projection matrix along the larger side."""
+    from ..core.camera import Camera
+
+    if region is None or region_3d is None or not region_3d.is_perspective:
+        return None
+    w, h = int(region.width), int(region.height)
+    if w < 1 or h < 1:
+        return None
+    proj = np.array(region_3d.window_matrix, dtype=np.float64)
+    focal = proj[0, 0] if w >= h else proj[1, 1]      # 1 / tan(half fov) along the larger side
+    c2w = np.array(region_3d.view_matrix.inverted(), dtype=np.float64)
+    return Camera(c2w, 2.0 * math.atan(1.0 / focal), w, h)
+
+
+def object_camera(camera, obj):
+    """``camera`` (world) carried into the normalised space of result ``obj``."""
+    from ..core.camera import Camera
+
+    inv = np.linalg.inv(np.array(obj.matrix_world, dtype=np.float64))
+    return Camera(inv @ camera.c2w, camera.fov, camera.width, camera.height)
+
+
+# -- occluders ----------------------------------------------------------------------------------
+
+def _occluder_object(obj):
+    s = obj.dream3dvg
+    for candidate in (s.occluder, s.points_object):
+        if candidate is not None and candidate.type == "MESH" and candidate.name in bpy.data.objects:
+            return candidate
+    return None
+
+
+def _occluder(obj, depsgraph):
+    """(key, RayOccluder or None) for ``obj``: its guidance mesh or Gaussians proxy, in the
+    object's normalised space, cached by what it was built from."""
+    from . import points
+
+    occ = _occluder_object(obj)
+    if occ is None:
+        return None, None
+    relative = np.linalg.inv(np.array(obj.matrix_world, dtype=np.float64)) @ \
+        np.array(occ.matrix_world, dtype=np.float64)
+    splat = points.is_splat(occ)
+    key = (occ.name, occ.data.name, len(occ.data.vertices), len(occ.data.polygons), splat,
+           np.round(relative, 9).tobytes())
+    if key not in _occluders:
+        from ..core.visibility import RayOccluder
+
+        for old in [k for k in _occluders if k[0] == occ.name]:
+            del _occluders[old]
+        if splat:
+            gaussians = points.transform_gaussians(points.read_points(occ), relative)
+            _occluders[key] = RayOccluder.from_gaussians(gaussians)
+        else:
+            import trimesh
+
+            from .read import mesh_arrays
+
+            vertices, faces = mesh_arrays(occ, depsgraph or bpy.context.evaluated_depsgraph_get())
+            inv = np.linalg.inv(np.array(obj.matrix_world, dtype=np.float64))
+            local = vertices @ inv[:3, :3].T + inv[:3, 3]
+            _occluders[key] = RayOccluder(trimesh.Trimesh(local, faces, process=False))
+    return key, _occluders[key]
+
+
+def _nothing_occludes(camera):
+    """A depth map with no coverage: with no occluder only the field decides."""
+    return np.zeros((2, 2)), np.zeros((2, 2))
+
+
+# -- evaluation -------------------------------------------------------------------------------------
+
+def _evaluator(obj, depsgraph=None):
+    from ..core.visibility import ImportanceField, VisibilityEvaluator
+    from . import curves, store
+
+    entry = _entry(obj)
+    if entry.dirty or entry.points is None:
+        points = curves.read_curves(obj)
+        if entry.points is None or not np.array_equal(points, entry.points):
+            entry.points = points
+            entry.evaluator = None
+        entry.dirty = False
+    s = obj.dream3dvg
+    occ_key, occluder = _occluder(obj, depsgraph)
+    key = (s.tau_alpha, s.samples, occ_key, hash(s.field_data))
+    if entry.evaluator is None or entry.evaluator_key != key:
+        art = curves.read_art(obj)
+        stored = store.load_field(obj)
+        field = ImportanceField.from_dict(stored).eval() if stored is not None else None
+        source = {"occluder": occluder} if occluder is not None else {"depth_fn": _nothing_occludes}
+        entry.evaluator = VisibilityEvaluator(art, field, tau_alpha=s.tau_alpha, a=s.vote_a,
+                                              k=s.samples, **source)
+        entry.evaluator_key = key
+        entry.view_key = entry.split_key = None
+    return entry.evaluator
+
+
+def evaluate(obj, camera, depsgraph=None):
+    """``core.visibility`` verdicts (a ``VisibilityResult``) of result ``obj`` seen by the
+    world ``camera``: exactly what the driver writes and the exporters use."""
+    return _evaluator(obj, depsgraph)(object_camera(camera, obj))
+
+
+def _view_key(obj, camera) -> tuple:
+    return (camera.c2w.tobytes(), camera.fov, camera.width, camera.height,
+            np.array(obj.matrix_world, dtype=np.float64).tobytes())
+
+
+def update_object(obj, camera, depsgraph=None, force: bool = False) -> bool:
+    """Set the material slots of ``obj`` for the world ``camera`` (splitting per segment when
+    asked). Does nothing when neither the camera nor the object changed since the last call.
+    Returns whether any slot was written."""
+    from . import curves
+
+    global _busy
+    entry = _entry(obj)
+    evaluator = _evaluator(obj, depsgraph)
+    key = _view_key(obj, camera)
+    if not force and key == entry.view_key:
+        return False
+    result = evaluator(object_camera(camera, obj))
+    _busy = True
+    try:
+        curves.ensure_materials_of(obj)
+        wrote = curves.set_path_visibility(obj, result.visible)
+        if obj.dream3dvg.split_segments and not result.closed:
+            wrote = _write_split(obj, entry, result) or wrote
+    finally:
+        _busy = False
+    entry.view_key = key
+    if wrote:
+        _self_written.add(obj.session_uid)
+        stats["writes"] += 1
+    return wrote
+
+
+def results(scene, viewport: bool | None = False):
+    """The result objects of ``scene`` the driver updates (``viewport``: only those that
+    follow the viewport, False: only those that follow the camera, None: both)."""
+    out = []
+    for obj in scene.objects:
+        s = getattr(obj, "dream3dvg", None)
+        if s is None or not s.is_result or obj.type != "CURVE":
+            continue
+        if s.driver_enabled and not s.baked and (viewport is None or s.follow_viewport == viewport):
+            out.append(obj)
+    return out
+
+
+def update_scene(scene, depsgraph=None, force: bool = False) -> int:
+    """Update every camera-driven result of ``scene``; returns how many wrote."""
+    objs = results(scene)
+    if not objs:
+        return 0
+    camera = scene_camera(scene)
+    if camera is None:
+        return 0
+    t0 = time.perf_counter()
+    wrote = 0
+    for obj in objs:
+        try:
+            wrote += update_object(obj, camera, depsgraph, force)
+        except ValueError as exc:  # a damaged or hand-edited result: say so once, keep going
+            _warn(obj, exc)
+    stats["updates"] += 1
+    stats["last_ms"] = 1e3 * (time.perf_counter() - t0)
+    return wrote
+
+
+_warned: set[tuple] = set()
+
+
+def _warn(obj, exc) -> None:
+    if (obj.name, str(exc)) not in _warned:
+        _warned.add((obj.name, str(exc)))
+        print(f"Dream3DVG: visibility of {obj.name!r} not updated: {exc}")
+
+
+# -- per-segment split -----------------------------------------------------------------------------
+
+def _blossom(ctrl: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
+    p = ctrl
+    for t in (a, b, c):
+        p = (1.0 - t) * p[:-1] + t * p[1:]
+    return p[0]
+
+
+def sub_path(points: np.ndarray, u0: float, u1: float) -> np.ndarray:
+    """Control points ``(3 m + 1, 3)`` of the open path ``points`` restricted to the global
+    parameters [u0, u1] (m = the segments it touches; each piece by blossoming, exact)."""
+    n_seg = (len(points) - 1) // 3
+    out = []
+    for j in range(int(math.floor(u0)), n_seg):
+        if j >= u1:
+            break
+        t0, t1 = max(u0 - j, 0.0), min(u1 - j, 1.0)
+        if t1 <= t0 and out:
+            continue
+        ctrl = points[3 * j:3 * j + 4]
+        piece = [_blossom(ctrl, t0, t0, t0), _blossom(ctrl, t0, t0, t1),
+                 _blossom(ctrl, t0, t1, t1), _blossom(ctrl, t1, t1, t1)]
+        out.extend(piece if not out else piece[1:])
+    return np.array(out)
+
+
+def split_object(obj):
+    for child in obj.children:
+        if child.type == "CURVE" and child.dream3dvg.role == "SPLIT":
+            return child
+    return None
+
+
+def _write_split(obj, entry: _Entry, result) -> bool:
+    from . import curves
+
+    intervals = result.intervals()
+    key = tuple(tuple(p) for p in intervals)
+    if key == entry.split_key:
+        return False
+    pieces, verdicts = [], []
+    for i, path in enumerate(intervals):
+        for u0, u1, shown in path:
+            pieces.append(sub_path(entry.points[i], u0, u1))
+            verdicts.append(shown)
+    child = split_object(obj)
+    if child is None:
+        cu = bpy.data.curves.new(f"{obj.name} split", "CURVE")
+        cu.dimensions = "3D"
+        child = bpy.data.objects.new(f"{obj.name} split", cu)
+        for coll in obj.users_collection:
+            coll.objects.link(child)
+        child.parent = obj
+        child.dream3dvg.role = "SPLIT"
+        child.hide_select = True
+    cu = child.data
+    for attr in ("bevel_depth", "bevel_resolution", "use_fill_caps"):
+        setattr(cu, attr, getattr(obj.data, attr))
+    if [m for m in cu.materials] != [m for m in obj.data.materials]:
+        cu.materials.clear()
+        for m in obj.data.materials:
+            cu.materials.append(m)
+    shapes = [len(p) for p in pieces]
+    if [3 * (len(s.bezier_points) - 1) + 1 for s in cu.splines] != shapes:
+        cu.splines.clear()
+        for count in shapes:
+            spline = cu.splines.new("BEZIER")
+            spline.bezier_points.add((count - 1) // 3)
+            for p in spline.bezier_points:
+                p.handle_left_type = p.handle_right_type = "FREE"
+    for spline, piece in zip(cu.splines, pieces):
+        co, left, right = (a[0].astype(np.float32) for a in curves.bezier_arrays(piece[None], False))
+        spline.bezier_points.foreach_set("co", co.ravel())
+        spline.bezier_points.foreach_set("handle_left", left.ravel())
+        spline.bezier_points.foreach_set("handle_right", right.ravel())
+    cu.splines.foreach_set("material_index", np.where(verdicts, 0, 1).astype(np.int32))
+    cu.update_tag()
+    child.matrix_parent_inverse.identity()
+    child.matrix_basis.identity()
+    obj.hide_render = True          # the split copy renders; the source stays editable
+    obj.display_type = "WIRE"
+    entry.split_key = key
+    return True
+
+
+def _remove_split(obj) -> None:
+    child = split_object(obj)
+    if child is None:
+        return
+    data = child.data
+    bpy.data.objects.remove(child)
+    if data.users == 0:
+        bpy.data.curves.remove(data)
+    obj.hide_render = False
+    obj.display_type = "TEXTURED"
+    entry = _entries.get(obj.session_uid)
+    if entry is not None:
+        entry.split_key = None
+
+
+# -- handlers ---------------------------------------------------------------------------------------
+
+def _mark_edits(depsgraph) -> None:
+    """Curves edited by someone else than the driver: read them again next time."""
+    changed = {u.id.original for u in depsgraph.updates
+               if isinstance(u.id, bpy.types.Curve) and u.is_updated_geometry}
+    if not changed:
+        return
+    for obj in bpy.data.objects:
+        if obj.type == "CURVE" and obj.data in changed and obj.dream3dvg.is_result:
+            entry = _entries.get(obj.session_uid)
+            if entry is None:
+                continue
+            if obj.session_uid in _self_written:
+                _self_written.discard(obj.session_uid)
+            else:
+                entry.dirty = True
+                entry.view_key = None
+
+
+@persistent
+def _on_depsgraph_update(scene, depsgraph) -> None:
+    if _busy:
+        return
+    _mark_edits(depsgraph)
+    update_scene(scene, depsgraph)
+
+
+@persistent
+def _on_frame_change(scene, depsgraph=None) -> None:
+    if _busy:
+        return
+    update_scene(scene, depsgraph)
+
+
+@persistent
+def _on_load_post(*_args) -> None:
+    clear_cache()
+    _start_viewport_timer()
+
+
+def _viewport_tick():
+    """Follow the first perspective 3D viewport for objects that ask to."""
+    wm = getattr(bpy.context, "window_manager", None)
+    scene = bpy.context.scene
+    if wm is None or scene is None:
+        return VIEWPORT_INTERVAL_S
+    objs = results(scene, viewport=True)
+    if not objs:
+        return 5 * VIEWPORT_INTERVAL_S
+    for window in wm.windows:
+        for area in window.screen.areas:
+            if area.type != "VIEW_3D":
+                continue
+            region = next((r for r in area.regions if r.type == "WINDOW"), None)
+            r3d = area.spaces.active.region_3d
+            if r3d.view_perspective == "CAMERA":
+                camera = scene_camera(scene)
+            else:
+                camera = viewport_camera(region, r3d)
+            if camera is None:
+                continue
+            for obj in objs:
+                try:
+                    update_object(obj, camera)
+                except ValueError as exc:
+                    _warn(obj, exc)
+            return VIEWPORT_INTERVAL_S
+    return VIEWPORT_INTERVAL_S
+
+
+def _start_viewport_timer() -> None:
+    if not bpy.app.background and not bpy.app.timers.is_registered(_viewport_tick):
+        bpy.app.timers.register(_viewport_tick, first_interval=VIEWPORT_INTERVAL_S, persistent=True)
+
+
+_HANDLERS = ((bpy.app.handlers.depsgraph_update_post, _on_depsgraph_update),
+             (bpy.app.handlers.frame_change_post, _on_frame_change),
+             (bpy.app.handlers.load_post, _on_load_post))
+
+CLASSES = ()
+
+
+def register() -> None:
+    for handlers, fn in _HANDLERS:
+        if fn not in handlers:
+            handlers.append(fn)
+    _start_viewport_timer()
+
+
+def unregister() -> None:
+    for handlers, fn in _HANDLERS:
+        while fn in handlers:
+            handlers.remove(fn)
+    if bpy.app.timers.is_registered(_viewport_tick):
+        bpy.app.timers.unregister(_viewport_tick)
+    clear_cache()

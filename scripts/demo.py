@@ -1,0 +1,209 @@
+"""Sketch (or iconify) a mesh end to end without Blender's UI: `make demo`.
+
+    .venv/bin/python scripts/demo.py [--mesh FILE] [--style sketch|icon] [--steps N] [--out DIR]
+
+Without ``--mesh`` it sketches Suzanne, made with Blender's own operator through the bpy
+module. Writes into ``--out`` (default ``out/demo/``): the artifact (``dream3dvg_demo.npz``),
+one SVG per test view (``views/view_XX.svg``, strokes split where their visibility changes,
+hidden parts faint), a contact sheet of the 16 test views (``contact_sheet.png``), the
+Gaussians of the mesh (``gaussians.ply``), the metrics against the untrained initialisation
+(``metrics.json``) and, when the Blender scene writers are importable, ``dream3dvg_demo.blend``.
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import trimesh  # noqa: E402
+
+from core.camera import test_views  # noqa: E402
+from core.export import save_artifact, to_svg  # noqa: E402
+from core.gaussians import from_mesh, save_ply  # noqa: E402
+from core.guidance.mesh import MeshGuidance  # noqa: E402
+from core.metrics import evaluate  # noqa: E402
+from core.paths import VectorArt  # noqa: E402
+from core.trainer import GenerateConfig, generate  # noqa: E402
+from core.visibility import ImportanceField, curve_visibility  # noqa: E402
+
+# Defaults measured to finish in a few minutes on 2 CPU cores (see README).
+DEFAULTS = {"sketch": dict(n_paths=64, steps=600), "icon": dict(n_paths=64, steps=600)}
+VIEW_SIZE = 256
+
+
+def suzanne() -> trimesh.Trimesh:
+    """Blender's monkey, triangulated, in Blender's frame (Z up, facing -Y)."""
+    import bpy
+    import bmesh  # importable only once bpy is
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_monkey_add()
+    obj = bpy.context.active_object
+    bm = bmesh.new()
+    bm.from_mesh(obj.data)
+    bmesh.ops.triangulate(bm, faces=bm.faces[:])
+    verts = np.array([v.co[:] for v in bm.verts], dtype=np.float64)
+    faces = np.array([[v.index for v in f.verts] for f in bm.faces], dtype=np.int64)
+    bm.free()
+    return trimesh.Trimesh(verts, faces, process=True)
+
+
+def load_mesh(path: str | None) -> trimesh.Trimesh:
+    if path is None:
+        return suzanne()
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"mesh file {path} does not exist")
+    mesh = trimesh.load(path, force="mesh")
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError(f"{path} holds no triangle mesh")
+    return mesh
+
+
+def train(config: GenerateConfig, guidance, progress: bool = True):
+    """``generate`` with a terminal progress bar (tqdm) showing the loss and the ETA."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=config.steps, unit="step", disable=not progress, dynamic_ncols=True)
+
+    def on_event(event):
+        bar.update(event.step - bar.n)
+        bar.set_postfix(loss=f"{event.losses['total']:.4f}", eta=f"{event.eta_s:.0f}s")
+    try:
+        return generate(config, guidance, on_event=on_event)
+    finally:
+        bar.close()
+
+
+def view_verdicts(art: VectorArt, field: ImportanceField, guidance, config: GenerateConfig, cameras):
+    """Per test view the visibility result of the product's rule (field + guidance depth)."""
+    return [curve_visibility(art, cam, field=field, depth_fn=guidance.depth, tau_alpha=config.tau_alpha,
+                             a=config.a, vote_fraction=config.vote_fraction) for cam in cameras]
+
+
+def _label(cam) -> str:
+    eye = cam.eye
+    azimuth = math.degrees(math.atan2(eye[1], eye[0])) % 360
+    polar = math.degrees(math.acos(eye[2] / np.linalg.norm(eye)))
+    return f"az {azimuth:.0f}  polar {polar:.0f}"
+
+
+def contact_sheet(svgs: list[str], labels: list[str], columns: int = 4):
+    """The SVGs rasterised by resvg in a grid with a label under each (a PIL image)."""
+    import resvg_py
+    from PIL import Image, ImageDraw
+
+    tiles = [Image.open(io.BytesIO(bytes(resvg_py.svg_to_bytes(svg_string=s, background="#ffffff"))))
+             .convert("RGB") for s in svgs]
+    w, h = tiles[0].size
+    pad = 18
+    rows = math.ceil(len(tiles) / columns)
+    sheet = Image.new("RGB", (columns * w, rows * (h + pad)), "white")
+    draw = ImageDraw.Draw(sheet)
+    for i, (tile, text) in enumerate(zip(tiles, labels)):
+        x, y = (i % columns) * w, (i // columns) * (h + pad)
+        sheet.paste(tile, (x, y))
+        draw.rectangle([x, y, x + w - 1, y + h - 1], outline=(200, 200, 200))
+        draw.text((x + 4, y + h + 3), f"{i:02d}  {text}", fill=(60, 60, 60))
+    return sheet
+
+
+def write_blend(path: Path, artifact, gaussians) -> str | None:
+    """The result as a .blend through the add-on's scene writers; the reason when impossible."""
+    try:
+        import importlib.util
+
+        import bpy
+
+        spec = importlib.util.spec_from_file_location("dream3dvg", ROOT / "__init__.py",
+                                                      submodule_search_locations=[str(ROOT)])
+        addon = importlib.util.module_from_spec(spec)
+        sys.modules["dream3dvg"] = addon
+        spec.loader.exec_module(addon)
+        addon.register()
+        from dream3dvg.scene.curves import write_curves
+        from dream3dvg.scene.points import write_points
+        from dream3dvg.scene.store import store_artifact
+
+        obj = write_curves("Dream3DVG demo", artifact.art, artifact.transform)
+        store_artifact(obj, artifact)
+        write_points("Dream3DVG demo Gaussians", gaussians, artifact.transform)
+        bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()))
+        return None
+    except Exception as exc:  # the .blend is an extra: report why and keep the other outputs
+        return f"{type(exc).__name__}: {exc}"
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--mesh", help="mesh file (any format trimesh reads); default Suzanne")
+    parser.add_argument("--style", choices=("sketch", "icon"), default="sketch")
+    parser.add_argument("--steps", type=int, help="optimisation steps")
+    parser.add_argument("--paths", type=int, help="number of strokes / icon paths")
+    parser.add_argument("--resolution", type=int, default=224)
+    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default=str(ROOT / "out" / "demo"))
+    parser.add_argument("--no-blend", action="store_true", help="skip the .blend file")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
+
+    out = Path(args.out)
+    (out / "views").mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    mesh = load_mesh(args.mesh)
+    guidance = MeshGuidance(mesh, style=args.style)
+    defaults = DEFAULTS[args.style]
+    config = GenerateConfig(style=args.style, n_paths=args.paths or defaults["n_paths"],
+                            steps=args.steps or defaults["steps"], batch=args.batch,
+                            resolution=args.resolution, seed=args.seed, event_every=5)
+    artifact = train(config, guidance, progress=not args.quiet)
+    train_s = time.perf_counter() - started
+
+    gaussians = from_mesh(guidance.mesh, generator=torch.Generator().manual_seed(args.seed))
+    artifact.gaussians = gaussians.to_numpy()
+    save_artifact(out / "dream3dvg_demo.npz", artifact)
+    save_ply(out / "gaussians.ply", gaussians)
+
+    field = ImportanceField.from_dict(artifact.field)
+    cameras = test_views(VIEW_SIZE, VIEW_SIZE)
+    svgs = []
+    for i, (cam, vis) in enumerate(zip(cameras, view_verdicts(artifact.art, field, guidance, config, cameras))):
+        svg = to_svg(artifact.art, cam, visible=vis.sample_visible, hidden_opacity=config.hidden_opacity)
+        (out / "views" / f"view_{i:02d}.svg").write_text(svg, encoding="utf-8")
+        svgs.append(svg)
+    contact_sheet(svgs, [_label(c) for c in cameras]).save(out / "contact_sheet.png")
+
+    initial = VectorArt(torch.as_tensor(artifact.extra["initial_points"]), artifact.art.style,
+                        stroke_width=artifact.art.stroke_width)
+    after = evaluate(artifact.art, guidance.mesh, field=field, resolution=VIEW_SIZE)
+    before = evaluate(initial, guidance.mesh, resolution=VIEW_SIZE)
+    blend_error = None if args.no_blend else write_blend(out / "dream3dvg_demo.blend", artifact, gaussians)
+    summary = {
+        "mesh": args.mesh or "suzanne", "style": args.style, "n_paths": config.n_paths, "steps": config.steps,
+        "train_s": round(train_s, 1), "total_s": round(time.perf_counter() - started, 1),
+        "chamfer_px_before": before["mean"]["chamfer_px"], "chamfer_px_after": after["mean"]["chamfer_px"],
+        "visibility_accuracy": after["mean"]["visibility_accuracy"],
+        "curve_accuracy": after["mean"]["curve_accuracy"],
+        "blend": "skipped" if args.no_blend else (blend_error or "written"),
+        "config": config.to_dict(), "trained": after, "initial": before,
+    }
+    (out / "metrics.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
+    short = {k: summary[k] for k in ("train_s", "chamfer_px_before", "chamfer_px_after",
+                                     "visibility_accuracy", "curve_accuracy", "blend")}
+    print(f"wrote {out}: " + json.dumps(short))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,179 @@
+"""The N-panel and the preferences draw in every state without a traceback, name only real
+properties, operators and icons, and show the right message for each problem.
+
+Blender draws panels only with a window, which the bpy module and ``blender -b`` lack, so
+``draw()`` runs against a recording layout that checks each call against Blender's RNA."""
+from __future__ import annotations
+
+import importlib.util
+from types import SimpleNamespace
+
+import bpy
+import numpy as np
+import pytest
+
+from dream3dvg_testing import addon_module
+
+_ICONS = set(bpy.types.UILayout.bl_rna.functions["label"].parameters["icon"].enum_items.keys())
+
+
+class RecordingLayout:
+    """Records labels, props, operators; fails on an unknown property, operator or icon."""
+
+    def __init__(self, root=None):
+        self.root = root or self
+        if root is None:
+            self.labels, self.props, self.operators, self.progress_calls = [], [], [], []
+        self.enabled = self.active = self.alert = True
+        self.scale_y = 1.0
+        self.use_property_split = False
+        self.enabled_operators = []
+
+    def _child(self):
+        child = RecordingLayout(self.root)
+        child.enabled = self.enabled
+        return child
+
+    row = column = box = split = lambda self, **_kw: self._child()
+
+    def _icon(self, icon):
+        assert icon in _ICONS, f"unknown icon {icon!r}"
+
+    def label(self, text="", icon="NONE", **_kw):
+        self._icon(icon)
+        self.root.labels.append(text)
+
+    def prop(self, data, name, **kw):
+        assert name in data.bl_rna.properties, f"{type(data).__name__} has no property {name!r}"
+        self._icon(kw.get("icon", "NONE"))
+        self.root.props.append(name)
+
+    def operator(self, idname, **kw):
+        category, name = idname.split(".")
+        assert hasattr(bpy.types, f"{category.upper()}_OT_{name}"), f"operator {idname} not registered"
+        self._icon(kw.get("icon", "NONE"))
+        self.root.operators.append((idname, self.enabled))
+
+    def separator(self, **_kw):
+        pass
+
+    def progress(self, factor=0.0, type="BAR", text=""):
+        assert 0.0 <= factor <= 1.0
+        self.root.progress_calls.append((factor, text))
+
+
+class ProxyPanel:
+    """``self`` for a draw(): the layout plus, for preferences, the real property group."""
+
+    def __init__(self, layout, data=None):
+        self.layout, self._data = layout, data
+
+    def __getattr__(self, name):
+        return getattr(self._data, name)
+
+
+def _context(active=None):
+    return SimpleNamespace(scene=bpy.context.scene, active_object=active,
+                           preferences=bpy.context.preferences)
+
+
+def _draw_main(addon, active=None):
+    main = addon_module(addon, "panels.main")
+    layout = RecordingLayout()
+    context = _context(active)
+    main.VIEW3D_PT_dream3dvg.draw(ProxyPanel(layout), context)
+    for sub in (main.VIEW3D_PT_dream3dvg_visibility, main.VIEW3D_PT_dream3dvg_export):
+        sub.draw(ProxyPanel(RecordingLayout()), context)
+    assert not main.VIEW3D_PT_dream3dvg_result.poll(context) or active is not None
+    return layout
+
+
+def _text(layout) -> str:
+    return " ".join(layout.labels)
+
+
+def test_missing_mesh_message_and_disabled_generate(addon):
+    layout = _draw_main(addon, active=None)
+    assert "Select a mesh object" in _text(layout)
+    assert ("dream3dvg.generate", False) in layout.operators
+
+
+def test_ready_with_a_mesh(addon, suzanne):
+    layout = _draw_main(addon, active=suzanne)
+    assert ("dream3dvg.generate", True) in layout.operators
+    assert {"style", "source", "mesh_object", "n_paths", "steps", "resolution", "seed"} <= set(layout.props)
+    assert "Select" not in _text(layout) and "Missing" not in _text(layout)
+
+
+def test_missing_dependency_message(addon, suzanne, monkeypatch):
+    deps = addon_module(addon, "operators.dependencies")
+    monkeypatch.setitem(deps._status_cache, "torch", False)
+    layout = _draw_main(addon, active=suzanne)
+    assert "Missing Python packages: torch" in _text(layout)
+    assert ("dream3dvg.generate", False) in layout.operators
+
+
+def test_text_mode_shows_weights_missing(addon, monkeypatch, tmp_path):
+    if not all(importlib.util.find_spec(m) for m in ("diffusers", "transformers")):
+        pytest.skip("the text-mode packages are not installed")
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path))  # an empty cache: no weights anywhere
+    monkeypatch.delenv("DREAM3DVG_WEIGHTS", raising=False)
+    settings = bpy.context.scene.dream3dvg
+    settings.source = "TEXT"
+    assert "Type a prompt" in _text(_draw_main(addon))
+    settings.prompt = "a cat"
+    main = addon_module(addon, "panels.main")
+    main._weights_cache["key"] = object()  # force a fresh check
+    weights = addon_module(addon, "core.weights")
+    with pytest.raises(weights.WeightsMissing) as expected:
+        weights.resolve_model(None, "stable-diffusion", online_access=False)
+    layout = _draw_main(addon)
+    assert _text(layout).split()[:6] == str(expected.value).split()[:6]
+    assert {"prompt", "negative_prompt"} <= set(layout.props)
+    assert ("dream3dvg.generate", False) in layout.operators
+
+
+def test_running_job_shows_progress_and_cancel(addon, suzanne):
+    gen = addon_module(addon, "operators.generate")
+    job = gen.Job(gen.Inputs(source="MESH", style="sketch"), {"steps": 40}, "Scene", "r")
+    job.state, job.step, job.losses, job.elapsed_s, job.eta_s = "running", 10, {"total": 0.5}, 3.0, 75.0
+    gen._JOB = job
+    try:
+        layout = _draw_main(addon, active=suzanne)
+    finally:
+        gen._JOB = None
+    assert layout.progress_calls == [(0.25, "Step 10/40")]
+    assert [op for op, _ in layout.operators] == ["dream3dvg.cancel"]
+    assert "ETA 1m 15s" in _text(layout)
+
+
+def test_preferences_draw_in_both_dependency_modes(addon):
+    prefs_module = addon_module(addon, "panels.preferences")
+    prefs = prefs_module.get_preferences()
+    for source in ("IMPORTABLE", "INSTALL"):
+        prefs.dependency_source = source
+        for weights in ("HF_CACHE", "FOLDER"):
+            prefs.weights_source = weights
+            layout = RecordingLayout()
+            prefs_module.Dream3DVGPreferences.draw(ProxyPanel(layout, prefs), bpy.context)
+            assert "device" in layout.props
+            assert ("weights_folder" if weights == "FOLDER" else "hf_cache") in layout.props
+            has_install = any(op == "dream3dvg.install_dependencies" for op, _ in layout.operators)
+            assert has_install == (source == "INSTALL")
+
+
+def test_result_subpanel_shows_for_a_result_and_its_fill(addon):
+    main = addon_module(addon, "panels.main")
+    curves = addon_module(addon, "scene.curves")
+    rng = np.random.default_rng(0)
+    art = {"points": rng.normal(size=(3, 12, 3)).astype(np.float32), "style": "icon",
+           "colors": rng.uniform(size=(3, 4)).astype(np.float32), "stroke_width": 3.0}
+    result = curves.write_curves("icon result", art, np.eye(4))
+    panel = main.VIEW3D_PT_dream3dvg_result
+    assert not panel.poll(_context(None))
+    for active in (result, curves.fill_object(result)):
+        assert panel.poll(_context(active))
+        layout = RecordingLayout()
+        panel.draw(ProxyPanel(layout), _context(active))
+        assert layout.labels[0] == "icon result"
+        assert {"driver_enabled", "hidden_opacity", "occluder"} <= set(layout.props)

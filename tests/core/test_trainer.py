@@ -1,0 +1,249 @@
+"""The training loop end to end on small meshes: convergence on a cube's edges, events,
+cancel, determinism, checkpoint/resume and the NaN guard."""
+import dataclasses
+import json
+import threading
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from core.export import Artifact, load_artifact, save_artifact
+from core.guidance.mesh import MeshGuidance
+from core.paths import VectorArt
+from core.trainer import Event, GenerateConfig, TrainingDiverged, generate
+from core.weights import WeightsMissing
+
+torch.set_num_threads(2)
+
+
+def tiny(**kw) -> GenerateConfig:
+    base = dict(n_paths=6, steps=6, batch=2, resolution=48, event_every=1000, preview_size=16,
+                init_points=512)
+    return GenerateConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def cube():
+    return MeshGuidance(trimesh.creation.box(), style="sketch")
+
+
+class Wrapped:
+    """A guidance that forwards to another and lets a test alter its targets."""
+
+    def __init__(self, inner, alter=None, gaussians=None):
+        self.inner, self.alter, self._gaussians, self.calls = inner, alter, gaussians, 0
+        self.style, self.transform = inner.style, inner.transform
+
+    def targets(self, cameras, progress):
+        out = self.inner.targets(cameras, progress)
+        self.calls += 1
+        return self.alter(self.calls, out) if self.alter else out
+
+    def depth(self, camera):
+        return self.inner.depth(camera)
+
+    def initial_points(self, n, generator):
+        return self.inner.initial_points(n, generator)
+
+    @property
+    def gaussians(self):
+        return self._gaussians
+
+    def state_dict(self):
+        return {}
+
+    def load_state_dict(self, state):
+        pass
+
+
+# -- the cube: strokes converge onto its 12 edges -----------------------------------------
+
+def cube_edges(mesh) -> np.ndarray:
+    """(12, 2, 3) end points of the edges between faces meeting at an angle (not diagonals)."""
+    sharp = mesh.face_adjacency_angles > 0.5
+    return mesh.vertices[mesh.face_adjacency_edges[sharp]]
+
+
+def distance_to_segments(points, a, b) -> np.ndarray:
+    """(P, E) distance of each point to each segment a-b (closed form)."""
+    ab = b - a
+    t = np.clip(((points[:, None] - a[None]) * ab[None]).sum(-1) / (ab * ab).sum(-1)[None], 0.0, 1.0)
+    return np.linalg.norm(points[:, None] - (a[None] + t[..., None] * ab[None]), axis=-1)
+
+
+def edge_scores(art: VectorArt, mesh):
+    """Per edge the covered fraction of its length (a stroke within 3% of the bbox diagonal),
+    and the fraction of stroke samples farther than 5% from every edge."""
+    edges = cube_edges(mesh)
+    diag = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
+    samples = art.sample_arclength(64).detach().double().numpy().reshape(-1, 3)
+    stray = float((distance_to_segments(samples, edges[:, 0], edges[:, 1]).min(1) > 0.05 * diag).mean())
+    covered = []
+    for a, b in edges:
+        along = a + np.linspace(0.0, 1.0, 200)[:, None] * (b - a)
+        nearest = np.linalg.norm(along[:, None] - samples[None], axis=-1).min(1)
+        covered.append(float((nearest < 0.03 * diag).mean()))
+    return np.array(covered), stray
+
+
+@pytest.mark.slow
+def test_cube_strokes_converge_onto_the_edges(cube):
+    assert len(cube_edges(cube.mesh)) == 12
+    cfg = GenerateConfig(n_paths=20, steps=150, batch=4, resolution=128, seed=0, event_every=1000)
+    result = generate(cfg, cube)
+    covered, stray = edge_scores(result.art, cube.mesh)
+    init_covered, init_stray = edge_scores(VectorArt(torch.as_tensor(result.extra["initial_points"])), cube.mesh)
+    print(f"cube: per-edge coverage {np.round(covered, 2)}, stray {stray:.3f} "
+          f"(init: coverage min {init_covered.min():.2f}, stray {init_stray:.3f})")
+    assert covered.min() >= 0.8, covered
+    assert stray <= 0.10, stray
+
+
+# -- config -----------------------------------------------------------------------------
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(n_paths=0), "n_paths"), (dict(steps=0), "steps"), (dict(resolution=8), "resolution"),
+    (dict(style="oil"), "style"), (dict(loss="l2"), "loss"), (dict(device="tpu"), "device"),
+    (dict(lr_points=-1.0), "lr_points"), (dict(camera={"zoom": 2}), "unknown camera"),
+    (dict(checkpoint_every=5), "checkpoint_path"), (dict(batch=1.5), "batch"),
+])
+def test_config_rejects_bad_values(bad, message):
+    with pytest.raises(ValueError, match=message):
+        GenerateConfig(**bad)
+
+
+def test_config_round_trips_through_json():
+    cfg = GenerateConfig(style="icon", n_paths=12, camera={"radius_start": (4.0, 4.5)}, camera_every=7)
+    back = GenerateConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert back == cfg
+    assert back.sampler().every == 7 and back.sampler().radius_start == (4.0, 4.5)
+    assert GenerateConfig(steps=2000).sampler().every == 500  # the authors' 500 of 2000
+    with pytest.raises(ValueError, match="unknown GenerateConfig"):
+        GenerateConfig.from_dict({"n_path": 3})
+
+
+def test_style_mismatch_and_missing_weights_fail_before_training(cube, monkeypatch, tmp_path):
+    with pytest.raises(ValueError, match="style"):
+        generate(tiny(style="icon"), cube)
+    monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path))
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    monkeypatch.setenv("DREAM3DVG_WEIGHTS", str(tmp_path))
+    with pytest.raises(WeightsMissing):
+        generate(tiny(loss="clip"), cube)
+
+
+# -- events, cancel, artifact --------------------------------------------------------------
+
+def test_events_and_artifact(cube, tmp_path):
+    events = []
+    result = generate(tiny(steps=7, event_every=3), cube, on_event=events.append)
+    assert [e.step for e in events] == [3, 6, 7]
+    for e in events:
+        assert isinstance(e, Event) and e.total == 7
+        assert e.preview.shape == (16, 16, 3) and e.preview.dtype == np.uint8
+        assert e.art["points"].shape == (6, 4, 3) and np.isfinite(e.losses["total"])
+        assert e.elapsed_s > 0 and e.eta_s >= 0 and e.gaussians is None
+    assert events[-1].eta_s == 0
+    assert isinstance(result, Artifact) and result.step == 7 and not result.extra["cancelled"]
+    assert len(result.history) == 7 and result.field["config"]["seed"] == 0
+    assert np.allclose(result.transform, cube.transform)
+    np.testing.assert_array_equal(events[-1].art["points"], result.art.points.numpy())
+    path = save_artifact(tmp_path / "run.npz", result)
+    back = load_artifact(path)
+    assert torch.equal(back.art.points, result.art.points) and back.config == result.config
+
+
+def test_cancel_returns_the_last_good_state(cube):
+    stop = threading.Event()
+
+    def on_event(e):
+        if e.step == 3:
+            stop.set()
+    result = generate(tiny(steps=10, event_every=1), cube, on_event=on_event, cancel=stop)
+    assert result.extra["cancelled"] and result.step == 3 and len(result.history) == 3
+    assert isinstance(result.art, VectorArt) and result.art.n_paths == 6
+    assert torch.isfinite(result.art.points).all()
+    # a callable works too, and cancelling before the first step gives the initial paths
+    first = generate(tiny(), cube, cancel=lambda: True)
+    assert first.step == 0 and first.extra["cancelled"]
+    np.testing.assert_array_equal(first.art.points.numpy(), first.extra["initial_points"])
+
+
+def test_gaussians_of_the_guidance_are_reported(cube):
+    from core.gaussians import from_mesh
+
+    g = from_mesh(cube.mesh, n=64, generator=torch.Generator().manual_seed(0))
+    events = []
+    result = generate(tiny(steps=2, event_every=1), Wrapped(cube, gaussians=g), on_event=events.append)
+    for d in [result.gaussians, events[-1].gaussians]:
+        assert d is not None
+        np.testing.assert_allclose(np.asarray(d["means"]), g.means.detach().numpy())
+
+
+def test_icons_optimise_fills_within_range():
+    guidance = MeshGuidance(trimesh.creation.icosphere(subdivisions=2), style="icon")
+    result = generate(tiny(style="icon", n_paths=4, steps=4, lr_colors=0.05), guidance)
+    colors = result.art.colors
+    assert result.art.points.shape == (4, 12, 3)
+    assert bool(((colors >= 0) & (colors <= 1)).all())
+    assert not np.allclose(colors.numpy(), generate(tiny(style="icon", n_paths=4, steps=1), guidance,
+                                                    cancel=lambda: True).art.colors.numpy())
+
+
+# -- determinism and resume ------------------------------------------------------------------
+
+def test_same_seed_same_result(cube):
+    a = generate(tiny(seed=3), cube)
+    b = generate(tiny(seed=3), cube)
+    c = generate(tiny(seed=4), cube)
+    assert torch.equal(a.art.points, b.art.points)
+    assert [h["total"] for h in a.history] == [h["total"] for h in b.history]
+    assert not torch.allclose(a.art.points, c.art.points)
+    assert torch.equal(torch.get_rng_state(), torch.get_rng_state())  # (caller's RNG untouched below)
+    state = torch.get_rng_state()
+    generate(tiny(steps=1), cube)
+    assert torch.equal(state, torch.get_rng_state())
+
+
+def test_resumed_checkpoint_matches_an_uninterrupted_run(cube, tmp_path):
+    ckpt = tmp_path / "ckpt.pt"
+    cfg = tiny(steps=8, checkpoint_every=4, checkpoint_path=str(ckpt))
+    stop = threading.Event()
+    half = generate(cfg, cube, on_event=lambda e: stop.set() if e.step == 4 else None, cancel=stop)
+    assert half.step == 4 and ckpt.exists()
+    resumed = generate(dataclasses.replace(cfg, event_every=1), cube, resume=ckpt)
+    straight = generate(tiny(steps=8), cube)
+    assert resumed.step == straight.step == 8
+    torch.testing.assert_close(resumed.art.points, straight.art.points, atol=1e-6, rtol=0)
+    assert [h["total"] for h in resumed.history] == pytest.approx([h["total"] for h in straight.history],
+                                                                 abs=1e-6)
+    with pytest.raises(ValueError, match="n_paths"):
+        generate(tiny(steps=8, n_paths=5), cube, resume=ckpt)
+    with pytest.raises(FileNotFoundError):
+        generate(cfg, cube, resume=tmp_path / "none.pt")
+
+
+# -- NaN guard -----------------------------------------------------------------------------------
+
+def test_nan_guard_restores_and_lowers_the_learning_rate(cube):
+    def nan_once(call, targets):
+        return torch.full_like(targets, float("nan")) if call == 3 else targets
+    clean = generate(tiny(steps=6), cube)
+    result = generate(tiny(steps=6), Wrapped(cube, nan_once))
+    assert result.extra["recoveries"] == 1 and result.extra["lr_scale"] == 0.5
+    assert torch.isfinite(result.art.points).all() and result.step == 6
+    assert result.history[2]["total"] is None and all(h["total"] is not None for h in result.history[3:])
+    # the first two steps are the clean run's; after the restore the run goes on at half rate
+    torch.testing.assert_close(torch.tensor([h["total"] for h in result.history[:2]]),
+                               torch.tensor([h["total"] for h in clean.history[:2]]))
+
+
+def test_nan_guard_gives_up_with_a_clear_error(cube):
+    def always(call, targets):
+        targets = targets.clone()
+        targets[:, :, 0, 0] = float("inf")
+        return targets
+    with pytest.raises(TrainingDiverged, match="non-finite"):
+        generate(tiny(steps=10, max_recoveries=2), Wrapped(cube, always))
