@@ -18,6 +18,7 @@ _MODULES = (
     "panels.settings",
     "panels.preferences",
     "operators.dependencies",
+    "operators.models",
     "operators.generate",
     "operators.export",
     "operators.ply",

@@ -329,7 +329,8 @@ def _composite(pix, rgb, alpha, n_pixels: int, background):
     dtype, device = alpha.dtype, alpha.device
     color = torch.zeros((n_pixels, 3), dtype=dtype, device=device)
     trans = torch.ones(n_pixels, dtype=dtype, device=device)
-    log_t = torch.log1p(-alpha.clamp(0.0, 1.0) * _ALPHA_MAX)
+    alpha = alpha.clamp(0.0, 1.0) * _ALPHA_MAX
+    log_t = torch.log1p(-alpha)
     work = torch.device("cpu") if device.type == "mps" else device
     log_t = log_t.to(work, torch.float64)
     pix_w = pix.to(work)

@@ -48,7 +48,8 @@ DEPTH_ALPHA_EPS = 1e-4    # depth = accumulated depth / max(alpha, this)
 LOG_ALPHA_MAX = math.log(ALPHA_MAX)
 LOG_T_MIN = math.log(T_MIN)
 TILE = 8                  # tile side in pixels
-BLOCK = 32                # list slots composited at once (early-stop granularity)
+BLOCK = 32                # fewest list slots composited at once (early-stop granularity)
+BLOCK_ELEMENTS = 1 << 21  # (tile, slot, pixel) elements per block when lists allow more
 CHUNK_SLOTS = 1 << 16     # (tile, slot) pairs per chunk of tiles with similar list lengths
 
 _SH_C1 = 0.4886025119029199
@@ -291,28 +292,59 @@ def _block_weights(coef, basis, log_t):
 
     coef (T, b, 6) exponent coefficients, basis (6, P), log_t (T, P) log-transmittance in
     front of the block. Returns alpha (T, b, P), the exclusive transmittance T_i (0 where
-    the early stop excludes slot i), the inclusive log-transmittance and the mask of
-    alphas below the 0.99 clamp.
+    the early stop excludes slot i) and the inclusive log-transmittance.
     """
-    power = coef @ basis
-    unclamped = power < LOG_ALPHA_MAX
-    alpha = power.clamp_(max=LOG_ALPHA_MAX).exp_()
+    alpha = (coef @ basis).clamp_(max=LOG_ALPHA_MAX).exp_()
     alpha.masked_fill_(alpha < ALPHA_MIN, 0.0)
     log_1m = torch.log1p(alpha.neg())
     log_t_incl = log_1m.cumsum(1).add_(log_t[:, None])
     # The clamp only keeps exp() out of denormals: such slots are cut by the T_MIN test.
     trans = log_1m.neg_().add_(log_t_incl).clamp_min_(-30.0).exp_()
     trans.masked_fill_(log_t_incl < LOG_T_MIN, 0.0)
-    return alpha, trans, log_t_incl, unclamped
+    return alpha, trans, log_t_incl
+
+
+class _Rows:
+    """The rows of a chunk still being composited: a prefix slice, or an index when some
+    tiles of the prefix have already stopped (gathers only then)."""
+
+    def __init__(self, n: int, index: torch.Tensor | None):
+        self.n, self.index = n, index
+
+    def _key(self, cols):
+        first = slice(None, self.n) if self.index is None else self.index
+        return first if cols is None else (first, cols)
+
+    def get(self, x, cols=None):
+        return x[self._key(cols)]
+
+    def set(self, x, value, cols=None):
+        x[self._key(cols)] = value
+
+    def add(self, x, value):
+        if self.index is None:
+            x[:self.n] += value
+        else:
+            x.index_add_(0, self.index, value)
+
+
+def _live_rows(counts, start, still_on) -> _Rows:
+    n = int((counts > start).sum())  # counts are sorted: tiles with slots left are a prefix
+    on = still_on[:n]
+    return _Rows(n, None if bool(on.all()) else torch.nonzero(on).squeeze(1))
+
+
+def _block_size(n_tiles: int, pixels: int) -> int:
+    return max(BLOCK, BLOCK_ELEMENTS // max(1, n_tiles * pixels))
 
 
 class _Composite(torch.autograd.Function):
     """Front-to-back compositing of per-tile depth-sorted lists, with the 3DGS early stop.
 
-    Inputs: coef (T, L, 6) exponent coefficients per (tile, slot), feats (T, L, C) features
-    (rgb, depth, 1), basis (6, P) tile-local pixel monomials, counts (T,) list lengths.
+    Inputs: coef (T, L, 6) exponent coefficients per (tile, slot), feats (T, L, C) features,
+    basis (6, P) tile-local pixel monomials, counts (T,) list lengths, sorted descending.
     Output: (T, P, C) = sum_i alpha_i T_i feats_i per pixel. Lists are walked in blocks of
-    BLOCK slots and a tile stops once every pixel's transmittance is below T_MIN, so opaque
+    slots and a tile stops once every pixel's transmittance is below T_MIN, so opaque
     content costs only its front layers. Backward recomputes the blocks (nothing of size
     T x L x P is stored) using sum_{k>i} w_k s_k = (out . grad) - sum_{k<=i} w_k s_k.
     """
@@ -320,52 +352,50 @@ class _Composite(torch.autograd.Function):
     @staticmethod
     def forward(ctx, coef, feats, basis, counts):
         n_tiles, length = coef.shape[:2]
+        block = _block_size(n_tiles, basis.shape[1])
         out = coef.new_zeros((n_tiles, basis.shape[1], feats.shape[2]))
         log_t = coef.new_zeros((n_tiles, basis.shape[1]))
         used = torch.zeros(n_tiles, dtype=torch.long, device=coef.device)
-        active = torch.arange(n_tiles, device=coef.device)
-        for start in range(0, length, BLOCK):
-            alive = (counts[active] > start) & (log_t[active].amax(1) >= LOG_T_MIN)
-            active = active[alive]
-            if len(active) == 0:
+        for start in range(0, length, block):
+            rows = _live_rows(counts, start, log_t.amax(1) >= LOG_T_MIN)
+            if rows.n == 0 or (rows.index is not None and len(rows.index) == 0):
                 break
-            end = min(start + BLOCK, length)
-            alpha, w, log_t_incl, _ = _block_weights(coef[active, start:end], basis,
-                                                     log_t[active])
-            w.mul_(alpha)
-            out[active] += w.transpose(1, 2) @ feats[active, start:end]
-            log_t[active] = log_t_incl[:, -1]
-            used[active] = end
-        ctx.save_for_backward(coef, feats, basis, used, out)
+            cols = slice(start, start + block)
+            alpha, w, log_t_incl = _block_weights(rows.get(coef, cols), basis, rows.get(log_t))
+            rows.add(out, w.mul_(alpha).transpose(1, 2) @ rows.get(feats, cols))
+            rows.set(log_t, log_t_incl[:, -1])
+            rows.set(used, min(start + block, length))
+        ctx.save_for_backward(coef, feats, basis, counts, used, out)
         return out
 
     @staticmethod
     def backward(ctx, grad_out):
-        coef, feats, basis, used, out = ctx.saved_tensors
+        coef, feats, basis, counts, used, out = ctx.saved_tensors
+        n_tiles, length = coef.shape[:2]
+        block = _block_size(n_tiles, basis.shape[1])
         d_coef, d_feats = torch.zeros_like(coef), torch.zeros_like(feats)
         total = (out * grad_out).sum(-1)  # sum over all i of w_i s_i, per pixel
         log_t = torch.zeros_like(total)
         acc = torch.zeros_like(total)
-        for start in range(0, coef.shape[1], BLOCK):
-            active = torch.nonzero(used > start).squeeze(1)
-            if len(active) == 0:
+        for start in range(0, length, block):
+            rows = _live_rows(counts, start, used > start)
+            if rows.n == 0 or (rows.index is not None and len(rows.index) == 0):
                 break
-            end = min(start + BLOCK, coef.shape[1])
-            alpha, trans, log_t_incl, unclamped = _block_weights(coef[active, start:end], basis,
-                                                                 log_t[active])
+            cols = slice(start, start + block)
+            c = rows.get(coef, cols)
+            alpha, trans, log_t_incl = _block_weights(c, basis, rows.get(log_t))
+            unclamped = (c @ basis) < LOG_ALPHA_MAX
             w = trans * alpha
-            g = grad_out[active]
-            fb = feats[active, start:end]
-            s = fb @ g.transpose(1, 2)  # (T, b, P): feats_i . grad
-            acc_incl = (w * s).cumsum(1).add_(acc[active][:, None])
+            g = rows.get(grad_out)
+            s = rows.get(feats, cols) @ g.transpose(1, 2)  # (T, b, P): feats_i . grad
+            acc_incl = (w * s).cumsum(1).add_(rows.get(acc)[:, None])
             # d out / d alpha_i = T_i s_i - (sum_{k>i} w_k s_k) / (1 - alpha_i), included i only
-            suffix = (total[active][:, None] - acc_incl).div_(1.0 - alpha).mul_(trans > 0)
-            d_alpha = (trans * s).sub_(suffix)
-            d_power = d_alpha.mul_(alpha).mul_(unclamped)
-            d_coef[active, start:end] = d_power @ basis.T
-            d_feats[active, start:end] = w @ g
-            log_t[active] = log_t_incl[:, -1]
-            acc[active] = acc_incl[:, -1]
+            suffix = (rows.get(total)[:, None] - acc_incl).div_(1.0 - alpha).mul_(trans > 0)
+            d_power = (trans * s).sub_(suffix).mul_(alpha).mul_(unclamped)
+            rows.set(d_coef, d_power @ basis.T, cols)
+            rows.set(d_feats, w @ g, cols)
+            rows.set(log_t, log_t_incl[:, -1])
+            rows.set(acc, acc_incl[:, -1])
         return d_coef, d_feats, None, None
 
 

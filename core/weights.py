@@ -341,6 +341,9 @@ def resolve_model(name_or_path: str | os.PathLike | None, kind: str, *, weights_
     if local.exists() or local.is_symlink():
         return _validate(local, spec)
 
+    if local.is_absolute() or name.startswith((".", "~")) or os.sep * 2 in name or name.count("/") > 1:
+        raise WeightsMissing(f"{spec.title}: the path {local} does not exist (a model folder or file was "
+                             f"expected there; a hub id looks like '{spec.default}')")
     looked, corrupt = [], None
     short = name.rstrip("/").split("/")[-1]
     candidates = []

@@ -15,7 +15,6 @@ until the worker is done.
 from __future__ import annotations
 
 import dataclasses
-import os
 import queue
 import threading
 import time
@@ -27,18 +26,21 @@ import bpy
 import numpy as np
 
 from ..scene import read
-from . import dependencies
+from . import dependencies, models
 
 _TICK_S = 0.1
 # A live snapshot rewrites every spline (a few ms for 128 paths); showing one at most every
 # half second keeps Blender responsive without making the preview feel stale.
 _LIVE_INTERVAL_S = 0.5
 _JOB: "Job | None" = None
-_TEXT_MODEL_KIND = "stable-diffusion"
 
 
 class InputError(ValueError):
     """The scene or the settings cannot start a generation (message shown to the user)."""
+
+
+class AlreadyRunning(RuntimeError):
+    """Generate was asked for while a generation runs (one at a time)."""
 
 
 @dataclass
@@ -58,37 +60,6 @@ class Inputs:
 
 
 # -- reading the scene (main thread) -------------------------------------------------------
-
-def resolve_text_model(prefs) -> str:
-    """Path of the text mode's diffusion model where the preferences say weights live;
-    raises ``core.weights.WeightsMissing`` (one message: what, where we looked, how to get it)."""
-    from ..core.weights import resolve_model
-
-    folder = prefs.weights_folder if (prefs and prefs.weights_source == "FOLDER") else ""
-    cache = prefs.hf_cache if (prefs and prefs.weights_source == "HF_CACHE") else ""
-    saved = os.environ.get("HF_HUB_CACHE")
-    if cache:  # core.weights reads the cache location from the environment at call time
-        os.environ["HF_HUB_CACHE"] = bpy.path.abspath(cache)
-    try:
-        return str(resolve_model(None, _TEXT_MODEL_KIND, weights_dir=bpy.path.abspath(folder) or None,
-                                 online_access=bpy.app.online_access))
-    finally:
-        if cache and saved is None:
-            os.environ.pop("HF_HUB_CACHE", None)
-        elif cache:
-            os.environ["HF_HUB_CACHE"] = saved
-
-
-def text_weights_problem(prefs) -> str | None:
-    """None when the text model resolves locally, else the WeightsMissing message."""
-    from ..core.weights import WeightsMissing
-
-    try:
-        resolve_text_model(prefs)
-    except WeightsMissing as ex:
-        return str(ex)
-    return None
-
 
 def gather_inputs(context, settings, prefs) -> Inputs:
     """Read what the settings point at into ``Inputs``; raises InputError with a message."""
@@ -118,7 +89,7 @@ def gather_inputs(context, settings, prefs) -> Inputs:
         raise InputError(dependencies.missing_message(missing))
     from ..core.weights import WeightsMissing
     try:
-        path = resolve_text_model(prefs)
+        path = models.resolve_text_model(prefs)
     except WeightsMissing as ex:
         raise InputError(str(ex)) from None
     return dataclasses.replace(base, source_name="prompt", prompt=settings.prompt.strip(),
@@ -198,6 +169,7 @@ class Job:
         self._applied_at = -float("inf")
         self._pending: dict | None = None  # newest snapshot not yet in the scene
         self.discard = False  # set when a file load leaves the result nowhere to go
+        self.discard_live = False  # set when a live snapshot could not be written
         self.tick_ms: deque = deque(maxlen=2000)  # main-thread ms per tick, newest last
         self._thread: threading.Thread | None = None
 
@@ -256,7 +228,8 @@ class Job:
             self.elapsed_s, self.eta_s = float(latest.elapsed_s), float(latest.eta_s)
             self._pending = latest.art
         due = t0 - self._applied_at >= _LIVE_INTERVAL_S
-        if self._pending is not None and due and not self.discard and final is None:
+        live = not (self.discard or self.discard_live)
+        if self._pending is not None and due and live and final is None:
             self._apply_snapshot(self._pending)  # (the final result supersedes a snapshot)
         if final is not None:
             self._finish(*final)
@@ -272,10 +245,15 @@ class Job:
         return bpy.data.scenes.get(self.scene_name) or bpy.context.scene
 
     def _apply_snapshot(self, art: dict) -> None:
-        write_live(self, art)
+        self._pending = None
+        try:
+            write_live(self, art)
+        except ValueError as ex:  # the scene writers' errors: stop previewing, keep training
+            self.message = f"Live preview stopped: {ex}"
+            self.discard_live = True
+            return
         self.applied_step = self.step
         self._applied_at = time.perf_counter()
-        self._pending = None
 
     def _finish(self, kind: str, payload) -> None:
         if kind == "failed":
@@ -287,12 +265,15 @@ class Job:
             cancelled = bool(artifact.extra.get("cancelled"))
             self.state = "cancelled" if cancelled else "done"
             self.matrix = placement(self.inputs, artifact.transform)
-            if not self.discard:
-                write_final(self, artifact)
-                self.applied_step = self.step
             verb = f"Cancelled at step {self.step}" if cancelled else "Done"
             self.message = (f"{verb}: {artifact.art.n_paths} paths, {self.step}/{self.total} steps "
                             f"in {float(artifact.extra.get('elapsed_s', self.elapsed_s)):.1f} s")
+            if not self.discard:
+                try:
+                    write_final(self, artifact)
+                    self.applied_step = self.step
+                except ValueError as ex:
+                    self.state, self.message = "failed", f"Failed to write the result: {ex}"
         if not self.discard:
             settings = getattr(self.scene(), "dream3dvg", None)
             if settings is not None:
@@ -317,8 +298,7 @@ def write_final(job: Job, artifact) -> None:
     points_name = f"{job.result_name} gaussians"
     if artifact.gaussians is not None:
         points.write_points(points_name, artifact.gaussians, job.matrix, scene=job.scene())
-    store.store_artifact(obj, artifact, options=dict(job.options, points_name=points_name,
-                                                     source_name=job.inputs.source_name))
+    store.store_artifact(obj, artifact, options=dict(job.options, points_name=points_name))
 
 
 def current_job() -> "Job | None":
@@ -326,17 +306,17 @@ def current_job() -> "Job | None":
 
 
 def start_job(context, settings=None, prefs=None) -> Job:
-    """Read the scene and start a worker (does not wait). Raises InputError / RuntimeError."""
+    """Read the scene and start a worker (does not wait). Raises InputError / AlreadyRunning."""
     global _JOB
     if _JOB is not None and _JOB.running:
-        raise RuntimeError("A generation is already running: cancel it or wait for it to finish")
+        raise AlreadyRunning("A generation is already running: cancel it or wait for it to finish")
     settings = settings or context.scene.dream3dvg
     inputs = gather_inputs(context, settings, prefs)
     device = prefs.device if prefs else "AUTO"
     result_name = _result_name(inputs)
     options = {"tau_alpha": settings.tau_alpha, "a": settings.vote_a,
                "hidden_opacity": settings.hidden_opacity, "split_segments": settings.split_segments,
-               "driver_enabled": settings.driver_enabled}
+               "driver_enabled": settings.driver_enabled, "source_name": inputs.source_name}
     job = Job(inputs, config_values(settings, device), context.scene.name, result_name, options)
     settings.result_name = result_name
     settings.status = "Running"
@@ -346,7 +326,18 @@ def start_job(context, settings=None, prefs=None) -> Job:
 
 
 def _result_name(inputs: Inputs) -> str:
-    return f"{inputs.source_name or 'Dream3DVG'} {inputs.style}"
+    """``"<source> <style>"``: a new Generate on the same source updates its earlier result;
+    a name taken by an object that is not a result gets a number."""
+    base = f"{inputs.source_name or 'Dream3DVG'} {inputs.style}"
+    name, i = base, 1
+    while (obj := bpy.data.objects.get(name)) is not None and not _is_result(obj):
+        name, i = f"{base} {i}", i + 1
+    return name
+
+
+def _is_result(obj) -> bool:
+    settings = getattr(obj, "dream3dvg", None)
+    return obj.type == "CURVE" and settings is not None and settings.is_result
 
 
 def _redraw() -> None:
@@ -363,7 +354,14 @@ def _timer() -> float | None:
     job = _JOB
     if job is None:
         return None
-    still = job.tick()
+    try:
+        still = job.tick()
+    except Exception as ex:  # never leave a dead timer and a job that claims to run
+        traceback.print_exc()
+        job.cancel.set()
+        job.discard = True
+        job.state, job.message = "failed", f"Failed: {type(ex).__name__}: {ex}"
+        still = False
     _redraw()
     return _TICK_S if still else None
 
@@ -386,10 +384,7 @@ class DREAM3DVG_OT_generate(bpy.types.Operator):
     def execute(self, context):
         try:
             job = start_job(context, prefs=_preferences(context))
-        except RuntimeError as ex:
-            self.report({"ERROR"}, str(ex))
-            return {"CANCELLED"}
-        except InputError as ex:
+        except (AlreadyRunning, InputError) as ex:
             self.report({"ERROR"}, str(ex))
             return {"CANCELLED"}
         if bpy.app.background:

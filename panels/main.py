@@ -10,7 +10,7 @@ import time
 
 import bpy
 
-from ..operators import dependencies, generate
+from ..operators import dependencies, generate, models
 from ..scene import points
 from .preferences import get_preferences
 
@@ -31,7 +31,7 @@ def _weights_problem(prefs) -> str | None:
     key = (prefs.weights_source, prefs.weights_folder, prefs.hf_cache) if prefs else None
     now = time.monotonic()
     if _weights_cache["key"] != key or now - _weights_cache["at"] > _WEIGHTS_TTL_S:
-        _weights_cache.update(key=key, at=now, problem=generate.text_weights_problem(prefs))
+        _weights_cache.update(key=key, at=now, problem=models.text_weights_problem(prefs))
     return _weights_cache["problem"]
 
 
@@ -71,6 +71,8 @@ def draw_progress(layout, job) -> None:
         layout.label(text=losses, icon="GRAPH")
     layout.label(text=f"Elapsed {_format_duration(job.elapsed_s)}, ETA {_format_duration(job.eta_s)}",
                  icon="TIME")
+    if job.message:  # e.g. the live preview stopped; the run goes on
+        draw_message(layout, job.message, icon="ERROR")
 
 
 class _Sidebar:
@@ -138,7 +140,8 @@ class VIEW3D_PT_dream3dvg(_Sidebar, bpy.types.Panel):
             row.enabled = problem is None
             row.operator("dream3dvg.generate", icon="PLAY")
             if settings.status:
-                draw_message(layout, settings.status, icon="INFO")
+                failed = settings.status.startswith(("Failed", "Interrupted"))
+                draw_message(layout, settings.status, icon="ERROR" if failed else "INFO")
 
 
 class VIEW3D_PT_dream3dvg_visibility(_SubPanel, bpy.types.Panel):

@@ -68,19 +68,24 @@ class Dream3DVGPreferences(bpy.types.AddonPreferences):
             row.prop(self, "torch_variant", expand=True)
             box.prop(self, "install_text_packages")
             row = box.row()
-            row.enabled = not dependencies.INSTALLER.running
+            row.enabled = not dependencies.TASK.running
             row.operator("dream3dvg.install_dependencies", icon="IMPORT")
             if not bpy.app.online_access:
                 box.label(text="Online access is off (Preferences > System > Network)", icon="ERROR")
             target = dependencies.site_packages(ADDON_PACKAGE)
             if target:
                 box.label(text=f"Into: {target}")
-            draw_install_log(box)
+            draw_task_log(box)
 
         box = layout.box()
         box.label(text="Model Weights (text prompts only)", icon="FILE_FOLDER")
         box.row().prop(self, "weights_source", expand=True)
         box.prop(self, "weights_folder" if self.weights_source == "FOLDER" else "hf_cache")
+        row = box.row()
+        row.enabled = bpy.app.online_access and not dependencies.TASK.running
+        row.operator("dream3dvg.download_weights", icon="URL")
+        if self.dependency_source != "INSTALL":
+            draw_task_log(box)
 
         box = layout.box()
         box.label(text="Compute", icon="SETTINGS")
@@ -100,13 +105,14 @@ def draw_dependency_status(layout) -> None:
         layout.label(text="Optional, not found: " + ", ".join(optional), icon="INFO")
 
 
-def draw_install_log(layout) -> None:
-    installer = dependencies.INSTALLER
-    if installer.state == "idle":
+def draw_task_log(layout) -> None:
+    """The running (or last) install / download and the end of its log."""
+    task = dependencies.TASK
+    if task.state == "idle":
         return
     col = layout.box().column(align=True)
-    col.label(text=f"pip: {installer.state}", icon="CONSOLE")
-    for line in list(installer.log)[-_LOG_LINES:]:
+    col.label(text=f"{task.title}: {task.state}", icon="CONSOLE")
+    for line in list(task.log)[-_LOG_LINES:]:
         col.label(text=line[:160])
 
 

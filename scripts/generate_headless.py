@@ -55,13 +55,23 @@ def ensure_addon():
     return ext
 
 
-def main() -> int:
-    args = parse_args(script_args())
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(script_args() if argv is None else argv)
     import bpy
 
     if args.open:
         bpy.ops.wm.open_mainfile(filepath=os.path.abspath(args.open))
     ext = ensure_addon()
+    try:
+        return generate(args, ext.module_name if ext else _installed_name())
+    finally:
+        if ext is not None:
+            ext.close()
+
+
+def generate(args, addon_name: str) -> int:
+    import bpy
+
     obj = bpy.data.objects.get(args.mesh)
     if obj is None and args.mesh == "Suzanne":
         bpy.ops.mesh.primitive_monkey_add()
@@ -74,9 +84,9 @@ def main() -> int:
     settings.source, settings.mesh_object = "MESH", obj
     settings.style, settings.n_paths, settings.steps = args.style, args.paths, args.steps
     settings.resolution, settings.seed = args.resolution, args.seed
-    prefs = bpy.context.preferences.addons.get(ext.module_name if ext else _installed_name())
-    if prefs is not None:
-        prefs.preferences.device = args.device
+    addon = bpy.context.preferences.addons.get(addon_name)
+    if addon is not None:
+        addon.preferences.device = args.device
     t0 = time.perf_counter()
     try:
         bpy.ops.dream3dvg.generate()
@@ -89,8 +99,6 @@ def main() -> int:
     print(json.dumps({"ok": True, "out": out, "object": settings.result_name,
                       "splines": len(result.data.splines) if result else 0,
                       "status": settings.status, "seconds": round(time.perf_counter() - t0, 2)}))
-    if ext is not None:
-        ext.close()
     return 0
 
 

@@ -9,6 +9,8 @@ line is 1 px wide. Kinds of edge:
   ``depth_tol`` (relative): this follows slanted surfaces exactly, so steep but continuous
   surfaces draw no lines, where a plain depth-difference threshold would.
 - crease: both hits, normals (turned to face the viewer) more than ``crease_angle`` apart.
+  Normals estimated from a depth map (splats) compare the neighbours on either side of a
+  pixel instead, and small pieces of such lines are noise (``drop_specks``).
 - luminance: Sobel edges of a shaded image after non-maximum suppression.
 
 Images are numpy ``(H, W)`` arrays; pixels x right, y down (``core.camera``).
@@ -101,17 +103,13 @@ def crease_map(hits: Hits) -> np.ndarray:
     A pixel carries the turn to each 4-neighbour it is nearer than (the nearer-pixel rule),
     so ``crease_map(hits) < cos(angle)`` are the crease lines at any angle.
     """
-    facing = _facing(hits)
     far = np.where(hits.mask, hits.depth, np.inf)
     out = np.ones(hits.mask.shape)
-    for axis in (1, 0):
-        a = [slice(None)] * 2
-        b = [slice(None)] * 2
-        a[axis], b[axis] = slice(None, -1), slice(1, None)
-        a, b = tuple(a), tuple(b)
-        cos = np.where(hits.mask[a] & hits.mask[b], np.einsum("...k,...k", facing[a], facing[b]), 1.0)
-        out[a] = np.minimum(out[a], np.where(far[a] <= far[b], cos, 1.0))
-        out[b] = np.minimum(out[b], np.where(far[b] < far[a], cos, 1.0))
+    for (ma, mb), (na, nb), (fa, fb), (oa, ob) in zip(
+            _pairs(hits.mask), _pairs(_facing(hits)), _pairs(far), _pairs(out)):
+        cos = np.where(ma & mb, np.einsum("...k,...k", na, nb), 1.0)
+        np.minimum(oa, np.where(fa <= fb, cos, 1.0), out=oa)  # views: updates ``out``
+        np.minimum(ob, np.where(fb < fa, cos, 1.0), out=ob)
     return out
 
 

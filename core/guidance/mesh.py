@@ -15,14 +15,13 @@ from ..camera import Camera
 from .base import fit_unit_sphere
 from .lines import DEPTH_TOL, crease_map, luminance_lines, silhouette_lines
 from .raycast import Hits, MeshCaster, check_mesh, raycast
-from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, palette, sample_seed
+from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
+                      palette, sample_seed)
 
-__all__ = ["MeshGuidance", "flat_shade", "DEFAULT_COLOR"]
+__all__ = ["MeshGuidance", "DEFAULT_COLOR"]
 
 # Fill colour of a mesh without colours (a mid blue that keeps its shade levels apart).
 DEFAULT_COLOR = (0.30, 0.55, 0.85)
-# Light direction in the OpenCV camera frame (x right, y down, z forward): from upper left.
-_LIGHT_CV = np.array([-0.45, -0.65, -0.6]) / np.linalg.norm([-0.45, -0.65, -0.6])
 
 
 def _face_colors(mesh: trimesh.Trimesh) -> np.ndarray | None:
@@ -36,23 +35,6 @@ def _face_colors(mesh: trimesh.Trimesh) -> np.ndarray | None:
     if getattr(visual, "kind", None) not in ("face", "vertex"):
         return None
     return np.asarray(visual.face_colors[:, :3], dtype=np.float64) / 255.0
-
-
-def flat_shade(hits: Hits, camera: Camera, face_color: np.ndarray, levels: int,
-               ambient: float = 0.45) -> np.ndarray:
-    """(H, W, 3) posterised Lambert shading of the hit faces, composited on white.
-
-    The light sits at the camera's upper left, so every view is lit alike; the diffuse
-    term ``max(0, n.l)`` is rounded up to a multiple of ``1 / levels`` and the colour is
-    scaled by ``ambient + (1 - ambient) * diffuse``.
-    """
-    light = (camera.c2w[:3, :3] * np.array([1.0, -1.0, -1.0])) @ _LIGHT_CV
-    n = hits.normal
-    n = np.where((np.einsum("...k,...k", n, hits.rays) > 0)[..., None], -n, n)
-    lambert = np.clip(n @ light, 0.0, 1.0)
-    shade = ambient + (1.0 - ambient) * np.ceil(lambert * levels - 1e-9) / levels
-    color = face_color[np.maximum(hits.face, 0)] * shade[..., None]
-    return np.where(hits.mask[..., None], color, 1.0)
 
 
 class MeshGuidance(BufferedGuidance):
@@ -70,12 +52,9 @@ class MeshGuidance(BufferedGuidance):
     def __init__(self, mesh: trimesh.Trimesh, style: str = "sketch", crease_angle: float = 30.0,
                  schedule: CoarseToFine | None = None, luminance: bool = False, levels: int = 3,
                  palette_size: int = 6, depth_tol: float = DEPTH_TOL, cache_size: int = 16):
-        if levels < 1:
-            raise ValueError(f"levels must be >= 1, got {levels}")
         check_mesh(mesh)
-        self._setup(style, crease_angle, schedule, cache_size)
+        self._setup(style, crease_angle, schedule, cache_size, levels)
         self.luminance = bool(luminance)
-        self.levels = int(levels)
         self.depth_tol = float(depth_tol)
         centre, scale = fit_unit_sphere(mesh.vertices)
         self.transform = np.eye(4)
@@ -102,7 +81,9 @@ class MeshGuidance(BufferedGuidance):
         hits = self.hits(camera)
         color = detail = None
         if self.style == "icon":
-            color = flat_shade(hits, camera, self._face_color, self.levels).astype(np.float32)
+            base = self._face_color[np.maximum(hits.face, 0)]
+            color = np.where(hits.mask[..., None], flat_shade(hits, camera, base, self.levels), 1.0)
+            color = color.astype(np.float32)
         elif self.luminance:
             flat = np.where(hits.mask[..., None], self._face_color[np.maximum(hits.face, 0)], 1.0)
             detail = luminance_lines(flat) & hits.mask

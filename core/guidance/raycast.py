@@ -10,11 +10,10 @@ ray), positive in front; misses have depth 0 and face index -1.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import os
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -94,7 +93,8 @@ class MeshCaster:
         vertices = np.asarray(mesh.vertices, dtype=np.float64)
         faces = np.asarray(mesh.faces, dtype=np.int64)
         self._v0 = vertices[faces[:, 0]]
-        self._normals = np.asarray(mesh.face_normals, dtype=np.float64)
+        self.face_normals = np.asarray(mesh.face_normals, dtype=np.float64)
+        self._plane = np.einsum("ij,ij->i", self._v0, self.face_normals)  # n . v0 per face
         lo, hi = vertices.min(0), vertices.max(0)
         self._origin = 0.5 * (lo + hi)
         self._scale = 1.0 / max(float((hi - lo).max()), 1e-300)
@@ -112,9 +112,9 @@ class MeshCaster:
         if self._adjacent is None:
             incidence = _vertex_faces(self.mesh)
             pairs = (incidence.T @ incidence).tocoo()
-            self._adjacent = np.unique(pairs.row.astype(np.int64) * len(self._normals) + pairs.col)
+            self._adjacent = np.unique(pairs.row.astype(np.int64) * len(self.face_normals) + pairs.col)
         lo, hi = np.minimum(face_a, face_b), np.maximum(face_a, face_b)
-        keys = lo * len(self._normals) + hi
+        keys = lo * len(self.face_normals) + hi
         pos = np.clip(np.searchsorted(self._adjacent, keys), 0, max(len(self._adjacent) - 1, 0))
         linked = (self._adjacent[pos] == keys) if len(self._adjacent) else np.zeros(keys.shape, bool)
         return (lo == hi) | linked
@@ -154,10 +154,10 @@ class MeshCaster:
         origins = np.asarray(origins, dtype=np.float64)
         face = self._first_faces(origins, directions)
         safe = np.maximum(face, 0)
-        normal = self._normals[safe]
+        normal = self.face_normals[safe]
         # Exact parameter on the hit triangle's plane, in float64: t = n.(v0 - o) / n.d.
         if origins.ndim == 1:  # one eye: the numerator is per face
-            numer = (np.einsum("ij,ij->i", self._v0, self._normals) - self._normals @ origins)[safe]
+            numer = (self._plane - self.face_normals @ origins)[safe]
         else:
             numer = np.einsum("ij,ij->i", self._v0[safe] - origins, normal)
         denom = np.einsum("ij,ij->i", directions, normal)
@@ -241,7 +241,6 @@ def raycast(mesh, camera: Camera, smooth_angle: float | None = None) -> Hits:
     (see ``corner_normals``; 180 = plain vertex normals) instead of using face normals.
     """
     caster = caster_for(mesh)
-    mesh = caster.mesh if isinstance(mesh, MeshCaster) else mesh
     h, w = camera.height, camera.width
     rays = camera_rays(camera)
     flat = rays.reshape(-1, 3)
@@ -254,10 +253,10 @@ def raycast(mesh, camera: Camera, smooth_angle: float | None = None) -> Hits:
     if smooth_angle is not None:
         normal = np.zeros_like(flat)
         if mask.any():
-            normal[mask] = _interpolate_corners(mesh, caster.corner_normals(smooth_angle),
+            normal[mask] = _interpolate_corners(caster.mesh, caster.corner_normals(smooth_angle),
                                                 face[mask], points[mask])
     else:
-        normal = mesh.face_normals[np.maximum(face, 0)] * mask[:, None]
+        normal = caster.face_normals[np.maximum(face, 0)] * mask[:, None]
     return Hits(depth=depth.reshape(h, w), points=points.reshape(h, w, 3),
                 normal=normal.reshape(h, w, 3), face=face.reshape(h, w),
                 mask=mask.reshape(h, w), rays=rays)

@@ -4,7 +4,8 @@ The splat is rendered with ``core.gaussians.render``. Sketch targets are line dr
 made from the render: silhouettes from alpha (> ``alpha_threshold``) and from depth jumps,
 creases from normals estimated from the rendered depth, and luminance edges of the colour
 render (the detail a photo-like capture has and a bare depth map lacks). Icon targets are
-the colour render on white, snapped to a small palette. Both go coarse to fine as in
+the colour render snapped to a small palette and shaded in a few flat bands by the
+depth-derived normals (as mesh icons are), on white. Both go coarse to fine as in
 ``core.guidance.targets``.
 """
 from __future__ import annotations
@@ -17,10 +18,16 @@ from scipy import ndimage
 
 from ..camera import Camera
 from .base import fit_unit_sphere
-from .lines import DEPTH_TOL, crease_cosines, hits_from_depth, luminance_lines, silhouette_lines
-from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, palette
+from .lines import (DEPTH_TOL, crease_map_central, hits_from_depth, luminance_lines,
+                    silhouette_lines, smooth_depth)
+from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade, palette
 
 __all__ = ["SplatGuidance", "normalise_gaussians"]
+
+# Depth smoothing (px at 256 px wide) before normals are estimated, and the size (px at
+# 256) under which crease/detail pieces count as noise: splat depth is bumpy at pixel scale.
+DEPTH_SIGMA = 2.0
+SPECK = 6
 
 
 def _fit_points(g, min_opacity: float, keep_fraction: float) -> np.ndarray:
@@ -71,11 +78,11 @@ class SplatGuidance(BufferedGuidance):
 
     def __init__(self, gaussians, style: str = "sketch", crease_angle: float = 30.0,
                  schedule: CoarseToFine | None = None, alpha_threshold: float = 0.5,
-                 luminance_threshold: float | None = 0.1, palette_size: int = 6,
+                 luminance_threshold: float | None = 0.1, palette_size: int = 6, levels: int = 3,
                  depth_tol: float = DEPTH_TOL, cache_size: int = 16):
         if not (0.0 < alpha_threshold < 1.0):
             raise ValueError(f"alpha_threshold must be in (0, 1), got {alpha_threshold}")
-        self._setup(style, crease_angle, schedule, cache_size)
+        self._setup(style, crease_angle, schedule, cache_size, levels)
         self.alpha_threshold = float(alpha_threshold)
         self.luminance_threshold = luminance_threshold
         self.palette_size = int(palette_size)
@@ -98,13 +105,15 @@ class SplatGuidance(BufferedGuidance):
         alpha = out["alpha"].double().cpu().numpy()
         depth = out["depth"].double().cpu().numpy()
         mask = alpha > self.alpha_threshold
-        hits = hits_from_depth(depth, mask, camera)
+        scale = camera.width / 256.0
+        hits = hits_from_depth(smooth_depth(depth, mask, DEPTH_SIGMA * scale), mask, camera)
         color = detail = None
         if self.style == "icon":
             flat = palette(rgb.reshape(-1, 3), alpha.ravel(), self.palette_size).reshape(rgb.shape)
-            # Keep the soft edge of the coverage, in palette colours, over the white page.
+            shaded = flat_shade(hits, camera, flat, self.levels)
+            # The soft edge of the coverage, in shaded palette colours, over the white page.
             a = alpha[..., None]
-            color = (np.where(a > 0, flat, 1.0) * a + (1.0 - a)).astype(np.float32)
+            color = (np.where(mask[..., None], shaded, flat) * a + (1.0 - a)).astype(np.float32)
         elif self.luminance_threshold is not None:
             # Only inside the object: at its border the outline is a silhouette already.
             inner = ndimage.binary_erosion(mask, iterations=2)
@@ -112,8 +121,9 @@ class SplatGuidance(BufferedGuidance):
         return ViewBuffers(
             depth=depth.astype(np.float32), mask=mask,
             silhouette=silhouette_lines(hits, camera.eye, self.depth_tol),
-            crease_cos=tuple(c.astype(np.float32) for c in crease_cosines(hits)),
-            color=color, detail=detail, alpha=alpha.astype(np.float32))
+            crease_cos=crease_map_central(hits).astype(np.float32),
+            color=color, detail=detail, alpha=alpha.astype(np.float32),
+            speck=max(2, int(round(SPECK * scale))))
 
     def initial_points(self, n: int, generator: torch.Generator) -> np.ndarray:
         """(n, 3) Gaussian means drawn with probability proportional to opacity."""

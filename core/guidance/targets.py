@@ -28,11 +28,11 @@ from scipy.cluster.vq import kmeans2
 
 from ..camera import Camera
 from .base import Guidance
-from .lines import ink
+from .lines import drop_specks, ink
 
 __all__ = ["BufferedGuidance", "CoarseToFine", "ViewBuffers", "ViewCache", "sketch_target", "icon_target",
            "check_progress", "check_cameras", "check_count", "sample_seed",
-           "palette", "stack"]
+           "palette", "flat_shade", "stack"]
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,8 @@ class ViewBuffers:
     float32 cosine of the sharpest normal turn drawn on each pixel (``lines.crease_map``),
     ``color`` (H, W, 3) float32 object colour composited on white (or None), ``detail``
     (H, W) bool luminance edges (or None), ``alpha`` (H, W) float32 soft coverage (None:
-    ``mask`` is the coverage).
+    ``mask`` is the coverage), ``speck``: crease and detail pieces smaller than this many
+    pixels are noise and dropped (estimated normals; 0 keeps all).
     """
 
     depth: np.ndarray
@@ -96,6 +97,7 @@ class ViewBuffers:
     color: np.ndarray | None = None
     detail: np.ndarray | None = None
     alpha: np.ndarray | None = None
+    speck: int = 0
 
     def depth_alpha(self) -> tuple[torch.Tensor, torch.Tensor]:
         """float32 tensors (H, W): depth where the coverage is > 0 (0 elsewhere), coverage."""
@@ -167,9 +169,10 @@ def sketch_target(buf: ViewBuffers, progress: float, crease_angle: float,
     lines = buf.silhouette.copy()
     angle = schedule.crease_threshold(progress, crease_angle)
     if angle is not None:
-        lines |= buf.crease_cos < np.cos(np.radians(angle))
+        inner = buf.crease_cos < np.cos(np.radians(angle))
         if buf.detail is not None:
-            lines |= buf.detail
+            inner |= buf.detail
+        lines |= drop_specks(inner, buf.speck) if buf.speck > 1 else inner
     coverage = ink(lines, schedule.line_width(progress, width), schedule.line_sigma(progress, width))
     return np.repeat((1.0 - coverage)[..., None], 3, axis=-1)
 
@@ -204,6 +207,26 @@ def palette(colors: np.ndarray, weights: np.ndarray, k: int) -> np.ndarray:
     return centres[nearest]
 
 
+# Light direction in the OpenCV camera frame (x right, y down, z forward): from upper left.
+_LIGHT_CV = np.array([-0.45, -0.65, -0.6]) / np.linalg.norm([-0.45, -0.65, -0.6])
+
+
+def flat_shade(hits, camera: Camera, base: np.ndarray, levels: int,
+               ambient: float = 0.45) -> np.ndarray:
+    """(H, W, 3) ``base`` colours (H, W, 3) under posterised Lambert shading.
+
+    The light sits at the camera's upper left, so every view is lit alike; the diffuse
+    term ``max(0, n.l)`` is rounded up to a multiple of ``1 / levels`` and the colour is
+    scaled by ``ambient + (1 - ambient) * diffuse``: a few flat shade bands, as in an icon.
+    """
+    light = (camera.c2w[:3, :3] * np.array([1.0, -1.0, -1.0])) @ _LIGHT_CV
+    n = hits.normal
+    n = np.where((np.einsum("...k,...k", n, hits.rays) > 0)[..., None], -n, n)
+    lambert = np.clip(n @ light, 0.0, 1.0)
+    shade = ambient + (1.0 - ambient) * np.ceil(lambert * levels - 1e-9) / levels
+    return base * shade[..., None]
+
+
 def stack(images: list[np.ndarray]) -> torch.Tensor:
     """List of (H, W, 3) arrays -> (B, 3, H, W) float32 tensor."""
     return torch.from_numpy(np.stack(images).astype(np.float32)).permute(0, 3, 1, 2).contiguous()
@@ -216,12 +239,15 @@ class BufferedGuidance(Guidance):
     """
 
     def _setup(self, style: str, crease_angle: float, schedule: CoarseToFine | None,
-               cache_size: int) -> None:
+               cache_size: int, levels: int) -> None:
         if style not in ("sketch", "icon"):
             raise ValueError(f"style must be 'sketch' or 'icon', got {style!r}")
         if not (0.0 < crease_angle < 180.0):
             raise ValueError(f"crease_angle must be in (0, 180) degrees, got {crease_angle}")
+        if int(levels) < 1:
+            raise ValueError(f"icon shade levels must be >= 1, got {levels}")
         self.style = style
+        self.levels = int(levels)
         self.crease_angle = float(crease_angle)
         self.schedule = schedule or CoarseToFine()
         self._views = ViewCache(self._build, cache_size)

@@ -153,6 +153,10 @@ class TextGuidance(Guidance):
     "sequential" (``pretrain(pretrain_steps)`` runs first, then the Gaussians stay fixed).
     ``models``: prebuilt :class:`DiffusionModels` (benchmarks); otherwise ``model`` is
     resolved by ``core.weights.resolve_model`` (raises WeightsMissing with instructions).
+    ``x0_from``: "t" denoises x_t into x0* (paper eq. 4), "s" applies delta* to x_s with
+    abar_s (the authors' code). ``delta_t`` = t - s of ISM (LucidDreamer's default 80), ``inversion_stride`` its DDIM
+    inversion stride (200); ``resolution`` defaults to 512 (256 with ``low_memory``, which also
+    slices attention, checkpoints the VAE and steps at most 2 views at a time).
     """
 
     def __init__(self, prompt: str, negative_prompt: str = "", model: str = DEFAULT_MODEL,
@@ -164,7 +168,7 @@ class TextGuidance(Guidance):
                  init_radius: float = 0.5, init_radii=(0.4, 0.4, 0.6), front_azimuth_deg: float = -90.0, lambda_tv: float = 1.0,
                  lambda_scale: float = 1.0, densify_every: int = 100, densify_until: float = 0.75,
                  densify_grad: float = 7.5e-4, prune_opacity: float = 0.005, opacity_reset_every: int = 300,
-                 pretrain_steps: int = 1000, seed: int = 0, dtype: torch.dtype | None = None,
+                 pretrain_steps: int = 1000, x0_from: str = "t", seed: int = 0, dtype: torch.dtype | None = None,
                  models: DiffusionModels | None = None):
         if not isinstance(prompt, str) or not prompt.strip():
             raise ValueError("TextGuidance needs a non-empty prompt (what to draw, e.g. 'a corgi sneezing')")
@@ -172,6 +176,8 @@ class TextGuidance(Guidance):
             raise ValueError(f"style must be one of {sorted(STYLE_SUFFIX)}, got {style!r}")
         if mode not in ("joint", "sequential"):
             raise ValueError(f"mode must be 'joint' or 'sequential', got {mode!r}")
+        if x0_from not in ("t", "s"):
+            raise ValueError(f"x0_from must be 't' (the paper) or 's' (the authors' code), got {x0_from!r}")
         if not 0.0 <= bg_augment <= 1.0:
             raise ValueError(f"bg_augment is a probability in [0, 1], got {bg_augment}")
         self.prompt, self.negative_prompt, self.style, self.mode = prompt.strip(), negative_prompt, style, mode
@@ -183,7 +189,7 @@ class TextGuidance(Guidance):
         self.lambda_tv, self.lambda_scale = float(lambda_tv), float(lambda_scale)
         self.densify_every, self.densify_until, self.densify_grad = int(densify_every), float(densify_until), float(densify_grad)
         self.prune_opacity, self.opacity_reset_every = float(prune_opacity), int(opacity_reset_every)
-        self.pretrain_steps = int(pretrain_steps)
+        self.pretrain_steps, self.x0_from = int(pretrain_steps), x0_from
         self.generator = torch.Generator().manual_seed(int(seed))
         self.step_count, self.pretrained = 0, False
         self.seconds_per_step: float | None = None
@@ -213,7 +219,8 @@ class TextGuidance(Guidance):
         self._encode_prompts()
 
         self.transform = np.eye(4)
-        self._gaussians = self._initial_gaussians(init, int(n_gaussians), init_radius, init_radii, weights_dir, online_access)
+        self._gaussians = self._initial_gaussians(init, int(n_gaussians), init_radius, init_radii, weights_dir, online_access,
+                                                  allow_download)
         self._build_optimizer()
 
     # -- prompts ------------------------------------------------------------------------------
@@ -242,7 +249,7 @@ class TextGuidance(Guidance):
         return torch.einsum("bv,vld->bld", w, table)
 
     # -- Gaussians ----------------------------------------------------------------------------
-    def _initial_gaussians(self, init, n, radius, radii, weights_dir, online_access):
+    def _initial_gaussians(self, init, n, radius, radii, weights_dir, online_access, allow_download):
         from .. import gaussians as gs
         if isinstance(init, gs.Gaussians):
             return self._normalised_gaussians(init)
@@ -250,7 +257,7 @@ class TextGuidance(Guidance):
             r = np.asarray(radii if init == "ellipsoid" else (radius,) * 3, dtype=np.float64)
             return self._random_gaussians(n, r)
         if isinstance(init, str) and init == "shap-e":
-            init = self._shap_e_mesh(weights_dir, online_access)
+            init = self._shap_e_mesh(weights_dir, online_access, allow_download)
         if hasattr(init, "vertices") and hasattr(init, "faces"):
             mesh = init.copy()
             centre, scale = fit_unit_sphere(np.asarray(mesh.vertices), margin=0.9)
@@ -292,10 +299,12 @@ class TextGuidance(Guidance):
             sh_dc=((grey - 0.5) / gs.SH_C0).float())
         return g.to(self.device)
 
-    def _shap_e_mesh(self, weights_dir, online_access):
+    def _shap_e_mesh(self, weights_dir, online_access, allow_download):
         from diffusers import ShapEPipeline
         import trimesh
-        path = weights_mod.resolve_model("openai/shap-e", "shap-e", weights_dir=weights_dir, online_access=online_access)
+        # Not exercised by the tests (no Shap-E weights offline): diffusers' documented call.
+        path = weights_mod.resolve_model("openai/shap-e", "shap-e", weights_dir=weights_dir,
+                                         allow_download=allow_download, online_access=online_access)
         pipe = ShapEPipeline.from_pretrained(path, local_files_only=True,
                                              torch_dtype=self.models.dtype).to(self.device)
         out = pipe(self.prompt, guidance_scale=15.0, num_inference_steps=64, frame_size=64,
@@ -405,7 +414,9 @@ class TextGuidance(Guidance):
         self.last_step = {"t": t, "s": pts.s, "unet_calls": pts.calls + 1, **losses}
         if not want_targets:
             return None
-        x0_star = dm.scheduled_x0(pts.x_t, eps_u, eps[-1], pts.eps_s, abar_t, t, self.n_steps, self.l0, self.l1)
+        # The paper denoises x_t with abar_t; the authors' code applies the same delta* to x_s.
+        x_from, abar_from = (pts.x_t, abar_t) if self.x0_from == "t" else (pts.x_s, dm.abar_at(self.abar, pts.s))
+        x0_star = dm.scheduled_x0(x_from, eps_u, eps[-1], pts.eps_s, abar_from, t, self.n_steps, self.l0, self.l1)
         img = self._decode(x0_star)
         # Undo the background augmentation: img = fg a + c (1 - a)  ->  fg a + (1 - a).
         a = alpha.detach()[:, None]

@@ -14,9 +14,9 @@ import mathutils
 import numpy as np
 import pytest
 
-from dream3dvg_testing import ROOT, addon_module
+from dream3dvg_testing import ROOT, addon_module, load_script
 
-TINY = {"n_paths": 8, "steps": 4, "resolution": 64, "seed": 1}
+TINY = {"n_paths": 6, "steps": 3, "resolution": 32, "seed": 1}
 
 
 def _configure(obj, **values):
@@ -79,7 +79,7 @@ def test_generate_on_suzanne(gen, suzanne):
 
 def test_one_run_refuses_a_second_survives_save_and_delete_and_cancels_cleanly(gen, suzanne, tmp_path):
     """One mid-run scenario (a single worker keeps the test fast)."""
-    settings = _configure(suzanne, steps=300)
+    settings = _configure(suzanne, steps=150)
     job = gen.start_job(bpy.context)  # non-blocking: the worker runs, we tick by hand
     assert job.running
     with pytest.raises(RuntimeError, match="already running"):
@@ -97,7 +97,7 @@ def test_one_run_refuses_a_second_survives_save_and_delete_and_cancels_cleanly(g
     assert len(bpy.data.objects[name].data.splines) == TINY["n_paths"]
 
     assert bpy.ops.dream3dvg.cancel() == {"FINISHED"}  # background mode: waits for the worker
-    assert job.state == "cancelled" and 0 < job.step < 300
+    assert job.state == "cancelled" and 0 < job.step < 150
     result = bpy.data.objects[name]
     assert len(result.data.splines) == TINY["n_paths"]
     assert np.all(np.isfinite(_world_points(result)))
@@ -109,6 +109,25 @@ def test_one_run_refuses_a_second_survives_save_and_delete_and_cancels_cleanly(g
     assert bpy.context.scene.dream3dvg.status.startswith("Interrupted")
 
 
+def test_worker_failure_is_a_message_not_a_traceback(gen, suzanne):
+    settings = _configure(suzanne)
+    inputs = gen.gather_inputs(bpy.context, settings, None)
+    config = dict(gen.config_values(settings), resolution=8)  # below the trainer's minimum
+    job = gen.Job(inputs, config, bpy.context.scene.name, "failing result")
+    job.start()
+    job.wait()
+    assert job.state == "failed" and "resolution" in job.message
+    assert "failing result" not in bpy.data.objects
+    assert settings.status == job.message
+
+
+def test_result_name_never_takes_a_foreign_object(gen, suzanne):
+    inputs = gen.Inputs(source="MESH", style="sketch", source_name="Suzanne")
+    assert gen._result_name(inputs) == "Suzanne sketch"
+    bpy.data.objects.new("Suzanne sketch", bpy.data.meshes.new("m"))  # a user's object
+    assert gen._result_name(inputs) == "Suzanne sketch 1"
+
+
 def test_missing_mesh_is_a_message(gen):
     settings = bpy.context.scene.dream3dvg
     settings.source = "MESH"
@@ -117,17 +136,33 @@ def test_missing_mesh_is_a_message(gen):
     assert gen.current_job() is None or not gen.current_job().running
 
 
-def test_headless_script_saves_the_file(tmp_path):
+def test_headless_script_saves_the_file(addon, tmp_path):
+    """The script's main() as `python scripts/generate_headless.py ...` runs it with the bpy
+    module (in this process: the add-on is already enabled, so it is used as installed)."""
     out = tmp_path / "out.blend"
+    script = load_script("generate_headless")
+    code = script.main(["--paths", "4", "--steps", "2", "--resolution", "32", "--out", str(out)])
+    assert code == 0
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    settings = bpy.context.scene.dream3dvg
+    assert settings.status.startswith("Done")
+    assert len(bpy.data.objects[settings.result_name].data.splines) == 4
+    assert bpy.data.objects[settings.result_name].dream3dvg.is_result
+
+
+def test_headless_script_command_line(tmp_path):
+    """A fresh process: `python scripts/generate_headless.py ...` (bpy module) or
+    `blender -b --python scripts/generate_headless.py -- ...`; a missing mesh exits 2
+    before any heavy import."""
     script = os.path.join(ROOT, "scripts", "generate_headless.py")
-    args = ["--paths", "4", "--steps", "4", "--resolution", "64", "--out", str(out)]
-    if bpy.app.binary_path:  # a real Blender runs the same script after '--'
+    args = ["--mesh", "Nope", "--out", str(tmp_path / "x.blend")]
+    if bpy.app.binary_path:
         cmd = [bpy.app.binary_path, "-b", "--factory-startup", "--python", script, "--", *args]
     else:
         cmd = [sys.executable, script, *args]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120, cwd=ROOT)
     report = json.loads([line for line in proc.stdout.splitlines() if line.startswith("{")][-1])
-    assert report["ok"] and report["splines"] == 4
-    bpy.ops.wm.open_mainfile(filepath=str(out))
-    assert len(bpy.data.objects[report["object"]].data.splines) == 4
+    assert not report["ok"] and "Nope" in report["error"], proc.stdout + proc.stderr
+    assert not (tmp_path / "x.blend").exists()
+    if not bpy.app.binary_path:  # Blender itself exits 0 after a --python script returns
+        assert proc.returncode == 2

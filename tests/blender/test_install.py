@@ -19,7 +19,7 @@ from dream3dvg_testing import ROOT, addon_module, load_script
 
 PACKAGE_DIRS = ("core", "scene", "operators", "panels")
 OPERATORS = ("generate", "cancel", "export_svg", "import_ply", "export_ply", "bake_visibility",
-             "install_dependencies")
+             "install_dependencies", "download_weights")
 
 
 def _registered(module_name: str) -> bool:
@@ -166,9 +166,22 @@ def test_pip_commands_install_into_target(addon, tmp_path):
         deps.pip_commands(str(tmp_path), "ROCM", with_text=False, constraints="c.txt")
 
 
-def test_install_dependencies_refuses_when_offline(addon):
+@pytest.mark.parametrize("operator", ["install_dependencies", "download_weights"])
+def test_network_operators_refuse_when_offline(addon, operator):
     if bpy.app.online_access:
         pytest.skip("online access is allowed in this Blender")
     with pytest.raises(RuntimeError, match="Online access is disabled"):
-        bpy.ops.dream3dvg.install_dependencies()
-    assert addon_module(addon, "operators.dependencies").INSTALLER.state == "idle"
+        getattr(bpy.ops.dream3dvg, operator)()
+    assert addon_module(addon, "operators.dependencies").TASK.state == "idle"
+
+
+def test_background_task_logs_and_reports_failure(addon, tmp_path):
+    deps = addon_module(addon, "operators.dependencies")
+    task = deps.BackgroundTask()
+    ok = [[sys.executable, "-c", "print('hello from pip')"]]
+    task.start("probe", deps.run_commands(ok), str(tmp_path / "log.txt"), blocking=True)
+    assert task.state == "done" and "hello from pip" in task.log
+    assert "hello from pip" in (tmp_path / "log.txt").read_text()
+    bad = ok + [[sys.executable, "-c", "import sys; sys.exit(3)"], [sys.executable, "-c", "print('never')"]]
+    task.start("probe", deps.run_commands(bad), blocking=True)
+    assert task.state == "failed" and "failed with exit code 3" in task.log and "never" not in task.log

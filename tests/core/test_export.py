@@ -141,6 +141,23 @@ def test_hidden_paths_fade_or_disappear():
     assert [e.get("id") for e in paths_of(to_svg(art, CAM, visible=vis, hidden_opacity=0.0))] == ["path-0", "path-2"]
     with pytest.raises(ValueError, match="visible"):
         to_svg(art, CAM, visible=np.ones(3, bool))
+    with pytest.raises(ValueError, match="tolerance"):
+        to_svg(art, CAM, tolerance_px=0.0)
+    with pytest.raises(ValueError, match="hidden_opacity"):
+        to_svg(art, CAM, hidden_opacity=1.5)
+    art.points.data[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="NaN"):
+        to_svg(art, CAM)
+
+
+def test_a_fill_takes_the_majority_verdict_of_its_samples():
+    icons = random_init(3, "icon", torch.Generator().manual_seed(1), scale=3.0)
+    verdict = np.zeros((3, 10), bool)
+    verdict[0, :7] = True   # mostly visible
+    verdict[1, :3] = True   # mostly hidden
+    els = {e.get("id"): e for e in paths_of(to_svg(icons, CAM, visible=verdict))}
+    assert sorted(els) == ["path-0", "path-1", "path-2"]  # fills are never split
+    assert [els[f"path-{i}"].get("opacity") for i in range(3)] == [None, "0.2", "0.2"]
 
 
 def test_per_sample_visibility_splits_a_stroke_where_the_verdict_changes():
@@ -183,6 +200,17 @@ def test_paths_are_clipped_at_the_near_plane():
     xy, depth = cam.project(art0.sample(2000)[0].numpy())
     keep = depth > 0.05
     assert distance_to_polylines(xy[keep], dense(pieces)).max() <= 0.25 + 1e-3
+
+
+def test_a_fill_around_the_camera_is_closed_along_the_near_plane_in_both_outputs():
+    cam = Camera.look_at((0.0, -1.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.8, 96, 96)
+    ang = np.arange(12) / 12 * 2 * np.pi  # a floor loop below the eye, the camera at its centre
+    loop = np.stack([2.0 * np.cos(ang) + 0.3, 2.0 * np.sin(ang) - 1.0, np.full(12, -0.1)], -1)
+    art = VectorArt(torch.tensor(loop[None]), "icon", torch.tensor([[0.1, 0.2, 0.8, 1.0]]))
+    ref = rasterize_svg(to_svg(art, cam))
+    ours = render(art, cam).permute(1, 2, 0).numpy()
+    assert np.abs(ref - ours).mean() < 0.01
+    assert ours[80, 48, 2] > 0.7 and ours[80, 48, 0] < 0.2 and np.all(ours[10, :] == 1.0)  # floor filled, sky empty
 
 
 def test_svg_sequence_writes_one_file_per_camera(tmp_path):

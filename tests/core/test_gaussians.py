@@ -163,7 +163,7 @@ def test_depth_of_gaussians_on_a_plane():
     t1 = np.cross(normal, [1.0, 0.0, 0.0])
     t1 /= np.linalg.norm(t1)
     t2 = np.cross(normal, t1)
-    side, m = 2.0, 90
+    side, m = 2.0, 40  # discs of ~2 px sigma: well above the 0.3 px^2 dilation
     rng = np.random.default_rng(0)
     uv = (np.stack(np.meshgrid(np.arange(m), np.arange(m)), -1).reshape(-1, 2) + 0.5
           + rng.uniform(-0.3, 0.3, (m * m, 2))) / m * side - side / 2
@@ -230,9 +230,10 @@ def test_from_mesh_colours_and_errors():
     a = from_mesh(mesh, n=300, generator=torch.Generator().manual_seed(3))
     b = from_mesh(mesh, n=300, generator=torch.Generator().manual_seed(3))
     assert torch.equal(a.means, b.means)
+    # On the unit box a point's face is its largest coordinate: the normal is that axis.
     normals = a.rotations()[:, :, 2].numpy()
-    _, _, faces = mesh.nearest.on_surface(a.means.numpy())
-    assert np.allclose(np.abs(np.einsum("ni,ni->n", normals, mesh.face_normals[faces])), 1, atol=1e-4)
+    axis = np.abs(a.means.numpy()).argmax(1)
+    assert np.allclose(np.abs(normals[np.arange(300), axis]), 1, atol=1e-4)
     with pytest.raises(ValueError, match="no faces"):
         from_mesh(trimesh.Trimesh(vertices=np.zeros((3, 3)), faces=np.zeros((0, 3), int)))
     with pytest.raises(ValueError, match="n must be positive"):

@@ -249,3 +249,17 @@ def test_sphere_ellipsoid_and_gaussian_inits(tiny_weights):
     assert np.allclose(back, far.means.double().numpy(), atol=1e-4)
     with pytest.raises(ValueError, match="init must be"):
         make(tiny_weights, init="cube")
+
+
+@pytest.mark.parametrize("x0_from", ["t", "s"])
+def test_x0_star_is_taken_from_x_t_or_x_s(tiny_weights, monkeypatch, x0_from):
+    g = make(tiny_weights, x0_from=x0_from, bg_augment=0.0)
+    seen = {}
+    real_points, real_x0 = dm.interval_points, dm.scheduled_x0
+    monkeypatch.setattr(dm, "interval_points", lambda *a, **k: seen.setdefault("pts", real_points(*a, **k)))
+    monkeypatch.setattr(dm, "scheduled_x0", lambda *a, **k: seen.setdefault("args", a) and real_x0(*a, **k))
+    g.targets(cams(1), 0.4)
+    pts, args = seen["pts"], seen["args"]
+    assert args[0] is (pts.x_t if x0_from == "t" else pts.x_s)
+    assert float(args[4]) == pytest.approx(float(g.abar[pts.t if x0_from == "t" else pts.s]))
+    assert args[5] == pts.t  # the CFG schedule follows t either way

@@ -222,3 +222,8 @@ def test_kind_and_name_aliases(clean_env, no_network):
     assert W.resolve_model("RN101", "clip", weights_dir=user) == user / "RN101.pt"
     assert W.canonical_kind("openai/clip-vit-base-patch32", "clip") == "clip-vit"
     assert W.canonical_kind("vgg16", "vgg") == "vgg16"
+
+
+def test_a_missing_path_is_named(clean_env, no_network):
+    with pytest.raises(W.WeightsMissing, match="the path /nowhere/sd does not exist"):
+        W.resolve_model("/nowhere/sd", "stable-diffusion")

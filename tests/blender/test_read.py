@@ -1,0 +1,88 @@
+"""scene.read against Blender's own answers: the evaluated mesh (modifiers, object transform)
+in world space, and cameras built from camera objects."""
+from __future__ import annotations
+
+import math
+
+import bpy
+import numpy as np
+import pytest
+from bpy_extras.object_utils import world_to_camera_view
+from mathutils import Matrix, Vector
+
+from dream3dvg_testing import addon_module
+
+
+@pytest.fixture
+def read(addon):
+    return addon_module(addon, "scene.read")
+
+
+def _cube_with_modifiers():
+    bpy.ops.mesh.primitive_cube_add(size=2.0)
+    obj = bpy.context.active_object
+    obj.modifiers.new("subd", "SUBSURF").levels = 1
+    obj.matrix_world = (Matrix.Translation((1.0, -2.0, 0.5)) @ Matrix.Rotation(0.7, 4, "Z")
+                        @ Matrix.Diagonal((1.5, 1.0, 0.5, 1.0)))
+    return obj
+
+
+def test_mesh_arrays_are_the_evaluated_mesh_in_world_space(read):
+    obj = _cube_with_modifiers()
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    vertices, faces = read.mesh_arrays(obj, depsgraph)
+    evaluated = obj.evaluated_get(depsgraph).to_mesh()
+    try:
+        expected = np.array([tuple(obj.matrix_world @ v.co) for v in evaluated.vertices])
+        evaluated.transform(obj.matrix_world)  # Blender's own world-space triangles
+        evaluated.calc_loop_triangles()
+        area = sum(t.area for t in evaluated.loop_triangles)
+        tri_expected = np.array([tuple(t.vertices) for t in evaluated.loop_triangles])
+    finally:
+        obj.evaluated_get(depsgraph).to_mesh_clear()
+    assert len(vertices) == 26 and len(faces) == 48  # subdivided cube: 24 quads
+    np.testing.assert_allclose(vertices, expected, atol=1e-5)
+    np.testing.assert_array_equal(faces, tri_expected)
+    a, b, c = (vertices[faces[:, i]] for i in range(3))
+    world_area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+    assert world_area == pytest.approx(area, rel=1e-5)
+
+
+def test_mesh_errors_name_the_problem(read):
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    empty = bpy.data.objects.new("Lonely", bpy.data.meshes.new("nothing"))
+    bpy.context.scene.collection.objects.link(empty)
+    with pytest.raises(read.MeshError, match="'Lonely' has no faces"):
+        read.mesh_arrays(empty, bpy.context.evaluated_depsgraph_get())
+    lamp = bpy.data.objects.new("Lamp", bpy.data.lights.new("l", "POINT"))
+    with pytest.raises(read.MeshError, match="not a mesh"):
+        read.mesh_arrays(lamp, depsgraph)
+    with pytest.raises(read.MeshError, match="not a splat"):
+        read.read_splat(empty)
+
+
+def test_camera_from_object_projects_like_blender(read):
+    scene = bpy.context.scene
+    scene.render.resolution_x, scene.render.resolution_y = 800, 600
+    scene.render.resolution_percentage = 50
+    cam_data = bpy.data.cameras.new("cam")
+    cam_data.lens, cam_data.sensor_fit = 35.0, "AUTO"
+    cam = bpy.data.objects.new("cam", cam_data)
+    scene.collection.objects.link(cam)
+    cam.matrix_world = Matrix.Translation((4.0, -3.0, 2.0)) @ Matrix.Rotation(math.radians(60), 4, "X")
+    bpy.context.view_layer.update()
+    camera = read.camera_from_object(cam, scene)
+    assert (camera.width, camera.height) == (400, 300)
+    rng = np.random.default_rng(0)
+    local = np.column_stack([rng.uniform(-0.4, 0.4, (20, 2)), -rng.uniform(1.0, 10.0, 20)])
+    local[:, :2] *= -local[:, 2:3]
+    world = np.array([tuple(cam.matrix_world @ Vector(tuple(p))) for p in local])
+    xy, depth = camera.project(world)
+    for p, (x, y), d in zip(world, xy, depth):
+        ndc = world_to_camera_view(scene, cam, Vector(tuple(p)))
+        assert x == pytest.approx(ndc.x * 400, abs=1e-3)
+        assert y == pytest.approx((1.0 - ndc.y) * 300, abs=1e-3)
+        assert d == pytest.approx(ndc.z, rel=1e-6)
+    cam_data.type = "ORTHO"
+    with pytest.raises(ValueError, match="only perspective"):
+        read.camera_from_object(cam, scene)
