@@ -14,19 +14,19 @@ import importlib
 
 import bpy
 
-_MODULES = (
+_MODULES = (  # property groups first: operators and panels refer to them
     "panels.settings",
     "panels.preferences",
+    "scene.store",
+    "scene.curves",
+    "scene.points",
+    "scene.driver",
     "operators.dependencies",
     "operators.models",
     "operators.generate",
     "operators.export",
     "operators.ply",
     "operators.bake",
-    "scene.curves",
-    "scene.points",
-    "scene.store",
-    "scene.driver",
     "panels.main",
 )
 

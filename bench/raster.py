@@ -1,11 +1,12 @@
 """Rasteriser speed and memory: prints ONE JSON line.
 
-Median forward and forward+backward milliseconds (CPU, ``--threads`` torch threads, 2 by
-default) for 32/128/512 sketch paths, "short" (a fresh init: strokes a few px long) and
-"long" (canvas-spanning: control points anywhere in the unit sphere), at 224 and 512 px,
-batch 1 and 4, and for 128 filled icons. Peak memory is the peak resident set size
+Median forward and forward+backward milliseconds (CPU with ``--threads`` torch threads, 2
+by default, or ``--device cuda``) for 32/128/512 sketch paths, "short" (a fresh init:
+strokes a few px long) and "long" (canvas-spanning: control points anywhere in the unit
+sphere), at 224 and 512 px, batch 1 and 4, and for 128 filled icons. Peak memory is the peak resident set size
 (``resource.getrusage``, ru_maxrss) of a fresh subprocess rendering 512 long paths at
-512 px, batch 4, forward+backward, next to the RSS of the same process before rendering.
+512 px, batch 4, forward+backward, next to the current RSS of the same process before
+rendering (always on the CPU; ru_maxrss is in KiB on Linux).
 ``--quick``: one repeat, no 512-path runs at 512 px batch 4 except the memory probe.
 """
 from __future__ import annotations
@@ -44,25 +45,41 @@ def cameras(batch: int, size: int):
     return [orbit_camera(3.5, 360.0 * i / batch + 20.0, 70.0, 0.55, size, size) for i in range(batch)]
 
 
-def time_one(art: VectorArt, cams, repeats: int):
+def _sync(device: str):
+    if device == "cuda":
+        torch.cuda.synchronize()
+
+
+def time_one(art: VectorArt, cams, repeats: int, device: str = "cpu"):
     fwd, both = [], []
     for _ in range(repeats + 1):  # the first run warms up
-        points = art.points.detach().clone().requires_grad_(True)
-        colors = art.colors.detach().clone().requires_grad_(True)
+        points = art.points.detach().clone().to(device).requires_grad_(True)
+        colors = art.colors.detach().clone().to(device).requires_grad_(True)
         live = VectorArt(points, art.style, colors, art.stroke_width)
+        _sync(device)
         t0 = time.perf_counter()
         img = render_batch(live, cams)
+        _sync(device)
         t1 = time.perf_counter()
         img.mean().backward()
+        _sync(device)
         t2 = time.perf_counter()
         fwd.append((t1 - t0) * 1e3)
         both.append((t2 - t0) * 1e3)
     return round(statistics.median(fwd[1:]), 1), round(statistics.median(both[1:]), 1)
 
 
+def _current_rss_mb() -> float:
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2 ** 20
+    except OSError:  # not Linux: the peak so far is the best we have
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def memory_probe() -> dict:
     """Run in a fresh process: peak RSS of the 512-path, 512 px, batch-4 forward+backward."""
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    before = _current_rss_mb()
     art = make_art("long", 512)
     points = art.points.clone().requires_grad_(True)
     img = render_batch(VectorArt(points, "sketch"), cameras(4, 512))
@@ -75,6 +92,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu", help="cpu (default) or cuda")
     parser.add_argument("--memory-probe", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
@@ -90,10 +108,10 @@ def main():
                 for batch in (1, 4):
                     if args.quick and n == 512 and size == 512 and batch == 4:
                         continue
-                    fwd, both = time_one(make_art(kind, n), cameras(batch, size), repeats)
+                    fwd, both = time_one(make_art(kind, n), cameras(batch, size), repeats, args.device)
                     results[f"sketch_{kind}_{n}_{size}px_b{batch}"] = {"fwd_ms": fwd, "fwd_bwd_ms": both}
     for size in (224, 512):
-        fwd, both = time_one(make_art("icon", 128), cameras(1, size), repeats)
+        fwd, both = time_one(make_art("icon", 128), cameras(1, size), repeats, args.device)
         results[f"icon_128_{size}px_b1"] = {"fwd_ms": fwd, "fwd_bwd_ms": both}
     probe = subprocess.run([sys.executable, os.path.abspath(__file__), "--memory-probe",
                             "--threads", str(args.threads)], capture_output=True, text=True, check=True)
@@ -101,7 +119,7 @@ def main():
     targets = {"short128_224_b1_fwd_bwd_ms<=100": results["sketch_short_128_224px_b1"]["fwd_bwd_ms"] <= 100,
                "long128_224_b1_fwd_bwd_ms<=500": results["sketch_long_128_224px_b1"]["fwd_bwd_ms"] <= 500,
                "mem512_512_b4_peak_rss<3GB": memory["peak_rss_mb"] < 3072}
-    print(json.dumps({"bench": "raster", "threads": args.threads, "device": "cpu", "quick": args.quick,
+    print(json.dumps({"bench": "raster", "threads": args.threads, "device": args.device, "quick": args.quick,
                       "timings": results, "memory": {**memory, "what": "peak RSS (ru_maxrss) of a fresh "
                                                      "process, 512 long paths, 512 px, batch 4, fwd+bwd"},
                       "targets_met": targets, "total_s": round(time.perf_counter() - start, 1)}))

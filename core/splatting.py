@@ -384,7 +384,8 @@ class _Composite(torch.autograd.Function):
             cols = slice(start, start + block)
             c = rows.get(coef, cols)
             alpha, trans, log_t_incl = _block_weights(c, basis, rows.get(log_t))
-            unclamped = (c @ basis) < LOG_ALPHA_MAX
+            # Clamped alphas equal exp(log 0.99) up to rounding; no gradient flows there.
+            unclamped = alpha < ALPHA_MAX * (1.0 - 1e-6)
             w = trans * alpha
             g = rows.get(grad_out)
             s = rows.get(feats, cols) @ g.transpose(1, 2)  # (T, b, P): feats_i . grad

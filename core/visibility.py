@@ -7,8 +7,10 @@ Method (METHOD.md section 6, with the changes measured in the README):
   importance < ``tau_alpha`` form the non-important set D.
 * Curves in D are sent to a depth test of their samples; a curve is visible if it is
   important or at least ``vote_fraction`` of its samples pass. ``rule="antipodal"`` is the
-  paper's antipodal-depth vote exactly; ``rule="default"`` is a depth test with a tolerance
-  that adapts to the local depth variation (far more accurate, see ``DEFAULT_TOLERANCE``);
+  paper's antipodal-depth vote exactly; ``rule="default"`` is a depth test whose tolerance
+  adapts to the depth source (exact or soft alpha), the local depth slope and the coverage
+  edge, with the antipodal evidence as a tie-breaker (far more accurate, see
+  ``DEFAULT_TOLERANCE``);
   ``rule="plain"`` is a depth test with a fixed tolerance (for comparison). A ``RayOccluder``
   replaces depth maps by rays cast from the eye to each sample (the fast path of the
   Blender driver, and exact for a guidance mesh).
@@ -35,16 +37,25 @@ from .paths import VectorArt
 __all__ = [
     "positional_encoding", "ImportanceField", "VisibilityResult", "VisibilityEvaluator",
     "RayOccluder", "curve_visibility", "training_opacity", "sample_parameters", "RULES",
-    "DEFAULT_TOLERANCE",
+    "DEFAULT_TOLERANCE", "is_soft",
 ]
 
 RULES = ("default", "antipodal", "plain")
 
-# The default rule's tolerance in normalised units (object radius 1): a sample counts as in
-# front when d_z <= D_far + abs + rel * d_z, D_far being the largest depth of the object in
-# the 3x3 pixels around the sample (the slope term: a grazing surface changes depth fast
-# within one pixel). ``abs`` forgives strokes sunk slightly under a fuzzy surface.
-DEFAULT_TOLERANCE = {"abs": 0.02, "rel": 0.0, "slope": 1.5}
+# The default rule (normalised units: object radius 1; pixels of the depth map). With
+# mf = d_z - D(d_xy), how far a sample lies behind the front surface, and mb the same behind
+# the antipodal camera's surface, a sample is in front when the pixel is empty (alpha < 0.5),
+# or mf <= abs + slope * s (s: the depth change per pixel there, the one-sided smaller
+# difference so occluding edges do not count), or -- for soft depth only -- it lies within
+# ``edge_px`` of the coverage edge, or mf <= band + 2 slope s and mf < mb (the antipodal
+# evidence as a tie-breaker). Exact depth (binary alpha: a mesh) needs none of the soft
+# terms, which would only blur it; a splat's depth is the mean depth of the Gaussians over
+# a pixel, biased towards the camera by about their footprint times the slope, and its
+# coverage overshoots the silhouette. Chosen by measurement (README: visibility).
+DEFAULT_TOLERANCE = {
+    "exact": {"abs": 0.02, "slope": 0.0, "edge_px": 0.0, "band": 0.0},
+    "soft": {"abs": 0.02, "slope": 1.0, "edge_px": 2.0, "band": 0.1},
+}
 PLAIN_TOLERANCE = 0.04  # the fixed tolerance of rule="plain" (2% of the object's diameter)
 
 
@@ -197,20 +208,20 @@ class RayOccluder:
     A sample is hidden when the first hit along the ray from the eye lies closer than the
     sample by more than ``tolerance`` (normalised units), which forgives strokes drawn a
     hair under the surface. Build it from the guidance mesh (exact) or, for a splat, from
-    ``from_gaussians`` (a proxy mesh of the Gaussians' alpha-0.5 ellipsoids).
+    ``from_gaussians`` (a proxy mesh of the Gaussians' alpha-0.5 ellipsoids). Embree (via
+    trimesh) finds the first triangle; its distance is recomputed in float64 for the hit
+    triangles only, so the cost per camera does not grow with the proxy's size.
     """
 
     def __init__(self, mesh, tolerance: float = 0.01):
-        import trimesh
+        from .guidance.raycast import check_mesh
 
-        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-            raise ValueError("RayOccluder needs a non-empty trimesh.Trimesh")
         if not (tolerance >= 0.0 and np.isfinite(tolerance)):
             raise ValueError(f"tolerance must be >= 0, got {tolerance}")
-        self.mesh = mesh
+        self.mesh = check_mesh(mesh)
         self.tolerance = float(tolerance)
         self._ray = mesh.ray
-        self._triangles = np.asarray(mesh.triangles, dtype=np.float64)
+        self._v0 = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)[:, 0]]
         self._normals = np.asarray(mesh.face_normals, dtype=np.float64)
         # Build the BVH now rather than on the first camera change.
         self._ray.intersects_first(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))
@@ -236,20 +247,19 @@ class RayOccluder:
         return cls(mesh, tolerance)
 
     def visible(self, points, eye) -> np.ndarray:
-        """``points (N, 3)`` world/normalised, ``eye (3,)`` -> ``(N,)`` bool: not occluded."""
+        """``points (N, 3)``, ``eye (3,)`` (normalised space) -> ``(N,)`` bool: not occluded."""
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         eye = np.asarray(eye, dtype=np.float64).reshape(3)
         offset = pts - eye
         dist = np.linalg.norm(offset, axis=1)
-        dirs = offset / dist.clip(1e-12)[:, None]
-        tri = self._ray.intersects_first(np.broadcast_to(eye, pts.shape), dirs)
-        hit = tri >= 0
-        # Distance to the hit along the ray: the ray-plane intersection of the hit triangle.
-        t = np.full(len(pts), np.inf)
-        n = self._normals[tri[hit]]
-        t[hit] = np.einsum("ij,ij->i", self._triangles[tri[hit], 0] - eye, n) / \
-            np.einsum("ij,ij->i", dirs[hit], n)
-        return t >= dist - self.tolerance
+        dirs = offset / np.maximum(dist, 1e-12)[:, None]
+        face = np.asarray(self._ray.intersects_first(np.broadcast_to(eye, pts.shape), dirs))
+        hit = np.flatnonzero(face >= 0)
+        n = self._normals[face[hit]]
+        t = np.einsum("ij,ij->i", self._v0[face[hit]] - eye, n) / np.einsum("ij,ij->i", dirs[hit], n)
+        visible = np.ones(len(pts), dtype=bool)
+        visible[hit] = ~((t > 0) & (t < dist[hit] - self.tolerance))
+        return visible
 
 
 # -- depth maps -----------------------------------------------------------------------------
@@ -318,14 +328,41 @@ def _depth_slope(depth: np.ndarray, covered: np.ndarray) -> np.ndarray:
     return np.hypot(gx, gy)
 
 
-def _front_default(camera, depth, alpha, xy, z, tol) -> np.ndarray:
+def is_soft(alpha: np.ndarray) -> bool:
+    """Whether a coverage map has soft (splat) edges rather than a binary (mesh) mask."""
+    return bool(np.any((alpha > 0.02) & (alpha < 0.98)))
+
+
+def _behind(camera, depth, alpha, xy, z):
+    """Per sample: mf = z - D (inf where the pixel is empty), the depth slope, the distance
+    in pixels to the empty region, and whether the sample falls inside the map."""
     pix = _pixel_coords(camera, depth.shape, xy)
     covered = alpha >= 0.5                        # alpha < 0.5: empty space, nothing occludes
     d, inside = _nearest(depth, pix, 0.0)
     cov, _ = _nearest(covered.astype(np.float64), pix, 0.0)
+    behind = np.where(cov > 0.5, z - d, -np.inf)
+    return behind, pix, covered, inside
+
+
+def _front_default(camera, back_camera, maps, back_fn, xy, z, points, tol) -> np.ndarray:
+    from scipy.ndimage import distance_transform_edt
+
+    depth, alpha = maps
+    mf, pix, covered, inside = _behind(camera, depth, alpha, xy, z)
     slope, _ = _nearest(_depth_slope(depth, covered), pix, 0.0)
-    allowed = tol["abs"] + tol["rel"] * z + tol["slope"] * slope
-    return (cov < 0.5) | (z <= d + allowed) | ~inside
+    front = ~inside | (mf <= tol["abs"] + tol["slope"] * slope)
+    if tol["edge_px"] > 0:
+        edge, _ = _nearest(distance_transform_edt(covered), pix, 0.0)
+        front |= edge <= tol["edge_px"]
+    if tol["band"] > 0:
+        undecided = ~front & (mf <= tol["band"] + 2.0 * tol["slope"] * slope)
+        if undecided.any():
+            bd, ba = back_fn(back_camera)
+            xyb, zb = back_camera.project(points)
+            mb, _, _, _ = _behind(back_camera, bd, ba, xyb, zb)
+            mb = np.where(np.isfinite(mb), mb, np.inf)  # nothing behind, seen from the back
+            front |= undecided & (mf < mb)
+    return front
 
 
 def _front_plain(camera, depth, alpha, xy, z, tol: float) -> np.ndarray:
@@ -460,9 +497,14 @@ class VisibilityEvaluator:
         self.field, self.depth_fn, self.occluder = field, depth_fn, occluder
         self.tau_alpha, self.a, self.vote_fraction, self.k, self.rule = tau_alpha, a, vote_fraction, k, rule
         self.center = np.asarray(center, dtype=np.float64)
-        if tolerance is None:
-            tolerance = DEFAULT_TOLERANCE if rule == "default" else PLAIN_TOLERANCE
-        self.tolerance = dict(tolerance) if isinstance(tolerance, dict) else float(tolerance)
+        if rule == "default":
+            if isinstance(tolerance, str) and tolerance not in DEFAULT_TOLERANCE:
+                raise ValueError(f"tolerance preset must be one of {sorted(DEFAULT_TOLERANCE)}")
+            if isinstance(tolerance, dict) and set(tolerance) != set(DEFAULT_TOLERANCE["soft"]):
+                raise ValueError(f"a tolerance dict needs the keys {sorted(DEFAULT_TOLERANCE['soft'])}")
+            self.tolerance = tolerance  # None: chosen per view from the alpha map
+        else:
+            self.tolerance = PLAIN_TOLERANCE if tolerance is None else float(tolerance)
         with torch.no_grad():
             samples = art.sample(k).detach()
             self.samples = samples.to(torch.float64).cpu().numpy().reshape(-1, 3)
@@ -470,6 +512,12 @@ class VisibilityEvaluator:
                 dtype = field.point_in.weight.dtype
                 self._field_points = samples.to(dtype).reshape(-1, 3)
                 self._point_part = field.point_part(self._field_points)
+
+    def _default_tolerance(self, alpha: np.ndarray) -> dict:
+        if isinstance(self.tolerance, dict):
+            return self.tolerance
+        preset = self.tolerance or ("soft" if is_soft(alpha) else "exact")
+        return DEFAULT_TOLERANCE[preset]
 
     def importance(self, camera: Camera) -> np.ndarray:
         n = self.art_shape[0]
@@ -497,7 +545,9 @@ class VisibilityEvaluator:
             elif self.rule == "plain":
                 front = _front_plain(camera, *maps, xy, z, self.tolerance)
             else:
-                front = _front_default(camera, *maps, xy, z, self.tolerance)
+                front = _front_default(camera, camera.antipodal(self.center), maps,
+                                       lambda c: _depth_maps(self.depth_fn, c), xy, z, pts,
+                                       self._default_tolerance(maps[1]))
         return front & (z > NEAR), in_frame
 
     def __call__(self, camera: Camera) -> VisibilityResult:

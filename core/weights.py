@@ -393,8 +393,9 @@ def resolve_model(name_or_path: str | os.PathLike | None, kind: str, *, weights_
 
 def download_model(name_or_path: str | None, kind: str, *, weights_dir=None,
                    online_access: bool | None = None) -> Path:
-    """Download a model into the Hugging Face cache (hub ids) or the first weights folder
-    (torchvision/LPIPS files), then return :func:`resolve_model`'s answer.
+    """Download a model, then return :func:`resolve_model`'s answer. Hub ids go to
+    ``<weights_dir>/<org>/<name>`` when ``weights_dir`` is given, else into the Hugging Face
+    cache; single files (torchvision/LPIPS) to the first weights folder or the torch hub cache.
 
     Only call this after the user allowed network access; it refuses when offline.
     """
@@ -408,8 +409,12 @@ def download_model(name_or_path: str | None, kind: str, *, weights_dir=None,
         patterns = None
         if kind in ("stable-diffusion", "shap-e"):
             patterns = ["model_index.json", "*/*.json", "*/*.txt", "*/*.model", "*/*.safetensors"]
-        snapshot_download(name, cache_dir=hub_cache_dir(), allow_patterns=patterns,
-                          ignore_patterns=["*.fp16.*", "*.ckpt", "*.msgpack", "*.h5", "*.onnx"])
+        ignore = ["*.fp16.*", "*.ckpt", "*.msgpack", "*.h5", "*.onnx"]
+        if weights_dir:  # the user's own folder: <dir>/<org>/<name>, where resolve_model looks
+            snapshot_download(name, local_dir=_user_dirs(weights_dir)[0] / name, allow_patterns=patterns,
+                              ignore_patterns=ignore)
+        else:
+            snapshot_download(name, cache_dir=hub_cache_dir(), allow_patterns=patterns, ignore_patterns=ignore)
     elif spec.urls:
         import torch.hub
         dirs = _user_dirs(weights_dir)

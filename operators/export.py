@@ -116,10 +116,6 @@ class DREAM3DVG_OT_export_svg(bpy.types.Operator, ExportHelper):
     frame_start: IntProperty(name="Start", default=1)
     frame_end: IntProperty(name="End", default=250)
 
-    @classmethod
-    def poll(cls, context):
-        return result_object(context) is not None
-
     def invoke(self, context, event):
         self.frame_start, self.frame_end = context.scene.frame_start, context.scene.frame_end
         return ExportHelper.invoke(self, context, event)

@@ -85,10 +85,6 @@ class DREAM3DVG_OT_export_ply(bpy.types.Operator, ExportHelper):
     filter_glob: StringProperty(default="*.ply", options={"HIDDEN"})
     object_name: StringProperty(name="Object", description="Point cloud to export (empty: the active one)")
 
-    @classmethod
-    def poll(cls, context):
-        return splat_object(context) is not None
-
     def execute(self, context):
         obj = splat_object(context, self.object_name)
         if obj is None:

@@ -68,4 +68,5 @@ def register() -> None:
 
 
 def unregister() -> None:
-    del bpy.types.Scene.dream3dvg
+    if hasattr(bpy.types.Scene, "dream3dvg"):
+        del bpy.types.Scene.dream3dvg

@@ -56,38 +56,41 @@ def mark_nearer(edge_h: np.ndarray, edge_v: np.ndarray, depth: np.ndarray,
     return out
 
 
-def _plane_error(eye: np.ndarray, i, j) -> np.ndarray:
-    """Relative error of predicting j's depth from i's tangent plane (inf where it fails)."""
-    (pi, ni), (rj, dj) = i, j
-    num = np.einsum("...k,...k", ni, pi - eye)
-    den = np.einsum("...k,...k", ni, rj)
+def _plane_error(depth_i, nr_i, step_i, depth_j) -> np.ndarray:
+    """Relative error of predicting j's depth from i's tangent plane (inf where it fails).
+
+    With P = eye + depth * ray, i's plane n.(P - P_i) = 0 meets j's ray at depth
+    depth_i (n.r_i) / (n.r_j), and n.r_j = n.r_i + n.(r_j - r_i) = ``nr_i + step_i``.
+    """
     with np.errstate(divide="ignore", invalid="ignore"):
-        pred = num / den
-        err = np.abs(pred - dj) / np.maximum(dj, 1e-12)
+        pred = depth_i * nr_i / (nr_i + step_i)
+        err = np.abs(pred - depth_j) / np.maximum(depth_j, 1e-12)
     return np.where(np.isfinite(err) & (pred > 0), err, np.inf)
 
 
-def silhouette_lines(hits: Hits, eye, depth_tol: float = DEPTH_TOL, connected=None) -> np.ndarray:
+def silhouette_lines(hits: Hits, eye, depth_tol: float = DEPTH_TOL, caster=None) -> np.ndarray:
     """(H, W) bool: outlines against the background and occluding contours.
 
-    ``connected(face_a, face_b) -> bool array`` (e.g. ``MeshCaster.connected``) may say
-    which hit faces are joined on the mesh: such pairs are never a discontinuity, however
-    steeply the surface turns away (a crease next to a face seen edge-on).
+    ``hits.rays`` must be a pinhole camera's (``camera_rays``: linear in the pixel
+    coordinates). With the ``MeshCaster`` of the hit mesh, pairs whose faces are joined on
+    screen (``MeshCaster.connected``) are never a discontinuity, however steeply the
+    surface turns away (a crease next to a face seen edge-on).
     """
-    eye = np.asarray(eye, dtype=np.float64)
-    mask = hits.mask
+    mask, depth, n, rays = hits.mask, hits.depth, hits.normal, hits.rays
+    nr = np.einsum("...k,...k", n, rays)
+    # Ray steps between neighbouring pixels are constant for a pinhole camera.
+    steps = [n @ (rays[0, 1] - rays[0, 0]) if rays.shape[1] > 1 else None,
+             n @ (rays[1, 0] - rays[0, 0]) if rays.shape[0] > 1 else None]
     edges = []
-    for (ma, mb), (pa, pb), (na, nb), (ra, rb), (da, db), (fa, fb) in zip(
-            _pairs(mask), _pairs(hits.points), _pairs(hits.normal), _pairs(hits.rays),
-            _pairs(hits.depth), _pairs(hits.face)):
-        both = ma & mb
-        err = np.minimum(_plane_error(eye, (pa, na), (rb, db)),
-                         _plane_error(eye, (pb, nb), (ra, da)))
-        jump = both & (err > depth_tol)
-        if connected is not None and jump.any():
-            jump[jump] = ~connected(fa[jump], fb[jump])
+    for (ma, mb), (da, db), (ra, rb), (sa, sb), (fa, fb) in zip(
+            _pairs(mask), _pairs(depth), _pairs(nr), map(_pairs, steps), _pairs(hits.face)):
+        # Forward (a -> b) the step is +step, backward (b -> a) it is -step.
+        err = np.minimum(_plane_error(da, ra, sa, db), _plane_error(db, rb, -sb, da))
+        jump = ma & mb & (err > depth_tol)
+        if caster is not None and jump.any():
+            jump[jump] = ~caster.connected(fa[jump], fb[jump], eye)
         edges.append((ma != mb) | jump)
-    return mark_nearer(edges[0], edges[1], hits.depth, mask)
+    return mark_nearer(edges[0], edges[1], depth, mask)
 
 
 def _facing(hits: Hits) -> np.ndarray:
@@ -184,7 +187,7 @@ def reference_lines(mesh, camera: Camera, crease_angle: float = 30.0,
     """
     caster = caster_for(mesh)
     hits = raycast(caster, camera)
-    return (silhouette_lines(hits, camera.eye, depth_tol, caster.connected)
+    return (silhouette_lines(hits, camera.eye, depth_tol, caster)
             | crease_lines(hits, crease_angle))
 
 

@@ -16,7 +16,7 @@ from .base import fit_unit_sphere
 from .lines import DEPTH_TOL, crease_map, luminance_lines, silhouette_lines
 from .raycast import Hits, MeshCaster, check_mesh, raycast
 from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
-                      palette, sample_seed)
+                      palette, sample_seed, snap)
 
 __all__ = ["MeshGuidance", "DEFAULT_COLOR"]
 
@@ -56,7 +56,8 @@ class MeshGuidance(BufferedGuidance):
         self._setup(style, crease_angle, schedule, cache_size, levels)
         self.luminance = bool(luminance)
         self.depth_tol = float(depth_tol)
-        centre, scale = fit_unit_sphere(mesh.vertices)
+        # Only vertices that faces use: stray unreferenced ones must not shrink the object.
+        centre, scale = fit_unit_sphere(mesh.vertices[np.unique(mesh.faces)])
         self.transform = np.eye(4)
         self.transform[:3, :3] *= scale
         self.transform[:3, 3] = centre
@@ -66,7 +67,7 @@ class MeshGuidance(BufferedGuidance):
         colors = _face_colors(mesh)
         if colors is None:
             colors = np.tile(np.asarray(DEFAULT_COLOR), (len(mesh.faces), 1))
-        self._face_color = palette(colors, self.mesh.area_faces, palette_size)
+        self._face_color = snap(colors, palette(colors, self.mesh.area_faces, palette_size))
 
     def hits(self, camera: Camera) -> Hits:
         """The full ray-cast G-buffers of ``camera`` (not cached).
@@ -89,7 +90,7 @@ class MeshGuidance(BufferedGuidance):
             detail = luminance_lines(flat) & hits.mask
         return ViewBuffers(
             depth=hits.depth.astype(np.float32), mask=hits.mask,
-            silhouette=silhouette_lines(hits, camera.eye, self.depth_tol, self._caster.connected),
+            silhouette=silhouette_lines(hits, camera.eye, self.depth_tol, self._caster),
             crease_cos=crease_map(hits).astype(np.float32),
             color=color, detail=detail)
 

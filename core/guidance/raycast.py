@@ -99,7 +99,6 @@ class MeshCaster:
         self._origin = 0.5 * (lo + hi)
         self._scale = 1.0 / max(float((hi - lo).max()), 1e-300)
         self._corners = {}
-        self._adjacent = None
         self._scene = None
         if rtcore_scene is not None:
             self._scene = rtcore_scene.EmbreeScene()
@@ -107,17 +106,22 @@ class MeshCaster:
                          vertices=((vertices - self._origin) * self._scale).astype(np.float32),
                          indices=faces.astype(np.int32))
 
-    def connected(self, face_a: np.ndarray, face_b: np.ndarray) -> np.ndarray:
-        """Bool per pair: faces that share a vertex (or are one face): the surface is joined."""
-        if self._adjacent is None:
-            incidence = _vertex_faces(self.mesh)
-            pairs = (incidence.T @ incidence).tocoo()
-            self._adjacent = np.unique(pairs.row.astype(np.int64) * len(self.face_normals) + pairs.col)
-        lo, hi = np.minimum(face_a, face_b), np.maximum(face_a, face_b)
-        keys = lo * len(self.face_normals) + hi
-        pos = np.clip(np.searchsorted(self._adjacent, keys), 0, max(len(self._adjacent) - 1, 0))
-        linked = (self._adjacent[pos] == keys) if len(self._adjacent) else np.zeros(keys.shape, bool)
-        return (lo == hi) | linked
+    def connected(self, face_a: np.ndarray, face_b: np.ndarray, eye) -> np.ndarray:
+        """Bool per pair of hit faces: is the surface between them continuous on screen?
+
+        True for one face, for two faces sharing an edge (front-facing neighbours across an
+        edge project to its two sides, so neither hides the other), and for two faces
+        sharing a vertex whose faces all face the eye. A vertex with a back-facing face is
+        where the surface can fold behind itself: there the pixels may straddle an
+        occluding contour, so those pairs are left to the depth test.
+        """
+        faces = np.asarray(self.mesh.faces)
+        va, vb = faces[face_a], faces[face_b]
+        shared = (va[:, :, None] == vb[:, None, :]).any(2)  # (n, 3): corners of a in b
+        away = (self._plane - self.face_normals @ np.asarray(eye, dtype=np.float64)) > 0
+        folds = np.bincount(faces[away].ravel(), minlength=len(self.mesh.vertices)) > 0
+        return ((face_a == face_b) | (shared.sum(1) >= 2)
+                | (shared & ~folds[va]).any(1))
 
     def corner_normals(self, smooth_angle: float) -> np.ndarray:
         """``corner_normals`` of the mesh, computed once per angle."""
@@ -193,13 +197,6 @@ def caster_for(mesh) -> MeshCaster:
     return caster
 
 
-def _vertex_faces(mesh: trimesh.Trimesh) -> sparse.csr_matrix:
-    """Sparse (V, F) incidence: 1 where a face uses a vertex."""
-    faces = np.asarray(mesh.faces, dtype=np.int64)
-    return sparse.csr_matrix((np.ones(faces.size), (faces.ravel(), np.repeat(np.arange(len(faces)), 3))),
-                             shape=(len(mesh.vertices), len(faces)))
-
-
 def corner_normals(mesh: trimesh.Trimesh, smooth_angle: float) -> np.ndarray:
     """(F, 3, 3) normal at each face corner, smoothed across edges flatter than an angle.
 
@@ -215,7 +212,9 @@ def corner_normals(mesh: trimesh.Trimesh, smooth_angle: float) -> np.ndarray:
     # (corner, face) pairs sharing the corner's vertex, as a sparse product: sum of degree^2.
     corner_vertex = sparse.csr_matrix((np.ones(3 * n_faces), (np.arange(3 * n_faces), faces.ravel())),
                                       shape=(3 * n_faces, n_verts))
-    pairs = (corner_vertex @ _vertex_faces(mesh)).tocoo()
+    vertex_face = sparse.csr_matrix((np.ones(3 * n_faces), (faces.ravel(), corner_face)),
+                                    shape=(n_verts, n_faces))
+    pairs = (corner_vertex @ vertex_face).tocoo()
     corner, other = pairs.row, pairs.col
     cos = np.einsum("ik,ik->i", normals[corner_face[corner]], normals[other])
     keep = cos >= np.cos(np.radians(smooth_angle)) - 1e-9

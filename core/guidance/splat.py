@@ -20,7 +20,8 @@ from ..camera import Camera
 from .base import fit_unit_sphere
 from .lines import (DEPTH_TOL, crease_map_central, hits_from_depth, luminance_lines,
                     silhouette_lines, smooth_depth)
-from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade, palette
+from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
+                      palette, snap)
 
 __all__ = ["SplatGuidance", "normalise_gaussians"]
 
@@ -85,9 +86,14 @@ class SplatGuidance(BufferedGuidance):
         self._setup(style, crease_angle, schedule, cache_size, levels)
         self.alpha_threshold = float(alpha_threshold)
         self.luminance_threshold = luminance_threshold
-        self.palette_size = int(palette_size)
         self.depth_tol = float(depth_tol)
         self._gaussians, self.transform = normalise_gaussians(gaussians)
+        # One palette for all views (from the Gaussians' colours, weighted by how much each
+        # covers: opacity x disc area), so a colour region keeps its colour across views.
+        g = self._gaussians
+        cover = (g.opacities() * g.scales().prod(1) ** (2.0 / 3.0)).detach().double().cpu().numpy()
+        self._palette = palette(g.colors().detach().double().cpu().numpy().clip(0.0, 1.0),
+                                cover, int(palette_size))
 
     @property
     def gaussians(self):
@@ -109,10 +115,12 @@ class SplatGuidance(BufferedGuidance):
         hits = hits_from_depth(smooth_depth(depth, mask, DEPTH_SIGMA * scale), mask, camera)
         color = detail = None
         if self.style == "icon":
-            flat = palette(rgb.reshape(-1, 3), alpha.ravel(), self.palette_size).reshape(rgb.shape)
+            # Un-composite from the white page first, so soft edges snap to the object colour.
+            a = alpha[..., None]
+            own = np.clip((rgb - (1.0 - a)) / np.maximum(a, 1e-3), 0.0, 1.0)
+            flat = snap(own, self._palette)
             shaded = flat_shade(hits, camera, flat, self.levels)
             # The soft edge of the coverage, in shaded palette colours, over the white page.
-            a = alpha[..., None]
             color = (np.where(mask[..., None], shaded, flat) * a + (1.0 - a)).astype(np.float32)
         elif self.luminance_threshold is not None:
             # Only inside the object: at its border the outline is a silhouette already.

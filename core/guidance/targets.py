@@ -18,6 +18,7 @@ All images are float arrays in [0, 1] on a white background.
 """
 from __future__ import annotations
 
+from abc import abstractmethod
 from collections import OrderedDict
 from dataclasses import dataclass
 
@@ -30,9 +31,9 @@ from ..camera import Camera
 from .base import Guidance
 from .lines import drop_specks, ink
 
-__all__ = ["BufferedGuidance", "CoarseToFine", "ViewBuffers", "ViewCache", "sketch_target", "icon_target",
-           "check_progress", "check_cameras", "check_count", "sample_seed",
-           "palette", "flat_shade", "stack"]
+__all__ = ["BufferedGuidance", "CoarseToFine", "ViewBuffers", "ViewCache", "sketch_target",
+           "icon_target", "check_progress", "check_cameras", "check_count", "sample_seed",
+           "palette", "snap", "flat_shade", "stack"]
 
 
 @dataclass(frozen=True)
@@ -190,21 +191,30 @@ def icon_target(buf: ViewBuffers, progress: float, schedule: CoarseToFine) -> np
 
 
 def palette(colors: np.ndarray, weights: np.ndarray, k: int) -> np.ndarray:
-    """``colors (N, 3)`` snapped to at most ``k`` weighted k-means centres (deterministic).
+    """At most ``k`` colours (k, 3) that stand for ``colors (N, 3)``: weighted k-means.
 
-    Flat vector icons fill with a few colours; textures and splats have many.
+    Flat vector icons fill with a few colours; textures and splats have many. Deterministic
+    (fixed seed); the distinct colours themselves when there are no more than ``k``.
     """
     if k < 1:
         raise ValueError(f"a palette needs at least one colour, got {k}")
-    if len(np.unique(np.round(colors, 3), axis=0)) <= k:
-        return colors
+    colors = np.asarray(colors, dtype=np.float64)
+    unique = np.unique(np.round(colors, 3), axis=0)
+    if len(unique) <= k:
+        return unique
     rng = np.random.default_rng(0)
-    total = float(np.sum(weights))
-    p = np.asarray(weights, dtype=np.float64) / total if total > 0 else None
+    w = np.clip(np.asarray(weights, dtype=np.float64), 0.0, None)
+    p = w / w.sum() if w.sum() > 0 else None
     sample = colors[rng.choice(len(colors), size=min(4096, 8 * len(colors)), p=p)]
     centres, _ = kmeans2(sample, k, minit="++", seed=rng)
-    nearest = np.argmin(((colors[:, None] - centres[None]) ** 2).sum(-1), axis=1)
-    return centres[nearest]
+    return centres
+
+
+def snap(colors: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Each colour of ``colors (..., 3)`` replaced by its nearest palette centre."""
+    flat = colors.reshape(-1, 3)
+    nearest = np.argmin(((flat[:, None] - centres[None]) ** 2).sum(-1), axis=1)
+    return centres[nearest].reshape(colors.shape)
 
 
 # Light direction in the OpenCV camera frame (x right, y down, z forward): from upper left.
@@ -252,8 +262,9 @@ class BufferedGuidance(Guidance):
         self.schedule = schedule or CoarseToFine()
         self._views = ViewCache(self._build, cache_size)
 
+    @abstractmethod
     def _build(self, camera: Camera) -> ViewBuffers:
-        raise NotImplementedError
+        """The buffers of one view (called on a cache miss)."""
 
     def buffers(self, camera: Camera) -> ViewBuffers:
         """The (cached) buffers of one view."""

@@ -86,3 +86,31 @@ def test_camera_from_object_projects_like_blender(read):
     cam_data.type = "ORTHO"
     with pytest.raises(ValueError, match="only perspective"):
         read.camera_from_object(cam, scene)
+
+
+def test_splat_source_gives_world_gaussians_to_the_guidance(addon, read):
+    points = addon_module(addon, "scene.points")
+    gen = addon_module(addon, "operators.generate")
+    rng = np.random.default_rng(1)
+    n = 200
+    local = {"means": rng.normal(size=(n, 3)).astype(np.float32),
+             "log_scales": np.full((n, 3), -3.0, np.float32),
+             "quats": np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+             "opacity_logits": np.full(n, 2.0, np.float32),
+             "sh_dc": rng.normal(size=(n, 3)).astype(np.float32)}
+    matrix = np.array(Matrix.Translation((2.0, 0.0, 1.0)) @ Matrix.Diagonal((2.0, 2.0, 2.0, 1.0)))
+    obj = points.write_points("splat", local, matrix)
+    settings = bpy.context.scene.dream3dvg
+    settings.source, settings.splat_object = "SPLAT", obj
+    inputs = gen.gather_inputs(bpy.context, settings, None)
+    np.testing.assert_allclose(inputs.gaussians["means"], local["means"] * 2.0 + [2.0, 0.0, 1.0], atol=1e-5)
+    np.testing.assert_allclose(inputs.gaussians["log_scales"], -3.0 + np.log(2.0), atol=1e-5)
+    guidance = gen.build_guidance(inputs)
+    assert type(guidance).__name__ == "SplatGuidance"
+    # The guidance's normalised frame maps back onto the world-space splat.
+    normalised = guidance.gaussians.means.detach().double().numpy()
+    back = normalised @ guidance.transform[:3, :3].T + guidance.transform[:3, 3]
+    np.testing.assert_allclose(back, inputs.gaussians["means"], atol=1e-4)
+    settings.splat_object = bpy.data.objects.new("plain", bpy.data.meshes.new("plain"))
+    with pytest.raises(gen.InputError, match="not a splat"):
+        gen.gather_inputs(bpy.context, settings, None)

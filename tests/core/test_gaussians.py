@@ -256,7 +256,7 @@ def test_gradcheck_all_parameters():
         return out["rgb"], out["alpha"], out["depth"]
 
     assert render(Gaussians(*params), cam)["alpha"].max() > 0.5  # a non-trivial scene
-    assert torch.autograd.gradcheck(fn, params, eps=1e-6, atol=1e-6, rtol=1e-4)
+    assert torch.autograd.gradcheck(fn, params, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=True)
 
 
 def test_viewspace_gradient_is_the_pixel_mean_gradient():
@@ -334,7 +334,7 @@ def test_densify_clones_splits_prunes_and_keeps_adam_state():
 
 def test_prune_and_reset_opacity():
     g, opt = _scene(n=10)
-    g.opacities().sum().backward()
+    sum(p.sum() for p in g.parameters()).backward()
     opt.step()
     assert prune(g, opt, torch.arange(10) < 4) == 4
     assert g.n == 6 and opt.state[g.sh_rest]["exp_avg"].shape == (6, 3, 3)

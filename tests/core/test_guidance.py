@@ -461,3 +461,67 @@ def test_splat_guidance_depth_and_lines_of_a_sphere():
     assert icon.shape == (1, 3, 32, 32) and torch.all(icon[0, :, 0, 0] > 0.99)
     with pytest.raises(ValueError):
         SplatGuidance("not gaussians")
+
+
+def test_splat_guidance_sketch_of_a_cube_has_outline_and_creases_without_noise():
+    from core.gaussians import from_mesh
+    cube = rotated_cube()
+    g = SplatGuidance(from_mesh(cube, n=6000, generator=torch.Generator().manual_seed(0)))
+    to_norm = np.linalg.inv(g.transform)
+    verts = cube.vertices @ to_norm[:3, :3].T + to_norm[:3, 3]
+    edges, normals = cube_edges(cube)  # a uniform scale keeps the normals
+    for cam in (views16(96, 96)[3], views16(96, 96)[12]):
+        fine = 1.0 - g.targets([cam], 1.0)[0, 0].numpy()
+        xy, _ = cam.project(verts)
+        hull = xy[ConvexHull(xy).vertices]
+        outline = inside(np.vstack([points_along(hull[i], hull[(i + 1) % len(hull)], 15)
+                                    for i in range(len(hull))]), 96, 96)
+        # Disc-shaped Gaussians blur the outline by about their size (~1.5 px here).
+        assert ink_near(fine, outline, 2.5).mean() >= 0.95
+        mid = verts[edges].mean(1)
+        facing = np.einsum("ejk,ek->ej", normals, cam.eye - mid) > 0.05
+        creases = [inside(points_along(xy[a], xy[b], 15, 0.2), 96, 96)
+                   for (a, b), f in zip(edges, facing) if f.all()]
+        assert creases and ink_near(fine, np.vstack(creases), 2.5).mean() >= 0.9
+        # Noise: almost no ink away from the cube's projected edges.
+        samples = np.vstack([points_along(xy[a], xy[b], 60, 0.0) for a, b in edges])
+        ys, xs = np.nonzero(fine > 0.5)
+        gap = np.linalg.norm(np.stack([xs + 0.5, ys + 0.5], 1)[:, None] - samples[None], axis=-1)
+        assert (gap.min(1) > 3.0).mean() < 0.01
+
+
+def test_luminance_option_draws_colour_boundaries():
+    quad = trimesh.Trimesh(vertices=[[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]],
+                           faces=[[0, 1, 2], [0, 2, 3]], process=False)
+    quad.visual.face_colors = [[220, 30, 30, 255], [30, 30, 220, 255]]
+    cam = orbit_camera(3.5, 0.0, 0.0, 0.55, 64, 64)  # straight down on the square
+    g = MeshGuidance(quad, luminance=True)
+    diagonal = np.stack([np.linspace(-0.5, 0.5, 9)] * 2 + [np.zeros(9)], 1) / np.sqrt(2)
+    xy, _ = cam.project(diagonal)
+    plain = 1.0 - MeshGuidance(quad).targets([cam], 1.0)[0, 0].numpy()
+    assert ink_near(1.0 - g.targets([cam], 1.0)[0, 0].numpy(), xy).all()
+    assert not ink_near(plain, xy).any()
+
+
+def test_every_large_depth_jump_is_drawn_and_smooth_surfaces_draw_nothing_inside():
+    # Coarse meshes fold behind themselves near contour ends: lines must survive there too.
+    for sections in (12, 48):
+        torus = trimesh.creation.torus(0.7, 0.3, major_sections=sections,
+                                       minor_sections=sections // 2)
+        for cam in (orbit_camera(3.5, 30.0, 60.0, 0.55, 96, 96),
+                    orbit_camera(3.5, 200.0, 75.0, 0.55, 96, 96)):
+            hits = raycast(torus, cam)
+            lines = reference_lines(torus, cam, crease_angle=179.0)  # silhouettes only
+            d = hits.depth
+            for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                         ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+                both = hits.mask[a] & hits.mask[b]
+                jump = both & (np.abs(d[a] - d[b]) > 0.1 * np.minimum(d[a], d[b]))
+                nearer_a = d[a] <= d[b]
+                drawn = np.where(nearer_a, lines[a], lines[b])
+                assert drawn[jump].all(), (sections, int(jump.sum()), int((~drawn[jump]).sum()))
+    sphere = trimesh.creation.icosphere(subdivisions=4)
+    for cam in some_cameras(96, 72):
+        hits = raycast(sphere, cam)
+        inner = ndimage.binary_erosion(hits.mask, iterations=2)
+        assert not reference_lines(sphere, cam)[inner].any()

@@ -6,6 +6,7 @@ Agreement figures of both rules are printed (run with -s) for the README.
 """
 import json
 import math
+from contextlib import contextmanager
 
 import numpy as np
 import pytest
@@ -38,16 +39,48 @@ def suzanne_mesh(tmp_path_factory):
     return suzanne(tmp_path_factory.mktemp("suzanne"))
 
 
-def mesh_depth(mesh):
-    caster, cache = caster_for(mesh), {}
+@contextmanager
+def one_thread():
+    """Tiny torch ops on a loaded 2-core machine run ~10x faster without a thread pool."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(n)
+
+
+def cached_depth(render_fn):
+    """A depth_fn that renders each camera once (keyed by its rounded pose and size)."""
+    cache = {}
 
     def depth(camera):
-        key = camera.c2w.tobytes() + bytes([camera.width % 256, camera.height % 256])
+        key = (np.round(camera.c2w, 9).tobytes(), camera.width, camera.height, camera.fov)
         if key not in cache:
-            hits = raycast(caster, camera)
-            cache[key] = (hits.depth, hits.mask.astype(np.float64))
+            cache[key] = render_fn(camera)
         return cache[key]
     return depth
+
+
+def mesh_depth(mesh):
+    caster = caster_for(mesh)
+
+    def render(camera):
+        hits = raycast(caster, camera)
+        return hits.depth, hits.mask.astype(np.float64)
+    return cached_depth(render)
+
+
+def gaussian_depth(mesh, n=20000):
+    from core.gaussians import from_mesh, render as splat
+
+    gaussians = from_mesh(mesh, n=n, generator=torch.Generator().manual_seed(0))
+
+    def render(camera):
+        with one_thread(), torch.no_grad():
+            out = splat(gaussians, camera)
+        return out["depth"].double().numpy(), out["alpha"].double().numpy()
+    return cached_depth(render)
 
 
 def agreement(art, mesh, views, depth_fn=None, occluder=None, rule="default"):
@@ -95,6 +128,7 @@ def test_field_starts_high_and_is_deterministic():
     assert torch.allclose(a(pts, eye), fa, atol=1e-6)
 
 
+@one_thread()
 def test_field_tells_apart_views_at_the_same_distance():
     """Two eyes at the same distance from every point see different importance once fitted:
     the direction input does what the authors' depth-only input cannot."""
@@ -103,8 +137,8 @@ def test_field_tells_apart_views_at_the_same_distance():
     front, back = torch.tensor([0.0, -3.5, 0.0]), torch.tensor([0.0, 3.5, 0.0])
     # Same distance from the origin, and for these near-origin points nearly the same depth.
     assert abs(front.norm() - back.norm()) < 1e-9
-    opt = torch.optim.Adam(field.parameters(), lr=1e-2)
-    for _ in range(150):
+    opt = torch.optim.Adam(field.parameters(), lr=2e-2)
+    for _ in range(60):
         loss = (field(pts, front) - 0.95).pow(2).mean() + (field(pts, back) - 0.1).pow(2).mean()
         opt.zero_grad()
         loss.backward()
@@ -205,6 +239,51 @@ def test_default_rule_matches_ray_casting_on_suzanne(suzanne_mesh, views, float_
            antipodal_sample=s_paper, antipodal_curve=c_paper)
     assert s >= 0.95 and c >= 0.90
     assert s > s_paper
+
+
+@pytest.fixture(scope="module")
+def sphere_splat_depth(sphere_mesh):
+    return gaussian_depth(sphere_mesh)
+
+
+@pytest.fixture(scope="module")
+def suzanne_splat_depth(suzanne_mesh):
+    return gaussian_depth(suzanne_mesh)
+
+
+@pytest.mark.slow
+def test_default_rule_with_gaussian_depth_of_a_sphere(sphere_mesh, views, sphere_splat_depth):
+    """Depth rendered from 20k Gaussians made from the mesh (fuzzy: mean depths of discs,
+    coverage overshooting the silhouette), strokes floating up to 2% of the size."""
+    art = arc_strokes(100, np.random.default_rng(20), float_max=0.04)
+    s, c = agreement(art, sphere_mesh, views, sphere_splat_depth)
+    s_paper, c_paper = agreement(art, sphere_mesh, views, sphere_splat_depth, rule="antipodal")
+    report("sphere gaussian-depth float<=0.04", default_sample=s, default_curve=c,
+           antipodal_sample=s_paper, antipodal_curve=c_paper)
+    assert s >= 0.95 and c >= 0.90
+
+
+@pytest.mark.slow
+def test_default_rule_with_gaussian_depth_of_suzanne(suzanne_mesh, views, suzanne_splat_depth):
+    art = surface_strokes(suzanne_mesh, 100, np.random.default_rng(21), float_max=0.04)
+    s, c = agreement(art, suzanne_mesh, views, suzanne_splat_depth)
+    s_paper, c_paper = agreement(art, suzanne_mesh, views, suzanne_splat_depth, rule="antipodal")
+    report("suzanne gaussian-depth float<=0.04", default_sample=s, default_curve=c,
+           antipodal_sample=s_paper, antipodal_curve=c_paper)
+    assert s >= 0.95 and c >= 0.90
+
+
+def test_ray_occluder_of_gaussians_matches_ray_casting(suzanne_mesh, views):
+    from core.gaussians import from_mesh
+
+    gaussians = from_mesh(suzanne_mesh, n=20000, generator=torch.Generator().manual_seed(0))
+    occluder = RayOccluder.from_gaussians(gaussians)
+    art = surface_strokes(suzanne_mesh, 60, np.random.default_rng(22), float_max=0.04)
+    s, c = agreement(art, suzanne_mesh, views, occluder=occluder)
+    report("suzanne ray-occluder(gaussian proxy)", sample=s, curve=c)
+    assert s >= 0.95 and c >= 0.90
+    with pytest.raises(ValueError, match="opacity"):
+        RayOccluder.from_gaussians(gaussians.to_numpy() | {"opacity_logits": np.full(gaussians.n, -5.0)})
 
 
 def test_ray_occluder_of_the_mesh_is_exact(suzanne_mesh, views):

@@ -227,3 +227,31 @@ def test_kind_and_name_aliases(clean_env, no_network):
 def test_a_missing_path_is_named(clean_env, no_network):
     with pytest.raises(W.WeightsMissing, match="the path /nowhere/sd does not exist"):
         W.resolve_model("/nowhere/sd", "stable-diffusion")
+
+
+def test_download_model_writes_where_resolve_looks(clean_env, monkeypatch, no_network):
+    import huggingface_hub
+    import torch.hub
+    monkeypatch.delenv("HF_HUB_OFFLINE")
+    calls = []
+
+    real = huggingface_hub.snapshot_download
+
+    def fake_snapshot(repo_id, local_dir=None, cache_dir=None, local_files_only=False, **kw):
+        if local_files_only:  # resolve_model reading the cache: the real function, offline
+            return real(repo_id, cache_dir=cache_dir, local_files_only=True)
+        calls.append((repo_id, local_dir, cache_dir, kw.get("allow_patterns")))
+        if local_dir is not None:
+            return str(write_sd_folder(local_dir))
+        return str(write_hub_cache(cache_dir, repo_id, write_sd_folder)[1])
+
+    monkeypatch.setattr(huggingface_hub, "snapshot_download", fake_snapshot)
+    user = clean_env / "weights"
+    assert W.download_model(None, "stable-diffusion", weights_dir=user) == user / SD
+    assert calls[-1][1] == user / SD and "model_index.json" in calls[-1][3]
+    path = W.download_model(None, "stable-diffusion", online_access=True)
+    assert calls[-1][2] == clean_env / "hf" and path.parent.name == "snapshots"
+    monkeypatch.setattr(torch.hub, "download_url_to_file",
+                        lambda url, dst, progress=False: calls.append(url) or torch.save({"w": torch.zeros(1)}, dst))
+    assert W.download_model(None, "lpips-alex", weights_dir=user) == user / "alex.pth"
+    assert calls[-1].endswith("/lpips/weights/v0.1/alex.pth")
