@@ -79,11 +79,12 @@ def silhouette_lines(hits: Hits, eye, depth_tol: float = DEPTH_TOL, caster=None)
     mask, depth, n, rays = hits.mask, hits.depth, hits.normal, hits.rays
     nr = np.einsum("...k,...k", n, rays)
     # Ray steps between neighbouring pixels are constant for a pinhole camera.
-    steps = [n @ (rays[0, 1] - rays[0, 0]) if rays.shape[1] > 1 else None,
-             n @ (rays[1, 0] - rays[0, 0]) if rays.shape[0] > 1 else None]
+    step_x = n @ (rays[0, -1] - rays[0, 0]) / max(rays.shape[1] - 1, 1)
+    step_y = n @ (rays[-1, 0] - rays[0, 0]) / max(rays.shape[0] - 1, 1)
     edges = []
     for (ma, mb), (da, db), (ra, rb), (sa, sb), (fa, fb) in zip(
-            _pairs(mask), _pairs(depth), _pairs(nr), map(_pairs, steps), _pairs(hits.face)):
+            _pairs(mask), _pairs(depth), _pairs(nr), (_pairs(step_x)[0], _pairs(step_y)[1]),
+            _pairs(hits.face)):
         # Forward (a -> b) the step is +step, backward (b -> a) it is -step.
         err = np.minimum(_plane_error(da, ra, sa, db), _plane_error(db, rb, -sb, da))
         jump = ma & mb & (err > depth_tol)
