@@ -83,7 +83,10 @@ def settings_changed(obj) -> None:
     if s.is_result and s.driver_enabled and not s.baked and scene is not None:
         camera = scene_camera(scene)
         if camera is not None and not s.follow_viewport:
-            update_object(obj, camera)
+            try:
+                update_object(obj, camera)
+            except ValueError as exc:
+                _warn(obj, exc)
 
 
 # -- cameras ----------------------------------------------------------------------------------
@@ -190,7 +193,8 @@ def _evaluator(obj, depsgraph=None):
         art = curves.read_art(obj)
         stored = store.load_field(obj)
         field = ImportanceField.from_dict(stored).eval() if stored is not None else None
-        source = {"occluder": occluder} if occluder is not None else {"depth_fn": _nothing_occludes}
+        source = {"occluder": occluder} if occluder is not None else \
+            {"depth_fn": _nothing_occludes, "rule": "plain"}
         entry.evaluator = VisibilityEvaluator(art, field, tau_alpha=s.tau_alpha, a=s.vote_a,
                                               k=s.samples, **source)
         entry.evaluator_key = key

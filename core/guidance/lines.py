@@ -184,6 +184,8 @@ def reference_lines(mesh, camera: Camera, crease_angle: float = 30.0,
                     depth_tol: float = DEPTH_TOL) -> np.ndarray:
     """(H, W) bool: the exact 1-px line drawing (silhouettes + creases) of a mesh by ray cast.
 
+    ``mesh`` is a ``trimesh.Trimesh`` or its ``MeshCaster``.
+
     This is the reference line drawing the metrics compare against.
     """
     caster = caster_for(mesh)

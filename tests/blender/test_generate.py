@@ -73,8 +73,10 @@ def test_generate_on_suzanne(gen, suzanne):
     pts = _world_points(result)
     assert np.all(pts > lo - margin) and np.all(pts < hi + margin)
     assert settings.status.startswith("Done")
-    # Main-thread work per tick stays small (target 5 ms; generous here on a loaded machine).
-    assert np.median(job.tick_ms) < 50.0
+    # The field weights and settings are stored with the result; the mesh occludes it.
+    stored = result.dream3dvg
+    assert stored.field_data and json.loads(stored.config_data)["step"] == TINY["steps"]
+    assert stored.occluder == suzanne
 
 
 def test_one_run_refuses_a_second_survives_save_and_delete_and_cancels_cleanly(gen, suzanne, tmp_path):

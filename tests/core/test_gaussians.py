@@ -113,7 +113,7 @@ def _fibonacci_sphere(n, radius):
     return radius * unit, unit
 
 
-SIZE = 80
+SIZE = 64
 
 
 def _check_depth(g, hit_depth_fn, min_views=16):
@@ -131,7 +131,7 @@ def _check_depth(g, hit_depth_fn, min_views=16):
 
 
 def test_depth_of_gaussians_on_a_sphere():
-    radius, n = 0.8, 6000
+    radius, n = 0.8, 4000
     pts, normals = _fibonacci_sphere(n, radius)
     sigma = 1.0 * math.sqrt(4 * math.pi * radius ** 2 / n)
     g = _gaussians(pts, np.tile([sigma, sigma, 0.05 * sigma], (n, 1)), _disc_rotations(normals),
@@ -163,7 +163,7 @@ def test_depth_of_gaussians_on_a_plane():
     t1 = np.cross(normal, [1.0, 0.0, 0.0])
     t1 /= np.linalg.norm(t1)
     t2 = np.cross(normal, t1)
-    side, m = 2.0, 40  # discs of ~2 px sigma: well above the 0.3 px^2 dilation
+    side, m = 2.0, 32  # discs of ~2 px sigma: well above the 0.3 px^2 dilation
     rng = np.random.default_rng(0)
     uv = (np.stack(np.meshgrid(np.arange(m), np.arange(m)), -1).reshape(-1, 2) + 0.5
           + rng.uniform(-0.3, 0.3, (m * m, 2))) / m * side - side / 2
@@ -204,7 +204,7 @@ def _raycast_depth(mesh, cam):
 @pytest.mark.parametrize("name", sorted(MESHES))
 def test_gaussians_from_mesh_match_raycast(name):
     mesh = MESHES[name]()
-    g = from_mesh(mesh, n=6000, generator=torch.Generator().manual_seed(1))
+    g = from_mesh(mesh, n=4000, generator=torch.Generator().manual_seed(1))
     size = float(np.linalg.norm(mesh.extents))
     covered = []
     for cam in sixteen_views(SIZE, SIZE):

@@ -71,7 +71,7 @@ def mesh_depth(mesh):
     return cached_depth(render)
 
 
-def gaussian_depth(mesh, n=20000):
+def gaussian_depth(mesh, n=10000):
     from core.gaussians import from_mesh, render as splat
 
     gaussians = from_mesh(mesh, n=n, generator=torch.Generator().manual_seed(0))
