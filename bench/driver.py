@@ -51,6 +51,27 @@ def sphere_curves(n: int, rng) -> VectorArt:
     return VectorArt(torch.as_tensor(pts, dtype=torch.float32), "sketch")
 
 
+def generate_ticks(addon) -> dict:
+    """Main-thread ms per timer tick of a short Generate on Suzanne (128 paths), as the
+    Generate operator records them; empty ticks included, so the p90 and max matter."""
+    try:
+        gen = sys.modules.get(f"{addon.__name__}.operators.generate") or \
+            __import__(f"{addon.__name__}.operators.generate", fromlist=["x"])
+        bpy.ops.mesh.primitive_monkey_add()
+        settings = bpy.context.scene.dream3dvg
+        settings.source, settings.mesh_object, settings.style = "MESH", bpy.context.active_object, "sketch"
+        settings.n_paths, settings.steps, settings.resolution = N_CURVES, 30, 64
+        job = gen.start_job(bpy.context)
+        job.wait(poll_s=0.005)
+        ticks = np.array(job.tick_ms)
+        return {"tick_ms_p50": round(float(np.median(ticks)), 2),
+                "tick_ms_p90": round(float(np.percentile(ticks, 90)), 2),
+                "tick_ms_max": round(float(ticks.max()), 2), "ticks": int(len(ticks)),
+                "generate_state": job.state}
+    except Exception as exc:  # the driver numbers stand alone; say why the tick is missing
+        return {"tick_error": f"{type(exc).__name__}: {exc}"}
+
+
 def main():
     torch.set_num_threads(2)
     from extension_dev import DevExtension
@@ -98,6 +119,7 @@ def main():
             t = time.perf_counter()
             mods["curves"].write_curves("bench result", moved, np.eye(4))
             live.append(1e3 * (time.perf_counter() - t))
+        tick = generate_ticks(addon)
         out = {"bench": "driver", "curves": N_CURVES, "gaussians": N_GAUSSIANS,
                "camera_change_ms": round(float(np.median(change)), 2),
                "camera_change_p90_ms": round(float(np.percentile(change, 90)), 2),
@@ -107,7 +129,7 @@ def main():
                "live_write_ms": round(float(np.median(live)), 2),
                "moves": len(change), "moves_that_wrote": mods["driver"].stats["writes"] - writes0,
                "hidden_fraction_last": round(float(hidden), 3),
-               "target_ms": 15.0, "threads": torch.get_num_threads()}
+               "target_ms": 15.0, "threads": torch.get_num_threads(), **tick}
         print(json.dumps(out))
     finally:
         ext.close()

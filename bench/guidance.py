@@ -45,8 +45,10 @@ def main():
         cold = MeshGuidance(mesh, style=style, cache_size=0)
         out[f"{style}_targets_4x256_ms"] = best_ms(lambda: cold.targets(views, 0.5), repeat=2)
         warm = MeshGuidance(mesh, style=style)
-        out[f"{style}_targets_4x256_cached_ms"] = best_ms(lambda: warm.targets(views, 0.5), repeat=2)
-    out["hit_fraction_512"] = float(np.mean(raycast(caster, orbit_camera(3.5, 30.0, 70.0, 0.55, 512, 512)).mask))
+        out[f"{style}_targets_4x256_cached_ms"] = best_ms(lambda: warm.targets(views, 0.5),
+                                                          repeat=2)
+    big = orbit_camera(3.5, 30.0, 70.0, 0.55, 512, 512)
+    out["hit_fraction_512"] = float(np.mean(raycast(caster, big).mask))
     print(json.dumps(out))
 
 

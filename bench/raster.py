@@ -22,6 +22,10 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+# Idle OpenMP threads sleep instead of spinning: on a shared or busy machine spinning
+# threads steal the cores the working ones need (measured here: 20-60x slower with 2
+# threads). Must be set before torch loads its OpenMP runtime; an explicit setting wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import torch  # noqa: E402
 
@@ -119,7 +123,8 @@ def main():
     targets = {"short128_224_b1_fwd_bwd_ms<=100": results["sketch_short_128_224px_b1"]["fwd_bwd_ms"] <= 100,
                "long128_224_b1_fwd_bwd_ms<=500": results["sketch_long_128_224px_b1"]["fwd_bwd_ms"] <= 500,
                "mem512_512_b4_peak_rss<3GB": memory["peak_rss_mb"] < 3072}
-    print(json.dumps({"bench": "raster", "threads": args.threads, "device": args.device, "quick": args.quick,
+    print(json.dumps({"bench": "raster", "threads": args.threads, "device": args.device,
+                      "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"), "quick": args.quick,
                       "timings": results, "memory": {**memory, "what": "peak RSS (ru_maxrss) of a fresh "
                                                      "process, 512 long paths, 512 px, batch 4, fwd+bwd"},
                       "targets_met": targets, "total_s": round(time.perf_counter() - start, 1)}))

@@ -3,7 +3,7 @@
 128 curves x 32 samples with an importance field, occluded by a proxy of 20k Gaussians made
 from a sphere (``RayOccluder.from_gaussians``), and by the sphere mesh itself. Reports the
 one-off build times and the per-camera-change time (median over an orbit of cameras).
-Target: <= 15 ms per camera change on 2 cores.
+Target: <= 15 ms per camera change on 2 cores. ``--threads N`` sets torch's threads (2).
 """
 import json
 import os
@@ -33,7 +33,8 @@ def per_camera_ms(evaluator, cameras) -> float:
 
 
 def main():
-    torch.set_num_threads(2)
+    threads = int(sys.argv[sys.argv.index("--threads") + 1]) if "--threads" in sys.argv else 2
+    torch.set_num_threads(threads)
     mesh = trimesh.creation.icosphere(subdivisions=4)
     art = random_init(128, generator=torch.Generator().manual_seed(0))
     field = ImportanceField(seed=0)

@@ -49,12 +49,13 @@ class GradientStats:
         if probe is None or probe.grad is None:
             raise ValueError("GradientStats.update needs a render output after backward() "
                              "(its viewspace_points has no gradient)")
-        if probe.shape[0] != self.grad_sum.shape[0]:
+        grad = probe.grad.reshape(-1, 2)  # gsplat keeps a leading camera axis
+        if grad.shape[0] != self.grad_sum.shape[0]:
             raise ValueError(f"stats are for {self.grad_sum.shape[0]} Gaussians, the render "
-                             f"has {probe.shape[0]}")
+                             f"has {grad.shape[0]}")
         visible = out["radii"] > 0
         scale = torch.tensor([0.5 * camera.width, 0.5 * camera.height], dtype=probe.dtype)
-        norm = (probe.grad.detach() * scale.to(probe.device)).norm(dim=1).to(self.grad_sum.dtype)
+        norm = (grad.detach() * scale.to(grad.device)).norm(dim=1).to(self.grad_sum.dtype)
         self.grad_sum += torch.where(visible, norm, torch.zeros_like(norm))
         self.count += visible.to(self.count.dtype)
         self.max_radii = torch.maximum(self.max_radii, out["radii"].detach().to(self.max_radii.dtype))

@@ -182,8 +182,8 @@ from .splatting import render  # noqa: E402
 from .ply import PlyFormatError, load_ply, save_ply  # noqa: E402
 from .densify import (GradientStats, densify_and_prune, prune, reset_opacity,  # noqa: E402
                       replace_in_optimizer)
-from .mesh_gaussians import from_mesh  # noqa: E402
+from .mesh_gaussians import fit_to_mesh, from_mesh  # noqa: E402
 
 __all__ = ["Gaussians", "SH_C0", "quat_to_matrix", "matrix_to_quat", "render", "save_ply",
-           "load_ply", "PlyFormatError", "from_mesh", "GradientStats",
+           "load_ply", "PlyFormatError", "from_mesh", "fit_to_mesh", "GradientStats",
            "densify_and_prune", "prune", "reset_opacity", "replace_in_optimizer"]

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 import trimesh
 
-__all__ = ["from_mesh", "surface_colors", "COVER", "DEFAULT_GREY"]
+__all__ = ["from_mesh", "fit_to_mesh", "mesh_views", "surface_colors", "COVER", "DEFAULT_GREY"]
 
 COVER = 0.9
 DEFAULT_GREY = (0.7, 0.7, 0.7)
@@ -125,3 +125,63 @@ def from_mesh(mesh: trimesh.Trimesh, n: int | None = None, generator: torch.Gene
          "opacity_logits": np.full(n, math.log(opacity / (1.0 - opacity))),
          "sh_dc": (rgb - 0.5) / SH_C0}
     return Gaussians.from_numpy(d, dtype=dtype)
+
+
+def mesh_views(mesh, camera, colors=None):
+    """Ray-cast albedo (3,H,W), alpha (H,W) and camera depth (H,W) of ``mesh`` (numpy).
+
+    Colours as in ``surface_colors``; background pixels have alpha 0 and depth 0.
+    """
+    k = camera.intrinsics()
+    j, i = np.meshgrid(np.arange(camera.width) + 0.5, np.arange(camera.height) + 0.5)
+    d_cv = np.stack([(j - k[0, 2]) / k[0, 0], (i - k[1, 2]) / k[1, 1], np.ones_like(j)], -1)
+    dirs = (d_cv @ camera.view_matrix_cv()[:3, :3]).reshape(-1, 3)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    origins = np.broadcast_to(camera.eye, dirs.shape)
+    loc, ray, tri = mesh.ray.intersects_location(origins, dirs, multiple_hits=False)
+    rgb = np.zeros((len(dirs), 3))
+    alpha = np.zeros(len(dirs))
+    depth = np.zeros(len(dirs))
+    if len(ray):
+        bary = trimesh.triangles.points_to_barycentric(mesh.triangles[tri], loc)
+        rgb[ray] = surface_colors(mesh, tri, bary, colors)
+        alpha[ray] = 1.0
+        depth[ray] = (loc - camera.eye) @ camera.forward
+    shape = (camera.height, camera.width)
+    return rgb.T.reshape((3,) + shape), alpha.reshape(shape), depth.reshape(shape)
+
+
+def fit_to_mesh(g, mesh, steps: int = 100, size: int = 128, generator=None, colors=None,
+                lr: float = 0.01, depth_weight: float = 1.0) -> list[float]:
+    """A short photometric fit of Gaussians ``g`` (in place) to ray-cast views of ``mesh``.
+
+    Each step renders one random orbit view (distance 3.5 bounding radii, fov 0.55, the
+    test views' framing) and takes an Adam step on L1(rgb over black) + L1(alpha) +
+    ``depth_weight`` * L1(depth) / radius against the mesh's albedo, silhouette and depth.
+    Learning rates follow the 3DGS ratios scaled by ``lr``. Returns the loss per step.
+    """
+    from .camera import orbit_camera
+    from .splatting import render
+    _check_mesh(mesh)
+    gen = generator if generator is not None else torch.Generator().manual_seed(0)
+    centre = mesh.bounds.mean(0)
+    radius = float(np.linalg.norm(mesh.vertices - centre, axis=1).max())
+    g.requires_grad_()
+    rates = {"means": 0.016 * lr * radius, "log_scales": 0.5 * lr, "quats": 0.1 * lr,
+             "opacity_logits": 5 * lr, "sh_dc": 0.25 * lr, "sh_rest": 0.0125 * lr}
+    opt = torch.optim.Adam([{"params": [v], "lr": rates[k]} for k, v in g.tensors().items()])
+    losses = []
+    for _ in range(int(steps)):
+        az, polar = (torch.rand(2, generator=gen, dtype=torch.float64) * torch.tensor([360.0, 120.0])
+                     + torch.tensor([0.0, 30.0])).tolist()
+        cam = orbit_camera(3.5 * radius, az, polar, 0.55, size, size, target=centre)
+        rgb, alpha, depth = (torch.as_tensor(a, dtype=g.means.dtype)
+                             for a in mesh_views(mesh, cam, colors))
+        out = render(g, cam, background=0.0)
+        loss = ((out["rgb"] - rgb * alpha).abs().mean() + (out["alpha"] - alpha).abs().mean()
+                + depth_weight * ((out["depth"] - depth).abs() * alpha).mean() / radius)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    return losses

@@ -223,9 +223,14 @@ class ClipTextScore:
                           align_corners=False, antialias=True).clamp(0, 1)
         x = (x - x.new_tensor(self.mean).view(1, 3, 1, 1)) / x.new_tensor(self.std).view(1, 3, 1, 1)
         tokens = self.tokenizer([text], padding=True, return_tensors="pt")
-        img = self.model.get_image_features(pixel_values=x)
-        txt = self.model.get_text_features(**tokens)
+        img = _projected(self.model.get_image_features(pixel_values=x))
+        txt = _projected(self.model.get_text_features(**tokens))
         return F.cosine_similarity(img, txt.expand_as(img), dim=-1)
+
+
+def _projected(out) -> torch.Tensor:
+    """The projected embedding: transformers 4 returns it, 5 puts it in ``pooler_output``."""
+    return out if torch.is_tensor(out) else out.pooler_output
 
 
 # -- the whole evaluation ----------------------------------------------------------------------

@@ -22,12 +22,15 @@ Conventions
 - Points with camera depth below ``NEAR_CLIP`` are clipped away: polyline edges that cross
   the near plane are cut where they meet it, edges behind it are dropped, and closed paths
   are closed again along the near plane, so nothing explodes (finite values and gradients).
-- Art with 0 paths renders the background.
+- Art with 0 paths renders the background; paths out of view give a zero gradient.
+- In a batch, each path is sampled as finely as its most demanding view needs, so a view
+  rendered alone can differ from its batch render by a sliver of edge coverage.
+- Rendering runs in the dtype of ``art.points`` (float32, or float64 e.g. for gradcheck).
 
 Algorithm: for each view, polyline edges are binned into ``TILE`` x ``TILE`` pixel tiles by
 their bounding boxes; only (edge, tile) pairs are evaluated, without autograd, to find for
 every (path, pixel) the nearest edge. Even-odd parity comes from per-row crossing counts
-(one sort, two ``searchsorted``). Only pixels a path covers become "fragments"; their
+(a sort, ``searchsorted`` per tile row and a small in-tile histogram). Only pixels a path covers become "fragments"; their
 coverage is recomputed with autograd from the nearest edge alone, and the fragments are
 composited by a segmented suffix sum of ``log(1 - alpha)`` (a log-space cumulative product
 of transmittance), so memory grows with the covered pixels, not with paths x pixels.
@@ -393,21 +396,27 @@ def _render_view(a, b, e_path, rgb, alpha_scale, H: int, W: int, closed: bool,
         flat = flat.index_select(0, order)
         path = torch.div(entry_key.index_select(0, torch.div(flat, n_pix, rounding_mode="floor")),
                          n_tiles, rounding_mode="floor")
-        edge = nearest.flatten().index_select(0, flat)
-        frag_inside = inside.flatten().index_select(0, flat) if closed else None
         pix = pix.long()
-        fx = (pix % W).to(a.dtype) + 0.5
-        fy = torch.div(pix, W, rounding_mode="floor").to(a.dtype) + 0.5
-    has_edge = edge >= 0
-    e = edge.clamp_min(0)
-    ea, eb = a.index_select(0, e), b.index_select(0, e)
+        # only fragments in the anti-aliasing band need a differentiable coverage; the
+        # rest (inside a fill, or the core of a stroke) are fully covered
+        d2_frag = d2.flatten().index_select(0, flat)
+        if closed:
+            band = (d2_frag < 0.25).nonzero().squeeze(1)
+        else:
+            band = (d2_frag > max(half_width - 0.5, 0.0) ** 2).nonzero().squeeze(1)
+        edge = nearest.flatten().index_select(0, flat).index_select(0, band)
+        band_pix = pix.index_select(0, band)
+        fx = (band_pix % W).to(a.dtype) + 0.5
+        fy = torch.div(band_pix, W, rounding_mode="floor").to(a.dtype) + 0.5
+        band_inside = inside.flatten().index_select(0, flat).index_select(0, band) if closed else None
+    ea, eb = a.index_select(0, edge), b.index_select(0, edge)
     dist = torch.sqrt(_distance2(fx, fy, ea[:, 0], ea[:, 1], eb[:, 0], eb[:, 1]) + 1e-12)
     if closed:
-        signed = torch.where(frag_inside, dist, -dist)
-        cover = torch.where(has_edge, (0.5 + signed).clamp(0.0, 1.0), torch.ones_like(dist))
+        band_cover = (0.5 + torch.where(band_inside, dist, -dist)).clamp(0.0, 1.0)
     else:  # overlap of the pixel's 1 px box filter with the band |d| <= half_width
-        cover = (torch.minimum(dist + 0.5, dist.new_tensor(half_width))
-                 - torch.maximum(dist - 0.5, dist.new_tensor(-half_width))).clamp(0.0, 1.0)
+        band_cover = (torch.minimum(dist + 0.5, dist.new_tensor(half_width))
+                      - torch.maximum(dist - 0.5, dist.new_tensor(-half_width))).clamp(0.0, 1.0)
+    cover = torch.ones(pix.shape, dtype=a.dtype, device=device).index_put((band,), band_cover)
     alpha = cover * alpha_scale.index_select(0, path)
     image = _composite(pix, rgb.index_select(0, path), alpha, H * W, background)
     return image.reshape(H, W, 3).permute(2, 0, 1)

@@ -10,19 +10,23 @@ implements it):
 3. Footprint: the ellipse where opacity * G(d) >= 1/255, i.e. Mahalanobis radius
    sqrt(2 ln(255 opacity)) <= 3.33 sigma; pixels outside it get alpha 0 exactly, so the
    result does not depend on the tiling.
-4. Tile binning (16x16 px): every (Gaussian, tile) pair of overlapping footprints, sorted
+4. Tile binning (8x8 px): every (Gaussian, tile) pair of overlapping footprints, sorted
    by tile and camera depth of the mean.
 5. Per tile, front to back: alpha_i = min(0.99, opacity_i G_i(pixel)) (0 below 1/255),
    T_i = prod_{j<i} (1 - alpha_j) by a cumulative sum of log(1 - alpha), and a Gaussian that
    would bring T below 1e-4 ends the list (as in 3DGS). Tiles are processed in chunks of
-   similar list length, padded to the chunk's longest list; the Gaussian exponent of all
-   (pair, pixel) combinations is one matrix product of per-pair quadratic coefficients with
-   a fixed basis [1, u, v, u^2, uv, v^2] of tile-local pixel centres.
+   similar list length, padded to the chunk's longest list, and the lists in blocks of
+   slots; the Gaussian exponent of all (slot, pixel) combinations of a block is one matrix
+   product of per-slot quadratic coefficients with a fixed basis [1, u, v, u^2, uv, v^2] of
+   tile-local pixel centres. A custom backward avoids storing autograd graphs of that size.
 
-Outputs: ``rgb`` (3,H,W) composited over ``background``, ``alpha`` (H,W) = 1 - final
-transmittance, ``depth`` (H,W) = sum(w_i z_i) / max(alpha, 1e-4) where w_i = alpha_i T_i and
-z_i is the camera depth of the mean (so depth is the alpha-normalised expected depth where
-alpha >= 1e-4 and fades to 0 on the empty background; never undefined).
+Outputs: ``rgb`` (3,H,W) composited over ``background``; ``alpha`` (H,W) = 1 - final
+transmittance; ``depth`` (H,W) = sum_i w_i d_i(pixel) / max(alpha, 1e-4) with
+w_i = alpha_i T_i. ``d_i`` is the Gaussian's depth along the pixel's ray ('surface', the
+default: conditional mean E[z | pixel] of the projected Gaussian, i.e. the plane of a flat
+disc) or the camera depth of its mean ('mean', as 3DGS/gsplat). So depth is the
+alpha-normalised expected depth where alpha >= 1e-4 and fades to 0 on the empty background
+(it is 0 where alpha is 0; never NaN).
 
 Camera convention: ``Camera.view_matrix_cv()`` (OpenCV: x right, y down, +z forward) and
 ``Camera.intrinsics()``; pixel (row i, column j) has its centre at (j + 0.5, i + 0.5).
@@ -50,6 +54,7 @@ LOG_T_MIN = math.log(T_MIN)
 TILE = 8                  # tile side in pixels
 BLOCK = 32                # fewest list slots composited at once (early-stop granularity)
 BLOCK_ELEMENTS = 1 << 21  # (tile, slot, pixel) elements per block when lists allow more
+CACHE_ELEMENTS = 1 << 26  # forward terms kept for backward up to this many (~9 B each)
 CHUNK_SLOTS = 1 << 16     # (tile, slot) pairs per chunk of tiles with similar list lengths
 
 _SH_C1 = 0.4886025119029199
@@ -161,9 +166,8 @@ def render(g, camera, background=1.0, sh=True, depth_mode="surface", backend="au
     if depth_mode == "mean":
         slope = torch.zeros_like(slope)
     if backend == "gsplat" or (backend == "auto" and device.type == "cuda" and _gsplat() is not None):
-        out = _render_gsplat(g, camera, colors, bg, z, xy, slope)
-    else:
-        out = _render_torch(g, camera, colors, bg, z, xy, cov2d, slope)
+        return _render_gsplat(g, camera, colors, bg, z, xy, slope)
+    out = _render_torch(g, camera, colors, bg, z, xy, cov2d, slope)
     out["viewspace_points"] = probe
     return out
 
@@ -192,14 +196,19 @@ def _render_gsplat(g, camera, colors, bg, z, xy, slope) -> dict:
     channels = torch.cat([colors, depth0[:, None], slope], 1)
     img, alphas, meta = gs.rasterization(
         g.means, g.quats, g.scales(), g.opacities(), channels, view, ks, camera.width,
-        camera.height, near_plane=NEAR_PLANE, eps2d=DILATION, render_mode="RGB", tile_size=16)
+        camera.height, near_plane=NEAR_PLANE, eps2d=DILATION, render_mode="RGB", tile_size=16,
+        packed=False)
     img, alpha = img[0], alphas[0, ..., 0]
+    means2d = meta["means2d"]  # (1, N, 2) pixels: its gradient feeds densification
+    if means2d.requires_grad:
+        means2d.retain_grad()
     v, u = torch.meshgrid(torch.arange(camera.height, dtype=dt, device=dev) + 0.5,
                           torch.arange(camera.width, dtype=dt, device=dev) + 0.5, indexing="ij")
     depth = img[..., 3] + u * img[..., 4] + v * img[..., 5]
     return {"rgb": (img[..., :3] + (1 - alpha)[..., None] * bg).permute(2, 0, 1),
             "alpha": alpha, "depth": depth / alpha.clamp_min(DEPTH_ALPHA_EPS),
-            "radii": meta["radii"][0].to(dt).reshape(g.n, -1).amax(1)}
+            "radii": meta["radii"][0].to(dt).reshape(g.n, -1).amax(1),
+            "viewspace_points": means2d}
 
 
 def _tile_basis(dtype, device) -> torch.Tensor:
@@ -338,6 +347,15 @@ def _block_size(n_tiles: int, pixels: int) -> int:
     return max(BLOCK, BLOCK_ELEMENTS // max(1, n_tiles * pixels))
 
 
+def _backward_terms(alpha, w):
+    """What the backward pass needs of a block: w, q = [w > 0] alpha / (1 - alpha) on
+    unclamped alphas, and the unclamped mask (clamped alphas equal exp(log 0.99) up to
+    rounding; no gradient flows through them)."""
+    unclamped = alpha < ALPHA_MAX * (1.0 - 1e-6)
+    q = (alpha / (1.0 - alpha)).mul_(unclamped).mul_(w > 0)
+    return w, q, unclamped
+
+
 class _Composite(torch.autograd.Function):
     """Front-to-back compositing of per-tile depth-sorted lists, with the 3DGS early stop.
 
@@ -345,8 +363,13 @@ class _Composite(torch.autograd.Function):
     basis (6, P) tile-local pixel monomials, counts (T,) list lengths, sorted descending.
     Output: (T, P, C) = sum_i alpha_i T_i feats_i per pixel. Lists are walked in blocks of
     slots and a tile stops once every pixel's transmittance is below T_MIN, so opaque
-    content costs only its front layers. Backward recomputes the blocks (nothing of size
-    T x L x P is stored) using sum_{k>i} w_k s_k = (out . grad) - sum_{k<=i} w_k s_k.
+    content costs only its front layers.
+
+    Backward: with s_i = feats_i . grad and w_i = alpha_i T_i,
+    d/d alpha_i = T_i s_i - (sum_{k>i} w_k s_k) / (1 - alpha_i), where the suffix sum is
+    (out . grad) - sum_{k<=i} w_k s_k; through alpha = exp(power) this gives
+    d/d power_i = w_i s_i - alpha_i / (1 - alpha_i) * suffix_i. The per-block terms are kept
+    from the forward pass while they fit in CACHE_ELEMENTS, else recomputed.
     """
 
     @staticmethod
@@ -356,15 +379,22 @@ class _Composite(torch.autograd.Function):
         out = coef.new_zeros((n_tiles, basis.shape[1], feats.shape[2]))
         log_t = coef.new_zeros((n_tiles, basis.shape[1]))
         used = torch.zeros(n_tiles, dtype=torch.long, device=coef.device)
+        cache, cached = [], 0
+        keep = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
         for start in range(0, length, block):
             rows = _live_rows(counts, start, log_t.amax(1) >= LOG_T_MIN)
             if rows.n == 0 or (rows.index is not None and len(rows.index) == 0):
                 break
             cols = slice(start, start + block)
             alpha, w, log_t_incl = _block_weights(rows.get(coef, cols), basis, rows.get(log_t))
-            rows.add(out, w.mul_(alpha).transpose(1, 2) @ rows.get(feats, cols))
+            w.mul_(alpha)
+            rows.add(out, w.transpose(1, 2) @ rows.get(feats, cols))
             rows.set(log_t, log_t_incl[:, -1])
             rows.set(used, min(start + block, length))
+            cached += w.numel()
+            keep = keep and cached <= CACHE_ELEMENTS
+            cache.append(_backward_terms(alpha, w) if keep else None)
+        ctx.cache = cache if keep else None
         ctx.save_for_backward(coef, feats, basis, counts, used, out)
         return out
 
@@ -377,26 +407,27 @@ class _Composite(torch.autograd.Function):
         total = (out * grad_out).sum(-1)  # sum over all i of w_i s_i, per pixel
         log_t = torch.zeros_like(total)
         acc = torch.zeros_like(total)
-        for start in range(0, length, block):
+        for k, start in enumerate(range(0, length, block)):
             rows = _live_rows(counts, start, used > start)
             if rows.n == 0 or (rows.index is not None and len(rows.index) == 0):
                 break
             cols = slice(start, start + block)
-            c = rows.get(coef, cols)
-            alpha, trans, log_t_incl = _block_weights(c, basis, rows.get(log_t))
-            # Clamped alphas equal exp(log 0.99) up to rounding; no gradient flows there.
-            unclamped = alpha < ALPHA_MAX * (1.0 - 1e-6)
-            w = trans * alpha
+            if ctx.cache is not None:
+                w, q, unclamped = ctx.cache[k]
+            else:
+                alpha, trans, log_t_incl = _block_weights(rows.get(coef, cols), basis,
+                                                          rows.get(log_t))
+                w, q, unclamped = _backward_terms(alpha, trans.mul_(alpha))
+                rows.set(log_t, log_t_incl[:, -1])
             g = rows.get(grad_out)
-            s = rows.get(feats, cols) @ g.transpose(1, 2)  # (T, b, P): feats_i . grad
-            acc_incl = (w * s).cumsum(1).add_(rows.get(acc)[:, None])
-            # d out / d alpha_i = T_i s_i - (sum_{k>i} w_k s_k) / (1 - alpha_i), included i only
-            suffix = (rows.get(total)[:, None] - acc_incl).div_(1.0 - alpha).mul_(trans > 0)
-            d_power = (trans * s).sub_(suffix).mul_(alpha).mul_(unclamped)
+            ws = (rows.get(feats, cols) @ g.transpose(1, 2)).mul_(w)  # w_i s_i
+            acc_incl = ws.cumsum(1).add_(rows.get(acc)[:, None])
+            suffix = (rows.get(total)[:, None] - acc_incl).mul_(q)
+            d_power = ws.mul_(unclamped).sub_(suffix)
             rows.set(d_coef, d_power @ basis.T, cols)
             rows.set(d_feats, w @ g, cols)
-            rows.set(log_t, log_t_incl[:, -1])
             rows.set(acc, acc_incl[:, -1])
+        ctx.cache = None
         return d_coef, d_feats, None, None
 
 

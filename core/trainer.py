@@ -30,13 +30,15 @@ import torch
 from .camera import CameraSampler, orbit_camera
 from .export import Artifact
 from .losses import LOSS_KINDS, build_loss
-from .paths import STYLES, VectorArt, init_from_points
+from .paths import STYLES, VectorArt, farthest_point_seeds, init_from_points, voxel_downsample
 from .raster import render_batch
 from .visibility import ImportanceField, curve_visibility, training_opacity
 
-__all__ = ["GenerateConfig", "Event", "TrainingDiverged", "generate", "CHECKPOINT_VERSION"]
+__all__ = ["GenerateConfig", "Event", "TrainingDiverged", "generate", "initial_art", "line_points",
+           "strokes_along_lines", "CHECKPOINT_VERSION", "INIT_KINDS"]
 
 CHECKPOINT_VERSION = 1
+INIT_KINDS = ("auto", "lines", "points")
 _CAMERA_FIELDS = {f.name for f in dataclasses.fields(CameraSampler)} - {"extra"}
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
 
@@ -51,8 +53,10 @@ class GenerateConfig:
     reason to shorten or lengthen strokes that sit on lines.
 
     ``camera`` overrides fields of ``CameraSampler``; ``camera_every`` (None: a quarter of
-    the steps, the authors' 500 of 2000) is how often its ranges shrink. ``init_scale``
-    enlarges fresh strokes/loops (``core.paths.init_from_points``). ``lr_decay`` is the
+    the steps, the authors' 500 of 2000) is how often its ranges shrink. ``init`` chooses
+    the initial paths (see ``initial_art``); ``init_scale`` enlarges the fresh strokes/loops
+    of the authors' rule (``core.paths.init_from_points``), ``init_length`` is the length of
+    the strokes laid along the target lines. ``lr_decay`` is the
     factor the learning rates reach at the last step (exponential decay).
     """
 
@@ -78,7 +82,9 @@ class GenerateConfig:
     vgg_model: str | None = None
     device: str = "cpu"
     stroke_width: float | None = None
+    init: str = "auto"
     init_scale: float = 4.0
+    init_length: float = 0.1
     init_points: int = 4096
     event_every: int = 10
     preview_size: int = 128
@@ -109,7 +115,9 @@ class GenerateConfig:
         if self.stroke_width is not None and not (isinstance(self.stroke_width, (int, float))
                                                   and math.isfinite(self.stroke_width) and self.stroke_width > 0):
             raise ValueError(f"stroke_width must be None or a positive number, got {self.stroke_width!r}")
-        for name in ("lr_points", "lr_colors", "lr_field", "init_scale"):
+        if self.init not in INIT_KINDS:
+            raise ValueError(f"init must be one of {INIT_KINDS}, got {self.init!r}")
+        for name in ("lr_points", "lr_colors", "lr_field", "init_scale", "init_length"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive number, got {value!r}")
@@ -182,10 +190,7 @@ class _Run:
 
     def __init__(self, cfg: GenerateConfig, guidance, loss_fn, device: torch.device):
         self.cfg, self.guidance, self.loss_fn, self.device = cfg, guidance, loss_fn, device
-        init_gen = torch.Generator().manual_seed(cfg.seed)
-        cloud = np.asarray(guidance.initial_points(cfg.init_points, init_gen), dtype=np.float64)
-        art = init_from_points(cloud, cfg.n_paths, cfg.style, generator=init_gen, scale=cfg.init_scale,
-                               stroke_width=cfg.stroke_px())
+        art = initial_art(cfg, guidance)
         self.initial = art.detach()
         self.points = art.points.to(device).clone().requires_grad_(True)
         self.colors = art.colors.to(device).clone().requires_grad_(cfg.style == "icon")
@@ -268,6 +273,76 @@ class _Run:
         """The generators of the losses' random augmentations, in module order."""
         return [m.generator for m in self.loss_fn.modules() if isinstance(getattr(m, "generator", None),
                                                                           torch.Generator)]
+
+
+def line_points(guidance, resolution: int) -> np.ndarray:
+    """``(M, 3)`` points on the lines of the guidance's fine targets (progress 1) seen from 16
+    fixed views (8 azimuths at polar 60 and 100 degrees): the ink pixels (ink > 0.5) on the
+    object (alpha > 0.5), lifted to 3D with the guidance's depth."""
+    pts = []
+    for polar in (60.0, 100.0):
+        for azimuth in range(0, 360, 45):
+            cam = orbit_camera(4.0, azimuth + (22.5 if polar > 90 else 0.0), polar, 0.6, resolution, resolution)
+            target = guidance.targets([cam], 1.0)[0].detach().cpu().numpy()
+            ink = 1.0 - np.tensordot(np.array([0.2126, 0.7152, 0.0722]), target, axes=1)
+            depth, alpha = (np.asarray(t.detach().cpu() if torch.is_tensor(t) else t, dtype=np.float64)
+                            for t in guidance.depth(cam))
+            v, u = np.nonzero((ink > 0.5) & (alpha > 0.5) & (depth > 0))
+            z = depth[v, u]
+            k = cam.intrinsics()
+            cv = np.stack([(u + 0.5 - k[0, 2]) / k[0, 0] * z, (v + 0.5 - k[1, 2]) / k[1, 1] * z, z], 1)
+            to_world = np.linalg.inv(cam.view_matrix_cv())
+            pts.append(cv @ to_world[:3, :3].T + to_world[:3, 3])
+    return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+
+def strokes_along_lines(cloud: np.ndarray, n_paths: int, length: float, generator: torch.Generator,
+                        stroke_width: float, voxel: float = 0.02) -> VectorArt:
+    """Straight strokes of ``length`` centred on ``n_paths`` farthest-point seeds of a line
+    cloud, each along the main axis of the cloud around its seed (PCA of the points within
+    ``length``), so a fresh stroke already lies along its line."""
+    from scipy.spatial import cKDTree
+
+    down = voxel_downsample(cloud, voxel)
+    seeds = farthest_point_seeds(down, n_paths, generator)
+    tree = cKDTree(down)
+    random_dirs = torch.randn((n_paths, 3), generator=generator, dtype=torch.float64).numpy()
+    dirs = []
+    for seed, fallback in zip(seeds, random_dirs):
+        near = down[tree.query_ball_point(seed, length)]
+        if len(near) >= 3:
+            _, _, vt = np.linalg.svd(near - near.mean(0), full_matrices=False)
+            dirs.append(vt[0])
+        else:
+            dirs.append(fallback / max(np.linalg.norm(fallback), 1e-12))
+    offsets = np.array([-0.5, -1.0 / 6.0, 1.0 / 6.0, 0.5]) * length
+    points = seeds[:, None] + np.asarray(dirs)[:, None] * offsets[None, :, None]
+    return VectorArt(torch.as_tensor(points, dtype=torch.float32), "sketch", stroke_width=stroke_width)
+
+
+def initial_art(cfg: GenerateConfig, guidance) -> VectorArt:
+    """The untrained paths of ``cfg`` (deterministic in ``cfg.seed``).
+
+    ``init="points"``: the authors' rule, seeds by farthest-point sampling of
+    ``guidance.initial_points`` with tiny random strokes / small loops. ``init="lines"``
+    (sketches): straight strokes along the lines of the guidance's own targets
+    (``line_points``), which start where the loss wants them. ``"auto"`` takes "lines" for
+    sketches with a fixed guidance (one without optimised state, whose targets are pure
+    functions of the camera, so asking for a few is free of side effects), else "points".
+    """
+    generator = torch.Generator().manual_seed(cfg.seed)
+    kind = cfg.init
+    if kind == "auto":
+        kind = "lines" if cfg.style == "sketch" and not guidance.state_dict() else "points"
+    if kind == "lines":
+        if cfg.style != "sketch":
+            raise ValueError("init='lines' is for sketches; icons start from points")
+        cloud = line_points(guidance, cfg.resolution)
+        if len(cloud) >= 3:
+            return strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px())
+    cloud = np.asarray(guidance.initial_points(cfg.init_points, generator), dtype=np.float64)
+    return init_from_points(cloud, cfg.n_paths, cfg.style, generator=generator, scale=cfg.init_scale,
+                            stroke_width=cfg.stroke_px())
 
 
 def _device(name: str) -> torch.device:

@@ -194,11 +194,9 @@ def _gaussian_arrays(gaussians):
     n = len(means)
     if means.shape != (n, 3) or log_scales.shape != (n, 3) or quats.shape != (n, 4) or logits.shape != (n,):
         raise ValueError("gaussians need means (N,3), log_scales (N,3), quats (N,4), opacity_logits (N,)")
-    q = quats / np.linalg.norm(quats, axis=1, keepdims=True).clip(1e-12)
-    w, x, y, z = q.T
-    rot = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-                    2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-                    2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1).reshape(n, 3, 3)
+    from .gaussians import quat_to_matrix
+
+    rot = quat_to_matrix(torch.as_tensor(quats)).numpy()
     return means, np.exp(log_scales), rot, 1.0 / (1.0 + np.exp(-logits))
 
 
@@ -334,10 +332,13 @@ def is_soft(alpha: np.ndarray) -> bool:
 
 
 def _behind(camera, depth, alpha, xy, z):
-    """Per sample: mf = z - D (inf where the pixel is empty), the depth slope, the distance
-    in pixels to the empty region, and whether the sample falls inside the map."""
+    """Per sample: mf = z - D (-inf where the pixel is empty: nothing in front), its pixel
+    coordinates in the map, the map's coverage (alpha >= 0.5) and whether it falls inside.
+
+    Nearest pixel, not bilinear: at a silhouette a bilinear depth would mix the object's
+    depth with the background's 0 and put a surface where there is none."""
     pix = _pixel_coords(camera, depth.shape, xy)
-    covered = alpha >= 0.5                        # alpha < 0.5: empty space, nothing occludes
+    covered = alpha >= 0.5  # alpha < 0.5: empty space, nothing occludes
     d, inside = _nearest(depth, pix, 0.0)
     cov, _ = _nearest(covered.astype(np.float64), pix, 0.0)
     behind = np.where(cov > 0.5, z - d, -np.inf)
@@ -366,10 +367,8 @@ def _front_default(camera, back_camera, maps, back_fn, xy, z, points, tol) -> np
 
 
 def _front_plain(camera, depth, alpha, xy, z, tol: float) -> np.ndarray:
-    pix = _pixel_coords(camera, depth.shape, xy)
-    d, inside = _nearest(depth, pix, 0.0)
-    a, _ = _nearest(alpha, pix, 0.0)
-    return (a < 0.5) | (z <= d + tol) | ~inside
+    mf, _, _, inside = _behind(camera, depth, alpha, xy, z)
+    return ~inside | (mf <= tol)
 
 
 def _front_antipodal(camera, back_camera, maps, back_maps, points, xy, z, a: float) -> np.ndarray:
@@ -475,12 +474,15 @@ class VisibilityEvaluator:
     (a ``RayOccluder``: rays from the eye to the samples) or ``depth_fn(camera) -> (depth,
     alpha)`` (maps torch or numpy (H, W), depth along the viewing axis, alpha in [0, 1]).
     ``field=None`` sends every curve to the depth test (importance reported as 0).
+    ``tolerance``: for ``rule="default"`` None (the preset of ``DEFAULT_TOLERANCE`` picked per
+    view: "soft" when the alpha map has soft edges, else "exact"), a preset name or a dict
+    with the preset's keys; for ``rule="plain"`` the fixed tolerance (normalised units).
     """
 
     def __init__(self, art: VectorArt, field: ImportanceField | None = None, depth_fn=None,
                  occluder: RayOccluder | None = None, tau_alpha: float = 0.75, a: float = 0.25,
                  vote_fraction: float = 0.75, k: int = 32, rule: str = "default",
-                 tolerance: dict | float | None = None, center=(0.0, 0.0, 0.0)):
+                 tolerance: dict | str | float | None = None, center=(0.0, 0.0, 0.0)):
         if rule not in RULES:
             raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
         if (depth_fn is None) == (occluder is None):

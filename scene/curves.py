@@ -105,11 +105,12 @@ def _spline_shape(points: np.ndarray, closed: bool) -> tuple[int, int]:
     return points.shape[0], (m // 3 if closed else (m - 1) // 3 + 1)
 
 
-def _matches(cu, n: int, k: int, closed: bool) -> bool:
+def _cyclic_flags_match(cu, n: int, closed: bool) -> bool:
     if len(cu.splines) != n:
         return False
-    return all(s.type == "BEZIER" and len(s.bezier_points) == k and s.use_cyclic_u == closed
-               for s in cu.splines)
+    flags = np.empty(n, dtype=bool)
+    cu.splines.foreach_get("use_cyclic_u", flags)
+    return bool(np.all(flags == closed))
 
 
 def _rebuild_splines(cu, n: int, k: int, closed: bool) -> None:
@@ -124,12 +125,16 @@ def _rebuild_splines(cu, n: int, k: int, closed: bool) -> None:
 
 
 def _set_points(cu, points: np.ndarray, closed: bool) -> None:
-    co, left, right = (a.astype(np.float32) for a in bezier_arrays(points, closed))
-    for i, spline in enumerate(cu.splines):
+    # One flat float32 row per spline: the cheapest thing foreach_set takes (the live preview
+    # rewrites every spline each tick).
+    n = len(points)
+    co, left, right = (np.ascontiguousarray(a, dtype=np.float32).reshape(n, -1)
+                       for a in bezier_arrays(points, closed))
+    for spline, c, hl, hr in zip(cu.splines, co, left, right):
         bp = spline.bezier_points
-        bp.foreach_set("co", co[i].ravel())
-        bp.foreach_set("handle_left", left[i].ravel())
-        bp.foreach_set("handle_right", right[i].ravel())
+        bp.foreach_set("co", c)
+        bp.foreach_set("handle_left", hl)
+        bp.foreach_set("handle_right", hr)
     cu.update_tag()
 
 
@@ -413,9 +418,13 @@ def write_curves(name: str, art, transform, scene=None, options: dict | None = N
         obj.matrix_world = Matrix(matrix.tolist())  # rows, as numpy
         obj.dream3dvg.transform = tuple(matrix.ravel())
     n, k = _spline_shape(points, closed)
-    if not _matches(cu, n, k, closed):
+    try:  # in place; a spline of another type or point count makes foreach_set refuse
+        if not _cyclic_flags_match(cu, n, closed):
+            raise RuntimeError("spline count or cyclic flags differ")
+        _set_points(cu, points, closed)
+    except RuntimeError:
         _rebuild_splines(cu, n, k, closed)
-    _set_points(cu, points, closed)
+        _set_points(cu, points, closed)
     cu.bevel_depth = 0.0 if closed else 0.5 * width * PIXEL_SIZE
     cu.bevel_resolution = 2
     cu.use_fill_caps = True

@@ -52,6 +52,7 @@ _entries: dict[int, _Entry] = {}
 _occluders: dict[tuple, object] = {}
 _self_written: set[int] = set()
 _busy = False
+_warned: set[tuple] = set()  # (object name, message) already printed
 stats = {"updates": 0, "writes": 0, "last_ms": 0.0}
 
 
@@ -274,9 +275,6 @@ def update_scene(scene, depsgraph=None, force: bool = False) -> int:
     return wrote
 
 
-_warned: set[tuple] = set()
-
-
 def _warn(obj, exc) -> None:
     if (obj.name, str(exc)) not in _warned:
         _warned.add((obj.name, str(exc)))
@@ -425,6 +423,12 @@ def _on_load_post(*_args) -> None:
     _start_viewport_timer()
 
 
+@persistent
+def _on_undo(*_args) -> None:
+    """Undo swaps the data under our cache: start afresh (the next update re-reads)."""
+    clear_cache()
+
+
 def _viewport_tick():
     """Follow the first perspective 3D viewport for objects that ask to."""
     wm = getattr(bpy.context, "window_manager", None)
@@ -462,7 +466,9 @@ def _start_viewport_timer() -> None:
 
 _HANDLERS = ((bpy.app.handlers.depsgraph_update_post, _on_depsgraph_update),
              (bpy.app.handlers.frame_change_post, _on_frame_change),
-             (bpy.app.handlers.load_post, _on_load_post))
+             (bpy.app.handlers.load_post, _on_load_post),
+             (bpy.app.handlers.undo_post, _on_undo),
+             (bpy.app.handlers.redo_post, _on_undo))
 
 CLASSES = ()
 

@@ -12,6 +12,7 @@ The curve object's ``matrix_world`` is the normalised -> world transform (see
 from __future__ import annotations
 
 import base64
+import hashlib
 import io
 import json
 
@@ -80,6 +81,7 @@ class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
                                description="Importance field: JSON config + base64 npz state")
     art_data: StringProperty(name="Art", default="", options={"HIDDEN"},
                              description="Style, stroke width and colours (JSON + base64 npz)")
+    art_signature: StringProperty(name="Art Signature", default="", options={"HIDDEN"})
     config_data: StringProperty(name="Config", default="", options={"HIDDEN"},
                                 description="The generation settings (JSON)")
 
@@ -141,9 +143,15 @@ def load_field(obj) -> dict | None:
 # -- the art's non-geometric part ------------------------------------------------------------
 
 def store_art_meta(obj, style: str, colors: np.ndarray, stroke_width: float) -> None:
+    """Keep style, colours and stroke width with ``obj`` (skipped when unchanged: the live
+    preview calls this every tick)."""
+    colors = np.ascontiguousarray(colors, dtype=np.float32).reshape(-1, 4)
+    signature = f"{style}|{float(stroke_width)!r}|{hashlib.sha1(colors.tobytes()).hexdigest()}"
+    if obj.dream3dvg.art_signature == signature and obj.dream3dvg.art_data:
+        return
     obj.dream3dvg.style = style
-    obj.dream3dvg.art_data = _pack({"style": style, "stroke_width": float(stroke_width)},
-                                   {"colors": np.asarray(colors, dtype=np.float32).reshape(-1, 4)})
+    obj.dream3dvg.art_data = _pack({"style": style, "stroke_width": float(stroke_width)}, {"colors": colors})
+    obj.dream3dvg.art_signature = signature
 
 
 def load_art_meta(obj) -> dict:

@@ -24,17 +24,14 @@ __all__ = ["MeshGuidance", "DEFAULT_COLOR"]
 DEFAULT_COLOR = (0.30, 0.55, 0.85)
 
 
-def _face_colors(mesh: trimesh.Trimesh) -> np.ndarray | None:
-    """(F, 3) colours in [0, 1] from face/vertex colours or a texture, None when undefined."""
-    visual = mesh.visual
-    if getattr(visual, "kind", None) == "texture":
-        try:
-            visual = visual.to_color()
-        except Exception:  # a texture without an image or UVs: fall back to the default
-            return None
-    if getattr(visual, "kind", None) not in ("face", "vertex"):
-        return None
-    return np.asarray(visual.face_colors[:, :3], dtype=np.float64) / 255.0
+def _face_colors(mesh: trimesh.Trimesh) -> np.ndarray:
+    """(F, 3) colours in [0, 1] at face centres: vertex/face colours or the texture (read as
+    ``core.gaussians.from_mesh`` reads them), ``DEFAULT_COLOR`` for a mesh without any."""
+    from ..mesh_gaussians import surface_colors
+    if getattr(mesh.visual, "kind", None) not in ("vertex", "face", "texture"):
+        return np.tile(np.asarray(DEFAULT_COLOR), (len(mesh.faces), 1))
+    n = len(mesh.faces)
+    return surface_colors(mesh, np.arange(n), np.full((n, 3), 1.0 / 3.0))
 
 
 class MeshGuidance(BufferedGuidance):
@@ -45,8 +42,10 @@ class MeshGuidance(BufferedGuidance):
     coordinates back to the mesh's original frame. Cameras are in normalised space.
 
     ``style`` 'sketch' or 'icon'; ``crease_angle`` (deg) the finest crease threshold;
-    ``luminance`` adds colour-boundary lines to sketches; ``levels`` shade levels and
-    ``palette_size`` colours of icons; ``cache_size`` views whose buffers are kept.
+    ``schedule`` the coarse-to-fine ``CoarseToFine``; ``luminance`` adds colour-boundary
+    lines to sketches; ``levels`` shade levels and ``palette_size`` colours of icons;
+    ``depth_tol`` the relative depth error that makes an occluding contour
+    (``lines.silhouette_lines``); ``cache_size`` views whose buffers are kept.
     """
 
     def __init__(self, mesh: trimesh.Trimesh, style: str = "sketch", crease_angle: float = 30.0,
@@ -65,9 +64,12 @@ class MeshGuidance(BufferedGuidance):
         self.mesh.apply_transform(np.linalg.inv(self.transform))
         self._caster = MeshCaster(self.mesh)
         colors = _face_colors(mesh)
-        if colors is None:
-            colors = np.tile(np.asarray(DEFAULT_COLOR), (len(mesh.faces), 1))
         self._face_color = snap(colors, palette(colors, self.mesh.area_faces, palette_size))
+
+    @property
+    def caster(self) -> MeshCaster:
+        """The embree scene of ``.mesh``: reuse it for ``raycast`` / ``point_visibility``."""
+        return self._caster
 
     def hits(self, camera: Camera) -> Hits:
         """The full ray-cast G-buffers of ``camera`` (not cached).
@@ -80,19 +82,18 @@ class MeshGuidance(BufferedGuidance):
 
     def _build(self, camera: Camera) -> ViewBuffers:
         hits = self.hits(camera)
-        color = detail = None
+        depth = hits.depth.astype(np.float32)
+        base = self._face_color[np.maximum(hits.face, 0)]
         if self.style == "icon":
-            base = self._face_color[np.maximum(hits.face, 0)]
             color = np.where(hits.mask[..., None], flat_shade(hits, camera, base, self.levels), 1.0)
-            color = color.astype(np.float32)
-        elif self.luminance:
-            flat = np.where(hits.mask[..., None], self._face_color[np.maximum(hits.face, 0)], 1.0)
-            detail = luminance_lines(flat) & hits.mask
+            return ViewBuffers(depth=depth, mask=hits.mask, color=color.astype(np.float32))
+        detail = None
+        if self.luminance:
+            detail = luminance_lines(np.where(hits.mask[..., None], base, 1.0)) & hits.mask
         return ViewBuffers(
-            depth=hits.depth.astype(np.float32), mask=hits.mask,
+            depth=depth, mask=hits.mask,
             silhouette=silhouette_lines(hits, camera.eye, self.depth_tol, self._caster),
-            crease_cos=crease_map(hits).astype(np.float32),
-            color=color, detail=detail)
+            crease_cos=crease_map(hits).astype(np.float32), detail=detail)
 
     def initial_points(self, n: int, generator: torch.Generator) -> np.ndarray:
         """(n, 3) area-uniform samples of the normalised mesh's surface."""

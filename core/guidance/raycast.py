@@ -7,10 +7,15 @@ triangle's plane, so depth is exact to double precision rather than embree's flo
 Conventions: one ray per pixel centre (x + 0.5, y + 0.5), pixels x right and y down, as in
 ``core.camera``. ``depth`` is the distance along the camera's viewing axis (not along the
 ray), positive in front; misses have depth 0 and face index -1.
+
+``MeshCaster`` holds one mesh's embree scene; ``raycast`` and ``point_visibility`` take it
+or a ``trimesh.Trimesh`` (whose caster is cached by the mesh's content hash). Rays are
+cast in chunks on ``torch.get_num_threads()`` threads (embreex releases the GIL).
 """
 from __future__ import annotations
 
 import os
+import threading
 from collections import OrderedDict
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -175,6 +180,7 @@ class MeshCaster:
 _CHUNK = 16384
 _POOL = None
 _CASTERS: "OrderedDict[int, MeshCaster]" = OrderedDict()
+_CASTERS_LOCK = threading.Lock()
 
 
 def _pool() -> ThreadPoolExecutor:
@@ -190,10 +196,14 @@ def caster_for(mesh) -> MeshCaster:
         return mesh
     check_mesh(mesh)
     key = hash(mesh)
-    caster = _CASTERS.pop(key, None) or MeshCaster(mesh)
-    _CASTERS[key] = caster
-    while len(_CASTERS) > 4:
-        _CASTERS.popitem(last=False)
+    with _CASTERS_LOCK:  # the trainer's worker and Blender's main thread may both ask
+        caster = _CASTERS.pop(key, None)
+    if caster is None:
+        caster = MeshCaster(mesh)
+    with _CASTERS_LOCK:
+        _CASTERS[key] = caster
+        while len(_CASTERS) > 4:
+            _CASTERS.popitem(last=False)
     return caster
 
 
@@ -210,7 +220,8 @@ def corner_normals(mesh: trimesh.Trimesh, smooth_angle: float) -> np.ndarray:
     n_faces, n_verts = len(faces), len(mesh.vertices)
     corner_face = np.repeat(np.arange(n_faces), 3)
     # (corner, face) pairs sharing the corner's vertex, as a sparse product: sum of degree^2.
-    corner_vertex = sparse.csr_matrix((np.ones(3 * n_faces), (np.arange(3 * n_faces), faces.ravel())),
+    corners = np.arange(3 * n_faces)
+    corner_vertex = sparse.csr_matrix((np.ones(3 * n_faces), (corners, faces.ravel())),
                                       shape=(3 * n_faces, n_verts))
     vertex_face = sparse.csr_matrix((np.ones(3 * n_faces), (faces.ravel(), corner_face)),
                                     shape=(n_verts, n_faces))

@@ -113,7 +113,7 @@ class SplatGuidance(BufferedGuidance):
         mask = alpha > self.alpha_threshold
         scale = camera.width / 256.0
         hits = hits_from_depth(smooth_depth(depth, mask, DEPTH_SIGMA * scale), mask, camera)
-        color = detail = None
+        alpha32 = alpha.astype(np.float32)
         if self.style == "icon":
             # Un-composite from the white page first, so soft edges snap to the object colour.
             a = alpha[..., None]
@@ -121,8 +121,11 @@ class SplatGuidance(BufferedGuidance):
             flat = snap(own, self._palette)
             shaded = flat_shade(hits, camera, flat, self.levels)
             # The soft edge of the coverage, in shaded palette colours, over the white page.
-            color = (np.where(mask[..., None], shaded, flat) * a + (1.0 - a)).astype(np.float32)
-        elif self.luminance_threshold is not None:
+            color = np.where(mask[..., None], shaded, flat) * a + (1.0 - a)
+            return ViewBuffers(depth=depth.astype(np.float32), mask=mask,
+                               color=color.astype(np.float32), alpha=alpha32)
+        detail = None
+        if self.luminance_threshold is not None:
             # Only inside the object: at its border the outline is a silhouette already.
             inner = ndimage.binary_erosion(mask, iterations=2)
             detail = luminance_lines(rgb, self.luminance_threshold) & inner
@@ -130,8 +133,7 @@ class SplatGuidance(BufferedGuidance):
             depth=depth.astype(np.float32), mask=mask,
             silhouette=silhouette_lines(hits, camera.eye, self.depth_tol),
             crease_cos=crease_map_central(hits).astype(np.float32),
-            color=color, detail=detail, alpha=alpha.astype(np.float32),
-            speck=max(2, int(round(SPECK * scale))))
+            detail=detail, alpha=alpha32, speck=max(2, int(round(SPECK * scale))))
 
     def initial_points(self, n: int, generator: torch.Generator) -> np.ndarray:
         """(n, 3) Gaussian means drawn with probability proportional to opacity."""

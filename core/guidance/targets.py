@@ -83,8 +83,9 @@ class ViewBuffers:
     """What one view's targets are made from (compact enough to cache).
 
     ``depth`` (H, W) float32 viewing-axis depth (0 off the object), ``mask`` (H, W) bool,
-    ``silhouette`` (H, W) bool 1-px outline and occluding contours, ``crease_cos`` (H, W)
-    float32 cosine of the sharpest normal turn drawn on each pixel (``lines.crease_map``),
+    for sketches ``silhouette`` (H, W) bool 1-px outline and occluding contours and
+    ``crease_cos`` (H, W) float32 cosine of the sharpest normal turn drawn on each pixel
+    (``lines.crease_map``), both None for icons,
     ``color`` (H, W, 3) float32 object colour composited on white (or None), ``detail``
     (H, W) bool luminance edges (or None), ``alpha`` (H, W) float32 soft coverage (None:
     ``mask`` is the coverage), ``speck``: crease and detail pieces smaller than this many
@@ -93,8 +94,8 @@ class ViewBuffers:
 
     depth: np.ndarray
     mask: np.ndarray
-    silhouette: np.ndarray
-    crease_cos: np.ndarray
+    silhouette: np.ndarray | None = None
+    crease_cos: np.ndarray | None = None
     color: np.ndarray | None = None
     detail: np.ndarray | None = None
     alpha: np.ndarray | None = None
@@ -166,6 +167,8 @@ def check_progress(progress) -> float:
 def sketch_target(buf: ViewBuffers, progress: float, crease_angle: float,
                   schedule: CoarseToFine) -> np.ndarray:
     """(H, W, 3) black lines on white for one view at ``progress``."""
+    if buf.silhouette is None or buf.crease_cos is None:
+        raise ValueError("these view buffers hold no line drawing")
     width = buf.mask.shape[1]
     lines = buf.silhouette.copy()
     angle = schedule.crease_threshold(progress, crease_angle)
@@ -174,7 +177,8 @@ def sketch_target(buf: ViewBuffers, progress: float, crease_angle: float,
         if buf.detail is not None:
             inner |= buf.detail
         lines |= drop_specks(inner, buf.speck) if buf.speck > 1 else inner
-    coverage = ink(lines, schedule.line_width(progress, width), schedule.line_sigma(progress, width))
+    coverage = ink(lines, schedule.line_width(progress, width),
+                   schedule.line_sigma(progress, width))
     return np.repeat((1.0 - coverage)[..., None], 3, axis=-1)
 
 

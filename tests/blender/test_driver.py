@@ -148,6 +148,11 @@ def test_live_update_writes_in_place_and_rebuilds_on_a_new_count(mods):
     np.testing.assert_allclose(curves.read_curves(obj), moved.points.numpy(), atol=1e-6)
     curves.write_curves("result", sphere_strokes(7), transform())
     assert len(obj.data.splines) == 7
+    obj.data.splines[3].bezier_points.add(1)  # a user's extra point: rebuilt, not half-written
+    again = sphere_strokes(7, seed=9)
+    curves.write_curves("result", again, transform())
+    assert [len(s.bezier_points) for s in obj.data.splines] == [2] * 7
+    np.testing.assert_allclose(curves.read_curves(obj), again.points.numpy(), atol=1e-6)
     with pytest.raises(ValueError, match="NaN"):
         curves.write_curves("result", {"points": np.full((2, 4, 3), np.nan), "style": "sketch"}, np.eye(4))
 

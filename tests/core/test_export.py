@@ -213,6 +213,24 @@ def test_a_fill_around_the_camera_is_closed_along_the_near_plane_in_both_outputs
     assert ours[80, 48, 2] > 0.7 and ours[80, 48, 0] < 0.2 and np.all(ours[10, :] == 1.0)  # floor filled, sky empty
 
 
+@pytest.mark.parametrize("style", ["sketch", "icon"])
+def test_a_camera_inside_the_art_gives_the_same_picture_in_both_outputs(style):
+    # many paths cross the near plane; the clipped SVG and the clipped raster must agree
+    cam = Camera.look_at((0.05, 0.02, 0.01), (1.0, 0.3, 0.1), (0.0, 0.0, 1.0), 1.2, 160, 160)
+    gen = torch.Generator().manual_seed(7)
+    if style == "sketch":
+        d = torch.randn((48, 4, 3), generator=gen, dtype=torch.float64)
+        art = VectorArt(d / d.norm(dim=-1, keepdim=True) * torch.rand((48, 4, 1), generator=gen) ** (1 / 3))
+    else:
+        art = random_init(32, "icon", gen, scale=3.0)
+    ref = rasterize_svg(to_svg(art, cam))
+    ours = render(art, cam).permute(1, 2, 0).numpy()
+    if style == "sketch":
+        assert iou(ref.mean(-1) < 0.5, ours.mean(-1) < 0.5) >= 0.9
+    else:
+        assert np.abs(ref - ours).mean() < 0.01
+
+
 def test_svg_sequence_writes_one_file_per_camera(tmp_path):
     art = random_init(3, "sketch", torch.Generator().manual_seed(1), scale=20.0)
     cams = [orbit_camera(3.5, az, 80, 0.55, 64, 64) for az in (0, 90, 180)]

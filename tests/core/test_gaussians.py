@@ -13,6 +13,7 @@ import trimesh
 from scipy.ndimage import binary_erosion
 from scipy.spatial.transform import Rotation
 
+from core import splatting
 from core.camera import Camera
 from core.camera import test_views as sixteen_views
 from core.gaussians import (SH_C0, GradientStats, Gaussians, densify_and_prune, from_mesh,
@@ -242,7 +243,10 @@ def test_from_mesh_colours_and_errors():
 
 # -- gradients ---------------------------------------------------------------------------------
 
-def test_gradcheck_all_parameters():
+@pytest.mark.parametrize("cache", [True, False])
+def test_gradcheck_all_parameters(monkeypatch, cache):
+    if not cache:  # the backward pass that recomputes the forward blocks
+        monkeypatch.setattr(splatting, "CACHE_ELEMENTS", 0)
     torch.manual_seed(0)
     n = 5
     cam = Camera.look_at([0.2, -3.0, 0.5], [0, 0, 0], [0, 0, 1], 0.6, 11, 9)
@@ -356,3 +360,20 @@ def test_render_edge_cases():
     with pytest.raises(ValueError, match="shape"):
         Gaussians(torch.zeros(2, 3), torch.zeros(2, 3), torch.zeros(3, 4), torch.zeros(2),
                   torch.zeros(2, 3))
+
+
+def test_fit_to_mesh_reduces_the_loss():
+    from core.mesh_gaussians import mesh_views
+    mesh = trimesh.creation.box(extents=(1.2, 0.8, 1.0))
+    mesh.visual.face_colors = np.tile([40, 160, 220, 255], (len(mesh.faces), 1))
+    # The ray-cast target: silhouette and depth agree with the oracle ray cast above.
+    cam = sixteen_views(32, 32)[9]
+    rgb, alpha, depth = mesh_views(mesh, cam)
+    truth = _raycast_depth(mesh, cam)
+    assert np.array_equal(alpha > 0, np.isfinite(truth))
+    assert np.allclose(depth[alpha > 0], truth[alpha > 0])
+    assert np.allclose(rgb[:, alpha > 0], (np.array([40, 160, 220]) / 255.0)[:, None])
+    # Start from badly coloured, too small Gaussians; a short fit must improve the match.
+    g = from_mesh(mesh, n=600, colors=(0.5, 0.5, 0.5), cover=0.4)
+    losses = fit_to_mesh(g, mesh, steps=25, size=32, lr=0.05)
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])

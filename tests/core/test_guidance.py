@@ -196,7 +196,8 @@ def test_bad_meshes_raise_value_error(bad):
     if bad == "empty":
         mesh = trimesh.Trimesh()
     elif bad == "nofaces":
-        mesh = trimesh.Trimesh(vertices=np.random.default_rng(0).normal(size=(5, 3)), faces=np.zeros((0, 3), int))
+        mesh = trimesh.Trimesh(vertices=np.random.default_rng(0).normal(size=(5, 3)),
+                               faces=np.zeros((0, 3), int))
     else:
         mesh = trimesh.creation.box()
         mesh.vertices[0, 0] = np.nan
@@ -466,21 +467,21 @@ def test_splat_guidance_depth_and_lines_of_a_sphere():
 def test_splat_guidance_sketch_of_a_cube_has_outline_and_creases_without_noise():
     from core.gaussians import from_mesh
     cube = rotated_cube()
-    g = SplatGuidance(from_mesh(cube, n=6000, generator=torch.Generator().manual_seed(0)))
+    g = SplatGuidance(from_mesh(cube, n=4000, generator=torch.Generator().manual_seed(0)))
     to_norm = np.linalg.inv(g.transform)
     verts = cube.vertices @ to_norm[:3, :3].T + to_norm[:3, 3]
     edges, normals = cube_edges(cube)  # a uniform scale keeps the normals
-    for cam in (views16(96, 96)[3], views16(96, 96)[12]):
+    for cam in (views16(80, 80)[3], views16(80, 80)[12]):
         fine = 1.0 - g.targets([cam], 1.0)[0, 0].numpy()
         xy, _ = cam.project(verts)
         hull = xy[ConvexHull(xy).vertices]
         outline = inside(np.vstack([points_along(hull[i], hull[(i + 1) % len(hull)], 15)
-                                    for i in range(len(hull))]), 96, 96)
+                                    for i in range(len(hull))]), 80, 80)
         # Disc-shaped Gaussians blur the outline by about their size (~1.5 px here).
         assert ink_near(fine, outline, 2.5).mean() >= 0.95
         mid = verts[edges].mean(1)
         facing = np.einsum("ejk,ek->ej", normals, cam.eye - mid) > 0.05
-        creases = [inside(points_along(xy[a], xy[b], 15, 0.2), 96, 96)
+        creases = [inside(points_along(xy[a], xy[b], 15, 0.2), 80, 80)
                    for (a, b), f in zip(edges, facing) if f.all()]
         assert creases and ink_near(fine, np.vstack(creases), 2.5).mean() >= 0.9
         # Noise: almost no ink away from the cube's projected edges.
@@ -525,3 +526,31 @@ def test_every_large_depth_jump_is_drawn_and_smooth_surfaces_draw_nothing_inside
         hits = raycast(sphere, cam)
         inner = ndimage.binary_erosion(hits.mask, iterations=2)
         assert not reference_lines(sphere, cam)[inner].any()
+
+
+def first_hit_brute_force(mesh, origin, directions):
+    """Nearest ray parameter (N,) over all triangles (Moller-Trumbore, float64), inf if none."""
+    tri = mesh.triangles
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    p = np.cross(directions[:, None], e2[None])                    # (N, F, 3)
+    det = np.einsum("nfk,fk->nf", p, e1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / det
+        s = origin - tri[:, 0]                                        # (F, 3)
+        u = np.einsum("nfk,fk->nf", p, s) * inv
+        q = np.cross(s, e1)                                           # (F, 3)
+        v = np.einsum("nk,fk->nf", directions, q) * inv
+        t = np.einsum("fk,fk->f", e2, q)[None] * inv
+    ok = (np.abs(det) > 1e-14) & (u >= 0) & (v >= 0) & (u + v <= 1) & (t > 0)
+    return np.where(ok, t, np.inf).min(1)
+
+
+def test_point_visibility_on_a_torus_matches_brute_force_ray_tests():
+    torus = trimesh.creation.torus(0.7, 0.3, major_sections=24, minor_sections=12)
+    points, _ = trimesh.sample.sample_surface(torus, 1500, seed=4)
+    for cam in (orbit_camera(3.5, 20.0, 60.0), orbit_camera(3.5, 160.0, 85.0)):
+        visible = point_visibility(torus, points, cam.eye)
+        t = first_hit_brute_force(torus, cam.eye, points - cam.eye)  # t = 1 at the point
+        truth = t >= 1.0 - 1e-3
+        assert np.mean(visible == truth) >= 0.995
+        assert 0.2 < visible.mean() < 0.8

@@ -139,6 +139,53 @@ def test_alex_lpips_from_local_files(tmp_path):
         AlexLPIPS.from_state_dicts({}, torch.load(ph))
 
 
+def _tiny_clip(folder):
+    """A random CLIPModel of a few kB with a letters-only BPE vocabulary, saved as a folder."""
+    from transformers import CLIPConfig, CLIPModel
+
+    cfg = CLIPConfig(text_config=dict(vocab_size=54, hidden_size=32, intermediate_size=37, num_hidden_layers=1,
+                                      num_attention_heads=2, max_position_embeddings=77,
+                                      bos_token_id=0, eos_token_id=1, pad_token_id=1),
+                     vision_config=dict(hidden_size=32, intermediate_size=37, num_hidden_layers=1,
+                                        num_attention_heads=2, image_size=32, patch_size=8),
+                     projection_dim=16)
+    torch.manual_seed(0)
+    CLIPModel(cfg).save_pretrained(folder)
+    vocab = {"<|startoftext|>": 0, "<|endoftext|>": 1}
+    for c in "abcdefghijklmnopqrstuvwxyz":
+        vocab[c], vocab[c + "</w>"] = len(vocab), len(vocab) + 1
+    (folder / "vocab.json").write_text(json.dumps(vocab))
+    (folder / "merges.txt").write_text("#version: 0.2\n")
+    return folder
+
+
+def test_clip_text_score_is_the_models_own_cosine(tmp_path):
+    """Against CLIPModel's forward: logits_per_image / logit_scale is the same cosine."""
+    import torch.nn.functional as F
+
+    from core.metrics import ClipTextScore
+
+    scorer = ClipTextScore.load(_tiny_clip(tmp_path / "clip"))
+    images = torch.rand(3, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    got = scorer(images, "a monkey")
+    x = F.interpolate(images, size=(32, 32), mode="bicubic", align_corners=False, antialias=True).clamp(0, 1)
+    x = (x - torch.tensor(scorer.mean).view(1, 3, 1, 1)) / torch.tensor(scorer.std).view(1, 3, 1, 1)
+    tokens = scorer.tokenizer(["a monkey"], return_tensors="pt", padding=True)
+    with torch.no_grad():
+        out = scorer.model(input_ids=tokens["input_ids"], attention_mask=tokens["attention_mask"], pixel_values=x)
+    assert torch.allclose(got, out.logits_per_image[:, 0] / scorer.model.logit_scale.exp(), atol=1e-5)
+
+
+def test_evaluate_uses_local_clip_and_lpips(tmp_path, suzanne_mesh, no_weights):
+    pa, ph = _fake_lpips_files(tmp_path)
+    art = surface_strokes(suzanne_mesh, 6, np.random.default_rng(0))
+    out = evaluate(art, suzanne_mesh, cameras=make_test_views(64, 64)[:3], prompt="a monkey",
+                   clip_model=str(_tiny_clip(tmp_path / "clip")), lpips_weights=(pa, ph))
+    assert isinstance(out["clip_text"], float) and -1.0 <= out["clip_text"] <= 1.0
+    assert isinstance(out["alpips"], float) and out["alpips"] >= 0.0
+    assert out["unavailable"] == {}
+
+
 def test_missing_weights_are_reported_not_downloaded(suzanne_mesh, no_weights):
     art = surface_strokes(suzanne_mesh, 6, np.random.default_rng(0))
     out = evaluate(art, suzanne_mesh, cameras=make_test_views(64, 64)[:2], prompt="a monkey")

@@ -14,8 +14,8 @@ import torch
 
 from core.camera import test_views as make_test_views
 from core.guidance.raycast import caster_for, point_visibility, raycast
-from core.paths import VectorArt
-from core.visibility import (ImportanceField, RayOccluder, VisibilityEvaluator, curve_visibility,
+from core.visibility import (ImportanceField, RayOccluder, VisibilityEvaluator, VisibilityResult,
+                             curve_visibility,
                              positional_encoding, sample_parameters, training_opacity)
 from core.metrics import visibility_agreement
 
@@ -243,7 +243,7 @@ def test_default_rule_matches_ray_casting_on_suzanne(suzanne_mesh, views, float_
 
 @pytest.fixture(scope="module")
 def sphere_splat_depth(sphere_mesh):
-    return gaussian_depth(sphere_mesh)
+    return gaussian_depth(sphere_mesh, n=5000)
 
 
 @pytest.fixture(scope="module")
@@ -253,7 +253,7 @@ def suzanne_splat_depth(suzanne_mesh):
 
 @pytest.mark.slow
 def test_default_rule_with_gaussian_depth_of_a_sphere(sphere_mesh, views, sphere_splat_depth):
-    """Depth rendered from 20k Gaussians made from the mesh (fuzzy: mean depths of discs,
+    """Depth rendered from Gaussians made from the mesh (fuzzy: mean depths of discs,
     coverage overshooting the silhouette), strokes floating up to 2% of the size."""
     art = arc_strokes(100, np.random.default_rng(20), float_max=0.04)
     s, c = agreement(art, sphere_mesh, views, sphere_splat_depth)
@@ -325,7 +325,6 @@ def test_intervals_cut_halfway_between_samples():
     t, f = True, False
     shape = dict(importance=np.zeros(2), important=np.zeros(2, bool), front_fraction=np.zeros(2),
                  visible=np.zeros(2, bool))
-    from core.visibility import VisibilityResult
     rows = np.array([[t, t, f, f, f], [f, t, t, t, f]])
     open_res = VisibilityResult(sample_front=rows, in_frame=np.ones_like(rows), sample_visible=rows,
                                 n_segments=1, closed=False, **shape)
