@@ -20,11 +20,8 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 
 from core.guidance.mesh import MeshGuidance  # noqa: E402
-from core.metrics import evaluate  # noqa: E402
-from core.paths import VectorArt  # noqa: E402
 from core.trainer import GenerateConfig, generate  # noqa: E402
-from core.visibility import ImportanceField  # noqa: E402
-from scripts.demo import suzanne  # noqa: E402
+from scripts.demo import measure, suzanne  # noqa: E402
 
 
 def run(style: str, n_paths: int, steps: int, mesh) -> dict:
@@ -36,10 +33,7 @@ def run(style: str, n_paths: int, steps: int, mesh) -> dict:
     wall = time.perf_counter() - started
     out = {"paths": n_paths, "steps": steps, "wall_s": round(wall, 1), "s_per_step": round(wall / steps, 3)}
     if style == "sketch":
-        initial = VectorArt(torch.as_tensor(artifact.extra["initial_points"]), style,
-                            stroke_width=artifact.art.stroke_width)
-        after = evaluate(artifact.art, guidance.mesh, field=ImportanceField.from_dict(artifact.field))
-        before = evaluate(initial, guidance.mesh)
+        after, before = measure(artifact, guidance, config)
         out.update(chamfer_px_init=round(before["mean"]["chamfer_px"], 2),
                    chamfer_px=round(after["mean"]["chamfer_px"], 2),
                    visibility_accuracy=round(after["mean"]["visibility_accuracy"], 4),

@@ -205,7 +205,9 @@ def _evaluator(obj, depsgraph=None):
 
 def evaluate(obj, camera, depsgraph=None):
     """``core.visibility`` verdicts (a ``VisibilityResult``) of result ``obj`` seen by the
-    world ``camera``: exactly what the driver writes and the exporters use."""
+    world ``camera``: exactly what the driver writes and the exporters use. The splines are
+    read again first (edits made since the last depsgraph update count)."""
+    _entry(obj).dirty = True
     return _evaluator(obj, depsgraph)(object_camera(camera, obj))
 
 

@@ -84,6 +84,22 @@ def train(config: GenerateConfig, guidance, progress: bool = True):
         bar.close()
 
 
+def at_size(art: VectorArt, config: GenerateConfig, size: int) -> VectorArt:
+    """The art with its stroke width (pixels of the training renders) scaled to ``size`` px views."""
+    return VectorArt(art.points, art.style, art.colors, art.stroke_width * size / config.resolution)
+
+
+def measure(artifact, guidance, config: GenerateConfig, size: int = VIEW_SIZE) -> tuple[dict, dict]:
+    """``core.metrics.evaluate`` of the result (with its field) and of its untrained
+    initialisation (every curve to the depth test) on the test views at ``size`` px."""
+    art = at_size(artifact.art, config, size)
+    initial = at_size(VectorArt(torch.as_tensor(artifact.extra["initial_points"]), art.style,
+                                stroke_width=artifact.art.stroke_width), config, size)
+    field = ImportanceField.from_dict(artifact.field)
+    return (evaluate(art, guidance.mesh, field=field, resolution=size),
+            evaluate(initial, guidance.mesh, resolution=size))
+
+
 def view_verdicts(art: VectorArt, field: ImportanceField, guidance, config: GenerateConfig, cameras):
     """Per test view the visibility result of the product's rule (field + guidance depth)."""
     return [curve_visibility(art, cam, field=field, depth_fn=guidance.depth, tau_alpha=config.tau_alpha,
@@ -177,17 +193,15 @@ def main(argv=None) -> dict:
 
     field = ImportanceField.from_dict(artifact.field)
     cameras = test_views(VIEW_SIZE, VIEW_SIZE)
+    art = at_size(artifact.art, config, VIEW_SIZE)
     svgs = []
-    for i, (cam, vis) in enumerate(zip(cameras, view_verdicts(artifact.art, field, guidance, config, cameras))):
-        svg = to_svg(artifact.art, cam, visible=vis.sample_visible, hidden_opacity=config.hidden_opacity)
+    for i, (cam, vis) in enumerate(zip(cameras, view_verdicts(art, field, guidance, config, cameras))):
+        svg = to_svg(art, cam, visible=vis.sample_visible, hidden_opacity=config.hidden_opacity)
         (out / "views" / f"view_{i:02d}.svg").write_text(svg, encoding="utf-8")
         svgs.append(svg)
     contact_sheet(svgs, [_label(c) for c in cameras]).save(out / "contact_sheet.png")
 
-    initial = VectorArt(torch.as_tensor(artifact.extra["initial_points"]), artifact.art.style,
-                        stroke_width=artifact.art.stroke_width)
-    after = evaluate(artifact.art, guidance.mesh, field=field, resolution=VIEW_SIZE)
-    before = evaluate(initial, guidance.mesh, resolution=VIEW_SIZE)
+    after, before = measure(artifact, guidance, config)
     blend_error = None if args.no_blend else write_blend(out / "dream3dvg_demo.blend", artifact, gaussians)
     summary = {
         "mesh": args.mesh or "suzanne", "style": args.style, "n_paths": config.n_paths, "steps": config.steps,

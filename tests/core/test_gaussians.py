@@ -16,8 +16,8 @@ from scipy.spatial.transform import Rotation
 from core import splatting
 from core.camera import Camera
 from core.camera import test_views as sixteen_views
-from core.gaussians import (SH_C0, GradientStats, Gaussians, densify_and_prune, from_mesh,
-                            prune, render, reset_opacity)
+from core.gaussians import (SH_C0, GradientStats, Gaussians, densify_and_prune, fit_to_mesh,
+                            from_mesh, prune, render, reset_opacity)
 
 
 def _gaussians(means, scales, rotations, opacity, rgb, dtype=torch.float32):
