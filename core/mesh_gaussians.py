@@ -152,7 +152,7 @@ def mesh_views(mesh, camera, colors=None):
 
 
 def fit_to_mesh(g, mesh, steps: int = 100, size: int = 128, generator=None, colors=None,
-                lr: float = 0.01, depth_weight: float = 1.0) -> list[float]:
+                lr: float = 0.1, depth_weight: float = 1.0) -> list[float]:
     """A short photometric fit of Gaussians ``g`` (in place) to ray-cast views of ``mesh``.
 
     Each step renders one random orbit view (distance 3.5 bounding radii, fov 0.55, the
@@ -183,5 +183,5 @@ def fit_to_mesh(g, mesh, steps: int = 100, size: int = 128, generator=None, colo
         opt.zero_grad()
         loss.backward()
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
     return losses

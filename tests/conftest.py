@@ -2,6 +2,10 @@
 import os
 import sys
 
+# Idle OpenMP threads spin by default and starve the working ones on a 2-core machine
+# (2-thread renders measured 20-60x slower); set it before anything imports torch.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)

@@ -375,5 +375,5 @@ def test_fit_to_mesh_reduces_the_loss():
     assert np.allclose(rgb[:, alpha > 0], (np.array([40, 160, 220]) / 255.0)[:, None])
     # Start from badly coloured, too small Gaussians; a short fit must improve the match.
     g = from_mesh(mesh, n=600, colors=(0.5, 0.5, 0.5), cover=0.4)
-    losses = fit_to_mesh(g, mesh, steps=25, size=32, lr=0.05)
-    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])
+    losses = fit_to_mesh(g, mesh, steps=30, size=32, lr=0.2)
+    assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])
