@@ -4,6 +4,8 @@ PYTHON ?= python3.11
 VENV ?= .venv
 PY := $(VENV)/bin/python
 DEMO_ARGS ?=
+# Spinning idle OpenMP threads starve the working ones on small machines.
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: test demo bench venv zip
 

@@ -11,8 +11,13 @@ Modules registered, in order; each exposes ``CLASSES`` (bpy classes) and optiona
 from __future__ import annotations
 
 import importlib
+import os
 
 import bpy
+
+# Training runs in a worker thread beside Blender's own: idle OpenMP threads that spin
+# (the default) starve both on small machines. Only effective before torch is imported.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 _MODULES = (  # property groups first: operators and panels refer to them
     "panels.settings",

@@ -6,7 +6,8 @@ Per camera change: the camera's matrix_world is set, ``view_layer.update()`` run
 depsgraph handler, which evaluates the visibility and sets the spline slots; the time of
 that call is ``camera_change_ms`` (median and p90 over an orbit). ``followup_ms`` is the
 next update, in which Blender re-evaluates the curve we wrote and our handler is a no-op.
-``cache_build_ms`` is the one-off first update (BVH of the proxy, samples, field features).
+``blender_only_ms`` is the same move with the driver off (Blender's own depsgraph work),
+``handler_ms`` the driver's share. ``cache_build_ms`` is the one-off first update (BVH of the proxy, samples, field features).
 ``live_write_ms`` is the in-place rewrite of the 128 curves that each tick of a running
 generation does (its main-thread cost). Target: camera_change_ms <= 15 on 2 cores.
 """
@@ -93,8 +94,12 @@ def main():
         mods["store"].store_field(obj, ImportanceField(seed=0).to_dict())
         obj.dream3dvg.tau_alpha = 0.95  # every curve goes to the ray test (the expensive path)
         pts = mods["points"].write_points("bench gaussians", sphere_gaussians(N_GAUSSIANS, rng), np.eye(4))
-        obj.dream3dvg.occluder = pts
         cams = [orbit_camera(3.5, az, 75.0, 0.55, 512, 512) for az in range(0, 360, 10)]
+        cam.matrix_world = Matrix(cams[0].c2w.tolist())
+        bpy.context.view_layer.update()
+        t = time.perf_counter()
+        obj.dream3dvg.occluder = pts  # builds the proxy's BVH, the samples, the field features
+        build = 1e3 * (time.perf_counter() - t)
 
         def move(c):
             cam.matrix_world = Matrix(c.c2w.tolist())
@@ -102,7 +107,6 @@ def main():
             bpy.context.view_layer.update()
             return 1e3 * (time.perf_counter() - t)
 
-        build = move(cams[0])
         move(cams[0])
         change, follow, handler = [], [], []
         writes0 = mods["driver"].stats["writes"]
@@ -113,6 +117,9 @@ def main():
             bpy.context.view_layer.update()
             follow.append(1e3 * (time.perf_counter() - t))
         hidden = np.mean([s.material_index for s in obj.data.splines])
+        obj.dream3dvg.driver_enabled = False  # Blender's own cost of the same camera moves
+        baseline = [move(c) for c in cams[1:]]
+        obj.dream3dvg.driver_enabled = True
         live = []
         for i in range(10):
             moved = VectorArt(art.points * (1.0 + 0.001 * i), "sketch")
@@ -124,6 +131,7 @@ def main():
                "camera_change_ms": round(float(np.median(change)), 2),
                "camera_change_p90_ms": round(float(np.percentile(change, 90)), 2),
                "handler_ms": round(float(np.median(handler)), 2),
+               "blender_only_ms": round(float(np.median(baseline)), 2),
                "followup_ms": round(float(np.median(follow)), 2),
                "cache_build_ms": round(build, 1),
                "live_write_ms": round(float(np.median(live)), 2),

@@ -107,6 +107,8 @@ class StructureLoss(nn.Module):
 
     ``levels`` pyramid levels, each a 2x average pooling of the last, blurred with ``sigma``
     pixels of its own level (so level l acts at about ``2**l * sigma`` full-resolution px).
+    Each level's squared error is divided by the batch's target energy at that level, so
+    the loss of an empty drawing is about 1 at every level.
     ``distance_weight`` scales the distance term, whose value is the mean distance of the
     rendered ink to the nearest target line in units of the image side.
     """
@@ -136,9 +138,10 @@ class StructureLoss(nn.Module):
         w = scale_weights(len(pr), progress, self.spread, self.floor).to(render.device)
         total = render.new_zeros(())
         for lv, (a, b) in enumerate(zip(pr, pt)):
-            energy = (b * b).mean(dim=(1, 2, 3)) + 1e-4
-            err = ((a - b) ** 2).mean(dim=(1, 2, 3)) / energy
-            total = total + w[lv] * err.mean()
+            # One normaliser per batch: a close-up that shows hardly any line would make a
+            # per-image normaliser blow up the error of a stray stroke.
+            energy = (b * b).mean() + 1e-4
+            total = total + w[lv] * ((a - b) ** 2).mean() / energy
         parts = {"multiscale": total}
         if self.distance_weight > 0 and not self.colour:
             dist = _line_distance(t_ink)

@@ -4,9 +4,12 @@
 farthest-point subset of them (fpsample) so that the n discs are evenly spaced (no clumps,
 no gaps, unlike plain random samples), and places one flat Gaussian on each: its disc lies
 in the face plane, tangent sigma = ``COVER`` * sqrt(area / n) and normal sigma = ``flatness``
-times that. ``COVER`` was chosen by measurement (bench/gaussians.py --coverage and
-tests/core/test_gaussians.py): the smallest factor for which renders of spheres and boxes
-keep alpha > 0.95 on the whole silhouette interior from the 16 test views.
+times that.
+
+``COVER`` by measurement (n = 4000 on an icosphere, a box and a torus, 16 test views, worst
+view's fraction of the 2-px-eroded silhouette with alpha > 0.95): at 64 px 0.45 -> 98.5%,
+0.5 -> 99.9%, 0.55 -> 100%; at 160 px (less help from the 0.3 px^2 dilation) 0.55 -> 99.7%,
+0.7 -> 100%. 0.7 keeps that margin; larger factors only blur.
 """
 from __future__ import annotations
 
@@ -18,7 +21,7 @@ import trimesh
 
 __all__ = ["from_mesh", "fit_to_mesh", "mesh_views", "surface_colors", "COVER", "DEFAULT_GREY"]
 
-COVER = 0.9
+COVER = 0.7
 DEFAULT_GREY = (0.7, 0.7, 0.7)
 OVERSAMPLE = 4  # candidates per kept sample for the farthest-point selection
 

@@ -297,20 +297,28 @@ def _render_torch(g, camera, colors, bg, z, xy, cov2d, slope) -> dict:
 
 
 def _block_weights(coef, basis, log_t):
-    """Alpha and transmittance of one block of lists.
+    """Alpha and compositing weights of one block of lists.
 
     coef (T, b, 6) exponent coefficients, basis (6, P), log_t (T, P) log-transmittance in
-    front of the block. Returns alpha (T, b, P), the exclusive transmittance T_i (0 where
-    the early stop excludes slot i) and the inclusive log-transmittance.
+    front of the block. Returns alpha (T, b, P), w = alpha_i T_i (0 where the early stop
+    excludes slot i) and the inclusive log-transmittance.
     """
     alpha = (coef @ basis).clamp_(max=LOG_ALPHA_MAX).exp_()
     alpha.masked_fill_(alpha < ALPHA_MIN, 0.0)
-    log_1m = torch.log1p(alpha.neg())
-    log_t_incl = log_1m.cumsum(1).add_(log_t[:, None])
+    log_t_incl = torch.log1p(alpha.neg())
+    log_t_incl[:, 0] += log_t
+    log_t_incl.cumsum_(1)
+    ends = bool((log_t_incl[:, -1] < LOG_T_MIN).any())  # some pixel's list ends here
     # The clamp only keeps exp() out of denormals: such slots are cut by the T_MIN test.
-    trans = log_1m.neg_().add_(log_t_incl).clamp_min_(-30.0).exp_()
-    trans.masked_fill_(log_t_incl < LOG_T_MIN, 0.0)
-    return alpha, trans, log_t_incl
+    t_incl = (log_t_incl.clamp_min(-30.0) if ends else log_t_incl).exp()
+    # alpha_i T_i = T_{i} - T_{i+1}: exact in exact arithmetic, and alpha >= 1/255 keeps the
+    # float32 cancellation below 2e-5 relative.
+    w = torch.empty_like(t_incl)
+    torch.sub(t_incl[:, :-1], t_incl[:, 1:], out=w[:, 1:])
+    w[:, 0] = torch.exp(log_t) - t_incl[:, 0]
+    if ends:
+        w.masked_fill_(log_t_incl < LOG_T_MIN, 0.0)
+    return alpha, w, log_t_incl
 
 
 class _Rows:
@@ -387,7 +395,6 @@ class _Composite(torch.autograd.Function):
                 break
             cols = slice(start, start + block)
             alpha, w, log_t_incl = _block_weights(rows.get(coef, cols), basis, rows.get(log_t))
-            w.mul_(alpha)
             rows.add(out, w.transpose(1, 2) @ rows.get(feats, cols))
             rows.set(log_t, log_t_incl[:, -1])
             rows.set(used, min(start + block, length))
@@ -415,9 +422,9 @@ class _Composite(torch.autograd.Function):
             if ctx.cache is not None:
                 w, q, unclamped = ctx.cache[k]
             else:
-                alpha, trans, log_t_incl = _block_weights(rows.get(coef, cols), basis,
-                                                          rows.get(log_t))
-                w, q, unclamped = _backward_terms(alpha, trans.mul_(alpha))
+                alpha, w, log_t_incl = _block_weights(rows.get(coef, cols), basis,
+                                                      rows.get(log_t))
+                w, q, unclamped = _backward_terms(alpha, w)
                 rows.set(log_t, log_t_incl[:, -1])
             g = rows.get(grad_out)
             ws = (rows.get(feats, cols) @ g.transpose(1, 2)).mul_(w)  # w_i s_i

@@ -116,8 +116,10 @@ def bake_visibility(context, obj, frame_start: int, frame_end: int) -> np.ndarra
     obj.data.splines.foreach_set("material_index", np.arange(n, dtype=np.int32))
     fill = curves.fill_object(obj)
     if fill is not None:
+        # Cycles/EEVEE read the colour from the fill's Col attribute; the per-path viewport
+        # colour makes Workbench show it too.
         _bake_slots(fill, [path_material_name(obj.name, i, True) for i in range(n)],
-                    np.ones((n, 4)), frames, opacity, True)
+                    colors, frames, opacity, True)
         per = len(fill.data.polygons) // n
         fill.data.polygons.foreach_set("material_index", np.repeat(np.arange(n, dtype=np.int32), per))
     s.baked = True

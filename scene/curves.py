@@ -440,7 +440,8 @@ def write_curves(name: str, art, transform, scene=None, options: dict | None = N
 
 def set_path_visibility(obj, visible: np.ndarray) -> bool:
     """Material slot per path (0 visible, 1 hidden) on the splines and the fill faces;
-    writes only when something changed. Returns whether it wrote."""
+    writes only what changed. Returns whether the splines were written (the curve data is
+    then tagged for an update)."""
     visible = np.asarray(visible, dtype=bool)
     cu = obj.data
     if len(visible) != len(cu.splines):
@@ -463,7 +464,6 @@ def set_path_visibility(obj, visible: np.ndarray) -> bool:
             if not np.array_equal(have_f, faces):
                 me.polygons.foreach_set("material_index", faces)
                 me.update_tag()
-                wrote = True
     return wrote
 
 

@@ -203,6 +203,22 @@ def _evaluator(obj, depsgraph=None):
     return entry.evaluator
 
 
+def _single_threaded(evaluator, camera):
+    """Run ``evaluator(camera)`` with torch on one thread: its matrices are small (k * n rows),
+    and on the main thread intra-op threads only fight the generation worker (and each other
+    on a busy machine: measured 6x slower with 2 threads under load, bench/driver.py)."""
+    import torch
+
+    threads = torch.get_num_threads()
+    if threads == 1:
+        return evaluator(camera)
+    torch.set_num_threads(1)
+    try:
+        return evaluator(camera)
+    finally:
+        torch.set_num_threads(threads)
+
+
 def evaluate(obj, camera, depsgraph=None):
     """``core.visibility`` verdicts (a ``VisibilityResult``) of result ``obj`` seen by the
     world ``camera``: exactly what the driver writes and the exporters use. The splines are
@@ -228,20 +244,20 @@ def update_object(obj, camera, depsgraph=None, force: bool = False) -> bool:
     key = _view_key(obj, camera)
     if not force and key == entry.view_key:
         return False
-    result = evaluator(object_camera(camera, obj))
+    result = _single_threaded(evaluator, object_camera(camera, obj))
     _busy = True
     try:
         curves.ensure_materials_of(obj)
-        wrote = curves.set_path_visibility(obj, result.visible)
-        if obj.dream3dvg.split_segments and not result.closed:
-            wrote = _write_split(obj, entry, result) or wrote
+        wrote_curve = curves.set_path_visibility(obj, result.visible)
+        wrote_split = obj.dream3dvg.split_segments and not result.closed and _write_split(obj, entry, result)
     finally:
         _busy = False
     entry.view_key = key
-    if wrote:
+    if wrote_curve:  # its geometry update comes back to the handler: not a user edit
         _self_written.add(obj.session_uid)
+    if wrote_curve or wrote_split:
         stats["writes"] += 1
-    return wrote
+    return bool(wrote_curve or wrote_split)
 
 
 def results(scene, viewport: bool | None = False):

@@ -133,8 +133,9 @@ def contact_sheet(svgs: list[str], labels: list[str], columns: int = 4):
     return sheet
 
 
-def write_blend(path: Path, artifact, gaussians) -> str | None:
-    """The result as a .blend through the add-on's scene writers; the reason when impossible."""
+def write_blend(path: Path, artifact, gaussians, mesh: trimesh.Trimesh) -> str | None:
+    """The result, its Gaussians and the source ``mesh`` (original frame) as a .blend, through
+    the add-on's scene writers; returns None, or the reason when that is impossible."""
     try:
         import importlib.util
 
@@ -145,14 +146,18 @@ def write_blend(path: Path, artifact, gaussians) -> str | None:
         addon = importlib.util.module_from_spec(spec)
         sys.modules["dream3dvg"] = addon
         spec.loader.exec_module(addon)
-        addon.register()
         from dream3dvg.scene.curves import write_curves
         from dream3dvg.scene.points import write_points
         from dream3dvg.scene.store import store_artifact
 
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        addon.register()
         obj = write_curves("Dream3DVG demo", artifact.art, artifact.transform)
         store_artifact(obj, artifact)
         write_points("Dream3DVG demo Gaussians", gaussians, artifact.transform)
+        source = bpy.data.meshes.new("Dream3DVG demo source")
+        source.from_pydata(mesh.vertices.tolist(), [], mesh.faces.tolist())
+        bpy.context.scene.collection.objects.link(bpy.data.objects.new("Dream3DVG demo source", source))
         bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()))
         return None
     except Exception as exc:  # the .blend is an extra: report why and keep the other outputs
@@ -202,7 +207,7 @@ def main(argv=None) -> dict:
     contact_sheet(svgs, [_label(c) for c in cameras]).save(out / "contact_sheet.png")
 
     after, before = measure(artifact, guidance, config)
-    blend_error = None if args.no_blend else write_blend(out / "dream3dvg_demo.blend", artifact, gaussians)
+    blend_error = None if args.no_blend else write_blend(out / "dream3dvg_demo.blend", artifact, gaussians, mesh)
     summary = {
         "mesh": args.mesh or "suzanne", "style": args.style, "n_paths": config.n_paths, "steps": config.steps,
         "train_s": round(train_s, 1), "total_s": round(time.perf_counter() - started, 1),

@@ -133,7 +133,7 @@ def main(argv=None) -> dict:
         scene.camera = camera
         m = np.asarray(artifact.transform, dtype=np.float64)
         scale = float(np.cbrt(abs(np.linalg.det(m[:3, :3]))))
-        _orbit(scene, camera, m[:3, 3], 4.2 * scale, args.frames, args.polar, 0.55)
+        _orbit(scene, camera, m[:3, 3], 3.6 * scale, args.frames, args.polar, 0.55)
         _render_settings(scene, args.engine, args.size)
         baked_at = time.perf_counter()
         bpy.ops.dream3dvg.bake_visibility(object_name=obj.name, frame_start=1, frame_end=args.frames)

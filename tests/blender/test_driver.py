@@ -351,3 +351,18 @@ def test_point_cloud_has_the_gaussian_attributes_and_round_trips(mods):
     with pytest.raises(ValueError, match="attribute"):
         bpy.ops.mesh.primitive_cube_add()
         points.read_points(bpy.context.active_object)
+
+
+def test_icon_fill_faces_follow_the_verdicts(mods, scene_with_camera):
+    curves = mods["curves"]
+    art = sphere_strokes(16, seed=6, style="icon")
+    obj = curves.write_curves("icons", art, transform())
+    sphere = occluder_sphere()
+    obj.dream3dvg.occluder = sphere
+    place_camera(bpy.context.scene.camera, OFFSET + np.array([0.0, -6.0, 1.0]))
+    bpy.context.view_layer.update()
+    want = expected(obj, art, sphere)
+    assert want.visible.any() and not want.visible.all()
+    faces = np.array([p.material_index for p in curves.fill_object(obj).data.polygons])
+    np.testing.assert_array_equal(faces, np.repeat(np.where(want.visible, 0, 1), curves.COONS_GRID ** 2))
+    np.testing.assert_array_equal(material_indices(obj), np.where(want.visible, 0, 1))

@@ -377,3 +377,28 @@ def test_fit_to_mesh_reduces_the_loss():
     g = from_mesh(mesh, n=600, colors=(0.5, 0.5, 0.5), cover=0.4)
     losses = fit_to_mesh(g, mesh, steps=30, size=32, lr=0.2)
     assert np.mean(losses[-5:]) < 0.6 * np.mean(losses[:5])
+
+
+def test_sh_colours_match_scipy_real_harmonics():
+    # 3DGS's basis is the real SH built from the Condon-Shortley complex ones without the
+    # (-1)^m factor: sqrt2 Im Y_l^|m| (m < 0), Y_l^0, sqrt2 Re Y_l^m (m > 0), m = -l..l.
+    from scipy.special import sph_harm_y
+    from core.splatting import sh_colors
+    means = torch.tensor([[0.3, -0.2, 0.5], [-1.0, 0.4, -0.3]], dtype=torch.float64)
+    eye = np.array([0.1, -3.0, 0.7])
+    d = means.numpy() - eye
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    theta, phi = np.arccos(d[:, 2]), np.arctan2(d[:, 1], d[:, 0])
+    k = 0
+    for l in range(1, 4):
+        for m in range(-l, l + 1):
+            y = sph_harm_y(l, abs(m), theta, phi)
+            real = np.sqrt(2) * (y.imag if m < 0 else y.real) if m else y.real
+            rest = torch.zeros(2, 15, 3, dtype=torch.float64)
+            rest[:, k, 1] = 0.2
+            g = Gaussians(means, torch.zeros(2, 3, dtype=torch.float64),
+                          torch.tensor([[1.0, 0, 0, 0]] * 2, dtype=torch.float64),
+                          torch.zeros(2, dtype=torch.float64), torch.zeros(2, 3, dtype=torch.float64),
+                          rest)
+            assert np.allclose(sh_colors(g, eye)[:, 1].numpy(), 0.5 + 0.2 * real, atol=1e-12), (l, m)
+            k += 1

@@ -20,7 +20,7 @@ torch.set_num_threads(2)
 
 def tiny(**kw) -> GenerateConfig:
     base = dict(n_paths=6, steps=6, batch=2, resolution=48, event_every=1000, preview_size=16,
-                init_points=512)
+                init_points=512, init="points")
     return GenerateConfig(**{**base, **kw})
 
 
@@ -99,6 +99,27 @@ def test_cube_strokes_converge_onto_the_edges(cube):
           f"(init: coverage min {init_covered.min():.2f}, stray {init_stray:.3f})")
     assert covered.min() >= 0.8, covered
     assert stray <= 0.10, stray
+
+
+def test_line_init_lays_strokes_on_the_target_lines(cube):
+    from core.trainer import initial_art, line_points
+
+    edges = cube_edges(cube.mesh)
+    diag = float(np.linalg.norm(cube.mesh.bounds[1] - cube.mesh.bounds[0]))
+    cloud = line_points(cube, 96)
+    off = distance_to_segments(cloud, edges[:, 0], edges[:, 1]).min(1) / diag
+    assert len(cloud) > 500 and float((off < 0.02).mean()) >= 0.95
+    cfg = GenerateConfig(n_paths=16, resolution=96, init="lines", init_length=0.2)
+    art = initial_art(cfg, cube)
+    again = initial_art(cfg, cube)
+    assert torch.equal(art.points, again.points) and art.points.shape == (16, 4, 3)
+    lengths = (art.points[:, -1] - art.points[:, 0]).norm(dim=-1)
+    torch.testing.assert_close(lengths, torch.full((16,), 0.2), atol=1e-5, rtol=0)
+    _, stray = edge_scores(art, cube.mesh)
+    points = initial_art(dataclasses.replace(cfg, init="points"), cube)
+    assert stray < edge_scores(points, cube.mesh)[1]
+    with pytest.raises(ValueError, match="init"):
+        GenerateConfig(init="sphere")
 
 
 # -- config -----------------------------------------------------------------------------
