@@ -162,7 +162,8 @@ def densify_and_prune(g, optimizer, stats: GradientStats, grad_threshold: float 
         drop[:n] = split  # split parents go; their children stay
         drop |= g.opacities() < min_opacity
         if max_screen_radius is not None:
-            radii = torch.cat([stats.max_radii, torch.zeros(g.n - n)]).to(g.means.device)
+            radii = stats.max_radii.to(g.means.device)
+            radii = torch.cat([radii, radii.new_zeros(g.n - n)])  # new rows: not yet seen
             drop |= radii > max_screen_radius
         if max_world_scale is not None:
             drop |= g.scales().amax(1) > max_world_scale

@@ -56,7 +56,8 @@ class GenerateConfig:
     the steps, the authors' 500 of 2000) is how often its ranges shrink. ``init`` chooses
     the initial paths (see ``initial_art``); ``init_scale`` enlarges the fresh strokes/loops
     of the authors' rule (``core.paths.init_from_points``), ``init_length`` is the length of
-    the strokes laid along the target lines. ``lr_decay`` is the
+    the strokes laid along the target lines; with ``respawn`` strokes that collapse are
+    laid again where the lines have no stroke (every tenth of the run, until 70%). ``lr_decay`` is the
     factor the learning rates reach at the last step (exponential decay).
     """
 
@@ -86,6 +87,7 @@ class GenerateConfig:
     init_scale: float = 4.0
     init_length: float = 0.1
     init_points: int = 4096
+    respawn: bool = True
     event_every: int = 10
     preview_size: int = 128
     checkpoint_every: int = 0
@@ -190,7 +192,8 @@ class _Run:
 
     def __init__(self, cfg: GenerateConfig, guidance, loss_fn, device: torch.device):
         self.cfg, self.guidance, self.loss_fn, self.device = cfg, guidance, loss_fn, device
-        art = initial_art(cfg, guidance)
+        art, cloud = _initial(cfg, guidance)
+        self.respawn = _Respawner(cloud, cfg.init_length) if cloud is not None and cfg.respawn else None
         self.initial = art.detach()
         self.points = art.points.to(device).clone().requires_grad_(True)
         self.colors = art.colors.to(device).clone().requires_grad_(cfg.style == "icon")
@@ -296,6 +299,19 @@ def line_points(guidance, resolution: int) -> np.ndarray:
     return np.concatenate(pts) if pts else np.zeros((0, 3))
 
 
+def _line_direction(down: np.ndarray, tree, seed: np.ndarray, radius: float, fallback: np.ndarray) -> np.ndarray:
+    """Main axis of the line cloud within ``radius`` of ``seed`` (PCA), else ``fallback``."""
+    near = down[tree.query_ball_point(seed, radius)]
+    if len(near) >= 3:
+        return np.linalg.svd(near - near.mean(0), full_matrices=False)[2][0]
+    return fallback / max(np.linalg.norm(fallback), 1e-12)
+
+
+def _straight(seed: np.ndarray, direction: np.ndarray, length: float) -> np.ndarray:
+    """(4, 3) control points of a straight stroke of ``length`` centred on ``seed``."""
+    return seed[None] + direction[None] * (np.array([-0.5, -1.0 / 6.0, 1.0 / 6.0, 0.5]) * length)[:, None]
+
+
 def strokes_along_lines(cloud: np.ndarray, n_paths: int, length: float, generator: torch.Generator,
                         stroke_width: float, voxel: float = 0.02) -> VectorArt:
     """Straight strokes of ``length`` centred on ``n_paths`` farthest-point seeds of a line
@@ -306,22 +322,56 @@ def strokes_along_lines(cloud: np.ndarray, n_paths: int, length: float, generato
     down = voxel_downsample(cloud, voxel)
     seeds = farthest_point_seeds(down, n_paths, generator)
     tree = cKDTree(down)
-    random_dirs = torch.randn((n_paths, 3), generator=generator, dtype=torch.float64).numpy()
-    dirs = []
-    for seed, fallback in zip(seeds, random_dirs):
-        near = down[tree.query_ball_point(seed, length)]
-        if len(near) >= 3:
-            _, _, vt = np.linalg.svd(near - near.mean(0), full_matrices=False)
-            dirs.append(vt[0])
-        else:
-            dirs.append(fallback / max(np.linalg.norm(fallback), 1e-12))
-    offsets = np.array([-0.5, -1.0 / 6.0, 1.0 / 6.0, 0.5]) * length
-    points = seeds[:, None] + np.asarray(dirs)[:, None] * offsets[None, :, None]
-    return VectorArt(torch.as_tensor(points, dtype=torch.float32), "sketch", stroke_width=stroke_width)
+    fallbacks = torch.randn((n_paths, 3), generator=generator, dtype=torch.float64).numpy()
+    points = [_straight(s, _line_direction(down, tree, s, length, f), length) for s, f in zip(seeds, fallbacks)]
+    return VectorArt(torch.as_tensor(np.stack(points), dtype=torch.float32), "sketch", stroke_width=stroke_width)
+
+
+class _Respawner:
+    """Moves strokes that collapsed (control polygon shorter than a quarter of ``length``:
+    strokes the loss shrank because no line wanted them) onto the part of the line cloud
+    farthest from every other stroke, and clears their Adam moments. Deterministic."""
+
+    def __init__(self, cloud: np.ndarray, length: float, voxel: float = 0.02):
+        from scipy.spatial import cKDTree
+
+        self.down = voxel_downsample(cloud, voxel)
+        self.tree = cKDTree(self.down)
+        self.length = float(length)
+
+    def __call__(self, points: torch.Tensor, optimizer: torch.optim.Optimizer) -> int:
+        from scipy.spatial import cKDTree
+
+        with torch.no_grad():
+            p = points.detach().cpu().double().numpy()
+            dead = np.nonzero(np.linalg.norm(np.diff(p, axis=1), axis=-1).sum(1) < 0.25 * self.length)[0]
+            alive = np.setdiff1d(np.arange(len(p)), dead)
+            if len(dead) == 0 or len(alive) == 0:
+                return 0
+            t = np.linspace(0.0, 1.0, 8)[:, None]
+            samples = np.concatenate([p[alive, :-1] * (1 - t[:, None]) + p[alive, 1:] * t[:, None]]).reshape(-1, 3)
+            gap = cKDTree(samples).query(self.down)[0]
+            state = optimizer.state.get(points, {})
+            for i in dead:
+                seed = self.down[int(np.argmax(gap))]
+                fresh = _straight(seed, _line_direction(self.down, self.tree, seed, self.length, p[i, -1] - p[i, 0]
+                                                        + np.array([1e-3, 0.0, 0.0])), self.length)
+                points[i] = torch.as_tensor(fresh, dtype=points.dtype, device=points.device)
+                gap = np.minimum(gap, np.linalg.norm(self.down - seed, axis=1))
+                for key in ("exp_avg", "exp_avg_sq"):
+                    if key in state:
+                        state[key][i] = 0
+        return len(dead)
 
 
 def initial_art(cfg: GenerateConfig, guidance) -> VectorArt:
-    """The untrained paths of ``cfg`` (deterministic in ``cfg.seed``).
+    """The untrained paths of ``cfg`` (see ``_initial``)."""
+    return _initial(cfg, guidance)[0]
+
+
+def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | None]:
+    """The untrained paths of ``cfg`` (deterministic in ``cfg.seed``) and the line cloud
+    they were laid on (None for the points rule).
 
     ``init="points"``: the authors' rule, seeds by farthest-point sampling of
     ``guidance.initial_points`` with tiny random strokes / small loops. ``init="lines"``
@@ -339,10 +389,10 @@ def initial_art(cfg: GenerateConfig, guidance) -> VectorArt:
             raise ValueError("init='lines' is for sketches; icons start from points")
         cloud = line_points(guidance, cfg.resolution)
         if len(cloud) >= 3:
-            return strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px())
+            return strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px()), cloud
     cloud = np.asarray(guidance.initial_points(cfg.init_points, generator), dtype=np.float64)
     return init_from_points(cloud, cfg.n_paths, cfg.style, generator=generator, scale=cfg.init_scale,
-                            stroke_width=cfg.stroke_px())
+                            stroke_width=cfg.stroke_px()), None
 
 
 def _device(name: str) -> torch.device:
@@ -438,6 +488,8 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
                 with torch.no_grad():
                     run.colors.clamp_(0.0, 1.0)
             ok = run.finite()
+        if ok and run.respawn is not None and (step + 1) % max(1, config.steps // 10) == 0 and p < 0.7:
+            run.respawn(run.points, run.optimizer)
         if ok:
             last_good = run.snapshot()
         else:

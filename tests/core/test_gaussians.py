@@ -402,3 +402,15 @@ def test_sh_colours_match_scipy_real_harmonics():
                           rest)
             assert np.allclose(sh_colors(g, eye)[:, 1].numpy(), 0.5 + 0.2 * real, atol=1e-12), (l, m)
             k += 1
+
+
+def test_densify_prunes_by_screen_and_world_size():
+    g, opt = _scene(n=12)
+    stats = GradientStats.new(g.n)
+    stats.max_radii[:3] = 50.0  # seen too large on screen
+    with torch.no_grad():
+        g.log_scales[3:5] = math.log(0.5)  # too large in the world
+    counts = densify_and_prune(g, opt, stats, grad_threshold=1.0, max_screen_radius=20.0,
+                               max_world_scale=0.3)
+    assert counts == {"cloned": 0, "split": 0, "pruned": 5, "n": 7} and g.n == 7
+    assert torch.all(g.scales() < 0.3)

@@ -108,7 +108,11 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     diag = float(np.linalg.norm(cube.mesh.bounds[1] - cube.mesh.bounds[0]))
     cloud = line_points(cube, 96)
     off = distance_to_segments(cloud, edges[:, 0], edges[:, 1]).min(1) / diag
-    assert len(cloud) > 500 and float((off < 0.02).mean()) >= 0.95
+    surface = cube.initial_points(len(cloud), torch.Generator().manual_seed(0))
+    surface_off = distance_to_segments(surface, edges[:, 0], edges[:, 1]).min(1) / diag
+    # within 4% of the diagonal (3 px at 96 px): most line points, few surface samples
+    assert len(cloud) > 500 and float((off < 0.04).mean()) >= 0.85
+    assert float((surface_off < 0.04).mean()) < 0.4
     cfg = GenerateConfig(n_paths=16, resolution=96, init="lines", init_length=0.2)
     art = initial_art(cfg, cube)
     again = initial_art(cfg, cube)
@@ -230,11 +234,11 @@ def test_same_seed_same_result(cube):
 
 def test_resumed_checkpoint_matches_an_uninterrupted_run(cube, tmp_path):
     ckpt = tmp_path / "ckpt.pt"
-    cfg = tiny(steps=8, checkpoint_every=4, checkpoint_path=str(ckpt))
+    cfg = tiny(steps=8, checkpoint_every=4, checkpoint_path=str(ckpt), event_every=1)
     stop = threading.Event()
     half = generate(cfg, cube, on_event=lambda e: stop.set() if e.step == 4 else None, cancel=stop)
     assert half.step == 4 and ckpt.exists()
-    resumed = generate(dataclasses.replace(cfg, event_every=1), cube, resume=ckpt)
+    resumed = generate(cfg, cube, resume=ckpt)
     straight = generate(tiny(steps=8), cube)
     assert resumed.step == straight.step == 8
     torch.testing.assert_close(resumed.art.points, straight.art.points, atol=1e-6, rtol=0)
