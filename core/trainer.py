@@ -348,8 +348,8 @@ class _Respawner:
             alive = np.setdiff1d(np.arange(len(p)), dead)
             if len(dead) == 0 or len(alive) == 0:
                 return 0
-            t = np.linspace(0.0, 1.0, 8)[:, None]
-            samples = np.concatenate([p[alive, :-1] * (1 - t[:, None]) + p[alive, 1:] * t[:, None]]).reshape(-1, 3)
+            t = np.linspace(0.0, 1.0, 8)[:, None, None, None]  # 8 points on each control-polygon leg
+            samples = (p[alive, :-1] * (1 - t) + p[alive, 1:] * t).reshape(-1, 3)
             gap = cKDTree(samples).query(self.down)[0]
             state = optimizer.state.get(points, {})
             for i in dead:

@@ -91,7 +91,10 @@ def edge_scores(art: VectorArt, mesh):
 @pytest.mark.slow
 def test_cube_strokes_converge_onto_the_edges(cube):
     assert len(cube_edges(cube.mesh)) == 12
-    cfg = GenerateConfig(n_paths=20, steps=150, batch=4, resolution=128, seed=0, event_every=1000)
+    # Views from below too (polar 30..150): the bottom edges need them. No zoom-in schedule
+    # in so short a run.
+    cfg = GenerateConfig(n_paths=24, steps=200, batch=2, resolution=128, seed=0, event_every=1000,
+                         init_length=0.3, camera_every=10**6, camera={"polar_range": (30.0, 150.0)})
     result = generate(cfg, cube)
     covered, stray = edge_scores(result.art, cube.mesh)
     init_covered, init_stray = edge_scores(VectorArt(torch.as_tensor(result.extra["initial_points"])), cube.mesh)
