@@ -93,7 +93,7 @@ def test_cube_strokes_converge_onto_the_edges(cube):
     assert len(cube_edges(cube.mesh)) == 12
     # Views from below too (polar 30..150): the bottom edges need them. No zoom-in schedule
     # in so short a run.
-    cfg = GenerateConfig(n_paths=24, steps=200, batch=2, resolution=128, seed=0, event_every=1000,
+    cfg = GenerateConfig(n_paths=20, steps=200, batch=2, resolution=128, seed=0, event_every=1000,
                          init_length=0.3, camera_every=10**6, camera={"polar_range": (30.0, 150.0)})
     result = generate(cfg, cube)
     covered, stray = edge_scores(result.art, cube.mesh)
