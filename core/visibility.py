@@ -53,7 +53,7 @@ RULES = ("default", "antipodal", "plain")
 # a pixel, biased towards the camera by about their footprint times the slope, and its
 # coverage overshoots the silhouette. Chosen by measurement (README: visibility).
 DEFAULT_TOLERANCE = {
-    "exact": {"abs": 0.02, "slope": 0.0, "edge_px": 0.0, "band": 0.0},
+    "exact": {"abs": 0.004, "slope": 0.0, "edge_px": 0.0, "band": 0.0},
     "soft": {"abs": 0.02, "slope": 1.0, "edge_px": 2.0, "band": 0.1},
 }
 PLAIN_TOLERANCE = 0.04  # the fixed tolerance of rule="plain" (2% of the object's diameter)
