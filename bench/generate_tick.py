@@ -2,8 +2,9 @@
 
 A Job is fed synthetic trainer events (128 paths, an event every step as the worker would
 post them) without training, and its tick is timed: ticks that only drain the queue and
-update the progress, and ticks that also write a live snapshot into the scene (at most one
-every ``_LIVE_INTERVAL_S``). Sketch and icon styles. Prints one JSON line (milliseconds).
+update the progress, ticks that also write a live snapshot's curves into the scene (at most
+one every ``_LIVE_INTERVAL_S``) and, for icons, the ticks that write the fills right after.
+Sketch and icon styles. Prints one JSON line (milliseconds).
 
     .venv/bin/python bench/generate_tick.py
 """
@@ -38,7 +39,7 @@ def main() -> None:
             job = gen.Job(gen.Inputs(source="MESH", style=style, source_name="bench"),
                           {"steps": 10_000}, bpy.context.scene.name, f"bench {style}")
             job.state, job.matrix = "running", np.eye(4)
-            drain, write = [], []
+            drain, write, fill = [], [], []
             for step in range(-1, TICKS):  # step -1 creates the object (not timed)
                 art = {"points": rng.normal(size=(N_PATHS, n_points, 3)).astype(np.float32),
                        "colors": rng.uniform(size=(N_PATHS, 4)).astype(np.float32),
@@ -47,13 +48,17 @@ def main() -> None:
                                                           art=art, elapsed_s=1.0, eta_s=9.0)))
                 due = step < 0 or step % 4 == 0
                 job._applied_at = -float("inf") if due else time.perf_counter()
-                applied = job.applied_step
+                applied, filling = job.applied_step, job._fill_pending is not None
                 job.tick()
                 if step >= 0:
-                    (write if job.applied_step != applied else drain).append(job.tick_ms[-1])
+                    kind = fill if filling else write if job.applied_step != applied else drain
+                    kind.append(job.tick_ms[-1])
             out[style] = {"drain_ms_median": round(float(np.median(drain)), 3),
                           "write_ms_median": round(float(np.median(write)), 3),
                           "write_ms_max": round(float(np.max(write)), 3)}
+            if fill:  # icons: the fill meshes follow on the tick after the curves
+                out[style].update(fill_ms_median=round(float(np.median(fill)), 3),
+                                  fill_ms_max=round(float(np.max(fill)), 3))
     finally:
         ext.close()
     out["live_interval_s"] = gen._LIVE_INTERVAL_S

@@ -35,7 +35,7 @@ from torch import nn
 
 __all__ = ["LOSS_KINDS", "ink", "gaussian_blur", "scale_weights", "StructureLoss", "ClipLoss",
            "VGGLoss", "ModifiedResNet", "VGG16Features", "augment_pairs", "load_clip", "load_vgg16",
-           "build_loss", "CompositeLoss"]
+           "build_loss", "CompositeLoss", "sunk_penalty"]
 
 LOSS_KINDS = ("structure", "clip", "clip+vgg")
 _LUMA = (0.2126, 0.7152, 0.0722)  # Rec. 709
@@ -531,3 +531,32 @@ def build_loss(kind: str = "structure", style: str = "sketch", clip_model: str |
     if kind == "clip+vgg":
         losses.append(VGGLoss(load_vgg16(vgg_model)))
     return CompositeLoss(losses)
+
+
+def sunk_penalty(points: torch.Tensor, cameras, depth_fn, band: float = 0.05,
+                 margin: float = 0.002) -> torch.Tensor:
+    """Mean over views and samples of how far 3D samples sink just under the front surface.
+
+    ``points (..., 3)`` in the guidance's normalised space, ``depth_fn(camera) -> (depth,
+    alpha)`` maps (H, W) of viewing-axis depth. A sample whose pixel is covered and that
+    lies behind the surface by less than ``band`` (normalised units) costs how far it lies
+    behind ``surface - margin``; samples farther behind are genuinely occluded and cost
+    nothing. Why: the image losses see only projections, so strokes on a convex surface
+    settle along its chords, a few thousandths inside, where exact ray casting hides them;
+    this pushes them to the visible side. Gradients reach ``points`` through the projected
+    depth; the map itself is a constant (nearest pixel).
+    """
+    pts = points.reshape(-1, 3)
+    total = pts.new_zeros(())
+    for cam in cameras:
+        depth, alpha = (torch.as_tensor(m).to(pts) for m in depth_fn(cam))
+        xy, z = cam.project(pts)
+        h, w = depth.shape
+        col = torch.floor(xy[:, 0].detach() * (w / cam.width)).long()
+        row = torch.floor(xy[:, 1].detach() * (h / cam.height)).long()
+        inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        col, row = col.clamp(0, w - 1), row.clamp(0, h - 1)
+        behind = z - depth[row, col] + margin
+        near = inside & (alpha[row, col] >= 0.5) & (behind < band + margin)
+        total = total + torch.where(near, behind.clamp_min(0.0), torch.zeros_like(behind)).mean()
+    return total / max(1, len(cameras))

@@ -81,16 +81,17 @@ def chamfer_px(a, b) -> float:
 def visibility_agreement(result: VisibilityResult, truth, vote_fraction: float = 0.75) -> dict:
     """Agreement of ``result`` with true per-sample visibility ``truth (n, k)`` bool.
 
-    ``sample``: the share of in-frame samples whose depth verdict (``sample_front``)
+    ``sample``: the share of in-frame samples whose final verdict (``sample_visible``, what
+    the product draws: the depth test, or importance where the rule lets it override)
     matches; ``curve``: the share of curves whose ``visible`` matches the truth's own vote
-    (over the same in-frame samples, with ``vote_fraction``). Curves drawn whole from their
-    importance keep their verdict: pass a result computed without a field to judge depth.
+    (over the same in-frame samples, with ``vote_fraction``). Pass a result computed without
+    a field to judge the depth test alone.
     """
     truth = np.asarray(truth, dtype=bool)
     if truth.shape != result.sample_front.shape:
         raise ValueError(f"truth {truth.shape} must match the samples {result.sample_front.shape}")
     inf = result.in_frame
-    sample = float((result.sample_front == truth)[inf].mean()) if inf.any() else 1.0
+    sample = float((result.sample_visible == truth)[inf].mean()) if inf.any() else 1.0
     counted = np.where(inf.any(1, keepdims=True), inf, True)
     truth_curve = (truth & counted).sum(1) / counted.sum(1) >= vote_fraction - 1e-9
     return {"sample": sample, "curve": float((result.visible == truth_curve).mean()),
@@ -275,15 +276,12 @@ def evaluate(art: VectorArt, mesh, field: ImportanceField | None = None, cameras
     if depth_fn is None and occluder is None:
         depth_fn = _mesh_depth_fn(caster)
     evaluator = VisibilityEvaluator(art, field, depth_fn, occluder, tau_alpha, a, vote_fraction, k, rule)
-    depth_only = VisibilityEvaluator(art, None, depth_fn, occluder, tau_alpha, a, vote_fraction, k, rule) \
-        if field is not None else evaluator
     art_eval = art.detach()
     views, drawings, references, verdicts, truths, images = [], [], [], [], [], []
     for cam in cameras:
         res = evaluator(cam)
-        judged = depth_only(cam) if depth_only is not evaluator else res
         truth = point_visibility(caster, evaluator.samples, cam.eye).reshape(res.sample_front.shape)
-        agree = visibility_agreement(judged, truth, vote_fraction)
+        agree = visibility_agreement(res, truth, vote_fraction)
         with torch.no_grad():
             image = render(art_eval, cam, opacity=torch.as_tensor(res.visible, dtype=art_eval.points.dtype))
         ink = ink_mask(image)

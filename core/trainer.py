@@ -29,7 +29,7 @@ import torch
 
 from .camera import CameraSampler, orbit_camera
 from .export import Artifact
-from .losses import LOSS_KINDS, build_loss
+from .losses import LOSS_KINDS, build_loss, sunk_penalty
 from .paths import STYLES, VectorArt, farthest_point_seeds, init_from_points, voxel_downsample
 from .raster import render_batch
 from .visibility import ImportanceField, curve_visibility, training_opacity
@@ -93,6 +93,7 @@ class GenerateConfig:
     checkpoint_every: int = 0
     checkpoint_path: str | None = None
     max_recoveries: int = 3
+    surface_weight: float = 10.0  # losses.sunk_penalty: keeps strokes on the visible side
 
     def __post_init__(self):
         self.validate()
@@ -111,6 +112,8 @@ class GenerateConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+        if not (isinstance(self.surface_weight, (int, float)) and 0.0 <= self.surface_weight < math.inf):
+            raise ValueError(f"surface_weight must be a finite number >= 0, got {self.surface_weight!r}")
         if self.camera_every is not None and (not isinstance(self.camera_every, (int, np.integer))
                                               or self.camera_every < 1):
             raise ValueError(f"camera_every must be None or an integer >= 1, got {self.camera_every!r}")
@@ -476,6 +479,9 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
         art = run.art()
         opacity = training_opacity(art, cameras, run.field, tau_alpha=config.tau_alpha)
         total, parts = run.loss_fn(render_batch(art, cameras, opacity=opacity), targets, p)
+        if config.surface_weight > 0:
+            parts = dict(parts, sunk=sunk_penalty(art.sample(32), cameras, guidance.depth))
+            total = total + config.surface_weight * parts["sunk"]
         ok = bool(torch.isfinite(total))
         if ok:
             run.optimizer.zero_grad(set_to_none=True)

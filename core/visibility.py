@@ -6,7 +6,9 @@ Method (METHOD.md section 6, with the changes measured in the README):
   matters from a view. A curve's importance is the mean over its ``k`` samples; curves with
   importance < ``tau_alpha`` form the non-important set D.
 * Curves in D are sent to a depth test of their samples; a curve is visible if it is
-  important or at least ``vote_fraction`` of its samples pass. ``rule="antipodal"`` is the
+  important or at least ``vote_fraction`` of its samples pass -- except that with exact
+  depth the default rule's test is authoritative: importance never revives a sample the
+  mesh hides (``DEFAULT_TOLERANCE``'s ``override``). ``rule="antipodal"`` is the
   paper's antipodal-depth vote exactly; ``rule="default"`` is a depth test whose tolerance
   adapts to the depth source (exact or soft alpha), the local depth slope and the coverage
   edge, with the antipodal evidence as a tie-breaker (far more accurate, see
@@ -52,9 +54,17 @@ RULES = ("default", "antipodal", "plain")
 # terms, which would only blur it; a splat's depth is the mean depth of the Gaussians over
 # a pixel, biased towards the camera by about their footprint times the slope, and its
 # coverage overshoots the silhouette. Chosen by measurement (README: visibility).
+# With exact depth, ``plane`` > 0 reads the depth at the sample's sub-pixel position (the
+# pixel's surface as a plane, from the one-sided gradient), so ``abs`` can be tight: trained
+# strokes settle a few thousandths under the surface, where a 2% tolerance called them
+# visible against exact ray casting (demo: 0.909 -> 0.974 of samples). ``override``: how far
+# behind the front surface an important curve's sample may still be drawn; 0 for exact depth
+# (the test is authoritative there: any override lowered the demo's agreement, 0.974 -> 0.844
+# with none), unbounded for soft depth (the paper: important curves skip the test).
 DEFAULT_TOLERANCE = {
-    "exact": {"abs": 0.004, "slope": 0.0, "edge_px": 0.0, "band": 0.0},
-    "soft": {"abs": 0.02, "slope": 1.0, "edge_px": 2.0, "band": 0.1},
+    "exact": {"abs": 0.004, "slope": 0.0, "edge_px": 0.0, "band": 0.0, "plane": 1.0, "override": 0.0},
+    "soft": {"abs": 0.02, "slope": 1.0, "edge_px": 2.0, "band": 0.1, "plane": 0.0,
+             "override": math.inf},
 }
 PLAIN_TOLERANCE = 0.04  # the fixed tolerance of rule="plain" (2% of the object's diameter)
 
@@ -311,19 +321,24 @@ def _bilinear(img: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return top * (1 - fy) + bottom * fy
 
 
-def _depth_slope(depth: np.ndarray, covered: np.ndarray) -> np.ndarray:
-    """Depth change per pixel: per axis the smaller of the one-sided differences to covered
-    neighbours, so a smooth slope counts fully and a step (an occluding edge) does not."""
-    def axis_slope(d, c):
-        diff = np.abs(np.diff(d, axis=1))
+def _depth_gradient(depth: np.ndarray, covered: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Signed depth change per pixel along x and y: per axis the one-sided difference to a
+    covered neighbour of the smaller magnitude, so a smooth slope counts fully and a step
+    (an occluding edge) does not; 0 where no neighbour on that axis is covered."""
+    def axis_gradient(d, c):
+        diff = np.diff(d, axis=1)
         diff[~(c[:, 1:] & c[:, :-1])] = np.inf
         pad = np.full((d.shape[0], 1), np.inf)
-        one_sided = np.minimum(np.hstack([pad, diff]), np.hstack([diff, pad]))
+        left, right = np.hstack([pad, diff]), np.hstack([diff, pad])
+        one_sided = np.where(np.abs(left) <= np.abs(right), left, right)
         return np.where(np.isfinite(one_sided), one_sided, 0.0)
 
-    gx = axis_slope(depth, covered)
-    gy = axis_slope(depth.T, covered.T).T
-    return np.hypot(gx, gy)
+    return axis_gradient(depth, covered), axis_gradient(depth.T, covered.T).T
+
+
+def _depth_slope(depth: np.ndarray, covered: np.ndarray) -> np.ndarray:
+    """Depth change per pixel (the magnitude of ``_depth_gradient``)."""
+    return np.hypot(*_depth_gradient(depth, covered))
 
 
 def is_soft(alpha: np.ndarray) -> bool:
@@ -345,11 +360,19 @@ def _behind(camera, depth, alpha, xy, z):
     return behind, pix, covered, inside
 
 
-def _front_default(camera, back_camera, maps, back_fn, xy, z, points, tol) -> np.ndarray:
+def _front_default(camera, back_camera, maps, back_fn, xy, z, points, tol) -> tuple[np.ndarray, np.ndarray]:
+    """Per sample: whether it passes the default rule's depth test, and whether an important
+    curve may still draw it (it lies at most ``tol["override"]`` behind the front surface)."""
     from scipy.ndimage import distance_transform_edt
 
     depth, alpha = maps
     mf, pix, covered, inside = _behind(camera, depth, alpha, xy, z)
+    if tol["plane"] > 0:
+        # The pixel's surface as a plane through its centre: the depth at the sample's
+        # sub-pixel position, so a tight tolerance holds on slopes too.
+        gx, gy = _depth_gradient(depth, covered)
+        offset = pix - (np.floor(pix) + 0.5)
+        mf = mf - (_nearest(gx, pix, 0.0)[0] * offset[:, 0] + _nearest(gy, pix, 0.0)[0] * offset[:, 1])
     slope, _ = _nearest(_depth_slope(depth, covered), pix, 0.0)
     front = ~inside | (mf <= tol["abs"] + tol["slope"] * slope)
     if tol["edge_px"] > 0:
@@ -363,7 +386,7 @@ def _front_default(camera, back_camera, maps, back_fn, xy, z, points, tol) -> np
             mb, _, _, _ = _behind(back_camera, bd, ba, xyb, zb)
             mb = np.where(np.isfinite(mb), mb, np.inf)  # nothing behind, seen from the back
             front |= undecided & (mf < mb)
-    return front
+    return front, front | (mf <= tol["override"])
 
 
 def _front_plain(camera, depth, alpha, xy, z, tol: float) -> np.ndarray:
@@ -393,8 +416,10 @@ def sample_parameters(k: int, n_segments: int, closed: bool) -> np.ndarray:
 class VisibilityResult:
     """Verdicts of one view. Arrays are numpy: ``importance (n,)`` float (0 without a field),
     ``important (n,)``, ``sample_front (n, k)`` (the depth test), ``in_frame (n, k)`` (inside
-    the image, in front of the camera), ``sample_visible (n, k)`` (important or front),
-    ``front_fraction (n,)`` (front share of the in-frame samples) and ``visible (n,)``."""
+    the image, in front of the camera), ``sample_visible (n, k)`` (front, or of an important
+    curve where the rule lets importance override the test), ``front_fraction (n,)`` (front
+    share of the in-frame samples) and ``visible (n,)`` (at least ``vote_fraction`` of the
+    in-frame samples visible)."""
 
     importance: np.ndarray
     important: np.ndarray
@@ -529,13 +554,16 @@ class VisibilityEvaluator:
             f = self.field.from_point_part(self._point_part, self._field_points, camera.eye)
         return f.reshape(n, self.k).mean(1).double().numpy()
 
-    def front(self, camera: Camera) -> tuple[np.ndarray, np.ndarray]:
-        """``(n*k,)`` bools: the samples that pass the depth (or ray) test, and those that
-        fall inside the image in front of the near plane (the ones the view can draw)."""
+    def front(self, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(n*k,)`` bools: the samples that pass the depth (or ray) test, those that fall
+        inside the image in front of the near plane (the ones the view can draw), and those
+        an important curve may draw (all of them, except where the default rule's depth is
+        authoritative: see ``DEFAULT_TOLERANCE["exact"]["override"]``)."""
         pts = self.samples
         xy, z = camera.project(pts)
         in_frame = (xy[:, 0] >= 0) & (xy[:, 0] < camera.width) & (xy[:, 1] >= 0) & \
             (xy[:, 1] < camera.height) & (z > NEAR)
+        revivable = np.ones(len(pts), dtype=bool)
         if self.occluder is not None:
             front = self.occluder.visible(pts, camera.eye)
         else:
@@ -547,25 +575,26 @@ class VisibilityEvaluator:
             elif self.rule == "plain":
                 front = _front_plain(camera, *maps, xy, z, self.tolerance)
             else:
-                front = _front_default(camera, camera.antipodal(self.center), maps,
-                                       lambda c: _depth_maps(self.depth_fn, c), xy, z, pts,
-                                       self._default_tolerance(maps[1]))
-        return front & (z > NEAR), in_frame
+                front, revivable = _front_default(camera, camera.antipodal(self.center), maps,
+                                                  lambda c: _depth_maps(self.depth_fn, c), xy, z, pts,
+                                                  self._default_tolerance(maps[1]))
+        return front & (z > NEAR), in_frame, revivable & (z > NEAR)
 
     def __call__(self, camera: Camera) -> VisibilityResult:
         n, n_segments, closed = self.art_shape
         importance = self.importance(camera)
         important = importance >= self.tau_alpha if self.field is not None else np.zeros(n, bool)
-        front, in_frame = (v.reshape(n, self.k) for v in self.front(camera))
+        front, in_frame, revivable = (v.reshape(n, self.k) for v in self.front(camera))
+        sample_visible = front | (important[:, None] & revivable)
         # The vote counts the samples the view can draw; a curve wholly out of frame votes
         # with all its samples (so it is visible: nothing in the view occludes it).
         counted = np.where(in_frame.any(1, keepdims=True), in_frame, True)
         fraction = (front & counted).sum(1) / counted.sum(1)
+        drawn = (sample_visible & counted).sum(1) / counted.sum(1)
         return VisibilityResult(
             importance=importance, important=important, sample_front=front, in_frame=in_frame,
-            sample_visible=front | important[:, None], front_fraction=fraction,
-            visible=important | (fraction >= self.vote_fraction - 1e-9),
-            n_segments=n_segments, closed=closed)
+            sample_visible=sample_visible, front_fraction=fraction,
+            visible=drawn >= self.vote_fraction - 1e-9, n_segments=n_segments, closed=closed)
 
 
 def curve_visibility(art: VectorArt, camera: Camera, field: ImportanceField | None = None,
@@ -575,8 +604,9 @@ def curve_visibility(art: VectorArt, camera: Camera, field: ImportanceField | No
                      center=(0.0, 0.0, 0.0)) -> VisibilityResult:
     """Visibility of every curve of ``art`` from ``camera`` (see ``VisibilityEvaluator``).
 
-    A curve is visible if its importance is >= ``tau_alpha`` or at least ``vote_fraction``
-    of its ``k`` samples pass the depth test of ``rule``; ``a`` is the antipodal rule's
+    A curve is visible if at least ``vote_fraction`` of its ``k`` samples are visible: they
+    pass the depth test of ``rule`` or belong to a curve of importance >= ``tau_alpha``
+    (where the rule lets importance override the test); ``a`` is the antipodal rule's
     threshold factor; ``center`` the object centre the antipodal camera is reflected through.
     """
     return VisibilityEvaluator(art, field, depth_fn, occluder, tau_alpha, a, vote_fraction, k,

@@ -168,6 +168,7 @@ class Job:
         self.applied_step = -1
         self._applied_at = -float("inf")
         self._pending: dict | None = None  # newest snapshot not yet in the scene
+        self._fill_pending: dict | None = None  # an icon snapshot whose fill is still due
         self.discard = False  # set when a file load leaves the result nowhere to go
         self.discard_live = False  # set when a live snapshot could not be written
         self.tick_ms: deque = deque(maxlen=2000)  # main-thread ms per tick, newest last
@@ -229,7 +230,9 @@ class Job:
             self._pending = latest.art
         due = t0 - self._applied_at >= _LIVE_INTERVAL_S
         live = not (self.discard or self.discard_live)
-        if self._pending is not None and due and live and final is None:
+        if self._fill_pending is not None and live and final is None:
+            self._apply_fill()  # the tick after the curves: keeps each tick short
+        elif self._pending is not None and due and live and final is None:
             self._apply_snapshot(self._pending)  # (the final result supersedes a snapshot)
         if final is not None:
             self._finish(*final)
@@ -254,6 +257,16 @@ class Job:
             return
         self.applied_step = self.step
         self._applied_at = time.perf_counter()
+        if art.get("style") == "icon":
+            self._fill_pending = art
+
+    def _apply_fill(self) -> None:
+        art, self._fill_pending = self._fill_pending, None
+        try:
+            write_live_fill(self, art)
+        except ValueError as ex:
+            self.message = f"Live preview stopped: {ex}"
+            self.discard_live = True
 
     def _finish(self, kind: str, payload) -> None:
         if kind == "failed":
@@ -284,9 +297,18 @@ class Job:
 # -- the scene writers (scene.curves / scene.points / scene.store) ----------------------------
 
 def write_live(job: Job, art: dict) -> None:
-    """A live snapshot: only the curves (the cheapest thing that shows progress)."""
+    """A live snapshot: only the curves (the cheapest thing that shows progress); an icon's
+    fills follow on the next tick (``write_live_fill``)."""
     from ..scene import curves
-    curves.write_curves(job.result_name, art, job.matrix, scene=job.scene(), options=job.options)
+    curves.write_curves(job.result_name, art, job.matrix, scene=job.scene(), options=job.options,
+                        fill=False)
+
+
+def write_live_fill(job: Job, art: dict) -> None:
+    from ..scene import curves
+    obj = bpy.data.objects.get(job.result_name)
+    if obj is not None and obj.dream3dvg.is_result:
+        curves.write_fill(obj, art)
 
 
 def write_final(job: Job, artifact) -> None:

@@ -365,6 +365,13 @@ def _write_fill(obj, points: np.ndarray, colors: np.ndarray, hidden_opacity: flo
     return child
 
 
+def write_fill(obj, art) -> None:
+    """The fill mesh of an icon result from ``art``, on its own (see ``write_curves``)."""
+    points, style, colors, _ = _art_arrays(art)
+    if _closed(style) and points.shape[1] == 12:
+        _write_fill(obj, points, colors, obj.dream3dvg.hidden_opacity)
+
+
 # -- the writer -------------------------------------------------------------------------------------
 
 def _collection(scene, collection):
@@ -386,14 +393,16 @@ def _apply_options(obj, options: dict) -> None:
 
 
 def write_curves(name: str, art, transform, scene=None, options: dict | None = None,
-                 collection=None):
+                 collection=None, fill: bool = True):
     """Create or update the result curve object ``name`` from ``art`` (a ``VectorArt`` or
     ``VectorArt.to_numpy()``); ``transform`` (4, 4) normalised -> world becomes its
     ``matrix_world`` when the object is new or the transform changed. Updating keeps the
     splines and writes their points in place when the path count and shape match (cheap:
     what the live preview does); otherwise the splines are rebuilt. ``options`` (tau_alpha,
     a, hidden_opacity, split_segments, driver_enabled, source_name) set the object's
-    visibility settings when it is created. Returns the object."""
+    visibility settings when it is created. ``fill=False`` leaves an icon's fill mesh for a
+    later ``write_fill`` (the live preview spreads the two over timer ticks). Returns the
+    object."""
     from .store import store_art_meta
 
     points, style, colors, width = _art_arrays(art)
@@ -431,7 +440,7 @@ def write_curves(name: str, art, transform, scene=None, options: dict | None = N
     store_art_meta(obj, style, colors, width)
     hidden = obj.dream3dvg.hidden_opacity
     ensure_materials(obj, colors[0] if not closed else (0.0, 0.0, 0.0, 1.0), hidden)
-    if closed and points.shape[1] == 12:
+    if fill and closed and points.shape[1] == 12:
         _write_fill(obj, points, colors, hidden)
     from . import driver
     driver.curves_written(obj)

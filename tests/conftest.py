@@ -1,6 +1,9 @@
 """Puts the repository root on sys.path so tests import `core` the way the add-on does."""
 import os
+import socket
 import sys
+
+import pytest
 
 # Idle OpenMP threads spin by default and starve the working ones on a 2-core machine
 # (2-thread renders measured 20-60x slower); set it before anything imports torch.
@@ -11,3 +14,12 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+
+
+@pytest.fixture
+def no_network(monkeypatch):
+    """Any attempt to open a connection fails the test loudly."""
+    def refuse(*args, **kwargs):
+        raise AssertionError(f"network access attempted: {args!r}")
+    monkeypatch.setattr(socket.socket, "connect", refuse)
+    monkeypatch.setattr(socket, "create_connection", refuse)

@@ -2,7 +2,8 @@
 
 The splat is rendered with ``core.gaussians.render``. Sketch targets are line drawings
 made from the render: silhouettes from alpha (> ``alpha_threshold``) and from depth jumps,
-creases from normals estimated from the rendered depth, and luminance edges of the colour
+creases from normals estimated from the front layer's rendered depth
+(``SplatGuidance.front_depth``), and luminance edges of the colour
 render (the detail a photo-like capture has and a bare depth map lacks). Icon targets are
 the colour render snapped to a small palette and shaded in a few flat bands by the
 depth-derived normals (as mesh icons are), on white. Both go coarse to fine as in
@@ -29,6 +30,9 @@ __all__ = ["SplatGuidance", "normalise_gaussians"]
 # 256) under which crease/detail pieces count as noise: splat depth is bumpy at pixel scale.
 DEPTH_SIGMA = 2.0
 SPECK = 6
+# Relative depth behind the rendered depth beyond which a Gaussian belongs to a farther
+# layer (the splat is normalised into the unit sphere, seen from ~3.5: about 0.15 units).
+LAYER_GAP = 0.05
 
 
 def _fit_points(g, min_opacity: float, keep_fraction: float) -> np.ndarray:
@@ -105,12 +109,45 @@ class SplatGuidance(BufferedGuidance):
         with torch.no_grad():
             return render(self._gaussians, camera, background=1.0)
 
+    def front_depth(self, camera: Camera, depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """(H, W) depth of the front layer only, given the full render's ``depth`` and
+        ``mask`` (numpy, camera-axis depth in normalised units).
+
+        Where the front layer has small holes between its Gaussians (coverage ~0.9 there)
+        the far side fills them, so alpha stays ~1 but the alpha-weighted depth is pulled
+        towards the far side in blotches that read as creases. Gaussians whose centre lies
+        more than ``LAYER_GAP`` (relative) behind the full depth at their own pixel are the
+        far side: rendering without them gives the front layer's depth, used wherever that
+        layer alone covers the pixel more than ``alpha_threshold`` (elsewhere, e.g. just
+        beside an occluding contour, the full depth stays).
+        """
+        from ..gaussians import Gaussians, render
+        from ..splatting import project
+        g = self._gaussians
+        with torch.no_grad():
+            z, xy, _, _ = project(g, camera)
+        z, xy = z.double().cpu().numpy(), xy.double().cpu().numpy()
+        col, row = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)
+        on = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
+        ahead = np.full(g.n, np.inf)
+        hit = on.copy()
+        hit[on] = mask[row[on], col[on]]
+        ahead[hit] = depth[row[hit], col[hit]]
+        keep = torch.as_tensor(z <= ahead * (1.0 + LAYER_GAP), device=g.means.device)
+        if bool(keep.all()):
+            return depth
+        front = Gaussians(**{k: v[keep] for k, v in g.tensors().items()})
+        with torch.no_grad():
+            out = render(front, camera, background=1.0)
+        covered = out["alpha"].double().cpu().numpy() > self.alpha_threshold
+        return np.where(covered & mask, out["depth"].double().cpu().numpy(), depth)
+
     def _build(self, camera: Camera) -> ViewBuffers:
         out = self.render(camera)
         rgb = out["rgb"].permute(1, 2, 0).double().cpu().numpy().clip(0.0, 1.0)
         alpha = out["alpha"].double().cpu().numpy()
-        depth = out["depth"].double().cpu().numpy()
         mask = alpha > self.alpha_threshold
+        depth = self.front_depth(camera, out["depth"].double().cpu().numpy(), mask)
         scale = camera.width / 256.0
         hits = hits_from_depth(smooth_depth(depth, mask, DEPTH_SIGMA * scale), mask, camera)
         alpha32 = alpha.astype(np.float32)

@@ -491,6 +491,31 @@ def test_splat_guidance_sketch_of_a_cube_has_outline_and_creases_without_noise()
         assert (gap.min(1) > 3.0).mean() < 0.01
 
 
+def test_splat_depth_is_the_front_layer_where_the_far_side_shows_through_gaps():
+    # Evenly spaced discs leave holes in the front layer (coverage ~0.9 there): the far side
+    # fills them, and the plain render's depth is pulled towards it in blotches.
+    from core.gaussians import from_mesh
+    cube = rotated_cube()
+    g = SplatGuidance(from_mesh(cube, n=4000, generator=torch.Generator().manual_seed(0)))
+    edges, _ = cube_edges(cube)
+    cube.apply_transform(np.linalg.inv(g.transform))
+    for cam in (views16(80, 80)[3], views16(80, 80)[12]):
+        hits = raycast(cube, cam)
+        # Faces seen well (not edge-on), more than 3 px from every projected edge.
+        xy, _ = cam.project(cube.vertices)
+        samples = np.vstack([points_along(xy[a], xy[b], 60, 0.0) for a, b in edges])
+        ys, xs = np.mgrid[:cam.height, :cam.width] + 0.5
+        centres = np.stack([xs.ravel(), ys.ravel()], 1)
+        gap = np.linalg.norm(centres[:, None] - samples[None], axis=-1).min(1)
+        facing = np.abs(np.einsum("...k,...k", hits.normal, hits.rays)) > 0.3
+        inner = hits.mask & facing & (gap.reshape(hits.mask.shape) > 3.0)
+        depth = g.depth(cam)[0].numpy()
+        plain = g.render(cam)["depth"].numpy()
+        rel = np.abs(depth - hits.depth)[inner] / hits.depth[inner]
+        rel_plain = np.abs(plain - hits.depth)[inner] / hits.depth[inner]
+        assert (rel > 0.01).mean() < 0.01 < (rel_plain > 0.01).mean()
+
+
 def test_luminance_option_draws_colour_boundaries():
     quad = trimesh.Trimesh(vertices=[[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]],
                            faces=[[0, 1, 2], [0, 2, 3]], process=False)

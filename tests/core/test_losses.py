@@ -209,3 +209,32 @@ def test_missing_weights_raise_weights_missing(no_weights):
         load_vgg16()
     with pytest.raises(WeightsMissing):
         load_clip("openai/clip-vit-base-patch32")
+
+
+def test_sunk_penalty_pushes_only_samples_just_under_the_surface():
+    """A flat front surface at depth 3 (closed form): a sample 0.01 behind it costs
+    0.01 + margin and its gradient points to the camera; one in front and one far behind
+    (genuinely occluded) cost nothing; outside the covered pixels nothing either."""
+    from core.camera import Camera
+    from core.losses import sunk_penalty
+
+    cam = Camera.look_at((0.0, 0.0, 3.5), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=32, height=32)
+    covered = torch.zeros(32, 32)
+    covered[:, :16] = 1.0  # the left half of the image holds the surface
+
+    def depth_fn(camera):
+        return torch.full((32, 32), 3.0) * covered, covered
+
+    left = cam.eye + 3.0 * np.array([0.0, 0.0, -1.0]) + np.array([-0.1, 0.0, 0.0])  # depth 3, left half
+    offsets = [0.01, -0.01, 0.3]  # behind, in front, far behind (along the viewing axis)
+    pts = torch.tensor(np.array([left + [0.0, 0.0, -o] for o in offsets] +
+                                [left + [0.2, 0.0, -0.01]]), requires_grad=True)
+    xy, z = cam.project(pts.detach().numpy())
+    assert xy[0, 0] < 16 <= xy[3, 0]  # the last sample projects onto the empty half
+    loss = sunk_penalty(pts, [cam], depth_fn, band=0.05, margin=0.002)
+    assert float(loss.detach()) == pytest.approx((0.01 + 0.002) / 4, rel=1e-6)
+    loss.backward()
+    grad = pts.grad.numpy()
+    assert np.allclose(grad[1:], 0.0)
+    toward_camera = (cam.eye - pts.detach().numpy()[0]) / np.linalg.norm(cam.eye - pts.detach().numpy()[0])
+    assert np.dot(-grad[0], toward_camera) > 0  # descent moves the sunk sample out

@@ -1,6 +1,5 @@
 """TextGuidance on tiny random-weight SD models saved in the real diffusers layout and loaded
 through core.weights, the loader users hit."""
-import socket
 import warnings
 
 import numpy as np
@@ -45,11 +44,7 @@ def one_thread():
 
 
 @pytest.fixture
-def no_network(monkeypatch):
-    def refuse(*args, **kwargs):
-        raise AssertionError(f"network access attempted: {args!r}")
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
+def offline(no_network, monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
 
 
@@ -65,7 +60,7 @@ def cams(n=2, size=RES, az0=0.0):
     return [orbit_camera(4.0, az0 + 90.0 * i, 75.0, 0.5, size, size) for i in range(n)]
 
 
-def test_loads_through_weights_and_gives_targets(tiny_weights, no_network):
+def test_loads_through_weights_and_gives_targets(tiny_weights, offline):
     g = make(tiny_weights)
     assert g.models.unet.config.cross_attention_dim == 32  # the tiny model, not something else
     before = {k: v.detach().clone() for k, v in g.gaussians.tensors().items()}
@@ -106,7 +101,7 @@ def test_bad_input(tiny_weights):
         make(tiny_weights, mode="both")
 
 
-def test_offline_without_weights_no_network(tmp_path, monkeypatch, no_network):
+def test_offline_without_weights_no_network(tmp_path, monkeypatch, offline):
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
     monkeypatch.delenv("DREAM3DVG_WEIGHTS", raising=False)
     with pytest.raises(W.WeightsMissing) as err:

@@ -136,6 +136,7 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     (dict(style="oil"), "style"), (dict(loss="l2"), "loss"), (dict(device="tpu"), "device"),
     (dict(lr_points=-1.0), "lr_points"), (dict(camera={"zoom": 2}), "unknown camera"),
     (dict(checkpoint_every=5), "checkpoint_path"), (dict(batch=1.5), "batch"),
+    (dict(surface_weight=-1.0), "surface_weight"), (dict(surface_weight=math.inf), "surface_weight"),
 ])
 def test_config_rejects_bad_values(bad, message):
     with pytest.raises(ValueError, match=message):

@@ -14,7 +14,9 @@ import torch
 
 from core.camera import test_views as make_test_views
 from core.guidance.raycast import caster_for, point_visibility, raycast
-from core.visibility import (ImportanceField, RayOccluder, VisibilityEvaluator, VisibilityResult,
+from core.paths import VectorArt
+from core.visibility import (DEFAULT_TOLERANCE, ImportanceField, RayOccluder, VisibilityEvaluator,
+                             VisibilityResult,
                              curve_visibility,
                              positional_encoding, sample_parameters, training_opacity)
 from core.metrics import visibility_agreement
@@ -241,6 +243,25 @@ def test_default_rule_matches_ray_casting_on_suzanne(suzanne_mesh, views, float_
     assert s > s_paper
 
 
+def test_default_rule_hides_strokes_sunk_beneath_the_surface(sphere_mesh, views):
+    """Trained strokes settle a hair under the surface; exact ray casting hides them from
+    every view, and so must the default rule with exact depth. A 2% tolerance (the earlier
+    preset) called the front-facing ones visible."""
+    art = arc_strokes(80, np.random.default_rng(15), float_max=0.0)
+    sink = torch.as_tensor(np.random.default_rng(16).uniform(0.008, 0.02, (art.n_paths, 1, 1)))
+    art = VectorArt(art.points * (1.0 - sink).to(art.points.dtype))
+    depth = mesh_depth(sphere_mesh)
+    s, c = agreement(art, sphere_mesh, views, depth)
+    loose = dict(DEFAULT_TOLERANCE["exact"], abs=0.02, plane=0.0)
+    ev = VisibilityEvaluator(art, depth_fn=depth, k=K, tolerance=loose)
+    caster = caster_for(sphere_mesh)
+    s_loose = float(np.mean([visibility_agreement(ev(cam), point_visibility(caster, ev.samples, cam.eye)
+                                                  .reshape(art.n_paths, K))["sample"] for cam in views]))
+    report("sphere sunk 0.8-2%", default_sample=s, default_curve=c, loose_sample=s_loose)
+    assert s >= 0.95 and c >= 0.90
+    assert s_loose <= s - 0.1
+
+
 @pytest.fixture(scope="module")
 def sphere_splat_depth(sphere_mesh):
     return gaussian_depth(sphere_mesh, n=5000)
@@ -355,12 +376,24 @@ def test_important_curves_stay_visible_and_others_vote(sphere_mesh, views):
     art = arc_strokes(30, np.random.default_rng(14), float_max=0.02)
     field = ImportanceField(seed=0, init_importance=0.9)
     depth = mesh_depth(sphere_mesh)
-    with_field = curve_visibility(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75)
+    # The paper's semantics (importance overrides the depth test without bound).
+    skip = dict(DEFAULT_TOLERANCE["exact"], override=math.inf)
+    with_field = curve_visibility(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75, tolerance=skip)
     assert with_field.important.all() and with_field.visible.all() and with_field.sample_visible.all()
     no_field = curve_visibility(art, views[0], depth_fn=depth)
     assert not no_field.important.any() and np.all(no_field.importance == 0)
     assert 0 < no_field.visible.sum() < art.n_paths
     assert np.array_equal(with_field.sample_front, no_field.sample_front)
+    # With exact depth the default is authoritative: important curves show only what the
+    # mesh does not hide, samples within the override distance behind it aside.
+    exact = curve_visibility(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75)
+    assert exact.important.all()
+    assert np.array_equal(exact.sample_visible, no_field.sample_front)
+    assert np.array_equal(exact.visible, no_field.visible)
+    near = dict(DEFAULT_TOLERANCE["exact"], override=0.5)
+    partial = curve_visibility(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75, tolerance=near)
+    assert (partial.sample_visible >= exact.sample_visible).all()
+    assert exact.sample_visible.sum() < partial.sample_visible.sum() < partial.sample_visible.size
     strict = curve_visibility(art, views[0], depth_fn=depth, vote_fraction=1.0)
     assert np.array_equal(strict.visible, no_field.front_fraction >= 1.0)
 

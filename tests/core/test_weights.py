@@ -1,6 +1,5 @@
 """core.weights: where models are looked up, offline behaviour, corrupt-download detection."""
 import json
-import socket
 import struct
 
 import pytest
@@ -10,15 +9,6 @@ from safetensors.torch import save_file
 from core import weights as W
 
 SD = "stabilityai/stable-diffusion-2-1-base"
-
-
-@pytest.fixture
-def no_network(monkeypatch):
-    """Any attempt to open a connection fails the test loudly."""
-    def refuse(*args, **kwargs):
-        raise AssertionError(f"network access attempted: {args!r}")
-    monkeypatch.setattr(socket.socket, "connect", refuse)
-    monkeypatch.setattr(socket, "create_connection", refuse)
 
 
 @pytest.fixture
