@@ -58,7 +58,9 @@ class GenerateConfig:
     of the authors' rule (``core.paths.init_from_points``), ``init_length`` is the length of
     the strokes laid along the target lines; with ``respawn`` strokes that collapse are
     laid again where the lines have no stroke (every tenth of the run, until 70%). ``lr_decay`` is the
-    factor the learning rates reach at the last step (exponential decay).
+    factor the learning rates reach at the last step (exponential decay). ``surface_weight``
+    weighs ``losses.sunk_penalty`` (0 turns it off), which keeps strokes from settling just
+    under the guidance's surface, where exact ray casting hides them.
     """
 
     style: str = "sketch"

@@ -2,6 +2,7 @@
 cancel, determinism, checkpoint/resume and the NaN guard."""
 import dataclasses
 import json
+import math
 import threading
 
 import numpy as np
@@ -102,6 +103,13 @@ def test_cube_strokes_converge_onto_the_edges(cube):
           f"(init: coverage min {init_covered.min():.2f}, stray {init_stray:.3f})")
     assert covered.min() >= 0.8, covered
     assert stray <= 0.10, stray
+    # The surface penalty keeps the strokes on the visible side of the faces: few samples
+    # sink more than 0.5% of the size inside the box (where ray casting hides them).
+    lo, hi = cube.mesh.bounds
+    pts = result.art.sample(32).detach().double().numpy().reshape(-1, 3)
+    sunk = np.minimum(pts - lo, hi - pts).min(1) > 0.005 * np.linalg.norm(hi - lo)
+    print(f"cube: sunk share {sunk.mean():.3f}")
+    assert sunk.mean() <= 0.03  # 0.053 without it (surface_weight=0)
 
 
 def test_line_init_lays_strokes_on_the_target_lines(cube):
