@@ -219,15 +219,19 @@ class RayOccluder:
     ``from_gaussians`` (a proxy mesh of the Gaussians' alpha-0.5 ellipsoids). Embree (via
     trimesh) finds the first triangle; its distance is recomputed in float64 for the hit
     triangles only, so the cost per camera does not grow with the proxy's size.
+
+    ``exact`` says whether the mesh is the object itself (the guidance mesh: its verdict is
+    authoritative, importance does not override it, as for mesh depth maps) or a proxy.
     """
 
-    def __init__(self, mesh, tolerance: float = 0.01):
+    def __init__(self, mesh, tolerance: float = 0.004, exact: bool = True):
         from .guidance.raycast import check_mesh
 
         if not (tolerance >= 0.0 and np.isfinite(tolerance)):
             raise ValueError(f"tolerance must be >= 0, got {tolerance}")
         self.mesh = check_mesh(mesh)
         self.tolerance = float(tolerance)
+        self.exact = bool(exact)
         self._ray = mesh.ray
         self._v0 = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)[:, 0]]
         self._normals = np.asarray(mesh.face_normals, dtype=np.float64)
@@ -252,7 +256,7 @@ class RayOccluder:
         verts = np.einsum("nij,vj->nvi", axes, v) + means[:, None]
         faces = f[None] + (np.arange(len(means)) * len(v))[:, None, None]
         mesh = trimesh.Trimesh(verts.reshape(-1, 3), faces.reshape(-1, 3), process=False)
-        return cls(mesh, tolerance)
+        return cls(mesh, tolerance, exact=False)
 
     def visible(self, points, eye) -> np.ndarray:
         """``points (N, 3)``, ``eye (3,)`` (normalised space) -> ``(N,)`` bool: not occluded."""
@@ -566,6 +570,8 @@ class VisibilityEvaluator:
         revivable = np.ones(len(pts), dtype=bool)
         if self.occluder is not None:
             front = self.occluder.visible(pts, camera.eye)
+            if getattr(self.occluder, "exact", False):  # duck-typed occluders count as proxies
+                revivable = front.copy()
         else:
             maps = _depth_maps(self.depth_fn, camera)
             if self.rule == "antipodal":
