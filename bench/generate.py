@@ -44,12 +44,18 @@ def run(style: str, n_paths: int, steps: int, mesh) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="a few steps only (checks the benchmark runs)")
+    parser.add_argument("--sketch-steps", type=int, default=None, help="steps of the sketch run (1000; 0 skips it)")
+    parser.add_argument("--icon-steps", type=int, default=None, help="steps of the icon run (1000; 0 skips it)")
     args = parser.parse_args()
     torch.set_num_threads(2)
     mesh = suzanne()
-    steps_sketch, steps_icon = (10, 5) if args.quick else (1000, 1000)
-    result = {"bench": "generate", "quick": args.quick, "threads": torch.get_num_threads(),
-              "sketch": run("sketch", 64, steps_sketch, mesh), "icon": run("icon", 128, steps_icon, mesh)}
+    steps = {"sketch": 10, "icon": 5} if args.quick else {"sketch": 1000, "icon": 1000}
+    for style, chosen in (("sketch", args.sketch_steps), ("icon", args.icon_steps)):
+        steps[style] = steps[style] if chosen is None else chosen
+    result = {"bench": "generate", "quick": args.quick, "threads": torch.get_num_threads()}
+    for style, n_paths in (("sketch", 64), ("icon", 128)):
+        if steps[style] > 0:
+            result[style] = run(style, n_paths, steps[style], mesh)
     result["targets"] = {"sketch_wall_s": 600, "icon_wall_s": 900, "visibility_accuracy": 0.95}
     print(json.dumps(result))
 
