@@ -334,6 +334,18 @@ def fill_object(obj):
     return None
 
 
+def attach_child(obj, name: str, data, role: str):
+    """A new object of ``data`` parented to the result ``obj``, in its collections, with
+    its ``role`` (FILL, SPLIT); not selectable, since the result object is what users edit."""
+    child = bpy.data.objects.new(name, data)
+    for coll in obj.users_collection:
+        coll.objects.link(child)
+    child.parent = obj
+    child.dream3dvg.role = role
+    child.hide_select = True
+    return child
+
+
 def _write_fill(obj, points: np.ndarray, colors: np.ndarray, hidden_opacity: float):
     verts, quads = coons_patches(points)
     n, per = verts.shape[:2]
@@ -344,12 +356,7 @@ def _write_fill(obj, points: np.ndarray, colors: np.ndarray, hidden_opacity: flo
         new.from_pydata(verts.reshape(-1, 3).tolist(), [], quads.tolist())
         new.update()
         if child is None:
-            child = bpy.data.objects.new(f"{obj.name} fill", new)
-            for coll in obj.users_collection:
-                coll.objects.link(child)
-            child.parent = obj
-            child.dream3dvg.role = "FILL"
-            child.hide_select = True
+            child = attach_child(obj, f"{obj.name} fill", new, "FILL")
         else:
             old, child.data = child.data, new
             bpy.data.meshes.remove(old)

@@ -349,12 +349,7 @@ def _write_split(obj, entry: _Entry, result) -> bool:
     if child is None:
         cu = bpy.data.curves.new(f"{obj.name} split", "CURVE")
         cu.dimensions = "3D"
-        child = bpy.data.objects.new(f"{obj.name} split", cu)
-        for coll in obj.users_collection:
-            coll.objects.link(child)
-        child.parent = obj
-        child.dream3dvg.role = "SPLIT"
-        child.hide_select = True
+        child = curves.attach_child(obj, f"{obj.name} split", cu, "SPLIT")
     cu = child.data
     for attr in ("bevel_depth", "bevel_resolution", "use_fill_caps"):
         setattr(cu, attr, getattr(obj.data, attr))
