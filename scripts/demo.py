@@ -152,12 +152,15 @@ def write_blend(path: Path, artifact, gaussians, mesh: trimesh.Trimesh) -> str |
 
         bpy.ops.wm.read_factory_settings(use_empty=True)
         addon.register()
-        obj = write_curves("Dream3DVG demo", artifact.art, artifact.transform)
-        store_artifact(obj, artifact)
-        write_points("Dream3DVG demo Gaussians", gaussians, artifact.transform)
+        # The source mesh and the Gaussians first: storing the artifact makes the mesh the
+        # occluder of the saved file's visibility driver.
         source = bpy.data.meshes.new("Dream3DVG demo source")
         source.from_pydata(mesh.vertices.tolist(), [], mesh.faces.tolist())
         bpy.context.scene.collection.objects.link(bpy.data.objects.new("Dream3DVG demo source", source))
+        write_points("Dream3DVG demo gaussians", gaussians, artifact.transform)
+        obj = write_curves("Dream3DVG demo", artifact.art, artifact.transform)
+        store_artifact(obj, artifact, options={"source_name": "Dream3DVG demo source",
+                                               "points_name": "Dream3DVG demo gaussians"})
         bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()))
         return None
     except Exception as exc:  # the .blend is an extra: report why and keep the other outputs
