@@ -10,10 +10,11 @@ implements it):
 3. Footprint: the ellipse where opacity * G(d) >= 1/255, i.e. Mahalanobis radius
    sqrt(2 ln(255 opacity)) <= 3.33 sigma; pixels outside it get alpha 0 exactly, so the
    result does not depend on the tiling.
-4. Tile binning (8x8 px): every (Gaussian, tile) pair of overlapping footprints, sorted
-   by tile and camera depth of the mean.
+4. Tile binning (8x8 px): every (Gaussian, tile) pair where the footprint ellipse covers
+   a pixel centre of the tile (not just its bounding box), sorted by tile and camera depth
+   of the mean.
 5. Per tile, front to back: alpha_i = min(0.99, opacity_i G_i(pixel)) (0 below 1/255),
-   T_i = prod_{j<i} (1 - alpha_j) by a cumulative sum of log(1 - alpha), and a Gaussian that
+   T_i = prod_{j<i} (1 - alpha_j) by a cumulative product, and a Gaussian that
    would bring T below 1e-4 ends the list (as in 3DGS). Tiles are processed in chunks of
    similar list length, padded to the chunk's longest list, and the lists in blocks of
    slots; the Gaussian exponent of all (slot, pixel) combinations of a block is one matrix
@@ -49,8 +50,8 @@ ALPHA_MIN = 1.0 / 255.0   # alpha below this is dropped (3DGS)
 ALPHA_MAX = 0.99          # alpha clamp (3DGS)
 T_MIN = 1e-4              # a pixel's list ends where transmittance would fall below this
 DEPTH_ALPHA_EPS = 1e-4    # depth = accumulated depth / max(alpha, this)
+LOG_ALPHA_MIN = math.log(ALPHA_MIN)
 LOG_ALPHA_MAX = math.log(ALPHA_MAX)
-LOG_T_MIN = math.log(T_MIN)
 TILE = 8                  # tile side in pixels
 BLOCK = 32                # fewest list slots composited at once (early-stop granularity)
 BLOCK_ELEMENTS = 1 << 21  # (tile, slot, pixel) elements per block when lists allow more
@@ -254,13 +255,13 @@ def _render_torch(g, camera, colors, bg, z, xy, cov2d, slope) -> dict:
     cov = cov2d[vis]
     det = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
     ca, cb, cc = cov[:, 1, 1] / det, -cov[:, 0, 1] / det, cov[:, 0, 0] / det  # conic
-    mx, my = xy[vis, 0], xy[vis, 1]
-    lo_op = log_opacity[vis]
-    zv, sx, sy = z[vis], slope[vis, 0], slope[vis, 1]
-    rgb1 = torch.cat([colors[vis], torch.ones_like(mx)[:, None]], 1)
+    # One row per visible Gaussian, so that each chunk gathers its pairs in one indexing.
+    per_gauss = torch.cat([xy[vis], torch.stack([ca, cb, cc, log_opacity[vis], z[vis]], 1),
+                           slope[vis], colors[vis]], 1)
 
     with torch.no_grad():
-        pair_gauss, tile_counts, tile_offsets = _bin(lo, hi, ntx, nty)
+        pair_gauss, tile_counts, tile_offsets = _bin(lo, hi, ntx, nty, per_gauss[:, :2],
+                                                     per_gauss[:, 2:5], k2[vis])
     basis = _tile_basis(dtype, device)
     tile_ids, tile_out = [], []
     for tiles, length in _chunks(tile_counts):
@@ -270,17 +271,19 @@ def _render_torch(g, camera, colors, bg, z, xy, cov2d, slope) -> dict:
         gi = pair_gauss[torch.where(valid, tile_offsets[tiles][:, None] + slot, 0)]
         ox = ((tiles % ntx) * TILE).to(dtype)[:, None]
         oy = ((tiles // ntx) * TILE).to(dtype)[:, None]
-        dx, dy = mx[gi] - ox, my[gi] - oy  # means in tile-local pixel coordinates
-        a, b, c = ca[gi], cb[gi], cc[gi]
+        pairs = per_gauss[gi]
+        mx, my, a, b, c, lo_op, zv, sx, sy = pairs[..., :9].unbind(-1)
+        rgb = pairs[..., 9:]
+        dx, dy = mx - ox, my - oy  # means in tile-local pixel coordinates
         # Exponent at tile-local pixel (u, v) = coef . [1, u, v, u^2, uv, v^2].
-        const = lo_op[gi] - 0.5 * (a * dx * dx + 2 * b * dx * dy + c * dy * dy)
+        const = lo_op - 0.5 * (a * dx * dx + 2 * b * dx * dy + c * dy * dy)
         const = torch.where(valid, const, torch.full_like(const, -1e4))  # padding: alpha 0
         rest = torch.stack([a * dx + b * dy, b * dx + c * dy, -0.5 * a, -b, -0.5 * c], -1)
         coef = torch.cat([const[..., None], rest * valid[..., None]], -1)
         # Features: rgb, 1 (-> alpha) and the depth z + slope.(p - mean) as its tile-local
         # constant and the two slopes, combined with (u, v) after compositing.
-        depth0 = zv[gi] - sx[gi] * dx - sy[gi] * dy
-        feats = torch.cat([rgb1[gi], torch.stack([depth0, sx[gi], sy[gi]], -1)], -1)
+        depth0 = zv - sx * dx - sy * dy
+        feats = torch.cat([rgb, torch.stack([torch.ones_like(zv), depth0, sx, sy], -1)], -1)
         tile_out.append(_Composite.apply(coef, feats, basis, counts))
         tile_ids.append(tiles)
     out = torch.zeros((ntx * nty, TILE * TILE, 7), dtype=dtype, device=device)
@@ -296,29 +299,28 @@ def _render_torch(g, camera, colors, bg, z, xy, cov2d, slope) -> dict:
             "depth": img[..., 4] / alpha.clamp_min(DEPTH_ALPHA_EPS), "radii": radii}
 
 
-def _block_weights(coef, basis, log_t):
+def _block_weights(coef, basis, trans):
     """Alpha and compositing weights of one block of lists.
 
-    coef (T, b, 6) exponent coefficients, basis (6, P), log_t (T, P) log-transmittance in
-    front of the block. Returns alpha (T, b, P), w = alpha_i T_i (0 where the early stop
-    excludes slot i) and the inclusive log-transmittance.
+    coef (T, b, 6) exponent coefficients, basis (6, P), trans (T, P) transmittance in front
+    of the block. Returns alpha (T, b, P), w = alpha_i T_i (0 where the early stop excludes
+    slot i) and the inclusive transmittance T_{i+1}.
     """
-    alpha = (coef @ basis).clamp_(max=LOG_ALPHA_MAX).exp_()
-    alpha.masked_fill_(alpha < ALPHA_MIN, 0.0)
-    log_t_incl = torch.log1p(alpha.neg())
-    log_t_incl[:, 0] += log_t
-    log_t_incl.cumsum_(1)
-    ends = bool((log_t_incl[:, -1] < LOG_T_MIN).any())  # some pixel's list ends here
-    # The clamp only keeps exp() out of denormals: such slots are cut by the T_MIN test.
-    t_incl = (log_t_incl.clamp_min(-30.0) if ends else log_t_incl).exp()
-    # alpha_i T_i = T_{i} - T_{i+1}: exact in exact arithmetic, and alpha >= 1/255 keeps the
+    # The lower clamp only keeps exp() fast (it slows ~30x on large negative arguments);
+    # alpha <= 1/255 is then dropped.
+    power = (coef @ basis).clamp_(min=LOG_ALPHA_MIN - 1.0, max=LOG_ALPHA_MAX)
+    alpha = torch.threshold_(power.exp_(), ALPHA_MIN, 0.0)
+    t_incl = torch.rsub(alpha, 1.0)
+    t_incl[:, 0] *= trans
+    t_incl.cumprod_(1)
+    # alpha_i T_i = T_i - T_{i+1}: exact in exact arithmetic, and alpha >= 1/255 keeps the
     # float32 cancellation below 2e-5 relative.
     w = torch.empty_like(t_incl)
     torch.sub(t_incl[:, :-1], t_incl[:, 1:], out=w[:, 1:])
-    w[:, 0] = torch.exp(log_t) - t_incl[:, 0]
-    if ends:
-        w.masked_fill_(log_t_incl < LOG_T_MIN, 0.0)
-    return alpha, w, log_t_incl
+    torch.sub(trans, t_incl[:, 0], out=w[:, 0])
+    if bool((t_incl[:, -1] < T_MIN).any()):  # some pixel's list ends in this block
+        w.masked_fill_(t_incl < T_MIN, 0.0)
+    return alpha, w, t_incl
 
 
 class _Rows:
@@ -385,18 +387,18 @@ class _Composite(torch.autograd.Function):
         n_tiles, length = coef.shape[:2]
         block = _block_size(n_tiles, basis.shape[1])
         out = coef.new_zeros((n_tiles, basis.shape[1], feats.shape[2]))
-        log_t = coef.new_zeros((n_tiles, basis.shape[1]))
+        trans = coef.new_ones((n_tiles, basis.shape[1]))
         used = torch.zeros(n_tiles, dtype=torch.long, device=coef.device)
         cache, cached = [], 0
         keep = ctx.needs_input_grad[0] or ctx.needs_input_grad[1]
         for start in range(0, length, block):
-            rows = _live_rows(counts, start, log_t.amax(1) >= LOG_T_MIN)
+            rows = _live_rows(counts, start, trans.amax(1) >= T_MIN)
             if rows.n == 0 or (rows.index is not None and len(rows.index) == 0):
                 break
             cols = slice(start, start + block)
-            alpha, w, log_t_incl = _block_weights(rows.get(coef, cols), basis, rows.get(log_t))
+            alpha, w, t_incl = _block_weights(rows.get(coef, cols), basis, rows.get(trans))
             rows.add(out, w.transpose(1, 2) @ rows.get(feats, cols))
-            rows.set(log_t, log_t_incl[:, -1])
+            rows.set(trans, t_incl[:, -1])
             rows.set(used, min(start + block, length))
             cached += w.numel()
             keep = keep and cached <= CACHE_ELEMENTS
@@ -412,7 +414,7 @@ class _Composite(torch.autograd.Function):
         block = _block_size(n_tiles, basis.shape[1])
         d_coef, d_feats = torch.zeros_like(coef), torch.zeros_like(feats)
         total = (out * grad_out).sum(-1)  # sum over all i of w_i s_i, per pixel
-        log_t = torch.zeros_like(total)
+        trans = torch.ones_like(total)
         acc = torch.zeros_like(total)
         for k, start in enumerate(range(0, length, block)):
             rows = _live_rows(counts, start, used > start)
@@ -422,10 +424,9 @@ class _Composite(torch.autograd.Function):
             if ctx.cache is not None:
                 w, q, unclamped = ctx.cache[k]
             else:
-                alpha, w, log_t_incl = _block_weights(rows.get(coef, cols), basis,
-                                                      rows.get(log_t))
+                alpha, w, t_incl = _block_weights(rows.get(coef, cols), basis, rows.get(trans))
                 w, q, unclamped = _backward_terms(alpha, w)
-                rows.set(log_t, log_t_incl[:, -1])
+                rows.set(trans, t_incl[:, -1])
             g = rows.get(grad_out)
             ws = (rows.get(feats, cols) @ g.transpose(1, 2)).mul_(w)  # w_i s_i
             acc_incl = ws.cumsum(1).add_(rows.get(acc)[:, None])
@@ -438,9 +439,12 @@ class _Composite(torch.autograd.Function):
         return d_coef, d_feats, None, None
 
 
-def _bin(lo: torch.Tensor, hi: torch.Tensor, ntx: int, nty: int):
-    """(Gaussian, tile) pairs of the tile rectangles [lo, hi] (M, 2) of depth-sorted Gaussians.
+def _bin(lo, hi, ntx: int, nty: int, means, conic, k2):
+    """(Gaussian, tile) pairs of depth-sorted Gaussians whose footprint reaches a tile.
 
+    ``lo``/``hi`` (M, 2) are the tile rectangles of the footprints' bounding boxes; a pair is
+    kept only where some pixel centre of the tile lies inside the footprint ellipse
+    (``_footprint_reaches``), which drops most of the box of a thin, slanted ellipse.
     Returns the Gaussian index of each pair sorted by tile (depth order within a tile), the
     pair count of each tile and each tile's offset into that list.
     """
@@ -452,10 +456,31 @@ def _bin(lo: torch.Tensor, hi: torch.Tensor, ntx: int, nty: int):
     local = torch.arange(len(gauss), device=lo.device) - first[gauss]
     tx = lo[gauss, 0] + local % n_tx[gauss]
     ty = lo[gauss, 1] + local // n_tx[gauss]
-    tile = ty * ntx + tx
+    reach = _footprint_reaches(tx, ty, means[gauss], conic[gauss], k2[gauss])
+    gauss, tile = gauss[reach], (ty * ntx + tx)[reach]
     tile_sorted, order = torch.sort(tile, stable=True)
     tile_counts = torch.bincount(tile_sorted, minlength=ntx * nty)
     return gauss[order], tile_counts, torch.cumsum(tile_counts, 0) - tile_counts
+
+
+def _footprint_reaches(tx, ty, means, conic, k2):
+    """Whether the ellipse (p - mean)^T conic (p - mean) <= k2 meets the rectangle spanned
+    by the pixel centres of tile (tx, ty): the minimum of that convex quadratic over the
+    rectangle is 0 inside it, else on an edge, where it is a clamped 1D minimum."""
+    a, b, c = conic.unbind(1)
+    x0 = (tx * TILE).to(means.dtype) + 0.5 - means[:, 0]
+    y0 = (ty * TILE).to(means.dtype) + 0.5 - means[:, 1]
+    x1, y1 = x0 + (TILE - 1), y0 + (TILE - 1)
+    inside = (x0 <= 0) & (x1 >= 0) & (y0 <= 0) & (y1 >= 0)
+    best = torch.full_like(x0, math.inf)
+    for dx in (x0, x1):  # vertical edges: best dy on the edge
+        dy = torch.minimum(torch.maximum(-b * dx / c, y0), y1)
+        best = torch.minimum(best, a * dx * dx + 2 * b * dx * dy + c * dy * dy)
+    for dy in (y0, y1):  # horizontal edges
+        dx = torch.minimum(torch.maximum(-b * dy / a, x0), x1)
+        best = torch.minimum(best, a * dx * dx + 2 * b * dx * dy + c * dy * dy)
+    # The margin keeps pairs whose pixels sit on the 1/255 boundary up to rounding.
+    return inside | (best <= k2 * (1 + 1e-5) + 1e-6)
 
 
 def _chunks(tile_counts: torch.Tensor):

@@ -349,6 +349,56 @@ def test_prune_and_reset_opacity():
         prune(g, opt, torch.ones(3, dtype=torch.bool))
 
 
+def _dense_reference(g, cam, bg):
+    """Per-pixel front-to-back compositing over all Gaussians (numpy float64), the 3DGS
+    rules written out directly: no tiles, no footprints, no culling by screen position."""
+    z, xy, cov2d, slope = (t.detach().numpy() for t in splatting.project(g, cam))
+    opacity = torch.sigmoid(g.opacity_logits).detach().numpy()
+    colors = g.colors().detach().numpy()
+    j, i = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    trans = np.ones(j.shape)
+    rgb, depth = np.zeros(j.shape + (3,)), np.zeros(j.shape)
+    for k in np.argsort(z, kind="stable"):
+        if z[k] <= splatting.NEAR_PLANE or opacity[k] < splatting.ALPHA_MIN:
+            continue
+        d = np.stack([j - xy[k, 0], i - xy[k, 1]], -1)
+        q = np.einsum("hwi,ij,hwj->hw", d, np.linalg.inv(cov2d[k]), d)
+        alpha = np.minimum(0.99, opacity[k] * np.exp(-0.5 * q))
+        alpha[alpha < splatting.ALPHA_MIN] = 0.0
+        alpha[trans * (1 - alpha) < splatting.T_MIN] = 0.0  # that pixel's list has ended
+        trans_next = np.where(trans < splatting.T_MIN, trans, trans * (1 - alpha))
+        w = np.where(trans < splatting.T_MIN, 0.0, trans * alpha)
+        rgb += w[..., None] * colors[k]
+        depth += w * (z[k] + d @ slope[k])
+        trans = trans_next
+    acc = 1 - trans
+    return rgb + trans[..., None] * bg, acc, depth / np.maximum(acc, splatting.DEPTH_ALPHA_EPS)
+
+
+def test_tiled_renderer_matches_dense_compositing():
+    """Thin slanted ellipses (whose bounding boxes are mostly empty), opaque layers that end
+    the lists early, Gaussians behind the camera and off screen."""
+    rng = np.random.default_rng(3)
+    n = 80
+    means = rng.normal(0, 0.5, (n, 3))
+    means[:3] = [[0, -3.5, 0], [0, -5, 0], [4, 0, 0]]  # behind the camera, off screen
+    scales = np.stack([rng.uniform(0.2, 0.6, n), rng.uniform(0.004, 0.02, n),
+                       rng.uniform(0.004, 0.05, n)], 1)
+    opacity = rng.uniform(0.3, 0.999, n)
+    g = _gaussians(means, scales, Rotation.random(n, random_state=4), 0.5, [0.5] * 3,
+                   dtype=torch.float64)
+    g.opacity_logits.data = torch.as_tensor(np.log(opacity / (1 - opacity)))
+    g.sh_dc.data = torch.as_tensor((rng.uniform(0, 1, (n, 3)) - 0.5) / SH_C0)
+    cam = Camera.look_at([0.3, -3.0, 0.6], [0, 0, 0], [0, 0, 1], 0.7, 61, 45)
+    bg = np.array([0.1, 0.7, 0.3])
+    out = render(g, cam, background=tuple(bg), sh=False)
+    rgb, alpha, depth = _dense_reference(g, cam, bg)
+    assert alpha.max() > 0.99 and (alpha > 0).mean() > 0.3  # thin, overlapping, opaque
+    assert np.abs(out["alpha"].numpy() - alpha).max() < 1e-9
+    assert np.abs(out["rgb"].permute(1, 2, 0).numpy() - rgb).max() < 1e-9
+    assert np.abs(out["depth"].numpy() - depth).max() < 1e-7
+
+
 def test_render_edge_cases():
     cam = Camera.look_at([0, -3, 0], [0, 0, 0], [0, 0, 1], 0.6, 16, 12)
     behind = _gaussians([[0.0, -5.0, 0.0]], [[0.1] * 3], Rotation.identity(1), 0.9, [0, 0, 0])
