@@ -216,27 +216,22 @@ class RayOccluder:
     A sample is hidden when the first hit along the ray from the eye lies closer than the
     sample by more than ``tolerance`` (normalised units), which forgives strokes drawn a
     hair under the surface. Build it from the guidance mesh (exact) or, for a splat, from
-    ``from_gaussians`` (a proxy mesh of the Gaussians' alpha-0.5 ellipsoids). Embree (via
-    trimesh) finds the first triangle; its distance is recomputed in float64 for the hit
-    triangles only, so the cost per camera does not grow with the proxy's size.
+    ``from_gaussians`` (a proxy mesh of the Gaussians' alpha-0.5 ellipsoids). Embree's
+    occlusion query answers each ray (``MeshCaster.occluded``).
 
     ``exact`` says whether the mesh is the object itself (the guidance mesh: its verdict is
     authoritative, importance does not override it, as for mesh depth maps) or a proxy.
     """
 
     def __init__(self, mesh, tolerance: float = 0.004, exact: bool = True):
-        from .guidance.raycast import check_mesh
+        from .guidance.raycast import MeshCaster
 
         if not (tolerance >= 0.0 and np.isfinite(tolerance)):
             raise ValueError(f"tolerance must be >= 0, got {tolerance}")
-        self.mesh = check_mesh(mesh)
+        self.caster = MeshCaster(mesh)  # checks the mesh; builds the BVH now, not on a move
+        self.mesh = mesh
         self.tolerance = float(tolerance)
         self.exact = bool(exact)
-        self._ray = mesh.ray
-        self._v0 = np.asarray(mesh.vertices, dtype=np.float64)[np.asarray(mesh.faces)[:, 0]]
-        self._normals = np.asarray(mesh.face_normals, dtype=np.float64)
-        # Build the BVH now rather than on the first camera change.
-        self._ray.intersects_first(np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]]))
 
     @classmethod
     def from_gaussians(cls, gaussians, level: float = 0.5, tolerance: float = 0.02) -> "RayOccluder":
@@ -260,18 +255,7 @@ class RayOccluder:
 
     def visible(self, points, eye) -> np.ndarray:
         """``points (N, 3)``, ``eye (3,)`` (normalised space) -> ``(N,)`` bool: not occluded."""
-        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        eye = np.asarray(eye, dtype=np.float64).reshape(3)
-        offset = pts - eye
-        dist = np.linalg.norm(offset, axis=1)
-        dirs = offset / np.maximum(dist, 1e-12)[:, None]
-        face = np.asarray(self._ray.intersects_first(np.broadcast_to(eye, pts.shape), dirs))
-        hit = np.flatnonzero(face >= 0)
-        n = self._normals[face[hit]]
-        t = np.einsum("ij,ij->i", self._v0[face[hit]] - eye, n) / np.einsum("ij,ij->i", dirs[hit], n)
-        visible = np.ones(len(pts), dtype=bool)
-        visible[hit] = ~((t > 0) & (t < dist[hit] - self.tolerance))
-        return visible
+        return ~self.caster.occluded(eye, points, self.tolerance)
 
 
 # -- depth maps -----------------------------------------------------------------------------
@@ -418,8 +402,9 @@ def sample_parameters(k: int, n_segments: int, closed: bool) -> np.ndarray:
 
 @dataclass
 class VisibilityResult:
-    """Verdicts of one view. Arrays are numpy: ``importance (n,)`` float (0 without a field),
-    ``important (n,)``, ``sample_front (n, k)`` (the depth test), ``in_frame (n, k)`` (inside
+    """Verdicts of one view. Arrays are numpy: ``importance (n,)`` float (0 without a field;
+    NaN for curves whose verdict it cannot change: every sample passes the test, or the test
+    is authoritative), ``important (n,)``, ``sample_front (n, k)`` (the depth test), ``in_frame (n, k)`` (inside
     the image, in front of the camera), ``sample_visible (n, k)`` (front, or of an important
     curve where the rule lets importance override the test), ``front_fraction (n,)`` (front
     share of the in-frame samples) and ``visible (n,)`` (at least ``vote_fraction`` of the
@@ -550,13 +535,24 @@ class VisibilityEvaluator:
         preset = self.tolerance or ("soft" if is_soft(alpha) else "exact")
         return DEFAULT_TOLERANCE[preset]
 
-    def importance(self, camera: Camera) -> np.ndarray:
+    def importance(self, camera: Camera, curves: np.ndarray | None = None) -> np.ndarray:
+        """Mean importance ``(n,)`` of the curves (0 without a field); with ``curves`` (n,)
+        bools, only those are evaluated and the others are NaN."""
         n = self.art_shape[0]
         if self.field is None:
             return np.zeros(n)
-        with torch.no_grad():
-            f = self.field.from_point_part(self._point_part, self._field_points, camera.eye)
-        return f.reshape(n, self.k).mean(1).double().numpy()
+        rows = np.ones(n, dtype=bool) if curves is None else np.asarray(curves, dtype=bool)
+        out = np.full(n, np.nan)
+        part, points = self._point_part, self._field_points
+        if not rows.all():  # the k samples of a curve are consecutive rows
+            idx = torch.from_numpy(np.flatnonzero(rows))
+            part = part.view(n, self.k, -1)[idx].view(-1, part.shape[-1])
+            points = points.view(n, self.k, 3)[idx].view(-1, 3)
+        if len(points):
+            with torch.no_grad():
+                f = self.field.from_point_part(part, points, camera.eye)
+            out[rows] = f.reshape(-1, self.k).mean(1).double().numpy()
+        return out
 
     def front(self, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(n*k,)`` bools: the samples that pass the depth (or ray) test, those that fall
@@ -588,13 +584,16 @@ class VisibilityEvaluator:
 
     def __call__(self, camera: Camera) -> VisibilityResult:
         n, n_segments, closed = self.art_shape
-        importance = self.importance(camera)
-        important = importance >= self.tau_alpha if self.field is not None else np.zeros(n, bool)
         front, in_frame, revivable = (v.reshape(n, self.k) for v in self.front(camera))
-        sample_visible = front | (important[:, None] & revivable)
         # The vote counts the samples the view can draw; a curve wholly out of frame votes
         # with all its samples (so it is visible: nothing in the view occludes it).
         counted = np.where(in_frame.any(1, keepdims=True), in_frame, True)
+        # Importance can only change curves with a sample that fails the test but may be
+        # revived: the field (the driver's largest cost after the rays) runs for those only.
+        importance = self.importance(camera, (~front & revivable).any(1))
+        important = (importance >= self.tau_alpha if self.field is not None  # NaN: False
+                     else np.zeros(n, dtype=bool))
+        sample_visible = front | (important[:, None] & revivable)
         fraction = (front & counted).sum(1) / counted.sum(1)
         drawn = (sample_visible & counted).sum(1) / counted.sum(1)
         return VisibilityResult(

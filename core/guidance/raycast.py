@@ -154,6 +154,28 @@ class MeshCaster:
                                                       d[bounds[i]:bounds[i + 1]]), range(workers))
         return np.concatenate(list(parts)).astype(np.int64)
 
+    def occluded(self, origin, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Bool ``(N,)``: does the surface cross the segment from ``origin (3,)`` to each of
+        ``points (N, 3)`` closer than the point's distance minus ``margin``?
+
+        Embree's occlusion query (any hit within the segment, which stops at the first one
+        found) is ~2.5x faster than a first-hit query; its float32 error on the distance
+        (~1e-7 of the mesh size) is far below the margins used here."""
+        origin = np.asarray(origin, dtype=np.float64).reshape(3)
+        offset = np.asarray(points, dtype=np.float64).reshape(-1, 3) - origin
+        dist = np.linalg.norm(offset, axis=1)
+        dirs = offset / np.maximum(dist, 1e-300)[:, None]
+        if self._scene is None:
+            face, t = self.first_hits(origin, dirs)
+            return (face >= 0) & (t > 0) & (t < dist - margin)
+        o = ((origin - self._origin) * self._scale).astype(np.float32)
+        far = ((dist - margin) * self._scale).astype(np.float32)  # <= 0: nothing in between
+        # The scene's unit-size frame keeps distances in scale; -1 means no hit in range.
+        hit = self._scene.run(np.ascontiguousarray(np.broadcast_to(o, offset.shape)),
+                              np.ascontiguousarray(dirs, dtype=np.float32), dists=far,
+                              query="OCCLUDED")
+        return (np.asarray(hit) != -1) & (far > 0)
+
     def first_hits(self, origins, directions: np.ndarray):
         """Face index ``(N,)`` (-1 = miss) and ray parameter ``t (N,)`` in units of ``directions``.
 

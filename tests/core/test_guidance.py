@@ -158,6 +158,33 @@ def test_raycast_box_depth_and_normals_equal_slab_intersection():
         assert np.all(np.einsum("ik,ik->i", n, cam.eye - hits.points[hits.mask]) > 0)
 
 
+def test_occlusion_query_matches_slab_entry_distance():
+    """MeshCaster.occluded (embree's any-hit query up to dist - margin) against the slab
+    method: the segment eye -> point is blocked iff the box's entry distance is below the
+    point's distance minus the margin."""
+    from core.guidance.raycast import MeshCaster
+
+    lo, hi = np.array([-0.7, -0.4, -0.3]), np.array([0.5, 0.6, 0.45])
+    caster = MeshCaster(trimesh.creation.box(bounds=[lo, hi]))
+    rng = np.random.default_rng(5)
+    eye = np.array([0.4, -3.0, 0.9])
+    points = rng.uniform(-1.2, 1.2, (4000, 3))
+    offset = points - eye
+    dist = np.linalg.norm(offset, axis=1)
+    d = offset / dist[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t0, t1 = (lo - eye) / d, (hi - eye) / d
+    enter = np.minimum(t0, t1).max(1)
+    leave = np.maximum(t0, t1).min(1)
+    hits_box = enter <= leave
+    for margin in (0.0, 0.05, 0.3):
+        truth = hits_box & (enter < dist - margin)
+        clear = np.abs(enter - (dist - margin)) > 1e-5  # points on the entry face either way
+        got = caster.occluded(eye, points, margin)
+        assert 0.1 < truth.mean() < 0.9
+        assert np.array_equal(got[clear], truth[clear])
+
+
 def test_raycast_sphere_depth_matches_analytic_sphere():
     sphere = trimesh.creation.icosphere(subdivisions=5)
     # The tessellation lies between the inscribed radius of its faces and 1.

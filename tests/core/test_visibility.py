@@ -379,7 +379,15 @@ def test_important_curves_stay_visible_and_others_vote(sphere_mesh, views):
     # The paper's semantics (importance overrides the depth test without bound).
     skip = dict(DEFAULT_TOLERANCE["exact"], override=math.inf)
     with_field = curve_visibility(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75, tolerance=skip)
-    assert with_field.important.all() and with_field.visible.all() and with_field.sample_visible.all()
+    assert with_field.visible.all() and with_field.sample_visible.all()
+    # The field runs only for curves with a hidden sample (it cannot change the others):
+    # there it equals the field's mean over the curve's samples, elsewhere it is NaN.
+    needed = ~with_field.sample_front.all(1)
+    assert 0 < needed.sum() < art.n_paths
+    assert with_field.important[needed].all() and np.isnan(with_field.importance[~needed]).all()
+    with torch.no_grad():
+        full = field(art.sample(K).reshape(-1, 3), views[0].eye).reshape(art.n_paths, K).mean(1)
+    assert np.allclose(with_field.importance[needed], full.numpy()[needed], rtol=1e-5)
     no_field = curve_visibility(art, views[0], depth_fn=depth)
     assert not no_field.important.any() and np.all(no_field.importance == 0)
     assert 0 < no_field.visible.sum() < art.n_paths
@@ -387,7 +395,7 @@ def test_important_curves_stay_visible_and_others_vote(sphere_mesh, views):
     # With exact depth the default is authoritative: important curves show only what the
     # mesh does not hide, samples within the override distance behind it aside.
     exact = curve_visibility(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75)
-    assert exact.important.all()
+    assert np.isnan(exact.importance).all()  # nothing to revive: the field is not run
     assert np.array_equal(exact.sample_visible, no_field.sample_front)
     assert np.array_equal(exact.visible, no_field.visible)
     near = dict(DEFAULT_TOLERANCE["exact"], override=0.5)
