@@ -145,3 +145,6 @@ def main():
 
 if __name__ == "__main__":
     main()
+    from bpy_exit import leave  # scripts/ is on sys.path
+
+    leave(0)

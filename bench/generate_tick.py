@@ -67,3 +67,6 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+    from bpy_exit import leave  # scripts/ is on sys.path
+
+    leave(0)

@@ -2,8 +2,9 @@
 
 Weight-free metrics (always available, need the guidance mesh):
 
-* ``chamfer_px``: symmetric chamfer distance in pixels between the ink of our drawing of the
-  visible curves and the mesh's reference line drawing (exact silhouettes + creases,
+* ``chamfer_px``: symmetric chamfer distance in pixels between the ink of our drawing of what
+  the view shows (``drawn_pieces``: the visible pieces of the strokes, split per sample as in
+  Blender and the SVG export) and the mesh's reference line drawing (exact silhouettes + creases,
   ``core.guidance.reference_lines``): the mean of the two directed mean distances from
   each drawing's ink pixels to the other's nearest ink pixel (``distance_transform_edt``).
 * ``visibility_accuracy``: the fraction of in-frame curve samples whose verdict matches
@@ -35,7 +36,7 @@ from .paths import VectorArt
 from .visibility import ImportanceField, VisibilityEvaluator, VisibilityResult
 
 __all__ = [
-    "ink_mask", "chamfer_px", "visibility_agreement", "adjacent_pairs", "AlexLPIPS",
+    "ink_mask", "chamfer_px", "drawn_pieces", "visibility_agreement", "adjacent_pairs", "AlexLPIPS",
     "load_alex_lpips", "ClipTextScore", "STYLE_SUFFIX", "evaluate",
 ]
 
@@ -236,6 +237,27 @@ def _projected(out) -> torch.Tensor:
 
 # -- the whole evaluation ----------------------------------------------------------------------
 
+def drawn_pieces(art: VectorArt, result: VisibilityResult) -> VectorArt:
+    """The strokes a sketch shows in one view, as the Blender split and the SVG export draw
+    them: every curve cut where its samples' verdict changes (``result.intervals()``), the
+    visible pieces kept, one cubic per segment of a piece (colours and width carried
+    over). Icons are filled loops, drawn whole by their curve verdict."""
+    from .paths import sub_path
+
+    if art.closed:
+        return art.subset(torch.as_tensor(np.flatnonzero(result.visible)))
+    pts = art.points.detach().cpu().double().numpy()
+    cubics, owner = [], []
+    for i, pieces in enumerate(result.intervals()):
+        for u0, u1, shown in pieces:
+            if shown:
+                ctrl = sub_path(pts[i], u0, u1)
+                cubics += [ctrl[3 * j:3 * j + 4] for j in range((len(ctrl) - 1) // 3)]
+                owner += [i] * ((len(ctrl) - 1) // 3)
+    points = torch.as_tensor(np.array(cubics).reshape(-1, 4, 3), dtype=art.points.dtype)
+    return VectorArt(points, "sketch", art.colors.detach().cpu()[owner], art.stroke_width)
+
+
 def _mesh_depth_fn(mesh):
     from .guidance.raycast import caster_for, raycast
 
@@ -283,7 +305,7 @@ def evaluate(art: VectorArt, mesh, field: ImportanceField | None = None, cameras
         truth = point_visibility(caster, evaluator.samples, cam.eye).reshape(res.sample_front.shape)
         agree = visibility_agreement(res, truth, vote_fraction)
         with torch.no_grad():
-            image = render(art_eval, cam, opacity=torch.as_tensor(res.visible, dtype=art_eval.points.dtype))
+            image = render(drawn_pieces(art_eval, res), cam)
         ink = ink_mask(image)
         ref = reference_lines(caster.mesh, cam)
         views.append({"chamfer_px": chamfer_px(ink, ref), "visibility_accuracy": agree["sample"],

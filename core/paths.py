@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["VectorArt", "bezier", "STYLES", "voxel_downsample", "remove_outliers",
+__all__ = ["VectorArt", "bezier", "sub_path", "STYLES", "voxel_downsample", "remove_outliers",
            "farthest_point_seeds", "init_from_points", "random_init"]
 
 STYLES = {"sketch": (False, 1), "icon": (True, 4)}  # style -> (closed, segments per path)
@@ -30,6 +30,32 @@ def bezier(segments: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     powers = torch.stack([torch.ones_like(t), t, t * t, t * t * t], -1)  # (..., K, 4)
     weights = powers @ basis                                             # (..., K, 4)
     return weights @ segments
+
+
+def _blossom(ctrl: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
+    p = ctrl
+    for t in (a, b, c):
+        p = (1.0 - t) * p[:-1] + t * p[1:]
+    return p[0]
+
+
+def sub_path(points: np.ndarray, u0: float, u1: float) -> np.ndarray:
+    """Control points ``(3 m + 1, 3)`` of the open path ``points (3 s + 1, 3)`` restricted
+    to the global parameters [u0, u1] (m = the segments it touches; each piece by
+    blossoming, so it traces the same curve exactly)."""
+    n_seg = (len(points) - 1) // 3
+    out = []
+    for j in range(int(np.floor(u0)), n_seg):
+        if j >= u1:
+            break
+        t0, t1 = max(u0 - j, 0.0), min(u1 - j, 1.0)
+        if t1 <= t0 and out:
+            continue
+        ctrl = points[3 * j:3 * j + 4]
+        piece = [_blossom(ctrl, t0, t0, t0), _blossom(ctrl, t0, t0, t1),
+                 _blossom(ctrl, t0, t1, t1), _blossom(ctrl, t1, t1, t1)]
+        out.extend(piece if not out else piece[1:])
+    return np.array(out)
 
 
 @dataclass

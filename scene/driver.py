@@ -31,7 +31,7 @@ from bpy.app.handlers import persistent
 
 __all__ = ["evaluate", "update_object", "update_scene", "object_camera", "scene_camera",
            "viewport_camera", "results", "settings_changed", "curves_written", "clear_cache",
-           "split_object", "sub_path", "VIEWPORT_INTERVAL_S", "stats"]
+           "split_object", "VIEWPORT_INTERVAL_S", "stats"]
 
 VIEWPORT_INTERVAL_S = 0.1
 
@@ -301,31 +301,6 @@ def _warn(obj, exc) -> None:
 
 # -- per-segment split -----------------------------------------------------------------------------
 
-def _blossom(ctrl: np.ndarray, a: float, b: float, c: float) -> np.ndarray:
-    p = ctrl
-    for t in (a, b, c):
-        p = (1.0 - t) * p[:-1] + t * p[1:]
-    return p[0]
-
-
-def sub_path(points: np.ndarray, u0: float, u1: float) -> np.ndarray:
-    """Control points ``(3 m + 1, 3)`` of the open path ``points`` restricted to the global
-    parameters [u0, u1] (m = the segments it touches; each piece by blossoming, exact)."""
-    n_seg = (len(points) - 1) // 3
-    out = []
-    for j in range(int(math.floor(u0)), n_seg):
-        if j >= u1:
-            break
-        t0, t1 = max(u0 - j, 0.0), min(u1 - j, 1.0)
-        if t1 <= t0 and out:
-            continue
-        ctrl = points[3 * j:3 * j + 4]
-        piece = [_blossom(ctrl, t0, t0, t0), _blossom(ctrl, t0, t0, t1),
-                 _blossom(ctrl, t0, t1, t1), _blossom(ctrl, t1, t1, t1)]
-        out.extend(piece if not out else piece[1:])
-    return np.array(out)
-
-
 def split_object(obj):
     for child in obj.children:
         if child.type == "CURVE" and child.dream3dvg.role == "SPLIT":
@@ -334,6 +309,7 @@ def split_object(obj):
 
 
 def _write_split(obj, entry: _Entry, result) -> bool:
+    from ..core.paths import sub_path
     from . import curves
 
     intervals = result.intervals()

@@ -109,6 +109,7 @@ def _installed_name() -> str:
 
 
 if __name__ == "__main__":
-    code = main()
-    sys.stdout.flush()
-    sys.exit(code)
+    sys.path.insert(0, HERE)
+    from bpy_exit import leave
+
+    leave(main())

@@ -165,3 +165,6 @@ def main(argv=None) -> dict:
 
 if __name__ == "__main__":
     main()
+    from bpy_exit import leave
+
+    leave(0)

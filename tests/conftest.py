@@ -23,3 +23,21 @@ def no_network(monkeypatch):
         raise AssertionError(f"network access attempted: {args!r}")
     monkeypatch.setattr(socket.socket, "connect", refuse)
     monkeypatch.setattr(socket, "create_connection", refuse)
+
+
+_EXIT_STATUS = [0]
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT_STATUS[0] = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """After the report: leave without bpy's C++ teardown, which can hang for ever
+    (see scripts/bpy_exit.py)."""
+    if "bpy" in sys.modules:
+        sys.path.insert(0, os.path.join(ROOT, "scripts"))
+        from bpy_exit import leave
+
+        leave(_EXIT_STATUS[0])

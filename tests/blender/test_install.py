@@ -118,6 +118,8 @@ _NO_TORCH = textwrap.dedent("""
     ext.enable()
     ext.close()
     print("CLEAN")
+    from bpy_exit import leave
+    leave(0)
 """)
 
 

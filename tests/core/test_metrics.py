@@ -9,9 +9,10 @@ import torch
 
 from core.camera import test_views as make_test_views
 from core.guidance.raycast import point_visibility
-from core.metrics import (STYLE_SUFFIX, AlexLPIPS, adjacent_pairs, chamfer_px, evaluate, ink_mask,
-                          load_alex_lpips)
-from core.paths import VectorArt
+from core.metrics import (STYLE_SUFFIX, AlexLPIPS, adjacent_pairs, chamfer_px, drawn_pieces, evaluate,
+                          ink_mask, load_alex_lpips)
+from core.paths import VectorArt, bezier
+from core.visibility import VisibilityEvaluator
 
 from visibility_scenes import arc_strokes, sphere, surface_strokes, suzanne
 
@@ -91,6 +92,31 @@ def test_ink_mask_reads_dark_pixels():
 
 
 # -- adjacency -------------------------------------------------------------------------------
+
+def test_drawn_pieces_are_the_visible_runs_of_each_stroke():
+    """Arcs crossing the sphere's silhouette, verdicts by exact ray casting: the drawn pieces
+    pass through every visible sample, lie where rays reach them (up to the half sample
+    spacing at each cut) and leave out the hidden samples."""
+    mesh, cam, k = sphere(), make_test_views(128, 128)[0], 32
+    rng = np.random.default_rng(4)
+    art = arc_strokes(30, rng, float_max=0.0, degrees=(120, 160))
+    res = VisibilityEvaluator(art, occluder=Oracle(mesh), k=k)(cam)
+    assert 0.2 < res.sample_visible.mean() < 0.8
+    pieces = drawn_pieces(art, res)
+    dense = bezier(pieces.points.double()[:, None], torch.linspace(0, 1, 400, dtype=torch.float64))
+    dense = dense.reshape(-1, 3).numpy()
+    assert point_visibility(mesh, dense, cam.eye).mean() > 0.95
+    samples = art.sample(k).double().numpy()
+    gap = np.linalg.norm(samples[..., None, :] - dense[None, None], axis=-1).min(-1)
+    assert gap[res.sample_visible].max() < 1e-2
+    # A hidden sample with hidden neighbours lies inside a hidden run: nothing is drawn there.
+    hidden = ~res.sample_visible
+    inner = hidden & np.roll(hidden, 1, 1) & np.roll(hidden, -1, 1)
+    inner[:, [0, -1]] = False
+    assert inner.sum() > 50 and gap[inner].min() > 0.02
+    whole = drawn_pieces(art, res.__class__(**{**res.__dict__, "sample_visible": np.ones_like(hidden)}))
+    assert whole.n_paths == art.n_paths and torch.allclose(whole.points.double(), art.points.double(), atol=1e-6)
+
 
 def test_adjacent_pairs_follow_each_ring():
     views = make_test_views(64, 64)

@@ -27,6 +27,9 @@ me = bpy.context.active_object.data
 me.calc_loop_triangles()
 np.savez(sys.argv[1], vertices=np.array([v.co[:] for v in me.vertices]),
          faces=np.array([t.vertices[:] for t in me.loop_triangles]))
+sys.path.insert(0, sys.argv[2])
+from bpy_exit import leave
+leave(0)
 """
 
 
@@ -36,7 +39,9 @@ def suzanne(folder) -> trimesh.Trimesh:
     bpy runs in a subprocess: importing it here would load Blender into the test process.
     """
     path = os.path.join(str(folder), "suzanne.npz")
-    subprocess.run([sys.executable, "-c", _SUZANNE_SCRIPT, path], check=True, capture_output=True, timeout=120)
+    scripts = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "scripts")
+    subprocess.run([sys.executable, "-c", _SUZANNE_SCRIPT, path, scripts], check=True, capture_output=True,
+                   timeout=120)
     data = np.load(path)
     centre, scale = fit_unit_sphere(data["vertices"])
     return trimesh.Trimesh((data["vertices"] - centre) / scale, data["faces"], process=True)
