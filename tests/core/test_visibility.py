@@ -294,14 +294,18 @@ def test_default_rule_with_gaussian_depth_of_suzanne(suzanne_mesh, views, suzann
     assert s >= 0.95 and c >= 0.90
 
 
-def test_ray_occluder_of_gaussians_matches_ray_casting(suzanne_mesh, views):
+@pytest.mark.parametrize("flatness", [0.05, 1.0])
+def test_ray_occluder_of_gaussians_matches_ray_casting(suzanne_mesh, views, flatness):
+    """Flat discs, and round Gaussians (whose proxies are flattened onto the surface their
+    neighbours span: as round ellipsoids they agreed on 0.91 of samples)."""
     from core.gaussians import from_mesh
 
-    gaussians = from_mesh(suzanne_mesh, n=20000, generator=torch.Generator().manual_seed(0))
+    gaussians = from_mesh(suzanne_mesh, n=20000, generator=torch.Generator().manual_seed(0),
+                          flatness=flatness)
     occluder = RayOccluder.from_gaussians(gaussians)
     art = surface_strokes(suzanne_mesh, 60, np.random.default_rng(22), float_max=0.04)
     s, c = agreement(art, suzanne_mesh, views, occluder=occluder)
-    report("suzanne ray-occluder(gaussian proxy)", sample=s, curve=c)
+    report(f"suzanne ray-occluder(gaussian proxy, flatness {flatness})", sample=s, curve=c)
     assert s >= 0.95 and c >= 0.90
     with pytest.raises(ValueError, match="opacity"):
         RayOccluder.from_gaussians(gaussians.to_numpy() | {"opacity_logits": np.full(gaussians.n, -5.0)})
