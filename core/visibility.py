@@ -35,6 +35,7 @@ from torch import nn
 
 from .camera import NEAR, Camera
 from .paths import VectorArt
+from .surface_gaussians import NEIGHBOURS, ROUND_RATIO, THINNESS
 
 __all__ = [
     "positional_encoding", "ImportanceField", "VisibilityResult", "VisibilityEvaluator",
@@ -194,30 +195,6 @@ def _icosahedron() -> tuple[np.ndarray, np.ndarray]:
     return 1.1 * v / np.linalg.norm(v, axis=1, keepdims=True), f
 
 
-def _surface_normals(means: np.ndarray, which: np.ndarray, neighbours: int) -> np.ndarray:
-    """Unit normals (m, 3) at ``means[which]``: the least-spread axis of their nearest
-    ``neighbours`` means (itself included)."""
-    from scipy.spatial import cKDTree
-
-    k = min(int(neighbours), len(means))
-    _, idx = cKDTree(means).query(means[which], k=k)
-    near = means[idx] - means[idx].mean(1, keepdims=True)
-    _, vectors = np.linalg.eigh(np.einsum("mki,mkj->mij", near, near))
-    return vectors[:, :, 0]  # eigh sorts ascending
-
-
-def _flattened(axes: np.ndarray, normals: np.ndarray, thinness: float) -> np.ndarray:
-    """Ellipsoid axes (m, 3, 3) (columns) squashed onto the planes with ``normals``: the
-    covariance projected into the plane keeps its in-plane extent, the normal axis gets
-    ``thinness`` x the largest one."""
-    cov = axes @ axes.transpose(0, 2, 1)
-    proj = np.eye(3)[None] - normals[:, :, None] * normals[:, None, :]
-    extent, frame = np.linalg.eigh(proj @ cov @ proj)  # ascending: the normal comes first
-    sd = np.sqrt(np.clip(extent, 0.0, None))
-    sd[:, 0] = thinness * sd[:, 2]
-    return frame * sd[:, None, :]
-
-
 def _gaussian_arrays(gaussians):
     """means, scales, rotation matrices and opacities of a ``Gaussians`` or its ``to_numpy`` dict."""
     def get(name):
@@ -259,20 +236,20 @@ class RayOccluder:
 
     @classmethod
     def from_gaussians(cls, gaussians, level: float = 0.5, tolerance: float = 0.02,
-                       round_ratio: float = 0.3, neighbours: int = 16,
-                       thinness: float = 0.1) -> "RayOccluder":
+                       round_ratio: float = ROUND_RATIO, neighbours: int = NEIGHBOURS,
+                       thinness: float = THINNESS) -> "RayOccluder":
         """Each Gaussian of peak opacity o > ``level`` becomes a 20-face ellipsoid where its
         own alpha falls to ``level`` (Mahalanobis radius sqrt(2 ln(o / level))); all merged
         into one mesh. Gaussians that never reach ``level`` alone are left out.
 
         Round Gaussians (smallest axis > ``round_ratio`` x largest) are flattened into
-        discs across the surface the means of their ``neighbours`` nearest Gaussians span
-        (normal from their covariance; thickness ``thinness`` x the disc radius): as round
-        ellipsoids they stand out of the surface by their radius, and rays to strokes just
-        above it graze through them. Measured on Suzanne (README, splat visibility): round
-        Gaussians 0.910 -> 0.988 of samples; flat discs unchanged (0.981).
+        discs on the surface their ``neighbours`` nearest means span, ``thinness`` x their
+        radius thick (``core.surface_gaussians``): as round ellipsoids they stand out of
+        the surface, and rays to strokes just above it graze through them.
         """
         import trimesh
+
+        from .surface_gaussians import flattened_axes, is_round, surface_normals
 
         means, scales, rot, opacity = _gaussian_arrays(gaussians)
         keep = opacity > level
@@ -281,10 +258,10 @@ class RayOccluder:
         means, scales, rot, opacity = means[keep], scales[keep], rot[keep], opacity[keep]
         radius = np.sqrt(2.0 * np.log(opacity / level))
         axes = rot * (scales * radius[:, None])[:, None, :]       # columns scaled: R diag(s r)
-        round_ = scales.min(1) > round_ratio * scales.max(1)
+        round_ = is_round(scales, round_ratio)
         if round_.any() and len(means) >= 3:
-            axes[round_] = _flattened(axes[round_], _surface_normals(means, round_, neighbours),
-                                      thinness)
+            axes[round_] = flattened_axes(axes[round_], surface_normals(means, round_, neighbours),
+                                          thinness)
         v, f = _icosahedron()
         verts = np.einsum("nij,vj->nvi", axes, v) + means[:, None]
         faces = f[None] + (np.arange(len(means)) * len(v))[:, None, None]

@@ -1,7 +1,10 @@
 """Guidance from a Gaussian splat (a 3DGS capture): renders give targets and depth.
 
-The splat is rendered with ``core.gaussians.render``. Sketch targets are line drawings
-made from the render: silhouettes from alpha (> ``alpha_threshold``) and from depth jumps,
+The splat is rendered with ``core.gaussians.render``, its round Gaussians flattened onto
+the surface first (``core.surface_gaussians``: their blur would otherwise widen every
+occluding edge, in the targets and in the depth visibility reads; flat Gaussians, as in
+most trained captures, are left as they are). Sketch targets are line drawings made from
+the render: silhouettes from alpha (> ``alpha_threshold``) and from depth jumps,
 creases from normals estimated from the front layer's rendered depth
 (``SplatGuidance.front_depth``), and luminance edges of the colour
 render (the detail a photo-like capture has and a bare depth map lacks). Icon targets are
@@ -21,6 +24,7 @@ from ..camera import Camera
 from .base import fit_unit_sphere
 from .lines import (DEPTH_TOL, crease_map_central, hits_from_depth, luminance_lines,
                     silhouette_lines, smooth_depth)
+from ..surface_gaussians import flatten_round
 from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
                       palette, snap)
 
@@ -92,6 +96,9 @@ class SplatGuidance(BufferedGuidance):
         self.luminance_threshold = luminance_threshold
         self.depth_tol = float(depth_tol)
         self._gaussians, self.transform = normalise_gaussians(gaussians)
+        # Targets and depth come from the splat with its round Gaussians flattened onto
+        # the surface (core.surface_gaussians): their blur would widen every occluding edge.
+        self._surface = flatten_round(self._gaussians)
         # One palette for all views (from the Gaussians' colours, weighted by how much each
         # covers: opacity x disc area), so a colour region keeps its colour across views.
         g = self._gaussians
@@ -103,11 +110,13 @@ class SplatGuidance(BufferedGuidance):
     def gaussians(self):
         return self._gaussians
 
-    def render(self, camera: Camera) -> dict:
-        """``core.gaussians.render`` of the normalised splat on white, without gradients."""
+    def render(self, camera: Camera, surface: bool = False) -> dict:
+        """``core.gaussians.render`` of the normalised splat on white, without gradients
+        (``surface``: the splat with its round Gaussians flattened, whose depth and
+        coverage the geometry uses)."""
         from ..gaussians import render
         with torch.no_grad():
-            return render(self._gaussians, camera, background=1.0)
+            return render(self._surface if surface else self._gaussians, camera, background=1.0)
 
     def front_depth(self, camera: Camera, depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """(H, W) depth of the front layer only, given the full render's ``depth`` and
@@ -123,7 +132,7 @@ class SplatGuidance(BufferedGuidance):
         """
         from ..gaussians import Gaussians, render
         from ..splatting import project
-        g = self._gaussians
+        g = self._surface
         with torch.no_grad():
             z, xy, _, _ = project(g, camera)
         z, xy = z.double().cpu().numpy(), xy.double().cpu().numpy()
@@ -143,7 +152,7 @@ class SplatGuidance(BufferedGuidance):
         return np.where(covered & mask, out["depth"].double().cpu().numpy(), depth)
 
     def _build(self, camera: Camera) -> ViewBuffers:
-        out = self.render(camera)
+        out = self.render(camera, surface=True)
         rgb = out["rgb"].permute(1, 2, 0).double().cpu().numpy().clip(0.0, 1.0)
         alpha = out["alpha"].double().cpu().numpy()
         mask = alpha > self.alpha_threshold

@@ -399,6 +399,35 @@ def test_tiled_renderer_matches_dense_compositing():
     assert np.abs(out["depth"].numpy() - depth).max() < 1e-7
 
 
+def test_flatten_round_squashes_round_gaussians_onto_their_plane():
+    """Isotropic Gaussians on a tilted plane become discs in that plane: covariance
+    sigma^2 (I - n n^T) + (0.1 sigma)^2 n n^T in closed form; flat ones are untouched."""
+    from core.surface_gaussians import flatten_round
+
+    rng = np.random.default_rng(0)
+    normal = np.array([0.3, -0.2, 0.9])
+    normal /= np.linalg.norm(normal)
+    u = np.cross(normal, [1.0, 0.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(normal, u)
+    uv = rng.uniform(-1, 1, (300, 2))
+    means = uv[:, :1] * u + uv[:, 1:] * v
+    sigma = rng.uniform(0.02, 0.05, 300)
+    scales = np.repeat(sigma[:, None], 3, 1)
+    scales[:100, 2] *= 0.05  # the first 100 are flat already (discs along their own z)
+    g = _gaussians(means, scales, Rotation.random(300, random_state=1), 0.8, [0.5] * 3,
+                   dtype=torch.float64)
+    flat = flatten_round(g)
+    cov = flat.covariances().numpy()
+    nn = np.outer(normal, normal)
+    expected = sigma[:, None, None] ** 2 * (np.eye(3) - nn) + (0.1 * sigma[:, None, None]) ** 2 * nn
+    assert np.abs(cov[100:] - expected[100:]).max() < 1e-9
+    assert np.allclose(cov[:100], g.covariances().numpy()[:100], atol=1e-15)
+    assert torch.equal(flat.means, g.means) and torch.equal(flat.opacity_logits, g.opacity_logits)
+    discs = g.subset(torch.arange(100))
+    assert flatten_round(discs) is discs  # nothing round: the same splat, rendered once
+
+
 def test_render_edge_cases():
     cam = Camera.look_at([0, -3, 0], [0, 0, 0], [0, 0, 1], 0.6, 16, 12)
     behind = _gaussians([[0.0, -5.0, 0.0]], [[0.1] * 3], Rotation.identity(1), 0.9, [0, 0, 0])

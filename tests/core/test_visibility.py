@@ -311,6 +311,25 @@ def test_ray_occluder_of_gaussians_matches_ray_casting(suzanne_mesh, views, flat
         RayOccluder.from_gaussians(gaussians.to_numpy() | {"opacity_logits": np.full(gaussians.n, -5.0)})
 
 
+@pytest.mark.slow
+def test_splat_guidance_depth_of_round_gaussians(suzanne_mesh, views):
+    """Round Gaussians blur every occluding edge outwards; SplatGuidance reads depth and
+    coverage from the splat with them flattened onto the surface (0.918 of samples as they
+    were)."""
+    from core.gaussians import from_mesh
+    from core.guidance.splat import SplatGuidance
+
+    guidance = SplatGuidance(from_mesh(suzanne_mesh, n=10000, generator=torch.Generator().manual_seed(0),
+                                       flatness=1.0))
+    mesh = suzanne_mesh.copy()
+    mesh.apply_transform(np.linalg.inv(guidance.transform))  # the guidance's normalised frame
+    art = surface_strokes(mesh, 100, np.random.default_rng(21), float_max=0.04)
+    depth = cached_depth(lambda cam: tuple(t.double().numpy() for t in guidance.depth(cam)))
+    s, c = agreement(art, mesh, views, depth)
+    report("suzanne round-gaussian splat depth float<=0.04", default_sample=s, default_curve=c)
+    assert s >= 0.95 and c >= 0.95
+
+
 def test_ray_occluder_of_the_mesh_is_exact(suzanne_mesh, views):
     art = surface_strokes(suzanne_mesh, 60, np.random.default_rng(12), float_max=0.04)
     s, c = agreement(art, suzanne_mesh, views, occluder=RayOccluder(suzanne_mesh))
