@@ -1,13 +1,13 @@
 """How well visibility works with splat guidance, by how fuzzy the splat is: one JSON line.
 
 Splats made from Blender's Suzanne (10k Gaussians, ``core.gaussians.from_mesh``) from
-flat discs (the default, like a well-trained capture) to round, larger, half-transparent,
-jittered blobs (like a loose capture). 100 strokes on the surface floating up to 2% of the
+flat discs (the default, like a well-trained capture) to round ones, round ones of mixed
+opacities, and round, larger, half-transparent, jittered blobs (like a loose capture). 100 strokes on the surface floating up to 2% of the
 size (the scenes of tests/core/visibility_scenes.py). Verdicts from what the product uses
 (``SplatGuidance.depth``: the front-layer depth and alpha; the Blender driver's ray proxy
 ``RayOccluder.from_gaussians``) are scored against exact ray casting of the mesh over the
 16 test views at 256 px: mean per-sample / per-curve agreement, default and antipodal
-rules. Takes ~4 minutes on 2 cores.
+rules. Takes ~5 minutes on 2 cores.
 """
 import json
 import os
@@ -30,8 +30,10 @@ from core.visibility import RayOccluder, VisibilityEvaluator  # noqa: E402
 from visibility_scenes import surface_strokes, suzanne  # noqa: E402
 
 K = 32
-# name: (flatness, cover, opacity, jitter as a fraction of the object radius)
+# name: (flatness, cover, opacity or a (low, high) uniform range, jitter as a fraction of
+# the object radius)
 SPLATS = {"flat discs": (0.05, 0.7, 0.95, 0.0), "round": (1.0, 0.7, 0.95, 0.0),
+          "round, opacities U(0.05, 0.99)": (1.0, 0.7, (0.05, 0.99), 0.0),
           "round, larger, opacity 0.6, jittered 1%": (1.0, 1.0, 0.6, 0.01)}
 
 
@@ -54,7 +56,10 @@ def main():
            "columns": "[sample, curve] agreement with exact ray casting", "cases": {}}
     for name, (flatness, cover, opacity, jitter) in SPLATS.items():
         g = from_mesh(mesh0, n=10000, generator=torch.Generator().manual_seed(0), flatness=flatness,
-                      cover=cover, opacity=opacity)
+                      cover=cover, opacity=opacity if isinstance(opacity, float) else 0.5)
+        if not isinstance(opacity, float):
+            o = torch.empty(g.n).uniform_(*opacity, generator=torch.Generator().manual_seed(2))
+            g.opacity_logits.data = torch.log(o / (1 - o))
         if jitter:
             g.means.data += jitter * torch.randn(g.means.shape, generator=torch.Generator().manual_seed(1))
         guidance = SplatGuidance(g)

@@ -217,7 +217,7 @@ class RayOccluder:
     A sample is hidden when the first hit along the ray from the eye lies closer than the
     sample by more than ``tolerance`` (normalised units), which forgives strokes drawn a
     hair under the surface. Build it from the guidance mesh (exact) or, for a splat, from
-    ``from_gaussians`` (a proxy mesh of the Gaussians' alpha-0.5 ellipsoids). Embree's
+    ``from_gaussians`` (a proxy mesh of the Gaussians' cores). Embree's
     occlusion query answers each ray (``MeshCaster.occluded``).
 
     ``exact`` says whether the mesh is the object itself (the guidance mesh: its verdict is
@@ -235,12 +235,15 @@ class RayOccluder:
         self.exact = bool(exact)
 
     @classmethod
-    def from_gaussians(cls, gaussians, level: float = 0.5, tolerance: float = 0.02,
-                       round_ratio: float = ROUND_RATIO, neighbours: int = NEIGHBOURS,
-                       thinness: float = THINNESS) -> "RayOccluder":
-        """Each Gaussian of peak opacity o > ``level`` becomes a 20-face ellipsoid where its
-        own alpha falls to ``level`` (Mahalanobis radius sqrt(2 ln(o / level))); all merged
-        into one mesh. Gaussians that never reach ``level`` alone are left out.
+    def from_gaussians(cls, gaussians, level: float = 0.5, min_opacity: float = 0.25,
+                       tolerance: float = 0.02, round_ratio: float = ROUND_RATIO,
+                       neighbours: int = NEIGHBOURS, thinness: float = THINNESS) -> "RayOccluder":
+        """Each Gaussian of opacity > ``min_opacity`` becomes a 20-face ellipsoid where its
+        density falls to ``level`` x its peak (Mahalanobis radius sqrt(2 ln(1 / level)),
+        1.18 sigma); all merged into one mesh. The union of the Gaussians' cores stands for
+        the surface their overlapping footprints make opaque: sizing each by where its own
+        alpha reaches 0.5 left gaps wherever captures mix opacities (Suzanne with opacities
+        U(0.05, 0.99): 0.869 -> 0.976 of samples, README splat visibility).
 
         Round Gaussians (smallest axis > ``round_ratio`` x largest) are flattened into
         discs on the surface their ``neighbours`` nearest means span, ``thinness`` x their
@@ -252,12 +255,13 @@ class RayOccluder:
         from .surface_gaussians import flattened_axes, is_round, surface_normals
 
         means, scales, rot, opacity = _gaussian_arrays(gaussians)
-        keep = opacity > level
+        if not 0.0 < level < 1.0:
+            raise ValueError(f"level must be in (0, 1), got {level}")
+        keep = opacity > min_opacity
         if not keep.any():
-            raise ValueError(f"no Gaussian reaches opacity {level}: nothing can occlude")
-        means, scales, rot, opacity = means[keep], scales[keep], rot[keep], opacity[keep]
-        radius = np.sqrt(2.0 * np.log(opacity / level))
-        axes = rot * (scales * radius[:, None])[:, None, :]       # columns scaled: R diag(s r)
+            raise ValueError(f"no Gaussian has opacity above {min_opacity}: nothing can occlude")
+        means, scales, rot = means[keep], scales[keep], rot[keep]
+        axes = rot * (scales * math.sqrt(2.0 * math.log(1.0 / level)))[:, None, :]  # R diag(s r)
         round_ = is_round(scales, round_ratio)
         if round_.any() and len(means) >= 3:
             axes[round_] = flattened_axes(axes[round_], surface_normals(means, round_, neighbours),

@@ -294,18 +294,24 @@ def test_default_rule_with_gaussian_depth_of_suzanne(suzanne_mesh, views, suzann
     assert s >= 0.95 and c >= 0.90
 
 
-@pytest.mark.parametrize("flatness", [0.05, 1.0])
-def test_ray_occluder_of_gaussians_matches_ray_casting(suzanne_mesh, views, flatness):
-    """Flat discs, and round Gaussians (whose proxies are flattened onto the surface their
-    neighbours span: as round ellipsoids they agreed on 0.91 of samples)."""
+@pytest.mark.parametrize("flatness,lowest_opacity", [(0.05, None), (1.0, None), (1.0, 0.05)])
+def test_ray_occluder_of_gaussians_matches_ray_casting(suzanne_mesh, views, flatness, lowest_opacity):
+    """Flat discs; round Gaussians (whose proxies are flattened onto the surface their
+    neighbours span: as round ellipsoids they agreed on 0.91 of samples); and round ones of
+    opacities spread over [0.05, 0.99] (proxies sized by where each alone reaches alpha 0.5
+    left gaps: 0.87)."""
     from core.gaussians import from_mesh
 
     gaussians = from_mesh(suzanne_mesh, n=20000, generator=torch.Generator().manual_seed(0),
                           flatness=flatness)
+    if lowest_opacity is not None:
+        o = torch.empty(gaussians.n).uniform_(lowest_opacity, 0.99, generator=torch.Generator().manual_seed(2))
+        gaussians.opacity_logits.data = torch.log(o / (1 - o))
     occluder = RayOccluder.from_gaussians(gaussians)
     art = surface_strokes(suzanne_mesh, 60, np.random.default_rng(22), float_max=0.04)
     s, c = agreement(art, suzanne_mesh, views, occluder=occluder)
-    report(f"suzanne ray-occluder(gaussian proxy, flatness {flatness})", sample=s, curve=c)
+    report(f"suzanne ray-occluder(gaussian proxy, flatness {flatness}, lowest opacity {lowest_opacity})",
+           sample=s, curve=c)
     assert s >= 0.95 and c >= 0.90
     with pytest.raises(ValueError, match="opacity"):
         RayOccluder.from_gaussians(gaussians.to_numpy() | {"opacity_logits": np.full(gaussians.n, -5.0)})
