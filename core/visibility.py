@@ -35,7 +35,8 @@ from torch import nn
 
 from .camera import NEAR, Camera
 from .paths import VectorArt
-from .surface_gaussians import NEIGHBOURS, ROUND_RATIO, THINNESS
+from .surface_gaussians import (NEIGHBOURS, ROUND_RATIO, THINNESS, flattened_axes, is_round,
+                                surface_normals)
 
 __all__ = [
     "positional_encoding", "ImportanceField", "VisibilityResult", "VisibilityEvaluator",
@@ -251,8 +252,6 @@ class RayOccluder:
         the surface, and rays to strokes just above it graze through them.
         """
         import trimesh
-
-        from .surface_gaussians import flattened_axes, is_round, surface_normals
 
         means, scales, rot, opacity = _gaussian_arrays(gaussians)
         if not 0.0 < level < 1.0:
