@@ -110,13 +110,12 @@ class SplatGuidance(BufferedGuidance):
     def gaussians(self):
         return self._gaussians
 
-    def render(self, camera: Camera, surface: bool = False) -> dict:
-        """``core.gaussians.render`` of the normalised splat on white, without gradients
-        (``surface``: the splat with its round Gaussians flattened, whose depth and
-        coverage the geometry uses)."""
+    def render(self, camera: Camera) -> dict:
+        """``core.gaussians.render`` on white, without gradients, of the normalised splat
+        with its round Gaussians flattened: the render targets and depth are made from."""
         from ..gaussians import render
         with torch.no_grad():
-            return render(self._surface if surface else self._gaussians, camera, background=1.0)
+            return render(self._surface, camera, background=1.0)
 
     def front_depth(self, camera: Camera, depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
         """(H, W) depth of the front layer only, given the full render's ``depth`` and
@@ -152,7 +151,7 @@ class SplatGuidance(BufferedGuidance):
         return np.where(covered & mask, out["depth"].double().cpu().numpy(), depth)
 
     def _build(self, camera: Camera) -> ViewBuffers:
-        out = self.render(camera, surface=True)
+        out = self.render(camera)
         rgb = out["rgb"].permute(1, 2, 0).double().cpu().numpy().clip(0.0, 1.0)
         alpha = out["alpha"].double().cpu().numpy()
         mask = alpha > self.alpha_threshold
