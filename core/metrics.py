@@ -252,8 +252,9 @@ def drawn_pieces(art: VectorArt, result: VisibilityResult) -> VectorArt:
         for u0, u1, shown in pieces:
             if shown:
                 ctrl = sub_path(pts[i], u0, u1)
-                cubics += [ctrl[3 * j:3 * j + 4] for j in range((len(ctrl) - 1) // 3)]
-                owner += [i] * ((len(ctrl) - 1) // 3)
+                segments = [ctrl[3 * j:3 * j + 4] for j in range((len(ctrl) - 1) // 3)]
+                cubics += segments
+                owner += [i] * len(segments)
     points = torch.as_tensor(np.array(cubics).reshape(-1, 4, 3), dtype=art.points.dtype)
     return VectorArt(points, "sketch", art.colors.detach().cpu()[owner], art.stroke_width)
 

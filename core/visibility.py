@@ -231,7 +231,6 @@ class RayOccluder:
         if not (tolerance >= 0.0 and np.isfinite(tolerance)):
             raise ValueError(f"tolerance must be >= 0, got {tolerance}")
         self.caster = MeshCaster(mesh)  # checks the mesh; builds the BVH now, not on a move
-        self.mesh = mesh
         self.tolerance = float(tolerance)
         self.exact = bool(exact)
 
@@ -270,6 +269,10 @@ class RayOccluder:
         faces = f[None] + (np.arange(len(means)) * len(v))[:, None, None]
         mesh = trimesh.Trimesh(verts.reshape(-1, 3), faces.reshape(-1, 3), process=False)
         return cls(mesh, tolerance, exact=False)
+
+    @property
+    def mesh(self):
+        return self.caster.mesh
 
     def visible(self, points, eye) -> np.ndarray:
         """``points (N, 3)``, ``eye (3,)`` (normalised space) -> ``(N,)`` bool: not occluded."""

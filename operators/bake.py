@@ -182,11 +182,3 @@ class DREAM3DVG_OT_bake_visibility(bpy.types.Operator):
 
 
 CLASSES = (DREAM3DVG_OT_bake_visibility,)
-
-
-def register() -> None:
-    pass
-
-
-def unregister() -> None:
-    pass

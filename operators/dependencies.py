@@ -197,6 +197,19 @@ def _redraw_preferences() -> None:
                 area.tag_redraw()
 
 
+def refuse_network_task(op, action: str) -> bool:
+    """Report on ``op`` why a download or install cannot start now (online access is off, or
+    one is already running) and return True; False when it may start."""
+    if not bpy.app.online_access:
+        op.report({"ERROR"}, "Online access is disabled (Preferences > System > Network > "
+                             f"Allow Online Access): enable it to {action}")
+        return True
+    if TASK.running:
+        op.report({"WARNING"}, f"{TASK.title} is still running")
+        return True
+    return False
+
+
 class DREAM3DVG_OT_install_dependencies(bpy.types.Operator):
     """Install torch, trimesh, scipy, plyfile, fpsample (and the text-mode packages) into
     this extension's own folder with pip"""
@@ -206,13 +219,7 @@ class DREAM3DVG_OT_install_dependencies(bpy.types.Operator):
     bl_options = {"REGISTER", "INTERNAL"}
 
     def execute(self, context):
-        if not bpy.app.online_access:
-            self.report({"ERROR"}, "Online access is disabled (Preferences > System > Network > "
-                                   "Allow Online Access): enable it to install, or install the "
-                                   "packages yourself")
-            return {"CANCELLED"}
-        if TASK.running:
-            self.report({"WARNING"}, f"{TASK.title} is still running")
+        if refuse_network_task(self, "install, or install the packages yourself"):
             return {"CANCELLED"}
         package = _root_package()
         target = site_packages(package, create=True)

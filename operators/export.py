@@ -136,11 +136,3 @@ class DREAM3DVG_OT_export_svg(bpy.types.Operator, ExportHelper):
 
 
 CLASSES = (DREAM3DVG_OT_export_svg,)
-
-
-def register() -> None:
-    pass
-
-
-def unregister() -> None:
-    pass

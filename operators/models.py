@@ -64,14 +64,9 @@ class DREAM3DVG_OT_download_weights(bpy.types.Operator):
     bl_options = {"REGISTER", "INTERNAL"}
 
     def execute(self, context):
-        if not bpy.app.online_access:
-            self.report({"ERROR"}, "Online access is disabled (Preferences > System > Network > "
-                                   "Allow Online Access): enable it to download")
+        if dependencies.refuse_network_task(self, "download"):
             return {"CANCELLED"}
         task = dependencies.TASK
-        if task.running:
-            self.report({"WARNING"}, f"{task.title} is still running")
-            return {"CANCELLED"}
         addon = context.preferences.addons.get(__package__.rsplit(".", 1)[0])
         # Plain values: the worker thread must not read Blender data.
         prefs = SimpleNamespace(**{k: getattr(addon.preferences, k) if addon else ""

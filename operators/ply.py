@@ -100,11 +100,3 @@ class DREAM3DVG_OT_export_ply(bpy.types.Operator, ExportHelper):
 
 
 CLASSES = (DREAM3DVG_OT_import_ply, DREAM3DVG_OT_export_ply)
-
-
-def register() -> None:
-    pass
-
-
-def unregister() -> None:
-    pass

@@ -220,24 +220,18 @@ def test_training_opacity_gradient_reaches_the_field(views):
 # -- the depth rules against ray casting -------------------------------------------------------
 
 @pytest.mark.parametrize("float_max", [0.0, 0.04])
-def test_default_rule_matches_ray_casting_on_a_sphere(sphere_mesh, views, float_max):
-    art = arc_strokes(120, np.random.default_rng(10), float_max=float_max)
-    depth = mesh_depth(sphere_mesh)
-    s, c = agreement(art, sphere_mesh, views, depth)
-    s_paper, c_paper = agreement(art, sphere_mesh, views, depth, rule="antipodal")
-    report(f"sphere mesh-depth float<={float_max}", default_sample=s, default_curve=c,
-           antipodal_sample=s_paper, antipodal_curve=c_paper)
-    assert s >= 0.95 and c >= 0.90
-    assert s > s_paper
-
-
-@pytest.mark.parametrize("float_max", [0.0, 0.04])
-def test_default_rule_matches_ray_casting_on_suzanne(suzanne_mesh, views, float_max):
-    art = surface_strokes(suzanne_mesh, 120, np.random.default_rng(11), float_max=float_max)
-    depth = mesh_depth(suzanne_mesh)
-    s, c = agreement(art, suzanne_mesh, views, depth)
-    s_paper, c_paper = agreement(art, suzanne_mesh, views, depth, rule="antipodal")
-    report(f"suzanne mesh-depth float<={float_max}", default_sample=s, default_curve=c,
+@pytest.mark.parametrize("scene", ["sphere", "suzanne"])
+def test_default_rule_matches_ray_casting_with_mesh_depth(request, views, scene, float_max):
+    """Arcs on the sphere, surface walks on Suzanne; floating up to ``float_max``."""
+    mesh = request.getfixturevalue(f"{scene}_mesh")
+    if scene == "sphere":
+        art = arc_strokes(120, np.random.default_rng(10), float_max=float_max)
+    else:
+        art = surface_strokes(mesh, 120, np.random.default_rng(11), float_max=float_max)
+    depth = mesh_depth(mesh)
+    s, c = agreement(art, mesh, views, depth)
+    s_paper, c_paper = agreement(art, mesh, views, depth, rule="antipodal")
+    report(f"{scene} mesh-depth float<={float_max}", default_sample=s, default_curve=c,
            antipodal_sample=s_paper, antipodal_curve=c_paper)
     assert s >= 0.95 and c >= 0.90
     assert s > s_paper
