@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import zipfile
+import zlib
 from dataclasses import dataclass, field as dc_field
 from pathlib import Path
 
@@ -299,13 +300,20 @@ def _split_arrays(prefix: str, d: dict, arrays: dict) -> dict:
     return {"values": rest, "arrays": keys, "none": nones}
 
 
+def _checked_transform(transform) -> np.ndarray:
+    """The (4, 4) float64 normalised -> world map; ValueError unless it is finite and 4x4."""
+    transform = np.asarray(transform, dtype=np.float64)
+    if transform.shape != (4, 4) or not np.all(np.isfinite(transform)):
+        raise ValueError(f"artifact transform must be a finite 4x4 matrix, got shape {transform.shape}"
+                         + ("" if transform.shape != (4, 4) else " with NaN or Inf"))
+    return transform
+
+
 def save_artifact(path, artifact: Artifact) -> Path:
     """Write ``artifact`` to ``path`` (npz; written to a temporary file, then renamed)."""
     if not isinstance(artifact, Artifact):
         raise TypeError(f"save_artifact needs an Artifact, got {type(artifact).__name__}")
-    transform = np.asarray(artifact.transform, dtype=np.float64)
-    if transform.shape != (4, 4) or not np.all(np.isfinite(transform)):
-        raise ValueError(f"artifact transform must be a finite 4x4 matrix, got shape {transform.shape}")
+    transform = _checked_transform(artifact.transform)
     art = artifact.art.to_numpy()
     arrays = {"art/points": art["points"], "art/colors": art["colors"], "transform": transform}
     meta = {"format": _FORMAT, "version": ARTIFACT_VERSION,
@@ -350,7 +358,7 @@ def load_artifact(path) -> Artifact:
     try:
         with np.load(path, allow_pickle=False) as npz:
             arrays = {name: npz[name] for name in npz.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+    except (zipfile.BadZipFile, zlib.error, NotImplementedError, OSError, ValueError, EOFError, KeyError) as exc:
         raise ArtifactError(f"{path} is not a readable artifact (damaged, truncated or another "
                             f"file type): {exc}") from None
     if _META not in arrays:
@@ -372,9 +380,12 @@ def load_artifact(path) -> Artifact:
             field = {"config": meta["field"]["config"], "state": _join_arrays("field", meta["field"]["state"], arrays)}
         gaussians = _join_arrays("gaussians", meta["gaussians"], arrays) if meta["gaussians"] is not None else None
         return Artifact(art=art, field=field, gaussians=gaussians, config=meta["config"],
-                        step=int(meta["step"]), history=meta["history"], transform=arrays["transform"],
+                        step=int(meta["step"]), history=meta["history"],
+                        transform=_checked_transform(arrays["transform"]),
                         extra=_join_arrays("extra", meta["extra"], arrays))
     except KeyError as exc:
         raise ArtifactError(f"{path}: artifact is missing {exc}") from None
     except ValueError as exc:
         raise ArtifactError(f"{path}: artifact content is invalid: {exc}") from None
+    except (TypeError, AttributeError) as exc:  # metadata of another shape than save_artifact writes
+        raise ArtifactError(f"{path}: artifact metadata has the wrong structure: {exc}") from None

@@ -6,13 +6,14 @@ path's last segment ends at its first point.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 __all__ = ["VectorArt", "bezier", "sub_path", "STYLES", "voxel_downsample", "remove_outliers",
-           "farthest_point_seeds", "init_from_points", "random_init"]
+           "farthest_point_seeds", "init_from_points", "random_init", "stroke_width_problem"]
 
 STYLES = {"sketch": (False, 1), "icon": (True, 4)}  # style -> (closed, segments per path)
 
@@ -58,6 +59,18 @@ def sub_path(points: np.ndarray, u0: float, u1: float) -> np.ndarray:
     return np.array(out)
 
 
+def stroke_width_problem(style: str, width) -> str | None:
+    """Why ``width`` (px) cannot be the stroke width of ``style`` art, or None. A sketch needs
+    a positive width; an icon is a fill without a stroke, so 0 (fill only) is fine there."""
+    try:
+        width = float(width)
+    except (TypeError, ValueError):
+        return f"stroke width must be a number, got {width!r}"
+    if STYLES[style][0]:
+        return None if 0.0 <= width < math.inf else f"an icon's stroke width must be >= 0 (0: fill only), got {width}"
+    return None if 0.0 < width < math.inf else f"a sketch's stroke width must be positive, got {width}"
+
+
 @dataclass
 class VectorArt:
     """Control points, style, per-path RGBA colours and the stroke width in pixels.
@@ -95,8 +108,9 @@ class VectorArt:
             self.colors = torch.as_tensor(np.asarray(self.colors), dtype=p.dtype, device=p.device)
         if tuple(self.colors.shape) != (p.shape[0], 4):
             raise ValueError(f"colors must be (n_paths, 4) RGBA, got {tuple(self.colors.shape)}")
-        if not (self.stroke_width > 0 and np.isfinite(self.stroke_width)):
-            raise ValueError(f"stroke width must be positive, got {self.stroke_width}")
+        problem = stroke_width_problem(self.style, self.stroke_width)
+        if problem:
+            raise ValueError(problem)
 
     # -- shape --------------------------------------------------------------------------
     @property

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from .camera import Camera, project_many
-from .paths import VectorArt, bezier
+from .paths import VectorArt, bezier, stroke_width_problem
 
 __all__ = ["render", "render_batch", "path_depths", "sample_polylines",
            "NEAR_CLIP", "CHORD_TOL_PX", "TILE"]
@@ -94,8 +94,9 @@ def _check_art(art: VectorArt, cameras) -> None:
         raise ValueError("control points contain NaN or Inf")
     if not bool(torch.isfinite(art.colors).all()):
         raise ValueError("colors contain NaN or Inf")
-    if not (art.stroke_width > 0 and math.isfinite(art.stroke_width)):
-        raise ValueError(f"stroke width must be positive, got {art.stroke_width}")
+    problem = stroke_width_problem(art.style, art.stroke_width)
+    if problem:
+        raise ValueError(problem)
 
 
 # -- sampling --------------------------------------------------------------------------------

@@ -17,6 +17,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import pickle
 import re
 import threading
 import time
@@ -29,8 +30,9 @@ import torch
 
 from .camera import CameraSampler, orbit_camera
 from .export import Artifact
+from .files import check_writable
 from .losses import LOSS_KINDS, build_loss, sunk_penalty
-from .paths import STYLES, VectorArt, farthest_point_seeds, init_from_points, voxel_downsample
+from .paths import STYLES, VectorArt, farthest_point_seeds, init_from_points, stroke_width_problem, voxel_downsample
 from .raster import render_batch
 from .visibility import ImportanceField, curve_visibility, training_opacity
 
@@ -41,6 +43,55 @@ CHECKPOINT_VERSION = 1
 INIT_KINDS = ("auto", "lines", "points")
 _CAMERA_FIELDS = {f.name for f in dataclasses.fields(CameraSampler)} - {"extra"}
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
+GUIDANCE_KINDS = ("mesh", "splat", "text")  # recorded with the result; the guidance object decides
+# Upper bounds keep one step within a laptop's memory (a 10000 px batch of 4 needs > 10 GB
+# before the first step); the seed bound is the range of Blender's Seed field.
+MAX_RESOLUTION, MAX_BATCH, MAX_PREVIEW, MAX_PATHS, MAX_SEED = 1024, 16, 512, 4096, 2 ** 31 - 1
+_INTEGER_RANGES = {"n_paths": (1, MAX_PATHS), "steps": (1, None), "batch": (1, MAX_BATCH),
+                   "resolution": (16, MAX_RESOLUTION), "seed": (0, MAX_SEED), "event_every": (1, None),
+                   "preview_size": (16, MAX_PREVIEW), "init_points": (1, 1_000_000),
+                   "checkpoint_every": (0, None), "max_recoveries": (0, None)}
+
+
+def _one_of(name: str, value, choices) -> None:
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
+
+
+def _integer(name: str, value, low: int, high: int | None) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low \
+            or (high is not None and value > high):
+        bound = f">= {low}" if high is None else f"in [{low}, {high}]"
+        raise ValueError(f"{name} must be an integer {bound}, got {value!r}")
+
+
+def _number(name: str, value, low: float, high: float, low_open: bool = False) -> None:
+    """A finite int or float in [low, high] ((low, high] with ``low_open``)."""
+    ok = (not isinstance(value, bool) and isinstance(value, (int, float, np.integer, np.floating))
+          and math.isfinite(value) and (value > low if low_open else value >= low) and value <= high)
+    if not ok:
+        bound = (f"> {low}" if low_open else f">= {low}") if high == math.inf else f"in [{low}, {high}]"
+        raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
+
+
+def _check_camera(camera) -> None:
+    """``camera`` overrides CameraSampler fields: pairs stay pairs, numbers numbers."""
+    if not isinstance(camera, dict):
+        raise ValueError(f"camera must be a dict of CameraSampler settings, got {camera!r}")
+    unknown = set(camera) - _CAMERA_FIELDS
+    if unknown:
+        raise ValueError(f"unknown camera settings {sorted(unknown, key=str)}; known: {sorted(_CAMERA_FIELDS)}")
+    default = CameraSampler()
+    for name, value in camera.items():
+        if name == "every":
+            _integer("camera every", value, 1, None)
+        elif isinstance(getattr(default, name), tuple):
+            if not isinstance(value, (tuple, list)) or len(value) != 2:
+                raise ValueError(f"camera {name} must be a pair (low, high), got {value!r}")
+            for bound in value:
+                _number(f"camera {name}", bound, -math.inf, math.inf)
+        else:
+            _number(f"camera {name}", value, -math.inf, math.inf)
 
 
 @dataclass
@@ -102,40 +153,32 @@ class GenerateConfig:
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad setting."""
-        if self.style not in STYLES:
-            raise ValueError(f"style must be one of {sorted(STYLES)}, got {self.style!r}")
-        if self.loss not in LOSS_KINDS:
-            raise ValueError(f"loss must be one of {LOSS_KINDS}, got {self.loss!r}")
+        _one_of("style", self.style, sorted(STYLES))
+        _one_of("loss", self.loss, LOSS_KINDS)
+        _one_of("guidance", self.guidance, GUIDANCE_KINDS)
+        _one_of("init", self.init, INIT_KINDS)
         if not isinstance(self.device, str) or not _DEVICE.match(self.device):
             raise ValueError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'mps', got {self.device!r}")
-        for name, low in (("n_paths", 1), ("steps", 1), ("batch", 1), ("resolution", 16),
-                          ("event_every", 1), ("preview_size", 16), ("init_points", 1),
-                          ("checkpoint_every", 0), ("max_recoveries", 0)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-        if not (isinstance(self.surface_weight, (int, float)) and 0.0 <= self.surface_weight < math.inf):
-            raise ValueError(f"surface_weight must be a finite number >= 0, got {self.surface_weight!r}")
-        if self.camera_every is not None and (not isinstance(self.camera_every, (int, np.integer))
-                                              or self.camera_every < 1):
-            raise ValueError(f"camera_every must be None or an integer >= 1, got {self.camera_every!r}")
-        if self.stroke_width is not None and not (isinstance(self.stroke_width, (int, float))
-                                                  and math.isfinite(self.stroke_width) and self.stroke_width > 0):
-            raise ValueError(f"stroke_width must be None or a positive number, got {self.stroke_width!r}")
-        if self.init not in INIT_KINDS:
-            raise ValueError(f"init must be one of {INIT_KINDS}, got {self.init!r}")
+        for name, (low, high) in _INTEGER_RANGES.items():
+            _integer(name, getattr(self, name), low, high)
+        if self.camera_every is not None:
+            _integer("camera_every", self.camera_every, 1, None)
         for name in ("lr_points", "lr_colors", "lr_field", "init_scale", "init_length"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"{name} must be a positive number, got {value!r}")
+            _number(name, getattr(self, name), 0.0, math.inf, low_open=True)
         for name, lo, hi in (("lr_decay", 1e-6, 1.0), ("tau_alpha", 0.0, 1.0), ("vote_fraction", 0.0, 1.0),
-                             ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf)):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and lo <= value <= hi):
-                raise ValueError(f"{name} must be in [{lo}, {hi}], got {value!r}")
-        unknown = set(self.camera) - _CAMERA_FIELDS
-        if unknown:
-            raise ValueError(f"unknown camera settings {sorted(unknown)}; known: {sorted(_CAMERA_FIELDS)}")
+                             ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf), ("surface_weight", 0.0, math.inf)):
+            _number(name, getattr(self, name), lo, hi)
+        if self.stroke_width is not None:
+            _number("stroke_width", self.stroke_width, 0.0, math.inf)
+            problem = stroke_width_problem(self.style, self.stroke_width)
+            if problem:
+                raise ValueError(f"stroke_width: {problem}")
+        for name in ("clip_model", "vgg_model", "checkpoint_path"):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), str):
+                raise ValueError(f"{name} must be None or a path, got {getattr(self, name)!r}")
+        if not isinstance(self.respawn, bool):
+            raise ValueError(f"respawn must be True or False, got {self.respawn!r}")
+        _check_camera(self.camera)
         if self.checkpoint_every and not self.checkpoint_path:
             raise ValueError("checkpoint_every needs a checkpoint_path")
 
@@ -144,13 +187,16 @@ class GenerateConfig:
 
     @staticmethod
     def from_dict(d: dict) -> "GenerateConfig":
+        """The config of a ``to_dict`` (or JSON) dict; ValueError names a bad or unknown setting."""
+        if not isinstance(d, dict):
+            raise ValueError(f"GenerateConfig settings must be a dict, got {type(d).__name__}")
         known = {f.name for f in dataclasses.fields(GenerateConfig)}
         unknown = set(d) - known
         if unknown:
-            raise ValueError(f"unknown GenerateConfig settings {sorted(unknown)}")
+            raise ValueError(f"unknown GenerateConfig settings {sorted(unknown, key=str)}")
         d = dict(d)
-        if "camera" in d:  # JSON turns the sampler's tuples into lists
-            d["camera"] = {k: tuple(v) if isinstance(v, list) else v for k, v in dict(d["camera"]).items()}
+        if isinstance(d.get("camera"), dict):  # JSON turns the sampler's tuples into lists
+            d["camera"] = {k: tuple(v) if isinstance(v, list) else v for k, v in d["camera"].items()}
         return GenerateConfig(**d)
 
     def stroke_px(self) -> float:
@@ -254,33 +300,79 @@ class _Run:
         tmp.replace(path)  # never leave a half-written checkpoint behind
 
     def load_checkpoint(self, path) -> None:
+        """Continue from a checkpoint of this config; ValueError names what is wrong with it."""
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"checkpoint {path} does not exist")
+        state = _read_checkpoint(path)
+        _check_checkpoint(state, path, self)
         try:
-            state = torch.load(path, map_location=self.device, weights_only=False)
-        except Exception as exc:  # torch raises several types for a truncated/corrupt file
-            raise ValueError(f"checkpoint {path} cannot be read: {exc}") from exc
-        if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
-            raise ValueError(f"{path} is not a dream3dvg checkpoint of version {CHECKPOINT_VERSION}")
-        saved = state["config"]
-        for key in ("style", "n_paths", "steps", "batch", "resolution", "seed", "loss"):
-            if saved.get(key) != getattr(self.cfg, key):
-                raise ValueError(f"checkpoint {path} was made with {key}={saved.get(key)!r}, "
-                                 f"this run has {key}={getattr(self.cfg, key)!r}")
-        self.restore(state)
-        self.step, self.lr_scale, self.recoveries = state["step"], state["lr_scale"], state["recoveries"]
+            self.restore(state)
+            self.camera_gen.set_state(state["camera_rng"])
+            torch.set_rng_state(state["torch_rng"])
+            for g, s in zip(self._loss_generators(), state["loss_rng"]):
+                g.set_state(s)
+            self.guidance.load_state_dict(state["guidance"])
+        except (RuntimeError, ValueError, KeyError, TypeError, IndexError) as exc:
+            raise ValueError(f"checkpoint {path} does not fit this run: {exc}") from None
+        self.step, self.lr_scale, self.recoveries = int(state["step"]), float(state["lr_scale"]), \
+            int(state["recoveries"])
         self.history, self.elapsed = list(state["history"]), float(state["elapsed"])
-        self.camera_gen.set_state(state["camera_rng"])
-        torch.set_rng_state(state["torch_rng"])
-        for g, s in zip(self._loss_generators(), state["loss_rng"]):
-            g.set_state(s)
-        self.guidance.load_state_dict(state["guidance"])
 
     def _loss_generators(self) -> list[torch.Generator]:
         """The generators of the losses' random augmentations, in module order."""
         return [m.generator for m in self.loss_fn.modules() if isinstance(getattr(m, "generator", None),
                                                                           torch.Generator)]
+
+
+def _read_checkpoint(path: Path) -> dict:
+    """The checkpoint's contents, read with torch's weights-only unpickler: a checkpoint holds
+    tensors and plain data only, so a file that asks for any other Python object (which is
+    how a crafted pickle runs code) is refused before anything of it runs."""
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path} does not exist")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        asked = re.search(r"GLOBAL (\S+)", str(exc))
+        raise ValueError(f"checkpoint {path} is refused: it asks for the Python object "
+                         f"{asked.group(1) if asked else '(unknown)'}, and a checkpoint holds only tensors "
+                         "and plain data (loading other objects could run code)") from None
+    except Exception as exc:  # torch raises several types for a truncated/corrupt file
+        raise ValueError(f"checkpoint {path} cannot be read: {exc}") from None
+    if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{path} is not a dream3dvg checkpoint of version {CHECKPOINT_VERSION}")
+    return state
+
+
+_CHECKPOINT_TYPES = {"config": dict, "points": torch.Tensor, "colors": torch.Tensor, "field": dict,
+                     "optimizer": dict, "history": list, "camera_rng": torch.Tensor,
+                     "torch_rng": torch.Tensor, "loss_rng": list, "guidance": dict}
+
+
+def _check_checkpoint(state: dict, path: Path, run: _Run) -> None:
+    """The checks ``load_artifact`` makes on an artifact, for a checkpoint of ``run``'s config:
+    every part there with its type, the same config, paths of the run's shape with finite
+    points (``VectorArt``'s checks), a step within the run, finite counters."""
+    for key, kind in _CHECKPOINT_TYPES.items():
+        if not isinstance(state.get(key), kind):
+            raise ValueError(f"checkpoint {path} has no valid {key!r} (wanted {kind.__name__}, "
+                             f"got {type(state.get(key)).__name__})")
+    cfg, saved = run.cfg, state["config"]
+    for key in ("style", "n_paths", "steps", "batch", "resolution", "seed", "loss"):
+        if saved.get(key) != getattr(cfg, key):
+            raise ValueError(f"checkpoint {path} was made with {key}={saved.get(key)!r}, "
+                             f"this run has {key}={getattr(cfg, key)!r}")
+    for key in ("points", "colors"):
+        if tuple(state[key].shape) != tuple(getattr(run, key).shape):
+            raise ValueError(f"checkpoint {path}: {key} have shape {tuple(state[key].shape)}, this run's "
+                             f"paths need {tuple(getattr(run, key).shape)}")
+    try:
+        VectorArt(state["points"], cfg.style, state["colors"], cfg.stroke_px())
+        _integer("step", state.get("step"), 0, cfg.steps)
+        _integer("recoveries", state.get("recoveries"), 0, None)
+        _number("lr_scale", state.get("lr_scale"), 0.0, 1.0, low_open=True)
+        _number("elapsed", state.get("elapsed"), 0.0, math.inf)
+    except ValueError as exc:
+        raise ValueError(f"checkpoint {path}: {exc}") from None
 
 
 def line_points(guidance, resolution: int) -> np.ndarray:
@@ -454,6 +546,8 @@ def generate(config: GenerateConfig, guidance, on_event: Callable[[Event], None]
     if guidance.style != config.style:
         raise ValueError(f"guidance style {guidance.style!r} differs from config style {config.style!r}")
     device = _device(config.device)
+    if config.checkpoint_every:
+        check_writable(config.checkpoint_path, "checkpoint")
     loss_fn = build_loss(config.loss, config.style, config.clip_model, config.vgg_model, seed=config.seed + 2)
     # Our own seeded global RNG for whatever draws from it; the caller's stays as it was.
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
@@ -462,6 +556,20 @@ def generate(config: GenerateConfig, guidance, on_event: Callable[[Event], None]
         if resume is not None:
             run.load_checkpoint(resume)
         return _train(run, on_event, cancel)
+
+
+def _losses(run: _Run, cameras, targets: torch.Tensor, p: float):
+    """``(total, parts)`` of one step, or None when a value on the way is non-finite: the
+    NaN guard treats non-finite opacities (which the rasteriser refuses) like a NaN loss."""
+    config, art = run.cfg, run.art()
+    opacity = training_opacity(art, cameras, run.field, tau_alpha=config.tau_alpha)
+    if not bool(torch.isfinite(opacity).all()):
+        return None
+    total, parts = run.loss_fn(render_batch(art, cameras, opacity=opacity), targets, p)
+    if config.surface_weight > 0:
+        parts = dict(parts, sunk=sunk_penalty(art.sample(32), cameras, run.guidance.depth))
+        total = total + config.surface_weight * parts["sunk"]
+    return (total, parts) if bool(torch.isfinite(total)) else None
 
 
 def _train(run: _Run, on_event, cancel) -> Artifact:
@@ -478,14 +586,10 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
         run.set_lr()
         cameras = sampler.sample(config.batch, step, run.camera_gen, config.resolution, config.resolution)
         targets = guidance.targets(cameras, p).to(device)
-        art = run.art()
-        opacity = training_opacity(art, cameras, run.field, tau_alpha=config.tau_alpha)
-        total, parts = run.loss_fn(render_batch(art, cameras, opacity=opacity), targets, p)
-        if config.surface_weight > 0:
-            parts = dict(parts, sunk=sunk_penalty(art.sample(32), cameras, guidance.depth))
-            total = total + config.surface_weight * parts["sunk"]
-        ok = bool(torch.isfinite(total))
+        losses = _losses(run, cameras, targets, p)
+        ok = losses is not None
         if ok:
+            total, parts = losses
             run.optimizer.zero_grad(set_to_none=True)
             total.backward()
             grads = [t.grad for g in run.optimizer.param_groups for t in g["params"] if t.grad is not None]
@@ -510,8 +614,9 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
                     f"{config.max_recoveries} restores of the last good state (learning rates x{run.lr_scale:.3g})")
         run.step += 1
         run.elapsed = time.perf_counter() - started
-        record = {"step": run.step, "total": float(total.detach()) if ok else None,
-                  **{k: float(v.detach()) if ok else None for k, v in parts.items()}, "elapsed_s": run.elapsed}
+        values = {"total": total, **parts} if ok else {"total": None}
+        record = {"step": run.step, **{k: None if v is None else float(v.detach()) for k, v in values.items()},
+                  "elapsed_s": run.elapsed}
         run.history.append(record)
         if config.checkpoint_every and run.step % config.checkpoint_every == 0:
             run.save_checkpoint(config.checkpoint_path)

@@ -307,3 +307,24 @@ def test_artifact_errors_name_the_problem(tmp_path):
     assert issubclass(ArtifactError, ValueError)
     with pytest.raises(ValueError, match="JSON"):
         save_artifact(tmp_path / "bad.npz", Artifact(art=make_artifact().art, config={"x": object()}))
+
+
+def test_an_artifact_whose_transform_holds_nan_is_refused(tmp_path):
+    """Issue 14 item 6: load_artifact checks the transform as save_artifact does."""
+    good = tmp_path / "good.npz"
+    save_artifact(good, make_artifact())
+    rewrite_meta(good, tmp_path / "nan.npz", lambda m, a: a["transform"].__setitem__((0, 3), np.nan))
+    with pytest.raises(ArtifactError, match="transform must be a finite 4x4 matrix"):
+        load_artifact(tmp_path / "nan.npz")
+    rewrite_meta(good, tmp_path / "list.npz", lambda m, a: m.update(art=[1, 2]))
+    with pytest.raises(ArtifactError, match="wrong structure"):
+        load_artifact(tmp_path / "list.npz")
+
+
+def test_a_fill_only_icon_exports_and_round_trips(tmp_path):
+    """Issue 14 item 14: an icon with stroke width 0 is a fill without a stroke."""
+    art = random_init(3, "icon", torch.Generator().manual_seed(1), stroke_width=0.0)
+    cam = orbit_camera(4.0, 20.0, 70.0, 0.6, 64, 64)
+    assert float(render(art, cam).min()) < 1.0 and "<path" in to_svg(art, cam)
+    save_artifact(tmp_path / "fill.npz", Artifact(art=art))
+    assert load_artifact(tmp_path / "fill.npz").art.stroke_width == 0.0

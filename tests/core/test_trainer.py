@@ -145,6 +145,14 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     (dict(lr_points=-1.0), "lr_points"), (dict(camera={"zoom": 2}), "unknown camera"),
     (dict(checkpoint_every=5), "checkpoint_path"), (dict(batch=1.5), "batch"),
     (dict(surface_weight=-1.0), "surface_weight"), (dict(surface_weight=math.inf), "surface_weight"),
+    # issue 14 items 1-4: zero / too large sizes, seeds torch cannot take, unknown guidance kinds
+    (dict(n_paths=-3), "n_paths"), (dict(resolution=10000), r"resolution .*\[16, 1024\]"),
+    (dict(preview_size=4096), r"preview_size .*\[16, 512\]"), (dict(batch=1000), r"batch .*\[1, 16\]"),
+    (dict(seed=2 ** 70), "seed"), (dict(seed=1.5), "seed"), (dict(seed=-1), "seed"),
+    (dict(guidance="nonsense"), "guidance must be one of"), (dict(style=["sketch"]), "style"),
+    (dict(camera={"every": 0}), "camera every"), (dict(camera={"radius_start": 5.0}), "camera radius_start"),
+    (dict(camera=[1, 2]), "camera must be a dict"), (dict(stroke_width=0.0), "sketch's stroke width"),
+    (dict(lr_points=float("nan")), "lr_points"), (dict(respawn="yes"), "respawn"),
 ])
 def test_config_rejects_bad_values(bad, message):
     with pytest.raises(ValueError, match=message):
@@ -159,6 +167,16 @@ def test_config_round_trips_through_json():
     assert GenerateConfig(steps=2000).sampler().every == 500  # the authors' 500 of 2000
     with pytest.raises(ValueError, match="unknown GenerateConfig"):
         GenerateConfig.from_dict({"n_path": 3})
+
+
+def test_config_from_a_non_dict_is_a_value_error():
+    with pytest.raises(ValueError, match="must be a dict"):
+        GenerateConfig.from_dict(["steps", 3])
+
+
+def test_a_fill_only_icon_config_is_accepted():
+    """Issue 14 item 14: a fill has no stroke, so an icon may have stroke width 0."""
+    assert GenerateConfig(style="icon", stroke_width=0.0).stroke_px() == 0.0
 
 
 def test_style_mismatch_and_missing_weights_fail_before_training(cube, monkeypatch, tmp_path):
@@ -284,3 +302,66 @@ def test_nan_guard_gives_up_with_a_clear_error(cube):
         return targets
     with pytest.raises(TrainingDiverged, match="non-finite"):
         generate(tiny(steps=10, max_recoveries=2), Wrapped(cube, always))
+
+
+def test_nan_guard_catches_non_finite_opacities(cube):
+    """Issue 14 item 5: a learning rate that throws the points far away makes the field's
+    opacities non-finite; the guard restores and finally raises TrainingDiverged."""
+    with pytest.raises(TrainingDiverged, match="non-finite"):
+        generate(tiny(lr_points=1e30), cube)
+
+
+# -- checkpoints a user may have been sent (issue 14 items 7, 8, 12) -----------------------------
+
+@pytest.fixture(scope="module")
+def checkpoint(cube, tmp_path_factory):
+    path = tmp_path_factory.mktemp("ckpt") / "good.pt"
+    generate(tiny(checkpoint_every=6, checkpoint_path=str(path)), cube)
+    return torch.load(path, weights_only=True)
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda s: s.pop("points"), "no valid 'points'"),
+    (lambda s: s.update(points=torch.zeros(6, 7, 3)), r"points have shape \(6, 7, 3\)"),
+    (lambda s: s.update(points=torch.full((6, 4, 3), float("nan"))), "NaN"),
+    (lambda s: s.update(step=1_000_000), r"step must be an integer in \[0, 6\]"),
+    (lambda s: s.update(lr_scale=float("inf")), "lr_scale"),
+    (lambda s: s.update(torch_rng=torch.zeros(3)), "does not fit this run"),
+    (lambda s: s.update(field={"bogus": torch.zeros(1)}), "does not fit this run"),
+    (lambda s: s.update(version=7), "not a dream3dvg checkpoint"),
+])
+def test_a_damaged_checkpoint_is_refused_with_its_problem(cube, checkpoint, tmp_path, change, message):
+    state = dict(checkpoint)
+    change(state)
+    torch.save(state, tmp_path / "bad.pt")
+    with pytest.raises(ValueError, match=message):
+        generate(tiny(), cube, resume=tmp_path / "bad.pt")
+
+
+class RunsCode:
+    """A pickled object that runs a command when unpickled (how a crafted checkpoint attacks)."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_a_crafted_checkpoint_is_refused_without_running_code(cube, checkpoint, tmp_path):
+    marker = tmp_path / "ran"
+    torch.save(dict(checkpoint, history=[RunsCode(marker)]), tmp_path / "evil.pt")
+    with pytest.raises(ValueError, match="refused: it asks for the Python object .*system"):
+        generate(tiny(), cube, resume=tmp_path / "evil.pt")
+    assert not marker.exists()
+
+
+def test_an_unwritable_checkpoint_path_fails_before_training(cube, tmp_path):
+    calls = []
+    guidance = Wrapped(cube, alter=lambda call, targets: calls.append(call) or targets)
+    with pytest.raises(ValueError, match="cannot write the checkpoint /proc/nowhere/c.pt"):
+        generate(tiny(checkpoint_every=2, checkpoint_path="/proc/nowhere/c.pt"), guidance)
+    with pytest.raises(ValueError, match="is a folder"):
+        generate(tiny(checkpoint_every=2, checkpoint_path=str(tmp_path)), guidance)
+    assert calls == []
