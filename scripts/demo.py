@@ -1,6 +1,6 @@
 """Sketch (or iconify) a mesh end to end without Blender's UI: `make demo`.
 
-    .venv/bin/python scripts/demo.py [--mesh FILE] [--style sketch|icon] [--steps N] [--out DIR]
+    .venv/bin/python scripts/demo.py [--mesh FILE [--up Y]] [--style sketch|icon] [--steps N] [--out DIR]
 
 Without ``--mesh`` it sketches Suzanne, made with Blender's own operator through the bpy
 module. Writes into ``--out`` (default ``out/demo/``): the artifact (``dream3dvg_demo.npz``),
@@ -8,6 +8,7 @@ one SVG per test view (``views/view_XX.svg``, strokes split where their visibili
 hidden parts faint), a contact sheet of the 16 test views (``contact_sheet.png``), the
 Gaussians of the mesh (``gaussians.ply``), the metrics against the untrained initialisation
 (``metrics.json``) and, when the Blender scene writers are importable, ``dream3dvg_demo.blend``.
+Bad input (a setting out of range, an unreadable mesh) prints the message alone and exits 2.
 """
 from __future__ import annotations
 
@@ -30,6 +31,7 @@ import trimesh  # noqa: E402
 from core.camera import test_views  # noqa: E402
 from core.export import save_artifact, to_svg  # noqa: E402
 from core.gaussians import from_mesh, save_ply  # noqa: E402
+from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.metrics import evaluate  # noqa: E402
 from core.paths import VectorArt  # noqa: E402
@@ -58,15 +60,19 @@ def suzanne() -> trimesh.Trimesh:
     return trimesh.Trimesh(verts, faces, process=True)
 
 
-def load_mesh(path: str | None) -> trimesh.Trimesh:
-    if path is None:
-        return suzanne()
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"mesh file {path} does not exist")
-    mesh = trimesh.load(path, force="mesh")
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise ValueError(f"{path} holds no triangle mesh")
-    return mesh
+def load_mesh(path: str | None, up: str = "Z") -> trimesh.Trimesh:
+    return suzanne() if path is None else load_mesh_file(path, up)
+
+
+def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
+    """The mesh, its guidance and the config of the command line; ValueError names bad input.
+    An unset ``--paths`` / ``--steps`` takes the style's default (0 is refused, not defaulted)."""
+    defaults = DEFAULTS[args.style]
+    config = GenerateConfig(style=args.style, event_every=5, batch=args.batch, resolution=args.resolution,
+                            seed=args.seed, n_paths=defaults["n_paths"] if args.paths is None else args.paths,
+                            steps=defaults["steps"] if args.steps is None else args.steps)
+    mesh = load_mesh(args.mesh, args.up)
+    return mesh, MeshGuidance(mesh, style=args.style), config
 
 
 def train(config: GenerateConfig, guidance, progress: bool = True):
@@ -170,6 +176,8 @@ def write_blend(path: Path, artifact, gaussians, mesh: trimesh.Trimesh) -> str |
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--mesh", help="mesh file (any format trimesh reads); default Suzanne")
+    parser.add_argument("--up", choices=UP_AXES, default="Z",
+                        help="the mesh file's up axis (OBJ from most tools: Y; Blender: Z)")
     parser.add_argument("--style", choices=("sketch", "icon"), default="sketch")
     parser.add_argument("--steps", type=int, help="optimisation steps")
     parser.add_argument("--paths", type=int, help="number of strokes / icon paths")
@@ -182,15 +190,13 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
 
+    started = time.perf_counter()
+    try:
+        mesh, guidance, config = read_inputs(args)
+    except ValueError as exc:  # input errors: the message alone; tracebacks stay for real bugs
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
     out = Path(args.out)
     (out / "views").mkdir(parents=True, exist_ok=True)
-    started = time.perf_counter()
-    mesh = load_mesh(args.mesh)
-    guidance = MeshGuidance(mesh, style=args.style)
-    defaults = DEFAULTS[args.style]
-    config = GenerateConfig(style=args.style, n_paths=args.paths or defaults["n_paths"],
-                            steps=args.steps or defaults["steps"], batch=args.batch,
-                            resolution=args.resolution, seed=args.seed, event_every=5)
     artifact = train(config, guidance, progress=not args.quiet)
     train_s = time.perf_counter() - started
 

@@ -1,0 +1,58 @@
+"""Mesh files (any format trimesh reads) for the command-line tools, with the checks the
+scene layer makes on Blender meshes: triangles to draw, finite vertices, Blender's Z up."""
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+__all__ = ["load_mesh_file", "MeshFileError", "MeshFileWarning", "UP_AXES"]
+
+UP_AXES = ("Z", "Y")
+# Y up -> Z up as Blender's importers convert (forward -Z): (x, y, z) -> (x, -z, y).
+_Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+class MeshFileError(ValueError):
+    """A mesh file that cannot be drawn: missing, unreadable, no triangles."""
+
+
+class MeshFileWarning(UserWarning):
+    """A mesh file read with losses (vertices with NaN or Inf dropped)."""
+
+
+def load_mesh_file(path, up: str = "Z") -> trimesh.Trimesh:
+    """The triangle mesh of ``path`` in Blender's frame. ``up="Y"`` turns a Y-up file (what
+    most tools write to OBJ) to Z up. Vertices with NaN or Inf are dropped with the faces
+    that use them, and a ``MeshFileWarning`` says how many; ``MeshFileError`` otherwise."""
+    if up not in UP_AXES:
+        raise MeshFileError(f"up axis must be one of {list(UP_AXES)}, got {up!r}")
+    path = Path(path)
+    if not path.is_file():
+        raise MeshFileError(f"mesh file {path} does not exist")
+    try:  # unprocessed, so the non-finite vertices are still there to count
+        loaded = trimesh.load(str(path), force="mesh", process=False)
+    except Exception as exc:  # trimesh's loaders raise many types for a damaged file
+        raise MeshFileError(f"{path} is not a mesh file trimesh can read ({type(exc).__name__}: {exc})") from None
+    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+        raise MeshFileError(f"{path} holds no triangle mesh")
+    vertices, faces = np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64)
+    faces = faces[_finite_faces(path, vertices, faces)]
+    if len(faces) == 0:
+        raise MeshFileError(f"{path}: no face has only finite vertices")
+    vertices = np.where(np.isfinite(vertices), vertices, 0.0)  # unused now: processing drops them
+    if up == "Y":
+        vertices = vertices @ _Y_UP_TO_Z_UP.T
+    return trimesh.Trimesh(vertices, faces, process=True)
+
+
+def _finite_faces(path: Path, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) bools: the faces whose vertices are all finite; warns naming the count of the others."""
+    bad = ~np.isfinite(vertices).all(1)
+    keep = ~bad[faces].any(1)
+    if bad.any():
+        warnings.warn(f"{path}: {int(bad.sum())} of {len(vertices)} vertices are NaN or Inf; dropped them "
+                      f"and the {int((~keep).sum())} faces that use them", MeshFileWarning, stacklevel=3)
+    return keep

@@ -1,0 +1,69 @@
+"""Mesh files and the demo's command line refuse bad input with the message alone (issue 14
+items 1, 13, 16): the demo runs as a subprocess, as `make demo` does."""
+import contextlib
+import os
+import re
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from core.meshfile import MeshFileError, MeshFileWarning, load_mesh_file
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+TETRA = "v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 2\nf 1 3 2\nf 1 2 4\nf 2 3 4\nf 1 4 3\n"
+
+
+def write(path, text):
+    path.write_text(text)
+    return path
+
+
+def test_non_finite_vertices_are_dropped_with_a_warning_naming_how_many(tmp_path):
+    path = write(tmp_path / "nan.obj", TETRA + "v nan 0 0\nv 0 inf 0\nf 1 2 5\nf 2 3 6\n")
+    with pytest.warns(MeshFileWarning, match="2 of 6 vertices are NaN or Inf; dropped them and the 2 faces"):
+        mesh = load_mesh_file(path)
+    assert mesh.vertices.shape == (4, 3) and len(mesh.faces) == 4
+
+
+def test_a_y_up_file_is_turned_to_blender_z_up(tmp_path):
+    path = write(tmp_path / "tall.obj", TETRA)
+    z_up, y_up = load_mesh_file(path), load_mesh_file(path, up="Y")
+    assert np.ptp(z_up.vertices, axis=0).tolist() == [1.0, 1.0, 2.0]
+    assert np.ptp(y_up.vertices, axis=0).tolist() == [1.0, 2.0, 1.0]  # OBJ's -Z forward is Blender's +Y
+    assert y_up.is_volume and y_up.volume == pytest.approx(z_up.volume)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("hello", "holds no triangle mesh|not a mesh file"), ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", "not a mesh file"),
+    ("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "no face has only finite vertices"),
+])
+def test_unusable_mesh_files_are_a_mesh_file_error(tmp_path, text, message):
+    with pytest.warns(MeshFileWarning) if "nan" in text else contextlib.nullcontext():
+        with pytest.raises(MeshFileError, match=message):
+            load_mesh_file(write(tmp_path / "bad.obj", text))
+    with pytest.raises(MeshFileError, match="does not exist"):
+        load_mesh_file(tmp_path / "none.obj")
+    with pytest.raises(MeshFileError, match="up axis"):
+        load_mesh_file(tmp_path / "bad.obj", up="X")
+
+
+def demo(*args, tmp_path):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "demo.py"), "--quiet", "--no-blend",
+                           "--out", str(tmp_path / "out"), *args], capture_output=True, text=True, timeout=300,
+                          cwd=ROOT)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--paths", "0"], r"n_paths must be an integer in \[1, 4096\], got 0"),
+    (["--steps", "0"], r"steps must be an integer >= 1, got 0"),
+    (["--steps", "-5"], r"steps must be an integer >= 1, got -5"),
+    (["--resolution", "10000"], r"resolution must be an integer in \[16, 1024\], got 10000"),
+    (["--mesh", "missing.obj"], r"mesh file missing.obj does not exist"),
+])
+def test_demo_input_errors_print_the_message_alone_and_exit_2(tmp_path, args, message):
+    proc = demo(*args, tmp_path=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr and re.search(message, proc.stderr), proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
