@@ -21,10 +21,20 @@ cosine similarity of CLIP ViT-B/32 embeddings of each view and of the prompt + t
 suffix (METHOD.md section 5; we report the plain cosine), and ``alpips``, AlexNet LPIPS
 between adjacent views (LPIPS v0.1: torchvision's AlexNet + the linear heads ``alex.pth``).
 Missing weights leave the value None and say why under ``unavailable``.
+
+Legibility (``legibility``): how well the SVGs the product exports read as a line drawing of
+the mesh, on the visible pieces only (``data-visible="false"`` elements dropped, everything
+else counts, whichever group it is in), rendered with resvg (ink = coverage > 0.25):
+``contour_recall`` (share of contour pixels with ink within 3 px), ``precision`` (share of ink
+within 3 px of a feature pixel) and ``dash_share`` (share of pieces shorter than 4 px of arc
+length). Contour and feature pixels: ``contour_pixels``, ``feature_pixels``.
 """
 from __future__ import annotations
 
+import io
 import math
+import re
+import xml.etree.ElementTree as ET
 
 import numpy as np
 import torch
@@ -32,12 +42,17 @@ import torch.nn.functional as F
 from torch import nn
 
 from .camera import Camera, test_views
+from .guidance.base import fit_unit_sphere
+from .guidance.lines import crease_lines, mark_nearer
+from .guidance.raycast import Hits, caster_for, raycast
 from .paths import VectorArt
 from .visibility import ImportanceField, VisibilityEvaluator, VisibilityResult
 
 __all__ = [
     "ink_mask", "chamfer_px", "drawn_pieces", "visibility_agreement", "adjacent_pairs", "AlexLPIPS",
-    "load_alex_lpips", "ClipTextScore", "STYLE_SUFFIX", "evaluate",
+    "load_alex_lpips", "ClipTextScore", "STYLE_SUFFIX", "evaluate", "object_diameter",
+    "contour_pixels", "feature_pixels", "visible_ink", "piece_lengths", "visible_strokes",
+    "legibility",
 ]
 
 STYLE_SUFFIX = {"sketch": "minimal 2d line drawing, on a white background, black and white",
@@ -350,3 +365,165 @@ def _weighted_metrics(out: dict, batch, pairs, style, prompt, clip_model, lpips_
     i, j = (list(t) for t in zip(*pairs))
     with torch.no_grad():
         out["alpips"] = float(lpips(batch[i], batch[j]).mean())
+
+
+# -- legibility of the exported SVGs ------------------------------------------------------------
+
+_COMMAND = re.compile(r"([A-Za-z])([^A-Za-z]*)")
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+_ARITY = {"M": 2, "L": 2, "C": 6, "Z": 0}   # numbers per command (absolute, as core.export writes)
+_CHORDS = np.linspace(0.0, 1.0, 65)          # a cubic's length: 64 chords, well under 0.1 px off
+
+
+def object_diameter(mesh) -> float:
+    """Twice the largest distance of a used vertex from the bounding-box centre: the diameter
+    of the sphere the guidances fit the object into (2 in their normalised space)."""
+    return 2.0 * fit_unit_sphere(mesh.vertices[np.unique(mesh.faces)])[1]
+
+
+def contour_pixels(hits: Hits, diameter: float, jump_fraction: float = 0.02) -> np.ndarray:
+    """(H, W) bool: the mask boundary and depth jumps over ``jump_fraction * diameter``
+    between 4-neighbours, each drawn on the nearer pixel of its pair (a miss is farthest)."""
+    far = np.where(hits.mask, hits.depth, np.inf)
+    with np.errstate(invalid="ignore"):  # inf - inf between two misses: nan, no edge
+        horizontal, vertical = (np.abs(np.diff(far, axis=axis)) > jump_fraction * diameter
+                                for axis in (1, 0))
+    return mark_nearer(horizontal, vertical, hits.depth, hits.mask)
+
+
+def feature_pixels(hits: Hits, diameter: float, crease_deg: float = 40.0,
+                   jump_fraction: float = 0.02) -> np.ndarray:
+    """(H, W) bool: contour pixels plus creases (viewer-facing normals of neighbouring hits
+    more than ``crease_deg`` apart, on the nearer pixel). A crease across a depth jump marks
+    the same nearer pixel the jump does, so excluding such pairs changes nothing."""
+    return contour_pixels(hits, diameter, jump_fraction) | crease_lines(hits, crease_deg)
+
+
+def _visible_root(svg: str) -> ET.Element:
+    """The parsed SVG without the elements marked ``data-visible="false"``."""
+    root = ET.fromstring(svg)
+    for parent in root.iter():
+        for child in list(parent):
+            if child.get("data-visible") == "false":
+                parent.remove(child)
+    return root
+
+
+def _paths(root: ET.Element) -> list[ET.Element]:
+    return [el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "path"]
+
+
+def visible_ink(svg: str, threshold: float = 0.25) -> np.ndarray:
+    """(H, W) bool at the SVG's own size: coverage (resvg's alpha on a transparent canvas)
+    of the visible elements above ``threshold``."""
+    import resvg_py
+    from PIL import Image
+
+    text = ET.tostring(_visible_root(svg), encoding="unicode")  # prefixed names: still SVG
+    png = bytes(resvg_py.svg_to_bytes(svg_string=text, skip_system_fonts=True))
+    alpha = np.asarray(Image.open(io.BytesIO(png)).convert("RGBA"))[..., 3]
+    return alpha > 255.0 * threshold
+
+
+def _bezier_length(ctrl: np.ndarray) -> float:
+    """Arc length of a line (2 points) or cubic (4 points) ``(k, 2)``, by chords."""
+    n = len(ctrl) - 1
+    t = _CHORDS[:, None]
+    basis = np.hstack([math.comb(n, j) * t ** j * (1 - t) ** (n - j) for j in range(n + 1)])
+    return float(np.linalg.norm(np.diff(basis @ ctrl, axis=0), axis=1).sum())
+
+
+def _path_length(d: str) -> float:
+    """Arc length in px of SVG path data of absolute M, L, C and Z commands."""
+    length, pen, start = 0.0, None, None
+    for command, args in _COMMAND.findall(d):
+        if command not in _ARITY:
+            raise ValueError(f"path command {command!r}: only absolute M, L, C and Z are read")
+        nums = np.array(_NUMBER.findall(args), dtype=np.float64)
+        arity = _ARITY[command]
+        takes = len(nums) == 0 if arity == 0 else len(nums) > 0 and len(nums) % arity == 0
+        if not takes:
+            raise ValueError(f"path command {command} with {len(nums)} numbers in {d!r}")
+        if command == "M":
+            start = pen = nums[:2]
+            nums = nums[2:]  # further pairs are implicit line-tos
+        elif pen is None:
+            raise ValueError(f"path data must start with M: {d!r}")
+        if command == "Z":
+            length += float(np.linalg.norm(start - pen))
+            pen = start
+            continue
+        for ctrl in nums.reshape(-1, arity // 2, 2):
+            length += _bezier_length(np.vstack([pen, ctrl]))
+            pen = ctrl[-1]
+    return length
+
+
+def piece_lengths(svg: str) -> np.ndarray:
+    """Arc lengths (px) of the visible path elements (the pieces a viewer sees)."""
+    return np.array([_path_length(p.get("d", "")) for p in _paths(_visible_root(svg))])
+
+
+def visible_strokes(svg: str) -> int:
+    """How many strokes (``data-path`` values) have a visible piece."""
+    return len({p.get("data-path") for p in _paths(_visible_root(svg))} - {None})
+
+
+def _within(mask: np.ndarray, radius: float) -> np.ndarray:
+    """(H, W) bool: pixels at most ``radius`` px (Euclidean) from a pixel of ``mask``."""
+    from scipy.ndimage import distance_transform_edt
+
+    if not mask.any():
+        return np.zeros(mask.shape, dtype=bool)
+    return distance_transform_edt(~mask) <= radius
+
+
+def _share(part: int, whole: int) -> float | None:
+    return part / whole if whole else None
+
+
+def legibility(svgs, mesh, cameras, radius_px: float = 3.0, dash_px: float = 4.0,
+               ink_threshold: float = 0.25, crease_deg: float = 40.0,
+               jump_fraction: float = 0.02) -> dict:
+    """Legibility of one SVG per camera (the product's export of that view) against the exact
+    ray-cast line drawing of ``mesh`` (a ``trimesh.Trimesh`` or ``MeshCaster``, in the cameras'
+    space; its diameter is ``object_diameter``).
+
+    Per view (``views``): contour pixels and those with ink within ``radius_px``
+    (``contour_recall``), ink pixels and those within ``radius_px`` of a feature pixel
+    (``precision``), visible pieces and those shorter than ``dash_px`` (``dash_share``),
+    ``visible_strokes``. The top-level shares pool the counts over all views (None where
+    there is nothing to count); ``visible_strokes_per_view`` is the mean.
+    """
+    svgs, cameras = list(svgs), list(cameras)
+    if len(svgs) != len(cameras) or not cameras:
+        raise ValueError(f"legibility needs one SVG per camera, got {len(svgs)} and {len(cameras)}")
+    caster = caster_for(mesh)
+    diameter = object_diameter(caster.mesh)
+    views = []
+    for svg, camera in zip(svgs, cameras):
+        hits = raycast(caster, camera)
+        contour = contour_pixels(hits, diameter, jump_fraction)
+        feature = contour | crease_lines(hits, crease_deg)
+        ink = visible_ink(svg, ink_threshold)
+        if ink.shape != contour.shape:
+            raise ValueError(f"SVG of {ink.shape[::-1]} px for a camera of {contour.shape[::-1]} px")
+        lengths = piece_lengths(svg)
+        view = {"contour_pixels": int(contour.sum()),
+                "recalled": int((contour & _within(ink, radius_px)).sum()),
+                "ink_pixels": int(ink.sum()),
+                "precise": int((ink & _within(feature, radius_px)).sum()),
+                "pieces": len(lengths), "dashes": int((lengths < dash_px).sum()),
+                "visible_strokes": visible_strokes(svg)}
+        view.update(contour_recall=_share(view["recalled"], view["contour_pixels"]),
+                    precision=_share(view["precise"], view["ink_pixels"]),
+                    dash_share=_share(view["dashes"], view["pieces"]))
+        views.append(view)
+    total = {key: sum(v[key] for v in views)
+             for key in ("contour_pixels", "recalled", "ink_pixels", "precise", "pieces", "dashes")}
+    return {"contour_recall": _share(total["recalled"], total["contour_pixels"]),
+            "precision": _share(total["precise"], total["ink_pixels"]),
+            "dash_share": _share(total["dashes"], total["pieces"]),
+            "pieces": total["pieces"],
+            "visible_strokes_per_view": float(np.mean([v["visible_strokes"] for v in views])),
+            "diameter": diameter, "views": views}

@@ -112,6 +112,18 @@ def view_verdicts(art: VectorArt, field: ImportanceField, guidance, config: Gene
                              a=config.a, vote_fraction=config.vote_fraction) for cam in cameras]
 
 
+def view_svgs(artifact, guidance, config: GenerateConfig, cameras) -> list[str]:
+    """The SVG of each camera (all of one size) as the product exports it: strokes at the
+    view's size, split where the product's verdicts change, hidden pieces faint."""
+    sizes = {(cam.width, cam.height) for cam in cameras}
+    if len(sizes) != 1:
+        raise ValueError(f"view_svgs needs cameras of one size, got {sorted(sizes)}")
+    art = at_size(artifact.art, config, max(sizes.pop()))
+    field = ImportanceField.from_dict(artifact.field)
+    return [to_svg(art, cam, visible=vis.sample_visible, hidden_opacity=config.hidden_opacity)
+            for cam, vis in zip(cameras, view_verdicts(art, field, guidance, config, cameras))]
+
+
 def _label(cam) -> str:
     eye = cam.eye
     azimuth = math.degrees(math.atan2(eye[1], eye[0])) % 360
@@ -137,6 +149,14 @@ def contact_sheet(svgs: list[str], labels: list[str], columns: int = 4):
         draw.rectangle([x, y, x + w - 1, y + h - 1], outline=(200, 200, 200))
         draw.text((x + 4, y + h + 3), f"{i:02d}  {text}", fill=(60, 60, 60))
     return sheet
+
+
+def write_views(out: Path, svgs: list[str], cameras) -> None:
+    """``views/view_XX.svg`` per camera and their ``contact_sheet.png`` in ``out``."""
+    (out / "views").mkdir(parents=True, exist_ok=True)
+    for i, svg in enumerate(svgs):
+        (out / "views" / f"view_{i:02d}.svg").write_text(svg, encoding="utf-8")
+    contact_sheet(svgs, [_label(c) for c in cameras]).save(out / "contact_sheet.png")
 
 
 def write_blend(path: Path, artifact, gaussians, mesh: trimesh.Trimesh) -> str | None:
@@ -205,15 +225,9 @@ def main(argv=None) -> dict:
     save_artifact(out / "dream3dvg_demo.npz", artifact)
     save_ply(out / "gaussians.ply", gaussians)
 
-    field = ImportanceField.from_dict(artifact.field)
     cameras = test_views(VIEW_SIZE, VIEW_SIZE)
-    art = at_size(artifact.art, config, VIEW_SIZE)
-    svgs = []
-    for i, (cam, vis) in enumerate(zip(cameras, view_verdicts(art, field, guidance, config, cameras))):
-        svg = to_svg(art, cam, visible=vis.sample_visible, hidden_opacity=config.hidden_opacity)
-        (out / "views" / f"view_{i:02d}.svg").write_text(svg, encoding="utf-8")
-        svgs.append(svg)
-    contact_sheet(svgs, [_label(c) for c in cameras]).save(out / "contact_sheet.png")
+    svgs = view_svgs(artifact, guidance, config, cameras)
+    write_views(out, svgs, cameras)
 
     after, before = measure(artifact, guidance, config)
     blend_error = None if args.no_blend else write_blend(out / "dream3dvg_demo.blend", artifact, gaussians, mesh)

@@ -1,0 +1,169 @@
+"""Legibility benchmark of sketches: prints ONE JSON line per case.
+
+Each case is a sketch at the demo's defaults (``scripts.demo.DEFAULTS``: 64 paths, 600
+steps; ``GenerateConfig`` otherwise: 224 px, batch 4), its 16 test views exported at 256 px
+exactly as the demo writes them (``scripts.demo.view_svgs``), then measured
+(``core.metrics.legibility``: contour recall@3px, precision@3px, dash share; and
+``core.metrics.evaluate``'s visibility accuracy against ray casts), with the strokes used
+and the times. Cases:
+
+- ``suzanne``: Blender's monkey; ``spot``: ``../shared/meshes/spot.obj`` (CC0, Y up, turned
+  to Blender's Z up; skipped when absent); ``torus_knot``: a tube along a (2, 3) torus knot;
+  ``chair``: seat, back and four legs (overlapping boxes);
+- ``splat``: Gaussians of Suzanne (``core.gaussians.from_mesh``) each coloured black or white
+  at random (texture the sketch should not draw), guided by ``SplatGuidance`` and scored
+  against the mesh's lines (the mesh mapped into the splat guidance's normalised space).
+
+``--case NAME`` (repeatable) picks cases, ``--steps N`` overrides the steps, ``--quick`` runs
+a few steps (checks the benchmark runs), ``--out DIR`` keeps each case's SVGs and contact
+sheet in ``DIR/<case>/``. Targets are issue 10's, where it sets them.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import trimesh  # noqa: E402
+
+from core.camera import test_views  # noqa: E402
+from core.gaussians import SH_C0, Gaussians, from_mesh  # noqa: E402
+from core.guidance.mesh import MeshGuidance  # noqa: E402
+from core.guidance.splat import SplatGuidance  # noqa: E402
+from core.metrics import evaluate, legibility  # noqa: E402
+from core.trainer import GenerateConfig, generate  # noqa: E402
+from core.visibility import ImportanceField  # noqa: E402
+from scripts.demo import DEFAULTS, VIEW_SIZE, at_size, suzanne, view_svgs, write_views  # noqa: E402
+
+SPOT = ROOT.parent / "shared" / "meshes" / "spot.obj"
+QUICK_STEPS = 5
+TARGETS = {
+    "suzanne": dict(contour_recall=0.90, precision=0.90, dash_share=0.03, visibility_accuracy=0.97, train_s=360),
+    "spot": dict(contour_recall=0.85, precision=0.85, dash_share=0.03, visibility_accuracy=0.97, train_s=360),
+    "splat": dict(precision=0.85, dash_share=0.03, visibility_accuracy=0.95, train_s=480),
+}
+
+
+def spot() -> trimesh.Trimesh:
+    """Keenan Crane's Spot, turned from Y up to Z up (+90 degrees about X)."""
+    mesh = trimesh.load(SPOT, force="mesh")
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1.0, 0.0, 0.0]))
+    return mesh
+
+
+def torus_knot(p: int = 2, q: int = 3, tube: float = 0.35, n_along: int = 384, n_around: int = 16) -> trimesh.Trimesh:
+    """A tube of radius ``tube`` along the (p, q) torus knot on the torus of radii 2 and 1,
+    the torus's axis along Y."""
+    phi = np.linspace(0.0, 2 * np.pi, n_along, endpoint=False)
+    centre = np.stack([(2 + np.cos(q * phi)) * np.cos(p * phi), (2 + np.cos(q * phi)) * np.sin(p * phi),
+                       -np.sin(q * phi)], axis=1)
+    tangent = np.roll(centre, -1, axis=0) - np.roll(centre, 1, axis=0)
+    # Frames from the position (never along the tangent on this knot): periodic, no seam.
+    binormal = np.cross(tangent, centre)
+    binormal /= np.linalg.norm(binormal, axis=1, keepdims=True)
+    normal = np.cross(binormal, tangent / np.linalg.norm(tangent, axis=1, keepdims=True))
+    theta = np.linspace(0.0, 2 * np.pi, n_around, endpoint=False)
+    ring = np.cos(theta)[None, :, None] * normal[:, None] + np.sin(theta)[None, :, None] * binormal[:, None]
+    vertices = (centre[:, None] + tube * ring).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n_along), np.arange(n_around), indexing="ij")
+    a, b = i * n_around + j, ((i + 1) % n_along) * n_around + j
+    c, d = ((i + 1) % n_along) * n_around + (j + 1) % n_around, i * n_around + (j + 1) % n_around
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    mesh = trimesh.Trimesh(vertices, faces, process=True)
+    mesh.fix_normals()
+    # Its axis along Y: the ring of test views sees it face-on, edge-on and between.
+    return mesh.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1.0, 0.0, 0.0]))
+
+
+def chair() -> trimesh.Trimesh:
+    """A seat, a back (on +Y) and four legs: overlapping boxes, concatenated."""
+    boxes = [((1.0, 1.0, 0.1), (0.0, 0.0, 0.0)), ((1.0, 0.1, 1.0), (0.0, 0.45, 0.55))]
+    boxes += [((0.1, 0.1, 0.9), (x, y, -0.5)) for x in (-0.45, 0.45) for y in (-0.45, 0.45)]
+    return trimesh.util.concatenate([
+        trimesh.creation.box(extents=size, transform=trimesh.transformations.translation_matrix(at))
+        for size, at in boxes])
+
+
+def textured_splat(mesh: trimesh.Trimesh, seed: int = 0) -> Gaussians:
+    """Gaussians of ``mesh``, each black or white at random: texture edges everywhere."""
+    generator = torch.Generator().manual_seed(seed)
+    gaussians = from_mesh(mesh, generator=generator)
+    rgb = torch.randint(0, 2, (gaussians.n, 1), generator=generator).expand(-1, 3).to(gaussians.sh_dc)
+    return Gaussians(**{**gaussians.tensors(), "sh_dc": (rgb - 0.5) / SH_C0})
+
+
+CASES = {"suzanne": suzanne, "spot": spot, "torus_knot": torus_knot, "chair": chair, "splat": suzanne}
+
+
+def guidance_for(name: str, mesh: trimesh.Trimesh):
+    if name == "splat":
+        return SplatGuidance(textured_splat(mesh), style="sketch")
+    return MeshGuidance(mesh, style="sketch")
+
+
+def run_case(name: str, steps: int, out: Path | None) -> dict:
+    started = time.perf_counter()
+    mesh = CASES[name]()
+    guidance = guidance_for(name, mesh)
+    # The lines are the mesh's, in the space the guidance (and so the art) lives in.
+    scored = mesh.copy()
+    scored.apply_transform(np.linalg.inv(guidance.transform))
+    config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"], steps=steps,
+                            event_every=steps + 1)
+    trained = time.perf_counter()
+    artifact = generate(config, guidance)
+    train_s = time.perf_counter() - trained
+    cameras = test_views(VIEW_SIZE, VIEW_SIZE)
+    svgs = view_svgs(artifact, guidance, config, cameras)
+    if out is not None:
+        write_views(out / name, svgs, cameras)
+    legible = legibility(svgs, scored, cameras)
+    rays = evaluate(at_size(artifact.art, config, VIEW_SIZE), scored, field=ImportanceField.from_dict(artifact.field),
+                    cameras=cameras, depth_fn=guidance.depth, tau_alpha=config.tau_alpha, a=config.a,
+                    vote_fraction=config.vote_fraction)
+    return {"contour_recall": legible["contour_recall"], "precision": legible["precision"],
+            "dash_share": legible["dash_share"], "visibility_accuracy": rays["mean"]["visibility_accuracy"],
+            "paths": artifact.art.n_paths, "visible_strokes_per_view": legible["visible_strokes_per_view"],
+            "visible_pieces": legible["pieces"], "steps": steps, "train_s": train_s,
+            "total_s": time.perf_counter() - started}
+
+
+def _rounded(values: dict) -> dict:
+    return {k: round(v, 4) if isinstance(v, float) else v for k, v in values.items()}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--case", action="append", choices=list(CASES), help="a case (repeatable; default all)")
+    parser.add_argument("--steps", type=int, help=f"optimisation steps ({DEFAULTS['sketch']['steps']})")
+    parser.add_argument("--quick", action="store_true", help=f"{QUICK_STEPS} steps (checks the benchmark runs)")
+    parser.add_argument("--out", type=Path, help="keep each case's SVGs and contact sheet in OUT/<case>/")
+    args = parser.parse_args()
+    if args.steps is not None and args.steps < 1:
+        parser.error("--steps must be at least 1")
+    torch.set_num_threads(2)
+    steps = args.steps or (QUICK_STEPS if args.quick else DEFAULTS["sketch"]["steps"])
+    for name in args.case or list(CASES):
+        line = {"bench": "quality", "case": name, "quick": args.quick, "threads": torch.get_num_threads()}
+        if name == "spot" and not SPOT.is_file():
+            line["skipped"] = f"{SPOT} not found"
+        else:
+            line.update(_rounded(run_case(name, steps, args.out)))
+        line["targets"] = TARGETS.get(name)
+        print(json.dumps(line), flush=True)
+
+
+if __name__ == "__main__":
+    main()
+    from scripts.bpy_exit import leave
+
+    leave(0)
