@@ -56,6 +56,9 @@ def export_svg(context, obj, filepath: str, frame_start: int | None = None,
     only). Returns the files written."""
     from ..scene import driver
 
+    name = os.path.basename(filepath or "")
+    if not name or name.lower() == ".svg":  # "" or a folder would write a hidden ".svg"
+        raise ValueError(f"Export SVG needs a file name, got {filepath!r}")
     scene = context.scene
     if source == "VIEWPORT":
         area = next((a for a in context.screen.areas if a.type == "VIEW_3D"), None) if context.screen else None

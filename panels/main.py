@@ -152,8 +152,10 @@ class VIEW3D_PT_dream3dvg_visibility(_SubPanel, bpy.types.Panel):
     bl_options = {"DEFAULT_CLOSED"}
 
     def draw(self, context):
+        # No Depth Tolerance (vote_a): it acts only in the paper's antipodal rule, which
+        # neither training nor the driver uses; a setting that changes nothing misleads.
         draw_props(self.layout, context.scene.dream3dvg,
-                   ("tau_alpha", "vote_a", "hidden_opacity", "split_segments", "driver_enabled"))
+                   ("tau_alpha", "hidden_opacity", "split_segments", "driver_enabled"))
 
 
 def _result_of(context):

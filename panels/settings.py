@@ -45,9 +45,10 @@ class Dream3DVGSettings(bpy.types.PropertyGroup):
     tau_alpha: FloatProperty(name="Importance Threshold", description="tau_alpha: a curve whose "
                              "importance reaches this is visible without a depth vote",
                              default=0.75, min=0.0, max=1.0)
-    vote_a: FloatProperty(name="Depth Tolerance", description="a: the antipodal depth vote's "
-                          "tolerance as a fraction of the front-back depth gap", default=0.25, min=0.0,
-                          soft_max=1.0)
+    vote_a: FloatProperty(name="Depth Tolerance", description="a: the tolerance of the paper's "
+                          "antipodal depth vote (core.visibility rule='antipodal', for scripts) as a fraction "
+                          "of the front-back depth gap; the default rule does not use it", default=0.25,
+                          min=0.0, soft_max=1.0)
     hidden_opacity: FloatProperty(name="Hidden Opacity", description="Opacity of hidden strokes "
                                   "(0 culls them)", default=0.2, min=0.0, max=1.0, subtype="FACTOR")
     split_segments: BoolProperty(name="Split Per Segment", description="Split curves where their "

@@ -159,3 +159,12 @@ def test_bake_of_icons_keyframes_the_fill_faces(addon):
                for i in range(10)]
     np.testing.assert_allclose(opacity, np.where(want, 1.0, obj.dream3dvg.hidden_opacity), atol=1e-6)
     assert not want.all() and want.any()
+
+
+@pytest.mark.parametrize("name", ["", "folder/", ".svg"])
+def test_export_svg_without_a_file_name_is_refused(result, tmp_path, monkeypatch, name):
+    """Issue 14 item 9: an empty path wrote a hidden ./.svg."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(RuntimeError, match="needs a file name"):
+        bpy.ops.dream3dvg.export_svg(filepath=name, object_name="result")
+    assert list(tmp_path.rglob("*.svg")) == []

@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 import time
+from types import SimpleNamespace
 
 import bpy
 import mathutils
@@ -168,3 +169,52 @@ def test_headless_script_command_line(tmp_path):
     assert not (tmp_path / "x.blend").exists()
     if not bpy.app.binary_path:  # Blender itself exits 0 after a --python script returns
         assert proc.returncode == 2
+
+
+# -- the headless script refuses bad input and never loses a result (issue 14 items 10, 11, 13) --
+
+def _headless(args, capsys) -> tuple[int, dict]:
+    code = load_script("generate_headless").main(args)
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("{")]
+    assert len(lines) == 1, lines
+    return code, json.loads(lines[0])
+
+
+def test_headless_script_reports_a_truncated_blend_as_one_line(addon, tmp_path, capsys):
+    good = tmp_path / "good.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(good))
+    (tmp_path / "cut.blend").write_bytes(good.read_bytes()[:2000])
+    code, report = _headless(["--open", str(tmp_path / "cut.blend"), "--out", str(tmp_path / "x.blend")], capsys)
+    assert code == 2 and not report["ok"] and "cannot open" in report["error"] and "cut.blend" in report["error"]
+
+
+def test_headless_script_checks_the_output_before_generating(addon, tmp_path, capsys):
+    started = time.perf_counter()
+    code, report = _headless(["--steps", "50", "--out", "/proc/x.blend"], capsys)
+    assert code == 2 and "cannot write the .blend output /proc/x.blend" in report["error"]
+    assert time.perf_counter() - started < 10 and "Suzanne" not in bpy.data.objects
+
+
+def test_headless_script_keeps_the_result_when_the_save_fails(addon, tmp_path, capsys, monkeypatch):
+    from core.export import load_artifact
+
+    def refuse(**_kw):
+        raise RuntimeError("Error: cannot open file for writing")
+    monkeypatch.setattr(bpy.ops, "wm", SimpleNamespace(save_as_mainfile=refuse))
+    out = tmp_path / "result.blend"
+    code, report = _headless(["--paths", "3", "--steps", "2", "--resolution", "32", "--out", str(out)], capsys)
+    assert code == 1 and not report["ok"] and "cannot save" in report["error"]
+    assert report["kept"] == str(tmp_path / "result.npz") and str(tmp_path / "result.npz") in report["note"]
+    assert load_artifact(report["kept"]).art.n_paths == 3
+
+
+def test_headless_script_adds_a_y_up_mesh_file(addon, tmp_path, capsys):
+    obj_file = tmp_path / "tall.obj"
+    obj_file.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 2\nv nan 0 0\n"
+                        "f 1 3 2\nf 1 2 4\nf 2 3 4\nf 1 4 3\nf 1 2 5\n")
+    with pytest.warns(UserWarning, match="1 of 5 vertices are NaN or Inf"):
+        code, report = _headless(["--mesh", str(obj_file), "--up", "Y", "--paths", "2", "--steps", "1",
+                                  "--resolution", "32", "--out", str(tmp_path / "o.blend")], capsys)
+    assert code == 0 and report["ok"], report
+    extent = np.ptp(np.array([v.co[:] for v in bpy.data.objects["tall"].data.vertices]), axis=0)
+    np.testing.assert_allclose(extent, [1.0, 2.0, 1.0])

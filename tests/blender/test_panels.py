@@ -177,3 +177,13 @@ def test_result_subpanel_shows_for_a_result_and_its_fill(addon):
         panel.draw(ProxyPanel(layout), _context(active))
         assert layout.labels[0] == "icon result"
         assert {"driver_enabled", "hidden_opacity", "occluder"} <= set(layout.props)
+
+
+def test_visibility_defaults_show_only_settings_that_act(addon):
+    """Issue 14 item 15: Depth Tolerance (vote_a) acts only in the antipodal rule, which no
+    UI path uses, so the panel does not offer it."""
+    main = addon_module(addon, "panels.main")
+    layout = RecordingLayout()
+    main.VIEW3D_PT_dream3dvg_visibility.draw(ProxyPanel(layout), _context())
+    assert "vote_a" not in layout.props
+    assert {"tau_alpha", "hidden_opacity", "split_segments", "driver_enabled"} <= set(layout.props)
