@@ -46,7 +46,7 @@ from .guidance.base import fit_unit_sphere
 from .guidance.lines import crease_lines, mark_nearer
 from .guidance.raycast import Hits, caster_for, raycast
 from .paths import VectorArt
-from .visibility import ImportanceField, VisibilityEvaluator, VisibilityResult
+from .visibility import MIN_PIECE, ImportanceField, VisibilityEvaluator, VisibilityResult, split_by_verdict
 
 __all__ = [
     "ink_mask", "chamfer_px", "drawn_pieces", "visibility_agreement", "adjacent_pairs", "AlexLPIPS",
@@ -253,25 +253,9 @@ def _projected(out) -> torch.Tensor:
 # -- the whole evaluation ----------------------------------------------------------------------
 
 def drawn_pieces(art: VectorArt, result: VisibilityResult) -> VectorArt:
-    """The strokes a sketch shows in one view, as the Blender split and the SVG export draw
-    them: every curve cut where its samples' verdict changes (``result.intervals()``), the
-    visible pieces kept, one cubic per segment of a piece (colours and width carried
-    over). Icons are filled loops, drawn whole by their curve verdict."""
-    from .paths import sub_path
-
-    if art.closed:
-        return art.subset(torch.as_tensor(np.flatnonzero(result.visible)))
-    pts = art.points.detach().cpu().double().numpy()
-    cubics, owner = [], []
-    for i, pieces in enumerate(result.intervals()):
-        for u0, u1, shown in pieces:
-            if shown:
-                ctrl = sub_path(pts[i], u0, u1)
-                segments = [ctrl[3 * j:3 * j + 4] for j in range((len(ctrl) - 1) // 3)]
-                cubics += segments
-                owner += [i] * len(segments)
-    points = torch.as_tensor(np.array(cubics).reshape(-1, 4, 3), dtype=art.points.dtype)
-    return VectorArt(points, "sketch", art.colors.detach().cpu()[owner], art.stroke_width)
+    """The visible pieces of ``art`` in one view (``core.visibility.split_by_verdict``)."""
+    pieces, shown = split_by_verdict(art, result)
+    return pieces.subset(torch.as_tensor(np.flatnonzero(shown)))
 
 
 def _mesh_depth_fn(mesh):
@@ -293,13 +277,16 @@ def _mean(values) -> float | None:
 def evaluate(art: VectorArt, mesh, field: ImportanceField | None = None, cameras=None,
              resolution: int = 256, depth_fn=None, occluder=None, rule: str = "default",
              tau_alpha: float = 0.75, a: float = 0.25, vote_fraction: float = 0.75, k: int = 32,
-             prompt: str | None = None, clip_model=None, lpips_weights=(None, None)) -> dict:
+             prompt: str | None = None, clip_model=None, lpips_weights=(None, None),
+             min_piece: float = MIN_PIECE) -> dict:
     """Metrics of ``art`` (normalised object space of ``mesh``) over the test views.
 
     ``cameras`` default to the 16 test views at ``resolution``; the verdicts come from
     ``depth_fn`` or ``occluder`` when given, else from the mesh's exact depth with ``rule``.
     ``prompt`` enables CLIP^text (with ``clip_model``, a name or folder for
     ``core.weights``); ``lpips_weights`` = (alexnet, heads) names or paths for ALPIPS.
+    ``min_piece``: the verdicts' run merging (``core.visibility.MIN_PIECE``, as the product
+    draws them; 0 scores the depth rule's own verdicts).
     Returns a json-able dict: ``views`` (per view), ``mean`` (over views), ``adjacent``
     (consistency over neighbouring views), ``clip_text``, ``alpips`` and ``unavailable``.
     """
@@ -313,7 +300,8 @@ def evaluate(art: VectorArt, mesh, field: ImportanceField | None = None, cameras
     caster = caster_for(mesh)
     if depth_fn is None and occluder is None:
         depth_fn = _mesh_depth_fn(caster)
-    evaluator = VisibilityEvaluator(art, field, depth_fn, occluder, tau_alpha, a, vote_fraction, k, rule)
+    evaluator = VisibilityEvaluator(art, field, depth_fn, occluder, tau_alpha, a, vote_fraction, k, rule,
+                                    min_piece=min_piece)
     art_eval = art.detach()
     views, drawings, references, verdicts, truths, images = [], [], [], [], [], []
     for cam in cameras:

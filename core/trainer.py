@@ -34,7 +34,8 @@ from .files import check_writable
 from .losses import LOSS_KINDS, build_loss, sunk_penalty
 from .paths import STYLES, VectorArt, farthest_point_seeds, init_from_points, stroke_width_problem, voxel_downsample
 from .raster import render_batch
-from .visibility import ImportanceField, curve_visibility, training_opacity
+from .surface_lift import BAND, LIFT, SurfaceSample, lift_off_surface
+from .visibility import ImportanceField, curve_visibility, split_by_verdict, training_opacity
 
 __all__ = ["GenerateConfig", "Event", "TrainingDiverged", "generate", "initial_art", "line_points",
            "strokes_along_lines", "CHECKPOINT_VERSION", "INIT_KINDS"]
@@ -147,6 +148,7 @@ class GenerateConfig:
     checkpoint_path: str | None = None
     max_recoveries: int = 3
     surface_weight: float = 10.0  # losses.sunk_penalty: keeps strokes on the visible side
+    surface_lift: float = LIFT    # core.surface_lift: final strokes just off the surface (0: off)
 
     def __post_init__(self):
         self.validate()
@@ -166,7 +168,8 @@ class GenerateConfig:
         for name in ("lr_points", "lr_colors", "lr_field", "init_scale", "init_length"):
             _number(name, getattr(self, name), 0.0, math.inf, low_open=True)
         for name, lo, hi in (("lr_decay", 1e-6, 1.0), ("tau_alpha", 0.0, 1.0), ("vote_fraction", 0.0, 1.0),
-                             ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf), ("surface_weight", 0.0, math.inf)):
+                             ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf), ("surface_weight", 0.0, math.inf),
+                             ("surface_lift", 0.0, BAND)):
             _number(name, getattr(self, name), lo, hi)
         if self.stroke_width is not None:
             _number("stroke_width", self.stroke_width, 0.0, math.inf)
@@ -260,6 +263,19 @@ class _Run:
         self.recoveries = 0
         self.history: list[dict] = []
         self.elapsed = 0.0
+        self._surface = None  # SurfaceSample of the guidance's mesh, built on first use
+
+    def output_art(self) -> VectorArt:
+        """The art handed out (events, artifact) on the CPU: sketch strokes lifted off the
+        guidance's surface when it has one (``core.surface_lift``: whole pieces instead of
+        dashes under exact ray casting). Training goes on from the unlifted points."""
+        art = self.art().detach().to("cpu")
+        mesh = getattr(self.guidance, "surface_mesh", None)  # duck-typed guidances have none
+        if self.cfg.style != "sketch" or self.cfg.surface_lift <= 0 or mesh is None:
+            return art
+        if self._surface is None:
+            self._surface = SurfaceSample(mesh, seed=self.cfg.seed)
+        return lift_off_surface(art, self._surface, lift=self.cfg.surface_lift)
 
     def art(self) -> VectorArt:
         return VectorArt(self.points, self.cfg.style, self.colors, self.cfg.stroke_px())
@@ -501,17 +517,17 @@ def _device(name: str) -> torch.device:
 
 
 def _preview(run: _Run, camera) -> np.ndarray:
-    """The fixed preview view with inference opacities (visible 1, hidden ``hidden_opacity``)."""
+    """The fixed preview view of the handed-out art as the SVG export draws it: visible pieces
+    opaque, hidden ones at ``hidden_opacity``."""
     cfg = run.cfg
     with torch.no_grad():
-        art = run.art().detach()
+        art = run.output_art().to(run.device)
         vis = curve_visibility(art, camera, field=run.field, depth_fn=run.guidance.depth,
                                tau_alpha=cfg.tau_alpha, a=cfg.a, vote_fraction=cfg.vote_fraction)
-        visible = torch.as_tensor(np.asarray(vis.visible), device=art.points.device)
-        opacity = torch.where(visible, torch.ones_like(visible, dtype=art.points.dtype),
-                              torch.full_like(visible, cfg.hidden_opacity, dtype=art.points.dtype))
-        img = render_batch(art, [camera], opacity=opacity[None])[0]
-    return (img.clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+        pieces, shown = split_by_verdict(art, vis)
+        opacity = torch.where(torch.as_tensor(shown), 1.0, cfg.hidden_opacity).to(pieces.points.dtype)
+        img = render_batch(pieces, [camera], opacity=opacity[None])[0]
+    return (img.clamp(0, 1).permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
 
 
 def _gaussians(guidance) -> dict | None:
@@ -520,7 +536,7 @@ def _gaussians(guidance) -> dict | None:
 
 
 def _artifact(run: _Run, cancelled: bool) -> Artifact:
-    art = run.art().detach().to("cpu")
+    art = run.output_art()
     transform = getattr(run.guidance, "transform", None)
     transform = np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)
     return Artifact(art=art, field=run.field.to_dict(),
@@ -623,6 +639,6 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
         if on_event is not None and (run.step % config.event_every == 0 or run.step == config.steps):
             eta = run.elapsed / run.step * (config.steps - run.step)
             losses = {k: v for k, v in record.items() if k not in ("step", "elapsed_s")}
-            on_event(Event(run.step, config.steps, losses, run.art().to_numpy(), _preview(run, preview_cam),
+            on_event(Event(run.step, config.steps, losses, run.output_art().to_numpy(), _preview(run, preview_cam),
                            run.elapsed, eta, _gaussians(guidance)))
     return _artifact(run, cancelled=False)

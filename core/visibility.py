@@ -41,7 +41,8 @@ from .surface_gaussians import (NEIGHBOURS, ROUND_RATIO, THINNESS, flattened_axe
 __all__ = [
     "positional_encoding", "ImportanceField", "VisibilityResult", "VisibilityEvaluator",
     "RayOccluder", "curve_visibility", "training_opacity", "sample_parameters", "RULES",
-    "DEFAULT_TOLERANCE", "is_soft",
+    "DEFAULT_TOLERANCE", "is_soft", "merge_short_runs", "screen_weights", "split_by_verdict",
+    "MIN_PIECE",
 ]
 
 RULES = ("default", "antipodal", "plain")
@@ -69,6 +70,13 @@ DEFAULT_TOLERANCE = {
              "override": math.inf},
 }
 PLAIN_TOLERANCE = 0.04  # the fixed tolerance of rule="plain" (2% of the object's diameter)
+# Shortest visible or hidden piece of a stroke, as a fraction of the image's larger side
+# (5.1 px at 256 px): shorter runs of one verdict read as dashes, not as occlusion, and are
+# merged into their neighbours (``merge_short_runs``). Relative, so a view keeps its look at
+# any resolution. Measured on the demo's Suzanne (strokes lifted off the surface): 0.01
+# leaves 5% of the visible pieces under 4 px, 0.02 none, at 0.983 of samples agreeing with
+# exact ray casting (0.993 unmerged), 0.03 costs 0.974.
+MIN_PIECE = 0.02
 
 
 # -- the importance field -----------------------------------------------------------------
@@ -427,7 +435,8 @@ class VisibilityResult:
     NaN for curves whose verdict it cannot change: every sample passes the test, or the test
     is authoritative), ``important (n,)``, ``sample_front (n, k)`` (the depth test), ``in_frame (n, k)`` (inside
     the image, in front of the camera), ``sample_visible (n, k)`` (front, or of an important
-    curve where the rule lets importance override the test), ``front_fraction (n,)`` (front
+    curve where the rule lets importance override the test; runs shorter on screen than the
+    evaluator's ``min_piece`` merged into their neighbours), ``front_fraction (n,)`` (front
     share of the in-frame samples) and ``visible (n,)`` (at least ``vote_fraction`` of the
     in-frame samples visible)."""
 
@@ -448,23 +457,8 @@ class VisibilityResult:
     def smoothed(self, min_run: int = 2) -> np.ndarray:
         """``sample_visible`` with runs shorter than ``min_run`` samples flipped to their
         neighbours' verdict (one-sample flickers are noise, not a visibility change)."""
-        out = self.sample_visible.copy()
-        if min_run <= 1:
-            return out
-        for row in out:
-            changed = True
-            while changed:
-                changed = False
-                runs = _runs(row, self.closed)
-                if len(runs) < 2:
-                    break
-                for start, length, value in sorted(runs, key=lambda r: r[1]):
-                    if length < min_run:
-                        idx = (start + np.arange(length)) % len(row)
-                        row[idx] = not value
-                        changed = True
-                        break
-        return out
+        return merge_short_runs(self.sample_visible, np.ones(self.sample_visible.shape), min_run,
+                                self.closed)
 
     def intervals(self, min_run: int = 1) -> list[list[tuple[float, float, bool]]]:
         """Per curve, ``(u0, u1, visible)`` pieces covering its parameter range [0, n_segments]
@@ -499,6 +493,71 @@ def _runs(row: np.ndarray, closed: bool) -> list[tuple[int, int, bool]]:
     return runs
 
 
+def merge_short_runs(verdicts: np.ndarray, weights: np.ndarray, min_length: float,
+                     closed: bool) -> np.ndarray:
+    """``verdicts (n, k)`` with every run of equal verdicts whose length (the sum of its
+    samples' ``weights``) is below ``min_length`` flipped to its neighbours' verdict,
+    shortest first, until each row's runs are all long enough or the row is one run.
+
+    Shortest first, so a flicker inside a long run is absorbed before it could tip the
+    balance between two runs of real length."""
+    out = np.array(verdicts, dtype=bool, copy=True)
+    if min_length <= 0:
+        return out
+    weights = np.asarray(weights, dtype=np.float64)
+    for row, w in zip(out, weights):
+        if row.all() or not row.any():
+            continue  # one run: the common case, nothing to merge
+        while True:
+            runs = _runs(row, closed)
+            if len(runs) < 2:
+                break
+            lengths = [w[(start + np.arange(count)) % len(row)].sum() for start, count, _ in runs]
+            shortest = int(np.argmin(lengths))
+            if lengths[shortest] >= min_length:
+                break
+            start, count, value = runs[shortest]
+            row[(start + np.arange(count)) % len(row)] = not value
+    return out
+
+
+def screen_weights(xy: np.ndarray, z: np.ndarray, closed: bool) -> np.ndarray:
+    """``(n, k)`` screen length (px) each sample stands for: half the distance to each
+    neighbour along its curve. Samples at or behind the near plane weigh infinitely, so
+    what the camera cannot draw is never merged into what it can."""
+    gaps = np.linalg.norm(np.diff(xy, axis=1), axis=-1)                    # (n, k-1)
+    if closed:
+        gaps = np.concatenate([gaps, np.linalg.norm(xy[:, :1] - xy[:, -1:], axis=-1)], axis=1)
+        w = 0.5 * (gaps + np.roll(gaps, 1, axis=1))
+    else:
+        pad = np.zeros((len(xy), 1))
+        w = 0.5 * (np.concatenate([pad, gaps], 1) + np.concatenate([gaps, pad], 1))
+    return np.where(z > NEAR, w, np.inf)
+
+
+def split_by_verdict(art: VectorArt, result: "VisibilityResult") -> tuple[VectorArt, np.ndarray]:
+    """The pieces a view draws, as the Blender split and the SVG export draw them: every open
+    curve cut where its samples' verdict changes (``result.intervals()``), one cubic per
+    segment of a piece, colours and width carried over; and ``(m,)`` bools, which pieces are
+    visible. Closed curves (fills) stay whole, with their curve verdict."""
+    from .paths import sub_path
+
+    if art.closed:
+        return art.detach().to("cpu"), np.asarray(result.visible, dtype=bool)
+    pts = art.points.detach().cpu().double().numpy()
+    cubics, owner, shown = [], [], []
+    for i, pieces in enumerate(result.intervals()):
+        for u0, u1, visible in pieces:
+            ctrl = sub_path(pts[i], u0, u1)
+            count = (len(ctrl) - 1) // 3
+            cubics += [ctrl[3 * j:3 * j + 4] for j in range(count)]
+            owner += [i] * count
+            shown += [visible] * count
+    points = torch.as_tensor(np.array(cubics).reshape(-1, 4, 3), dtype=art.points.dtype)
+    return (VectorArt(points, "sketch", art.colors.detach().cpu()[owner], art.stroke_width),
+            np.array(shown, dtype=bool))
+
+
 # -- evaluation -------------------------------------------------------------------------------
 
 class VisibilityEvaluator:
@@ -512,12 +571,17 @@ class VisibilityEvaluator:
     ``tolerance``: for ``rule="default"`` None (the preset of ``DEFAULT_TOLERANCE`` picked per
     view: "soft" when the alpha map has soft edges, else "exact"), a preset name or a dict
     with the preset's keys; for ``rule="plain"`` the fixed tolerance (normalised units).
+    ``min_piece``: the shortest run of one verdict along a curve, as a fraction of the
+    image's larger side (``MIN_PIECE``; 0 keeps every per-sample verdict): shorter runs take
+    their neighbours' verdict, so the driver, the SVG export, bake and the preview draw
+    whole pieces instead of dashes.
     """
 
     def __init__(self, art: VectorArt, field: ImportanceField | None = None, depth_fn=None,
                  occluder: RayOccluder | None = None, tau_alpha: float = 0.75, a: float = 0.25,
                  vote_fraction: float = 0.75, k: int = 32, rule: str = "default",
-                 tolerance: dict | str | float | None = None, center=(0.0, 0.0, 0.0)):
+                 tolerance: dict | str | float | None = None, center=(0.0, 0.0, 0.0),
+                 min_piece: float = MIN_PIECE):
         if rule not in RULES:
             raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
         if (depth_fn is None) == (occluder is None):
@@ -530,6 +594,9 @@ class VisibilityEvaluator:
             raise ValueError("the art has no paths")
         if k < 1:
             raise ValueError(f"k must be >= 1, got {k}")
+        if not (isinstance(min_piece, (int, float)) and 0.0 <= min_piece < 1.0):
+            raise ValueError(f"min_piece must be a fraction of the image side in [0, 1), got {min_piece!r}")
+        self.min_piece = float(min_piece)
         self.art_shape = (art.n_paths, art.n_segments, art.closed)
         self.field, self.depth_fn, self.occluder = field, depth_fn, occluder
         self.tau_alpha, self.a, self.vote_fraction, self.k, self.rule = tau_alpha, a, vote_fraction, k, rule
@@ -580,8 +647,10 @@ class VisibilityEvaluator:
         inside the image in front of the near plane (the ones the view can draw), and those
         an important curve may draw (all of them, except where the default rule's depth is
         authoritative: see ``DEFAULT_TOLERANCE["exact"]["override"]``)."""
+        return self._front(camera, *camera.project(self.samples))
+
+    def _front(self, camera: Camera, xy: np.ndarray, z: np.ndarray):
         pts = self.samples
-        xy, z = camera.project(pts)
         in_frame = (xy[:, 0] >= 0) & (xy[:, 0] < camera.width) & (xy[:, 1] >= 0) & \
             (xy[:, 1] < camera.height) & (z > NEAR)
         revivable = np.ones(len(pts), dtype=bool)
@@ -605,7 +674,8 @@ class VisibilityEvaluator:
 
     def __call__(self, camera: Camera) -> VisibilityResult:
         n, n_segments, closed = self.art_shape
-        front, in_frame, revivable = (v.reshape(n, self.k) for v in self.front(camera))
+        xy, z = camera.project(self.samples)
+        front, in_frame, revivable = (v.reshape(n, self.k) for v in self._front(camera, xy, z))
         # The vote counts the samples the view can draw; a curve wholly out of frame votes
         # with all its samples (so it is visible: nothing in the view occludes it).
         counted = np.where(in_frame.any(1, keepdims=True), in_frame, True)
@@ -615,6 +685,10 @@ class VisibilityEvaluator:
         important = (importance >= self.tau_alpha if self.field is not None  # NaN: False
                      else np.zeros(n, dtype=bool))
         sample_visible = front | (important[:, None] & revivable)
+        if self.min_piece > 0:
+            weights = screen_weights(xy.reshape(n, self.k, 2), z.reshape(n, self.k), closed)
+            sample_visible = merge_short_runs(sample_visible, weights,
+                                              self.min_piece * max(camera.width, camera.height), closed)
         fraction = (front & counted).sum(1) / counted.sum(1)
         drawn = (sample_visible & counted).sum(1) / counted.sum(1)
         return VisibilityResult(
@@ -627,7 +701,7 @@ def curve_visibility(art: VectorArt, camera: Camera, field: ImportanceField | No
                      depth_fn=None, tau_alpha: float = 0.75, a: float = 0.25,
                      vote_fraction: float = 0.75, k: int = 32, rule: str = "default",
                      occluder: RayOccluder | None = None, tolerance=None,
-                     center=(0.0, 0.0, 0.0)) -> VisibilityResult:
+                     center=(0.0, 0.0, 0.0), min_piece: float = MIN_PIECE) -> VisibilityResult:
     """Visibility of every curve of ``art`` from ``camera`` (see ``VisibilityEvaluator``).
 
     A curve is visible if at least ``vote_fraction`` of its ``k`` samples are visible: they
@@ -636,7 +710,7 @@ def curve_visibility(art: VectorArt, camera: Camera, field: ImportanceField | No
     threshold factor; ``center`` the object centre the antipodal camera is reflected through.
     """
     return VisibilityEvaluator(art, field, depth_fn, occluder, tau_alpha, a, vote_fraction, k,
-                               rule, tolerance, center)(camera)
+                               rule, tolerance, center, min_piece)(camera)
 
 
 def training_opacity(art: VectorArt, cameras: list[Camera], field: ImportanceField,

@@ -39,6 +39,12 @@ class Guidance(ABC):
         """The Gaussians this guidance renders or optimises, or None."""
         return None
 
+    @property
+    def surface_mesh(self):
+        """The object's surface as a ``trimesh.Trimesh`` in the guidance's space, when the
+        guidance knows it exactly (a mesh), else None."""
+        return None
+
     def state_dict(self) -> dict:
         """Optimised state for checkpoints (empty when the guidance is fixed)."""
         return {}

@@ -67,6 +67,10 @@ class MeshGuidance(BufferedGuidance):
         self._face_color = snap(colors, palette(colors, self.mesh.area_faces, palette_size))
 
     @property
+    def surface_mesh(self) -> trimesh.Trimesh:
+        return self.mesh
+
+    @property
     def caster(self) -> MeshCaster:
         """The embree scene of ``.mesh``: reuse it for ``raycast`` / ``point_visibility``."""
         return self._caster

@@ -224,7 +224,8 @@ def test_missing_weights_are_reported_not_downloaded(suzanne_mesh, no_weights):
 
 def test_visibility_accuracy_of_the_oracle_is_one(suzanne_mesh, no_weights):
     art = surface_strokes(suzanne_mesh, 20, np.random.default_rng(1), float_max=0.04)
-    out = evaluate(art, suzanne_mesh, cameras=make_test_views(128, 128)[::3], occluder=Oracle(suzanne_mesh))
+    out = evaluate(art, suzanne_mesh, cameras=make_test_views(128, 128)[::3], occluder=Oracle(suzanne_mesh),
+                   min_piece=0.0)
     assert out["mean"]["visibility_accuracy"] == 1.0
     assert out["mean"]["curve_accuracy"] == 1.0
     assert out["adjacent"]["flip_rate"] == out["adjacent"]["oracle_flip_rate"]

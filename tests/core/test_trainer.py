@@ -221,9 +221,30 @@ def test_cancel_returns_the_last_good_state(cube):
     assert isinstance(result.art, VectorArt) and result.art.n_paths == 6
     assert torch.isfinite(result.art.points).all()
     # a callable works too, and cancelling before the first step gives the initial paths
-    first = generate(tiny(), cube, cancel=lambda: True)
+    # (as handed out: lifted off the surface, unless that is off)
+    first = generate(tiny(surface_lift=0.0), cube, cancel=lambda: True)
     assert first.step == 0 and first.extra["cancelled"]
     np.testing.assert_array_equal(first.art.points.numpy(), first.extra["initial_points"])
+
+
+def test_handed_out_strokes_are_lifted_off_the_surface():
+    """Events and the artifact carry the same lifted strokes: every sample that lay within
+    the band of the sphere now lies at least about the lift above it (radius, closed form)."""
+    from core.surface_lift import LIFT
+
+    sphere = MeshGuidance(trimesh.creation.icosphere(subdivisions=4))
+    events = []
+    config = tiny(steps=3, event_every=3, init="lines", init_length=0.3)
+    lifted = generate(config, sphere, on_event=events.append)
+    flat = generate(tiny(steps=3, init="lines", init_length=0.3, surface_lift=0.0), sphere)
+    np.testing.assert_array_equal(events[-1].art["points"], lifted.art.points.numpy())
+    radius = lambda art: np.linalg.norm(art.sample(64).double().numpy(), axis=-1)
+    before, after = radius(flat.art), radius(lifted.art)
+    near = np.abs(before - 1.0) < 0.05
+    assert near.mean() > 0.5 and (before[near] < 1.0).any()   # strokes along chords, a bit inside
+    # An icosphere's faces lie up to 0.3% inside the unit sphere: the lift is from the faces.
+    assert after[near].min() > 1.0 + LIFT - 0.004
+    assert np.abs(after - before).max() < 0.05   # lifted, not moved elsewhere
 
 
 def test_gaussians_of_the_guidance_are_reported(cube):

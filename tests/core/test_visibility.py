@@ -4,6 +4,7 @@ the training opacity and the ray-cast fast path.
 The oracle is ``core.guidance.point_visibility`` (embree rays from the eye to each sample).
 Agreement figures of both rules are printed (run with -s) for the README.
 """
+import functools
 import json
 import math
 from contextlib import contextmanager
@@ -86,8 +87,9 @@ def gaussian_depth(mesh, n=10000):
 
 
 def agreement(art, mesh, views, depth_fn=None, occluder=None, rule="default"):
-    """Mean per-sample and per-curve agreement with the oracle over the views."""
-    ev = VisibilityEvaluator(art, depth_fn=depth_fn, occluder=occluder, rule=rule, k=K)
+    """Mean per-sample and per-curve agreement with the oracle over the views, of the depth
+    rule alone (no run merging: ``test_dash_free`` scores that)."""
+    ev = VisibilityEvaluator(art, depth_fn=depth_fn, occluder=occluder, rule=rule, k=K, min_piece=0.0)
     caster = caster_for(mesh)
     s, c = [], []
     for cam in views:
@@ -397,11 +399,12 @@ def test_intervals_cut_halfway_between_samples():
 
 def test_important_curves_stay_visible_and_others_vote(sphere_mesh, views):
     art = arc_strokes(30, np.random.default_rng(14), float_max=0.02)
+    unmerged = functools.partial(curve_visibility, min_piece=0.0)  # the rule's own verdicts
     field = ImportanceField(seed=0, init_importance=0.9)
     depth = mesh_depth(sphere_mesh)
     # The paper's semantics (importance overrides the depth test without bound).
     skip = dict(DEFAULT_TOLERANCE["exact"], override=math.inf)
-    with_field = curve_visibility(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75, tolerance=skip)
+    with_field = unmerged(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75, tolerance=skip)
     assert with_field.visible.all() and with_field.sample_visible.all()
     # The field runs only for curves with a hidden sample (it cannot change the others):
     # there it equals the field's mean over the curve's samples, elsewhere it is NaN.
@@ -411,21 +414,21 @@ def test_important_curves_stay_visible_and_others_vote(sphere_mesh, views):
     with torch.no_grad():
         full = field(art.sample(K).reshape(-1, 3), views[0].eye).reshape(art.n_paths, K).mean(1)
     assert np.allclose(with_field.importance[needed], full.numpy()[needed], rtol=1e-5)
-    no_field = curve_visibility(art, views[0], depth_fn=depth)
+    no_field = unmerged(art, views[0], depth_fn=depth)
     assert not no_field.important.any() and np.all(no_field.importance == 0)
     assert 0 < no_field.visible.sum() < art.n_paths
     assert np.array_equal(with_field.sample_front, no_field.sample_front)
     # With exact depth the default is authoritative: important curves show only what the
     # mesh does not hide, samples within the override distance behind it aside.
-    exact = curve_visibility(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75)
+    exact = unmerged(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75)
     assert np.isnan(exact.importance).all()  # nothing to revive: the field is not run
     assert np.array_equal(exact.sample_visible, no_field.sample_front)
     assert np.array_equal(exact.visible, no_field.visible)
     near = dict(DEFAULT_TOLERANCE["exact"], override=0.5)
-    partial = curve_visibility(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75, tolerance=near)
+    partial = unmerged(art, views[0], field=field, depth_fn=depth, tau_alpha=0.75, tolerance=near)
     assert (partial.sample_visible >= exact.sample_visible).all()
     assert exact.sample_visible.sum() < partial.sample_visible.sum() < partial.sample_visible.size
-    strict = curve_visibility(art, views[0], depth_fn=depth, vote_fraction=1.0)
+    strict = unmerged(art, views[0], depth_fn=depth, vote_fraction=1.0)
     assert np.array_equal(strict.visible, no_field.front_fraction >= 1.0)
 
 
