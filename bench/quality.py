@@ -101,19 +101,25 @@ def textured_splat(mesh: trimesh.Trimesh, seed: int = 0) -> Gaussians:
     return Gaussians(**{**gaussians.tensors(), "sh_dc": (rgb - 0.5) / SH_C0})
 
 
-CASES = {"suzanne": suzanne, "spot": spot, "torus_knot": torus_knot, "chair": chair, "splat": suzanne}
-
-
-def guidance_for(name: str, mesh: trimesh.Trimesh):
-    if name == "splat":
-        return SplatGuidance(textured_splat(mesh), style="sketch")
+def mesh_guidance(mesh: trimesh.Trimesh) -> MeshGuidance:
     return MeshGuidance(mesh, style="sketch")
+
+
+def textured_splat_guidance(mesh: trimesh.Trimesh) -> SplatGuidance:
+    return SplatGuidance(textured_splat(mesh), style="sketch")
+
+
+# name: (the mesh, the guidance made from it)
+CASES = {"suzanne": (suzanne, mesh_guidance), "spot": (spot, mesh_guidance),
+         "torus_knot": (torus_knot, mesh_guidance), "chair": (chair, mesh_guidance),
+         "splat": (suzanne, textured_splat_guidance)}
 
 
 def run_case(name: str, steps: int, out: Path | None) -> dict:
     started = time.perf_counter()
-    mesh = CASES[name]()
-    guidance = guidance_for(name, mesh)
+    make_mesh, make_guidance = CASES[name]
+    mesh = make_mesh()
+    guidance = make_guidance(mesh)
     # The lines are the mesh's, in the space the guidance (and so the art) lives in.
     scored = mesh.copy()
     scored.apply_transform(np.linalg.inv(guidance.transform))
