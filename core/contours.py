@@ -1,0 +1,572 @@
+"""Visible occluding contours of a mesh for one camera, as 2D cubic Bézier paths in pixels.
+
+The view-dependent layer beside the fixed 3D strokes: where the strokes cannot follow a
+silhouette that moves with the camera, these paths are recomputed per view.
+
+Method (one ``ContourExtractor`` per mesh, called per camera):
+
+1. Contour generator: the mesh edges whose faces differ in facing sign seen from the eye
+   (perspective: sign of n . (eye - v0)), plus boundary edges. Edge/face adjacency is
+   built once; a call is a few vectorised passes over the faces.
+2. Chains: contour edges joined at shared vertices into polylines, split at junctions
+   (vertices of other than two contour edges); the rest are closed loops.
+3. Visibility: samples along each chain (about one per ``sample_px`` on screen) are ray
+   tested from the eye with embree's occlusion query. A contour sample lies where the
+   surface turns away, so its ray grazes the two faces of its edge: each test point is
+   nudged ``nudge_px`` across the edge on screen, away from both faces (the faces of a
+   contour edge project to the same side of it), and the ray stops ``margin`` short of
+   it. A visible sample is drawn where the surface steps in depth across it: two rays half a
+   pixel to either side, and ``silhouette_lines``' tangent-plane rule with ``depth_tol``
+   (where a contour fades out into a fold, so does its line). Runs end where the verdict
+   flips, located by bisection.
+4. Projection and joining: the runs' pixel polylines are joined end to end where their
+   ends meet on screen (a contour that dips behind a fold and comes out again, or a loop
+   cut at its start), and fitted to cubic Béziers within ``tolerance_px`` (Schneider's
+   least squares with Newton reparameterisation, split at corners and worst points).
+
+Pixels are ``core.camera``'s (x right, y down, centres at +0.5). The mesh lives in the
+space of the cameras (the guidance's normalised space).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .camera import NEAR, Camera
+from .guidance.lines import DEPTH_TOL
+from .guidance.raycast import MeshCaster, caster_for
+
+__all__ = ["ContourExtractor", "fit_paths", "fit_cubics", "sample_cubics"]
+
+_BISECTIONS = 4         # halvings of the interval where a chain's visibility flips
+_MAX_SAMPLES = 256      # samples per contour edge, at most (edges crossing the near plane)
+_TANGENT_PX = 2.0       # arc length over which end tangents and corners are measured
+_PROBE_PX = 0.5        # how far to either side of a contour its depth step is measured
+_NEWTON_STEPS = 2      # reparameterisations of a span that nearly fits, before it splits
+_DENSIFY_PX = 4.0       # longest polyline step given to the fit (bounds the curve between)
+
+
+class ContourExtractor:
+    """The visible occluding contours of one mesh: ``ContourExtractor(mesh)(camera)``.
+
+    ``mesh``: a ``trimesh.Trimesh`` or its ``MeshCaster`` (the occluder is the mesh itself).
+    ``sample_px``: spacing of the visibility samples on screen; ``nudge_px``: how far a
+    test point moves off its edge on screen; ``margin``: relative distance short of the
+    point where the test ray stops; ``depth_tol``: the relative depth step across a contour
+    that makes it an occluding one (``core.guidance.lines``' rule, so the layer draws what
+    ``silhouette_lines`` marks; 0 draws every visible contour, as Line Art does);
+    ``join_px``: run ends closer than this on screen are joined; ``min_length_px``: shorter
+    paths are dropped; ``tolerance_px``: fitting error; ``corner_deg``: turns sharper than
+    this (over 2 px of arc) are corners of the fit.
+    """
+
+    def __init__(self, mesh, sample_px: float = 1.0, nudge_px: float = 0.25,
+                 margin: float = 1e-4, depth_tol: float = DEPTH_TOL, join_px: float = 1.0,
+                 min_length_px: float = 1.0, tolerance_px: float = 0.4, corner_deg: float = 50.0):
+        for name, value in (("sample_px", sample_px), ("tolerance_px", tolerance_px)):
+            if not (value > 0 and np.isfinite(value)):
+                raise ValueError(f"{name} must be positive, got {value}")
+        self.caster: MeshCaster = caster_for(mesh)
+        self.sample_px, self.nudge_px, self.margin = float(sample_px), float(nudge_px), float(margin)
+        self.depth_tol = float(depth_tol)
+        self.join_px, self.min_length_px = float(join_px), float(min_length_px)
+        self.tolerance_px, self.corner_deg = float(tolerance_px), float(corner_deg)
+        m = self.caster.mesh
+        faces = np.asarray(m.faces, dtype=np.int64)
+        self._vertices = np.asarray(m.vertices, dtype=np.float64)
+        self._normals = self.caster.face_normals
+        self._plane = np.einsum("ij,ij->i", self._vertices[faces[:, 0]], self._normals)
+        self._edges = np.asarray(m.edges_unique, dtype=np.int64)
+        # Face edge k of face f is (v_k, v_k+1), trimesh's order; its opposite corner v_k+2.
+        valid = np.repeat(np.linalg.norm(self._normals, axis=1) > 0, 3)  # degenerate: no side
+        edge_of, face_of = np.asarray(m.edges_unique_inverse)[valid], np.repeat(np.arange(len(faces)), 3)[valid]
+        n_edges = len(self._edges)
+        self._face_count = np.bincount(edge_of, minlength=n_edges)
+        # Manifold edges (two faces) take one comparison; boundary and non-manifold edges
+        # are a contour when their faces' facing signs are mixed (or there is one face).
+        by_edge = np.argsort(edge_of, kind="stable")
+        first = np.r_[0, np.cumsum(self._face_count)[:-1]]
+        self._manifold = np.flatnonzero(self._face_count == 2)
+        self._manifold_faces = face_of[by_edge][first[self._manifold][:, None] + [0, 1]]
+        self._boundary_edges = np.flatnonzero(self._face_count == 1)
+        odd = np.flatnonzero(self._face_count > 2)
+        other = np.isin(edge_of, odd)
+        # Non-manifold edges: each one's faces, as (rank among them, face) for a bincount.
+        self._odd, self._odd_rank = odd, np.searchsorted(odd, edge_of[other])
+        self._odd_face = face_of[other]
+        opposite = self._vertices[faces[:, [2, 0, 1]].ravel()]
+        corner_sum = np.zeros((n_edges, 3))
+        np.add.at(corner_sum, edge_of, opposite[valid])
+        midpoint = self._vertices[self._edges].mean(1)
+        # From the edge towards its faces' far corners: the side its faces lie on.
+        self._inward = np.where(self._face_count[:, None] > 0,
+                                corner_sum / np.maximum(self._face_count, 1)[:, None] - midpoint, 0.0)
+
+    # -- 1. the contour generator -------------------------------------------------------------
+    def generator(self, eye) -> np.ndarray:
+        """Indices into ``mesh.edges_unique`` of the contour edges seen from ``eye``."""
+        eye = np.asarray(eye, dtype=np.float64).reshape(3)
+        front = (self._normals @ eye - self._plane) > 0
+        f0, f1 = self._manifold_faces.T
+        parts = [self._manifold[front[f0] != front[f1]], self._boundary_edges]
+        if len(self._odd):
+            fronts = np.bincount(self._odd_rank, weights=front[self._odd_face], minlength=len(self._odd))
+            parts.append(self._odd[(fronts > 0) & (fronts < self._face_count[self._odd])])
+        return np.sort(np.concatenate(parts))
+
+    # -- 3. visibility -----------------------------------------------------------------------
+    def _visible(self, camera: Camera, a, b, inward, frac) -> np.ndarray:
+        """Bool per point ``a + frac (b - a)`` of a contour edge: is it seen from the camera,
+        and does it occlude (is what lies just beyond it on screen background, or farther
+        than its tangent plane predicts by ``depth_tol``, as ``silhouette_lines`` rules)?"""
+        eye = camera.eye
+        p = a + frac[:, None] * (b - a)
+        ray = p - eye
+        dist = _norms(ray)
+        r = ray / np.maximum(dist, 1e-300)[:, None]
+        # Across the edge on screen, away from the faces: the ray then misses both of them.
+        away = -_unit(_reject(_reject(inward, r), _unit(_reject(b - a, r))))
+        depth = ray @ camera.forward
+        pixel = (np.maximum(depth, 0.0) / camera.focal)[:, None] * away  # one pixel, across
+        seen = ~self.caster.occluded(eye, p + self.nudge_px * pixel, margin=self.margin * dist)
+        seen &= depth > NEAR
+        if self.depth_tol > 0 and seen.any():
+            seen[seen] = self._occludes(eye, ray[seen] - _PROBE_PX * pixel[seen],
+                                        ray[seen] + _PROBE_PX * pixel[seen])
+        return seen
+
+    def _occludes(self, eye, inner, outer) -> np.ndarray:
+        """Bool per contour point between the rays ``inner`` and ``outer`` (half a pixel to
+        either side on screen): is it a depth discontinuity by ``silhouette_lines``' rule,
+        i.e. the outer ray misses, or neither hit's tangent plane predicts the other's
+        depth within ``depth_tol``?"""
+        face, t = self.caster.first_hits(eye, np.concatenate([inner, outer]))
+        hit = (face >= 0) & (t > 0)
+        n = self.caster.face_normals[np.maximum(face, 0)]
+        rays = np.concatenate([outer, inner])  # each hit's plane, met by the other ray
+        k = len(inner)
+        # A plane through eye + t d with normal n meets the ray eye + s d' at s = t n.d / n.d'.
+        num, den = t * _dot(n, np.concatenate([inner, outer])), _dot(n, rays)
+        s = num / np.where(np.abs(den) > 1e-300, den, 1e-300)
+        other = np.r_[t[k:], t[:k]]
+        error = np.where(hit & np.r_[hit[k:], hit[:k]] & (s > 0),
+                         np.abs(s - other) / np.maximum(other, 1e-300), np.inf)
+        return ~hit[k:] | (np.minimum(error[:k], error[k:]) > self.depth_tol)
+
+    def polylines(self, camera: Camera) -> list[tuple[np.ndarray, bool]]:
+        """The visible contours as pixel polylines: ``[(points (n, 2), closed), ...]``."""
+        if not isinstance(camera, Camera):
+            raise TypeError(f"camera must be a core.camera.Camera, got {type(camera).__name__}")
+        edge_ids = self.generator(camera.eye)
+        if len(edge_ids) == 0:
+            return []
+        chains = _chains(self._edges[edge_ids])
+        runs = self._visible_runs(camera, edge_ids, chains)
+        sizes = np.cumsum([len(r) for r in runs])[:-1]
+        pieces = np.split(camera.project(np.concatenate(runs))[0], sizes) if runs else []
+        paths = _join(pieces, self.join_px)
+        return [(p, closed) for p, closed in paths if _length(p, closed) >= self.min_length_px]
+
+    def _visible_runs(self, camera: Camera, edge_ids, chains) -> list[np.ndarray]:
+        """3D polylines of the visible parts of ``chains`` (lists of (vertices, slots))."""
+        verts = np.concatenate([v for v, _ in chains])
+        n_edges = np.array([len(v) - 1 for v, _ in chains])
+        vert_start = np.concatenate([[0], np.cumsum(n_edges + 1)[:-1]])
+        edge_start = np.concatenate([[0], np.cumsum(n_edges)[:-1]])
+        # Per chain edge (concatenated over chains): end points, its faces' side, its chain.
+        tail = np.concatenate([vert_start[c] + np.arange(n) for c, n in enumerate(n_edges)])
+        a, b = self._vertices[verts[tail]], self._vertices[verts[tail + 1]]
+        inward = self._inward[edge_ids[np.concatenate([s for _, s in chains]) // 2]]
+        chain_of = np.repeat(np.arange(len(chains)), n_edges)
+
+        def point(c, u):
+            """Chain ``c``'s point at parameter ``u`` in [0, n_edges[c]] (edge i is [i, i+1])."""
+            i = np.minimum(np.floor(u), n_edges[c] - 1).astype(np.int64)
+            g = edge_start[c] + i
+            return g, u - i
+
+        def visible(c, u):
+            g, f = point(c, u)
+            return self._visible(camera, a[g], b[g], inward[g], f)
+
+        length_px = np.linalg.norm(np.diff(camera.project(np.stack([a, b], 1))[0], axis=1)[:, 0], axis=1)
+        per_edge = np.clip(np.ceil(np.nan_to_num(length_px / self.sample_px, nan=1.0)), 1,
+                           _MAX_SAMPLES).astype(np.int64)
+        s_edge = np.repeat(np.arange(len(a)), per_edge)
+        s_chain = chain_of[s_edge]
+        rank = np.arange(len(s_edge)) - np.repeat(np.cumsum(per_edge) - per_edge, per_edge)
+        s_u = (s_edge - edge_start[s_chain]) + (rank + 0.5) / per_edge[s_edge]
+        seen = visible(s_chain, s_u)
+        first = np.r_[True, s_chain[1:] != s_chain[:-1]]
+        last = np.r_[s_chain[1:] != s_chain[:-1], True]
+        starts = np.flatnonzero(seen & (first | ~np.r_[False, seen[:-1]]))
+        ends = np.flatnonzero(seen & (last | ~np.r_[seen[1:], False]))
+        u0 = self._flip(visible, s_chain[starts], s_u[starts], s_u[starts - 1], first[starts], 0.0)
+        u1 = self._flip(visible, s_chain[ends], s_u[ends], s_u[np.minimum(ends + 1, len(s_u) - 1)],
+                            last[ends], n_edges[s_chain[ends]])
+        runs = []
+        for c, lo, hi in zip(s_chain[starts], u0, u1):
+            inner = verts[vert_start[c] + np.arange(math.floor(lo) + 1, math.ceil(hi))]
+            g, f = point(np.array([c, c]), np.array([lo, hi]))
+            ends_3d = a[g] + f[:, None] * (b[g] - a[g])
+            runs.append(np.vstack([ends_3d[:1], self._vertices[inner], ends_3d[1:]]))
+        return runs
+
+    @staticmethod
+    def _flip(visible, chain, u_in, u_out, at_end, u_end) -> np.ndarray:
+        """Where visibility flips between a visible sample ``u_in`` and a hidden ``u_out``
+        (bisection); a run reaching the chain's end (``at_end``) stops at ``u_end``."""
+        u_end = np.broadcast_to(np.asarray(u_end, dtype=np.float64), u_in.shape)
+        lo, hi = u_in.astype(np.float64), np.where(at_end, u_end, u_out)
+        flip = ~at_end
+        for _ in range(_BISECTIONS):
+            if not flip.any():
+                break
+            mid = 0.5 * (lo[flip] + hi[flip])
+            seen = visible(chain[flip], mid)
+            lo[flip] = np.where(seen, mid, lo[flip])
+            hi[flip] = np.where(seen, hi[flip], mid)
+        return np.where(at_end, u_end, 0.5 * (lo + hi))
+
+    # -- 4. fitting -------------------------------------------------------------------------
+    def __call__(self, camera: Camera) -> list[np.ndarray]:
+        """The visible contours as cubic Bézier paths: a list of ``(m, 4, 2)`` pixel control
+        points per path (consecutive segments share end points; a closed path ends where it
+        starts)."""
+        return self.fit(self.polylines(camera))
+
+    def fit(self, polylines) -> list[np.ndarray]:
+        """``fit_paths`` of ``polylines`` with this extractor's tolerance and corners."""
+        return fit_paths(polylines, self.tolerance_px, self.corner_deg)
+
+
+def _reject(v, unit):
+    """``v`` without its component along the unit vectors ``unit`` (row-wise)."""
+    return v - np.einsum("ij,ij->i", v, unit)[:, None] * unit
+
+
+def _unit(v):
+    n = np.linalg.norm(v, axis=1, keepdims=True)
+    return np.where(n > 1e-300, v / np.maximum(n, 1e-300), 0.0)
+
+
+# -- 2. chains ------------------------------------------------------------------------------
+
+def _chains(edges: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Contour edges ``(k, 2)`` (vertex pairs) as chains: ``(vertices, slots)`` per chain.
+
+    Slot ``s`` is end ``s % 2`` of edge ``s // 2``: a chain enters its i-th edge through
+    ``slots[i]``. Chains run between junctions (vertices of degree other than 2); what is
+    left is closed loops (first vertex == last vertex).
+    """
+    ends = edges.ravel()
+    degree = np.bincount(ends)
+    order = np.argsort(ends, kind="stable")
+    # At a vertex of degree 2 the two slots are adjacent in ``order``: link them.
+    partner = np.full(len(ends), -1)
+    pair = degree[ends[order[:-1]]] == 2
+    same = pair & (ends[order[:-1]] == ends[order[1:]])
+    partner[order[:-1][same]] = order[1:][same]
+    partner[order[1:][same]] = order[:-1][same]
+    ends_l, partner_l, junction = ends.tolist(), partner.tolist(), (degree != 2).tolist()
+    used = [False] * len(edges)
+    chains = []
+
+    def walk(slot):
+        slots = []
+        while slot >= 0 and not used[slot >> 1]:
+            used[slot >> 1] = True
+            slots.append(slot)
+            out = slot ^ 1
+            slot = -1 if junction[ends_l[out]] else partner_l[out]
+        verts = [ends_l[s] for s in slots] + [ends_l[slots[-1] ^ 1]]
+        chains.append((np.array(verts), np.array(slots)))
+
+    for slot in np.flatnonzero((degree != 2)[ends]).tolist():  # chains leave junctions
+        if not used[slot >> 1]:
+            walk(slot)
+    for e in range(len(edges)):
+        if not used[e]:
+            walk(2 * e)
+    return chains
+
+
+# -- joining runs on screen -----------------------------------------------------------------
+
+def _length(points: np.ndarray, closed: bool) -> float:
+    p = np.vstack([points, points[:1]]) if closed else points
+    return float(_norms(np.diff(p, axis=0)).sum())
+
+
+def _end_directions(pieces: list[np.ndarray]) -> np.ndarray:
+    """Unit directions (2 k, 2) leaving each piece at its start and at its end (chords to
+    the third point in, which spans a pixel or two)."""
+    chords = [[p[0] - p[min(2, len(p) - 1)], p[-1] - p[max(len(p) - 3, 0)]] for p in pieces]
+    return _unit(np.array(chords).reshape(-1, 2))
+
+
+def _join(pieces: list[np.ndarray], join_px: float) -> list[tuple[np.ndarray, bool]]:
+    """Pieces whose ends meet within ``join_px`` joined into paths: ``[(points, closed)]``.
+
+    Pairs of ends are taken closest first, ties broken towards straight continuation (at a
+    junction several ends meet); a piece whose two ends meet closes into a loop.
+    """
+    if not pieces:
+        return []
+    ends = np.array([[p[0], p[-1]] for p in pieces]).reshape(-1, 2)
+    directions = _end_directions(pieces)
+    long_enough = np.array([len(p) > 2 and _length(p, False) > 3.0 * join_px for p in pieces])
+    pairs = np.array(sorted(cKDTree(ends).query_pairs(join_px)), dtype=np.int64).reshape(-1, 2)
+    i, j = pairs[:, 0], pairs[:, 1]
+    keep = (i >> 1 != j >> 1) | long_enough[i >> 1]
+    i, j = i[keep], j[keep]
+    # Two ends continue each other straight when their leaving directions are opposite.
+    cost = np.linalg.norm(ends[i] - ends[j], axis=1) + 0.5 * (1.0 + np.einsum(
+        "ij,ij->i", directions[i], directions[j]))
+    link = np.full(len(ends), -1)
+    by_cost = np.argsort(cost, kind="stable")
+    for s, t in zip(i[by_cost].tolist(), j[by_cost].tolist()):
+        if link[s] < 0 and link[t] < 0:
+            link[s], link[t] = t, s
+    done = np.zeros(len(pieces), dtype=bool)
+    paths = []
+
+    def follow(slot):
+        """Walk from end ``slot`` into its piece and on through the links."""
+        parts, closed = [], False
+        while True:
+            k = slot >> 1
+            done[k] = True
+            parts.append(pieces[k] if slot % 2 == 0 else pieces[k][::-1])
+            nxt = link[slot ^ 1]
+            if nxt < 0:
+                break
+            if done[nxt >> 1]:
+                closed = True
+                break
+            slot = nxt
+        return np.concatenate(parts), closed
+
+    for slot in range(len(ends)):  # open paths start at a free end
+        if link[slot] < 0 and not done[slot >> 1]:
+            paths.append(follow(slot))
+    for k in range(len(pieces)):   # what is left is loops
+        if not done[k]:
+            paths.append(follow(2 * k))
+    return paths
+
+
+# -- cubic Bézier fitting (Schneider, Graphics Gems 1990), all polylines at once --------------
+
+def sample_cubics(ctrl: np.ndarray, k: int = 16) -> np.ndarray:
+    """Points ``(m, k, 2)`` at ``k`` uniform parameters of each cubic of ``ctrl (m, 4, 2)``."""
+    return np.einsum("kj,mjd->mkd", _bernstein(np.linspace(0.0, 1.0, k)), ctrl)
+
+
+def _bernstein(u):
+    v = 1.0 - u
+    vu = v * u
+    return np.stack([v * v * v, 3.0 * v * vu, 3.0 * vu * u, u * u * u], -1)
+
+
+def _norms(v):
+    return np.sqrt(np.einsum("ij,ij->i", v, v))
+
+
+def _dot(a, b):
+    return np.einsum("ij,ij->i", a, b)
+
+
+def _flat(lo, n):
+    """Point indices of spans ``[lo, lo + n)`` laid end to end, and each one's span."""
+    start = np.cumsum(n) - n
+    span = np.repeat(np.arange(len(n)), n)
+    return np.arange(n.sum()) - start[span] + lo[span], span, start
+
+
+class _Spans:
+    """Spans ``[lo, hi]`` of the points ``p``, with end tangents (``t0`` leaving p[lo],
+    ``t1`` leaving p[hi] backwards), as flat arrays: one numpy pass fits them all."""
+
+    def __init__(self, p, lo, hi, t0, t1):
+        self.p, self.lo, self.hi, self.t0, self.t1 = p, lo, hi, t0, t1
+        self.idx, self.span, self.start = _flat(lo, hi - lo + 1)
+        d = p[self.idx]
+        step = np.r_[0.0, _norms(np.diff(d, axis=0))]
+        step[self.start] = 0.0
+        arc = np.cumsum(step)
+        arc -= arc[self.start][self.span]
+        total = arc[self.start + (hi - lo)]
+        self.u = arc / np.maximum(total, 1e-12)[self.span]
+
+    def least_squares(self):
+        """(S, 4, 2) cubics through each span's ends along its tangents, handle lengths by
+        least squares at the parameters ``u`` (the chord/3 heuristic where that fails)."""
+        p, s, n_spans = self.p, self.span, len(self.lo)
+        b = _bernstein(self.u)
+        a, z = p[self.lo], p[self.hi]
+        rest = p[self.idx] - (b[:, :1] + b[:, 1:2]) * a[s] - (b[:, 2:3] + b[:, 3:]) * z[s]
+        c00 = np.bincount(s, b[:, 1] * b[:, 1], n_spans)
+        c11 = np.bincount(s, b[:, 2] * b[:, 2], n_spans)
+        c01 = np.bincount(s, b[:, 1] * b[:, 2], n_spans) * _dot(self.t0, self.t1)
+        x0 = np.bincount(s, b[:, 1] * _dot(rest, self.t0[s]), n_spans)
+        x1 = np.bincount(s, b[:, 2] * _dot(rest, self.t1[s]), n_spans)
+        det = c00 * c11 - c01 * c01
+        safe = np.where(np.abs(det) > 1e-12, det, 1.0)
+        l0, l1 = (x0 * c11 - x1 * c01) / safe, (c00 * x1 - c01 * x0) / safe
+        chord = _norms(z - a)
+        good = (np.abs(det) > 1e-12) & (l0 > 1e-6 * chord) & (l1 > 1e-6 * chord)
+        l0, l1 = np.where(good, l0, chord / 3.0), np.where(good, l1, chord / 3.0)
+        return np.stack([a, a + l0[:, None] * self.t0, z + l1[:, None] * self.t1, z], 1)
+
+    def error(self, ctrl):
+        """Per span: the largest distance from its curve to its polyline (at the points and
+        halfway between them), and where to split: the worst point, kept in the middle
+        half of the span so that splits stay balanced."""
+        d, s, u = self.p[self.idx], self.span, self.u
+        at_points = _norms(np.einsum("nj,njd->nd", _bernstein(u), ctrl[s]) - d)
+        # Halfway between points i and i + 1 of a span (pairs never straddle two spans).
+        pair = np.flatnonzero(s[1:] == s[:-1])
+        mid = np.einsum("nj,njd->nd", _bernstein(0.5 * (u[pair] + u[pair + 1])), ctrl[s[pair]])
+        seg = d[pair + 1] - d[pair]
+        t = np.clip(_dot(mid - d[pair], seg) / np.maximum(_dot(seg, seg), 1e-18), 0.0, 1.0)
+        worst = at_points.copy()
+        worst[pair + 1] = np.maximum(worst[pair + 1], _norms(mid - d[pair] - t[:, None] * seg))
+        error = np.maximum.reduceat(worst, self.start)
+        local = np.arange(len(s)) - self.start[s]
+        n = self.hi - self.lo + 1
+        at = np.minimum.reduceat(np.where(worst >= error[s], local, len(s)), self.start)
+        return error, self.lo + np.clip(at, np.maximum(n // 4, 1), np.minimum((3 * n) // 4, n - 2))
+
+    def newton(self, ctrl, which):
+        """One Newton step of each point of the spans ``which`` towards its closest
+        parameter on the curve."""
+        s, u = self.span, self.u
+        c = ctrl[s]
+        d1, d2 = 3.0 * np.diff(c, axis=1), 6.0 * np.diff(c, n=2, axis=1)
+        v = 1.0 - u
+        diff = np.einsum("nj,njd->nd", _bernstein(u), c) - self.p[self.idx]
+        first = np.einsum("nj,njd->nd", np.stack([v * v, 2.0 * v * u, u * u], -1), d1)
+        second = np.einsum("nj,njd->nd", np.stack([v, u], -1), d2)
+        den = _dot(first, first) + _dot(diff, second)
+        step = np.where(np.abs(den) > 1e-12, _dot(diff, first) / np.where(den == 0, 1.0, den), 0.0)
+        self.u = np.where(which[s], np.clip(u - step, 0.0, 1.0), u)
+
+
+def _fit_spans(p, lo, hi, t0, t1, tol):
+    """Cubics ``(m, 4, 2)`` fitting the spans within ``tol``, with each one's span start
+    (spans that fail split at their worst point with one shared tangent: G1)."""
+    cubics, starts = [], []
+    while len(lo):
+        line = hi - lo == 1  # two points: a straight cubic
+        if line.any():
+            a, z = p[lo[line]], p[hi[line]]
+            third = (_norms(z - a) / 3.0)[:, None]
+            cubics.append(np.stack([a, a + third * t0[line], z + third * t1[line], z], 1))
+            starts.append(lo[line])
+            lo, hi, t0, t1 = lo[~line], hi[~line], t0[~line], t1[~line]
+        if not len(lo):
+            break
+        spans = _Spans(p, lo, hi, t0, t1)
+        ctrl = spans.least_squares()
+        error, split = spans.error(ctrl)
+        for _ in range(_NEWTON_STEPS):  # close: reparameterise rather than split
+            near = (error > tol) & (error < 4.0 * tol)
+            if not near.any():
+                break
+            spans.newton(ctrl, near)
+            ctrl = np.where(near[:, None, None], spans.least_squares(), ctrl)
+            error, split = np.where(near, (e := spans.error(ctrl))[0], error), np.where(near, e[1], split)
+        done = error <= tol
+        cubics.append(ctrl[done])
+        starts.append(lo[done])
+        lo, hi, t0, t1, split = lo[~done], hi[~done], t0[~done], t1[~done], split[~done]
+        centre = _unit(p[split - 1] - p[split + 1])
+        lo, hi = np.r_[lo, split], np.r_[split, hi]
+        t0, t1 = np.vstack([t0, -centre]), np.vstack([centre, t1])
+    order = np.argsort(np.concatenate(starts), kind="stable")
+    return np.concatenate(cubics)[order], np.concatenate(starts)[order]
+
+
+def _clean(points, closed):
+    """``points`` without repeats; a closed loop ends with its first point again."""
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    p = p[np.r_[True, _norms(np.diff(p, axis=0)) > 1e-9]]
+    if closed and len(p) > 2:
+        p = np.vstack([p[:-1] if _norms(p[-1:] - p[:1])[0] <= 1e-9 else p, p[:1]])
+    return p
+
+
+def _densify(points: np.ndarray, step: float) -> np.ndarray:
+    seg = np.diff(points, axis=0)
+    n = np.maximum(np.ceil(_norms(seg) / step).astype(np.int64), 1)
+    frac = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n, n)
+    return np.vstack([points[:-1][np.repeat(np.arange(len(seg)), n)]
+                      + frac[:, None] * np.repeat(seg, n, axis=0), points[-1:]])
+
+
+def fit_paths(polylines, tolerance_px: float = 0.4, corner_deg: float = 50.0) -> list[np.ndarray]:
+    """Cubic Béziers ``(m, 4, 2)`` within ``tolerance_px`` of each polyline of
+    ``[(points (n, 2), closed), ...]``; a closed one's last segment ends at its start.
+
+    Split at corners (turns sharper than ``corner_deg`` between the chords 2 px of arc
+    before and after a point), then per span Schneider's fit: least-squares handle lengths
+    for tangents taken 2 px along the polyline, up to 2 Newton reparameterisations, and a
+    split at the worst point with a shared tangent while the error exceeds the tolerance.
+    All spans of all polylines are fitted together, one numpy pass per level of splits.
+    """
+    paths = [(_densify(p, _DENSIFY_PX), c) for p, c in
+             ((_clean(p, c), bool(c)) for p, c in polylines) if len(p) >= 2]
+    if not paths:
+        return [np.zeros((0, 4, 2)) for _ in polylines]
+    # One point array; each path's arc starts past the previous one's end by a gap that
+    # keeps arc-length look-ups (corners, tangents) inside their own path.
+    p = np.concatenate([q for q, _ in paths])
+    n = np.array([len(q) for q, _ in paths])
+    first = np.cumsum(n) - n
+    last = first + n - 1
+    closed = np.array([c for _, c in paths])
+    step = np.r_[0.0, _norms(np.diff(p, axis=0))]
+    step[first] = 4.0 * _TANGENT_PX
+    arc = np.cumsum(step)
+    path_of = np.repeat(np.arange(len(n)), n)
+
+    def at(s, path):
+        """Points at arc ``s`` of ``path``: clamped to an open path, wrapped on a loop."""
+        a, z = arc[first][path], arc[last][path]
+        s = np.where(closed[path], a + np.mod(s - a, np.maximum(z - a, 1e-12)), np.clip(s, a, z))
+        return np.stack([np.interp(s, arc, p[:, 0]), np.interp(s, arc, p[:, 1])], -1)
+
+    back = p - at(arc - _TANGENT_PX, path_of)
+    fwd = at(arc + _TANGENT_PX, path_of) - p
+    turn = np.degrees(np.arccos(np.clip(_dot(_unit(back), _unit(fwd)), -1.0, 1.0)))
+    turn[last] = 0.0
+    turn[first[~closed]] = 0.0
+    corners = []
+    for k in np.flatnonzero(turn > corner_deg)[np.argsort(-turn[turn > corner_deg], kind="stable")]:
+        if all(abs(arc[k] - arc[c]) > _TANGENT_PX for c in corners):  # one corner per bend
+            corners.append(int(k))
+    cuts = np.unique(np.r_[first, last, np.array(corners, dtype=np.int64)])
+    span_lo, span_hi = cuts[:-1], cuts[1:]
+    keep = ~np.isin(span_lo, last)  # not the step from one path into the next
+    span_lo, span_hi = span_lo[keep], span_hi[keep]
+    sp = path_of[span_lo]
+    t0 = _unit(at(arc[span_lo] + _TANGENT_PX, sp) - p[span_lo])
+    t1 = _unit(at(arc[span_hi] - _TANGENT_PX, sp) - p[span_hi])
+    # A loop's seam that is no corner joins smoothly: both sides take its central tangent.
+    smooth = closed & np.isin(first, corners, invert=True)
+    seam = _unit(at(arc[first] + _TANGENT_PX, np.arange(len(n))) - at(arc[last] - _TANGENT_PX, np.arange(len(n))))
+    t0 = np.where((smooth[sp] & (span_lo == first[sp]))[:, None], seam[sp], t0)
+    t1 = np.where((smooth[sp] & (span_hi == last[sp]))[:, None], -seam[sp], t1)
+    ctrl, starts = _fit_spans(p, span_lo, span_hi, t0, t1, tolerance_px)
+    owner = path_of[starts]
+    fitted = iter([ctrl[owner == k] for k in range(len(n))])
+    return [next(fitted) if len(_clean(q, c)) >= 2 else np.zeros((0, 4, 2)) for q, c in polylines]
+
+
+def fit_cubics(points, tolerance_px: float = 0.4, closed: bool = False,
+               corner_deg: float = 50.0) -> np.ndarray:
+    """Cubic Béziers ``(m, 4, 2)`` within ``tolerance_px`` of one polyline (``fit_paths``)."""
+    return fit_paths([(points, closed)], tolerance_px, corner_deg)[0]
