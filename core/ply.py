@@ -55,7 +55,9 @@ def load_ply(path, dtype=torch.float32):
     if not os.path.isfile(path):
         raise PlyFormatError(f"{path}: no such file")
     try:
-        ply = PlyData.read(path)
+        # No memory map: numpy's memmap of an element without properties (a zero-size row)
+        # dies of SIGFPE instead of raising; the arrays are copied into floats below anyway.
+        ply = PlyData.read(path, mmap=False)
     except Exception as exc:  # plyfile raises several types for a broken header or body
         raise PlyFormatError(f"{path}: not a readable PLY file ({exc})") from exc
     if "vertex" not in ply:

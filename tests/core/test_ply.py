@@ -1,5 +1,8 @@
 """PLY I/O in the 3DGS layout, checked against files written and read by plyfile itself."""
 import math
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -7,6 +10,8 @@ import torch
 from plyfile import PlyData, PlyElement
 
 from core.gaussians import Gaussians, PlyFormatError, load_ply, save_ply
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 GAUSSIAN_FIELDS = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"]
                    + [f"f_rest_{i}" for i in range(45)]
@@ -137,3 +142,13 @@ def test_save_rejects_non_finite(tmp_path):
     g.means[0, 0] = math.inf
     with pytest.raises(ValueError, match="means"):
         save_ply(tmp_path / "x.ply", g)
+
+
+def test_an_element_without_properties_is_refused_not_a_crash(tmp_path):
+    """Found by tests/core/test_fuzz.py: plyfile's memory map of a zero-size row killed the
+    process with SIGFPE; the file is refused (in a subprocess, so a crash fails the test)."""
+    path = tmp_path / "empty_rows.ply"
+    path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nend_header\n\0\0")
+    code = f"from core.ply import load_ply, PlyFormatError\ntry:\n    load_ply({str(path)!r})\nexcept PlyFormatError as e:\n    print(e)"
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 0 and "not a 3D Gaussian splat" in proc.stdout, proc.stderr
