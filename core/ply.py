@@ -48,6 +48,26 @@ def save_ply(path, g) -> None:
     PlyData([PlyElement.describe(data, "vertex")], text=False, byte_order="<").write(os.fspath(path))
 
 
+def _check_elements(path: str) -> None:
+    """Refuse headers plyfile cannot survive: an element with a negative count or without
+    properties kills numpy's memory map with SIGFPE, or reads 10^12 empty rows for ever."""
+    with open(path, "rb") as fh:
+        header = fh.read(1 << 16).split(b"end_header", 1)[0].decode("ascii", "replace").splitlines()
+    counts = {}
+    for line in header:
+        words = line.split()
+        if words[:1] == ["element"] and len(words) == 3:
+            name = words[1]
+            if not words[2].isdigit():
+                raise PlyFormatError(f"{path}: element {name!r} has count {words[2]!r}, not a count")
+            counts[name] = 0
+        elif words[:1] == ["property"] and counts:
+            counts[list(counts)[-1]] += 1
+    empty = [name for name, n in counts.items() if n == 0]
+    if empty:
+        raise PlyFormatError(f"{path}: element {empty[0]!r} has no properties")
+
+
 def load_ply(path, dtype=torch.float32):
     """Read a 3DGS .ply into ``Gaussians`` (higher SH degrees kept in ``sh_rest``)."""
     from .gaussians import Gaussians
@@ -55,9 +75,8 @@ def load_ply(path, dtype=torch.float32):
     if not os.path.isfile(path):
         raise PlyFormatError(f"{path}: no such file")
     try:
-        # No memory map: numpy's memmap of an element without properties (a zero-size row)
-        # dies of SIGFPE instead of raising; the arrays are copied into floats below anyway.
-        ply = PlyData.read(path, mmap=False)
+        _check_elements(path)
+        ply = PlyData.read(path)
     except Exception as exc:  # plyfile raises several types for a broken header or body
         raise PlyFormatError(f"{path}: not a readable PLY file ({exc})") from exc
     if "vertex" not in ply:

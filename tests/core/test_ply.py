@@ -145,10 +145,14 @@ def test_save_rejects_non_finite(tmp_path):
 
 
 def test_an_element_without_properties_is_refused_not_a_crash(tmp_path):
-    """Found by tests/core/test_fuzz.py: plyfile's memory map of a zero-size row killed the
-    process with SIGFPE (a declared count of -1 and no properties); the file is refused (in a subprocess, so a crash fails the test)."""
+    """Found by tests/core/test_fuzz.py: a declared count of -1 without properties killed the
+    process (SIGFPE in numpy's memory map; run in a subprocess, so a crash fails the test),
+    and 10^12 rows without properties read for ever without one. Both are refused."""
     path = tmp_path / "empty_rows.ply"
     path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex -1\nend_header\n")
     code = f"from core.ply import load_ply, PlyFormatError\ntry:\n    load_ply({str(path)!r})\nexcept PlyFormatError as e:\n    print(e)"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
-    assert proc.returncode == 0 and "not a readable PLY file" in proc.stdout, proc.stderr
+    assert proc.returncode == 0 and "has count '-1'" in proc.stdout, proc.stderr
+    path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nend_header\n")
+    with pytest.raises(PlyFormatError, match="element 'vertex' has no properties"):
+        load_ply(path)
