@@ -236,6 +236,12 @@ class CameraSampler:
     Every ``every`` steps the radius range shrinks by ``radius_decay`` (from ``radius_start``
     towards ``radius_end``) and the lower fov bound by ``fov_decay`` (down to ``fov_min``),
     so early steps see the whole object from afar and later ones look closer.
+
+    ``pool`` > 0: each phase of that schedule (``every`` steps) draws its cameras from a
+    fixed set of ``pool`` poses of the phase's ranges, seeded by ``pool_seed`` and the phase
+    alone (a resumed run rebuilds the same set), so a guidance whose views never change
+    renders each pose once and serves the rest from its cache. The run's generator only
+    picks which poses a batch gets (distinct ones while the pool has enough).
     """
 
     radius_start: tuple = (5.2, 5.5)
@@ -250,11 +256,22 @@ class CameraSampler:
     eye_jitter: float = 0.025      # uniform +- on each eye coordinate
     target_jitter: float = 0.05    # normal std of the look-at target
     up_jitter: float = 0.01        # normal std added to the up vector
+    pool: int = 0                  # poses per phase (0: every camera is new)
+    pool_seed: int = 0
     extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if isinstance(self.pool, bool) or not isinstance(self.pool, (int, np.integer)) or self.pool < 0:
+            raise ValueError(f"camera pool must be an integer >= 0, got {self.pool!r}")
+        self._pools = {}  # (phase, width, height) -> poses; not a field: no setting, no state
+
+    def phase(self, step: int) -> int:
+        """Index of the schedule's phase (``every`` steps each) that ``step`` falls in."""
+        return max(0, int(step)) // max(1, int(self.every))
 
     def ranges(self, step: int):
         """(radius_lo, radius_hi), (fov_lo, fov_hi) in force at ``step``."""
-        k = max(0, int(step)) // max(1, int(self.every))
+        k = self.phase(step)
         shrink = self.radius_decay ** k
         r_lo = max(self.radius_end[0], self.radius_start[0] * shrink)
         r_hi = max(self.radius_end[1], self.radius_start[1] * shrink)
@@ -262,6 +279,22 @@ class CameraSampler:
         return (r_lo, r_hi), (f_lo, self.fov_range[1])
 
     def sample(self, n: int, step: int, generator: torch.Generator, width: int, height: int) -> list[Camera]:
+        """``n`` training cameras for ``step``: new ones, or picked from the phase's pool."""
+        if self.pool == 0:
+            return self._draw(n, step, generator, width, height)
+        poses = self.poses(step, width, height)
+        pick = torch.multinomial(torch.ones(len(poses)), n, replacement=n > len(poses), generator=generator)
+        return [poses[i] for i in pick.tolist()]
+
+    def poses(self, step: int, width: int, height: int) -> list[Camera]:
+        """The pool of ``step``'s phase (built once per phase and size)."""
+        key = (self.phase(step), width, height)
+        if key not in self._pools:
+            seed = int(np.random.SeedSequence([int(self.pool_seed), key[0]]).generate_state(1)[0])
+            self._pools[key] = self._draw(self.pool, step, torch.Generator().manual_seed(seed), width, height)
+        return self._pools[key]
+
+    def _draw(self, n: int, step: int, generator: torch.Generator, width: int, height: int) -> list[Camera]:
         (r_lo, r_hi), (f_lo, f_hi) = self.ranges(step)
         u = torch.rand((n, 7), generator=generator, dtype=torch.float64).numpy()
         g = torch.randn((n, 6), generator=generator, dtype=torch.float64).numpy()

@@ -6,8 +6,10 @@ occluding edge, in the targets and in the depth visibility reads; flat Gaussians
 most trained captures, are left as they are). Sketch targets are line drawings made from
 the render: silhouettes from alpha (> ``alpha_threshold``) and from depth jumps,
 creases from normals estimated from the front layer's rendered depth
-(``SplatGuidance.front_depth``), and luminance edges of the colour
-render (the detail a photo-like capture has and a bare depth map lacks). Icon targets are
+(``SplatGuidance.front_depth``), and the boundaries between the colour render's coarse
+regions (``SplatGuidance.region_lines``: the parts a two-colour object has and a bare depth
+map lacks, but not the texture of a capture, which luminance edges would draw speck by
+speck). Icon targets are
 the colour render snapped to a small palette and shaded in a few flat bands by the
 depth-derived normals (as mesh icons are), on white. Both go coarse to fine as in
 ``core.guidance.targets``.
@@ -22,8 +24,7 @@ from scipy import ndimage
 
 from ..camera import Camera
 from .base import fit_unit_sphere
-from .lines import (DEPTH_TOL, crease_map_central, hits_from_depth, luminance_lines,
-                    silhouette_lines, smooth_depth)
+from .lines import DEPTH_TOL, crease_map_central, hits_from_depth, silhouette_lines, smooth_depth
 from ..surface_gaussians import flatten_round
 from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
                       palette, snap)
@@ -37,6 +38,26 @@ SPECK = 6
 # Relative depth behind the rendered depth beyond which a Gaussian belongs to a farther
 # layer (the splat is normalised into the unit sphere, seen from ~3.5: about 0.15 units).
 LAYER_GAP = 0.05
+# Colour regions (the detail lines): palette labels are pooled over a Gaussian window of
+# REGION_SIGMA px (at 256 px wide), or GRAIN footprints of the splat's median Gaussian if
+# wider (texture is never finer than a Gaussian: pooled over a few it is a mixture); a
+# pixel takes the label that covers more than DOMINANT of its window, else it is texture
+# (a speckled capture is one texture region, not thousands of specks). A region whose
+# core -- what is left after eroding it by the window's sigma -- covers less than
+# MIN_REGION of the object is merged into its nearest neighbour: specks, and the networks
+# of them and thin bands along a boundary that erode away, are not parts. Measured on
+# speckled spheres (random black/white per Gaussian, tests/core/test_splat_regions.py): a
+# 1-grain window lets blobs of the texture through in most views, 2 grains in 1 of 3, 2.5
+# in none of 32; 3 keeps a margin and still draws a two-colour sphere's boundary.
+REGION_SIGMA = 3.0
+GRAIN = 3.0
+DOMINANT = 0.75
+MIN_REGION = 0.02
+# Poses per phase of the training cameras (CameraSampler.pool), chosen by measurement
+# (README: splat guidance).
+CAMERA_POOL = 32
+# The cached views beside a camera pool: the 16 test views, or a preview and its antipodal.
+EXTRA_VIEWS = 16
 
 
 def _fit_points(g, min_opacity: float, keep_fraction: float) -> np.ndarray:
@@ -76,24 +97,83 @@ def normalise_gaussians(g, min_opacity: float = 0.05, keep_fraction: float = 0.9
     return Gaussians(**tensors), transform
 
 
+def _own_colour(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
+    """(H, W, 3) the object's colour un-composited from the white page (soft edges keep it)."""
+    a = alpha[..., None]
+    return np.clip((rgb - (1.0 - a)) / np.maximum(a, 1e-3), 0.0, 1.0)
+
+
+def pooled_labels(colour: np.ndarray, mask: np.ndarray, centres: np.ndarray, sigma: float,
+                  dominant: float = DOMINANT) -> np.ndarray:
+    """(H, W) int: per pixel of ``mask`` the palette label (index into ``centres``) that
+    covers more than ``dominant`` of a Gaussian window of ``sigma`` px (the object's pixels
+    only), ``len(centres)`` (texture) where none does; -1 off the object."""
+    nearest = np.argmin(((colour[..., None, :] - centres) ** 2).sum(-1), axis=-1)
+    onehot = (nearest[None] == np.arange(len(centres))[:, None, None]) & mask
+    window = ndimage.gaussian_filter(mask.astype(np.float64), sigma)
+    share = ndimage.gaussian_filter(onehot.astype(np.float64), (0, sigma, sigma))
+    share /= np.maximum(window, 1e-9)
+    labels = np.where(share.max(0) > dominant, share.argmax(0), len(centres))
+    return np.where(mask, labels, -1)
+
+
+def merge_small_regions(labels: np.ndarray, core_px: int, min_pixels: float) -> np.ndarray:
+    """``labels`` (-1 off the object) with every connected region whose core (the region
+    eroded by ``core_px``) has fewer than ``min_pixels`` pixels relabelled as its nearest
+    kept region; all one region when none is kept."""
+    kept = np.zeros(labels.shape, dtype=bool)
+    for value in np.unique(labels[labels >= 0]):
+        regions, count = ndimage.label(labels == value)
+        cores = ndimage.binary_erosion(regions > 0, iterations=core_px) if core_px > 0 else regions > 0
+        sizes = ndimage.sum(cores, regions, np.arange(1, count + 1))
+        kept |= np.isin(regions, 1 + np.flatnonzero(sizes >= min_pixels))
+    if not kept.any():
+        return np.where(labels >= 0, 0, -1)
+    _, (rows, cols) = ndimage.distance_transform_edt(~kept, return_indices=True)
+    return np.where(labels >= 0, labels[rows, cols], -1)
+
+
+def region_boundaries(labels: np.ndarray, inner: np.ndarray) -> np.ndarray:
+    """(H, W) bool 1-px lines where a pixel's label differs from its right or lower
+    neighbour's, both pixels inside ``inner``."""
+    lines = np.zeros(labels.shape, dtype=bool)
+    for axis in (0, 1):
+        a, b = [slice(None)] * 2, [slice(None)] * 2
+        a[axis], b[axis] = slice(None, -1), slice(1, None)
+        a, b = tuple(a), tuple(b)
+        lines[a] |= (labels[a] != labels[b]) & inner[a] & inner[b]
+    return lines
+
+
 class SplatGuidance(BufferedGuidance):
     """Targets and depth from a Gaussian splat (``core.gaussians.Gaussians``).
 
     ``.gaussians`` are the normalised Gaussians (inside the unit sphere) and ``.transform``
     (4, 4) maps normalised coordinates back to the splat's frame. ``alpha_threshold`` is the
-    coverage that counts as the object for lines; ``luminance_threshold`` the luminance step
-    of colour edges (None: no colour edges); other options as in ``MeshGuidance``.
+    coverage that counts as the object for lines; ``min_region`` the share of the object's
+    area a colour region needs (``merge_small_regions``) for its boundaries to be drawn as
+    detail lines (None: no detail lines); other options as in ``MeshGuidance``.
+
+    The Gaussians never change during a run, so each view is rendered once: ``camera_pool``
+    is the number of poses per phase the trainer's sampler draws from
+    (``core.camera.CameraSampler.pool``; 0: new cameras every step) and the view cache holds
+    a pool and ``EXTRA_VIEWS`` more unless ``cache_size`` says otherwise.
     """
 
     def __init__(self, gaussians, style: str = "sketch", crease_angle: float = 30.0,
                  schedule: CoarseToFine | None = None, alpha_threshold: float = 0.5,
-                 luminance_threshold: float | None = 0.1, palette_size: int = 6, levels: int = 3,
-                 depth_tol: float = DEPTH_TOL, cache_size: int = 16):
+                 min_region: float | None = MIN_REGION, palette_size: int = 6, levels: int = 3,
+                 depth_tol: float = DEPTH_TOL, camera_pool: int = CAMERA_POOL,
+                 cache_size: int | None = None):
         if not (0.0 < alpha_threshold < 1.0):
             raise ValueError(f"alpha_threshold must be in (0, 1), got {alpha_threshold}")
-        self._setup(style, crease_angle, schedule, cache_size, levels)
+        if min_region is not None and not (0.0 <= min_region < 1.0):
+            raise ValueError(f"min_region must be None or in [0, 1), got {min_region}")
+        self.camera_pool = int(camera_pool)
+        self._setup(style, crease_angle, schedule,
+                    self.camera_pool + EXTRA_VIEWS if cache_size is None else cache_size, levels)
         self.alpha_threshold = float(alpha_threshold)
-        self.luminance_threshold = luminance_threshold
+        self.min_region = min_region
         self.depth_tol = float(depth_tol)
         self._gaussians, self.transform = normalise_gaussians(gaussians)
         # Targets and depth come from the splat with its round Gaussians flattened onto
@@ -105,6 +185,8 @@ class SplatGuidance(BufferedGuidance):
         cover = (g.opacities() * g.scales().prod(1) ** (2.0 / 3.0)).detach().double().cpu().numpy()
         self._palette = palette(g.colors().detach().double().cpu().numpy().clip(0.0, 1.0),
                                 cover, int(palette_size))
+        # The median Gaussian's radius (normalised units): the finest grain a texture has.
+        self._footprint = float(self._surface.scales().max(1).values.median())
 
     @property
     def gaussians(self):
@@ -161,24 +243,31 @@ class SplatGuidance(BufferedGuidance):
         alpha32 = alpha.astype(np.float32)
         if self.style == "icon":
             # Un-composite from the white page first, so soft edges snap to the object colour.
-            a = alpha[..., None]
-            own = np.clip((rgb - (1.0 - a)) / np.maximum(a, 1e-3), 0.0, 1.0)
-            flat = snap(own, self._palette)
+            flat = snap(_own_colour(rgb, alpha), self._palette)
             shaded = flat_shade(hits, camera, flat, self.levels)
             # The soft edge of the coverage, in shaded palette colours, over the white page.
+            a = alpha[..., None]
             color = np.where(mask[..., None], shaded, flat) * a + (1.0 - a)
             return ViewBuffers(depth=depth.astype(np.float32), mask=mask,
                                color=color.astype(np.float32), alpha=alpha32)
-        detail = None
-        if self.luminance_threshold is not None:
-            # Only inside the object: at its border the outline is a silhouette already.
-            inner = ndimage.binary_erosion(mask, iterations=2)
-            detail = luminance_lines(rgb, self.luminance_threshold) & inner
+        detail = None if self.min_region is None else self.region_lines(camera, rgb, alpha, mask)
         return ViewBuffers(
             depth=depth.astype(np.float32), mask=mask,
             silhouette=silhouette_lines(hits, camera.eye, self.depth_tol),
             crease_cos=crease_map_central(hits).astype(np.float32),
             detail=detail, alpha=alpha32, speck=max(2, int(round(SPECK * scale))))
+
+    def region_lines(self, camera: Camera, rgb: np.ndarray, alpha: np.ndarray,
+                     mask: np.ndarray) -> np.ndarray:
+        """(H, W) bool: boundaries between the colour regions of ``camera``'s render
+        (palette labels pooled over a window of ``REGION_SIGMA`` or ``GRAIN``, regions
+        under ``min_region`` of the object merged away), inside the object only: at its
+        border the outline is a silhouette already."""
+        scale = camera.width / 256.0
+        sigma = max(REGION_SIGMA * scale, GRAIN * self._footprint * camera.focal / np.linalg.norm(camera.eye))
+        labels = pooled_labels(_own_colour(rgb, alpha), mask, self._palette, sigma)
+        labels = merge_small_regions(labels, max(1, round(sigma)), self.min_region * mask.sum())
+        return region_boundaries(labels, ndimage.binary_erosion(mask, iterations=2))
 
     def initial_points(self, n: int, generator: torch.Generator) -> np.ndarray:
         """(n, 3) Gaussian means drawn with probability proportional to opacity."""
