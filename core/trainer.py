@@ -206,9 +206,11 @@ class GenerateConfig:
         """The stroke width of the training renders in pixels."""
         return float(self.stroke_width) if self.stroke_width is not None else 3.0 * self.resolution / 512
 
-    def sampler(self) -> CameraSampler:
+    def sampler(self, pool: int = 0) -> CameraSampler:
+        """The training cameras; ``pool`` > 0 draws each phase from that many fixed poses
+        (seeded by ``seed``), for a guidance that caches its views (``camera`` may override)."""
         every = self.camera_every if self.camera_every is not None else max(1, self.steps // 4)
-        return CameraSampler(**{"every": every, **self.camera})
+        return CameraSampler(**{"every": every, "pool": pool, "pool_seed": self.seed, **self.camera})
 
 
 @dataclass
@@ -590,7 +592,7 @@ def _losses(run: _Run, cameras, targets: torch.Tensor, p: float):
 
 def _train(run: _Run, on_event, cancel) -> Artifact:
     config, guidance, device = run.cfg, run.guidance, run.device
-    sampler = config.sampler()
+    sampler = config.sampler(getattr(guidance, "camera_pool", 0))
     preview_cam = orbit_camera(3.5, 30.0, 65.0, 0.55, config.preview_size, config.preview_size)
     last_good = run.snapshot()
     started = time.perf_counter() - run.elapsed
