@@ -15,10 +15,10 @@ Method (one ``ContourExtractor`` per mesh, called per camera):
    surface turns away, so its ray grazes the two faces of its edge: each test point is
    nudged ``nudge_px`` across the edge on screen, away from both faces (the faces of a
    contour edge project to the same side of it), and the ray stops ``margin`` short of
-   it. A visible sample is drawn where the surface steps in depth across it: two rays half a
-   pixel to either side, and ``silhouette_lines``' tangent-plane rule with ``depth_tol``
-   (where a contour fades out into a fold, so does its line). Runs end where the verdict
-   flips, located by bisection.
+   it. A visible sample is drawn where the exact ray cast would mark a contour: the pixel
+   pair straddling it is cast and judged by ``silhouette_lines``' rule (a depth step of
+   ``depth_tol``), so where a contour fades out into a fold, its line stops as the
+   reference's does. Runs end where the verdict flips, located by bisection.
 4. Projection and joining: the runs' pixel polylines are joined end to end where their
    ends meet on screen (a contour that dips behind a fold and comes out again, or a loop
    cut at its start), and fitted to cubic Béziers within ``tolerance_px`` (Schneider's
@@ -38,12 +38,12 @@ from .camera import NEAR, Camera
 from .guidance.lines import DEPTH_TOL
 from .guidance.raycast import MeshCaster, caster_for
 
-__all__ = ["ContourExtractor", "fit_paths", "fit_cubics", "sample_cubics"]
+__all__ = ["ContourExtractor", "contour_layer", "fit_paths", "fit_cubics", "sample_cubics"]
 
 _BISECTIONS = 4         # halvings of the interval where a chain's visibility flips
 _MAX_SAMPLES = 256      # samples per contour edge, at most (edges crossing the near plane)
 _TANGENT_PX = 2.0       # arc length over which end tangents and corners are measured
-_PROBE_PX = 0.5        # how far to either side of a contour its depth step is measured
+_GRAZE_PX = 0.05       # a contour this close to a pixel centre may graze its ray
 _NEWTON_STEPS = 2      # reparameterisations of a span that nearly fits, before it splits
 _DENSIFY_PX = 4.0       # longest polyline step given to the fit (bounds the curve between)
 
@@ -62,9 +62,9 @@ class ContourExtractor:
     this (over 2 px of arc) are corners of the fit.
     """
 
-    def __init__(self, mesh, sample_px: float = 1.0, nudge_px: float = 0.25,
+    def __init__(self, mesh, sample_px: float = 1.5, nudge_px: float = 0.25,
                  margin: float = 1e-4, depth_tol: float = DEPTH_TOL, join_px: float = 1.0,
-                 min_length_px: float = 1.0, tolerance_px: float = 0.4, corner_deg: float = 50.0):
+                 min_length_px: float = 1.0, tolerance_px: float = 0.4, corner_deg: float = 30.0):
         for name, value in (("sample_px", sample_px), ("tolerance_px", tolerance_px)):
             if not (value > 0 and np.isfinite(value)):
                 raise ValueError(f"{name} must be positive, got {value}")
@@ -74,7 +74,7 @@ class ContourExtractor:
         self.join_px, self.min_length_px = float(join_px), float(min_length_px)
         self.tolerance_px, self.corner_deg = float(tolerance_px), float(corner_deg)
         m = self.caster.mesh
-        faces = np.asarray(m.faces, dtype=np.int64)
+        self._faces = faces = np.asarray(m.faces, dtype=np.int64)
         self._vertices = np.asarray(m.vertices, dtype=np.float64)
         self._normals = self.caster.face_normals
         self._plane = np.einsum("ij,ij->i", self._vertices[faces[:, 0]], self._normals)
@@ -133,27 +133,64 @@ class ContourExtractor:
         seen = ~self.caster.occluded(eye, p + self.nudge_px * pixel, margin=self.margin * dist)
         seen &= depth > NEAR
         if self.depth_tol > 0 and seen.any():
-            seen[seen] = self._occludes(eye, ray[seen] - _PROBE_PX * pixel[seen],
-                                        ray[seen] + _PROBE_PX * pixel[seen])
+            seen[seen] = self._steps(camera, p[seen], away[seen])
         return seen
 
-    def _occludes(self, eye, inner, outer) -> np.ndarray:
-        """Bool per contour point between the rays ``inner`` and ``outer`` (half a pixel to
-        either side on screen): is it a depth discontinuity by ``silhouette_lines``' rule,
-        i.e. the outer ray misses, or neither hit's tangent plane predicts the other's
-        depth within ``depth_tol``?"""
-        face, t = self.caster.first_hits(eye, np.concatenate([inner, outer]))
-        hit = (face >= 0) & (t > 0)
+    def _steps(self, camera: Camera, p, away) -> np.ndarray:
+        """Bool per contour point ``p``: does ``silhouette_lines`` mark the pixel pair that
+        straddles it across the contour (along the image axis nearer to ``away``)?
+
+        The two pixel centres' rays are cast as the exact ray cast casts them, and judged by
+        its rule: a hit next to a miss, or neither hit's tangent plane predicting the other's
+        depth within ``depth_tol`` while the two faces are not joined by an edge. So a drawn
+        point is never more than a pixel from a marked one; where a contour fades into a
+        fold, both stop together."""
+        xy = camera.project(p)[0]
+        flat = camera.project(p + away * 1e-3)[0] - xy  # ``away`` on screen
+        axis = (np.abs(flat[:, 1]) > np.abs(flat[:, 0])).astype(np.int64)
+        rows, other = np.arange(len(p)), 1 - axis
+        centre = np.floor(xy) + 0.5
+        # Where the contour crosses the pixel row (column) through the point's pixel centre.
+        cross = xy[rows, axis] - (centre[rows, other] - xy[rows, other]) * flat[rows, other] / flat[rows, axis]
+        below = np.floor(cross - 0.5) + 0.5  # the pair's centres: below and below + 1
+        inner_first = flat[rows, axis] > 0
+        marked = self._pair_marked(camera, centre, axis, below, inner_first)
+        # A contour through a pixel centre makes that ray graze: try the pair beyond it.
+        offset = cross - below
+        retry = np.flatnonzero(~marked & (np.minimum(offset, 1.0 - offset) < _GRAZE_PX))
+        if len(retry):
+            shift = np.where(offset[retry] < 0.5, -1.0, 1.0)
+            marked[retry] = self._pair_marked(camera, centre[retry], axis[retry],
+                                              below[retry] + shift, inner_first[retry])
+        return marked
+
+    def _pair_marked(self, camera: Camera, centre, axis, below, inner_first) -> np.ndarray:
+        """Bool per pixel pair (``centre`` moved along ``axis`` to ``below`` and ``below + 1``,
+        the inner one first): is it a contour by ``silhouette_lines``' rule?"""
+        rows = np.arange(len(centre))
+        pair = np.stack([centre, centre], 1)
+        pair[rows, 0, axis] = np.where(inner_first, below, below + 1.0)
+        pair[rows, 1, axis] = np.where(inner_first, below + 1.0, below)
+        rays = _pixel_rays(camera, pair.reshape(-1, 2))
+        # One origin per ray: the caster then solves only these rays' planes, not all faces'.
+        face, depth = self.caster.first_hits(np.broadcast_to(camera.eye, rays.shape), rays)
+        face = np.where(depth > 0, face, -1).reshape(-1, 2)
+        depth, rays = depth.reshape(-1, 2), rays.reshape(-1, 2, 3)
+        hit = face >= 0
         n = self.caster.face_normals[np.maximum(face, 0)]
-        rays = np.concatenate([outer, inner])  # each hit's plane, met by the other ray
-        k = len(inner)
-        # A plane through eye + t d with normal n meets the ray eye + s d' at s = t n.d / n.d'.
-        num, den = t * _dot(n, np.concatenate([inner, outer])), _dot(n, rays)
-        s = num / np.where(np.abs(den) > 1e-300, den, 1e-300)
-        other = np.r_[t[k:], t[:k]]
-        error = np.where(hit & np.r_[hit[k:], hit[:k]] & (s > 0),
-                         np.abs(s - other) / np.maximum(other, 1e-300), np.inf)
-        return ~hit[k:] | (np.minimum(error[:k], error[k:]) > self.depth_tol)
+        # Plane of hit i meets ray j at depth d_i (n_i . r_i) / (n_i . r_j) (unit-depth rays).
+        own, across = np.einsum("nik,nik->ni", n, rays), np.einsum("nik,nik->ni", n, rays[:, ::-1])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pred = depth * own / across
+            error = np.abs(pred - depth[:, ::-1]) / depth[:, ::-1]
+        error = np.where(np.isfinite(error) & (pred > 0), error, np.inf).min(1)
+        # Faces joined across an edge are one surface on screen, never a step (the rule of
+        # ``MeshCaster.connected``, less its shared-vertex case, which needs every face's
+        # facing: it changed 1 of 5,369 pairs over the benchmark's views, at 7 ms a view).
+        corners = self._faces[np.maximum(face, 0)]
+        shared = (corners[:, 0, :, None] == corners[:, 1, None, :]).sum((1, 2))
+        jump = hit.all(1) & (error > self.depth_tol) & (shared < 2)
+        return (hit[:, 0] != hit[:, 1]) | jump
 
     def polylines(self, camera: Camera) -> list[tuple[np.ndarray, bool]]:
         """The visible contours as pixel polylines: ``[(points (n, 2), closed), ...]``."""
@@ -203,9 +240,14 @@ class ContourExtractor:
         last = np.r_[s_chain[1:] != s_chain[:-1], True]
         starts = np.flatnonzero(seen & (first | ~np.r_[False, seen[:-1]]))
         ends = np.flatnonzero(seen & (last | ~np.r_[seen[1:], False]))
-        u0 = self._flip(visible, s_chain[starts], s_u[starts], s_u[starts - 1], first[starts], 0.0)
-        u1 = self._flip(visible, s_chain[ends], s_u[ends], s_u[np.minimum(ends + 1, len(s_u) - 1)],
-                            last[ends], n_edges[s_chain[ends]])
+        # Both ends of every run at once: (start, hidden sample before) and (end, after).
+        k = len(starts)
+        outside = np.r_[s_u[starts - 1], s_u[np.minimum(ends + 1, len(s_u) - 1)]]
+        at_end = np.r_[first[starts], last[ends]]
+        u_end = np.r_[np.zeros(k), n_edges[s_chain[ends]]]
+        u = self._flip(visible, s_chain[np.r_[starts, ends]], s_u[np.r_[starts, ends]], outside,
+                       at_end, u_end)
+        u0, u1 = u[:k], u[k:]
         runs = []
         for c, lo, hi in zip(s_chain[starts], u0, u1):
             inner = verts[vert_start[c] + np.arange(math.floor(lo) + 1, math.ceil(hi))]
@@ -218,7 +260,6 @@ class ContourExtractor:
     def _flip(visible, chain, u_in, u_out, at_end, u_end) -> np.ndarray:
         """Where visibility flips between a visible sample ``u_in`` and a hidden ``u_out``
         (bisection); a run reaching the chain's end (``at_end``) stops at ``u_end``."""
-        u_end = np.broadcast_to(np.asarray(u_end, dtype=np.float64), u_in.shape)
         lo, hi = u_in.astype(np.float64), np.where(at_end, u_end, u_out)
         flip = ~at_end
         for _ in range(_BISECTIONS):
@@ -240,6 +281,15 @@ class ContourExtractor:
     def fit(self, polylines) -> list[np.ndarray]:
         """``fit_paths`` of ``polylines`` with this extractor's tolerance and corners."""
         return fit_paths(polylines, self.tolerance_px, self.corner_deg)
+
+
+def _pixel_rays(camera: Camera, xy: np.ndarray) -> np.ndarray:
+    """World rays ``(n, 3)`` through pixel positions ``xy (n, 2)``, of unit viewing depth,
+    as ``camera_rays`` makes them for pixel centres."""
+    f = camera.focal
+    cv = np.column_stack([(xy[:, 0] - 0.5 * camera.width) / f, (xy[:, 1] - 0.5 * camera.height) / f,
+                          np.ones(len(xy))])
+    return cv @ (camera.c2w[:3, :3] * np.array([1.0, -1.0, -1.0])).T
 
 
 def _reject(v, unit):
@@ -507,7 +557,7 @@ def _densify(points: np.ndarray, step: float) -> np.ndarray:
                       + frac[:, None] * np.repeat(seg, n, axis=0), points[-1:]])
 
 
-def fit_paths(polylines, tolerance_px: float = 0.4, corner_deg: float = 50.0) -> list[np.ndarray]:
+def fit_paths(polylines, tolerance_px: float = 0.4, corner_deg: float = 30.0) -> list[np.ndarray]:
     """Cubic Béziers ``(m, 4, 2)`` within ``tolerance_px`` of each polyline of
     ``[(points (n, 2), closed), ...]``; a closed one's last segment ends at its start.
 
@@ -517,8 +567,9 @@ def fit_paths(polylines, tolerance_px: float = 0.4, corner_deg: float = 50.0) ->
     split at the worst point with a shared tangent while the error exceeds the tolerance.
     All spans of all polylines are fitted together, one numpy pass per level of splits.
     """
-    paths = [(_densify(p, _DENSIFY_PX), c) for p, c in
-             ((_clean(p, c), bool(c)) for p, c in polylines) if len(p) >= 2]
+    cleaned = [(_clean(p, c), bool(c)) for p, c in polylines]
+    fits = [len(p) >= 2 for p, _ in cleaned]
+    paths = [(_densify(p, _DENSIFY_PX), c) for (p, c), ok in zip(cleaned, fits) if ok]
     if not paths:
         return [np.zeros((0, 4, 2)) for _ in polylines]
     # One point array; each path's arc starts past the previous one's end by a gap that
@@ -544,11 +595,12 @@ def fit_paths(polylines, tolerance_px: float = 0.4, corner_deg: float = 50.0) ->
     turn = np.degrees(np.arccos(np.clip(_dot(_unit(back), _unit(fwd)), -1.0, 1.0)))
     turn[last] = 0.0
     turn[first[~closed]] = 0.0
-    corners = []
-    for k in np.flatnonzero(turn > corner_deg)[np.argsort(-turn[turn > corner_deg], kind="stable")]:
-        if all(abs(arc[k] - arc[c]) > _TANGENT_PX for c in corners):  # one corner per bend
-            corners.append(int(k))
-    cuts = np.unique(np.r_[first, last, np.array(corners, dtype=np.int64)])
+    # One corner per bend: the sharpest point of each run of points turning past the limit.
+    sharp = np.flatnonzero(turn > corner_deg)
+    bend = np.cumsum(np.diff(sharp, prepend=-2) > 1)
+    by_turn = np.lexsort((-turn[sharp], bend))
+    corners = sharp[by_turn[np.diff(bend[by_turn], prepend=-1) != 0]]
+    cuts = np.unique(np.r_[first, last, corners])
     span_lo, span_hi = cuts[:-1], cuts[1:]
     keep = ~np.isin(span_lo, last)  # not the step from one path into the next
     span_lo, span_hi = span_lo[keep], span_hi[keep]
@@ -563,10 +615,21 @@ def fit_paths(polylines, tolerance_px: float = 0.4, corner_deg: float = 50.0) ->
     ctrl, starts = _fit_spans(p, span_lo, span_hi, t0, t1, tolerance_px)
     owner = path_of[starts]
     fitted = iter([ctrl[owner == k] for k in range(len(n))])
-    return [next(fitted) if len(_clean(q, c)) >= 2 else np.zeros((0, 4, 2)) for q, c in polylines]
+    return [next(fitted) if ok else np.zeros((0, 4, 2)) for ok in fits]
 
 
 def fit_cubics(points, tolerance_px: float = 0.4, closed: bool = False,
-               corner_deg: float = 50.0) -> np.ndarray:
+               corner_deg: float = 30.0) -> np.ndarray:
     """Cubic Béziers ``(m, 4, 2)`` within ``tolerance_px`` of one polyline (``fit_paths``)."""
     return fit_paths([(points, closed)], tolerance_px, corner_deg)[0]
+
+
+def contour_layer(guidance, config) -> ContourExtractor | None:
+    """The contour layer of a result: the extractor of the guidance's surface when the
+    result is a sketch made with ``config.contour_layer`` (a ``GenerateConfig`` or its dict)
+    and the guidance knows its surface exactly (a mesh), else None."""
+    get = config.get if isinstance(config, dict) else lambda name, default=None: getattr(config, name, default)
+    mesh = getattr(guidance, "surface_mesh", None)
+    if get("style") != "sketch" or not get("contour_layer", False) or mesh is None:
+        return None
+    return ContourExtractor(mesh)

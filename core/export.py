@@ -168,8 +168,32 @@ def _visibility(visible, art: VectorArt):
     return [_pieces(v[i], u, s) for i in range(n)]
 
 
+def _contour_group(contours, width: float, color: str) -> list[str]:
+    """SVG lines of the ``<g id="contours">`` group: one stroked path per contour path
+    ``(m, 4, 2)`` of pixel cubics (``core.contours``); a path ending at its start closes."""
+    if not (width > 0 and np.isfinite(width)):
+        raise ValueError(f"contour_width must be positive, got {width}")
+    lines = ['<g id="contours">']
+    paint = (f'fill="none" stroke="{color}" stroke-width="{_num(width)}" '
+             f'stroke-linecap="round" stroke-linejoin="round"')
+    for i, path in enumerate(contours):
+        ctrl = np.asarray(path, dtype=np.float64)
+        if ctrl.ndim != 3 or ctrl.shape[1:] != (4, 2) or not np.all(np.isfinite(ctrl)):
+            raise ValueError(f"contour {i} must be finite cubics (m, 4, 2), got shape {ctrl.shape}")
+        if not len(ctrl):
+            continue
+        d = [f"M{_num(ctrl[0, 0, 0])} {_num(ctrl[0, 0, 1])}"]
+        d += ["C" + " ".join(f"{_num(x)} {_num(y)}" for x, y in q[1:]) for q in ctrl]
+        if np.allclose(ctrl[-1, 3], ctrl[0, 0]) and len(ctrl) > 1:
+            d.append("Z")
+        lines.append(f'<path id="contour-{i}" data-visible="true" d="{"".join(d)}" {paint}/>')
+    lines.append("</g>")
+    return lines
+
+
 def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float = 0.2,
-           tolerance_px: float = 0.25, background=None, near: float = NEAR_CLIP) -> str:
+           tolerance_px: float = 0.25, background=None, near: float = NEAR_CLIP,
+           contours=None, contour_width: float = 1.0, contour_color: str = "#000000") -> str:
     """SVG (a string) of ``art`` seen by ``camera``, ``viewBox="0 0 W H"`` at the image size.
 
     One ``<path id="path-<i>" data-path="<i>">`` per path i; with per-sample visibility
@@ -181,6 +205,9 @@ def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float =
     ``art.colors``); icons are even-odd fills, in far-to-near order (the rasteriser's
     order). Parts with camera depth below ``near`` are cut off (fills are closed along the
     near plane). ``background``: None (transparent) or a CSS colour for a full-size rect.
+    ``contours``: None, or the camera's view-dependent contour paths (``(m, 4, 2)`` pixel
+    cubics each, ``core.contours.ContourExtractor``), drawn as a ``<g id="contours">`` of
+    ``contour_width`` px ``contour_color`` strokes under the strokes (written first).
     """
     if not isinstance(art, VectorArt):
         raise TypeError(f"art must be a VectorArt, got {type(art).__name__}")
@@ -206,6 +233,8 @@ def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float =
     lines = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}">']
     if background is not None:
         lines.append(f'<rect width="{W}" height="{H}" fill="{background}"/>')
+    if contours is not None:
+        lines += _contour_group(contours, contour_width, contour_color)
     for i in order:
         i = int(i)
         cubics = [_ProjectedCubic(c, k[0, 0], k[0, 2], k[1, 2]) for c in cam_ctrl[i]]
@@ -231,22 +260,30 @@ def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float =
 
 
 def to_svg_sequence(art: VectorArt, cameras, visibilities, directory, prefix: str = "view",
-                    **options) -> list[Path]:
+                    contours=None, **options) -> list[Path]:
     """One SVG per camera (a camera path) in ``directory`` (created), named
-    ``<prefix>_0000.svg`` ...; ``visibilities`` is None or one ``visible`` per camera.
-    ``options`` go to ``to_svg``. Returns the written paths."""
+    ``<prefix>_0000.svg`` ...; ``visibilities`` is None or one ``visible`` per camera;
+    ``contours`` is None, one contour list per camera, or a function of the camera that
+    gives it (e.g. a ``core.contours.ContourExtractor``). ``options`` go to ``to_svg``.
+    Returns the written paths."""
     cameras = list(cameras)
     if visibilities is None:
         visibilities = [None] * len(cameras)
     visibilities = list(visibilities)
     if len(visibilities) != len(cameras):
         raise ValueError(f"{len(cameras)} cameras but {len(visibilities)} visibilities")
+    if contours is None or callable(contours):
+        per_camera = [None if contours is None else contours(cam) for cam in cameras]
+    else:
+        per_camera = list(contours)
+        if len(per_camera) != len(cameras):
+            raise ValueError(f"{len(cameras)} cameras but {len(per_camera)} contour lists")
     out_dir = Path(directory)
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for idx, (cam, vis) in enumerate(zip(cameras, visibilities)):
+    for idx, (cam, vis, lines) in enumerate(zip(cameras, visibilities, per_camera)):
         path = out_dir / f"{prefix}_{idx:04d}.svg"
-        path.write_text(to_svg(art, cam, vis, **options), encoding="utf-8")
+        path.write_text(to_svg(art, cam, vis, contours=lines, **options), encoding="utf-8")
         written.append(path)
     return written
 
