@@ -6,7 +6,8 @@ cheek as an occluder: 20,600 faces, normalised into the unit sphere as a guidanc
 Cameras: 50 moves of an orbit (radius 3.5, polar 60-100 deg), 256 x 256 px, fov 0.55.
 
 Reports the one-off build time, the per-camera time of ``ContourExtractor(mesh)(camera)``
-(median and p90 ms), the fit error (largest distance of fitted curve points to their
+(wall median and p90 ms, and the process's CPU median, which waits for no other process
+on a shared machine; the 1-minute load average says how shared it was), the fit error (largest distance of fitted curve points to their
 polylines, px), and the agreement with the exact ray-cast contour pixels
 (``silhouette_lines`` of a ray cast): the share of fitted points (inside the image)
 within 1 px of those pixels' squares, the largest such distance, and the recall (share
@@ -87,11 +88,13 @@ def main():
     cameras = [orbit_camera(3.5, 7.2 * i, 80.0 + 20.0 * np.sin(0.4 * i), 0.55, 256, 256)
                for i in range(50)]
     extractor(cameras[0])  # warm-up
-    times, paths = [], []
+    load = os.getloadavg()[0]
+    times, cpu, paths = [], [], []
     for cam in cameras:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         paths.append(len(extractor(cam)))
         times.append(1000.0 * (time.perf_counter() - t))
+        cpu.append(1000.0 * (time.process_time() - c))
     checks = [quality(extractor, cam) for cam in cameras[::5]]
     fit_error, within, farthest, recall = zip(*checks)
     print(json.dumps({
@@ -99,6 +102,7 @@ def main():
         "resolution": 256, "cameras": len(cameras), "threads": torch.get_num_threads(),
         "build_ms": round(build_ms, 1), "median_ms": round(float(np.median(times)), 2),
         "p90_ms": round(float(np.percentile(times, 90)), 2),
+        "cpu_median_ms": round(float(np.median(cpu)), 2), "load_avg_1min": round(load, 2),
         "paths_median": int(np.median(paths)),
         "fit_error_max_px": round(float(max(fit_error)), 3),
         "within_1px_min": round(float(min(within)), 4), "farthest_px_max": round(float(max(farthest)), 2),

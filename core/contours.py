@@ -40,7 +40,7 @@ from .guidance.raycast import MeshCaster, caster_for
 
 __all__ = ["ContourExtractor", "contour_layer", "fit_paths", "fit_cubics", "sample_cubics"]
 
-_BISECTIONS = 4         # halvings of the interval where a chain's visibility flips
+_BISECTIONS = 3         # halvings of the interval where a chain's visibility flips
 _MAX_SAMPLES = 256      # samples per contour edge, at most (edges crossing the near plane)
 _TANGENT_PX = 2.0       # arc length over which end tangents and corners are measured
 _GRAZE_PX = 0.05       # a contour this close to a pixel centre may graze its ray
@@ -108,7 +108,8 @@ class ContourExtractor:
     def generator(self, eye) -> np.ndarray:
         """Indices into ``mesh.edges_unique`` of the contour edges seen from ``eye``."""
         eye = np.asarray(eye, dtype=np.float64).reshape(3)
-        front = (self._normals @ eye - self._plane) > 0
+        # einsum, not @: BLAS would wake its threads for a matrix-vector product this size.
+        front = (np.einsum("ij,j->i", self._normals, eye) - self._plane) > 0
         f0, f1 = self._manifold_faces.T
         parts = [self._manifold[front[f0] != front[f1]], self._boundary_edges]
         if len(self._odd):
@@ -128,7 +129,7 @@ class ContourExtractor:
         r = ray / np.maximum(dist, 1e-300)[:, None]
         # Across the edge on screen, away from the faces: the ray then misses both of them.
         away = -_unit(_reject(_reject(inward, r), _unit(_reject(b - a, r))))
-        depth = ray @ camera.forward
+        depth = np.einsum("ij,j->i", ray, camera.forward)
         pixel = (np.maximum(depth, 0.0) / camera.focal)[:, None] * away  # one pixel, across
         seen = ~self.caster.occluded(eye, p + self.nudge_px * pixel, margin=self.margin * dist)
         seen &= depth > NEAR
@@ -204,7 +205,7 @@ class ContourExtractor:
         sizes = np.cumsum([len(r) for r in runs])[:-1]
         pieces = np.split(camera.project(np.concatenate(runs))[0], sizes) if runs else []
         paths = _join(pieces, self.join_px)
-        return [(p, closed) for p, closed in paths if _length(p, closed) >= self.min_length_px]
+        return [path for path, length in zip(paths, _lengths(paths)) if length >= self.min_length_px]
 
     def _visible_runs(self, camera: Camera, edge_ids, chains) -> list[np.ndarray]:
         """3D polylines of the visible parts of ``chains`` (lists of (vertices, slots))."""
@@ -289,7 +290,7 @@ def _pixel_rays(camera: Camera, xy: np.ndarray) -> np.ndarray:
     f = camera.focal
     cv = np.column_stack([(xy[:, 0] - 0.5 * camera.width) / f, (xy[:, 1] - 0.5 * camera.height) / f,
                           np.ones(len(xy))])
-    return cv @ (camera.c2w[:3, :3] * np.array([1.0, -1.0, -1.0])).T
+    return np.einsum("ij,kj->ik", cv, camera.c2w[:3, :3] * np.array([1.0, -1.0, -1.0]))
 
 
 def _reject(v, unit):
@@ -345,9 +346,15 @@ def _chains(edges: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
 
 # -- joining runs on screen -----------------------------------------------------------------
 
-def _length(points: np.ndarray, closed: bool) -> float:
-    p = np.vstack([points, points[:1]]) if closed else points
-    return float(_norms(np.diff(p, axis=0)).sum())
+def _lengths(paths: list[tuple[np.ndarray, bool]]) -> np.ndarray:
+    """Arc length of each ``(points, closed)`` path (a closed one back to its start)."""
+    if not paths:
+        return np.zeros(0)
+    loops = [np.vstack([p, p[:1]]) if closed else p for p, closed in paths]
+    n = np.array([len(p) for p in loops])
+    step = np.r_[0.0, _norms(np.diff(np.concatenate(loops), axis=0))]
+    step[np.cumsum(n)[:-1]] = 0.0  # no step from one path into the next
+    return np.add.reduceat(step, np.cumsum(n) - n)
 
 
 def _end_directions(pieces: list[np.ndarray]) -> np.ndarray:
@@ -367,7 +374,7 @@ def _join(pieces: list[np.ndarray], join_px: float) -> list[tuple[np.ndarray, bo
         return []
     ends = np.array([[p[0], p[-1]] for p in pieces]).reshape(-1, 2)
     directions = _end_directions(pieces)
-    long_enough = np.array([len(p) > 2 and _length(p, False) > 3.0 * join_px for p in pieces])
+    long_enough = _lengths([(p, False) for p in pieces]) > 3.0 * join_px
     pairs = np.array(sorted(cKDTree(ends).query_pairs(join_px)), dtype=np.int64).reshape(-1, 2)
     i, j = pairs[:, 0], pairs[:, 1]
     keep = (i >> 1 != j >> 1) | long_enough[i >> 1]
@@ -632,4 +639,4 @@ def contour_layer(guidance, config) -> ContourExtractor | None:
     mesh = getattr(guidance, "surface_mesh", None)
     if get("style") != "sketch" or not get("contour_layer", False) or mesh is None:
         return None
-    return ContourExtractor(mesh)
+    return ContourExtractor(mesh, min_length_px=4.0)  # shorter pieces read as dashes
