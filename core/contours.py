@@ -35,10 +35,10 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .camera import NEAR, Camera
-from .guidance.lines import DEPTH_TOL
+from .guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from .guidance.raycast import MeshCaster, caster_for
 
-__all__ = ["ContourExtractor", "contour_layer", "fit_paths", "fit_cubics", "sample_cubics"]
+__all__ = ["ContourExtractor", "depth_contours", "contour_layer", "fit_paths", "fit_cubics", "sample_cubics"]
 
 _BISECTIONS = 3         # halvings of the interval where a chain's visibility flips
 _MAX_SAMPLES = 256      # samples per contour edge, at most (edges crossing the near plane)
@@ -282,6 +282,64 @@ class ContourExtractor:
     def fit(self, polylines) -> list[np.ndarray]:
         """``fit_paths`` of ``polylines`` with this extractor's tolerance and corners."""
         return fit_paths(polylines, self.tolerance_px, self.corner_deg)
+
+
+def depth_contours(depth, mask, camera: Camera, depth_tol: float = DEPTH_TOL,
+                   tolerance_px: float = 0.4, min_length_px: float = 3.0,
+                   corner_deg: float = 30.0) -> list[np.ndarray]:
+    """Occluding contours of a depth map (a splat's front layer) as cubic Bézier paths.
+
+    ``depth`` (H, W) viewing-axis depth and ``mask`` (H, W) its valid pixels (e.g. alpha
+    above a threshold), numpy or torch, from ``camera``. The 1-px lines of
+    ``silhouette_lines(hits_from_depth(...))`` are traced into polylines through pixel
+    centres (8-connected, split at junctions), smoothed (a 5-tap binomial) so the pixel
+    staircase becomes a line that stays within its pixels, joined where ends meet, and
+    fitted like the mesh's (``fit_paths``). Pieces shorter than ``min_length_px`` are
+    noise of the splat and dropped. Same return as ``ContourExtractor.__call__``.
+    """
+    depth, mask = (np.asarray(a.detach().cpu() if hasattr(a, "detach") else a) for a in (depth, mask))
+    lines = silhouette_lines(hits_from_depth(depth, mask.astype(bool), camera), camera.eye, depth_tol)
+    edges = _pixel_edges(lines)
+    if not len(edges):
+        return []
+    centres = np.argwhere(lines)[:, ::-1] + 0.5
+    pieces = [_smooth3(_smooth3(centres[verts])) for verts, _ in _chains(edges)]
+    paths = _join(pieces, 1.5)
+    kept = [path for path, length in zip(paths, _lengths(paths)) if length >= min_length_px]
+    return fit_paths(kept, tolerance_px, corner_deg)
+
+
+def _pixel_edges(lines: np.ndarray) -> np.ndarray:
+    """Pairs ``(k, 2)`` of indices (into ``np.argwhere(lines)``) of 8-neighbour line pixels,
+    without the diagonal of a corner that two 4-neighbour steps already turn."""
+    index = np.full(lines.shape, -1)
+    index[lines] = np.arange(lines.sum())
+    pad = np.pad(index, 1, constant_values=-1)
+    h, w = lines.shape
+
+    def at(dy, dx):
+        return pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+
+    pairs = []
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        link = (index >= 0) & (at(dy, dx) >= 0)
+        if dy and dx:  # a diagonal only where neither pixel of its corner is a line
+            link &= (at(dy, 0) < 0) & (at(0, dx) < 0)
+        pairs.append(np.stack([index[link], at(dy, dx)[link]], 1))
+    return np.concatenate(pairs)
+
+
+def _smooth3(points: np.ndarray) -> np.ndarray:
+    """A polyline averaged over three points (its ends kept; a closed loop wraps)."""
+    if len(points) < 3:
+        return points
+    loop = np.allclose(points[0], points[-1])
+    p = points[:-1] if loop else points
+    mid = (np.roll(p, 1, 0) + 2.0 * p + np.roll(p, -1, 0)) / 4.0
+    if loop:
+        return np.vstack([mid, mid[:1]])
+    mid[[0, -1]] = p[[0, -1]]
+    return mid
 
 
 def _pixel_rays(camera: Camera, xy: np.ndarray) -> np.ndarray:

@@ -8,9 +8,9 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from core.camera import Camera
-from core.contours import ContourExtractor, fit_cubics, fit_paths, sample_cubics
+from core.contours import ContourExtractor, depth_contours, fit_cubics, fit_paths, sample_cubics
 from core.export import to_svg, to_svg_sequence
-from core.guidance.lines import silhouette_lines
+from core.guidance.lines import hits_from_depth, silhouette_lines
 from core.guidance.raycast import raycast
 from core.paths import random_init
 
@@ -262,3 +262,22 @@ def test_svg_sequence_takes_contours_per_camera_or_from_a_function(sphere, tmp_p
     assert from_function[0].read_text() != from_function[1].read_text()
     with pytest.raises(ValueError):
         to_svg_sequence(art, cams, None, tmp_path / "x", contours=[[]])
+
+
+def test_depth_map_contours_of_a_sphere_and_a_torus():
+    """The splat path: contours traced from a front-layer depth map (here an exact one)."""
+    ball = trimesh.creation.icosphere(5, radius=1.0)
+    cam = camera((0.0, -4.0, 0.0))
+    hits = raycast(ball, cam)
+    paths = depth_contours(hits.depth, hits.mask, cam)
+    assert len(paths) == 1 and closed(paths[0])
+    r = np.linalg.norm(points_of(paths) - SIZE / 2, axis=1)
+    # Lines are drawn on the object's side of the outline: up to a pixel inside it.
+    assert np.all(r < cam.focal / math.sqrt(15.0) + 0.5) and np.all(r > cam.focal / math.sqrt(15.0) - 1.5)
+    ring = trimesh.creation.torus(1.0, 0.35, major_sections=128, minor_sections=48)
+    cam = camera((2.6, -2.2, 1.6))
+    hits = raycast(ring, cam)
+    paths = depth_contours(hits.depth, hits.mask, cam)
+    lines = silhouette_lines(hits_from_depth(hits.depth, hits.mask, cam), cam.eye)
+    assert distance_to_pixels(points_of(paths), lines).max() <= 1.0
+    assert (cKDTree(points_of(paths, 1024)).query(np.argwhere(lines)[:, ::-1] + 0.5)[0] <= 1.5).mean() > 0.97
