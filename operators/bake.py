@@ -9,6 +9,11 @@ opacity: the ``Opacity`` node's factor (EEVEE, Cycles) and ``diffuse_color`` alp
 (Workbench), 1 where the path is visible and the hidden opacity where it is not, with
 constant interpolation. Icons do the same on their fill faces. The driver leaves baked
 objects alone; ``clear`` restores the two shared slots and hands the object back to it.
+
+The contour layer differs per frame in shape, not only in opacity, so a bake writes one
+contour child per frame (``<object> contours 0007``, role ``BAKED_CONTOURS``) whose
+``hide_render`` and ``hide_viewport`` are keyed to show it on its frame only: a render of
+the range draws each frame's own contours in every engine.
 """
 from __future__ import annotations
 
@@ -23,8 +28,14 @@ def path_material_name(obj_name: str, index: int, fill: bool = False) -> str:
     return f"{obj_name} {'fill ' if fill else ''}path {index:03d}"
 
 
+def contour_frame_name(obj_name: str, frame: int) -> str:
+    return f"{obj_name} contours {frame:04d}"
+
+
 def _verdicts(context, obj, frames) -> np.ndarray:
+    """Per frame the verdicts (frames, n), and that frame's contour child (when on)."""
     from ..scene import driver
+    from ..scene.contours import BAKED_ROLE
 
     scene = context.scene
     out = []
@@ -34,7 +45,21 @@ def _verdicts(context, obj, frames) -> np.ndarray:
         if camera is None:
             raise ValueError("the scene needs a perspective camera to bake visibility")
         out.append(driver.evaluate(obj, camera).visible)
+        child = driver.write_contour_layer(obj, camera, role=BAKED_ROLE,
+                                           name=contour_frame_name(obj.name, frame))
+        if child is not None:
+            _show_on_frame_only(child, frame, frames[0], frames[-1])
     return np.array(out, dtype=bool)  # (frames, n)
+
+
+def _show_on_frame_only(child, frame: int, first: int, last: int) -> None:
+    """Key ``child`` visible on ``frame`` and hidden on its neighbours in the range (boolean
+    keys hold until the next one)."""
+    for key, hidden in ((frame - 1, True), (frame, False), (frame + 1, True)):
+        if first <= key <= last:
+            child.hide_render = child.hide_viewport = hidden
+            child.keyframe_insert("hide_render", frame=key)
+            child.keyframe_insert("hide_viewport", frame=key)
 
 
 def _keyframe_opacity(mat, frames, values) -> None:
@@ -92,6 +117,7 @@ def bake_visibility(context, obj, frame_start: int, frame_end: int) -> np.ndarra
     """Bake the verdicts of frames ``frame_start..frame_end`` into keyframes on ``obj``
     (and its fill); returns the verdicts ``(frames, n_paths)``."""
     from ..scene import curves
+    from ..scene.contours import remove_contours
     from ..scene.store import load_art_meta
 
     if frame_end < frame_start:
@@ -122,6 +148,7 @@ def bake_visibility(context, obj, frame_start: int, frame_end: int) -> np.ndarra
                     colors, frames, opacity, True)
         per = len(fill.data.polygons) // n
         fill.data.polygons.foreach_set("material_index", np.repeat(np.arange(n, dtype=np.int32), per))
+    remove_contours(obj)  # the live layer follows the driver, which leaves baked objects alone
     s.baked = True
     obj.data.update_tag()
     scene.frame_set(current)
@@ -131,7 +158,9 @@ def bake_visibility(context, obj, frame_start: int, frame_end: int) -> np.ndarra
 def clear_bake(obj) -> None:
     """Remove the baked per-path materials and give the object back to the driver."""
     from ..scene import curves, driver
+    from ..scene.contours import BAKED_ROLE, remove_contours
 
+    remove_contours(obj, BAKED_ROLE)
     for target in (obj, curves.fill_object(obj)):
         if target is None:
             continue

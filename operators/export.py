@@ -1,9 +1,10 @@
 """Export SVG: the result seen by the scene camera (or the 3D viewport), one file per frame.
 
-Each file is exactly ``core.export.to_svg(art, camera, visible, hidden_opacity)`` with the
-art read back from the curves (edits count), the camera carried into the result's
-normalised space and the driver's verdicts for that camera (per sample when the object
-splits per segment, else per path).
+Each file is exactly ``core.export.to_svg(art, camera, visible, hidden_opacity, contours)``
+with the art read back from the curves (edits count), the camera carried into the result's
+normalised space, the driver's verdicts for that camera (per sample when the object splits
+per segment, else per path) and, when the result's contour layer is on, the driver's
+contours of that camera as the ``<g id="contours">`` group.
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ def result_object(context, name: str = ""):
     obj = bpy.data.objects.get(name) if name else None
     if obj is None:
         obj = context.active_object
-        if obj is not None and obj.dream3dvg.role in {"FILL", "SPLIT"}:
+        if obj is not None and obj.dream3dvg.role in {"FILL", "SPLIT", "CONTOURS", "BAKED_CONTOURS"}:
             obj = obj.parent
     if obj is None or obj.type != "CURVE" or not obj.dream3dvg.is_result:
         settings = getattr(context.scene, "dream3dvg", None)
@@ -36,11 +37,14 @@ def svg_for(obj, camera, depsgraph=None) -> str:
     """The SVG of result ``obj`` for the world ``camera`` (a core Camera)."""
     from ..core.export import to_svg
     from ..scene import curves, driver
+    from ..scene.contours import hex_color
 
+    s = obj.dream3dvg
     result = driver.evaluate(obj, camera, depsgraph)
-    visible = result.sample_visible if obj.dream3dvg.split_segments else result.visible
+    visible = result.sample_visible if s.split_segments else result.visible
     return to_svg(curves.read_art(obj), driver.object_camera(camera, obj), visible=visible,
-                  hidden_opacity=obj.dream3dvg.hidden_opacity)
+                  hidden_opacity=s.hidden_opacity, contours=driver.contour_paths(obj, camera, depsgraph),
+                  contour_width=s.contour_width, contour_color=hex_color(s.contour_color))
 
 
 def frame_path(filepath: str, frame: int, several: bool) -> str:

@@ -12,6 +12,7 @@ import bpy
 
 from ..operators import dependencies, generate, models
 from ..scene import points
+from ..scene.driver import contours_enabled
 from .preferences import get_preferences
 
 _WRAP = 52
@@ -164,7 +165,7 @@ def _result_of(context):
     settings = getattr(obj, "dream3dvg", None) if obj is not None else None
     if settings is None or settings.role == "NONE":
         return None
-    if settings.role in ("FILL", "SPLIT") and obj.parent is not None:
+    if settings.role in ("FILL", "SPLIT", "CONTOURS", "BAKED_CONTOURS") and obj.parent is not None:
         return obj.parent
     return obj if settings.is_result else None
 
@@ -185,6 +186,12 @@ class VIEW3D_PT_dream3dvg_result(_SubPanel, bpy.types.Panel):
         self.layout.label(text=obj.name, icon="CURVE_DATA")
         col = draw_props(self.layout, settings, ("driver_enabled", "follow_viewport", "hidden_opacity",
                                                  "split_segments", "tau_alpha", "samples", "occluder"))
+        box = self.layout.box()
+        box.prop(settings, "show_contours")
+        sub = draw_props(box, settings, ("contour_width", "contour_color"))
+        sub.active = settings.show_contours
+        if settings.show_contours and not contours_enabled(obj):
+            draw_message(box, "Contours need a mesh occluder", icon="INFO")
         if settings.baked:
             col.label(text="Visibility is baked to keyframes", icon="KEYFRAME")
 

@@ -16,6 +16,11 @@ Frames: curves live in the object's normalised space (``scene.curves``), so a wo
 is carried into it by the inverse of the object's ``matrix_world``; the occluder (the
 guidance mesh, or a proxy of the Gaussians) is carried into the same space.
 
+Contours: results with ``show_contours`` and a mesh occluder also get the visible contours
+of that mesh for the same camera (``core.contours``, its ``ContourExtractor`` cached per
+occluder like the BVH, sharing it) written into their ``Contours`` child
+(``scene.contours``) in the same pass, under the same view key: no camera change, no write.
+
 Re-entrancy: our own writes tag the curve for an update, which calls the handler again; the
 cached view key makes that call a no-op, and ``_self_written`` keeps it from reading the
 curve back. Handlers are ``@persistent`` and re-attach after a file load.
@@ -29,7 +34,7 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-__all__ = ["evaluate", "update_object", "update_scene", "object_camera", "scene_camera",
+__all__ = ["evaluate", "contour_paths", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
            "viewport_camera", "results", "settings_changed", "curves_written", "clear_cache",
            "split_object", "VIEWPORT_INTERVAL_S", "stats"]
 
@@ -53,12 +58,14 @@ _occluders: dict[tuple, object] = {}
 _self_written: set[int] = set()
 _busy = False
 _warned: set[tuple] = set()  # (object name, message) already printed
-stats = {"updates": 0, "writes": 0, "last_ms": 0.0}
+_extractors: dict[tuple, object] = {}  # occluder key -> ContourExtractor
+stats = {"updates": 0, "writes": 0, "last_ms": 0.0, "contour_writes": 0, "contour_ms": 0.0}
 
 
 def clear_cache() -> None:
     _entries.clear()
     _occluders.clear()
+    _extractors.clear()
     _self_written.clear()
 
 
@@ -80,6 +87,9 @@ def settings_changed(obj) -> None:
     s = obj.dream3dvg
     if not s.split_segments or not s.driver_enabled:
         _remove_split(obj)
+    if not (s.show_contours and s.driver_enabled) and not s.baked:
+        from .contours import remove_contours
+        remove_contours(obj)
     scene = bpy.context.scene
     if s.is_result and s.driver_enabled and not s.baked and scene is not None:
         camera = scene_camera(scene)
@@ -126,6 +136,17 @@ def object_camera(camera, obj):
     return Camera(inv @ camera.c2w, camera.fov, camera.width, camera.height)
 
 
+def contour_camera(camera, obj):
+    """``object_camera`` with unit axes (results are scaled uniformly: the same pixels), so
+    that depths and pixel sizes are lengths in the object's space, as core.contours expects."""
+    from ..core.camera import Camera
+
+    local = object_camera(camera, obj)
+    c2w = local.c2w.copy()
+    c2w[:3, :3] /= np.linalg.norm(c2w[:3, :3], axis=0)
+    return Camera(c2w, local.fov, local.width, local.height)
+
+
 # -- occluders ----------------------------------------------------------------------------------
 
 def _occluder_object(obj):
@@ -167,6 +188,74 @@ def _occluder(obj, depsgraph):
             local = vertices @ inv[:3, :3].T + inv[:3, 3]
             _occluders[key] = RayOccluder(trimesh.Trimesh(local, faces, process=False))
     return key, _occluders[key]
+
+
+def _extractor(obj, depsgraph=None):
+    """The ``ContourExtractor`` of ``obj``'s mesh occluder (None for none or a splat proxy),
+    built on the occluder's own BVH and cached by the occluder's key."""
+    key, occluder = _occluder(obj, depsgraph)
+    if occluder is None or key[4]:  # key[4]: a splat's proxy has no exact contours
+        return None
+    if key not in _extractors:
+        from ..core.contours import ContourExtractor
+
+        for old in [k for k in _extractors if k[0] == key[0]]:
+            del _extractors[old]
+        _extractors[key] = ContourExtractor(occluder.caster)
+    return _extractors[key]
+
+
+def contours_enabled(obj) -> bool:
+    """Does result ``obj`` draw a contour layer (the toggle on and a mesh occluder)?"""
+    from . import points
+
+    occ = _occluder_object(obj)
+    return bool(obj.dream3dvg.show_contours) and occ is not None and not points.is_splat(occ)
+
+
+def contour_paths(obj, camera, depsgraph=None):
+    """The visible contours (pixel cubics ``(m, 4, 2)`` per path, ``core.contours``) of
+    result ``obj``'s occluder seen by the world ``camera``, or None when it has no layer."""
+    if not contours_enabled(obj):
+        return None
+    extractor = _extractor(obj, depsgraph)
+    return None if extractor is None else _single_threaded(extractor, contour_camera(camera, obj))
+
+
+def _near_depth(obj) -> float:
+    """Depth of the contour plane in ``obj``'s space: just past the scene camera's near clip."""
+    from .contours import NEAR_FACTOR
+
+    cam = bpy.context.scene.camera if bpy.context.scene is not None else None
+    clip = cam.data.clip_start if cam is not None and cam.type == "CAMERA" else 0.1
+    scale = abs(np.linalg.det(np.array(obj.matrix_world, dtype=np.float64)[:3, :3])) ** (1.0 / 3.0)
+    return NEAR_FACTOR * clip / scale
+
+
+def write_contour_layer(obj, camera, depsgraph=None, **child):
+    """Write the contours of the world ``camera`` into a contour child of ``obj`` (``child``:
+    ``role`` and ``name`` of another than the live one, e.g. a bake's frame); returns it, or
+    None when ``obj`` has no layer."""
+    from . import contours
+
+    paths = contour_paths(obj, camera, depsgraph)
+    if paths is None:
+        return None
+    s = obj.dream3dvg
+    return contours.write_contours(obj, paths, contour_camera(camera, obj), _near_depth(obj),
+                                   s.contour_width, s.contour_color, **child)
+
+
+def _write_contours(obj, camera, depsgraph) -> bool:
+    """Rewrite (or remove) the live contour child of ``obj`` for the world ``camera``."""
+    from . import contours
+
+    t0 = time.perf_counter()
+    if write_contour_layer(obj, camera, depsgraph) is None:
+        return contours.remove_contours(obj) > 0
+    stats["contour_writes"] += 1
+    stats["contour_ms"] = 1e3 * (time.perf_counter() - t0)
+    return True
 
 
 def _nothing_occludes(camera):
@@ -250,14 +339,15 @@ def update_object(obj, camera, depsgraph=None, force: bool = False) -> bool:
         curves.ensure_materials_of(obj)
         wrote_curve = curves.set_path_visibility(obj, result.visible)
         wrote_split = obj.dream3dvg.split_segments and not result.closed and _write_split(obj, entry, result)
+        wrote_contours = _write_contours(obj, camera, depsgraph)
     finally:
         _busy = False
     entry.view_key = key
     if wrote_curve:  # its geometry update comes back to the handler: not a user edit
         _self_written.add(obj.session_uid)
-    if wrote_curve or wrote_split:
+    if wrote_curve or wrote_split or wrote_contours:
         stats["writes"] += 1
-    return bool(wrote_curve or wrote_split)
+    return bool(wrote_curve or wrote_split or wrote_contours)
 
 
 def results(scene, viewport: bool | None = False):

@@ -50,6 +50,8 @@ class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
         ("NONE", "None", ""), ("CURVES", "Curves", "The editable curves of a result"),
         ("FILL", "Fill", "The filled Coons patches of an icon result"),
         ("SPLIT", "Split", "Per-segment split copy of the curves, written by the driver"),
+        ("CONTOURS", "Contours", "The visible contours of the current camera, written by the driver"),
+        ("BAKED_CONTOURS", "Baked Contours", "The contours of one frame of a visibility bake"),
         ("POINTS", "Points", "Gaussians as a point cloud")])
     style: EnumProperty(name="Style", default="sketch",
                         items=[("sketch", "Sketch", ""), ("icon", "Icon", "")])
@@ -63,6 +65,14 @@ class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
                                   description="Opacity of hidden strokes (0 culls them)")
     split_segments: BoolProperty(name="Split Per Segment", default=False, update=_changed,
                                  description="Split curves where their visibility changes")
+    show_contours: BoolProperty(name="Contours", default=True, update=_changed,
+                                description="Draw the visible contours of the occluder mesh for the "
+                                "current camera beside the strokes (needs a mesh occluder)")
+    contour_width: FloatProperty(name="Contour Width", default=1.5, min=0.1, soft_max=8.0,
+                                 subtype="PIXEL", update=_changed,
+                                 description="Width of the contour lines in pixels of the camera")
+    contour_color: FloatVectorProperty(name="Contour Color", subtype="COLOR", size=3, min=0.0,
+                                       max=1.0, default=(0.0, 0.0, 0.0), update=_changed)
     tau_alpha: FloatProperty(name="Importance Threshold", default=0.75, min=0.0, max=1.0,
                              update=_changed)
     vote_a: FloatProperty(name="Depth Tolerance", default=0.25, min=0.0, soft_max=1.0,

@@ -1,0 +1,138 @@
+"""The view-dependent contour layer in Blender: a ``Contours`` curve object per result.
+
+``core.contours`` gives the visible occluding contours of the guidance mesh for one camera
+as cubic Béziers in that camera's pixels. They are placed here as flat 2D paths in a plane
+parallel to the image, ``NEAR_FACTOR`` x the camera's near clip in front of the eye, rather
+than as 3D polylines on the surface, because:
+
+- it is exact: a plane parallel to the image maps onto the pixels by a scale and a shift
+  (an affine map), so the unprojected control points project back to the core's control
+  points and the curve drawn is the core's curve, with no re-fitting and no polyline;
+- the core has already removed the occluded parts: a contour on the surface would be half
+  buried in the mesh it outlines (it lies exactly where the surface turns away), while in
+  front of the near plane nothing can hide what the core found visible;
+- a stroke width in pixels is one bevel radius for the whole layer (depth / focal per px).
+
+The price: the layer belongs to one camera (seen from elsewhere it is a tiny drawing just
+in front of that camera), which is what a per-camera layer is; the driver rewrites it
+whenever the camera moves, and a bake keeps one per frame.
+
+The object is a child of the result (role ``CONTOURS``); its splines hold result-local
+points (the child's own matrix is the identity, as for the split copy), so it follows the
+result's ``matrix_world`` like the strokes. It renders like the strokes: a round bevel and a
+flat emission material (``scene.curves.stroke_material``), so Workbench, EEVEE and Cycles
+all draw it. Caps are off: a hollow tube of one flat colour looks the same and evaluates
+faster.
+"""
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+__all__ = ["contours_object", "write_contours", "remove_contours", "contour_points",
+           "hex_color", "NEAR_FACTOR", "BAKED_ROLE"]
+
+NEAR_FACTOR = 1.05   # the plane sits this far past the near clip: drawn, never clipped
+BAKED_ROLE = "BAKED_CONTOURS"
+
+
+def contours_object(obj, role: str = "CONTOURS"):
+    """The live contour child of result ``obj`` (or None)."""
+    for child in obj.children:
+        if child.type == "CURVE" and child.dream3dvg.role == role:
+            return child
+    return None
+
+
+def hex_color(rgb) -> str:
+    """``#rrggbb`` of a linear RGB colour in [0, 1] (the SVG ``contour_color``)."""
+    return "#" + "".join(f"{round(255 * min(max(float(c), 0.0), 1.0)):02x}" for c in rgb[:3])
+
+
+def contour_points(paths, camera, depth: float) -> list[tuple[np.ndarray, bool]]:
+    """Each pixel path ``(m, 4, 2)`` as ``(control points (3m [+1], 3), closed)`` in the
+    space of ``camera`` (a ``core.camera.Camera`` with an orthonormal ``c2w``), on the plane
+    ``depth`` in front of its eye. A path whose last point is its first becomes cyclic."""
+    f, cx, cy = camera.focal, 0.5 * camera.width, 0.5 * camera.height
+    rot, eye = camera.c2w[:3, :3], camera.c2w[:3, 3]
+    out = []
+    for ctrl in paths:
+        ctrl = np.asarray(ctrl, dtype=np.float64)
+        if len(ctrl) == 0:
+            continue
+        closed = len(ctrl) > 1 and np.allclose(ctrl[-1, 3], ctrl[0, 0], atol=1e-6)
+        flat = np.concatenate([ctrl[:, :3].reshape(-1, 2)] + ([] if closed else [ctrl[-1:, 3]]))
+        # Pixels (x right, y down) -> camera space (x right, y up, looking along -z).
+        cam = np.stack([(flat[:, 0] - cx) * depth / f, (cy - flat[:, 1]) * depth / f,
+                        np.full(len(flat), -depth)], 1)
+        out.append((cam @ rot.T + eye, bool(closed)))
+    return out
+
+
+def _shape(cu) -> list[tuple[int, bool]]:
+    return [(len(s.bezier_points), bool(s.use_cyclic_u)) for s in cu.splines]
+
+
+def _rebuild(cu, shape) -> None:
+    cu.splines.clear()
+    for count, closed in shape:
+        spline = cu.splines.new("BEZIER")
+        spline.bezier_points.add(count - 1)
+        spline.use_cyclic_u = closed
+        for p in spline.bezier_points:
+            p.handle_left_type = p.handle_right_type = "FREE"
+
+
+def _new_child(obj, name: str, role: str):
+    from .curves import attach_child
+
+    cu = bpy.data.curves.new(name, "CURVE")
+    cu.dimensions = "3D"
+    child = attach_child(obj, name, cu, role)
+    child.matrix_parent_inverse.identity()
+    child.matrix_basis.identity()
+    return child
+
+
+def write_contours(obj, paths, camera, depth: float, width_px: float, rgb,
+                   role: str = "CONTOURS", name: str | None = None):
+    """Write the pixel ``paths`` of ``camera`` (result-local, orthonormal, see
+    ``contour_points``) into the contour child of ``obj`` (created when missing; ``role``
+    and ``name`` pick another child, e.g. a bake's frame). Splines are rebuilt only when
+    their count or lengths change. Returns the child."""
+    from .curves import bezier_arrays, stroke_material
+
+    name = name or f"{obj.name} contours"
+    child = contours_object(obj, role) if role == "CONTOURS" else bpy.data.objects.get(name)
+    if child is None:
+        child = _new_child(obj, name, role)
+    cu = child.data
+    pieces = contour_points(paths, camera, depth)
+    shape = [(len(p) // 3 + (0 if closed else 1), closed) for p, closed in pieces]
+    if _shape(cu) != shape:
+        _rebuild(cu, shape)
+    for spline, (points, closed) in zip(cu.splines, pieces):
+        bp = spline.bezier_points
+        for attr, values in zip(("co", "handle_left", "handle_right"), bezier_arrays(points[None], closed)):
+            bp.foreach_set(attr, values[0].astype(np.float32).ravel())
+    cu.bevel_depth = 0.5 * width_px * depth / camera.focal
+    cu.bevel_resolution = 2
+    cu.use_fill_caps = False
+    mat = stroke_material(f"{obj.name} contour", (*[float(c) for c in rgb[:3]], 1.0), 1.0)
+    if [m for m in cu.materials] != [mat]:
+        cu.materials.clear()
+        cu.materials.append(mat)
+    cu.update_tag()
+    return child
+
+
+def remove_contours(obj, role: str = "CONTOURS") -> int:
+    """Delete the contour children of ``obj`` with ``role`` (and their data); returns how many."""
+    removed = 0
+    for child in [c for c in obj.children if c.type == "CURVE" and c.dream3dvg.role == role]:
+        data = child.data
+        bpy.data.objects.remove(child)
+        if data.users == 0:
+            bpy.data.curves.remove(data)
+        removed += 1
+    return removed
