@@ -120,8 +120,7 @@ class ContourExtractor:
     # -- 3. visibility -----------------------------------------------------------------------
     def _visible(self, camera: Camera, a, b, inward, frac) -> np.ndarray:
         """Bool per point ``a + frac (b - a)`` of a contour edge: is it seen from the camera,
-        and does it occlude (is what lies just beyond it on screen background, or farther
-        than its tangent plane predicts by ``depth_tol``, as ``silhouette_lines`` rules)?"""
+        and would the exact ray cast mark a contour there (``_steps``)?"""
         eye = camera.eye
         p = a + frac[:, None] * (b - a)
         ray = p - eye
@@ -152,13 +151,16 @@ class ContourExtractor:
         rows, other = np.arange(len(p)), 1 - axis
         centre = np.floor(xy) + 0.5
         # Where the contour crosses the pixel row (column) through the point's pixel centre.
-        cross = xy[rows, axis] - (centre[rows, other] - xy[rows, other]) * flat[rows, other] / flat[rows, axis]
+        across = flat[rows, axis]
+        turned = np.abs(across) > 0  # an edge without a side (degenerate faces) marks nothing
+        cross = xy[rows, axis] - (centre[rows, other] - xy[rows, other]) * np.where(
+            turned, flat[rows, other] / np.where(turned, across, 1.0), 0.0)
         below = np.floor(cross - 0.5) + 0.5  # the pair's centres: below and below + 1
-        inner_first = flat[rows, axis] > 0
-        marked = self._pair_marked(camera, centre, axis, below, inner_first)
+        inner_first = across > 0
+        marked = self._pair_marked(camera, centre, axis, below, inner_first) & turned
         # A contour through a pixel centre makes that ray graze: try the pair beyond it.
         offset = cross - below
-        retry = np.flatnonzero(~marked & (np.minimum(offset, 1.0 - offset) < _GRAZE_PX))
+        retry = np.flatnonzero(~marked & turned & (np.minimum(offset, 1.0 - offset) < _GRAZE_PX))
         if len(retry):
             shift = np.where(offset[retry] < 0.5, -1.0, 1.0)
             marked[retry] = self._pair_marked(camera, centre[retry], axis[retry],

@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 from core.camera import Camera
 from core.contours import ContourExtractor, depth_contours, fit_cubics, fit_paths, sample_cubics
 from core.export import to_svg, to_svg_sequence
-from core.guidance.lines import hits_from_depth, silhouette_lines
+from core.guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from core.guidance.raycast import raycast
 from core.paths import random_init
 
@@ -109,12 +109,10 @@ def test_torus_from_above_is_two_circles(torus):
     assert len(paths) == 2 and all(closed(p) for p in paths)
     # Tangents from the eye to the tube's cross-section circle, rotated about the axis.
     axis_angle, half = math.atan2(major, d), math.asin(minor / math.hypot(major, d))
-    expected = sorted(cam.focal * math.tan(axis_angle + s * half) for s in (-1, 1))
-    radii = sorted(np.linalg.norm(points_of([p]) - SIZE / 2, axis=1).mean() for p in paths)
-    for path, radius in zip(sorted(paths, key=lambda p: np.abs(p - SIZE / 2).max()), expected):
-        r = np.linalg.norm(points_of([path]) - SIZE / 2, axis=1)
+    expected = [cam.focal * math.tan(axis_angle + s * half) for s in (-1, 1)]  # hole, rim
+    radii = sorted((np.linalg.norm(points_of([p]) - SIZE / 2, axis=1) for p in paths), key=np.mean)
+    for r, radius in zip(radii, expected):
         assert np.abs(r - radius).max() < 0.5
-    assert radii[0] < radii[1]
 
 
 def test_torus_from_the_side_has_its_known_silhouette(torus):
@@ -158,11 +156,14 @@ def test_cube_from_a_corner_is_its_outline_hexagon_only():
     assert np.linalg.norm(pts - near_corner, axis=1).min() > 20.0
 
 
-def test_sphere_behind_a_box_loses_the_hidden_part_of_its_contour():
+@pytest.mark.parametrize("depth_tol", [DEPTH_TOL, 0.0], ids=["drawn-as-ray-cast", "ray-tests-only"])
+def test_sphere_behind_a_box_loses_the_hidden_part_of_its_contour(depth_tol):
+    """Both rules hide contours: the ray test from the eye, and (by default) the pixel pair
+    of the exact ray cast, which sees no step where the box hides the sphere's rim."""
     box = trimesh.creation.box(extents=(1.2, 0.2, 3.0))
     box.apply_translation((0.0, -2.0, 0.0))
     sphere = trimesh.creation.icosphere(4, radius=1.0)
-    both = ContourExtractor(trimesh.util.concatenate([sphere, box]))
+    both = ContourExtractor(trimesh.util.concatenate([sphere, box]), depth_tol=depth_tol)
     d = 6.0
     cam = camera((0.0, -d, 0.0))
     paths = both(cam)
@@ -173,8 +174,7 @@ def test_sphere_behind_a_box_loses_the_hidden_part_of_its_contour():
     # Both arcs are there, and neither reaches behind the box.
     assert (pts[on_circle, 0] < -box_half_width - 2).any() and (pts[on_circle, 0] > box_half_width + 2).any()
     assert np.abs(pts[on_circle, 0]).min() > box_half_width - 0.5
-    # Every fitted point, checked by a ray through it: the hit surface is near the eye's
-    # side of the point's own contour (the box or the sphere), never hidden behind.
+    # And every fitted point lies on a contour the exact ray cast draws.
     assert_matches_ray_cast(both, cam, paths)
 
 
