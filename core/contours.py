@@ -40,11 +40,11 @@ from .guidance.raycast import MeshCaster, caster_for
 
 __all__ = ["ContourExtractor", "depth_contours", "contour_layer", "fit_paths", "fit_cubics", "sample_cubics"]
 
-_BISECTIONS = 3         # halvings of the interval where a chain's visibility flips
+_BISECTIONS = 2         # halvings of the interval where a chain's visibility flips
 _MAX_SAMPLES = 256      # samples per contour edge, at most (edges crossing the near plane)
 _TANGENT_PX = 2.0       # arc length over which end tangents and corners are measured
 _GRAZE_PX = 0.05       # a contour this close to a pixel centre may graze its ray
-_NEWTON_STEPS = 2      # reparameterisations of a span that nearly fits, before it splits
+_NEWTON_STEPS = 1      # reparameterisations of a span that nearly fits, before it splits
 _DENSIFY_PX = 4.0       # longest polyline step given to the fit (bounds the curve between)
 
 
@@ -81,7 +81,8 @@ class ContourExtractor:
         self._edges = np.asarray(m.edges_unique, dtype=np.int64)
         # Face edge k of face f is (v_k, v_k+1), trimesh's order; its opposite corner v_k+2.
         valid = np.repeat(np.linalg.norm(self._normals, axis=1) > 0, 3)  # degenerate: no side
-        edge_of, face_of = np.asarray(m.edges_unique_inverse)[valid], np.repeat(np.arange(len(faces)), 3)[valid]
+        edge_of = np.asarray(m.edges_unique_inverse)[valid]
+        face_of = np.repeat(np.arange(len(faces)), 3)[valid]
         n_edges = len(self._edges)
         self._face_count = np.bincount(edge_of, minlength=n_edges)
         # Manifold edges (two faces) take one comparison; boundary and non-manifold edges
@@ -231,7 +232,8 @@ class ContourExtractor:
             g, f = point(c, u)
             return self._visible(camera, a[g], b[g], inward[g], f)
 
-        length_px = np.linalg.norm(np.diff(camera.project(np.stack([a, b], 1))[0], axis=1)[:, 0], axis=1)
+        ends_px = camera.project(np.stack([a, b], 1))[0]
+        length_px = _norms(ends_px[:, 1] - ends_px[:, 0])
         per_edge = np.clip(np.ceil(np.nan_to_num(length_px / self.sample_px, nan=1.0)), 1,
                            _MAX_SAMPLES).astype(np.int64)
         s_edge = np.repeat(np.arange(len(a)), per_edge)
@@ -557,9 +559,8 @@ class _Spans:
         at = np.minimum.reduceat(np.where(worst >= error[s], local, len(s)), self.start)
         return error, self.lo + np.clip(at, np.maximum(n // 4, 1), np.minimum((3 * n) // 4, n - 2))
 
-    def newton(self, ctrl, which):
-        """One Newton step of each point of the spans ``which`` towards its closest
-        parameter on the curve."""
+    def newton(self, ctrl):
+        """One Newton step of each point towards its closest parameter on its curve."""
         s, u = self.span, self.u
         c = ctrl[s]
         d1, d2 = 3.0 * np.diff(c, axis=1), 6.0 * np.diff(c, n=2, axis=1)
@@ -569,7 +570,7 @@ class _Spans:
         second = np.einsum("nj,njd->nd", np.stack([v, u], -1), d2)
         den = _dot(first, first) + _dot(diff, second)
         step = np.where(np.abs(den) > 1e-12, _dot(diff, first) / np.where(den == 0, 1.0, den), 0.0)
-        self.u = np.where(which[s], np.clip(u - step, 0.0, 1.0), u)
+        self.u = np.clip(u - step, 0.0, 1.0)
 
 
 def _fit_spans(p, lo, hi, t0, t1, tol):
@@ -589,13 +590,15 @@ def _fit_spans(p, lo, hi, t0, t1, tol):
         spans = _Spans(p, lo, hi, t0, t1)
         ctrl = spans.least_squares()
         error, split = spans.error(ctrl)
-        for _ in range(_NEWTON_STEPS):  # close: reparameterise rather than split
-            near = (error > tol) & (error < 4.0 * tol)
-            if not near.any():
-                break
-            spans.newton(ctrl, near)
-            ctrl = np.where(near[:, None, None], spans.least_squares(), ctrl)
-            error, split = np.where(near, (e := spans.error(ctrl))[0], error), np.where(near, e[1], split)
+        near = np.flatnonzero((error > tol) & (error < 4.0 * tol))
+        if len(near):  # close: reparameterise rather than split (those spans only)
+            close = _Spans(p, lo[near], hi[near], t0[near], t1[near])
+            fitted = ctrl[near]
+            for _ in range(_NEWTON_STEPS):
+                close.newton(fitted)
+                fitted = close.least_squares()
+            ctrl[near] = fitted
+            error[near], split[near] = close.error(fitted)
         done = error <= tol
         cubics.append(ctrl[done])
         starts.append(lo[done])
@@ -630,8 +633,9 @@ def fit_paths(polylines, tolerance_px: float = 0.4, corner_deg: float = 30.0) ->
 
     Split at corners (turns sharper than ``corner_deg`` between the chords 2 px of arc
     before and after a point), then per span Schneider's fit: least-squares handle lengths
-    for tangents taken 2 px along the polyline, up to 2 Newton reparameterisations, and a
-    split at the worst point with a shared tangent while the error exceeds the tolerance.
+    for tangents taken 2 px along the polyline, a Newton reparameterisation of spans that
+    nearly fit, and a split at the worst point with a shared tangent while the error
+    exceeds the tolerance.
     All spans of all polylines are fitted together, one numpy pass per level of splits.
     """
     cleaned = [(_clean(p, c), bool(c)) for p, c in polylines]
@@ -676,7 +680,8 @@ def fit_paths(polylines, tolerance_px: float = 0.4, corner_deg: float = 30.0) ->
     t1 = _unit(at(arc[span_hi] - _TANGENT_PX, sp) - p[span_hi])
     # A loop's seam that is no corner joins smoothly: both sides take its central tangent.
     smooth = closed & np.isin(first, corners, invert=True)
-    seam = _unit(at(arc[first] + _TANGENT_PX, np.arange(len(n))) - at(arc[last] - _TANGENT_PX, np.arange(len(n))))
+    every = np.arange(len(n))
+    seam = _unit(at(arc[first] + _TANGENT_PX, every) - at(arc[last] - _TANGENT_PX, every))
     t0 = np.where((smooth[sp] & (span_lo == first[sp]))[:, None], seam[sp], t0)
     t1 = np.where((smooth[sp] & (span_hi == last[sp]))[:, None], -seam[sp], t1)
     ctrl, starts = _fit_spans(p, span_lo, span_hi, t0, t1, tolerance_px)
