@@ -1,15 +1,28 @@
 """The Blender driver end to end: one JSON line.
 
-In bpy with the add-on enabled from this tree: a result of 128 sketch curves with an
-importance field, occluded by a point cloud of 20k Gaussians (its ``RayOccluder`` proxy).
-Per camera change: the camera's matrix_world is set, ``view_layer.update()`` runs the
-depsgraph handler, which evaluates the visibility and sets the spline slots; the time of
-that call is ``camera_change_ms`` (median and p90 over an orbit). ``followup_ms`` is the
-next update, in which Blender re-evaluates the curve we wrote and our handler is a no-op.
-``blender_only_ms`` is the same move with the driver off (Blender's own depsgraph work),
-``handler_ms`` the driver's share. ``cache_build_ms`` is the one-off first update (BVH of the proxy, samples, field features).
+In bpy with the add-on enabled from this tree, two scenes of a result of 128 sketch curves
+with an importance field, each measured over the same orbit of camera moves:
+
+- strokes only (``camera_change_ms``): occluded by a point cloud of 20k Gaussians (its
+  ``RayOccluder`` proxy), 512 x 512 px. Per camera change the camera's matrix_world is
+  set and ``view_layer.update()`` runs the depsgraph handler, which evaluates the
+  visibility and sets the spline slots (and Blender re-evaluates the curve we wrote, in the
+  same call); the time of that call, median and p90. ``handler_ms`` is the driver's share,
+  ``followup_ms`` the next update (our handler a no-op), ``blender_only_ms`` the same move
+  with the driver off, ``cache_build_ms`` the one-off first update (BVH, samples, field).
+- strokes + contours (``contours_camera_change_ms``): occluded by a 20k-face mesh (Suzanne
+  subdivided twice and an icosphere in front of her cheek, as bench/contours.py), the
+  contour layer on, 256 x 256 px; ``contour_update_ms`` is the layer's part of each handler
+  call (extracting the contours and writing the ``Contours`` curve).
+- Line Art (``lineart_ms``): a Grease Pencil Line Art object on the same mesh, the same
+  camera moves measured the same way with our driver off, and our times over it as ratios.
+
 ``live_write_ms`` is the in-place rewrite of the 128 curves that each tick of a running
-generation does (its main-thread cost). Target: camera_change_ms <= 15 on 2 cores.
+generation does (its main-thread cost); ``tick_*`` the timer ticks of a short Generate.
+``load_avg`` is os.getloadavg() before and after the run (the machine's load matters on 2
+cores); ``*_cpu_ms`` are the process CPU time of the same moves (all threads), which a busy
+machine inflates less than the wall time. Targets: camera_change_ms <= 10, contours_camera_change_ms <= 20,
+contour_update_ms <= 15.
 """
 import json
 import os
@@ -52,6 +65,145 @@ def sphere_curves(n: int, rng) -> VectorArt:
     return VectorArt(torch.as_tensor(pts, dtype=torch.float32), "sketch")
 
 
+def contour_mesh():
+    """Suzanne subdivided twice with an icosphere at her cheek, one object (~20.9k triangles)."""
+    bpy.ops.mesh.primitive_monkey_add(size=1.4)
+    monkey = bpy.context.active_object
+    sub = monkey.modifiers.new("subdivide", "SUBSURF")
+    sub.levels = 2
+    bpy.ops.object.modifier_apply(modifier=sub.name)
+    bpy.ops.mesh.primitive_ico_sphere_add(subdivisions=5, radius=0.25, location=(0.42, -0.84, -0.07))
+    ball = bpy.context.active_object
+    for o in bpy.context.view_layer.objects:
+        o.select_set(o in (monkey, ball))
+    bpy.context.view_layer.objects.active = monkey
+    bpy.ops.object.join()
+    monkey.data.calc_loop_triangles()
+    return monkey
+
+
+def add_lineart(mesh, scene):
+    """A Grease Pencil v3 object with a Line Art modifier drawing ``mesh`` for the scene camera."""
+    gp = bpy.data.grease_pencils_v3.new("Line Art")
+    obj = bpy.data.objects.new("Line Art", gp)
+    scene.collection.objects.link(obj)
+    gp.layers.new("Lines").frames.new(scene.frame_current)
+    ink = bpy.data.materials.new("Line Art ink")
+    bpy.data.materials.create_gpencil_data(ink)
+    gp.materials.append(ink)
+    mod = obj.modifiers.new("Line Art", "LINEART")
+    mod.source_type, mod.source_object = "OBJECT", mesh
+    mod.target_layer, mod.target_material = "Lines", ink
+    return obj
+
+
+def lineart_strokes(obj) -> int:
+    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    return sum(len(layer.current_frame().drawing.strokes) for layer in evaluated.data.layers
+               if layer.current_frame() is not None)
+
+
+class Orbit:
+    """The scene camera and the moves of the orbit, timed as the driver sees them."""
+
+    def __init__(self, scene, size: int):
+        scene.render.resolution_x = scene.render.resolution_y = size
+        self.cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+        scene.collection.objects.link(self.cam)
+        scene.camera = self.cam
+        self.cameras = [orbit_camera(3.5, az, 75.0, 0.55, size, size) for az in range(0, 360, 10)]
+        self.move(self.cameras[0])
+
+    def move(self, c, cpu: list | None = None) -> float:
+        """Wall ms of one move; its process CPU ms (all threads) go to ``cpu``."""
+        self.cam.matrix_world = Matrix(c.c2w.tolist())
+        t, t_cpu = time.perf_counter(), time.process_time()
+        bpy.context.view_layer.update()
+        if cpu is not None:
+            cpu.append(1e3 * (time.process_time() - t_cpu))
+        return 1e3 * (time.perf_counter() - t)
+
+    def moves(self, driver, *stats) -> dict:
+        """ms per move, wall and CPU (and the driver's ``stats`` after each), and of the
+        follow-up update."""
+        out = {"change": [], "cpu": [], "follow": [], **{k: [] for k in stats}}
+        self.move(self.cameras[0])
+        for c in self.cameras[1:]:
+            out["change"].append(self.move(c, out["cpu"]))
+            for k in stats:
+                out[k].append(driver.stats[k])
+            t = time.perf_counter()
+            bpy.context.view_layer.update()
+            out["follow"].append(1e3 * (time.perf_counter() - t))
+        return out
+
+
+def ms(values, q=50) -> float:
+    return round(float(np.percentile(values, q)), 2)
+
+
+def strokes_case(mods, rng, orbit) -> dict:
+    art = sphere_curves(N_CURVES, rng)
+    obj = mods["curves"].write_curves("bench result", art, np.eye(4))
+    mods["store"].store_field(obj, ImportanceField(seed=0).to_dict())
+    obj.dream3dvg.tau_alpha = 0.95  # every curve goes to the ray test (the expensive path)
+    pts = mods["points"].write_points("bench gaussians", sphere_gaussians(N_GAUSSIANS, rng), np.eye(4))
+    bpy.context.view_layer.update()
+    t = time.perf_counter()
+    obj.dream3dvg.occluder = pts  # builds the proxy's BVH, the samples, the field features
+    build = 1e3 * (time.perf_counter() - t)
+    writes0 = mods["driver"].stats["writes"]
+    timed = orbit.moves(mods["driver"], "last_ms")
+    hidden = np.mean([s.material_index for s in obj.data.splines])
+    obj.dream3dvg.driver_enabled = False  # Blender's own cost of the same camera moves
+    baseline = orbit.moves(mods["driver"])["change"]
+    obj.dream3dvg.driver_enabled = True
+    live = []
+    for i in range(10):
+        moved = VectorArt(art.points * (1.0 + 0.001 * i), "sketch")
+        t = time.perf_counter()
+        mods["curves"].write_curves("bench result", moved, np.eye(4))
+        live.append(1e3 * (time.perf_counter() - t))
+    out = {"camera_change_ms": ms(timed["change"]), "camera_change_p90_ms": ms(timed["change"], 90),
+           "camera_change_cpu_ms": ms(timed["cpu"]),
+           "handler_ms": ms(timed["last_ms"]), "blender_only_ms": ms(baseline),
+           "followup_ms": ms(timed["follow"]), "cache_build_ms": round(build, 1),
+           "live_write_ms": ms(live), "moves": len(timed["change"]),
+           "moves_that_wrote": mods["driver"].stats["writes"] - writes0,
+           "hidden_fraction_last": round(float(hidden), 3)}
+    for o in (obj, pts):
+        bpy.data.objects.remove(o)
+    return out
+
+
+def contours_case(mods, rng, orbit) -> dict:
+    mesh = contour_mesh()
+    obj = mods["curves"].write_curves("bench contours", sphere_curves(N_CURVES, rng), np.eye(4))
+    mods["store"].store_field(obj, ImportanceField(seed=0).to_dict())
+    obj.dream3dvg.tau_alpha = 0.95
+    bpy.context.view_layer.update()
+    t = time.perf_counter()
+    obj.dream3dvg.occluder = mesh  # BVH, contour adjacency, samples, field features
+    build = 1e3 * (time.perf_counter() - t)
+    timed = orbit.moves(mods["driver"], "last_ms", "contour_ms")
+    child = mods["contours"].contours_object(obj)
+    paths = len(child.data.splines) if child is not None else 0
+    obj.dream3dvg.driver_enabled = False
+    lineart = add_lineart(mesh, bpy.context.scene)
+    line_art_timed = orbit.moves(mods["driver"])
+    line_art = line_art_timed["change"]
+    ours = ms(timed["change"])
+    contour = ms(timed["contour_ms"])
+    return {"contours_camera_change_ms": ours, "contours_camera_change_p90_ms": ms(timed["change"], 90),
+            "contours_camera_change_cpu_ms": ms(timed["cpu"]), "contours_handler_ms": ms(timed["last_ms"]), "contour_update_ms": contour,
+            "contour_update_p90_ms": ms(timed["contour_ms"], 90), "contour_paths_last": paths,
+            "contour_cache_build_ms": round(build, 1), "contours_followup_ms": ms(timed["follow"]),
+            "mesh_triangles": len(mesh.data.loop_triangles), "lineart_ms": ms(line_art),
+            "lineart_p90_ms": ms(line_art, 90), "lineart_cpu_ms": ms(line_art_timed["cpu"]), "lineart_strokes_last": lineart_strokes(lineart),
+            "contour_update_over_lineart": round(contour / max(ms(line_art), 1e-9), 3),
+            "contours_camera_change_over_lineart": round(ours / max(ms(line_art), 1e-9), 3)}
+
+
 def generate_ticks(addon) -> dict:
     """Main-thread ms per timer tick of a short Generate on Suzanne (128 paths), as the
     Generate operator records them; empty ticks included, so the p90 and max matter."""
@@ -77,67 +229,25 @@ def main():
     torch.set_num_threads(2)
     from extension_dev import DevExtension
 
+    load_before = os.getloadavg()
     bpy.ops.wm.read_factory_settings(use_empty=True)
     ext = DevExtension()
     try:
         addon = ext.enable()
         mods = {m: sys.modules.get(f"{addon.__name__}.scene.{m}") or
-                __import__(f"{addon.__name__}.scene.{m}", fromlist=["x"]) for m in ("curves", "points", "store", "driver")}
+                __import__(f"{addon.__name__}.scene.{m}", fromlist=["x"])
+                for m in ("curves", "points", "store", "driver", "contours")}
         rng = np.random.default_rng(0)
         scene = bpy.context.scene
-        scene.render.resolution_x = scene.render.resolution_y = 512
-        cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-        scene.collection.objects.link(cam)
-        scene.camera = cam
-        art = sphere_curves(N_CURVES, rng)
-        obj = mods["curves"].write_curves("bench result", art, np.eye(4))
-        mods["store"].store_field(obj, ImportanceField(seed=0).to_dict())
-        obj.dream3dvg.tau_alpha = 0.95  # every curve goes to the ray test (the expensive path)
-        pts = mods["points"].write_points("bench gaussians", sphere_gaussians(N_GAUSSIANS, rng), np.eye(4))
-        cams = [orbit_camera(3.5, az, 75.0, 0.55, 512, 512) for az in range(0, 360, 10)]
-        cam.matrix_world = Matrix(cams[0].c2w.tolist())
-        bpy.context.view_layer.update()
-        t = time.perf_counter()
-        obj.dream3dvg.occluder = pts  # builds the proxy's BVH, the samples, the field features
-        build = 1e3 * (time.perf_counter() - t)
-
-        def move(c):
-            cam.matrix_world = Matrix(c.c2w.tolist())
-            t = time.perf_counter()
-            bpy.context.view_layer.update()
-            return 1e3 * (time.perf_counter() - t)
-
-        move(cams[0])
-        change, follow, handler = [], [], []
-        writes0 = mods["driver"].stats["writes"]
-        for c in cams[1:]:
-            change.append(move(c))
-            handler.append(mods["driver"].stats["last_ms"])
-            t = time.perf_counter()
-            bpy.context.view_layer.update()
-            follow.append(1e3 * (time.perf_counter() - t))
-        hidden = np.mean([s.material_index for s in obj.data.splines])
-        obj.dream3dvg.driver_enabled = False  # Blender's own cost of the same camera moves
-        baseline = [move(c) for c in cams[1:]]
-        obj.dream3dvg.driver_enabled = True
-        live = []
-        for i in range(10):
-            moved = VectorArt(art.points * (1.0 + 0.001 * i), "sketch")
-            t = time.perf_counter()
-            mods["curves"].write_curves("bench result", moved, np.eye(4))
-            live.append(1e3 * (time.perf_counter() - t))
+        orbit = Orbit(scene, 512)
+        strokes = strokes_case(mods, rng, orbit)
+        orbit = Orbit(scene, 256)
+        contours = contours_case(mods, rng, orbit)
         tick = generate_ticks(addon)
-        out = {"bench": "driver", "curves": N_CURVES, "gaussians": N_GAUSSIANS,
-               "camera_change_ms": round(float(np.median(change)), 2),
-               "camera_change_p90_ms": round(float(np.percentile(change, 90)), 2),
-               "handler_ms": round(float(np.median(handler)), 2),
-               "blender_only_ms": round(float(np.median(baseline)), 2),
-               "followup_ms": round(float(np.median(follow)), 2),
-               "cache_build_ms": round(build, 1),
-               "live_write_ms": round(float(np.median(live)), 2),
-               "moves": len(change), "moves_that_wrote": mods["driver"].stats["writes"] - writes0,
-               "hidden_fraction_last": round(float(hidden), 3),
-               "target_ms": 15.0, "threads": torch.get_num_threads(), **tick}
+        out = {"bench": "driver", "curves": N_CURVES, "gaussians": N_GAUSSIANS, **strokes,
+               **contours, "target_ms": 10.0, "contours_target_ms": 20.0, "contour_target_ms": 15.0,
+               "threads": torch.get_num_threads(), **tick,
+               "load_avg": [round(x, 2) for x in load_before[:1] + os.getloadavg()[:1]]}
         print(json.dumps(out))
     finally:
         ext.close()

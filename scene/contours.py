@@ -33,6 +33,9 @@ __all__ = ["contours_object", "write_contours", "remove_contours", "contour_poin
            "hex_color", "NEAR_FACTOR", "BAKED_ROLE"]
 
 NEAR_FACTOR = 1.05   # the plane sits this far past the near clip: drawn, never clipped
+# Subdivisions per cubic: the fitted cubics are a few pixels long and nearly straight, so
+# Blender's default 12 only multiplies the geometry it rebuilds on each camera move.
+RESOLUTION_U = 4
 BAKED_ROLE = "BAKED_CONTOURS"
 
 
@@ -53,20 +56,19 @@ def contour_points(paths, camera, depth: float) -> list[tuple[np.ndarray, bool]]
     """Each pixel path ``(m, 4, 2)`` as ``(control points (3m [+1], 3), closed)`` in the
     space of ``camera`` (a ``core.camera.Camera`` with an orthonormal ``c2w``), on the plane
     ``depth`` in front of its eye. A path whose last point is its first becomes cyclic."""
-    f, cx, cy = camera.focal, 0.5 * camera.width, 0.5 * camera.height
-    rot, eye = camera.c2w[:3, :3], camera.c2w[:3, 3]
-    out = []
-    for ctrl in paths:
-        ctrl = np.asarray(ctrl, dtype=np.float64)
-        if len(ctrl) == 0:
-            continue
-        closed = len(ctrl) > 1 and np.allclose(ctrl[-1, 3], ctrl[0, 0], atol=1e-6)
-        flat = np.concatenate([ctrl[:, :3].reshape(-1, 2)] + ([] if closed else [ctrl[-1:, 3]]))
-        # Pixels (x right, y down) -> camera space (x right, y up, looking along -z).
-        cam = np.stack([(flat[:, 0] - cx) * depth / f, (cy - flat[:, 1]) * depth / f,
-                        np.full(len(flat), -depth)], 1)
-        out.append((cam @ rot.T + eye, bool(closed)))
-    return out
+    paths = [np.asarray(c, dtype=np.float64) for c in paths if len(c)]
+    if not paths:
+        return []
+    closed = [len(c) > 1 and float(np.abs(c[-1, 3] - c[0, 0]).max()) <= 1e-6 for c in paths]
+    flat = np.concatenate([c[:, :3].reshape(-1, 2) if shut else np.vstack([c[:, :3].reshape(-1, 2), c[-1:, 3]])
+                           for c, shut in zip(paths, closed)])
+    # Pixels (x right, y down) -> camera space (x right, y up, looking along -z), all at once.
+    scale = depth / camera.focal
+    cam = np.stack([(flat[:, 0] - 0.5 * camera.width) * scale, (0.5 * camera.height - flat[:, 1]) * scale,
+                    np.full(len(flat), -depth)], 1)
+    points = cam @ camera.c2w[:3, :3].T + camera.c2w[:3, 3]
+    sizes = [3 * len(c) + (0 if shut else 1) for c, shut in zip(paths, closed)]
+    return list(zip(np.split(points, np.cumsum(sizes)[:-1]), closed))
 
 
 def _shape(cu) -> list[tuple[int, bool]]:
@@ -79,6 +81,7 @@ def _rebuild(cu, shape) -> None:
         spline = cu.splines.new("BEZIER")
         spline.bezier_points.add(count - 1)
         spline.use_cyclic_u = closed
+        spline.resolution_u = RESOLUTION_U
         for p in spline.bezier_points:
             p.handle_left_type = p.handle_right_type = "FREE"
 
@@ -118,7 +121,10 @@ def write_contours(obj, paths, camera, depth: float, width_px: float, rgb,
     cu.bevel_depth = 0.5 * width_px * depth / camera.focal
     cu.bevel_resolution = 2
     cu.use_fill_caps = False
-    mat = stroke_material(f"{obj.name} contour", (*[float(c) for c in rgb[:3]], 1.0), 1.0)
+    rgba = [*[float(c) for c in rgb[:3]], 1.0]
+    mat = bpy.data.materials.get(f"{obj.name} contour")
+    if mat is None or list(mat.get("dream3dvg_rgba", ())) != rgba:  # unchanged: no shading update
+        mat = stroke_material(f"{obj.name} contour", rgba, 1.0)
     if [m for m in cu.materials] != [mat]:
         cu.materials.clear()
         cu.materials.append(mat)

@@ -11,8 +11,8 @@ outer handles that no segment uses mirror the first/last inner handle. Closed (i
 cyclic spline of s points with the same rule, indices mod 3s. All handles are FREE, so
 Blender never moves them.
 
-Rendering: strokes get a round bevel whose radius is half the stroke width at the reference
-view (``PIXEL_SIZE``); icons have no stroke (bevel 0): their fill is a child mesh object of
+Rendering: strokes get a round bevel (uncapped) whose radius is half the stroke width at
+the reference view (``PIXEL_SIZE``); icons have no stroke (bevel 0): their fill is a child mesh object of
 Coons patches (``<name> fill``) with the colour in a ``Col`` attribute. Two material slots on
 each: 0 ``visible``, 1 ``hidden`` (alpha = the hidden opacity; 0 draws nothing). The driver
 sets per-spline / per-face material indices.
@@ -443,7 +443,9 @@ def write_curves(name: str, art, transform, scene=None, options: dict | None = N
         _set_points(cu, points, closed)
     cu.bevel_depth = 0.0 if closed else 0.5 * width * PIXEL_SIZE
     cu.bevel_resolution = 2
-    cu.use_fill_caps = True
+    # No caps: the tube is one flat colour seen from both sides, so open ends look the same,
+    # and Blender rebuilds a third less geometry each time the driver changes a slot.
+    cu.use_fill_caps = False
     store_art_meta(obj, style, colors, width)
     hidden = obj.dream3dvg.hidden_opacity
     ensure_materials(obj, colors[0] if not closed else (0.0, 0.0, 0.0, 1.0), hidden)
