@@ -15,7 +15,7 @@ from dream3dvg_testing import addon_module
 from test_driver import OFFSET, SCALE, oracle_occluder, place_camera, sphere_strokes, transform
 
 from core.camera import Camera, fov_from_lens
-from core.contours import ContourExtractor
+from core.contours import ContourExtractor, sample_cubics
 
 EYES = ([6.0, 0.5, 1.0], [-4.0, 4.0, 2.5], [0.5, -6.0, -1.0])
 
@@ -210,3 +210,27 @@ def test_export_svg_has_the_contour_group_when_on(addon, mods, scene, result, tm
     result.dream3dvg.show_contours = False
     export.export_svg(bpy.context, result, path)
     assert '<g id="contours">' not in open(path, encoding="utf-8").read()
+
+
+def test_cycles_renders_the_contours_where_the_core_puts_them(mods, scene, result, tmp_path):
+    """Cycles (CPU, headless) draws the layer alone (mesh and strokes hidden) on white: the
+    dark pixels are the core's curves, give or take the line's width."""
+    scene.render.resolution_x, scene.render.resolution_y = 96, 72
+    bpy.context.view_layer.update()
+    monkey = bpy.data.objects["Suzanne"]
+    monkey.hide_render = result.hide_render = True
+    result.dream3dvg.contour_width = 2.0
+    scene.world = bpy.data.worlds.new("white")
+    scene.world.color = (1.0, 1.0, 1.0)
+    scene.render.engine = "CYCLES"
+    scene.cycles.samples, scene.cycles.device = 4, "CPU"
+    scene.render.filepath = str(tmp_path / "frame.png")
+    bpy.ops.render.render(write_still=True)
+    pixels = np.array(bpy.data.images.load(scene.render.filepath).pixels[:]).reshape(72, 96, 4)
+    dark = np.argwhere(pixels[::-1, :, :3].mean(-1) < 0.5)[:, ::-1] + 0.5  # (x, y) centres, y down
+    curve = np.concatenate([sample_cubics(c, 8).reshape(-1, 2) for c in oracle_paths(result, monkey)])
+    curve = curve[(curve[:, 0] > 2) & (curve[:, 0] < 94) & (curve[:, 1] > 2) & (curve[:, 1] < 70)]
+    assert len(dark) > 50 and len(curve) > 50
+    gap = np.linalg.norm(dark[:, None] - curve[None], axis=-1)
+    assert gap.min(1).max() < 2.5   # nothing drawn away from the curves
+    assert np.mean(gap.min(0) < 1.5) > 0.95  # and the curves are drawn
