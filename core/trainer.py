@@ -112,7 +112,16 @@ class GenerateConfig:
     laid again where the lines have no stroke (every tenth of the run, until 70%). ``lr_decay`` is the
     factor the learning rates reach at the last step (exponential decay). ``surface_weight``
     weighs ``losses.sunk_penalty`` (0 turns it off), which keeps strokes from settling just
-    under the guidance's surface, where exact ray casting hides them.
+    under the guidance's surface, where exact ray casting hides them; ``surface_lift``
+    lifts the handed-out strokes that far off the guidance mesh (``core.surface_lift``).
+    ``contour_layer`` (sketches, guidances that know their silhouettes): the exact
+    view-dependent contours (``core.contours``) are drawn beside the strokes, so training
+    composites the targets' silhouettes over the strokes' render and strokes are laid on
+    the other lines only: they spend themselves on creases and inner features. False is
+    the paper's mode, where strokes alone draw everything. ``min_on_line``: a finished
+    sketch with the contour layer keeps only strokes whose visible samples lie on the guidance's lines (within 3 px
+    at 256 px, silhouettes included) at least that share of the time over 16 views; the
+    others draw nothing a line drawing has (0 keeps all).
     """
 
     style: str = "sketch"
@@ -142,6 +151,8 @@ class GenerateConfig:
     init_length: float = 0.1
     init_points: int = 4096
     respawn: bool = True
+    contour_layer: bool = True
+    min_on_line: float = 0.7
     event_every: int = 10
     preview_size: int = 128
     checkpoint_every: int = 0
@@ -169,7 +180,8 @@ class GenerateConfig:
             _number(name, getattr(self, name), 0.0, math.inf, low_open=True)
         for name, lo, hi in (("lr_decay", 1e-6, 1.0), ("tau_alpha", 0.0, 1.0), ("vote_fraction", 0.0, 1.0),
                              ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf), ("surface_weight", 0.0, math.inf),
-                             ("surface_lift", 0.0, BAND)):
+                             ("surface_lift", 0.0, BAND),
+                             ("min_on_line", 0.0, 1.0)):
             _number(name, getattr(self, name), lo, hi)
         if self.stroke_width is not None:
             _number("stroke_width", self.stroke_width, 0.0, math.inf)
@@ -179,8 +191,9 @@ class GenerateConfig:
         for name in ("clip_model", "vgg_model", "checkpoint_path"):
             if getattr(self, name) is not None and not isinstance(getattr(self, name), str):
                 raise ValueError(f"{name} must be None or a path, got {getattr(self, name)!r}")
-        if not isinstance(self.respawn, bool):
-            raise ValueError(f"respawn must be True or False, got {self.respawn!r}")
+        for name in ("respawn", "contour_layer"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         _check_camera(self.camera)
         if self.checkpoint_every and not self.checkpoint_path:
             raise ValueError("checkpoint_every needs a checkpoint_path")
@@ -266,18 +279,35 @@ class _Run:
         self.history: list[dict] = []
         self.elapsed = 0.0
         self._surface = None  # SurfaceSample of the guidance's mesh, built on first use
+        self._output = None   # (step, art) last handed out: the final one is asked for twice
 
     def output_art(self) -> VectorArt:
         """The art handed out (events, artifact) on the CPU: sketch strokes lifted off the
         guidance's surface when it has one (``core.surface_lift``: whole pieces instead of
-        dashes under exact ray casting). Training goes on from the unlifted points."""
+        dashes under exact ray casting), and once the run is complete without the strokes
+        that lie on no line (``_on_line_share``). Training goes on from the raw points."""
+        if self._output is not None and self._output[0] == self.step:
+            return self._output[1]
         art = self.art().detach().to("cpu")
-        mesh = getattr(self.guidance, "surface_mesh", None)  # duck-typed guidances have none
-        if self.cfg.style != "sketch" or self.cfg.surface_lift <= 0 or mesh is None:
+        if self.cfg.style != "sketch":
             return art
-        if self._surface is None:
-            self._surface = SurfaceSample(mesh, seed=self.cfg.seed)
-        return lift_off_surface(art, self._surface, lift=self.cfg.surface_lift)
+        mesh = getattr(self.guidance, "surface_mesh", None)  # duck-typed guidances have none
+        if self.cfg.surface_lift > 0 and mesh is not None:
+            if self._surface is None:
+                self._surface = SurfaceSample(mesh, seed=self.cfg.seed)
+            art = lift_off_surface(art, self._surface, lift=self.cfg.surface_lift)
+        # With the contour layer strokes draw view-independent lines, so one that lies on no
+        # line in most views is noise; in the paper's mode a stroke on the silhouette of a
+        # few views is the best a fixed stroke can do, and stays.
+        if (self.step >= self.cfg.steps and self.cfg.min_on_line > 0 and self.cfg.contour_layer
+                and hasattr(self.guidance, "lines")):
+            share = _on_line_share(art, self.guidance, copy.deepcopy(self.field).cpu(), self.cfg)
+            keep = share >= self.cfg.min_on_line
+            if not keep.any():  # an empty drawing helps nobody: keep the best stroke
+                keep[int(np.argmax(share))] = True
+            art = art.subset(torch.as_tensor(np.flatnonzero(keep)))
+        self._output = (self.step, art)
+        return art
 
     def art(self) -> VectorArt:
         return VectorArt(self.points, self.cfg.style, self.colors, self.cfg.stroke_px())
@@ -393,25 +423,59 @@ def _check_checkpoint(state: dict, path: Path, run: _Run) -> None:
         raise ValueError(f"checkpoint {path}: {exc}") from None
 
 
-def line_points(guidance, resolution: int) -> np.ndarray:
-    """``(M, 3)`` points on the lines of the guidance's fine targets (progress 1) seen from 16
-    fixed views (8 azimuths at polar 60 and 100 degrees): the ink pixels (ink > 0.5) on the
-    object (alpha > 0.5), lifted to 3D with the guidance's depth."""
+def _stroke_lines(guidance, camera, silhouettes: bool) -> np.ndarray:
+    """(H, W) bool: the lines strokes should draw in one view: the guidance's finest lines
+    (without silhouettes when a contour layer draws them), else its fine target's ink."""
+    if hasattr(guidance, "lines"):
+        return guidance.lines(camera, silhouettes=silhouettes)
+    target = guidance.targets([camera], 1.0)[0].detach().cpu().numpy()
+    return 1.0 - np.tensordot(np.array([0.2126, 0.7152, 0.0722]), target, axes=1) > 0.5
+
+
+def line_points(guidance, resolution: int, silhouettes: bool = True) -> np.ndarray:
+    """``(M, 3)`` points on the lines strokes should draw (``_stroke_lines``) seen from 16
+    fixed views (8 azimuths at polar 60 and 100 degrees): the line pixels on the object
+    (alpha > 0.5), lifted to 3D with the guidance's depth."""
     pts = []
-    for polar in (60.0, 100.0):
-        for azimuth in range(0, 360, 45):
-            cam = orbit_camera(4.0, azimuth + (22.5 if polar > 90 else 0.0), polar, 0.6, resolution, resolution)
-            target = guidance.targets([cam], 1.0)[0].detach().cpu().numpy()
-            ink = 1.0 - np.tensordot(np.array([0.2126, 0.7152, 0.0722]), target, axes=1)
-            depth, alpha = (np.asarray(t.detach().cpu() if torch.is_tensor(t) else t, dtype=np.float64)
-                            for t in guidance.depth(cam))
-            v, u = np.nonzero((ink > 0.5) & (alpha > 0.5) & (depth > 0))
-            z = depth[v, u]
-            k = cam.intrinsics()
-            cv = np.stack([(u + 0.5 - k[0, 2]) / k[0, 0] * z, (v + 0.5 - k[1, 2]) / k[1, 1] * z, z], 1)
-            to_world = np.linalg.inv(cam.view_matrix_cv())
-            pts.append(cv @ to_world[:3, :3].T + to_world[:3, 3])
+    for cam in _line_views(resolution):
+        ink = _stroke_lines(guidance, cam, silhouettes)
+        depth, alpha = (np.asarray(t.detach().cpu() if torch.is_tensor(t) else t, dtype=np.float64)
+                        for t in guidance.depth(cam))
+        v, u = np.nonzero(ink & (alpha > 0.5) & (depth > 0))
+        z = depth[v, u]
+        k = cam.intrinsics()
+        cv = np.stack([(u + 0.5 - k[0, 2]) / k[0, 0] * z, (v + 0.5 - k[1, 2]) / k[1, 1] * z, z], 1)
+        to_world = np.linalg.inv(cam.view_matrix_cv())
+        pts.append(cv @ to_world[:3, :3].T + to_world[:3, 3])
     return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+
+def _line_views(resolution: int) -> list:
+    """The 16 fixed views strokes are laid and judged from (8 azimuths at polar 60 and 100)."""
+    return [orbit_camera(4.0, azimuth + (22.5 if polar > 90 else 0.0), polar, 0.6, resolution, resolution)
+            for polar in (60.0, 100.0) for azimuth in range(0, 360, 45)]
+
+
+def _on_line_share(art: VectorArt, guidance, field, cfg: GenerateConfig, k: int = 32) -> np.ndarray:
+    """``(n,)`` share of each stroke's visible samples, over the 16 line views, that lie
+    within 3 px (at 256 px) of the guidance's lines; 0 for a stroke no view shows."""
+    from scipy.ndimage import distance_transform_edt
+
+    on, seen = np.zeros(art.n_paths), np.zeros(art.n_paths)
+    radius = 3.0 * cfg.resolution / 256
+    for cam in _line_views(cfg.resolution):
+        vis = curve_visibility(art, cam, field=field, depth_fn=guidance.depth, tau_alpha=cfg.tau_alpha,
+                               a=cfg.a, vote_fraction=cfg.vote_fraction, k=k)
+        near = distance_transform_edt(~guidance.lines(cam)) <= radius
+        xy = cam.project(art.sample(k).detach().double().numpy().reshape(-1, 3))[0].reshape(art.n_paths, k, 2)
+        col, row = (np.floor(xy[..., i]).astype(int) for i in (0, 1))
+        inside = (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
+        shown = vis.sample_visible & inside
+        hit = np.zeros_like(shown)
+        hit[shown] = near[row[shown], col[shown]]
+        on += hit.sum(1)
+        seen += shown.sum(1)
+    return np.where(seen > 0, on / np.maximum(seen, 1), 0.0)
 
 
 def _line_direction(down: np.ndarray, tree, seed: np.ndarray, radius: float, fallback: np.ndarray) -> np.ndarray:
@@ -502,7 +566,7 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
     if kind == "lines":
         if cfg.style != "sketch":
             raise ValueError("init='lines' is for sketches; icons start from points")
-        cloud = line_points(guidance, cfg.resolution)
+        cloud = line_points(guidance, cfg.resolution, silhouettes=not cfg.contour_layer)
         if len(cloud) >= 3:
             return strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px()), cloud
     cloud = np.asarray(guidance.initial_points(cfg.init_points, generator), dtype=np.float64)
@@ -583,7 +647,12 @@ def _losses(run: _Run, cameras, targets: torch.Tensor, p: float):
     opacity = training_opacity(art, cameras, run.field, tau_alpha=config.tau_alpha)
     if not bool(torch.isfinite(opacity).all()):
         return None
-    total, parts = run.loss_fn(render_batch(art, cameras, opacity=opacity), targets, p)
+    render = render_batch(art, cameras, opacity=opacity)
+    contour_ink = getattr(run.guidance, "contour_ink", None)  # duck-typed guidances: no layer
+    contours = contour_ink(cameras, p) if config.contour_layer and contour_ink else None
+    if contours is not None:  # black contour ink over the strokes' render (white page)
+        render = render * (1.0 - contours.to(render))
+    total, parts = run.loss_fn(render, targets, p)
     if config.surface_weight > 0:
         parts = dict(parts, sunk=sunk_penalty(art.sample(32), cameras, run.guidance.depth))
         total = total + config.surface_weight * parts["sunk"]

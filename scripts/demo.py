@@ -30,6 +30,7 @@ import trimesh  # noqa: E402
 
 from core.camera import test_views  # noqa: E402
 from core.export import save_artifact, to_svg  # noqa: E402
+from core.contours import contour_layer  # noqa: E402
 from core.gaussians import from_mesh, save_ply  # noqa: E402
 from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
@@ -112,15 +113,20 @@ def view_verdicts(art: VectorArt, field: ImportanceField, guidance, config: Gene
                              a=config.a, vote_fraction=config.vote_fraction) for cam in cameras]
 
 
-def view_svgs(artifact, guidance, config: GenerateConfig, cameras) -> list[str]:
+def view_svgs(artifact, guidance, config: GenerateConfig, cameras, contour_color: str = "#000000") -> list[str]:
     """The SVG of each camera (all of one size) as the product exports it: strokes at the
-    view's size, split where the product's verdicts change, hidden pieces faint."""
+    view's size, split where the product's verdicts change, hidden pieces faint, and with
+    ``config.contour_layer`` the exact visible contours of the guidance's surface under
+    them, as wide as the strokes, in ``contour_color``."""
     sizes = {(cam.width, cam.height) for cam in cameras}
     if len(sizes) != 1:
         raise ValueError(f"view_svgs needs cameras of one size, got {sorted(sizes)}")
     art = at_size(artifact.art, config, max(sizes.pop()))
     field = ImportanceField.from_dict(artifact.field)
-    return [to_svg(art, cam, visible=vis.sample_visible, hidden_opacity=config.hidden_opacity)
+    layer = contour_layer(guidance, config)
+    return [to_svg(art, cam, visible=vis.sample_visible, hidden_opacity=config.hidden_opacity,
+                   contours=None if layer is None else layer(cam), contour_width=art.stroke_width,
+                   contour_color=contour_color)
             for cam, vis in zip(cameras, view_verdicts(art, field, guidance, config, cameras))]
 
 

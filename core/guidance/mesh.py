@@ -48,7 +48,7 @@ class MeshGuidance(BufferedGuidance):
     (``lines.silhouette_lines``); ``cache_size`` views whose buffers are kept.
     """
 
-    def __init__(self, mesh: trimesh.Trimesh, style: str = "sketch", crease_angle: float = 30.0,
+    def __init__(self, mesh: trimesh.Trimesh, style: str = "sketch", crease_angle: float = 40.0,
                  schedule: CoarseToFine | None = None, luminance: bool = False, levels: int = 3,
                  palette_size: int = 6, depth_tol: float = DEPTH_TOL, cache_size: int = 16):
         check_mesh(mesh)

@@ -32,6 +32,7 @@ from .base import Guidance
 from .lines import drop_specks, ink
 
 __all__ = ["BufferedGuidance", "CoarseToFine", "ViewBuffers", "ViewCache", "sketch_target",
+           "line_pixels", "line_coverage",
            "icon_target", "check_progress", "check_cameras", "check_count", "sample_seed",
            "palette", "snap", "flat_shade", "stack"]
 
@@ -164,21 +165,33 @@ def check_progress(progress) -> float:
     return p
 
 
-def sketch_target(buf: ViewBuffers, progress: float, crease_angle: float,
-                  schedule: CoarseToFine) -> np.ndarray:
-    """(H, W, 3) black lines on white for one view at ``progress``."""
+def line_pixels(buf: ViewBuffers, progress: float, crease_angle: float, schedule: CoarseToFine,
+                silhouettes: bool = True) -> np.ndarray:
+    """(H, W) bool: the 1-px lines of one view at ``progress``: silhouettes (outlines and
+    occluding contours; left out with ``silhouettes=False``, where a contour layer draws
+    them) and, once the schedule lets them in, creases and detail lines."""
     if buf.silhouette is None or buf.crease_cos is None:
         raise ValueError("these view buffers hold no line drawing")
-    width = buf.mask.shape[1]
-    lines = buf.silhouette.copy()
+    lines = buf.silhouette.copy() if silhouettes else np.zeros_like(buf.silhouette)
     angle = schedule.crease_threshold(progress, crease_angle)
     if angle is not None:
         inner = buf.crease_cos < np.cos(np.radians(angle))
         if buf.detail is not None:
             inner |= buf.detail
         lines |= drop_specks(inner, buf.speck) if buf.speck > 1 else inner
-    coverage = ink(lines, schedule.line_width(progress, width),
-                   schedule.line_sigma(progress, width))
+    return lines
+
+
+def line_coverage(lines: np.ndarray, progress: float, schedule: CoarseToFine) -> np.ndarray:
+    """(H, W) ink in [0, 1] of 1-px ``lines`` at the schedule's width and blur for ``progress``."""
+    width = lines.shape[1]
+    return ink(lines, schedule.line_width(progress, width), schedule.line_sigma(progress, width))
+
+
+def sketch_target(buf: ViewBuffers, progress: float, crease_angle: float,
+                  schedule: CoarseToFine) -> np.ndarray:
+    """(H, W, 3) black lines on white for one view at ``progress``."""
+    coverage = line_coverage(line_pixels(buf, progress, crease_angle, schedule), progress, schedule)
     return np.repeat((1.0 - coverage)[..., None], 3, axis=-1)
 
 
@@ -286,3 +299,19 @@ class BufferedGuidance(Guidance):
     def depth(self, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
         """(depth, alpha) float32 (H, W): viewing-axis depth where alpha > 0, else 0."""
         return self._views(camera).depth_alpha()
+
+    def contour_ink(self, cameras, progress: float) -> torch.Tensor | None:
+        """(B, 1, H, W) float32 ink of the silhouettes alone, drawn as the targets draw them,
+        for a trainer whose strokes share the page with the exact contour layer; None for
+        icons (a fill has no contour layer) and for guidances without an exact surface, whose
+        exports have no contour layer yet (``core.contours.contour_layer``)."""
+        if self.style == "icon" or self.surface_mesh is None:
+            return None
+        cams, p = check_cameras(cameras), check_progress(progress)
+        return torch.from_numpy(np.stack([line_coverage(self._views(c).silhouette, p, self.schedule)
+                                          for c in cams]).astype(np.float32))[:, None]
+
+    def lines(self, camera: Camera, silhouettes: bool = True) -> np.ndarray:
+        """(H, W) bool: the finest 1-px lines of one view (progress 1), without the
+        silhouettes when ``silhouettes`` is False."""
+        return line_pixels(self._views(camera), 1.0, self.crease_angle, self.schedule, silhouettes)

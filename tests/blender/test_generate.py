@@ -65,7 +65,8 @@ def test_generate_on_suzanne(gen, suzanne):
     assert job.state == "done" and job.step == TINY["steps"], job.message
     result = bpy.data.objects[settings.result_name]
     assert result.type == "CURVE"
-    assert len(result.data.splines) == TINY["n_paths"]
+    # A finished sketch keeps the strokes that lie on lines (GenerateConfig.min_on_line).
+    assert len(result.data.splines) == job.artifact.art.n_paths <= TINY["n_paths"]
     assert all(s.type == "BEZIER" and len(s.bezier_points) == 2 for s in result.data.splines)
     # Placed over the mesh: the artifact's normalised -> world map is the object's matrix.
     np.testing.assert_allclose(np.array(result.matrix_world), job.artifact.transform, atol=1e-5)
@@ -149,7 +150,7 @@ def test_headless_script_saves_the_file(addon, tmp_path):
     bpy.ops.wm.open_mainfile(filepath=str(out))
     settings = bpy.context.scene.dream3dvg
     assert settings.status.startswith("Done")
-    assert len(bpy.data.objects[settings.result_name].data.splines) == 4
+    assert 1 <= len(bpy.data.objects[settings.result_name].data.splines) <= 4
     assert bpy.data.objects[settings.result_name].dream3dvg.is_result
 
 
@@ -205,7 +206,7 @@ def test_headless_script_keeps_the_result_when_the_save_fails(addon, tmp_path, c
     code, report = _headless(["--paths", "3", "--steps", "2", "--resolution", "32", "--out", str(out)], capsys)
     assert code == 1 and not report["ok"] and "cannot save" in report["error"]
     assert report["kept"] == str(tmp_path / "result.npz") and str(tmp_path / "result.npz") in report["note"]
-    assert load_artifact(report["kept"]).art.n_paths == 3
+    assert 1 <= load_artifact(report["kept"]).art.n_paths <= 3
 
 
 def test_headless_script_adds_a_y_up_mesh_file(addon, tmp_path, capsys):

@@ -10,6 +10,7 @@ import pytest
 import torch
 import trimesh
 
+from core.camera import orbit_camera
 from core.export import Artifact, load_artifact, save_artifact
 from core.guidance.mesh import MeshGuidance
 from core.paths import VectorArt
@@ -20,8 +21,10 @@ torch.set_num_threads(2)
 
 
 def tiny(**kw) -> GenerateConfig:
+    # min_on_line=0: these runs are too short for any stroke to have found its line, and
+    # the pruning of a finished sketch has its own test.
     base = dict(n_paths=6, steps=6, batch=2, resolution=48, event_every=1000, preview_size=16,
-                init_points=512, init="points")
+                init_points=512, init="points", min_on_line=0.0)
     return GenerateConfig(**{**base, **kw})
 
 
@@ -44,6 +47,9 @@ class Wrapped:
 
     def depth(self, camera):
         return self.inner.depth(camera)
+
+    def contour_ink(self, cameras, progress):
+        return self.inner.contour_ink(cameras, progress)
 
     def initial_points(self, n, generator):
         return self.inner.initial_points(n, generator)
@@ -94,8 +100,10 @@ def test_cube_strokes_converge_onto_the_edges(cube):
     assert len(cube_edges(cube.mesh)) == 12
     # Views from below too (polar 30..150): the bottom edges need them. No zoom-in schedule
     # in so short a run.
+    # The paper's mode: strokes alone draw every edge (no contour layer draws the outline).
     cfg = GenerateConfig(n_paths=20, steps=200, batch=2, resolution=128, seed=0, event_every=1000,
-                         init_length=0.3, camera_every=10**6, camera={"polar_range": (30.0, 150.0)})
+                         init_length=0.3, camera_every=10**6, camera={"polar_range": (30.0, 150.0)},
+                         contour_layer=False)
     result = generate(cfg, cube)
     covered, stray = edge_scores(result.art, cube.mesh)
     init_covered, init_stray = edge_scores(VectorArt(torch.as_tensor(result.extra["initial_points"])), cube.mesh)
@@ -110,6 +118,21 @@ def test_cube_strokes_converge_onto_the_edges(cube):
     sunk = np.minimum(pts - lo, hi - pts).min(1) > 0.005 * np.linalg.norm(hi - lo)
     print(f"cube: sunk share {sunk.mean():.3f}")
     assert sunk.mean() <= 0.03  # 0.053 without it (surface_weight=0)
+
+
+def test_with_the_contour_layer_strokes_leave_the_silhouettes_to_it():
+    """A sphere has no line but its silhouette. With the contour layer drawing it, the loss
+    sees the silhouettes composited over the strokes, strokes have nothing left to draw and
+    the finished sketch keeps only the one best; without the layer they draw the outline."""
+    sphere = MeshGuidance(trimesh.creation.icosphere(subdivisions=3))
+    ink = sphere.contour_ink([orbit_camera(3.5, 0.0, 90.0, 0.55, 64, 64)], 1.0)
+    lines = sphere.lines(orbit_camera(3.5, 0.0, 90.0, 0.55, 64, 64))
+    assert ink.shape == (1, 1, 64, 64) and float(ink[0, 0][torch.from_numpy(lines)].min()) > 0.5
+    assert not sphere.lines(orbit_camera(3.5, 0.0, 90.0, 0.55, 64, 64), silhouettes=False).any()
+    base = dict(n_paths=8, steps=40, batch=2, resolution=64, init_length=0.3, event_every=1000)
+    layered = generate(GenerateConfig(**base), sphere)
+    alone = generate(GenerateConfig(**base, contour_layer=False), sphere)
+    assert layered.art.n_paths == 1 and alone.art.n_paths >= 4
 
 
 def test_line_init_lays_strokes_on_the_target_lines(cube):
@@ -234,9 +257,10 @@ def test_handed_out_strokes_are_lifted_off_the_surface():
 
     sphere = MeshGuidance(trimesh.creation.icosphere(subdivisions=4))
     events = []
-    config = tiny(steps=3, event_every=3, init="lines", init_length=0.3)
+    # The paper's mode: strokes laid on the sphere's silhouettes.
+    config = tiny(steps=3, event_every=3, init="lines", init_length=0.3, contour_layer=False)
     lifted = generate(config, sphere, on_event=events.append)
-    flat = generate(tiny(steps=3, init="lines", init_length=0.3, surface_lift=0.0), sphere)
+    flat = generate(tiny(steps=3, init="lines", init_length=0.3, surface_lift=0.0, contour_layer=False), sphere)
     np.testing.assert_array_equal(events[-1].art["points"], lifted.art.points.numpy())
     radius = lambda art: np.linalg.norm(art.sample(64).double().numpy(), axis=-1)
     before, after = radius(flat.art), radius(lifted.art)
