@@ -54,7 +54,7 @@ def scene_camera_in(obj):
 def test_export_svg_is_core_to_svg_for_each_frame(result, tmp_path, split):
     obj, art, sphere = result
     obj.dream3dvg.split_segments = split
-    obj.dream3dvg.show_contours = False  # the strokes alone here; test_contours checks the layer
+    obj.dream3dvg.show_contours = False  # the strokes alone here; test_contours_blender checks the layer
     path = tmp_path / "view.svg"
     assert bpy.ops.dream3dvg.export_svg(filepath=str(path), object_name="result", use_range=True,
                                         frame_start=1, frame_end=3) == {"FINISHED"}
