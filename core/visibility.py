@@ -63,11 +63,13 @@ RULES = ("default", "antipodal", "plain")
 # visible against exact ray casting (demo: 0.909 -> 0.974 of samples). ``override``: how far
 # behind the front surface an important curve's sample may still be drawn; 0 for exact depth
 # (the test is authoritative there: any override lowered the demo's agreement, 0.974 -> 0.844
-# with none), unbounded for soft depth (the paper: important curves skip the test).
+# with none), 0.04 (2% of the diameter) for soft depth: unbounded, as in the paper, the
+# learned field drew strokes the splat hides (bench/quality.py's splat case, 600 steps:
+# 0.930 of samples agreeing with ray casts; 0.1: 0.945; 0.04: 0.947; 0: 0.947).
 DEFAULT_TOLERANCE = {
     "exact": {"abs": 0.004, "slope": 0.0, "edge_px": 0.0, "band": 0.0, "plane": 1.0, "override": 0.0},
     "soft": {"abs": 0.02, "slope": 1.0, "edge_px": 2.0, "band": 0.1, "plane": 0.0,
-             "override": math.inf},
+             "override": 0.04},
 }
 PLAIN_TOLERANCE = 0.04  # the fixed tolerance of rule="plain" (2% of the object's diameter)
 # Shortest visible or hidden piece of a stroke, as a fraction of the image's larger side
