@@ -1,0 +1,167 @@
+"""Our sketch beside Blender's own Line Art of the same mesh, same camera: a README picture.
+
+    OMP_WAIT_POLICY=PASSIVE .venv/bin/python scripts/lineart_compare.py --artifact out/demo/dream3dvg_demo.npz \
+        --out docs/lineart_side_by_side.png [--view 14] [--mesh FILE [--up Y]]
+
+Left: the SVG of test view ``--view`` (``core.camera.test_views(512, 512)``) exactly as
+``scripts/demo.py`` exports it (``view_svgs``: strokes split by visibility, hidden pieces
+faint, the contour layer under them), rasterised by resvg. The guidance is rebuilt as the
+demo builds it: Suzanne (``scripts.demo.suzanne``) unless ``--mesh`` names the file the
+artifact was made from.
+
+Right: Blender's Line Art of the guidance's normalised mesh (``guidance.mesh``) from a
+Blender camera with ``matrix_world = camera.c2w`` and the same FoV (sensor fit AUTO, as
+``core.camera``), rendered by Workbench at 512 x 512 on white. A Grease Pencil object with
+a LINEART modifier on that mesh (as ``bench/driver.py`` makes it), drawing contour and
+crease lines only (loose, edge-mark and intersection lines, which Line Art also draws by
+default, off); everything else at Line Art's defaults: crease threshold 140 degrees between
+faces, visible lines only (occlusion level 0), radius 0.0025, stroke depth offset 0.05. The
+mesh itself renders flat white, invisible on the white background.
+
+A missing or unreadable artifact prints the message alone and exits 2.
+"""
+from __future__ import annotations
+
+import argparse
+import io
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+for extra in (ROOT, ROOT / "scripts"):
+    if str(extra) not in sys.path:
+        sys.path.insert(0, str(extra))
+
+import numpy as np  # noqa: E402
+
+from core.camera import fov_from_lens, test_views  # noqa: E402
+from core.export import load_artifact  # noqa: E402
+from core.guidance.mesh import MeshGuidance  # noqa: E402
+from core.meshfile import UP_AXES  # noqa: E402
+from core.trainer import GenerateConfig  # noqa: E402
+from demo import load_mesh, view_svgs  # noqa: E402
+
+SIZE = 512
+LABEL_H = 32
+
+
+def our_tile(artifact, guidance, config: GenerateConfig, camera):
+    import resvg_py
+    from PIL import Image
+
+    svg = view_svgs(artifact, guidance, config, [camera])[0]
+    png = bytes(resvg_py.svg_to_bytes(svg_string=svg, background="#ffffff"))
+    return Image.open(io.BytesIO(png)).convert("RGB")
+
+
+def lineart_tile(mesh, camera):
+    """Workbench render of Line Art (contour + crease) of ``mesh`` seen by ``camera``."""
+    import bpy
+    from mathutils import Matrix
+    from PIL import Image
+
+    from bench.driver import add_lineart
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)  # suzanne() leaves its monkey behind
+    scene = bpy.context.scene
+    data = bpy.data.meshes.new("guidance mesh")
+    data.from_pydata(np.asarray(mesh.vertices).tolist(), [], np.asarray(mesh.faces).tolist())
+    source = bpy.data.objects.new("guidance mesh", data)
+    scene.collection.objects.link(source)
+
+    cam_data = bpy.data.cameras.new("Camera")
+    cam_data.sensor_fit = "AUTO"
+    cam_data.angle = camera.fov  # AUTO fit: the angle along the larger side, as core.camera
+    cam_obj = bpy.data.objects.new("Camera", cam_data)
+    scene.collection.objects.link(cam_obj)
+    cam_obj.matrix_world = Matrix(camera.c2w.tolist())
+    scene.camera = cam_obj
+    scene.render.resolution_x, scene.render.resolution_y = camera.width, camera.height
+    scene.render.resolution_percentage = 100
+    fov = fov_from_lens(cam_data.lens, cam_data.sensor_width, cam_data.sensor_height, cam_data.sensor_fit,
+                        camera.width, camera.height)
+    if abs(fov - camera.fov) > 1e-5:
+        raise RuntimeError(f"Blender camera FoV {fov} differs from the view's {camera.fov}")
+
+    lineart = add_lineart(source, scene)
+    mod = lineart.modifiers["Line Art"]
+    mod.use_loose = mod.use_edge_mark = mod.use_intersection = False
+    lineart.show_in_front = True  # Line Art did the occlusion itself: no depth test against the mesh
+
+    scene.render.engine = "BLENDER_WORKBENCH"
+    # The mesh stays renderable (Line Art skips objects hidden from render) but is drawn flat
+    # white on white, so the lines are all that shows.
+    scene.display.shading.light = "FLAT"
+    scene.display.shading.color_type = "SINGLE"
+    scene.display.shading.single_color = (1.0, 1.0, 1.0)
+    scene.display.render_aa = "8"
+    scene.view_settings.view_transform = "Standard"
+    scene.render.film_transparent = True  # composited on white below: no world colour to tune
+    scene.render.image_settings.file_format = "PNG"
+    scene.render.image_settings.color_mode = "RGBA"
+    with tempfile.TemporaryDirectory() as tmp:
+        scene.render.filepath = str(Path(tmp) / "lineart.png")
+        bpy.ops.render.render(write_still=True)
+        rgba = Image.open(scene.render.filepath).convert("RGBA")
+    tile = Image.new("RGBA", rgba.size, "white")
+    tile.alpha_composite(rgba)
+    return tile.convert("RGB")
+
+
+def compose(left, right, labels):
+    from PIL import Image, ImageDraw, ImageFont
+
+    w, h = left.size
+    sheet = Image.new("RGB", (2 * w, h + LABEL_H), "white")
+    draw = ImageDraw.Draw(sheet)
+    font = ImageFont.load_default(size=16)
+    for i, (tile, text) in enumerate(zip((left, right), labels)):
+        sheet.paste(tile, (i * w, 0))
+        draw.rectangle([i * w, 0, i * w + w - 1, h - 1], outline=(200, 200, 200))
+        draw.text((i * w + w / 2, h + LABEL_H / 2), text, fill=(40, 40, 40), font=font, anchor="mm")
+    return sheet
+
+
+def _input_error(parser, message: str) -> int:
+    print(f"{parser.prog}: error: {message}", file=sys.stderr)
+    return 2
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--artifact", required=True, help="the demo's dream3dvg_demo.npz")
+    parser.add_argument("--out", default=str(ROOT / "docs" / "lineart_side_by_side.png"))
+    parser.add_argument("--view", type=int, default=14, help="test view index, 0..15")
+    parser.add_argument("--mesh", help="the mesh file the artifact was made from; default Suzanne")
+    parser.add_argument("--up", choices=UP_AXES, default="Z", help="the mesh file's up axis")
+    args = parser.parse_args(argv)
+    cameras = test_views(SIZE, SIZE)
+    # Input errors: the message alone and exit 2 (returned, not raised: bpy may be loaded).
+    if not 0 <= args.view < len(cameras):
+        return _input_error(parser, f"--view must be in 0..{len(cameras) - 1}, got {args.view}")
+    try:
+        artifact = load_artifact(args.artifact)
+        config = GenerateConfig.from_dict(artifact.config)
+        guidance = MeshGuidance(load_mesh(args.mesh, args.up), style=config.style)
+    except ValueError as exc:  # ArtifactError, a bad config, an unreadable mesh
+        return _input_error(parser, str(exc))
+    camera = cameras[args.view]
+
+    ours = our_tile(artifact, guidance, config, camera)
+    theirs = lineart_tile(guidance.mesh, camera)
+    layer = " + contour layer" if config.style == "sketch" and config.contour_layer else ""
+    sheet = compose(ours, theirs, [f"Dream3DVG: {artifact.art.n_paths} strokes{layer}",
+                                   "Blender Line Art (same camera)"])
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    sheet.save(out)
+    print(f"wrote {out} (view {args.view})")
+    return 0
+
+
+if __name__ == "__main__":
+    code = main()
+    from bpy_exit import leave
+
+    leave(code)
