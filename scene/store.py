@@ -188,6 +188,9 @@ def store_artifact(obj, artifact, options: dict | None = None) -> None:
     except TypeError as exc:
         raise StoreError(f"artifact config is not JSON-serialisable: {exc}") from None
     s.transform = tuple(np.asarray(artifact.transform, dtype=np.float64).ravel())
+    # Paper mode (``contour_layer=False``) and icons were made without the contour layer.
+    config = artifact.config if isinstance(artifact.config, dict) else {}
+    s.show_contours = config.get("style", "sketch") == "sketch" and bool(config.get("contour_layer", True))
     points = bpy.data.objects.get(options.get("points_name") or f"{obj.name} gaussians")
     if points is not None and points.dream3dvg.role == "POINTS":
         s.points_object = points

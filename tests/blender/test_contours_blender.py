@@ -234,3 +234,15 @@ def test_cycles_renders_the_contours_where_the_core_puts_them(mods, scene, resul
     gap = np.linalg.norm(dark[:, None] - curve[None], axis=-1)
     assert gap.min(1).max() < 2.5   # nothing drawn away from the curves
     assert np.mean(gap.min(0) < 1.5) > 0.95  # and the curves are drawn
+
+
+@pytest.mark.parametrize("config, shown", [({"style": "sketch", "contour_layer": True}, True),
+                                           ({"style": "sketch", "contour_layer": False}, False),
+                                           ({"style": "icon", "contour_layer": True}, False)])
+def test_a_stored_generation_keeps_its_layer_choice(mods, scene, result, config, shown):
+    from types import SimpleNamespace
+
+    artifact = SimpleNamespace(field=None, config=config, step=1, transform=transform())
+    mods["store"].store_artifact(result, artifact, {"source_name": "Suzanne"})
+    assert result.dream3dvg.show_contours is shown
+    assert (child(mods, result) is not None) is shown
