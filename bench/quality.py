@@ -14,7 +14,8 @@ and the times. Cases:
   at random (texture the sketch should not draw), guided by ``SplatGuidance`` and scored
   against the mesh's lines (the mesh mapped into the splat guidance's normalised space).
 
-``--case NAME`` (repeatable) picks cases, ``--steps N`` overrides the steps, ``--quick`` runs
+``--paper`` runs the paper's mode (strokes alone, no contour layer). ``--case NAME``
+(repeatable) picks cases, ``--steps N`` overrides the steps, ``--quick`` runs
 a few steps (checks the benchmark runs), ``--out DIR`` keeps each case's SVGs and contact
 sheet in ``DIR/<case>/``. Targets are issue 10's, where it sets them.
 """
@@ -51,6 +52,10 @@ TARGETS = {
     "spot": dict(contour_recall=0.85, precision=0.85, dash_share=0.03, visibility_accuracy=0.97, train_s=360),
     "splat": dict(precision=0.85, dash_share=0.03, visibility_accuracy=0.95, train_s=480),
 }
+# With the contour layer (the default; issue 11), where the issue sets them; issue 10's elsewhere.
+LAYER_TARGETS = {**TARGETS,
+                 "suzanne": dict(TARGETS["suzanne"], contour_recall=0.97, precision=0.95, dash_share=0.02),
+                 "spot": dict(TARGETS["spot"], contour_recall=0.95, precision=0.93, dash_share=0.02)}
 
 
 def spot() -> trimesh.Trimesh:
@@ -115,7 +120,7 @@ CASES = {"suzanne": (suzanne, mesh_guidance), "spot": (spot, mesh_guidance),
          "splat": (suzanne, textured_splat_guidance)}
 
 
-def run_case(name: str, steps: int, out: Path | None) -> dict:
+def run_case(name: str, steps: int, out: Path | None, paper: bool = False) -> dict:
     started = time.perf_counter()
     make_mesh, make_guidance = CASES[name]
     mesh = make_mesh()
@@ -124,7 +129,7 @@ def run_case(name: str, steps: int, out: Path | None) -> dict:
     scored = mesh.copy()
     scored.apply_transform(np.linalg.inv(guidance.transform))
     config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"], steps=steps,
-                            event_every=steps + 1)
+                            event_every=steps + 1, contour_layer=not paper)
     trained = time.perf_counter()
     artifact = generate(config, guidance)
     train_s = time.perf_counter() - trained
@@ -153,18 +158,21 @@ def main() -> None:
     parser.add_argument("--steps", type=int, help=f"optimisation steps ({DEFAULTS['sketch']['steps']})")
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_STEPS} steps (checks the benchmark runs)")
     parser.add_argument("--out", type=Path, help="keep each case's SVGs and contact sheet in OUT/<case>/")
+    parser.add_argument("--paper", action="store_true",
+                        help="the paper's mode: strokes alone, without the view-dependent contour layer")
     args = parser.parse_args()
     if args.steps is not None and args.steps < 1:
         parser.error("--steps must be at least 1")
     torch.set_num_threads(2)
     steps = args.steps or (QUICK_STEPS if args.quick else DEFAULTS["sketch"]["steps"])
     for name in args.case or list(CASES):
-        line = {"bench": "quality", "case": name, "quick": args.quick, "threads": torch.get_num_threads()}
+        line = {"bench": "quality", "case": name, "mode": "paper" if args.paper else "contours",
+                "quick": args.quick, "threads": torch.get_num_threads()}
         if name == "spot" and not SPOT.is_file():
             line["skipped"] = f"{SPOT} not found"
         else:
-            line.update(_rounded(run_case(name, steps, args.out)))
-        line["targets"] = TARGETS.get(name)
+            line.update(_rounded(run_case(name, steps, args.out, args.paper)))
+        line["targets"] = (TARGETS if args.paper else LAYER_TARGETS).get(name)
         print(json.dumps(line), flush=True)
 
 

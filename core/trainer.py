@@ -302,6 +302,8 @@ class _Run:
         if (self.step >= self.cfg.steps and self.cfg.min_on_line > 0 and self.cfg.contour_layer
                 and hasattr(self.guidance, "lines")):
             share = _on_line_share(art, self.guidance, copy.deepcopy(self.field).cpu(), self.cfg)
+            # A collapsed stroke (the respawner's rule) is a dot wherever it lies.
+            share[_polygon_length(art.points.numpy()) < 0.25 * self.cfg.init_length] = 0.0
             keep = share >= self.cfg.min_on_line
             if not keep.any():  # an empty drawing helps nobody: keep the best stroke
                 keep[int(np.argmax(share))] = True
@@ -506,6 +508,11 @@ def strokes_along_lines(cloud: np.ndarray, n_paths: int, length: float, generato
     return VectorArt(torch.as_tensor(np.stack(points), dtype=torch.float32), "sketch", stroke_width=stroke_width)
 
 
+def _polygon_length(points: np.ndarray) -> np.ndarray:
+    """(n,) length of each path's control polygon (an upper bound of the curve's)."""
+    return np.linalg.norm(np.diff(points, axis=1), axis=-1).sum(1)
+
+
 class _Respawner:
     """Moves strokes that collapsed (control polygon shorter than a quarter of ``length``:
     strokes the loss shrank because no line wanted them) onto the part of the line cloud
@@ -523,7 +530,7 @@ class _Respawner:
 
         with torch.no_grad():
             p = points.detach().cpu().double().numpy()
-            dead = np.nonzero(np.linalg.norm(np.diff(p, axis=1), axis=-1).sum(1) < 0.25 * self.length)[0]
+            dead = np.nonzero(_polygon_length(p) < 0.25 * self.length)[0]
             alive = np.setdiff1d(np.arange(len(p)), dead)
             if len(dead) == 0 or len(alive) == 0:
                 return 0

@@ -5,9 +5,12 @@
 Without ``--mesh`` it sketches Suzanne, made with Blender's own operator through the bpy
 module. Writes into ``--out`` (default ``out/demo/``): the artifact (``dream3dvg_demo.npz``),
 one SVG per test view (``views/view_XX.svg``, strokes split where their visibility changes,
-hidden parts faint), a contact sheet of the 16 test views (``contact_sheet.png``), the
-Gaussians of the mesh (``gaussians.ply``), the metrics against the untrained initialisation
-(``metrics.json``) and, when the Blender scene writers are importable, ``dream3dvg_demo.blend``.
+hidden parts faint, the exact contour layer under the strokes unless ``--paper``), a contact
+sheet of the 16 test views (``contact_sheet.png``; ``contact_sheet_layers.png`` shows the
+contour layer in blue), the
+Gaussians of the mesh (``gaussians.ply``), the metrics (``metrics.json``: legibility as
+``bench/quality.py`` measures it, visibility against ray casts, chamfer against the
+untrained initialisation) and, when the Blender scene writers are importable, ``dream3dvg_demo.blend``.
 Bad input (a setting out of range, an unreadable mesh) prints the message alone and exits 2.
 """
 from __future__ import annotations
@@ -34,7 +37,7 @@ from core.contours import contour_layer  # noqa: E402
 from core.gaussians import from_mesh, save_ply  # noqa: E402
 from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
-from core.metrics import evaluate  # noqa: E402
+from core.metrics import evaluate, legibility  # noqa: E402
 from core.paths import VectorArt  # noqa: E402
 from core.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField, curve_visibility  # noqa: E402
@@ -42,6 +45,7 @@ from core.visibility import ImportanceField, curve_visibility  # noqa: E402
 # Defaults measured to finish in a few minutes on 2 CPU cores (see README).
 DEFAULTS = {"sketch": dict(n_paths=64, steps=600), "icon": dict(n_paths=64, steps=600)}
 VIEW_SIZE = 256
+LAYER_COLOR = "#2f6fd6"  # the contour layer on the layers sheet
 
 
 def suzanne() -> trimesh.Trimesh:
@@ -71,7 +75,8 @@ def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
     defaults = DEFAULTS[args.style]
     config = GenerateConfig(style=args.style, event_every=5, batch=args.batch, resolution=args.resolution,
                             seed=args.seed, n_paths=defaults["n_paths"] if args.paths is None else args.paths,
-                            steps=defaults["steps"] if args.steps is None else args.steps)
+                            steps=defaults["steps"] if args.steps is None else args.steps,
+                            contour_layer=not args.paper)
     mesh = load_mesh(args.mesh, args.up)
     return mesh, MeshGuidance(mesh, style=args.style), config
 
@@ -213,6 +218,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", default=str(ROOT / "out" / "demo"))
     parser.add_argument("--no-blend", action="store_true", help="skip the .blend file")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    parser.add_argument("--paper", action="store_true",
+                        help="the paper's mode: strokes alone, no view-dependent contour layer")
     args = parser.parse_args(argv)
     torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
 
@@ -234,6 +241,10 @@ def main(argv=None) -> dict:
     cameras = test_views(VIEW_SIZE, VIEW_SIZE)
     svgs = view_svgs(artifact, guidance, config, cameras)
     write_views(out, svgs, cameras)
+    if contour_layer(guidance, config) is not None:  # the two layers apart: contours in blue
+        layers = view_svgs(artifact, guidance, config, cameras, contour_color=LAYER_COLOR)
+        contact_sheet(layers, [_label(c) for c in cameras]).save(out / "contact_sheet_layers.png")
+    legible = legibility(svgs, guidance.mesh, cameras) if args.style == "sketch" else {}
 
     after, before = measure(artifact, guidance, config)
     blend_error = None if args.no_blend else write_blend(out / "dream3dvg_demo.blend", artifact, gaussians, mesh)
@@ -243,12 +254,14 @@ def main(argv=None) -> dict:
         "chamfer_px_before": before["mean"]["chamfer_px"], "chamfer_px_after": after["mean"]["chamfer_px"],
         "visibility_accuracy": after["mean"]["visibility_accuracy"],
         "curve_accuracy": after["mean"]["curve_accuracy"],
+        **{k: legible.get(k) for k in ("contour_recall", "precision", "dash_share", "visible_strokes_per_view")},
+        "paths_kept": artifact.art.n_paths,
         "blend": "skipped" if args.no_blend else (blend_error or "written"),
         "config": config.to_dict(), "trained": after, "initial": before,
     }
     (out / "metrics.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
-    short = {k: summary[k] for k in ("train_s", "chamfer_px_before", "chamfer_px_after",
-                                     "visibility_accuracy", "curve_accuracy", "blend")}
+    short = {k: summary[k] for k in ("train_s", "contour_recall", "precision", "dash_share",
+                                     "visibility_accuracy", "paths_kept", "blend")}
     print(f"wrote {out}: " + json.dumps(short))
     return summary
 
