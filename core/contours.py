@@ -696,12 +696,22 @@ def fit_cubics(points, tolerance_px: float = 0.4, closed: bool = False,
     return fit_paths([(points, closed)], tolerance_px, corner_deg)[0]
 
 
-def contour_layer(guidance, config) -> ContourExtractor | None:
-    """The contour layer of a result: the extractor of the guidance's surface when the
-    result is a sketch made with ``config.contour_layer`` (a ``GenerateConfig`` or its dict)
-    and the guidance knows its surface exactly (a mesh), else None."""
+def contour_layer(guidance, config):
+    """The contour layer of a result, a function of the camera giving its contour paths, or
+    None: for a sketch made with ``config.contour_layer`` (a ``GenerateConfig`` or its
+    dict), the exact contours of the guidance's surface when it has one (a mesh), else
+    those of its per-view depth buffers (a splat's front layer, ``depth_contours``): the
+    silhouettes its training composited over the strokes. Pieces under 4 px read as
+    dashes and are left out."""
     get = config.get if isinstance(config, dict) else lambda name, default=None: getattr(config, name, default)
-    mesh = getattr(guidance, "surface_mesh", None)
-    if get("style") != "sketch" or not get("contour_layer", False) or mesh is None:
+    if get("style") != "sketch" or not get("contour_layer", False):
         return None
-    return ContourExtractor(mesh, min_length_px=4.0)  # shorter pieces read as dashes
+    mesh = getattr(guidance, "surface_mesh", None)
+    if mesh is not None:
+        return ContourExtractor(mesh, min_length_px=4.0)
+    if hasattr(guidance, "buffers"):
+        def from_depth(camera: Camera) -> list[np.ndarray]:
+            buf = guidance.buffers(camera)
+            return depth_contours(buf.depth, buf.mask, camera, min_length_px=4.0)
+        return from_depth
+    return None

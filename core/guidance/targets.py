@@ -303,9 +303,8 @@ class BufferedGuidance(Guidance):
     def contour_ink(self, cameras, progress: float) -> torch.Tensor | None:
         """(B, 1, H, W) float32 ink of the silhouettes alone, drawn as the targets draw them,
         for a trainer whose strokes share the page with the exact contour layer; None for
-        icons (a fill has no contour layer) and for guidances without an exact surface, whose
-        exports have no contour layer yet (``core.contours.contour_layer``)."""
-        if self.style == "icon" or self.surface_mesh is None:
+        icons (a fill has no contour layer)."""
+        if self.style == "icon":
             return None
         cams, p = check_cameras(cameras), check_progress(progress)
         return torch.from_numpy(np.stack([line_coverage(self._views(c).silhouette, p, self.schedule)

@@ -281,3 +281,29 @@ def test_depth_map_contours_of_a_sphere_and_a_torus():
     lines = silhouette_lines(hits_from_depth(hits.depth, hits.mask, cam), cam.eye)
     assert distance_to_pixels(points_of(paths), lines).max() <= 1.0
     assert (cKDTree(points_of(paths, 1024)).query(np.argwhere(lines)[:, ::-1] + 0.5)[0] <= 1.5).mean() > 0.97
+
+
+def test_the_contour_layer_of_each_guidance_draws_its_training_silhouettes():
+    """``contour_layer``: a mesh guidance gets its exact contours, a splat guidance those of
+    its depth buffers; both lie on the silhouettes the trainer composites over the strokes
+    (``contour_ink``), and paper mode or icons get none."""
+    import torch
+
+    from core.contours import contour_layer
+    from core.gaussians import from_mesh
+    from core.guidance.mesh import MeshGuidance
+    from core.guidance.splat import SplatGuidance
+    from core.trainer import GenerateConfig
+
+    ball = trimesh.creation.icosphere(subdivisions=4)
+    cam = Camera.look_at((0.0, -5.0, 1.0), (0, 0, 0), (0, 0, 1), 0.55, 96, 96)
+    sketch = GenerateConfig(resolution=96)
+    for guidance in (MeshGuidance(ball), SplatGuidance(from_mesh(ball, n=6000, generator=torch.Generator().manual_seed(0)))):
+        layer = contour_layer(guidance, sketch)
+        paths = layer(cam)
+        points = np.concatenate([sample_cubics(p, 8).reshape(-1, 2) for p in paths])
+        inked = guidance.contour_ink([cam], 1.0)[0, 0].numpy() > 0.25
+        dist = cKDTree(np.argwhere(inked)[:, ::-1] + 0.5).query(points)[0]
+        assert len(paths) >= 1 and np.quantile(dist, 0.95) <= 1.5, type(guidance).__name__
+        assert contour_layer(guidance, GenerateConfig(resolution=96, contour_layer=False)) is None
+    assert contour_layer(MeshGuidance(ball, style="icon"), GenerateConfig(style="icon")) is None
