@@ -1,0 +1,164 @@
+"""Generate many items on Ray, locally or on a cluster, resumable, with a gallery.
+
+    python scripts/batch.py ITEM... --out DIR [--address ADDR] [--workers N]
+           [--style sketch|icon] [--paths N] [--steps N] [--resolution N] [--seed N] [--no-blend]
+
+ITEM: a mesh file trimesh reads, a 3DGS ``.ply`` splat, ``text:PROMPT``, or a ``.jsonl`` list of
+items (``{"item": ..., "style": ..., "steps": ...}`` per line; relative paths are relative to
+the list). Without ``--address`` a local Ray of ``--workers`` CPUs is started; ``--address
+auto`` or ``ray://host:port`` uses a running cluster (item files must be readable on its
+nodes; results come back to this machine). Each item is one ``core.trainer.generate``
+(``scripts/batch_work.py``); ``DIR/results.jsonl`` gets a line per finished item,
+``DIR/<slug>/`` its outputs, ``DIR/index.html`` the gallery. A rerun skips the items
+already done. Exit code 0 when every item is done, 1 when some failed, 2 for bad input.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import ray  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from scripts.batch_gallery import write_gallery  # noqa: E402
+from scripts.batch_items import STYLES, ItemError, Settings, parse_items  # noqa: E402
+from scripts.batch_store import ARTIFACT, GALLERY, RESULTS, VIEWS, Store  # noqa: E402
+
+# Ray reruns an item whose worker died (killed, out of memory) this many times; an error of
+# the item itself (a bad file, missing weights) is final at once.
+MAX_RETRIES = 3
+# Not shipped to a cluster with the code (working_dir).
+UPLOAD_EXCLUDES = [".git", ".venv", "out", "dist", "docs", "**/__pycache__"]
+
+
+@ray.remote(max_retries=MAX_RETRIES)
+def generate_item(item) -> dict:
+    """The item's outputs, or its error message; seconds either way."""
+    import torch
+
+    from scripts.batch_work import run_item
+
+    torch.set_num_threads(max(1, int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1))))
+    started = time.perf_counter()
+    try:
+        result = run_item(item)
+    except Exception as exc:  # the item's own failure: recorded with its message, not retried
+        result = {"error": f"{type(exc).__name__}: {exc}"}
+    return {**result, "seconds": round(time.perf_counter() - started, 2)}
+
+
+def start_ray(address: str | None, workers: int | None) -> bool:
+    """Join ``address`` or start a local Ray of ``workers`` CPUs; False when Ray already runs
+    in this process (the tests' shared cluster), which is then used as it is."""
+    if ray.is_initialized():
+        return False
+    env = {"OMP_WAIT_POLICY": "PASSIVE"}  # spinning OpenMP threads starve the working ones
+    if address is None:  # workers on this machine import the code where it lies
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
+        ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False,
+                 runtime_env={"env_vars": env})
+    else:
+        ray.init(address=address, log_to_driver=False,
+                 runtime_env={"env_vars": env, "working_dir": str(ROOT), "excludes": UPLOAD_EXCLUDES})
+    return True
+
+
+def resources(item, item_cpus: float, text_gpus: float) -> dict:
+    """Text items take a GPU share where the cluster has GPUs; other items (and text items
+    on a cluster without any, where they would wait for ever) take CPUs."""
+    if item.prompt is not None and ray.cluster_resources().get("GPU", 0) > 0:
+        return {"num_gpus": text_gpus, "num_cpus": 1}
+    return {"num_cpus": item_cpus}
+
+
+def line_of(item, **fields) -> dict:
+    return {"item": item.item, "slug": item.slug, "settings": asdict(item.settings), **fields}
+
+
+def record_of(item, result: dict, store: Store) -> dict:
+    """The results.jsonl line of a finished task, its folder installed when it is done."""
+    if "error" in result:
+        return line_of(item, status="failed", error=result["error"], seconds=result["seconds"])
+    folder = store.install(item.slug, result["files"])
+    return line_of(item, status="done", seconds=result["seconds"], artifact=str(folder / ARTIFACT),
+                   views=str(folder / VIEWS), metrics=result["metrics"])
+
+
+def run(items, store: Store, item_cpus: float = 1, text_gpus: float = 1) -> dict:
+    """Run ``items`` on Ray, appending each line as its item finishes; counts of each status."""
+    counts = {"done": 0, "failed": 0}
+    slots = max(1, int(ray.cluster_resources().get("CPU", 1) // item_cpus))
+    pending = {generate_item.options(**resources(item, item_cpus, text_gpus)).remote(item): item for item in items}
+    with tqdm(total=len(items), unit="item", dynamic_ncols=True, file=sys.stderr) as bar:
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            for ref in ready:
+                item = pending.pop(ref)
+                try:
+                    record = record_of(item, ray.get(ref), store)
+                except ray.exceptions.RayError as exc:  # its worker died on every try
+                    record = line_of(item, status="failed", error=f"{type(exc).__name__}: {exc}".splitlines()[0])
+                store.append(record)
+                write_gallery(store)
+                counts[record["status"]] += 1
+                bar.update(1)
+            bar.set_postfix(done=counts["done"], failed=counts["failed"], running=min(len(pending), slots))
+    return counts
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("items", nargs="+", metavar="ITEM", help="mesh file, .ply splat, text:PROMPT or .jsonl list")
+    parser.add_argument("--out", required=True, help="folder of the results (resumed when it has some)")
+    parser.add_argument("--address", help="a running Ray cluster: auto or ray://host:port (default: a local one)")
+    parser.add_argument("--workers", type=int, help="CPUs of the local Ray (default: this machine's)")
+    parser.add_argument("--style", choices=STYLES, default="sketch")
+    parser.add_argument("--paths", type=int, help="strokes / icon paths (default: the style's)")
+    parser.add_argument("--steps", type=int, help="optimisation steps (default: the style's)")
+    parser.add_argument("--resolution", type=int, default=224)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--up", choices=("Z", "Y"), default="Z", help="up axis of the mesh files")
+    parser.add_argument("--no-blend", action="store_true", help="skip the .blend files")
+    parser.add_argument("--item-cpus", type=float, default=1, help="CPUs each mesh/splat item asks Ray for")
+    parser.add_argument("--text-gpus", type=float, default=1, help="GPUs each text item asks Ray for")
+    return parser, parser.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    parser, args = parse_args(argv)
+    defaults = Settings(style=args.style, paths=args.paths, steps=args.steps, resolution=args.resolution,
+                        seed=args.seed, up=args.up, blend=not args.no_blend)
+    try:
+        items = parse_items(args.items, defaults)
+    except ItemError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    started = time.perf_counter()
+    store = Store(args.out)
+    done = store.done()
+    todo = [item for item in items if item.slug not in done]
+    if len(todo) < len(items):
+        print(f"resuming: {len(items) - len(todo)} of {len(items)} items already done, skipped")
+    counts = {"done": 0, "failed": 0}
+    if todo:
+        owned = start_ray(args.address, args.workers)
+        try:
+            counts = run(todo, store, args.item_cpus, args.text_gpus)
+        finally:
+            if owned:
+                ray.shutdown()
+    write_gallery(store)
+    print(f"batch: {counts['done']} done, {counts['failed']} failed, {len(items) - len(todo)} skipped "
+          f"in {time.perf_counter() - started:.1f} s; {store.out / RESULTS}, {store.out / GALLERY}")
+    return 1 if counts["failed"] else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,100 @@
+"""One batch item on a Ray worker: the guidance of the item, ``core.trainer.generate`` (the
+call the panel makes) and the outputs ``scripts/demo.py`` writes, made in a private temporary
+folder and handed back as bytes. The worker never writes into ``--out``: the driver alone
+does, so a worker that dies leaves nothing behind there and the cluster needs no shared disk
+for the results.
+"""
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from core.camera import test_views
+from core.export import save_artifact
+from core.gaussians import Gaussians, from_mesh
+from core.guidance import MeshGuidance, SplatGuidance
+from core.meshfile import load_mesh_file
+from core.metrics import legibility
+from core.ply import load_ply
+from core.trainer import GenerateConfig, generate
+from scripts import demo
+from scripts.batch_items import Item
+from scripts.batch_store import ARTIFACT, BLEND, METRICS
+
+
+def is_splat(path: str) -> bool:
+    """A .ply whose header has the 3DGS colour property (other .ply files are meshes)."""
+    if not path.lower().endswith(".ply"):
+        return False
+    with open(path, "rb") as f:
+        return b"f_dc_0" in f.read(1 << 16).split(b"end_header")[0]
+
+
+def device() -> str:
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def config_of(item: Item, guidance: str) -> GenerateConfig:
+    s, defaults = item.settings, demo.DEFAULTS[item.settings.style]
+    return GenerateConfig(style=s.style, guidance=guidance, resolution=s.resolution, seed=s.seed,
+                          n_paths=defaults["n_paths"] if s.paths is None else s.paths,
+                          steps=defaults["steps"] if s.steps is None else s.steps,
+                          device=device() if guidance == "text" else "cpu")
+
+
+def guidance_of(item: Item):
+    """(guidance, source mesh or None, config); the readers' errors name the bad input."""
+    style = item.settings.style
+    if item.prompt is not None:
+        from core.guidance.text import TextGuidance  # the diffusion stack, only when asked for
+
+        config = config_of(item, "text")
+        return TextGuidance(item.prompt, style=style, device=config.device, seed=item.settings.seed), None, config
+    if is_splat(item.item):
+        return SplatGuidance(load_ply(item.item), style=style), None, config_of(item, "splat")
+    mesh = load_mesh_file(item.item, item.settings.up)
+    return MeshGuidance(mesh, style=style), mesh, config_of(item, "mesh")
+
+
+def mesh_metrics(artifact, guidance, config, svgs, cameras) -> dict:
+    """The demo's measures of a mesh result (they ray-cast the mesh)."""
+    after, before = demo.measure(artifact, guidance, config)
+    legible = legibility(svgs, guidance.mesh, cameras) if config.style == "sketch" else {}
+    return {"chamfer_px_before": before["mean"]["chamfer_px"], "chamfer_px_after": after["mean"]["chamfer_px"],
+            "visibility_accuracy": after["mean"]["visibility_accuracy"],
+            "curve_accuracy": after["mean"]["curve_accuracy"],
+            **{k: legible.get(k) for k in ("contour_recall", "precision", "dash_share")}}
+
+
+def run_item(item: Item) -> dict:
+    """``{"files": {relative path: bytes}, "metrics": {...}}`` of one finished item."""
+    started = time.perf_counter()
+    guidance, mesh, config = guidance_of(item)
+    artifact = generate(config, guidance)
+    train_s = time.perf_counter() - started
+    with tempfile.TemporaryDirectory(prefix="dream3dvg-item-") as tmp:
+        out = Path(tmp)
+        if mesh is not None:  # the demo stores the mesh's Gaussians with the result too
+            artifact.gaussians = from_mesh(guidance.mesh, generator=torch.Generator().manual_seed(config.seed)).to_numpy()
+        save_artifact(out / ARTIFACT, artifact)
+        cameras = test_views(demo.VIEW_SIZE, demo.VIEW_SIZE)
+        svgs = demo.view_svgs(artifact, guidance, config, cameras)
+        demo.write_views(out, svgs, cameras)
+        metrics = {"kind": config.guidance, "style": config.style, "n_paths": config.n_paths, "steps": config.steps,
+                   "paths_kept": artifact.art.n_paths, "train_s": round(train_s, 2),
+                   **(mesh_metrics(artifact, guidance, config, svgs, cameras) if mesh is not None else {})}
+        if not item.settings.blend:
+            metrics["blend"] = "skipped"
+        elif mesh is None:
+            metrics["blend"] = "skipped: only mesh items have a source object to save"
+        else:
+            error = demo.write_blend(out / BLEND, artifact, Gaussians.from_numpy(artifact.gaussians), mesh)
+            metrics["blend"] = error or "written"
+        metrics["total_s"] = round(time.perf_counter() - started, 2)
+        (out / METRICS).write_text(json.dumps({**metrics, "config": config.to_dict()}, indent=1), encoding="utf-8")
+        files = {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    return {"files": files, "metrics": metrics}
