@@ -1,28 +1,33 @@
 """The view-dependent contour layer in Blender: a ``Contours`` curve object per result.
 
 ``core.contours`` gives the visible occluding contours of the guidance mesh for one camera
-as cubic Béziers in that camera's pixels. They are placed here as flat 2D paths in a plane
-parallel to the image, ``NEAR_FACTOR`` x the camera's near clip in front of the eye, rather
-than as 3D polylines on the surface, because:
+in that camera's pixels: the polylines of the mesh's contour generator (``.polylines``) and
+the cubic Béziers fitted to them (``__call__``, what the SVG export writes). The layer is
+placed here as flat 2D paths in a plane parallel to the image, ``NEAR_FACTOR`` x the
+camera's near clip in front of the eye, rather than as 3D polylines on the surface, because:
 
 - it is exact: a plane parallel to the image maps onto the pixels by a scale and a shift
-  (an affine map), so the unprojected control points project back to the core's control
-  points and the curve drawn is the core's curve, with no re-fitting and no polyline;
+  (an affine map), so every point placed there projects back onto its own pixel position;
 - the core has already removed the occluded parts: a contour on the surface would be half
   buried in the mesh it outlines (it lies exactly where the surface turns away), while in
   front of the near plane nothing can hide what the core found visible;
 - a stroke width in pixels is one bevel radius for the whole layer (depth / focal per px).
 
-The price: the layer belongs to one camera (seen from elsewhere it is a tiny drawing just
-in front of that camera), which is what a per-camera layer is; the driver rewrites it
-whenever the camera moves, and a bake keeps one per frame.
+The paths are the polylines, as POLY splines, not the fitted cubics: a triangle mesh's
+contour *is* a polyline (the cubics approximate it within 0.4 px for a compact SVG), and
+Blender would cut the cubics back into line segments to draw them anyway, so the fit (three
+quarters of the layer's time per camera move on a 20k-face mesh, bench/driver.py) buys the
+viewport nothing. The exported SVG's cubics lie within the core's fit tolerance of them.
+
+The price of the view plane: the layer belongs to one camera (seen from elsewhere it is a
+tiny drawing just in front of that camera), which is what a per-camera layer is; the
+driver rewrites it whenever the camera moves, and a bake keeps one per frame.
 
 The object is a child of the result (role ``CONTOURS``); its splines hold result-local
 points (the child's own matrix is the identity, as for the split copy), so it follows the
 result's ``matrix_world`` like the strokes. It renders like the strokes: a round bevel and a
 flat emission material (``scene.curves.stroke_material``), so Workbench, EEVEE and Cycles
-all draw it. Caps are off: a hollow tube of one flat colour looks the same and evaluates
-faster.
+all draw it.
 """
 from __future__ import annotations
 
@@ -33,9 +38,6 @@ __all__ = ["contours_object", "write_contours", "remove_contours", "contour_poin
            "hex_color", "NEAR_FACTOR", "BAKED_ROLE"]
 
 NEAR_FACTOR = 1.05   # the plane sits this far past the near clip: drawn, never clipped
-# Subdivisions per cubic: the fitted cubics are a few pixels long and nearly straight, so
-# Blender's default 12 only multiplies the geometry it rebuilds on each camera move.
-RESOLUTION_U = 4
 BAKED_ROLE = "BAKED_CONTOURS"
 
 
@@ -52,38 +54,43 @@ def hex_color(rgb) -> str:
     return "#" + "".join(f"{round(255 * min(max(float(c), 0.0), 1.0)):02x}" for c in rgb[:3])
 
 
-def contour_points(paths, camera, depth: float) -> list[tuple[np.ndarray, bool]]:
-    """Each pixel path ``(m, 4, 2)`` as ``(control points (3m [+1], 3), closed)`` in the
+def _distinct(points: np.ndarray, closed: bool) -> np.ndarray:
+    """``points`` without repeats (joined pieces share their end points; a loop may end on
+    its start): a zero-length segment has no direction to bevel along."""
+    keep = np.r_[True, np.abs(np.diff(points, axis=0)).max(1) > 1e-6]
+    if closed and len(points) > 2 and np.abs(points[-1] - points[0]).max() <= 1e-6:
+        keep[-1] = False
+    return points[keep]
+
+
+def contour_points(polylines, camera, depth: float) -> list[tuple[np.ndarray, bool]]:
+    """Each pixel polyline ``(points (n, 2), closed)`` as ``(points (n', 3), closed)`` in the
     space of ``camera`` (a ``core.camera.Camera`` with an orthonormal ``c2w``), on the plane
-    ``depth`` in front of its eye. A path whose last point is its first becomes cyclic."""
-    paths = [np.asarray(c, dtype=np.float64) for c in paths if len(c)]
+    ``depth`` in front of its eye; repeated points dropped, lone points too."""
+    paths = [(p, c) for p, c in ((_distinct(np.asarray(p, dtype=np.float64), bool(c)), c)
+                                 for p, c in polylines) if len(p) >= 2]
     if not paths:
         return []
-    closed = [len(c) > 1 and float(np.abs(c[-1, 3] - c[0, 0]).max()) <= 1e-6 for c in paths]
-    flat = np.concatenate([c[:, :3].reshape(-1, 2) if shut else np.vstack([c[:, :3].reshape(-1, 2), c[-1:, 3]])
-                           for c, shut in zip(paths, closed)])
+    flat = np.concatenate([p for p, _ in paths])
     # Pixels (x right, y down) -> camera space (x right, y up, looking along -z), all at once.
     scale = depth / camera.focal
     cam = np.stack([(flat[:, 0] - 0.5 * camera.width) * scale, (0.5 * camera.height - flat[:, 1]) * scale,
                     np.full(len(flat), -depth)], 1)
     points = cam @ camera.c2w[:3, :3].T + camera.c2w[:3, 3]
-    sizes = [3 * len(c) + (0 if shut else 1) for c, shut in zip(paths, closed)]
-    return list(zip(np.split(points, np.cumsum(sizes)[:-1]), closed))
+    pieces = np.split(points, np.cumsum([len(p) for p, _ in paths])[:-1])
+    return [(q, bool(c) and len(q) > 2) for q, (_, c) in zip(pieces, paths)]
 
 
 def _shape(cu) -> list[tuple[int, bool]]:
-    return [(len(s.bezier_points), bool(s.use_cyclic_u)) for s in cu.splines]
+    return [(len(s.points), bool(s.use_cyclic_u)) for s in cu.splines]
 
 
 def _rebuild(cu, shape) -> None:
     cu.splines.clear()
     for count, closed in shape:
-        spline = cu.splines.new("BEZIER")
-        spline.bezier_points.add(count - 1)
+        spline = cu.splines.new("POLY")
+        spline.points.add(count - 1)
         spline.use_cyclic_u = closed
-        spline.resolution_u = RESOLUTION_U
-        for p in spline.bezier_points:
-            p.handle_left_type = p.handle_right_type = "FREE"
 
 
 def _new_child(obj, name: str, role: str):
@@ -97,30 +104,30 @@ def _new_child(obj, name: str, role: str):
     return child
 
 
-def write_contours(obj, paths, camera, depth: float, width_px: float, rgb,
+def write_contours(obj, polylines, camera, depth: float, width_px: float, rgb,
                    role: str = "CONTOURS", name: str | None = None):
-    """Write the pixel ``paths`` of ``camera`` (result-local, orthonormal, see
+    """Write the pixel ``polylines`` of ``camera`` (result-local, orthonormal, see
     ``contour_points``) into the contour child of ``obj`` (created when missing; ``role``
     and ``name`` pick another child, e.g. a bake's frame). Splines are rebuilt only when
     their count or lengths change. Returns the child."""
-    from .curves import bezier_arrays, stroke_material
+    from .curves import stroke_material
 
     name = name or f"{obj.name} contours"
     child = contours_object(obj, role) if role == "CONTOURS" else bpy.data.objects.get(name)
     if child is None:
         child = _new_child(obj, name, role)
     cu = child.data
-    pieces = contour_points(paths, camera, depth)
-    shape = [(len(p) // 3 + (0 if closed else 1), closed) for p, closed in pieces]
+    pieces = contour_points(polylines, camera, depth)
+    shape = [(len(p), closed) for p, closed in pieces]
     if _shape(cu) != shape:
         _rebuild(cu, shape)
-    for spline, (points, closed) in zip(cu.splines, pieces):
-        bp = spline.bezier_points
-        for attr, values in zip(("co", "handle_left", "handle_right"), bezier_arrays(points[None], closed)):
-            bp.foreach_set(attr, values[0].astype(np.float32).ravel())
+    for spline, (points, _) in zip(cu.splines, pieces):
+        co = np.ones((len(points), 4), dtype=np.float32)  # POLY points are (x, y, z, w)
+        co[:, :3] = points
+        spline.points.foreach_set("co", co.ravel())
     cu.bevel_depth = 0.5 * width_px * depth / camera.focal
     cu.bevel_resolution = 2
-    cu.use_fill_caps = False
+    cu.use_fill_caps = False  # as the strokes: one flat colour, open ends look the same
     rgba = [*[float(c) for c in rgb[:3]], 1.0]
     mat = bpy.data.materials.get(f"{obj.name} contour")
     if mat is None or list(mat.get("dream3dvg_rgba", ())) != rgba:  # unchanged: no shading update

@@ -213,13 +213,17 @@ def contours_enabled(obj) -> bool:
     return bool(obj.dream3dvg.show_contours) and occ is not None and not points.is_splat(occ)
 
 
-def contour_paths(obj, camera, depsgraph=None):
-    """The visible contours (pixel cubics ``(m, 4, 2)`` per path, ``core.contours``) of
-    result ``obj``'s occluder seen by the world ``camera``, or None when it has no layer."""
+def contour_paths(obj, camera, depsgraph=None, polylines: bool = False):
+    """The visible contours of result ``obj``'s occluder seen by the world ``camera``
+    (``core.contours``): pixel cubics ``(m, 4, 2)`` per path (the SVG's), or with
+    ``polylines`` the ``[(points (n, 2), closed)]`` they are fitted to (the scene's layer);
+    None when ``obj`` has no layer."""
     if not contours_enabled(obj):
         return None
     extractor = _extractor(obj, depsgraph)
-    return None if extractor is None else _single_threaded(extractor, contour_camera(camera, obj))
+    if extractor is None:
+        return None
+    return _single_threaded(extractor.polylines if polylines else extractor, contour_camera(camera, obj))
 
 
 def _near_depth(obj) -> float:
@@ -238,7 +242,7 @@ def write_contour_layer(obj, camera, depsgraph=None, **child):
     None when ``obj`` has no layer."""
     from . import contours
 
-    paths = contour_paths(obj, camera, depsgraph)
+    paths = contour_paths(obj, camera, depsgraph, polylines=True)
     if paths is None:
         return None
     s = obj.dream3dvg

@@ -2,7 +2,8 @@
 
 Oracles: ``core.contours.ContourExtractor`` built here from the Blender mesh's own triangles
 (not the driver's cache) for a camera made from the Blender camera, and Blender's own
-projection (``bpy_extras.object_utils.world_to_camera_view``) of the child's points.
+projection (``bpy_extras.object_utils.world_to_camera_view``) of the child's points: they
+lie on the core's polylines and within 1 px of its fitted cubics.
 """
 from __future__ import annotations
 
@@ -53,8 +54,8 @@ def child(mods, obj):
     return mods["contours"].contours_object(obj)
 
 
-def oracle_paths(obj, mesh_obj) -> list[np.ndarray]:
-    """The core's pixel cubics for the scene camera, from Blender's triangles and camera."""
+def oracle(obj, mesh_obj):
+    """The core's extractor and the scene camera, from Blender's triangles and camera."""
     scene = bpy.context.scene
     cam = scene.camera
     w, h = scene.render.resolution_x, scene.render.resolution_y
@@ -62,34 +63,47 @@ def oracle_paths(obj, mesh_obj) -> list[np.ndarray]:
                         cam.data.sensor_fit, w, h)
     local = np.linalg.inv(np.array(obj.matrix_world)) @ np.array(cam.matrix_world)
     local[:3, :3] /= np.linalg.norm(local[:3, :3], axis=0)
-    return ContourExtractor(oracle_occluder(mesh_obj, obj).caster.mesh)(Camera(local, fov, w, h))
+    return ContourExtractor(oracle_occluder(mesh_obj, obj).caster.mesh), Camera(local, fov, w, h)
 
 
-def projected_control_points(contour_obj) -> list[np.ndarray]:
-    """Each spline's control points in the core's order (co, right, left, co, ...) as scene
-    camera pixels, by Blender's own projection."""
+def projected_points(contour_obj) -> list[np.ndarray]:
+    """Each spline's points as scene camera pixels, by Blender's own projection."""
     scene = bpy.context.scene
     w, h = scene.render.resolution_x, scene.render.resolution_y
     m = contour_obj.matrix_world
     out = []
     for s in contour_obj.data.splines:
-        bp = s.bezier_points
-        k = len(bp)
-        seq = [p for j in range(k if s.use_cyclic_u else k - 1)
-               for p in (bp[j].co, bp[j].handle_right, bp[(j + 1) % k].handle_left)]
-        seq.append(bp[0].co if s.use_cyclic_u else bp[k - 1].co)
-        ndc = [world_to_camera_view(scene, scene.camera, m @ v) for v in seq]
+        ndc = [world_to_camera_view(scene, scene.camera, m @ p.co.xyz) for p in s.points]
         out.append(np.array([[p.x * w, (1.0 - p.y) * h] for p in ndc]))
     return out
 
 
-def core_control_points(paths) -> list[np.ndarray]:
-    return [np.concatenate([c[:, :3].reshape(-1, 2), c[-1:, 3]]) for c in paths if len(c)]
+def distance_to_line(points, line) -> np.ndarray:
+    """Distance of each of ``points (n, 2)`` to the segments of the polyline ``line (k, 2)``."""
+    a, ab = line[:-1], np.diff(line, axis=0)
+    t = np.clip(np.einsum("nsk,sk->ns", points[:, None] - a, ab) / np.maximum((ab * ab).sum(1), 1e-18), 0, 1)
+    return np.linalg.norm(points[:, None] - (a + t[..., None] * ab), axis=-1).min(1)
+
+
+def assert_matches_core(contour_obj, obj, mesh_obj) -> None:
+    """The child's splines, projected by Blender, are the core's polylines (in order) and lie
+    within 1 px of its fitted cubics."""
+    from core.contours import fit_paths
+
+    extractor, camera = oracle(obj, mesh_obj)
+    lines = extractor.polylines(camera)
+    cubics = fit_paths(lines, extractor.tolerance_px, extractor.corner_deg)
+    got = projected_points(contour_obj)
+    assert len(lines) >= 2 and len(got) == len(lines)
+    for g, (line, closed), ctrl in zip(got, lines, cubics):
+        loop = np.vstack([line, line[:1]]) if closed else line
+        assert distance_to_line(g, loop).max() < 1e-2          # on the core's polyline
+        assert distance_to_line(line, np.vstack([g, g[:1]]) if closed else g).max() < 1e-2
+        assert distance_to_line(g, sample_cubics(ctrl, 32).reshape(-1, 2)).max() < 1.0
 
 
 def snapshot(contour_obj) -> list:
-    return [[tuple(p.co) + tuple(p.handle_left) + tuple(p.handle_right) for p in s.bezier_points]
-            for s in contour_obj.data.splines]
+    return [[tuple(p.co) for p in s.points] for s in contour_obj.data.splines]
 
 
 def test_contours_follow_the_camera_and_match_the_core(mods, scene, result):
@@ -100,12 +114,7 @@ def test_contours_follow_the_camera_and_match_the_core(mods, scene, result):
         bpy.context.view_layer.update()
         c = child(mods, result)
         assert c is not None and c.parent == result and c.dream3dvg.role == "CONTOURS"
-        want = core_control_points(oracle_paths(result, monkey))
-        got = projected_control_points(c)
-        assert len(want) >= 2 and len(got) == len(want)
-        for g, w in zip(got, want):
-            assert g.shape == w.shape
-            assert np.abs(g - w).max() < 1.0  # Blender's projection of our points: the core's pixels
+        assert_matches_core(c, result, monkey)
         shapes.append(snapshot(c))
     assert shapes[0] != shapes[1] != shapes[2]
     # Rendered like the strokes: a bevel and the flat emission material.
@@ -163,11 +172,8 @@ def test_survives_save_and_reload(mods, scene, result, tmp_path):
     assert snapshot(child(mods, obj)) == before
     place_camera(scene.camera, OFFSET + np.array(EYES[2]))
     bpy.context.view_layer.update()
-    c = child(mods, obj)
     assert len([o for o in obj.children if o.dream3dvg.role == "CONTOURS"]) == 1
-    want = core_control_points(oracle_paths(obj, bpy.data.objects["Suzanne"]))
-    got = projected_control_points(c)
-    assert len(got) == len(want) and all(np.abs(g - w).max() < 1.0 for g, w in zip(got, want))
+    assert_matches_core(child(mods, obj), obj, bpy.data.objects["Suzanne"])
 
 
 def test_bake_writes_one_contour_object_per_frame(addon, mods, scene, result):
@@ -185,9 +191,7 @@ def test_bake_writes_one_contour_object_per_frame(addon, mods, scene, result):
         shown = [o for o in baked.values() if not o.hide_render]
         assert [o.name for o in shown] == [f"result contours {frame:04d}"]
         assert not shown[0].hide_viewport
-        want = core_control_points(oracle_paths(result, bpy.data.objects["Suzanne"]))
-        got = projected_control_points(shown[0])
-        assert len(got) == len(want) and all(np.abs(g - w).max() < 1.0 for g, w in zip(got, want))
+        assert_matches_core(shown[0], result, bpy.data.objects["Suzanne"])
     bake.clear_bake(result)
     assert not [o for o in result.children if o.dream3dvg.role == "BAKED_CONTOURS"]
     bpy.context.view_layer.update()
@@ -228,7 +232,8 @@ def test_cycles_renders_the_contours_where_the_core_puts_them(mods, scene, resul
     bpy.ops.render.render(write_still=True)
     pixels = np.array(bpy.data.images.load(scene.render.filepath).pixels[:]).reshape(72, 96, 4)
     dark = np.argwhere(pixels[::-1, :, :3].mean(-1) < 0.5)[:, ::-1] + 0.5  # (x, y) centres, y down
-    curve = np.concatenate([sample_cubics(c, 8).reshape(-1, 2) for c in oracle_paths(result, monkey)])
+    extractor, camera = oracle(result, monkey)
+    curve = np.concatenate([sample_cubics(c, 8).reshape(-1, 2) for c in extractor(camera)])
     curve = curve[(curve[:, 0] > 2) & (curve[:, 0] < 94) & (curve[:, 1] > 2) & (curve[:, 1] < 70)]
     assert len(dark) > 50 and len(curve) > 50
     gap = np.linalg.norm(dark[:, None] - curve[None], axis=-1)
