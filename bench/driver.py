@@ -20,7 +20,8 @@ with an importance field, each measured over the same orbit of camera moves:
 ``live_write_ms`` is the in-place rewrite of the 128 curves that each tick of a running
 generation does (its main-thread cost); ``tick_*`` the timer ticks of a short Generate.
 ``load_avg`` is os.getloadavg() before and after the run (the machine's load matters on 2
-cores); ``*_cpu_ms`` are the process CPU time of the same moves (all threads), which a busy
+cores); ``*_p10_ms`` the 10th percentile (the moves least disturbed by other work), and
+``*_cpu_ms`` are the process CPU time of the same moves (all threads), which a busy
 machine inflates less than the wall time. Targets: camera_change_ms <= 10, contours_camera_change_ms <= 20,
 contour_update_ms <= 15.
 """
@@ -43,6 +44,7 @@ from core.paths import VectorArt  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
 
 N_CURVES, N_GAUSSIANS = 128, 20000
+ROUNDS = 3  # trips round the orbit per measurement: a busy machine's noise needs samples
 
 
 def sphere_gaussians(n: int, rng) -> dict:
@@ -123,12 +125,12 @@ class Orbit:
             cpu.append(1e3 * (time.process_time() - t_cpu))
         return 1e3 * (time.perf_counter() - t)
 
-    def moves(self, driver, *stats) -> dict:
+    def moves(self, driver, *stats, rounds: int = ROUNDS) -> dict:
         """ms per move, wall and CPU (and the driver's ``stats`` after each), and of the
-        follow-up update."""
+        follow-up update, over ``rounds`` trips round the orbit."""
         out = {"change": [], "cpu": [], "follow": [], **{k: [] for k in stats}}
         self.move(self.cameras[0])
-        for c in self.cameras[1:]:
+        for c in self.cameras[1:] * rounds:
             out["change"].append(self.move(c, out["cpu"]))
             for k in stats:
                 out[k].append(driver.stats[k])
@@ -156,7 +158,7 @@ def strokes_case(mods, rng, orbit) -> dict:
     timed = orbit.moves(mods["driver"], "last_ms")
     hidden = np.mean([s.material_index for s in obj.data.splines])
     obj.dream3dvg.driver_enabled = False  # Blender's own cost of the same camera moves
-    baseline = orbit.moves(mods["driver"])["change"]
+    baseline = orbit.moves(mods["driver"], rounds=1)["change"]
     obj.dream3dvg.driver_enabled = True
     live = []
     for i in range(10):
@@ -164,7 +166,8 @@ def strokes_case(mods, rng, orbit) -> dict:
         t = time.perf_counter()
         mods["curves"].write_curves("bench result", moved, np.eye(4))
         live.append(1e3 * (time.perf_counter() - t))
-    out = {"camera_change_ms": ms(timed["change"]), "camera_change_p90_ms": ms(timed["change"], 90),
+    out = {"camera_change_ms": ms(timed["change"]), "camera_change_p10_ms": ms(timed["change"], 10),
+           "camera_change_p90_ms": ms(timed["change"], 90),
            "camera_change_cpu_ms": ms(timed["cpu"]),
            "handler_ms": ms(timed["last_ms"]), "blender_only_ms": ms(baseline),
            "followup_ms": ms(timed["follow"]), "cache_build_ms": round(build, 1),
@@ -194,12 +197,13 @@ def contours_case(mods, rng, orbit) -> dict:
     line_art = line_art_timed["change"]
     ours = ms(timed["change"])
     contour = ms(timed["contour_ms"])
-    return {"contours_camera_change_ms": ours, "contours_camera_change_p90_ms": ms(timed["change"], 90),
+    return {"contours_camera_change_ms": ours, "contours_camera_change_p10_ms": ms(timed["change"], 10),
+            "contours_camera_change_p90_ms": ms(timed["change"], 90),
             "contours_camera_change_cpu_ms": ms(timed["cpu"]), "contours_handler_ms": ms(timed["last_ms"]), "contour_update_ms": contour,
-            "contour_update_p90_ms": ms(timed["contour_ms"], 90), "contour_paths_last": paths,
+            "contour_update_p10_ms": ms(timed["contour_ms"], 10), "contour_update_p90_ms": ms(timed["contour_ms"], 90), "contour_paths_last": paths,
             "contour_cache_build_ms": round(build, 1), "contours_followup_ms": ms(timed["follow"]),
             "mesh_triangles": len(mesh.data.loop_triangles), "lineart_ms": ms(line_art),
-            "lineart_p90_ms": ms(line_art, 90), "lineart_cpu_ms": ms(line_art_timed["cpu"]), "lineart_strokes_last": lineart_strokes(lineart),
+            "lineart_p10_ms": ms(line_art, 10), "lineart_p90_ms": ms(line_art, 90), "lineart_cpu_ms": ms(line_art_timed["cpu"]), "lineart_strokes_last": lineart_strokes(lineart),
             "contour_update_over_lineart": round(contour / max(ms(line_art), 1e-9), 3),
             "contours_camera_change_over_lineart": round(ours / max(ms(line_art), 1e-9), 3)}
 

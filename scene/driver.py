@@ -191,10 +191,10 @@ def _occluder(obj, depsgraph):
 
 
 def _extractor(obj, depsgraph=None):
-    """The ``ContourExtractor`` of ``obj``'s mesh occluder (None for none or a splat proxy),
-    built on the occluder's own BVH and cached by the occluder's key."""
+    """The ``ContourExtractor`` of ``obj``'s occluder (a mesh: ``contours_enabled``; None
+    without one), built on the occluder's own BVH and cached by the occluder's key."""
     key, occluder = _occluder(obj, depsgraph)
-    if occluder is None or key[4]:  # key[4]: a splat's proxy has no exact contours
+    if occluder is None:
         return None
     if key not in _extractors:
         from ..core.contours import ContourExtractor
