@@ -30,7 +30,10 @@ import torch
 
 from .camera import CameraSampler, orbit_camera
 from .export import Artifact
+from .features import crease_strokes
 from .files import check_writable
+from .guidance.targets import palette, snap
+from .icons import PALETTE_SIZE, regions_init, sliver_penalty, target_palette
 from .losses import LOSS_KINDS, build_loss, sunk_penalty
 from .paths import STYLES, VectorArt, farthest_point_seeds, init_from_points, stroke_width_problem, voxel_downsample
 from .raster import render_batch
@@ -41,7 +44,13 @@ __all__ = ["GenerateConfig", "Event", "TrainingDiverged", "generate", "initial_a
            "strokes_along_lines", "CHECKPOINT_VERSION", "INIT_KINDS"]
 
 CHECKPOINT_VERSION = 1
-INIT_KINDS = ("auto", "lines", "points")
+# How much longer than a fresh line stroke a stroke laid on a crease may be: creases are
+# exact 3D lines, so a longer cubic fits them from the start.
+CREASE_STROKE = 3.0
+# At most this share of the strokes starts on creases (the most salient), the rest where
+# the lines have no stroke yet: salience alone would spend them all on a few sharp parts.
+CREASE_SHARE = 0.5
+INIT_KINDS = ("auto", "lines", "points", "regions")
 _CAMERA_FIELDS = {f.name for f in dataclasses.fields(CameraSampler)} - {"extra"}
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
 GUIDANCE_KINDS = ("mesh", "splat", "text")  # recorded with the result; the guidance object decides
@@ -51,7 +60,7 @@ MAX_RESOLUTION, MAX_BATCH, MAX_PREVIEW, MAX_PATHS, MAX_SEED = 1024, 16, 512, 409
 _INTEGER_RANGES = {"n_paths": (1, MAX_PATHS), "steps": (1, None), "batch": (1, MAX_BATCH),
                    "resolution": (16, MAX_RESOLUTION), "seed": (0, MAX_SEED), "event_every": (1, None),
                    "preview_size": (16, MAX_PREVIEW), "init_points": (1, 1_000_000),
-                   "checkpoint_every": (0, None), "max_recoveries": (0, None)}
+                   "checkpoint_every": (0, None), "max_recoveries": (0, None), "palette_size": (0, 64)}
 
 
 def _one_of(name: str, value, choices) -> None:
@@ -122,6 +131,14 @@ class GenerateConfig:
     sketch with the contour layer keeps only strokes whose visible samples lie on the guidance's lines (within 3 px
     at 256 px, silhouettes included) at least that share of the time over 16 views; the
     others draw nothing a line drawing has (0 keeps all).
+
+    Icons (``core.icons``): ``opaque_fills`` fixes every fill's alpha at 1 and draws all
+    loops opaque in training (the far-to-near order alone hides what lies behind; the
+    field is left untrained and low, so the depth vote decides which loops a view hides);
+    False learns translucent fills with the field's opacities, as the paper does.
+    ``palette_size`` colours (0: no snap) the finished icon's fills are snapped to: the
+    colours of the guidance's targets for a fixed guidance, else a k-means of the fills.
+    ``shape_weight`` weighs ``icons.sliver_penalty`` (needles and self-crossing loops).
     """
 
     style: str = "sketch"
@@ -160,6 +177,9 @@ class GenerateConfig:
     max_recoveries: int = 3
     surface_weight: float = 10.0  # losses.sunk_penalty: keeps strokes on the visible side
     surface_lift: float = LIFT    # core.surface_lift: final strokes just off the surface (0: off)
+    opaque_fills: bool = True
+    palette_size: int = PALETTE_SIZE
+    shape_weight: float = 1.0
 
     def __post_init__(self):
         self.validate()
@@ -179,7 +199,7 @@ class GenerateConfig:
         for name in ("lr_points", "lr_colors", "lr_field", "init_scale", "init_length"):
             _number(name, getattr(self, name), 0.0, math.inf, low_open=True)
         for name, lo, hi in (("lr_decay", 1e-6, 1.0), ("tau_alpha", 0.0, 1.0), ("vote_fraction", 0.0, 1.0),
-                             ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf), ("surface_weight", 0.0, math.inf),
+                             ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf), ("surface_weight", 0.0, math.inf), ("shape_weight", 0.0, math.inf),
                              ("surface_lift", 0.0, BAND),
                              ("min_on_line", 0.0, 1.0)):
             _number(name, getattr(self, name), lo, hi)
@@ -191,7 +211,7 @@ class GenerateConfig:
         for name in ("clip_model", "vgg_model", "checkpoint_path"):
             if getattr(self, name) is not None and not isinstance(getattr(self, name), str):
                 raise ValueError(f"{name} must be None or a path, got {getattr(self, name)!r}")
-        for name in ("respawn", "contour_layer"):
+        for name in ("respawn", "contour_layer", "opaque_fills"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         _check_camera(self.camera)
@@ -266,7 +286,10 @@ class _Run:
         self.initial = art.detach()
         self.points = art.points.to(device).clone().requires_grad_(True)
         self.colors = art.colors.to(device).clone().requires_grad_(cfg.style == "icon")
-        self.field = ImportanceField(seed=cfg.seed).to(device)
+        # Opaque icons leave the field untrained: starting it unimportant hands every loop
+        # to the depth vote (exact for a mesh) instead of calling all of them visible.
+        low = cfg.style == "icon" and cfg.opaque_fills
+        self.field = ImportanceField(seed=cfg.seed, **({"init_importance": 0.1} if low else {})).to(device)
         groups = [{"params": [self.points], "lr": cfg.lr_points, "base_lr": cfg.lr_points},
                   {"params": list(self.field.parameters()), "lr": cfg.lr_field, "base_lr": cfg.lr_field}]
         if cfg.style == "icon":
@@ -289,7 +312,10 @@ class _Run:
         if self._output is not None and self._output[0] == self.step:
             return self._output[1]
         art = self.art().detach().to("cpu")
-        if self.cfg.style != "sketch":
+        if self.cfg.style == "icon":
+            if self.step >= self.cfg.steps and self.cfg.palette_size > 0:
+                art = self._snapped(art)
+            self._output = (self.step, art)
             return art
         mesh = getattr(self.guidance, "surface_mesh", None)  # duck-typed guidances have none
         if self.cfg.surface_lift > 0 and mesh is not None:
@@ -311,8 +337,23 @@ class _Run:
         self._output = (self.step, art)
         return art
 
+    def _snapped(self, art: VectorArt) -> VectorArt:
+        """The finished icon with its fills snapped to ``palette_size`` colours: those of a
+        fixed guidance's targets (the flat colours a person sees), else of the fills."""
+        rgb = art.colors[:, :3].double().numpy()
+        if self.guidance.state_dict():  # targets that move with the guidance: its fills decide
+            centres = palette(rgb, np.ones(len(rgb)), self.cfg.palette_size)
+        else:
+            centres = target_palette(self.guidance, _line_views(self.cfg.resolution), self.cfg.palette_size)
+        colors = art.colors.clone()
+        colors[:, :3] = torch.as_tensor(snap(rgb, centres), dtype=colors.dtype)
+        return VectorArt(art.points, art.style, colors, art.stroke_width)
+
     def art(self) -> VectorArt:
-        return VectorArt(self.points, self.cfg.style, self.colors, self.cfg.stroke_px())
+        colors = self.colors
+        if self.cfg.style == "icon" and self.cfg.opaque_fills:
+            colors = torch.cat([colors[:, :3], torch.ones_like(colors[:, 3:])], 1)
+        return VectorArt(self.points, self.cfg.style, colors, self.cfg.stroke_px())
 
     def set_lr(self) -> None:
         decay = self.cfg.lr_decay ** (self.step / max(1, self.cfg.steps - 1))
@@ -525,28 +566,34 @@ class _Respawner:
         self.tree = cKDTree(self.down)
         self.length = float(length)
 
-    def __call__(self, points: torch.Tensor, optimizer: torch.optim.Optimizer) -> int:
+    def lay(self, p: np.ndarray, dead: np.ndarray) -> np.ndarray:
+        """``p (n, 4, 3)`` with the strokes ``dead`` laid, one after the other, where the
+        line cloud is farthest from every other stroke (the others: all but ``dead``)."""
         from scipy.spatial import cKDTree
 
+        p = p.copy()
+        alive = np.setdiff1d(np.arange(len(p)), dead)
+        t = np.linspace(0.0, 1.0, 8)[:, None, None, None]  # 8 points on each control-polygon leg
+        samples = (p[alive, :-1] * (1 - t) + p[alive, 1:] * t).reshape(-1, 3)
+        gap = cKDTree(samples).query(self.down)[0] if len(samples) else np.full(len(self.down), np.inf)
+        for i in dead:
+            seed = self.down[int(np.argmax(gap))]
+            p[i] = _straight(seed, _line_direction(self.down, self.tree, seed, self.length, p[i, -1] - p[i, 0]
+                                                   + np.array([1e-3, 0.0, 0.0])), self.length)
+            gap = np.minimum(gap, np.linalg.norm(self.down - seed, axis=1))
+        return p
+
+    def __call__(self, points: torch.Tensor, optimizer: torch.optim.Optimizer) -> int:
         with torch.no_grad():
             p = points.detach().cpu().double().numpy()
             dead = np.nonzero(_polygon_length(p) < 0.25 * self.length)[0]
-            alive = np.setdiff1d(np.arange(len(p)), dead)
-            if len(dead) == 0 or len(alive) == 0:
+            if len(dead) == 0 or len(dead) == len(p):
                 return 0
-            t = np.linspace(0.0, 1.0, 8)[:, None, None, None]  # 8 points on each control-polygon leg
-            samples = (p[alive, :-1] * (1 - t) + p[alive, 1:] * t).reshape(-1, 3)
-            gap = cKDTree(samples).query(self.down)[0]
+            points[dead] = torch.as_tensor(self.lay(p, dead)[dead], dtype=points.dtype, device=points.device)
             state = optimizer.state.get(points, {})
-            for i in dead:
-                seed = self.down[int(np.argmax(gap))]
-                fresh = _straight(seed, _line_direction(self.down, self.tree, seed, self.length, p[i, -1] - p[i, 0]
-                                                        + np.array([1e-3, 0.0, 0.0])), self.length)
-                points[i] = torch.as_tensor(fresh, dtype=points.dtype, device=points.device)
-                gap = np.minimum(gap, np.linalg.norm(self.down - seed, axis=1))
-                for key in ("exp_avg", "exp_avg_sq"):
-                    if key in state:
-                        state[key][i] = 0
+            for key in ("exp_avg", "exp_avg_sq"):
+                if key in state:
+                    state[key][dead] = 0
         return len(dead)
 
 
@@ -561,21 +608,43 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
 
     ``init="points"``: the authors' rule, seeds by farthest-point sampling of
     ``guidance.initial_points`` with tiny random strokes / small loops. ``init="lines"``
-    (sketches): straight strokes along the lines of the guidance's own targets
-    (``line_points``), which start where the loss wants them. ``"auto"`` takes "lines" for
+    (sketches): cubics fitted to the guidance mesh's creases, most salient first
+    (``core.features``, up to ``CREASE_STROKE`` x ``init_length`` long, for at most
+    ``CREASE_SHARE`` of the strokes), then straight
+    strokes along the lines of the guidance's own targets (``line_points``) where those
+    have no stroke yet: strokes start where the loss wants them. ``"auto"`` takes "lines" for
     sketches with a fixed guidance (one without optimised state, whose targets are pure
-    functions of the camera, so asking for a few is free of side effects), else "points".
+    functions of the camera, so asking for a few is free of side effects), else "points";
+    for icons it takes "regions": loops on the colour regions of such a guidance's targets
+    (``icons.regions_init``).
     """
     generator = torch.Generator().manual_seed(cfg.seed)
     kind = cfg.init
     if kind == "auto":
-        kind = "lines" if cfg.style == "sketch" and not guidance.state_dict() else "points"
+        kind = ("lines" if cfg.style == "sketch" else "regions") if not guidance.state_dict() else "points"
+    if kind == "regions":
+        if cfg.style != "icon":
+            raise ValueError("init='regions' is for icons; sketches start from lines or points")
+        art = regions_init(guidance, _line_views(cfg.resolution), cfg.n_paths, generator,
+                           cfg.palette_size or PALETTE_SIZE, cfg.stroke_px())
+        if art is not None:
+            return art, None
     if kind == "lines":
         if cfg.style != "sketch":
             raise ValueError("init='lines' is for sketches; icons start from points")
         cloud = line_points(guidance, cfg.resolution, silhouettes=not cfg.contour_layer)
+        mesh = getattr(guidance, "surface_mesh", None)
+        creases = np.zeros((0, 4, 3)) if mesh is None else crease_strokes(
+            mesh, int(CREASE_SHARE * cfg.n_paths), CREASE_STROKE * cfg.init_length, cfg.init_length / 2,
+            guidance.crease_angle)
         if len(cloud) >= 3:
-            return strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px()), cloud
+            art = strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px())
+            if len(creases):  # the creases first, the rest where the line cloud has no stroke
+                p = art.points.double().numpy()
+                p[:len(creases)] = creases
+                p = _Respawner(cloud, cfg.init_length).lay(p, np.arange(len(creases), len(p)))
+                art = VectorArt(torch.as_tensor(p, dtype=torch.float32), "sketch", stroke_width=cfg.stroke_px())
+            return art, cloud
     cloud = np.asarray(guidance.initial_points(cfg.init_points, generator), dtype=np.float64)
     return init_from_points(cloud, cfg.n_paths, cfg.style, generator=generator, scale=cfg.init_scale,
                             stroke_width=cfg.stroke_px()), None
@@ -647,22 +716,32 @@ def generate(config: GenerateConfig, guidance, on_event: Callable[[Event], None]
         return _train(run, on_event, cancel)
 
 
-def _losses(run: _Run, cameras, targets: torch.Tensor, p: float):
+def _targets(run: _Run, cameras, p: float) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The step's targets and, with the contour layer, the silhouette ink composited over
+    the strokes' render (``BufferedGuidance.layer_targets``; guidances without it: None)."""
+    layered = getattr(run.guidance, "layer_targets", None) if run.cfg.contour_layer else None
+    targets, contours = layered(cameras, p) if layered else (run.guidance.targets(cameras, p), None)
+    return targets.to(run.device), None if contours is None else contours.to(run.device)
+
+
+def _losses(run: _Run, cameras, targets: torch.Tensor, contours: torch.Tensor | None, p: float):
     """``(total, parts)`` of one step, or None when a value on the way is non-finite: the
     NaN guard treats non-finite opacities (which the rasteriser refuses) like a NaN loss."""
     config, art = run.cfg, run.art()
-    opacity = training_opacity(art, cameras, run.field, tau_alpha=config.tau_alpha)
-    if not bool(torch.isfinite(opacity).all()):
+    opaque = config.style == "icon" and config.opaque_fills
+    opacity = None if opaque else training_opacity(art, cameras, run.field, tau_alpha=config.tau_alpha)
+    if opacity is not None and not bool(torch.isfinite(opacity).all()):
         return None
     render = render_batch(art, cameras, opacity=opacity)
-    contour_ink = getattr(run.guidance, "contour_ink", None)  # duck-typed guidances: no layer
-    contours = contour_ink(cameras, p) if config.contour_layer and contour_ink else None
     if contours is not None:  # black contour ink over the strokes' render (white page)
         render = render * (1.0 - contours.to(render))
     total, parts = run.loss_fn(render, targets, p)
     if config.surface_weight > 0:
         parts = dict(parts, sunk=sunk_penalty(art.sample(32), cameras, run.guidance.depth))
         total = total + config.surface_weight * parts["sunk"]
+    if config.style == "icon" and config.shape_weight > 0:
+        parts = dict(parts, shape=sliver_penalty(art, cameras))
+        total = total + config.shape_weight * parts["shape"]
     return (total, parts) if bool(torch.isfinite(total)) else None
 
 
@@ -679,8 +758,8 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
         step, p = run.step, run.step / config.steps
         run.set_lr()
         cameras = sampler.sample(config.batch, step, run.camera_gen, config.resolution, config.resolution)
-        targets = guidance.targets(cameras, p).to(device)
-        losses = _losses(run, cameras, targets, p)
+        targets, contours = _targets(run, cameras, p)
+        losses = _losses(run, cameras, targets, contours, p)
         ok = losses is not None
         if ok:
             total, parts = losses

@@ -39,12 +39,6 @@ class Guidance(ABC):
         """The Gaussians this guidance renders or optimises, or None."""
         return None
 
-    def contour_ink(self, cameras: list[Camera], progress: float) -> torch.Tensor | None:
-        """``(B, 1, H, W)`` ink of the object's silhouettes as the targets draw them, when the
-        guidance knows its silhouettes (they are then drawn by the exact contour layer and
-        the strokes need not chase them), else None."""
-        return None
-
     @property
     def surface_mesh(self):
         """The object's surface as a ``trimesh.Trimesh`` in the guidance's space, when the

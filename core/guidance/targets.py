@@ -20,7 +20,7 @@ from __future__ import annotations
 
 from abc import abstractmethod
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -287,14 +287,27 @@ class BufferedGuidance(Guidance):
         """The (cached) buffers of one view."""
         return self._views(camera)
 
-    def targets(self, cameras, progress: float) -> torch.Tensor:
-        """(B, 3, H, W) float32 in [0, 1], white background, for ``progress`` in [0, 1]."""
+    def targets(self, cameras, progress: float, schedule: CoarseToFine | None = None) -> torch.Tensor:
+        """(B, 3, H, W) float32 in [0, 1], white background, for ``progress`` in [0, 1]
+        (``schedule`` overrides the guidance's own)."""
         cams = check_cameras(cameras)
         p = check_progress(progress)
+        schedule = schedule or self.schedule
         if self.style == "icon":
-            return stack([icon_target(self._views(c), p, self.schedule) for c in cams])
-        return stack([sketch_target(self._views(c), p, self.crease_angle, self.schedule)
+            return stack([icon_target(self._views(c), p, schedule) for c in cams])
+        return stack([sketch_target(self._views(c), p, self.crease_angle, schedule)
                       for c in cams])
+
+    def layer_targets(self, cameras, progress: float) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(targets, contour ink)`` for strokes that share the page with the contour layer
+        (None for icons: a fill has no contour layer). Creases enter from the start: the
+        silhouettes alone are the layer's, and a silhouette-only phase would only teach the
+        strokes to vanish."""
+        if self.style == "icon":
+            return self.targets(cameras, progress), None
+        early = replace(self.schedule, crease_start=0.0,
+                        crease_full=self.schedule.crease_full - self.schedule.crease_start)
+        return self.targets(cameras, progress, early), self.contour_ink(cameras, progress)
 
     def depth(self, camera: Camera) -> tuple[torch.Tensor, torch.Tensor]:
         """(depth, alpha) float32 (H, W): viewing-axis depth where alpha > 0, else 0."""

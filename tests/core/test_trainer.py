@@ -45,11 +45,13 @@ class Wrapped:
         self.calls += 1
         return self.alter(self.calls, out) if self.alter else out
 
+    def layer_targets(self, cameras, progress):
+        out, ink = self.inner.layer_targets(cameras, progress)
+        self.calls += 1
+        return (self.alter(self.calls, out) if self.alter else out), ink
+
     def depth(self, camera):
         return self.inner.depth(camera)
-
-    def contour_ink(self, cameras, progress):
-        return self.inner.contour_ink(cameras, progress)
 
     def initial_points(self, n, generator):
         return self.inner.initial_points(n, generator)
@@ -151,8 +153,16 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     art = initial_art(cfg, cube)
     again = initial_art(cfg, cube)
     assert torch.equal(art.points, again.points) and art.points.shape == (16, 4, 3)
-    lengths = (art.points[:, -1] - art.points[:, 0]).norm(dim=-1)
-    torch.testing.assert_close(lengths, torch.full((16,), 0.2), atol=1e-5, rtol=0)
+    # Half start on the cube's creases (its 12 edges, exactly), the rest straight along the
+    # line cloud where it has no stroke yet.
+    from core.trainer import CREASE_SHARE
+
+    on_creases = int(CREASE_SHARE * 16)
+    samples = art.sample(16).double().numpy()
+    off_edges = distance_to_segments(samples[:on_creases].reshape(-1, 3), edges[:, 0], edges[:, 1]).min(1)
+    assert off_edges.max() < 1e-5
+    lengths = (art.points[on_creases:, -1] - art.points[on_creases:, 0]).norm(dim=-1)
+    torch.testing.assert_close(lengths, torch.full((16 - on_creases,), 0.2), atol=1e-5, rtol=0)
     _, stray = edge_scores(art, cube.mesh)
     points = initial_art(dataclasses.replace(cfg, init="points"), cube)
     assert stray < edge_scores(points, cube.mesh)[1]

@@ -1,0 +1,123 @@
+"""The mesh's own 3D feature lines, as the cubic strokes a sketch starts from.
+
+Creases (edges whose faces meet at more than a crease angle) are view-independent lines:
+drawn from every view where they show, so strokes laid on them are right from the first
+step. They are chained into polylines (split where three or more meet and at sharp turns),
+cut into pieces no longer than a stroke should be, each fitted with one cubic by least
+squares (chord-length parameters, end points fixed) and ranked by salience (length times
+the mean turn of the faces), most salient first.
+"""
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+__all__ = ["crease_polylines", "crease_strokes"]
+
+
+def _chains(edges: np.ndarray) -> list[np.ndarray]:
+    """Vertex index sequences of the edge graph, split at vertices of degree != 2; a cycle
+    comes back closed (first index repeated at the end)."""
+    degree = np.bincount(edges.ravel())
+    neighbours: dict[int, list[int]] = {}
+    for a, b in edges:
+        neighbours.setdefault(int(a), []).append(int(b))
+        neighbours.setdefault(int(b), []).append(int(a))
+    used: set[tuple[int, int]] = set()
+
+    def walk(start: int, nxt: int) -> list[int]:
+        chain = [start]
+        prev, cur = start, nxt
+        while True:
+            used.add((min(prev, cur), max(prev, cur)))
+            chain.append(cur)
+            if degree[cur] != 2 or cur == start:
+                return chain
+            step = [v for v in neighbours[cur] if (min(cur, v), max(cur, v)) not in used]
+            if not step:
+                return chain
+            prev, cur = cur, step[0]
+
+    out = []
+    ends = [v for v in neighbours if degree[v] != 2]
+    for start in ends + list(neighbours):  # open chains first, then what is left: cycles
+        for nxt in neighbours[start]:
+            if (min(start, nxt), max(start, nxt)) not in used:
+                out.append(np.array(walk(start, nxt)))
+    return out
+
+
+def _split_at_turns(points: np.ndarray, max_turn_deg: float) -> list[np.ndarray]:
+    """Pieces of a polyline cut at vertices where it turns by more than ``max_turn_deg``."""
+    if len(points) < 3:
+        return [points]
+    d = np.diff(points, axis=0)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    turn = np.degrees(np.arccos(np.clip((d[:-1] * d[1:]).sum(1), -1.0, 1.0)))
+    cuts = np.flatnonzero(turn > max_turn_deg) + 1
+    bounds = [0, *cuts.tolist(), len(points) - 1]
+    return [points[a:b + 1] for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def _split_by_length(points: np.ndarray, max_length: float) -> list[np.ndarray]:
+    """Pieces of a polyline of about equal arc length, each at most ``max_length`` (a piece
+    keeps the original vertices inside it, with an interpolated vertex at each cut)."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    count = max(1, int(np.ceil(arc[-1] / max_length - 1e-9)))
+    cuts = np.linspace(0.0, arc[-1], count + 1)
+    pieces = []
+    for lo, hi in zip(cuts[:-1], cuts[1:]):
+        inner = points[(arc > lo) & (arc < hi)]
+        ends = [np.array([np.interp(t, arc, points[:, k]) for k in range(3)]) for t in (lo, hi)]
+        pieces.append(np.vstack([ends[0], inner, ends[1]]))
+    return pieces
+
+
+def crease_polylines(mesh: trimesh.Trimesh, crease_angle: float = 40.0,
+                     max_turn_deg: float = 50.0) -> list[tuple[np.ndarray, float]]:
+    """``[(points (m, 3), mean turn in degrees), ...]``: the mesh's crease edges (faces
+    meeting at more than ``crease_angle``) chained and cut at turns sharper than
+    ``max_turn_deg``."""
+    angles = np.degrees(mesh.face_adjacency_angles)
+    sharp = angles > crease_angle
+    if not sharp.any():
+        return []
+    edges = mesh.face_adjacency_edges[sharp]
+    turn_of = {(min(a, b), max(a, b)): t for (a, b), t in zip(edges.tolist(), angles[sharp])}
+    out = []
+    for chain in _chains(edges):
+        turns = [turn_of[(min(a, b), max(a, b))] for a, b in zip(chain[:-1], chain[1:])]
+        for piece in _split_at_turns(mesh.vertices[chain], max_turn_deg):
+            out.append((piece, float(np.mean(turns))))
+    return out
+
+
+def _fit_cubic(points: np.ndarray) -> np.ndarray:
+    """(4, 3) cubic through the polyline's ends nearest its points in the least-squares
+    sense at chord-length parameters (the two inner control points are free)."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    t = np.concatenate([[0.0], np.cumsum(seg)]) / max(seg.sum(), 1e-12)
+    p0, p3 = points[0], points[-1]
+    if len(points) < 3:
+        return np.stack([p0, p0 + (p3 - p0) / 3.0, p0 + 2.0 * (p3 - p0) / 3.0, p3])
+    b = np.stack([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t ** 2 * (1 - t), t ** 3], 1)
+    rhs = points - np.outer(b[:, 0], p0) - np.outer(b[:, 3], p3)
+    inner = np.linalg.lstsq(b[:, 1:3], rhs, rcond=None)[0]
+    return np.stack([p0, inner[0], inner[1], p3])
+
+
+def crease_strokes(mesh: trimesh.Trimesh, n: int, max_length: float, min_length: float,
+                   crease_angle: float = 40.0) -> np.ndarray:
+    """``(k <= n, 4, 3)`` cubic strokes along the mesh's creases, most salient first: pieces
+    of at most ``max_length`` (arc length), none shorter than ``min_length``."""
+    pieces = []
+    for points, turn in crease_polylines(mesh, crease_angle):
+        for piece in _split_by_length(points, max_length):
+            length = float(np.linalg.norm(np.diff(piece, axis=0), axis=1).sum())
+            if length >= min_length:
+                pieces.append((length * turn, piece))
+    pieces.sort(key=lambda item: -item[0])
+    if not pieces:
+        return np.zeros((0, 4, 3))
+    return np.stack([_fit_cubic(piece) for _, piece in pieces[:n]])

@@ -1,0 +1,58 @@
+"""The mesh's feature lines as strokes: closed-form cases (a box, a cylinder, a cubic)."""
+import numpy as np
+import trimesh
+
+from core.features import _fit_cubic, _split_by_length, crease_polylines, crease_strokes
+
+
+def _on_segments(points, a, b):
+    ab = b - a
+    t = np.clip(((points[:, None] - a[None]) * ab[None]).sum(-1) / (ab * ab).sum(-1)[None], 0.0, 1.0)
+    return np.linalg.norm(points[:, None] - (a[None] + t[..., None] * ab[None]), axis=-1).min(1)
+
+
+def test_a_box_has_its_twelve_edges_as_creases_and_no_diagonal():
+    box = trimesh.creation.box((2.0, 1.0, 0.5))
+    lines = crease_polylines(box, 40.0)
+    # Corners join three edges: every chain stops there, so each edge is a line of its own.
+    assert len(lines) == 12 and all(len(p) == 2 and abs(turn - 90.0) < 1e-6 for p, turn in lines)
+    total = sum(np.linalg.norm(p[1] - p[0]) for p, _ in lines)
+    assert abs(total - 4 * (2.0 + 1.0 + 0.5)) < 1e-9
+
+
+def test_crease_strokes_lie_on_the_edges_longest_first_and_never_too_long():
+    box = trimesh.creation.box((2.0, 1.0, 0.5))
+    edges = box.vertices[box.face_adjacency_edges[np.degrees(box.face_adjacency_angles) > 40]]
+    strokes = crease_strokes(box, 10, max_length=0.8, min_length=0.3)
+    assert strokes.shape == (10, 4, 3)
+    t = np.linspace(0, 1, 33)[:, None]
+    samples = np.stack([(1 - t) ** 3 * s[0] + 3 * t * (1 - t) ** 2 * s[1] + 3 * t ** 2 * (1 - t) * s[2] + t ** 3 * s[3]
+                        for s in strokes])
+    assert _on_segments(samples.reshape(-1, 3), edges[:, 0], edges[:, 1]).max() < 1e-9
+    lengths = np.linalg.norm(strokes[:, 3] - strokes[:, 0], axis=1)
+    assert lengths.max() <= 0.8 + 1e-9 and np.all(np.diff(lengths) <= 1e-9)  # salience order
+    # The 0.5 edges are one piece of 0.5, the 1.0 ones two of 0.5, the 2.0 ones three of 0.667.
+    assert np.allclose(lengths[:4], 2.0 / 3.0)
+
+
+def test_a_smooth_mesh_has_no_creases_and_a_cylinder_its_two_rims():
+    assert crease_polylines(trimesh.creation.icosphere(subdivisions=3), 40.0) == []
+    rims = crease_polylines(trimesh.creation.cylinder(radius=1.0, height=1.0, sections=32), 40.0)
+    # Each rim is one closed chain (no junction), turning 360/32 degrees per vertex: no cut.
+    assert len(rims) == 2 and all(len(p) == 33 and np.allclose(p[0], p[-1]) for p, _ in rims)
+
+
+def test_fit_recovers_a_cubic_from_its_samples_and_pieces_keep_their_length():
+    ctrl = np.array([[0.0, 0, 0], [1, 2, 0], [3, -1, 1], [4, 0, 0]])
+    t = np.linspace(0, 1, 200)[:, None]
+    curve = (1 - t) ** 3 * ctrl[0] + 3 * t * (1 - t) ** 2 * ctrl[1] + 3 * t ** 2 * (1 - t) * ctrl[2] + t ** 3 * ctrl[3]
+    fit = _fit_cubic(curve)
+    u = np.linspace(0, 1, 400)[:, None]
+    fitted = (1 - u) ** 3 * fit[0] + 3 * u * (1 - u) ** 2 * fit[1] + 3 * u ** 2 * (1 - u) * fit[2] + u ** 3 * fit[3]
+    # Chord-length parameters are not the true ones, so the fit is close, not exact (size 4).
+    gap = np.linalg.norm(fitted[:, None] - curve[None], axis=-1).min(1)
+    assert gap.max() < 0.05 and np.allclose(fit[[0, 3]], ctrl[[0, 3]])
+    pieces = _split_by_length(curve, 1.0)
+    arc = lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum()
+    assert all(arc(p) <= 1.0 + 1e-9 for p in pieces)
+    assert abs(sum(arc(p) for p in pieces) - arc(curve)) < 1e-9
