@@ -14,6 +14,11 @@ and the times. Cases:
   at random (texture the sketch should not draw), guided by ``SplatGuidance`` and scored
   against the mesh's lines (the mesh mapped into the splat guidance's normalised space).
 
+Icon cases (issue 12): ``suzanne_icon`` and ``spot_icon``, icons at the demo's icon
+defaults, measured by ``core.metrics.icon_legibility`` on the 16 exported test views
+(silhouette IoU, sliver share, mean fill opacity, colours used, mean Delta E against the
+posterised shaded target). ``--paths`` and ``--resolution`` shrink a run for development.
+
 ``--paper`` runs the paper's mode (strokes alone, no contour layer). ``--case NAME``
 (repeatable) picks cases, ``--steps N`` overrides the steps, ``--quick`` runs
 a few steps (checks the benchmark runs), ``--out DIR`` keeps each case's SVGs and contact
@@ -40,7 +45,7 @@ from core.camera import test_views  # noqa: E402
 from core.gaussians import SH_C0, Gaussians, from_mesh  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402
-from core.metrics import evaluate, legibility  # noqa: E402
+from core.metrics import evaluate, icon_legibility, legibility  # noqa: E402
 from core.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
 from scripts.demo import DEFAULTS, VIEW_SIZE, at_size, suzanne, view_svgs, write_views  # noqa: E402
@@ -118,6 +123,27 @@ def textured_splat_guidance(mesh: trimesh.Trimesh) -> SplatGuidance:
 CASES = {"suzanne": (suzanne, mesh_guidance), "spot": (spot, mesh_guidance),
          "torus_knot": (torus_knot, mesh_guidance), "chair": (chair, mesh_guidance),
          "splat": (suzanne, textured_splat_guidance)}
+ICON_CASES = {"suzanne_icon": suzanne, "spot_icon": spot}
+ICON_TARGETS = dict(iou=0.95, sliver_share=0.05, fill_opacity=0.95, delta_e=12.0)
+
+
+def run_icon_case(name: str, steps: int, out: Path | None, paths: int | None = None,
+                  resolution: int | None = None) -> dict:
+    started = time.perf_counter()
+    guidance = MeshGuidance(ICON_CASES[name](), style="icon")
+    config = GenerateConfig(style="icon", n_paths=paths or DEFAULTS["icon"]["n_paths"], steps=steps,
+                            resolution=resolution or GenerateConfig.resolution, event_every=steps + 1)
+    trained = time.perf_counter()
+    artifact = generate(config, guidance)
+    train_s = time.perf_counter() - trained
+    cameras = test_views(VIEW_SIZE, VIEW_SIZE)
+    svgs = view_svgs(artifact, guidance, config, cameras)
+    if out is not None:
+        write_views(out / name, svgs, cameras)
+    measured = icon_legibility(svgs, guidance, cameras)
+    return {**{k: v for k, v in measured.items() if k != "views"}, "paths": artifact.art.n_paths,
+            "resolution": config.resolution, "steps": steps, "train_s": train_s,
+            "total_s": time.perf_counter() - started}
 
 
 def run_case(name: str, steps: int, out: Path | None, paper: bool = False) -> dict:
@@ -154,7 +180,10 @@ def _rounded(values: dict) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--case", action="append", choices=list(CASES), help="a case (repeatable; default all)")
+    parser.add_argument("--case", action="append", choices=[*CASES, *ICON_CASES],
+                        help="a case (repeatable; default all)")
+    parser.add_argument("--paths", type=int, help="icon paths (the demo's icon default)")
+    parser.add_argument("--resolution", type=int, help="icon training resolution (224)")
     parser.add_argument("--steps", type=int, help=f"optimisation steps ({DEFAULTS['sketch']['steps']})")
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_STEPS} steps (checks the benchmark runs)")
     parser.add_argument("--out", type=Path, help="keep each case's SVGs and contact sheet in OUT/<case>/")
@@ -164,15 +193,18 @@ def main() -> None:
     if args.steps is not None and args.steps < 1:
         parser.error("--steps must be at least 1")
     torch.set_num_threads(2)
-    steps = args.steps or (QUICK_STEPS if args.quick else DEFAULTS["sketch"]["steps"])
-    for name in args.case or list(CASES):
-        line = {"bench": "quality", "case": name, "mode": "paper" if args.paper else "contours",
+    for name in args.case or [*CASES, *ICON_CASES]:
+        icon = name in ICON_CASES
+        steps = args.steps or (QUICK_STEPS if args.quick else DEFAULTS["icon" if icon else "sketch"]["steps"])
+        line = {"bench": "quality", "case": name, "mode": "icon" if icon else "paper" if args.paper else "contours",
                 "quick": args.quick, "threads": torch.get_num_threads()}
-        if name == "spot" and not SPOT.is_file():
+        if name.startswith("spot") and not SPOT.is_file():
             line["skipped"] = f"{SPOT} not found"
+        elif icon:
+            line.update(_rounded(run_icon_case(name, steps, args.out, args.paths, args.resolution)))
         else:
             line.update(_rounded(run_case(name, steps, args.out, args.paper)))
-        line["targets"] = (TARGETS if args.paper else LAYER_TARGETS).get(name)
+        line["targets"] = ICON_TARGETS if icon else (TARGETS if args.paper else LAYER_TARGETS).get(name)
         print(json.dumps(line), flush=True)
 
 

@@ -202,8 +202,8 @@ def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float =
     ``visible (n,)`` marks whole paths; hidden ones are drawn at ``hidden_opacity`` and left
     out at 0; a closed (filled) path takes the majority verdict of its samples. Sketch paths
     are strokes of ``art.stroke_width`` px (round caps and joins, colour and alpha from
-    ``art.colors``); icons are even-odd fills, in far-to-near order (the rasteriser's
-    order). Parts with camera depth below ``near`` are cut off (fills are closed along the
+    ``art.colors``); icons are even-odd fills, the hidden ones under the visible ones and
+    each group in far-to-near order (the rasteriser's order). Parts with camera depth below ``near`` are cut off (fills are closed along the
     near plane). ``background``: None (transparent) or a CSS colour for a full-size rect.
     ``contours``: None, or the camera's view-dependent contour paths (``(m, 4, 2)`` pixel
     cubics each, ``core.contours.ContourExtractor``), drawn as a ``<g id="contours">`` of
@@ -230,6 +230,8 @@ def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float =
     order = range(art.n_paths)
     if art.closed and art.n_paths:
         order = np.argsort(-path_depths(art, [camera])[0].cpu().numpy(), kind="stable")
+        # Hidden fills go under every visible one, so a faint loop never veils the front.
+        order = sorted(order, key=lambda i: pieces[i][0][2])
     lines = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}">']
     if background is not None:
         lines.append(f'<rect width="{W}" height="{H}" fill="{background}"/>')

@@ -51,8 +51,8 @@ from .visibility import MIN_PIECE, ImportanceField, VisibilityEvaluator, Visibil
 __all__ = [
     "ink_mask", "chamfer_px", "drawn_pieces", "visibility_agreement", "adjacent_pairs", "AlexLPIPS",
     "load_alex_lpips", "ClipTextScore", "STYLE_SUFFIX", "evaluate", "object_diameter",
-    "contour_pixels", "feature_pixels", "visible_ink", "piece_lengths", "visible_strokes",
-    "legibility",
+    "contour_pixels", "feature_pixels", "visible_ink", "visible_rgba", "piece_lengths", "visible_strokes",
+    "legibility", "isoperimetric_quotients", "srgb_to_lab", "icon_legibility",
 ]
 
 STYLE_SUFFIX = {"sketch": "minimal 2d line drawing, on a white background, black and white",
@@ -401,29 +401,40 @@ def _paths(root: ET.Element) -> list[ET.Element]:
     return [el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "path"]
 
 
-def visible_ink(svg: str, threshold: float = 0.25) -> np.ndarray:
-    """(H, W) bool at the SVG's own size: coverage (resvg's alpha on a transparent canvas)
-    of the visible elements above ``threshold``."""
+def visible_rgba(svg: str) -> np.ndarray:
+    """(H, W, 4) float RGBA in [0, 1] at the SVG's own size: resvg's render of the visible
+    elements on a transparent canvas (straight, not premultiplied, colour)."""
     import resvg_py
     from PIL import Image
 
     text = ET.tostring(_visible_root(svg), encoding="unicode")  # prefixed names: still SVG
     png = bytes(resvg_py.svg_to_bytes(svg_string=text, skip_system_fonts=True))
-    alpha = np.asarray(Image.open(io.BytesIO(png)).convert("RGBA"))[..., 3]
-    return alpha > 255.0 * threshold
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGBA"), dtype=np.float64) / 255.0
 
 
-def _bezier_length(ctrl: np.ndarray) -> float:
-    """Arc length of a line (2 points) or cubic (4 points) ``(k, 2)``, by chords."""
+def visible_ink(svg: str, threshold: float = 0.25) -> np.ndarray:
+    """(H, W) bool at the SVG's own size: coverage (resvg's alpha on a transparent canvas)
+    of the visible elements above ``threshold``."""
+    return visible_rgba(svg)[..., 3] > threshold
+
+
+def _bezier_points(ctrl: np.ndarray) -> np.ndarray:
+    """``(65, 2)`` points (64 chords) of a line (2 points) or cubic (4 points) ``(k, 2)``."""
     n = len(ctrl) - 1
     t = _CHORDS[:, None]
     basis = np.hstack([math.comb(n, j) * t ** j * (1 - t) ** (n - j) for j in range(n + 1)])
-    return float(np.linalg.norm(np.diff(basis @ ctrl, axis=0), axis=1).sum())
+    return basis @ ctrl
 
 
 def _path_length(d: str) -> float:
     """Arc length in px of SVG path data of absolute M, L, C and Z commands."""
-    length, pen, start = 0.0, None, None
+    return float(sum(np.linalg.norm(np.diff(run, axis=0), axis=1).sum() for run in _subpaths(d)))
+
+
+def _subpaths(d: str) -> list[np.ndarray]:
+    """The polylines ``(N, 2)`` (64 chords per cubic) of SVG path data of absolute M, L, C
+    and Z commands: one per M, a Z closing it back to its start."""
+    runs, pen, start = [], None, None
     for command, args in _COMMAND.findall(d):
         if command not in _ARITY:
             raise ValueError(f"path command {command!r}: only absolute M, L, C and Z are read")
@@ -434,17 +445,18 @@ def _path_length(d: str) -> float:
             raise ValueError(f"path command {command} with {len(nums)} numbers in {d!r}")
         if command == "M":
             start = pen = nums[:2]
+            runs.append([start[None]])
             nums = nums[2:]  # further pairs are implicit line-tos
         elif pen is None:
             raise ValueError(f"path data must start with M: {d!r}")
         if command == "Z":
-            length += float(np.linalg.norm(start - pen))
+            runs[-1].append(start[None])
             pen = start
             continue
         for ctrl in nums.reshape(-1, arity // 2, 2):
-            length += _bezier_length(np.vstack([pen, ctrl]))
+            runs[-1].append(_bezier_points(np.vstack([pen, ctrl]))[1:])
             pen = ctrl[-1]
-    return length
+    return [np.concatenate(run) for run in runs]
 
 
 def piece_lengths(svg: str) -> np.ndarray:
@@ -515,3 +527,74 @@ def legibility(svgs, mesh, cameras, radius_px: float = 3.0, dash_px: float = 4.0
             "pieces": total["pieces"],
             "visible_strokes_per_view": float(np.mean([v["visible_strokes"] for v in views])),
             "diameter": diameter, "views": views}
+
+
+# -- icons ----------------------------------------------------------------------------------
+
+def isoperimetric_quotients(svg: str) -> np.ndarray:
+    """``4 pi A / P^2`` of each visible path element (1 for a disc, -> 0 for a needle). A is
+    the shoelace area of the element's whole outline (all its subpaths as one polygon, so
+    a self-crossing loop whose lobes cancel scores low), P its length."""
+    out = []
+    for el in _paths(_visible_root(svg)):
+        runs = _subpaths(el.get("d", ""))
+        ring = np.concatenate(runs) if runs else np.zeros((0, 2))
+        x, y = ring[:, 0], ring[:, 1]
+        area = 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+        perimeter = float(np.linalg.norm(ring - np.roll(ring, -1, axis=0), axis=1).sum())
+        out.append(4.0 * math.pi * area / perimeter ** 2 if perimeter > 0 else 0.0)
+    return np.array(out)
+
+
+def srgb_to_lab(rgb: np.ndarray) -> np.ndarray:
+    """CIE L*a*b* (D65) of sRGB colours ``(..., 3)`` in [0, 1] (IEC 61966-2-1, CIE 15)."""
+    c = np.asarray(rgb, dtype=np.float64)
+    linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+    xyz = linear @ np.array([[0.4124564, 0.3575761, 0.1804375],
+                             [0.2126729, 0.7151522, 0.0721750],
+                             [0.0193339, 0.1191920, 0.9503041]]).T
+    t = xyz / np.array([0.95047, 1.0, 1.08883])
+    f = np.where(t > (6 / 29) ** 3, np.cbrt(t), t / (3 * (6 / 29) ** 2) + 4 / 29)
+    return np.stack([116 * f[..., 1] - 16, 500 * (f[..., 0] - f[..., 1]), 200 * (f[..., 1] - f[..., 2])], -1)
+
+
+def _fill_opacity(el: ET.Element) -> float:
+    return float(el.get("fill-opacity", 1.0)) * float(el.get("opacity", 1.0))
+
+
+def icon_legibility(svgs, guidance, cameras, sliver: float = 0.05) -> dict:
+    """How well the SVGs of an icon (one per camera, the product's export) read as the
+    guidance's flat icon of the object, on the visible elements only.
+
+    Per view: ``iou`` of the visible fills' coverage (resvg alpha > 0.5) with the object's
+    ray-cast mask (``guidance.buffers(camera).mask``), the visible loops and the ``slivers``
+    among them (``isoperimetric_quotients`` < ``sliver``), and ``delta_e``, the mean CIE76
+    colour difference inside the mask between the SVG on white and the guidance's
+    posterised shaded image (``buffers.color``). Top level: ``iou`` and ``delta_e`` are
+    means over views, ``sliver_share`` pools the loops of all views, ``fill_opacity`` is the
+    mean ``fill-opacity * opacity`` of the visible loops, ``colours`` the distinct fills.
+    """
+    svgs, cameras = list(svgs), list(cameras)
+    if len(svgs) != len(cameras) or not cameras:
+        raise ValueError(f"icon_legibility needs one SVG per camera, got {len(svgs)} and {len(cameras)}")
+    views, opacities, colours = [], [], set()
+    for svg, camera in zip(svgs, cameras):
+        buf = guidance.buffers(camera)
+        rgba = visible_rgba(svg)
+        if rgba.shape[:2] != buf.mask.shape:
+            raise ValueError(f"SVG of {rgba.shape[1::-1]} px for a camera of {buf.mask.shape[::-1]} px")
+        drawn = rgba[..., 3] > 0.5
+        on_white = rgba[..., :3] * rgba[..., 3:] + (1.0 - rgba[..., 3:])
+        error = np.linalg.norm(srgb_to_lab(on_white) - srgb_to_lab(buf.color), axis=-1)
+        quotients = isoperimetric_quotients(svg)
+        elements = _paths(_visible_root(svg))
+        opacities += [_fill_opacity(el) for el in elements]
+        colours |= {el.get("fill") for el in elements}
+        views.append({"iou": float((drawn & buf.mask).sum() / max((drawn | buf.mask).sum(), 1)),
+                      "delta_e": float(error[buf.mask].mean()) if buf.mask.any() else None,
+                      "loops": len(quotients), "slivers": int((quotients < sliver).sum())})
+    loops = sum(v["loops"] for v in views)
+    return {"iou": _mean(v["iou"] for v in views), "delta_e": _mean(v["delta_e"] for v in views),
+            "sliver_share": _share(sum(v["slivers"] for v in views), loops),
+            "fill_opacity": float(np.mean(opacities)) if opacities else None,
+            "colours": len(colours - {None}), "loops_per_view": loops / len(views), "views": views}

@@ -33,7 +33,10 @@ every (path, pixel) the nearest edge. Even-odd parity comes from per-row crossin
 (a sort, ``searchsorted`` per tile row and a small in-tile histogram). Only pixels a path covers become "fragments"; their
 coverage is recomputed with autograd from the nearest edge alone, and the fragments are
 composited by a segmented suffix sum of ``log(1 - alpha)`` (a log-space cumulative product
-of transmittance), so memory grows with the covered pixels, not with paths x pixels.
+of transmittance), so memory grows with the covered pixels, not with paths x pixels. Fill
+fragments under the interior of an opaque fill (alpha 1: the transmittance above them is
+below 1e-6) are culled before the differentiable part, so opaque icons cost about one
+fragment per pixel there, however many loops lie behind.
 """
 from __future__ import annotations
 
@@ -401,6 +404,13 @@ def _render_view(a, b, e_path, rgb, alpha_scale, H: int, W: int, closed: bool,
         # only fragments in the anti-aliasing band need a differentiable coverage; the
         # rest (inside a fill, or the core of a stroke) are fully covered
         d2_frag = d2.flatten().index_select(0, flat)
+        if closed:  # what lies under an opaque fill's interior shows through 1e-6 of it: cull
+            solid = (d2_frag >= 0.25) & (alpha_scale.detach().index_select(0, path) >= 1.0)
+            rank = torch.arange(pix.numel(), device=device)
+            top = torch.full((H * W,), -1, dtype=rank.dtype, device=device).scatter_reduce(
+                0, pix, torch.where(solid, rank, -1), "amax")
+            shown = (rank >= top.index_select(0, pix)).nonzero().squeeze(1)
+            pix, flat, path, d2_frag = (t.index_select(0, shown) for t in (pix, flat, path, d2_frag))
         if closed:
             band = (d2_frag < 0.25).nonzero().squeeze(1)
         else:

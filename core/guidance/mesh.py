@@ -22,6 +22,7 @@ __all__ = ["MeshGuidance", "DEFAULT_COLOR"]
 
 # Fill colour of a mesh without colours (a mid blue that keeps its shade levels apart).
 DEFAULT_COLOR = (0.30, 0.55, 0.85)
+ICON_POOL = 32  # training poses per phase of an icon (the splat guidance's pool)
 
 
 def _face_colors(mesh: trimesh.Trimesh) -> np.ndarray:
@@ -46,13 +47,20 @@ class MeshGuidance(BufferedGuidance):
     lines to sketches; ``levels`` shade levels and ``palette_size`` colours of icons;
     ``depth_tol`` the relative depth error that makes an occluding contour
     (``lines.silhouette_lines``); ``cache_size`` views whose buffers are kept.
+
+    ``camera_pool`` (None: ``ICON_POOL`` for icons, 0 for sketches) is the number of poses
+    per phase the trainer's sampler draws from (``core.camera.CameraSampler.pool``): an
+    icon's ray cast and shading cost more than its step's render, so each pose is cast
+    once and served from the cache, which then holds a pool and ``cache_size`` more.
     """
 
     def __init__(self, mesh: trimesh.Trimesh, style: str = "sketch", crease_angle: float = 40.0,
                  schedule: CoarseToFine | None = None, luminance: bool = False, levels: int = 3,
-                 palette_size: int = 6, depth_tol: float = DEPTH_TOL, cache_size: int = 16):
+                 palette_size: int = 6, depth_tol: float = DEPTH_TOL, cache_size: int = 16,
+                 camera_pool: int | None = None):
         check_mesh(mesh)
-        self._setup(style, crease_angle, schedule, cache_size, levels)
+        self.camera_pool = int((ICON_POOL if style == "icon" else 0) if camera_pool is None else camera_pool)
+        self._setup(style, crease_angle, schedule, cache_size + self.camera_pool, levels)
         self.luminance = bool(luminance)
         self.depth_tol = float(depth_tol)
         # Only vertices that faces use: stray unreferenced ones must not shrink the object.
