@@ -71,10 +71,10 @@ def start_ray(address: str | None, workers: int | None) -> bool:
     return True
 
 
-def resources(item, item_cpus: float, text_gpus: float) -> dict:
-    """Text items take a GPU share where the cluster has GPUs; other items (and text items
-    on a cluster without any, where they would wait for ever) take CPUs."""
-    if item.prompt is not None and ray.cluster_resources().get("GPU", 0) > 0:
+def resources(item, item_cpus: float, text_gpus: float | None) -> dict:
+    """Text items take ``text_gpus`` (None: the cluster has no GPU, where they would wait
+    for ever, so they take CPUs like the other items)."""
+    if item.prompt is not None and text_gpus is not None:
         return {"num_gpus": text_gpus, "num_cpus": 1}
     return {"num_cpus": item_cpus}
 
@@ -95,7 +95,13 @@ def record_of(item, result: dict, store: Store) -> dict:
 def run(items, store: Store, item_cpus: float = 1, text_gpus: float = 1) -> dict:
     """Run ``items`` on Ray, appending each line as its item finishes; counts of each status."""
     counts = {"done": 0, "failed": 0}
-    slots = max(1, int(ray.cluster_resources().get("CPU", 1) // item_cpus))
+    cluster = ray.cluster_resources()
+    if cluster.get("GPU", 0) == 0:
+        if any(item.prompt is not None for item in items):
+            print("no GPU in the Ray cluster: text items run on CPUs (minutes per step)", file=sys.stderr)
+        text_gpus = None
+    # Ray does not tell the driver which tasks have started: the cluster's CPU slots bound it.
+    slots = max(1, int(cluster.get("CPU", 1) // item_cpus))
     pending = {generate_item.options(**resources(item, item_cpus, text_gpus)).remote(item): item for item in items}
     with tqdm(total=len(items), unit="item", dynamic_ncols=True, file=sys.stderr) as bar:
         while pending:

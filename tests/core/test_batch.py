@@ -173,3 +173,8 @@ def test_the_gallery_loads_its_images_and_sorts_in_headless_chromium(first_run):
     shot = out / "gallery.png"
     subprocess.run([*browser, f"--screenshot={shot}", (out / "index.html").as_uri()], capture_output=True, timeout=60)
     assert shot.stat().st_size > 20_000
+
+
+def test_core_never_imports_ray():
+    core = Path(batch.ROOT) / "core"
+    assert not [p.name for p in core.rglob("*.py") if "import ray" in p.read_text() or "from ray" in p.read_text()]
