@@ -133,9 +133,11 @@ class GenerateConfig:
     others draw nothing a line drawing has (0 keeps all).
 
     Icons (``core.icons``): ``opaque_fills`` fixes every fill's alpha at 1 and draws all
-    loops opaque in training (the far-to-near order alone hides what lies behind; the
-    field is left untrained and low, so the depth vote decides which loops a view hides);
-    False learns translucent fills with the field's opacities, as the paper does.
+    loops opaque in training: the far-to-near order alone hides what lies behind, so the
+    field stays untrained and important and every loop is drawn in every view, as
+    training drew it (a loop lying behind the surface it paints still fills that part of
+    the silhouette); False learns translucent fills with the field's opacities, as the
+    paper does.
     ``palette_size`` colours (0: no snap) the finished icon's fills are snapped to: the
     colours of the guidance's targets for a fixed guidance, else a k-means of the fills.
     ``shape_weight`` weighs ``icons.sliver_penalty`` (needles and self-crossing loops).
@@ -286,10 +288,7 @@ class _Run:
         self.initial = art.detach()
         self.points = art.points.to(device).clone().requires_grad_(True)
         self.colors = art.colors.to(device).clone().requires_grad_(cfg.style == "icon")
-        # Opaque icons leave the field untrained: starting it unimportant hands every loop
-        # to the depth vote (exact for a mesh) instead of calling all of them visible.
-        low = cfg.style == "icon" and cfg.opaque_fills
-        self.field = ImportanceField(seed=cfg.seed, **({"init_importance": 0.1} if low else {})).to(device)
+        self.field = ImportanceField(seed=cfg.seed).to(device)
         groups = [{"params": [self.points], "lr": cfg.lr_points, "base_lr": cfg.lr_points},
                   {"params": list(self.field.parameters()), "lr": cfg.lr_field, "base_lr": cfg.lr_field}]
         if cfg.style == "icon":

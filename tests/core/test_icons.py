@@ -110,7 +110,7 @@ def test_sliver_penalty_fattens_a_needle_and_spares_a_disc():
     assert float(sliver_penalty(VectorArt(disc, "icon"), cams)) == 0.0
     needle = torch.stack([torch.zeros(12), 0.5 * torch.cos(t), 0.01 * torch.sin(t)], -1)[None].requires_grad_(True)
     opt = torch.optim.Adam([needle], lr=0.01)
-    first = float(sliver_penalty(VectorArt(needle, "icon"), cams))
+    first = float(sliver_penalty(VectorArt(needle, "icon"), cams).detach())
     for _ in range(30):
         opt.zero_grad()
         sliver_penalty(VectorArt(needle, "icon"), cams).backward()
@@ -151,3 +151,17 @@ def test_hidden_fills_are_drawn_under_the_visible_ones():
     assert text.index('id="path-1"') < text.index('id="path-0"')
     text = to_svg(art, cam, visible=np.array([False, True]))  # hidden near loop: still under
     assert text.index('id="path-0"') < text.index('id="path-1"')
+
+
+def test_an_opaque_icon_is_exported_as_trained_every_loop_far_to_near(ball):
+    """The loops behind the sphere paint its silhouette in training (far-to-near order),
+    so the export draws them too, at full opacity; a translucent icon keeps its verdicts."""
+    from scripts.demo import view_svgs
+
+    cfg = GenerateConfig(style="icon", n_paths=12, steps=2, resolution=48, batch=1, event_every=100)
+    result = generate(cfg, ball)
+    cams = [orbit_camera(3.5, 0.0, 90.0, 0.55, 64, 64)]
+    opaque = view_svgs(result, ball, cfg, cams)[0]
+    assert opaque.count('data-visible="true"') == 12 and 'opacity="0.2"' not in opaque
+    translucent = GenerateConfig(**{**cfg.to_dict(), "opaque_fills": False})
+    assert 'data-visible="false"' in view_svgs(generate(translucent, ball), ball, translucent, cams)[0]
