@@ -2,13 +2,15 @@
 
 A 64-stroke sketch of Suzanne (224 px, batch 4, 1000 steps; target <= 10 min on 2 cores,
 mean test-view chamfer clearly below the untrained initialisation, visibility accuracy
->= 95%) and a 128-path icon of Suzanne (target <= 15 min). ``--quick`` runs a few steps of
-each to check that the benchmark works.
+>= 95%) and a 128-path icon of Suzanne (issue 12: <= 6 min). The line records the machine's
+load average (``os.getloadavg``) at the start and the end: on a shared machine other runs
+inflate the times. ``--quick`` runs a few steps of each to check that the benchmark works.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -52,11 +54,13 @@ def main() -> None:
     steps = {"sketch": 10, "icon": 5} if args.quick else {"sketch": 1000, "icon": 1000}
     for style, chosen in (("sketch", args.sketch_steps), ("icon", args.icon_steps)):
         steps[style] = steps[style] if chosen is None else chosen
-    result = {"bench": "generate", "quick": args.quick, "threads": torch.get_num_threads()}
+    result = {"bench": "generate", "quick": args.quick, "threads": torch.get_num_threads(),
+              "load_average_start": [round(x, 2) for x in os.getloadavg()]}
     for style, n_paths in (("sketch", 64), ("icon", 128)):
         if steps[style] > 0:
             result[style] = run(style, n_paths, steps[style], mesh)
-    result["targets"] = {"sketch_wall_s": 600, "icon_wall_s": 900, "visibility_accuracy": 0.95}
+    result["load_average_end"] = [round(x, 2) for x in os.getloadavg()]
+    result["targets"] = {"sketch_wall_s": 600, "icon_wall_s": 360, "visibility_accuracy": 0.95}
     print(json.dumps(result))
 
 

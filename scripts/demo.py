@@ -119,7 +119,8 @@ def view_verdicts(art: VectorArt, field: ImportanceField, guidance, config: Gene
 
 
 def view_svgs(artifact, guidance, config: GenerateConfig, cameras, contour_color: str = "#000000") -> list[str]:
-    """The SVG of each camera (all of one size) as the product exports it: strokes at the
+    """The SVG of each camera (all of one size) as the product exports it: an opaque icon's
+    every loop, far to near; strokes at the
     view's size, split where the product's verdicts change, hidden pieces faint, and with
     ``config.contour_layer`` the exact visible contours of the guidance's surface under
     them, as wide as the strokes, in ``contour_color``."""
@@ -127,6 +128,8 @@ def view_svgs(artifact, guidance, config: GenerateConfig, cameras, contour_color
     if len(sizes) != 1:
         raise ValueError(f"view_svgs needs cameras of one size, got {sorted(sizes)}")
     art = at_size(artifact.art, config, max(sizes.pop()))
+    if art.style == "icon" and config.opaque_fills:  # far-to-near order hides what lies behind, as in training
+        return [to_svg(art, cam) for cam in cameras]
     field = ImportanceField.from_dict(artifact.field)
     layer = contour_layer(guidance, config)
     return [to_svg(art, cam, visible=vis.sample_visible, hidden_opacity=config.hidden_opacity,
