@@ -575,8 +575,9 @@ class VisibilityEvaluator:
     with the preset's keys; for ``rule="plain"`` the fixed tolerance (normalised units).
     ``min_piece``: the shortest run of one verdict along a curve, as a fraction of the
     image's larger side (``MIN_PIECE``; 0 keeps every per-sample verdict): shorter runs take
-    their neighbours' verdict, and curves shorter than that on screen are hidden, so the
-    driver, the SVG export, bake and the preview draw whole pieces instead of dashes.
+    their neighbours' verdict, so the driver, the SVG export, bake and the preview draw
+    whole pieces instead of dashes (a curve shorter than that is no stroke: the trainer
+    prunes them).
     """
 
     def __init__(self, art: VectorArt, field: ImportanceField | None = None, depth_fn=None,
@@ -691,8 +692,6 @@ class VisibilityEvaluator:
             weights = screen_weights(xy.reshape(n, self.k, 2), z.reshape(n, self.k), closed)
             shortest = self.min_piece * max(camera.width, camera.height)
             sample_visible = merge_short_runs(sample_visible, weights, shortest, closed)
-            # A curve shorter than a piece on screen (seen end-on, or collapsed) is a dot.
-            sample_visible[weights.sum(1) < shortest] = False
         fraction = (front & counted).sum(1) / counted.sum(1)
         drawn = (sample_visible & counted).sum(1) / counted.sum(1)
         return VisibilityResult(
