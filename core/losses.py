@@ -35,7 +35,7 @@ from torch import nn
 
 __all__ = ["LOSS_KINDS", "ink", "gaussian_blur", "scale_weights", "StructureLoss", "ClipLoss",
            "VGGLoss", "ModifiedResNet", "VGG16Features", "augment_pairs", "load_clip", "load_vgg16",
-           "build_loss", "CompositeLoss", "sunk_penalty"]
+           "build_loss", "CompositeLoss", "sunk_penalty", "bend_penalty"]
 
 LOSS_KINDS = ("structure", "clip", "clip+vgg")
 _LUMA = (0.2126, 0.7152, 0.0722)  # Rec. 709
@@ -560,3 +560,15 @@ def sunk_penalty(points: torch.Tensor, cameras, depth_fn, band: float = 0.05,
         near = inside & (alpha[row, col] >= 0.5) & (behind < band + margin)
         total = total + torch.where(near, behind.clamp_min(0.0), torch.zeros_like(behind)).mean()
     return total / max(1, len(cameras))
+
+
+def bend_penalty(points: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Mean over cubic segments of how much their control polygon bends, scale-free: the
+    squared second differences (P0 - 2 P1 + P2, P1 - 2 P2 + P3) over the squared polygon
+    length. 0 for a straight, evenly spaced cubic; large for loops and hairpins. ``points``
+    ``(n, 3 s + 1, 3)`` of open paths. Why: feature lines of a shape are straight or gently
+    curved, and a stroke that curls to cover two lines at once reads as a scribble."""
+    segs = points.unfold(1, 4, 3).transpose(-1, -2)                       # (n, s, 4, 3)
+    second = segs[:, :, :-2] - 2 * segs[:, :, 1:-1] + segs[:, :, 2:]      # (n, s, 2, 3)
+    length = (segs[:, :, 1:] - segs[:, :, :-1]).norm(dim=-1).sum(-1)     # (n, s)
+    return ((second ** 2).sum((-1, -2)) / (length ** 2 + eps)).mean()

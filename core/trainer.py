@@ -34,7 +34,7 @@ from .features import crease_strokes
 from .files import check_writable
 from .guidance.targets import palette, snap
 from .icons import PALETTE_SIZE, regions_init, sliver_penalty, target_palette
-from .losses import LOSS_KINDS, build_loss, sunk_penalty
+from .losses import LOSS_KINDS, bend_penalty, build_loss, sunk_penalty
 from .paths import STYLES, VectorArt, farthest_point_seeds, init_from_points, stroke_width_problem, voxel_downsample
 from .raster import render_batch
 from .surface_lift import BAND, LIFT, SurfaceSample, lift_off_surface
@@ -141,6 +141,7 @@ class GenerateConfig:
     ``palette_size`` colours (0: no snap) the finished icon's fills are snapped to: the
     colours of the guidance's targets for a fixed guidance, else a k-means of the fills.
     ``shape_weight`` weighs ``icons.sliver_penalty`` (needles and self-crossing loops).
+    ``bend_weight`` weighs ``losses.bend_penalty`` of sketch strokes (curls and hairpins).
     """
 
     style: str = "sketch"
@@ -182,6 +183,7 @@ class GenerateConfig:
     opaque_fills: bool = True
     palette_size: int = PALETTE_SIZE
     shape_weight: float = 1.0
+    bend_weight: float = 0.05
 
     def __post_init__(self):
         self.validate()
@@ -202,6 +204,7 @@ class GenerateConfig:
             _number(name, getattr(self, name), 0.0, math.inf, low_open=True)
         for name, lo, hi in (("lr_decay", 1e-6, 1.0), ("tau_alpha", 0.0, 1.0), ("vote_fraction", 0.0, 1.0),
                              ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf), ("surface_weight", 0.0, math.inf), ("shape_weight", 0.0, math.inf),
+                             ("bend_weight", 0.0, math.inf),
                              ("surface_lift", 0.0, BAND),
                              ("min_on_line", 0.0, 1.0)):
             _number(name, getattr(self, name), lo, hi)
@@ -738,6 +741,9 @@ def _losses(run: _Run, cameras, targets: torch.Tensor, contours: torch.Tensor | 
     if config.surface_weight > 0:
         parts = dict(parts, sunk=sunk_penalty(art.sample(32), cameras, run.guidance.depth))
         total = total + config.surface_weight * parts["sunk"]
+    if config.style == "sketch" and config.bend_weight > 0:
+        parts = dict(parts, bend=bend_penalty(art.points))
+        total = total + config.bend_weight * parts["bend"]
     if config.style == "icon" and config.shape_weight > 0:
         parts = dict(parts, shape=sliver_penalty(art, cameras))
         total = total + config.shape_weight * parts["shape"]

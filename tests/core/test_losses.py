@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+import math
 import torch
 from scipy.ndimage import gaussian_filter
 
@@ -238,3 +239,22 @@ def test_sunk_penalty_pushes_only_samples_just_under_the_surface():
     assert np.allclose(grad[1:], 0.0)
     toward_camera = (cam.eye - pts.detach().numpy()[0]) / np.linalg.norm(cam.eye - pts.detach().numpy()[0])
     assert np.dot(-grad[0], toward_camera) > 0  # descent moves the sunk sample out
+
+
+def test_bend_penalty_is_zero_for_straight_strokes_and_grows_with_curling():
+    from core.losses import bend_penalty
+
+    straight = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]]])
+    # A symmetric arc: second differences (1, .3) - 0 ... closed form 2 * 0.09 / L^2.
+    arc = torch.tensor([[[0.0, 0, 0], [1, 0.3, 0], [2, 0.3, 0], [3, 0, 0]]])
+    hairpin = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [1, 0.01, 0], [0, 0.01, 0]]])
+    length = 2 * math.hypot(1.0, 0.3) + 1.0
+    assert float(bend_penalty(straight)) == 0.0
+    assert math.isclose(float(bend_penalty(arc)), 2 * 0.09 / length ** 2, rel_tol=1e-5)
+    assert float(bend_penalty(hairpin)) > 20 * float(bend_penalty(arc))
+    # Scale-free: the same shape twice as large costs the same.
+    assert math.isclose(float(bend_penalty(2 * arc)), float(bend_penalty(arc)), rel_tol=1e-5)
+    # Several segments per path: the mean over segments (the arc, then a straight one).
+    two = torch.cat([arc, straight[:, 1:] + torch.tensor([3.0, 0, 0])], 1)
+    assert two.shape == (1, 7, 3)
+    assert math.isclose(float(bend_penalty(two)), 0.5 * float(bend_penalty(arc)), rel_tol=1e-5)
