@@ -104,6 +104,7 @@ def config_values(settings, device: str = "AUTO") -> dict:
         "resolution": int(settings.resolution), "seed": int(settings.seed),
         "tau_alpha": float(settings.tau_alpha), "a": float(settings.vote_a),
         "hidden_opacity": float(settings.hidden_opacity), "guidance": settings.source.lower(),
+        "contour_layer": bool(settings.contour_layer),
         # Live updates every few steps (every step for short runs).
         "event_every": max(1, min(10, steps // 100)),
         "device": device,

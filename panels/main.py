@@ -125,6 +125,8 @@ class VIEW3D_PT_dream3dvg(_Sidebar, bpy.types.Panel):
         sub.prop(settings, "steps")
         sub.prop(settings, "resolution")
         sub.prop(settings, "seed")
+        if settings.style == "sketch":
+            col.prop(settings, "contour_layer")
 
         missing = dependencies.missing(dependencies.REQUIRED)
         problem = dependencies.missing_message(missing) if missing else \

@@ -27,6 +27,10 @@ class Dream3DVGSettings(bpy.types.PropertyGroup):
     resolution: IntProperty(name="Resolution", description="Training image size in pixels",
                             default=224, min=32, max=1024, subtype="PIXEL")
     seed: IntProperty(name="Seed", description="The same seed gives the same result", default=0, min=0)
+    contour_layer: BoolProperty(name="Contour Layer", description="Sketches: the exact visible "
+                                "silhouettes of each camera are drawn beside the strokes, which then "
+                                "keep to creases and features; off: the paper's mode, strokes alone",
+                                default=True)
 
     source: EnumProperty(
         name="Guidance",

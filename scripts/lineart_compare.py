@@ -15,7 +15,8 @@ Blender camera with ``matrix_world = camera.c2w`` and the same FoV (sensor fit A
 a LINEART modifier on that mesh (as ``bench/driver.py`` makes it), drawing contour and
 crease lines only (loose, edge-mark and intersection lines, which Line Art also draws by
 default, off); everything else at Line Art's defaults: crease threshold 140 degrees between
-faces, visible lines only (occlusion level 0), radius 0.0025, stroke depth offset 0.05. The
+faces, visible lines only (occlusion level 0), stroke depth offset 0.05; the line radius is
+set so Line Art's lines are as wide as our strokes at the object's distance. The
 mesh itself renders flat white, invisible on the white background.
 
 A missing or unreadable artifact prints the message alone and exits 2.
@@ -55,7 +56,7 @@ def our_tile(artifact, guidance, config: GenerateConfig, camera):
     return Image.open(io.BytesIO(png)).convert("RGB")
 
 
-def lineart_tile(mesh, camera):
+def lineart_tile(mesh, camera, stroke_px: float):
     """Workbench render of Line Art (contour + crease) of ``mesh`` seen by ``camera``."""
     import bpy
     from mathutils import Matrix
@@ -87,6 +88,9 @@ def lineart_tile(mesh, camera):
     lineart = add_lineart(source, scene)
     mod = lineart.modifiers["Line Art"]
     mod.use_loose = mod.use_edge_mark = mod.use_intersection = False
+    # Lines as wide as our strokes at the object's distance (Line Art's default 0.0025 is
+    # under a pixel here and reads as dotted): a fair comparison of the drawings.
+    mod.radius = 0.5 * stroke_px * float(np.linalg.norm(camera.eye)) / float(camera.intrinsics()[0, 0])
     lineart.show_in_front = True  # Line Art did the occlusion itself: no depth test against the mesh
 
     scene.render.engine = "BLENDER_WORKBENCH"
@@ -149,7 +153,9 @@ def main(argv=None) -> int:
     camera = cameras[args.view]
 
     ours = our_tile(artifact, guidance, config, camera)
-    theirs = lineart_tile(guidance.mesh, camera)
+    # Our strokes' width at this size (the training renders' width scaled, as view_svgs does).
+    stroke_px = artifact.art.stroke_width * camera.width / config.resolution
+    theirs = lineart_tile(guidance.mesh, camera, stroke_px)
     layer = " + contour layer" if config.style == "sketch" and config.contour_layer else ""
     sheet = compose(ours, theirs, [f"Dream3DVG: {artifact.art.n_paths} strokes{layer}",
                                    "Blender Line Art (same camera)"])

@@ -219,3 +219,11 @@ def test_headless_script_adds_a_y_up_mesh_file(addon, tmp_path, capsys):
     assert code == 0 and report["ok"], report
     extent = np.ptp(np.array([v.co[:] for v in bpy.data.objects["tall"].data.vertices]), axis=0)
     np.testing.assert_allclose(extent, [1.0, 2.0, 1.0])
+
+
+def test_the_contour_layer_setting_reaches_the_config(gen, suzanne):
+    settings = _configure(suzanne)
+    assert gen.config_values(settings)["contour_layer"] is True  # the default: with the layer
+    settings.contour_layer = False                               # the paper's mode
+    assert gen.config_values(settings)["contour_layer"] is False
+    settings.contour_layer = True
