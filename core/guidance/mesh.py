@@ -59,8 +59,8 @@ class MeshGuidance(BufferedGuidance):
                  palette_size: int = 6, depth_tol: float = DEPTH_TOL, cache_size: int = 16,
                  camera_pool: int | None = None):
         check_mesh(mesh)
-        self.camera_pool = int((ICON_POOL if style == "icon" else 0) if camera_pool is None else camera_pool)
-        self._setup(style, crease_angle, schedule, cache_size + self.camera_pool, levels)
+        self._camera_pool = int((ICON_POOL if style == "icon" else 0) if camera_pool is None else camera_pool)
+        self._setup(style, crease_angle, schedule, cache_size + self._camera_pool, levels)
         self.luminance = bool(luminance)
         self.depth_tol = float(depth_tol)
         # Only vertices that faces use: stray unreferenced ones must not shrink the object.
@@ -73,6 +73,11 @@ class MeshGuidance(BufferedGuidance):
         self._caster = MeshCaster(self.mesh)
         colors = _face_colors(mesh)
         self._face_color = snap(colors, palette(colors, self.mesh.area_faces, palette_size))
+
+    @property
+    def camera_pool(self) -> int:
+        """Training poses per camera phase (``core.camera.CameraSampler.pool``)."""
+        return self._camera_pool
 
     @property
     def surface_mesh(self) -> trimesh.Trimesh:
