@@ -115,7 +115,7 @@ def test_sliver_penalty_fattens_a_needle_and_spares_a_disc():
         opt.zero_grad()
         sliver_penalty(VectorArt(needle, "icon"), cams).backward()
         opt.step()
-    assert first > 0.1 and float(sliver_penalty(VectorArt(needle, "icon"), cams)) < 0.5 * first
+    assert first > 0.1 and float(sliver_penalty(VectorArt(needle.detach(), "icon"), cams)) < 0.5 * first
 
 
 @pytest.fixture(scope="module")
