@@ -44,6 +44,11 @@ __all__ = ["GenerateConfig", "Event", "TrainingDiverged", "generate", "initial_a
            "strokes_along_lines", "CHECKPOINT_VERSION", "INIT_KINDS"]
 
 CHECKPOINT_VERSION = 1
+# Learning rate of the control points per style. Sketch strokes start on the mesh's own
+# lines and only need to settle: at 0.01 they wandered off into curls across the face
+# (Suzanne, 600 steps: the eyes no longer read), at 0.003 they stay on the features
+# (contour recall 0.962 -> 0.955, precision 0.948 -> 0.944, and a drawing that reads).
+LR_POINTS = {"sketch": 0.003, "icon": 0.01}
 # How much longer than a fresh line stroke a stroke laid on a crease may be: creases are
 # exact 3D lines, so a longer cubic fits them from the start.
 CREASE_STROKE = 3.0
@@ -130,7 +135,8 @@ class GenerateConfig:
     the paper's mode, where strokes alone draw everything. ``min_on_line``: a finished
     sketch with the contour layer keeps only strokes whose visible samples lie on the guidance's lines (within 3 px
     at 256 px, silhouettes included) at least that share of the time over 16 views; the
-    others draw nothing a line drawing has (0 keeps all).
+    others draw nothing a line drawing has (0 keeps all); strokes shorter than half
+    ``init_length`` go too (dashes from most views).
 
     Icons (``core.icons``): ``opaque_fills`` fixes every fill's alpha at 1 and draws all
     loops opaque in training: the far-to-near order alone hides what lies behind, so the
@@ -150,7 +156,7 @@ class GenerateConfig:
     batch: int = 4
     resolution: int = 224
     seed: int = 0
-    lr_points: float = 0.01
+    lr_points: float | None = None  # None: the style's LR_POINTS
     lr_colors: float = 0.01
     lr_field: float = 1e-3
     lr_decay: float = 0.1
@@ -186,6 +192,8 @@ class GenerateConfig:
     bend_weight: float = 0.05
 
     def __post_init__(self):
+        if self.lr_points is None and isinstance(self.style, str) and self.style in LR_POINTS:
+            self.lr_points = LR_POINTS[self.style]
         self.validate()
 
     def validate(self) -> None:
@@ -330,8 +338,9 @@ class _Run:
         if (self.step >= self.cfg.steps and self.cfg.min_on_line > 0 and self.cfg.contour_layer
                 and hasattr(self.guidance, "lines")):
             share = _on_line_share(art, self.guidance, copy.deepcopy(self.field).cpu(), self.cfg)
-            # A collapsed stroke (the respawner's rule) is a dot wherever it lies.
-            share[_polygon_length(art.points.numpy()) < 0.25 * self.cfg.init_length] = 0.0
+            # A stroke shorter than half a fresh one (~6 px in a 256 px test view) is a dash
+            # or a dot from most views, wherever it lies.
+            share[_polygon_length(art.points.numpy()) < 0.5 * self.cfg.init_length] = 0.0
             keep = share >= self.cfg.min_on_line
             if not keep.any():  # an empty drawing helps nobody: keep the best stroke
                 keep[int(np.argmax(share))] = True

@@ -118,9 +118,9 @@ class Counting(MeshGuidance):
 
     camera_pool = 3
 
-    def targets(self, cameras, progress):
+    def targets(self, cameras, progress, schedule=None):
         self.seen = getattr(self, "seen", []) + [_keys(cameras)]
-        return super().targets(cameras, progress)
+        return super().targets(cameras, progress, schedule)
 
 
 def tiny(**kw) -> GenerateConfig:

@@ -105,7 +105,7 @@ def test_cube_strokes_converge_onto_the_edges(cube):
     # The paper's mode: strokes alone draw every edge (no contour layer draws the outline).
     cfg = GenerateConfig(n_paths=20, steps=200, batch=2, resolution=128, seed=0, event_every=1000,
                          init_length=0.3, camera_every=10**6, camera={"polar_range": (30.0, 150.0)},
-                         contour_layer=False)
+                         contour_layer=False, lr_points=0.01)  # a short run: the faster rate
     result = generate(cfg, cube)
     covered, stray = edge_scores(result.art, cube.mesh)
     init_covered, init_stray = edge_scores(VectorArt(torch.as_tensor(result.extra["initial_points"])), cube.mesh)
