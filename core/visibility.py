@@ -79,6 +79,7 @@ PLAIN_TOLERANCE = 0.04  # the fixed tolerance of rule="plain" (2% of the object'
 # leaves 5% of the visible pieces under 4 px, 0.02 none, at 0.983 of samples agreeing with
 # exact ray casting (0.993 unmerged), 0.03 costs 0.974.
 MIN_PIECE = 0.02
+RELATIVE_PIECE = 0.25
 
 
 # -- the importance field -----------------------------------------------------------------
@@ -495,21 +496,21 @@ def _runs(row: np.ndarray, closed: bool) -> list[tuple[int, int, bool]]:
     return runs
 
 
-def merge_short_runs(verdicts: np.ndarray, weights: np.ndarray, min_length: float,
+def merge_short_runs(verdicts: np.ndarray, weights: np.ndarray, min_length,
                      closed: bool) -> np.ndarray:
     """``verdicts (n, k)`` with every run of equal verdicts whose length (the sum of its
-    samples' ``weights``) is below ``min_length`` flipped to its neighbours' verdict,
-    shortest first, until each row's runs are all long enough or the row is one run.
+    samples' ``weights``) is below ``min_length`` (one number, or one per row) flipped to
+    its neighbours' verdict, shortest first, until each row's runs are all long enough or
+    the row is one run.
 
     Shortest first, so a flicker inside a long run is absorbed before it could tip the
     balance between two runs of real length."""
     out = np.array(verdicts, dtype=bool, copy=True)
-    if min_length <= 0:
-        return out
+    limits = np.broadcast_to(np.asarray(min_length, dtype=np.float64), (len(out),))
     weights = np.asarray(weights, dtype=np.float64)
-    for row, w in zip(out, weights):
-        if row.all() or not row.any():
-            continue  # one run: the common case, nothing to merge
+    for row, w, min_length in zip(out, weights, limits):
+        if row.all() or not row.any() or min_length <= 0:
+            continue  # one run (the common case) or no merging: nothing to do
         while True:
             runs = _runs(row, closed)
             if len(runs) < 2:
@@ -690,7 +691,10 @@ class VisibilityEvaluator:
         sample_visible = front | (important[:, None] & revivable)
         if self.min_piece > 0:
             weights = screen_weights(xy.reshape(n, self.k, 2), z.reshape(n, self.k), closed)
-            shortest = self.min_piece * max(camera.width, camera.height)
+            # A run short against the whole curve is information, not noise: on a curve
+            # a few pieces long the limit shrinks with it (a quarter of its screen length).
+            length = np.where(np.isfinite(weights), weights, 0.0).sum(1)
+            shortest = np.minimum(self.min_piece * max(camera.width, camera.height), RELATIVE_PIECE * length)
             sample_visible = merge_short_runs(sample_visible, weights, shortest, closed)
         fraction = (front & counted).sum(1) / counted.sum(1)
         drawn = (sample_visible & counted).sum(1) / counted.sum(1)

@@ -44,6 +44,10 @@ def test_merge_flips_short_runs_shortest_first():
     assert merge_short_runs(loop, np.ones(loop.shape), 2.5, closed=True)[0].tolist() == loop[0].tolist()
     assert merge_short_runs(loop, np.ones(loop.shape), 2.5, closed=False)[0].tolist() == [f] * 8
     assert merge_short_runs(rows, np.ones(rows.shape), 0.0, closed=False).tolist() == rows.tolist()
+    # One limit per row: row 1 left alone (0), row 2's runs of 3 and 4 all under 5.
+    per_row = merge_short_runs(rows, np.ones(rows.shape), np.array([2.5, 0.0, 5.0]), closed=False)
+    assert per_row[0].tolist() == out[0].tolist() and per_row[1].tolist() == rows[1].tolist()
+    assert len(set(per_row[2].tolist())) == 1
 
 
 def test_screen_weights_are_half_gaps_and_the_near_plane_never_merges():
