@@ -42,6 +42,7 @@ import torch  # noqa: E402
 import trimesh  # noqa: E402
 
 from core.camera import test_views  # noqa: E402
+from core.export import save_artifact  # noqa: E402
 from core.gaussians import SH_C0, Gaussians, from_mesh  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402
@@ -127,6 +128,12 @@ ICON_CASES = {"suzanne_icon": suzanne, "spot_icon": spot}
 ICON_TARGETS = dict(iou=0.95, sliver_share=0.05, fill_opacity=0.95, delta_e=12.0)
 
 
+def keep(folder: Path, artifact, svgs, cameras) -> None:
+    """A case's SVGs, contact sheet and artifact (to look at, or to measure again)."""
+    write_views(folder, svgs, cameras)
+    save_artifact(folder / "artifact.npz", artifact)
+
+
 def run_icon_case(name: str, steps: int, out: Path | None, paths: int | None = None,
                   resolution: int | None = None) -> dict:
     started = time.perf_counter()
@@ -139,7 +146,7 @@ def run_icon_case(name: str, steps: int, out: Path | None, paths: int | None = N
     cameras = test_views(VIEW_SIZE, VIEW_SIZE)
     svgs = view_svgs(artifact, guidance, config, cameras)
     if out is not None:
-        write_views(out / name, svgs, cameras)
+        keep(out / name, artifact, svgs, cameras)
     measured = icon_legibility(svgs, guidance, cameras)
     return {**{k: v for k, v in measured.items() if k != "views"}, "paths": artifact.art.n_paths,
             "resolution": config.resolution, "steps": steps, "train_s": train_s,
@@ -162,7 +169,7 @@ def run_case(name: str, steps: int, out: Path | None, paper: bool = False) -> di
     cameras = test_views(VIEW_SIZE, VIEW_SIZE)
     svgs = view_svgs(artifact, guidance, config, cameras)
     if out is not None:
-        write_views(out / name, svgs, cameras)
+        keep(out / name, artifact, svgs, cameras)
     legible = legibility(svgs, scored, cameras)
     rays = evaluate(at_size(artifact.art, config, VIEW_SIZE), scored, field=ImportanceField.from_dict(artifact.field),
                     cameras=cameras, depth_fn=guidance.depth, tau_alpha=config.tau_alpha, a=config.a,
