@@ -128,10 +128,18 @@ ICON_CASES = {"suzanne_icon": suzanne, "spot_icon": spot}
 ICON_TARGETS = dict(iou=0.95, sliver_share=0.05, fill_opacity=0.95, delta_e=12.0)
 
 
-def keep(folder: Path, artifact, svgs, cameras) -> None:
-    """A case's SVGs, contact sheet and artifact (to look at, or to measure again)."""
-    write_views(folder, svgs, cameras)
-    save_artifact(folder / "artifact.npz", artifact)
+def exported(config: GenerateConfig, guidance, out: Path | None, name: str):
+    """``(artifact, training seconds, test cameras, their SVGs)`` of one case, as the demo
+    exports it; with ``out`` its SVGs, contact sheet and artifact are kept in ``out/name``."""
+    trained = time.perf_counter()
+    artifact = generate(config, guidance)
+    train_s = time.perf_counter() - trained
+    cameras = test_views(VIEW_SIZE, VIEW_SIZE)
+    svgs = view_svgs(artifact, guidance, config, cameras)
+    if out is not None:
+        write_views(out / name, svgs, cameras)
+        save_artifact(out / name / "artifact.npz", artifact)
+    return artifact, train_s, cameras, svgs
 
 
 def run_icon_case(name: str, steps: int, out: Path | None, paths: int | None = None,
@@ -140,13 +148,7 @@ def run_icon_case(name: str, steps: int, out: Path | None, paths: int | None = N
     guidance = MeshGuidance(ICON_CASES[name](), style="icon")
     config = GenerateConfig(style="icon", n_paths=paths or DEFAULTS["icon"]["n_paths"], steps=steps,
                             resolution=resolution or GenerateConfig.resolution, event_every=steps + 1)
-    trained = time.perf_counter()
-    artifact = generate(config, guidance)
-    train_s = time.perf_counter() - trained
-    cameras = test_views(VIEW_SIZE, VIEW_SIZE)
-    svgs = view_svgs(artifact, guidance, config, cameras)
-    if out is not None:
-        keep(out / name, artifact, svgs, cameras)
+    artifact, train_s, cameras, svgs = exported(config, guidance, out, name)
     measured = icon_legibility(svgs, guidance, cameras)
     return {**{k: v for k, v in measured.items() if k != "views"}, "paths": artifact.art.n_paths,
             "resolution": config.resolution, "steps": steps, "train_s": train_s,
@@ -163,13 +165,7 @@ def run_case(name: str, steps: int, out: Path | None, paper: bool = False) -> di
     scored.apply_transform(np.linalg.inv(guidance.transform))
     config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"], steps=steps,
                             event_every=steps + 1, contour_layer=not paper)
-    trained = time.perf_counter()
-    artifact = generate(config, guidance)
-    train_s = time.perf_counter() - trained
-    cameras = test_views(VIEW_SIZE, VIEW_SIZE)
-    svgs = view_svgs(artifact, guidance, config, cameras)
-    if out is not None:
-        keep(out / name, artifact, svgs, cameras)
+    artifact, train_s, cameras, svgs = exported(config, guidance, out, name)
     legible = legibility(svgs, scored, cameras)
     rays = evaluate(at_size(artifact.art, config, VIEW_SIZE), scored, field=ImportanceField.from_dict(artifact.field),
                     cameras=cameras, depth_fn=guidance.depth, tau_alpha=config.tau_alpha, a=config.a,
