@@ -26,6 +26,7 @@ import bpy
 import numpy as np
 
 from ..scene import read
+from ..scene.preferences import get_preferences
 from . import dependencies, models
 
 _TICK_S = 0.1
@@ -391,11 +392,6 @@ def _timer() -> float | None:
 
 # -- operators ------------------------------------------------------------------------------
 
-def _preferences(context):
-    from ..panels.preferences import get_preferences
-    return get_preferences(context)
-
-
 class DREAM3DVG_OT_generate(bpy.types.Operator):
     """Draw the chosen mesh, splat or prompt as 3D vector art (runs in the background; the
     result updates live)"""
@@ -406,7 +402,7 @@ class DREAM3DVG_OT_generate(bpy.types.Operator):
 
     def execute(self, context):
         try:
-            job = start_job(context, prefs=_preferences(context))
+            job = start_job(context, prefs=get_preferences(context))
         except (AlreadyRunning, InputError) as ex:
             self.report({"ERROR"}, str(ex))
             return {"CANCELLED"}

@@ -6,17 +6,9 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from ..operators import dependencies
-
-ADDON_PACKAGE = __package__.rsplit(".", 1)[0]
+from ..scene.preferences import ADDON_PACKAGE, get_preferences  # noqa: F401 (the panel's API too)
 
 _LOG_LINES = 12
-
-
-def get_preferences(context=None):
-    """This add-on's preferences, or None when it is imported without being enabled."""
-    context = context or bpy.context
-    addon = context.preferences.addons.get(ADDON_PACKAGE)
-    return addon.preferences if addon else None
 
 
 class Dream3DVGPreferences(bpy.types.AddonPreferences):
