@@ -38,7 +38,8 @@ from .losses import LOSS_KINDS, bend_penalty, build_loss, sunk_penalty
 from .paths import STYLES, VectorArt, farthest_point_seeds, init_from_points, stroke_width_problem, voxel_downsample
 from .raster import render_batch
 from .surface_lift import BAND, LIFT, SurfaceSample, lift_off_surface
-from .visibility import ImportanceField, curve_visibility, split_by_verdict, training_opacity
+from .visibility import (ImportanceField, VisibilityEvaluator, curve_visibility, split_by_verdict,
+                         training_opacity)
 
 __all__ = ["GenerateConfig", "Event", "TrainingDiverged", "generate", "initial_art", "line_points",
            "strokes_along_lines", "CHECKPOINT_VERSION", "INIT_KINDS"]
@@ -133,10 +134,10 @@ class GenerateConfig:
     composites the targets' silhouettes over the strokes' render and strokes are laid on
     the other lines only: they spend themselves on creases and inner features. False is
     the paper's mode, where strokes alone draw everything. ``min_on_line``: a finished
-    sketch with the contour layer keeps only strokes whose visible samples lie on the guidance's lines (within 3 px
-    at 256 px, silhouettes included) at least that share of the time over 16 views; the
-    others draw nothing a line drawing has (0 keeps all); strokes shorter than half
-    ``init_length`` go too (dashes from most views).
+    sketch with the contour layer keeps only strokes whose visible samples lie on the
+    guidance's lines (within 3 px at 256 px, silhouettes included) at least that share of
+    the time over 16 views; the others draw nothing a line drawing has (0 keeps all);
+    strokes shorter than half ``init_length`` go too (dashes from most views).
 
     Icons (``core.icons``): ``opaque_fills`` fixes every fill's alpha at 1 and draws all
     loops opaque in training: the far-to-near order alone hides what lies behind, so the
@@ -211,9 +212,9 @@ class GenerateConfig:
         for name in ("lr_points", "lr_colors", "lr_field", "init_scale", "init_length"):
             _number(name, getattr(self, name), 0.0, math.inf, low_open=True)
         for name, lo, hi in (("lr_decay", 1e-6, 1.0), ("tau_alpha", 0.0, 1.0), ("vote_fraction", 0.0, 1.0),
-                             ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf), ("surface_weight", 0.0, math.inf), ("shape_weight", 0.0, math.inf),
-                             ("bend_weight", 0.0, math.inf),
-                             ("surface_lift", 0.0, BAND),
+                             ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf),
+                             ("surface_weight", 0.0, math.inf), ("shape_weight", 0.0, math.inf),
+                             ("bend_weight", 0.0, math.inf), ("surface_lift", 0.0, BAND),
                              ("min_on_line", 0.0, 1.0)):
             _number(name, getattr(self, name), lo, hi)
         if self.stroke_width is not None:
@@ -517,11 +518,12 @@ def _on_line_share(art: VectorArt, guidance, field, cfg: GenerateConfig, k: int 
 
     on, seen = np.zeros(art.n_paths), np.zeros(art.n_paths)
     radius = 3.0 * cfg.resolution / 256
+    evaluator = VisibilityEvaluator(art, field, depth_fn=guidance.depth, tau_alpha=cfg.tau_alpha, a=cfg.a,
+                                    vote_fraction=cfg.vote_fraction, k=k)
     for cam in _line_views(cfg.resolution):
-        vis = curve_visibility(art, cam, field=field, depth_fn=guidance.depth, tau_alpha=cfg.tau_alpha,
-                               a=cfg.a, vote_fraction=cfg.vote_fraction, k=k)
+        vis = evaluator(cam)
         near = distance_transform_edt(~guidance.lines(cam)) <= radius
-        xy = cam.project(art.sample(k).detach().double().numpy().reshape(-1, 3))[0].reshape(art.n_paths, k, 2)
+        xy = cam.project(evaluator.samples)[0].reshape(art.n_paths, k, 2)
         col, row = (np.floor(xy[..., i]).astype(int) for i in (0, 1))
         inside = (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
         shown = vis.sample_visible & inside

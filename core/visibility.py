@@ -79,6 +79,8 @@ PLAIN_TOLERANCE = 0.04  # the fixed tolerance of rule="plain" (2% of the object'
 # leaves 5% of the visible pieces under 4 px, 0.02 none, at 0.983 of samples agreeing with
 # exact ray casting (0.993 unmerged), 0.03 costs 0.974.
 MIN_PIECE = 0.02
+# ...but never more than this share of the curve's own screen length: on a short curve a
+# run of a few pixels is real occlusion (spot: 0.958 -> 0.970 of samples agreeing).
 RELATIVE_PIECE = 0.25
 
 
