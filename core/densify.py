@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import torch
 
+from .gaussian_model import quat_to_matrix
+
 __all__ = ["GradientStats", "densify_and_prune", "prune", "reset_opacity",
            "replace_in_optimizer"]
 
@@ -136,7 +138,6 @@ def densify_and_prune(g, optimizer, stats: GradientStats, grad_threshold: float 
     """
     if stats.grad_sum.shape[0] != g.n:
         raise ValueError(f"stats are for {stats.grad_sum.shape[0]} Gaussians, g has {g.n}")
-    from .gaussians import quat_to_matrix
     with torch.no_grad():
         grad = stats.mean_grad().to(g.means.device)
         max_scale = g.scales().amax(1)

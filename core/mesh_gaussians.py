@@ -19,6 +19,8 @@ import numpy as np
 import torch
 import trimesh
 
+from .gaussian_model import SH_C0, Gaussians, matrix_to_quat
+
 __all__ = ["from_mesh", "fit_to_mesh", "mesh_views", "surface_colors", "COVER", "DEFAULT_GREY"]
 
 COVER = 0.7
@@ -112,7 +114,6 @@ def from_mesh(mesh: trimesh.Trimesh, n: int | None = None, generator: torch.Gene
     ``n`` defaults to 20000; ``generator`` seeds the surface sampling (same seed, same
     Gaussians); ``colors`` as in ``surface_colors``. Units are the mesh's.
     """
-    from .gaussians import SH_C0, Gaussians, matrix_to_quat
     _check_mesh(mesh)
     n = 20000 if n is None else int(n)
     if n <= 0:

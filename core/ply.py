@@ -16,6 +16,8 @@ import numpy as np
 import torch
 from plyfile import PlyData, PlyElement
 
+from .gaussian_model import Gaussians
+
 __all__ = ["save_ply", "load_ply", "PlyFormatError"]
 
 _BASE = ["x", "y", "z"]
@@ -70,7 +72,6 @@ def _check_elements(path: str) -> None:
 
 def load_ply(path, dtype=torch.float32):
     """Read a 3DGS .ply into ``Gaussians`` (higher SH degrees kept in ``sh_rest``)."""
-    from .gaussians import Gaussians
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise PlyFormatError(f"{path}: no such file")

@@ -41,6 +41,8 @@ import math
 import torch
 import torch.nn.functional as F
 
+from .gaussian_model import SH_C0, quat_to_matrix
+
 __all__ = ["render", "sh_colors", "project"]
 
 NEAR_PLANE = 0.01
@@ -70,7 +72,6 @@ def sh_colors(g, eye) -> torch.Tensor:
     clamped at 0 (the 3DGS convention; the basis signs and order of its ``eval_sh``)."""
     if g.sh_rest is None:
         return g.colors()
-    from .gaussians import SH_C0
     d = g.means - torch.as_tensor(eye, dtype=g.means.dtype, device=g.means.device)
     x, y, z = (d / d.norm(dim=1, keepdim=True).clamp_min(1e-12)).detach().unbind(1)
     basis = [-_SH_C1 * y, _SH_C1 * z, -_SH_C1 * x]
@@ -120,7 +121,6 @@ def project(g, camera):
     zero = torch.zeros_like(z)
     jac = torch.stack([torch.stack([fx / zs, zero, -fx * tx / zs], 1),
                        torch.stack([zero, fy / zs, -fy * ty / zs], 1)], 1)  # (N, 2, 3)
-    from .gaussians import quat_to_matrix
     rs = quat_to_matrix(g.quats) * torch.exp(g.log_scales)[:, None, :]
     cam_rs = view[:3, :3] @ rs  # camera covariance = cam_rs cam_rs^T
     a = jac @ cam_rs  # (N, 2, 3): cov2d = a a^T

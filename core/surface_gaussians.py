@@ -16,6 +16,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from .gaussian_model import Gaussians, matrix_to_quat
+
 __all__ = ["ROUND_RATIO", "NEIGHBOURS", "THINNESS", "is_round", "surface_normals",
            "flattened_axes", "flatten_round"]
 
@@ -57,7 +59,6 @@ def flatten_round(g, round_ratio: float = ROUND_RATIO, neighbours: int = NEIGHBO
                   thinness: float = THINNESS):
     """``Gaussians`` with the round ones flattened (see the module doc); ``g`` itself when
     none is round, else a detached copy. Means, opacities and colours are unchanged."""
-    from .gaussians import Gaussians, matrix_to_quat
 
     scales = g.scales().detach().double().cpu().numpy()
     which = is_round(scales, round_ratio)
