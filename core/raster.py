@@ -27,16 +27,20 @@ Conventions
   rendered alone can differ from its batch render by a sliver of edge coverage.
 - Rendering runs in the dtype of ``art.points`` (float32, or float64 e.g. for gradcheck).
 
-Algorithm: for each view, polyline edges are binned into ``TILE`` x ``TILE`` pixel tiles by
-their bounding boxes; only (edge, tile) pairs are evaluated, without autograd, to find for
-every (path, pixel) the nearest edge. Even-odd parity comes from per-row crossing counts
-(a sort, ``searchsorted`` per tile row and a small in-tile histogram). Only pixels a path covers become "fragments"; their
-coverage is recomputed with autograd from the nearest edge alone, and the fragments are
-composited by a segmented suffix sum of ``log(1 - alpha)`` (a log-space cumulative product
-of transmittance), so memory grows with the covered pixels, not with paths x pixels. Fill
-fragments under the interior of an opaque fill (alpha 1: the transmittance above them is
-below 1e-6) are culled before the differentiable part, so opaque icons cost about one
-fragment per pixel there, however many loops lie behind.
+Algorithm, per view, without autograd first: the nearest-edge search visits only the pixels
+near each polyline edge (a short window per pixel column along the edge's major axis) and
+keeps, for every (path, pixel) within reach, the nearest edge. Strokes: those pixels are the
+fragments. Fills: each path's box is cut into ``TILE`` x ``TILE`` (path, tile) entries, and
+even-odd parity comes from per-row crossing counts (a sort, ``searchsorted`` per tile row and
+a small in-tile histogram). An entry no edge comes near is a block, wholly inside or outside
+(one parity test); an inside block of an opaque fill hides every entry below it in its tile
+(the transmittance under it is below 1e-6), so those are dropped before the search and the
+per-pixel parity, and what lies under an opaque interior pixel is culled likewise, so opaque
+icons cost about one fragment per pixel there, however many loops lie behind. Then only the
+fragments in the anti-aliasing band get a differentiable coverage, from their nearest edge
+alone, and the fragments are composited by a segmented suffix sum of ``log(1 - alpha)`` (a
+log-space cumulative product of transmittance), so memory grows with the covered pixels, not
+with paths x pixels.
 """
 from __future__ import annotations
 
@@ -257,41 +261,74 @@ def _tile_pixels(device):
     return _PIX[device]
 
 
-def _nearest_edges(a, b, e_path, entry_key, pair_edge, pair_tile, n_tiles, n_tx, n_pix):
-    """For every (entry, pixel): squared distance to the nearest paired edge of the entry's
-    path, and that edge's index (-1 where none). No gradient.
+def _nearest_edges(a, b, e_path, reach: float, W: int, H: int):
+    """Every (path, pixel) whose centre lies within ``reach`` of one of the path's edges
+    ``a, b (E, 2)``: sorted keys ``path * H * W + pixel``, the squared distance (float32) and
+    the nearest edge. No gradient.
 
-    Packs (float32 bits of d^2, edge index) into one int64, so a single ``scatter_reduce``
-    amin finds the minimum and its (lowest) argmin at once.
+    Only pixels near an edge are visited: along the edge's major axis, every pixel column
+    within reach of it holds its pixel centres within reach in a window of
+    ``+-reach * sqrt(2)`` around the edge's point at the column centre (clamped to the edge),
+    so ``floor(2 sqrt(2) reach) + 1`` pixels per column. The window is laid out in float64,
+    exact for float32 end points. (float32 bits of d^2, edge index) pack into one int64, so a
+    single ``scatter_reduce`` amin finds the minimum and its (lowest) argmin at once.
     """
-    device = a.device
-    ox, oy = _tile_pixels(device)
-    best = torch.full((entry_key.numel() * n_pix,), 0x7F800000 << 32, dtype=torch.int64, device=device)
-    pair_entry = torch.searchsorted(entry_key, e_path[pair_edge] * n_tiles + pair_tile)
-    step = max(1, _CHUNK // n_pix)
-    for lo in range(0, pair_edge.numel(), step):
-        e = pair_edge[lo:lo + step]
-        tile = pair_tile[lo:lo + step, None]
-        px = ((tile % n_tx) * TILE + ox).to(a.dtype) + 0.5
-        py = (torch.div(tile, n_tx, rounding_mode="floor") * TILE + oy).to(a.dtype) + 0.5
-        d2 = _distance2_inplace(px, py, a[e], b[e])
-        bits = d2.float().view(torch.int32).to(torch.int64)
-        packed = (bits << 32) | e[:, None]
-        index = pair_entry[lo:lo + step, None] * n_pix + torch.arange(n_pix, device=device)
-        best.scatter_reduce_(0, index.flatten(), packed.flatten(), reduce="amin")
-    d2 = (best >> 32).to(torch.int32).view(torch.float32)
-    edge = (best & 0xFFFFFFFF)
-    return d2.reshape(-1, n_pix), torch.where(torch.isinf(d2), -1, edge).reshape(-1, n_pix)
+    device, n_edges = a.device, a.shape[0]
+    ends = torch.stack([a, b], 1).double()                          # (E, 2 ends, xy)
+    steep = (ends[:, 1, 1] - ends[:, 0, 1]).abs() > (ends[:, 1, 0] - ends[:, 0, 0]).abs()
+    uv = torch.where(steep[:, None, None], ends.flip(-1), ends)     # u: the major axis
+    ua, va, ub, vb = uv[:, 0, 0], uv[:, 0, 1], uv[:, 1, 0], uv[:, 1, 1]
+    n_u = torch.where(steep, H, W)
+    n_v = torch.where(steep, W, H)
+    r = reach + 1e-3
+    u_lo, u_hi = torch.minimum(ua, ub), torch.maximum(ua, ub)
+    big = float(max(W, H) + 1)
+    first = torch.maximum(torch.ceil(u_lo - r - 0.5).clamp(-1, big).long(), torch.zeros_like(n_u))
+    last = torch.minimum(torch.floor(u_hi + r - 0.5).clamp(-1, big).long(), n_u - 1)
+    off = (torch.minimum(va, vb) - r > n_v) | (torch.maximum(va, vb) + r < 0)
+    count = torch.where(off, 0, (last - first + 1).clamp_min(0))
+    edge = torch.repeat_interleave(torch.arange(n_edges, device=device), count)
+    col = first[edge] + torch.arange(edge.numel(), device=device) - (torch.cumsum(count, 0) - count)[edge]
+    slope = torch.where(ub != ua, (vb - va) / (ub - ua), torch.zeros_like(ua))
+    uc = torch.minimum(torch.maximum(col.double() + 0.5, u_lo[edge]), u_hi[edge])
+    v = va[edge] + (uc - ua[edge]) * slope[edge]
+    w = r * math.sqrt(2.0)
+    n_rows = int(2.0 * w) + 1
+    row0 = torch.ceil(v - w - 0.5).clamp(-n_rows - 1, big).long()
+    keys, packs = [], []
+    step = max(1, _CHUNK // n_rows)
+    rows = torch.arange(n_rows, device=device)
+    for lo in range(0, edge.numel(), step):
+        e, c, s = edge[lo:lo + step], col[lo:lo + step, None], steep[edge[lo:lo + step], None]
+        row = row0[lo:lo + step, None] + rows
+        ok = (row >= 0) & (row < n_v[e][:, None])
+        x, y = torch.where(s, row, c), torch.where(s, c, row)
+        d2 = _distance2_inplace(x.to(a.dtype) + 0.5, y.to(a.dtype) + 0.5, a[e], b[e]).float()
+        ok &= d2 < reach * reach
+        e = e[:, None].expand_as(ok)[ok]
+        keys.append(e_path[e] * (H * W) + y[ok] * W + x[ok])
+        packs.append((d2[ok].view(torch.int32).to(torch.int64) << 32) | e)
+    key = torch.cat(keys) if keys else torch.zeros(0, dtype=torch.long, device=device)
+    packed = torch.cat(packs) if packs else key
+    key, inverse = torch.unique(key, return_inverse=True)
+    best = torch.full(key.shape, 0x7F800000 << 32, dtype=torch.int64, device=device)
+    best.scatter_reduce_(0, inverse, packed, reduce="amin")
+    return key, (best >> 32).to(torch.int32).view(torch.float32), best & 0xFFFFFFFF
 
 
-def _parity(a, b, e_path, entry_key, n_tiles: int, n_tx: int, W: int, H: int):
-    """Even-odd inside test of every pixel of every (path, tile) entry: ``(n_entries, T*T)``.
+def _lookup(keys, query):
+    """Slot of each query in the sorted unique ``keys``, and whether it is there."""
+    slot = torch.searchsorted(keys, query).clamp_max(max(keys.numel() - 1, 0))
+    found = keys[slot] == query if keys.numel() else torch.zeros_like(query, dtype=torch.bool)
+    return slot, found
 
-    A pixel is inside when an odd number of its path's edges cross the ray from its centre
-    towards +x. Edges are split into (edge, row) crossings; a crossing at column boundary j
-    lies right of the pixel columns ``< j``. Per entry row, the crossings right of the whole
-    tile are counted by two ``searchsorted`` in the sorted crossing keys; those inside the
-    tile go into a small per-entry histogram whose suffix sums finish the count.
+
+def _crossings(a, b, e_path, W: int, H: int):
+    """Where the rays from the pixel centres towards +x cross the edges, row by row.
+
+    Returns the sorted keys ``(path * H + row) * (W + 1) + j`` of all crossings (one at
+    column boundary j lies right of the pixel columns ``< j``) and ``(path, row, j)`` of
+    those strictly inside a tile.
     """
     device = a.device
     ya, yb = a[:, 1], b[:, 1]
@@ -305,24 +342,111 @@ def _parity(a, b, e_path, entry_key, n_tiles: int, n_tx: int, W: int, H: int):
     j = torch.ceil(x_cross - 0.5).clamp(0, W).long()
     path = e_path[edge]
     keys, _ = torch.sort((path * H + row) * (W + 1) + j)
-    # crossings right of each entry's tile, per tile row
-    n_entries = entry_key.numel()
-    tile = entry_key % n_tiles
-    y = (torch.div(tile, n_tx, rounding_mode="floor") * TILE)[:, None] + torch.arange(TILE, device=device)
-    x_end = (tile % n_tx * TILE + TILE)[:, None]
-    base = (torch.div(entry_key, n_tiles, rounding_mode="floor")[:, None] * H + y) * (W + 1)
-    right = torch.searchsorted(keys, base + W, right=True) - torch.searchsorted(keys, base + x_end - 1, right=True)
-    # crossings inside a tile toggle its pixels left of them
     inner = (j % TILE != 0) & (j > 0)
-    path, row, j = path[inner], row[inner], j[inner]
+    return keys, (path[inner], row[inner], j[inner])
+
+
+def _right_of(keys, entry_key, col: int, rows: int, n_tiles: int, n_tx: int, W: int, H: int):
+    """Crossings right of pixel column ``col`` of each (path, tile) entry's tile in its first
+    ``rows`` rows, ``(n_entries, rows)``: two ``searchsorted`` in the sorted crossing keys
+    per row. Columns past the image's edge count none (its crossings at j = W lie at them)."""
+    tile = entry_key % n_tiles
+    y = (torch.div(tile, n_tx, rounding_mode="floor") * TILE)[:, None] + torch.arange(rows, device=keys.device)
+    x = (tile % n_tx * TILE + col)[:, None].clamp_max(W)
+    base = (torch.div(entry_key, n_tiles, rounding_mode="floor")[:, None] * H + y) * (W + 1)
+    return torch.searchsorted(keys, base + W, right=True) - torch.searchsorted(keys, base + x, right=True)
+
+
+def _parity(crossings, entry_key, n_tiles: int, n_tx: int, W: int, H: int):
+    """Even-odd inside test of every pixel of every (path, tile) entry: ``(n_entries, T*T)``.
+
+    A pixel is inside when an odd number of its path's edges cross the ray from its centre
+    towards +x (``_crossings``): those right of the whole tile per entry row
+    (``_right_of``), plus those inside the tile, in a small per-entry histogram whose
+    suffix sums toggle the pixels left of them.
+    """
+    keys, (path, row, j) = crossings
+    n_entries = entry_key.numel()
+    right = _right_of(keys, entry_key, TILE - 1, TILE, n_tiles, n_tx, W, H)
     key = path * n_tiles + torch.div(row, TILE, rounding_mode="floor") * n_tx + torch.div(j - 1, TILE, rounding_mode="floor")
-    slot = torch.searchsorted(entry_key, key).clamp_max(max(n_entries - 1, 0))
-    found = entry_key[slot] == key if n_entries else torch.zeros_like(key, dtype=torch.bool)
+    slot, found = _lookup(entry_key, key)
     flat = (slot * TILE + row % TILE) * TILE + (j - 1) % TILE
-    hist = torch.zeros(n_entries * TILE * TILE, dtype=torch.int32, device=device)
+    hist = torch.zeros(n_entries * TILE * TILE, dtype=torch.int32, device=keys.device)
     hist.index_add_(0, flat[found], torch.ones_like(flat[found], dtype=torch.int32))
     inside_tile = hist.reshape(n_entries, TILE, TILE).flip(-1).cumsum(-1).flip(-1)
     return ((right[:, :, None] + inside_tile) & 1).bool().reshape(n_entries, TILE * TILE)
+
+
+def _entry_pixels(entry_key, n_tiles: int, n_tx: int, W: int, H: int):
+    """Pixel index of every pixel of every (path, tile) entry, ``(n, T*T)``, and whether it
+    lies in the image."""
+    ox, oy = _tile_pixels(entry_key.device)
+    tile = entry_key % n_tiles
+    px = (tile % n_tx * TILE)[:, None] + ox
+    py = (torch.div(tile, n_tx, rounding_mode="floor") * TILE)[:, None] + oy
+    return py * W + px, (px < W) & (py < H)
+
+
+def _fill_fragments(a, b, e_path, opaque, H: int, W: int):
+    """Fragments of even-odd fills, sorted by pixel and bottom to top within one: ``pix``,
+    ``path``, the nearest edge of those in the anti-aliasing band (-1 for the others: they
+    lie inside, fully covered) and whether each lies inside. No gradient.
+
+    Each path's box is cut into ``TILE`` x ``TILE`` (path, tile) entries. An entry no edge's
+    reach box touches is a block: wholly inside or wholly outside its path (no edge passes
+    between its pixel centres), so one parity test decides it. An inside block of an opaque
+    path hides every entry below it in its tile (they show through 1e-6 of it), so those are
+    dropped before the nearest-edge search and the per-pixel parity, and a block gives 64
+    fragments of coverage 1 without either.
+    """
+    device = a.device
+    n_tx, n_ty = -(-W // TILE), -(-H // TILE)
+    n_tiles, n_pix = n_tx * n_ty, TILE * TILE
+    n_paths = opaque.numel()
+    lo, hi = torch.minimum(a, b) - (0.5 + 1e-3), torch.maximum(a, b) + (0.5 + 1e-3)
+    tx0, ty0, tx1, count = _tile_ranges(lo, hi, n_tx, n_ty, W, H)
+    pair_edge, pair_tile = _expand_tiles(tx0, ty0, tx1, count, n_tx)
+    pair_key = e_path.index_select(0, pair_edge) * n_tiles + pair_tile
+    edge_key = torch.unique(pair_key)
+    init = torch.full((n_paths, 2), math.inf, dtype=a.dtype, device=device)
+    plo = init.scatter_reduce(0, e_path[:, None].expand(-1, 2), lo, "amin")
+    phi = (-init).scatter_reduce(0, e_path[:, None].expand(-1, 2), hi, "amax")
+    has = torch.isfinite(plo[:, 0])
+    plo, phi = torch.where(has[:, None], plo, -1.0), torch.where(has[:, None], phi, -1.0)
+    owner, tile = _expand_tiles(*_tile_ranges(plo, phi, n_tx, n_ty, W, H), n_tx)
+    box_key = owner * n_tiles + tile                              # sorted and unique
+    block_key = box_key[~torch.isin(box_key, edge_key)]
+    crossings = _crossings(a, b, e_path, W, H)
+    block_key = block_key[(_right_of(crossings[0], block_key, 0, 1, n_tiles, n_tx, W, H)[:, 0] & 1).bool()]
+    level, tile = torch.div(block_key, n_tiles, rounding_mode="floor"), block_key % n_tiles
+    solid = opaque.index_select(0, level)
+    top = torch.full((n_tiles,), -1, dtype=level.dtype, device=device).scatter_reduce(
+        0, tile[solid], level[solid], "amax")
+    block_key = block_key[level >= top.index_select(0, tile)]
+    edge_key = edge_key[torch.div(edge_key, n_tiles, rounding_mode="floor") >= top.index_select(0, edge_key % n_tiles)]
+    # the band: only edges with an entry left are searched
+    live = torch.unique(pair_edge[torch.isin(pair_key, edge_key)])
+    key, _, nearest = _nearest_edges(a.index_select(0, live), b.index_select(0, live), e_path.index_select(0, live),
+                                     0.5, W, H)
+    band_pix = key % (H * W)
+    bx, by = band_pix % W, torch.div(band_pix, W, rounding_mode="floor")
+    slot, found = _lookup(edge_key, torch.div(key, H * W, rounding_mode="floor") * n_tiles
+                          + torch.div(by, TILE, rounding_mode="floor") * n_tx + torch.div(bx, TILE, rounding_mode="floor"))
+    band_edge = torch.full((edge_key.numel() * n_pix,), -1, dtype=torch.long, device=device)
+    band_edge[(slot * n_pix + by % TILE * TILE + bx % TILE)[found]] = live.index_select(0, nearest[found])
+    inside = _parity(crossings, edge_key, n_tiles, n_tx, W, H).flatten()
+    pix, in_image = _entry_pixels(edge_key, n_tiles, n_tx, W, H)
+    take = ((inside | (band_edge >= 0)) & in_image.flatten()).nonzero().squeeze(1)
+    block_pix, block_in = _entry_pixels(block_key, n_tiles, n_tx, W, H)
+    block_take = block_in.flatten().nonzero().squeeze(1)
+    pix = torch.cat([pix.flatten().index_select(0, take), block_pix.flatten().index_select(0, block_take)])
+    path = torch.div(torch.cat([edge_key.index_select(0, torch.div(take, n_pix, rounding_mode="floor")),
+                                block_key.index_select(0, torch.div(block_take, n_pix, rounding_mode="floor"))]),
+                     n_tiles, rounding_mode="floor")
+    edge = torch.cat([band_edge.index_select(0, take), band_edge.new_full(block_take.shape, -1)])
+    inside = torch.cat([inside.index_select(0, take), inside.new_ones(block_take.shape)])
+    order = torch.argsort(pix * n_paths + path)                   # one fragment per (pixel, path)
+    return tuple(t.index_select(0, order) for t in (pix, path, edge, inside))
 
 
 def _composite(pix, rgb, alpha, n_pixels: int, background):
@@ -361,66 +485,35 @@ def _render_view(a, b, e_path, rgb, alpha_scale, H: int, W: int, closed: bool,
     ``alpha_scale (n,)`` follow that numbering.
     """
     device = a.device
-    n_tx, n_ty = -(-W // TILE), -(-H // TILE)
-    n_tiles, n_pix = n_tx * n_ty, TILE * TILE
-    reach = (0.5 if closed else half_width + 0.5) + 1e-3         # farthest pixel centre with coverage
     with torch.no_grad():
         ad, bd = a.detach(), b.detach()
-        lo, hi = torch.minimum(ad, bd) - reach, torch.maximum(ad, bd) + reach
-        tx0, ty0, tx1, count = _tile_ranges(lo, hi, n_tx, n_ty, W, H)
-        pair_edge, pair_tile = _expand_tiles(tx0, ty0, tx1, count, n_tx)
-        if closed:  # every tile in a path's box may lie inside it
-            n_paths = int(rgb.shape[0])
-            init = torch.full((n_paths, 2), math.inf, dtype=ad.dtype, device=device)
-            plo = init.scatter_reduce(0, e_path[:, None].expand(-1, 2), lo, "amin")
-            phi = (-init).scatter_reduce(0, e_path[:, None].expand(-1, 2), hi, "amax")
-            has = torch.isfinite(plo[:, 0])
-            plo, phi = torch.where(has[:, None], plo, -1.0), torch.where(has[:, None], phi, -1.0)
-            ptx0, pty0, ptx1, pcount = _tile_ranges(plo, phi, n_tx, n_ty, W, H)
-            owner, tile = _expand_tiles(ptx0, pty0, ptx1, pcount, n_tx)
-            entry_key = owner * n_tiles + tile                    # already sorted and unique
-        else:
-            entry_key = torch.unique(e_path.index_select(0, pair_edge) * n_tiles + pair_tile)
-        d2, nearest = _nearest_edges(ad, bd, e_path, entry_key, pair_edge, pair_tile, n_tiles, n_tx, n_pix)
-        entry_tile = entry_key % n_tiles
-        ox, oy = _tile_pixels(device)
-        px = (entry_tile % n_tx * TILE)[:, None] + ox
-        py = (torch.div(entry_tile, n_tx, rounding_mode="floor") * TILE)[:, None] + oy
-        frag = (px < W) & (py < H)
         if closed:
-            inside = _parity(ad, bd, e_path, entry_key, n_tiles, n_tx, W, H)
-            frag &= inside | (d2 < 0.25)
-        else:
-            frag &= d2 < (half_width + 0.5) ** 2
-        flat = frag.flatten().nonzero().squeeze(1)
-        pix = (py * W + px).flatten().index_select(0, flat).int()
-        # entries run by path (= stacking order), so a stable sort by pixel keeps each
-        # pixel's fragments bottom to top
-        pix, order = torch.sort(pix, stable=True)
-        flat = flat.index_select(0, order)
-        path = torch.div(entry_key.index_select(0, torch.div(flat, n_pix, rounding_mode="floor")),
-                         n_tiles, rounding_mode="floor")
-        pix = pix.long()
-        # only fragments in the anti-aliasing band need a differentiable coverage; the
-        # rest (inside a fill, or the core of a stroke) are fully covered
-        d2_frag = d2.flatten().index_select(0, flat)
-        if closed:  # what lies under an opaque fill's interior shows through 1e-6 of it: cull
-            solid = (d2_frag >= 0.25) & (alpha_scale.detach().index_select(0, path) >= 1.0)
+            opaque = alpha_scale.detach() >= 1.0
+            pix, path, edge, inside = _fill_fragments(ad, bd, e_path, opaque, H, W)
+            # what lies under an opaque fill's interior shows through 1e-6 of it: cull
+            solid = (edge < 0) & opaque.index_select(0, path)
             rank = torch.arange(pix.numel(), device=device)
             top = torch.full((H * W,), -1, dtype=rank.dtype, device=device).scatter_reduce(
                 0, pix, torch.where(solid, rank, -1), "amax")
             shown = (rank >= top.index_select(0, pix)).nonzero().squeeze(1)
-            pix, flat, path, d2_frag = (t.index_select(0, shown) for t in (pix, flat, path, d2_frag))
-        if closed:
-            band = (d2_frag < 0.25).nonzero().squeeze(1)
+            pix, path, edge, inside = (t.index_select(0, shown) for t in (pix, path, edge, inside))
+            band = (edge >= 0).nonzero().squeeze(1)
         else:
-            band = (d2_frag > max(half_width - 0.5, 0.0) ** 2).nonzero().squeeze(1)
-        edge = nearest.flatten().index_select(0, flat).index_select(0, band)
+            key, d2, edge = _nearest_edges(ad, bd, e_path, half_width + 0.5, W, H)
+            # keys run by path (= stacking order), so a stable sort by pixel keeps each
+            # pixel's fragments bottom to top
+            pix, order = torch.sort(key % (H * W), stable=True)
+            path = torch.div(key, H * W, rounding_mode="floor").index_select(0, order)
+            # only fragments in the anti-aliasing band need a differentiable coverage; the
+            # core of a stroke is fully covered
+            edge = edge.index_select(0, order)
+            band = (d2.index_select(0, order) > max(half_width - 0.5, 0.0) ** 2).nonzero().squeeze(1)
+        band_edge = edge.index_select(0, band)
         band_pix = pix.index_select(0, band)
         fx = (band_pix % W).to(a.dtype) + 0.5
         fy = torch.div(band_pix, W, rounding_mode="floor").to(a.dtype) + 0.5
-        band_inside = inside.flatten().index_select(0, flat).index_select(0, band) if closed else None
-    ea, eb = a.index_select(0, edge), b.index_select(0, edge)
+        band_inside = inside.index_select(0, band) if closed else None
+    ea, eb = a.index_select(0, band_edge), b.index_select(0, band_edge)
     dist = torch.sqrt(_distance2(fx, fy, ea[:, 0], ea[:, 1], eb[:, 0], eb[:, 1]) + 1e-12)
     if closed:
         band_cover = (0.5 + torch.where(band_inside, dist, -dist)).clamp(0.0, 1.0)

@@ -192,3 +192,97 @@ def test_cuda_matches_cpu():
     cpu = render(art, cam)
     gpu = render(art.to("cuda"), cam)
     assert torch.allclose(cpu, gpu.cpu(), atol=1e-4)
+
+
+def plain_fills(art, cameras, opacity, background=1.0):
+    """Brute-force oracle of ``render_batch`` for fills on the same clipped polylines: every
+    pixel against every edge (nearest distance, +x ray crossings with centres in [ymin, ymax)),
+    over-composited path by path far to near. No tiles, blocks, search or culling."""
+    from core.raster import NEAR_CLIP, _clip_view, _subdivisions, path_depths, sample_polylines
+    points, edges, e_path = sample_polylines(art, _subdivisions(art, cameras, NEAR_CLIP))
+    order = path_depths(art, cameras).argsort(dim=1, descending=True)
+    images = []
+    for i, cam in enumerate(cameras):
+        xy, z = cam.project(points)
+        a, b, path = _clip_view(points, xy, z, edges, e_path, cam, True, NEAR_CLIP)
+        y, x = torch.meshgrid(torch.arange(cam.height, dtype=a.dtype) + 0.5,
+                              torch.arange(cam.width, dtype=a.dtype) + 0.5, indexing="ij")
+        px, py = x.reshape(-1, 1), y.reshape(-1, 1)
+        d = b - a
+        t = (((px - a[:, 0]) * d[:, 0] + (py - a[:, 1]) * d[:, 1]) / (d * d).sum(1).clamp_min(1e-12)).clamp(0, 1)
+        d2 = (px - a[:, 0] - t * d[:, 0]) ** 2 + (py - a[:, 1] - t * d[:, 1]) ** 2
+        ay, by = a[:, 1].detach(), b[:, 1].detach()
+        x_cross = a[:, 0].detach() + (py - ay) / (by - ay) * (b[:, 0] - a[:, 0]).detach()
+        crossed = (py >= torch.minimum(ay, by)) & (py < torch.maximum(ay, by)) & (x_cross > px)
+        img = torch.as_tensor(background, dtype=a.dtype).expand(cam.height * cam.width, 3)
+        for p in order[i].tolist():
+            mine = path == p
+            if not mine.any():
+                continue
+            dist = torch.sqrt(d2[:, mine].min(1).values + 1e-12)
+            inside = crossed[:, mine].sum(1) % 2 == 1
+            alpha = (0.5 + torch.where(inside, dist, -dist)).clamp(0, 1) * art.colors[p, 3] * opacity[i, p]
+            img = img * (1 - alpha[:, None]) + alpha[:, None] * art.colors[p, :3]
+        images.append(img.T.reshape(3, cam.height, cam.width))
+    return torch.stack(images)
+
+
+def _fills_agree(points, colors, cameras, opacity, seed=0):
+    """Fast render and plain oracle agree on the image and on the gradients of a random
+    weighting. The alpha of opaque paths is left out: the renderer culls what lies under
+    their interiors, so their one-sided derivative at alpha 1 sees the background there."""
+    weights = torch.rand((len(cameras), 3, cameras[0].height, cameras[0].width),
+                         generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    grads = []
+    for fn in (lambda art: render_batch(art, cameras, opacity), lambda art: plain_fills(art, cameras, opacity)):
+        p = points.clone().requires_grad_(True)
+        c = colors.clone().requires_grad_(True)
+        img = fn(VectorArt(p, "icon", c))
+        (img * weights).sum().backward()
+        grads.append((img.detach(), p.grad, c.grad))
+    (fast, gp, gc), (plain, pp, pc) = grads
+    assert (fast - plain).abs().max() < 1e-5
+
+    def close(a, b):  # opaque alpha is 1 - 1e-6 in the renderer: relative to the largest
+        return (a - b).abs().max() <= 1e-5 * b.abs().max() + 1e-8
+
+    translucent = (colors[:, 3] * opacity).amax(0) < 1.0
+    assert close(gp, pp) and close(gc[:, :3], pc[:, :3]) and close(gc[translucent, 3], pc[translucent, 3])
+
+
+def test_fills_match_the_plain_oracle_on_random_icons():
+    # odd image sizes leave partial tiles at the right and bottom; a mix of opaque and
+    # translucent paths exercises the culling under opaque interiors
+    gen = torch.Generator().manual_seed(5)
+    art = random_init(24, "icon", gen, scale=4.0)
+    cams = [orbit_camera(3.0, az, 70, 0.55, 45, 37) for az in (10, 130, 250)]
+    opacity = torch.where(torch.rand(24, generator=gen) < 0.5, 1.0, 0.7).double().expand(3, 24)
+    _fills_agree(art.points.double(), art.colors.double(), cams, opacity)
+
+
+def two_turns(outer, inner, y=0.0):
+    """A closed path of 4 half-turn cubics around the origin in the x-z plane: once at
+    ``outer``, once at ``inner``; the inner disc is wound twice, so even-odd leaves a hole."""
+    pts = []
+    for i, (r0, r1) in enumerate([(outer, outer), (outer, inner), (inner, inner), (inner, outer)]):
+        t0 = np.pi * (i % 2)
+        p0, p3 = r0 * np.array([np.cos(t0), np.sin(t0)]), r1 * np.array([np.cos(t0 + np.pi), np.sin(t0 + np.pi)])
+        pts += [p0, p0 + 4 / 3 * r0 * np.array([-np.sin(t0), np.cos(t0)]),
+                p3 + 4 / 3 * r1 * np.array([-np.sin(t0), np.cos(t0)])]
+    pts = np.asarray(pts)
+    return np.stack([pts[:, 0], np.full(12, y), pts[:, 1]], -1)
+
+
+def test_fills_match_the_plain_oracle_on_blocks_holes_and_clipping():
+    # big opaque squares (whole tiles inside, stacked), a ring whose centre is an even-odd
+    # hole, and a loop around the camera closed along the near plane
+    cam = Camera.look_at((0.0, -1.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.8, 50, 42)
+    flat = square_loop(2.0)
+    around = np.stack([flat[:, 0], flat[:, 2] - 1.0, np.full(12, 0.1)], -1)
+    shapes = np.stack([square_loop(0.3, y=0.6, cx=-0.3), square_loop(0.18, y=0.3, cx=-0.12, cz=-0.08),
+                       two_turns(0.45, 0.2, y=0.9) + [0.4, 0.0, 0.0], around])
+    colors = torch.tensor([[0.9, 0.1, 0.1, 1.0], [0.1, 0.8, 0.2, 1.0], [0.2, 0.3, 0.9, 1.0], [0.5, 0.5, 0.1, 0.6]],
+                          dtype=torch.float64)
+    pts = torch.tensor(shapes) + 0.003 * torch.randn(shapes.shape, generator=torch.Generator().manual_seed(1),
+                                                      dtype=torch.float64)
+    _fills_agree(pts, colors, [cam], torch.ones((1, 4), dtype=torch.float64))
