@@ -388,16 +388,18 @@ def _entry_pixels(entry_key, n_tiles: int, n_tx: int, W: int, H: int):
 
 
 def _fill_fragments(a, b, e_path, opaque, H: int, W: int):
-    """Fragments of even-odd fills, sorted by pixel and bottom to top within one: ``pix``,
-    ``path``, the nearest edge of those in the anti-aliasing band (-1 for the others: they
-    lie inside, fully covered) and whether each lies inside. No gradient.
+    """Fragments of even-odd fills (paths numbered bottom to top; ``opaque (n,)``: alpha 1),
+    sorted by pixel and bottom to top within one: ``pix``, ``path``, the nearest edge of
+    those in the anti-aliasing band (-1 for the others: they lie inside, fully covered) and
+    whether each lies inside. No gradient.
 
     Each path's box is cut into ``TILE`` x ``TILE`` (path, tile) entries. An entry no edge's
     reach box touches is a block: wholly inside or wholly outside its path (no edge passes
-    between its pixel centres), so one parity test decides it. An inside block of an opaque
-    path hides every entry below it in its tile (they show through 1e-6 of it), so those are
-    dropped before the nearest-edge search and the per-pixel parity, and a block gives 64
-    fragments of coverage 1 without either.
+    between its pixel centres), so one parity test decides it. What lies under the interior
+    of an opaque fill shows through 1e-6 of it, so it is culled: entries below an inside
+    block of an opaque path in its tile before the nearest-edge search and the per-pixel
+    parity, fragments below an opaque inside pixel before the sort. A block gives 64
+    fragments of coverage 1 without a search or per-pixel parity.
     """
     device = a.device
     n_tx, n_ty = -(-W // TILE), -(-H // TILE)
@@ -445,6 +447,11 @@ def _fill_fragments(a, b, e_path, opaque, H: int, W: int):
                      n_tiles, rounding_mode="floor")
     edge = torch.cat([band_edge.index_select(0, take), band_edge.new_full(block_take.shape, -1)])
     inside = torch.cat([inside.index_select(0, take), inside.new_ones(block_take.shape)])
+    # likewise per pixel: what lies under an opaque fill's interior there
+    solid = (edge < 0) & opaque.index_select(0, path)
+    top = torch.full((H * W,), -1, dtype=path.dtype, device=device).scatter_reduce(0, pix[solid], path[solid], "amax")
+    shown = (path >= top.index_select(0, pix)).nonzero().squeeze(1)
+    pix, path, edge, inside = (t.index_select(0, shown) for t in (pix, path, edge, inside))
     order = torch.argsort(pix * n_paths + path)                   # one fragment per (pixel, path)
     return tuple(t.index_select(0, order) for t in (pix, path, edge, inside))
 
@@ -489,14 +496,7 @@ def _render_view(a, b, e_path, rgb, alpha_scale, H: int, W: int, closed: bool,
         ad, bd = a.detach(), b.detach()
         if closed:
             opaque = alpha_scale.detach() >= 1.0
-            pix, path, edge, inside = _fill_fragments(ad, bd, e_path, opaque, H, W)
-            # what lies under an opaque fill's interior shows through 1e-6 of it: cull
-            solid = (edge < 0) & opaque.index_select(0, path)
-            rank = torch.arange(pix.numel(), device=device)
-            top = torch.full((H * W,), -1, dtype=rank.dtype, device=device).scatter_reduce(
-                0, pix, torch.where(solid, rank, -1), "amax")
-            shown = (rank >= top.index_select(0, pix)).nonzero().squeeze(1)
-            pix, path, edge, inside = (t.index_select(0, shown) for t in (pix, path, edge, inside))
+            pix, path, edge, inside = _fill_fragments(ad, bd, e_path, alpha_scale.detach() >= 1.0, H, W)
             band = (edge >= 0).nonzero().squeeze(1)
         else:
             key, d2, edge = _nearest_edges(ad, bd, e_path, half_width + 0.5, W, H)
