@@ -377,19 +377,20 @@ def _parity(crossings, entry_key, n_tiles: int, n_tx: int, W: int, H: int):
     return ((right[:, :, None] + inside_tile) & 1).bool().reshape(n_entries, TILE * TILE)
 
 
-def _entry_pixels(entry_key, n_tiles: int, n_tx: int, W: int, H: int):
-    """Pixel index of every pixel of every (path, tile) entry, ``(n, T*T)``, and whether it
-    lies in the image."""
+def _entry_pixels(entry_key, n_paths: int, n_tiles: int, n_tx: int, W: int, H: int):
+    """Pixel index (``view * H * W + pixel``) of every pixel of every (path, tile) entry,
+    ``(n, T*T)``, and whether it lies in the image; ``n_paths`` paths per view."""
     ox, oy = _tile_pixels(entry_key.device)
     tile = entry_key % n_tiles
+    view = torch.div(entry_key, n_tiles * n_paths, rounding_mode="floor")[:, None]
     px = (tile % n_tx * TILE)[:, None] + ox
     py = (torch.div(tile, n_tx, rounding_mode="floor") * TILE)[:, None] + oy
-    return py * W + px, (px < W) & (py < H)
+    return (view * H + py) * W + px, (px < W) & (py < H)
 
 
-def _fill_fragments(a, b, e_path, opaque, H: int, W: int):
-    """Fragments of even-odd fills (paths numbered bottom to top; ``opaque (n,)``: alpha 1),
-    sorted by pixel and bottom to top within one: ``pix``, ``path``, the nearest edge of
+def _fill_fragments(a, b, e_path, opaque, n_views: int, H: int, W: int):
+    """Fragments of even-odd fills (paths numbered as in ``_render_views``; ``opaque``: alpha
+    1), sorted by pixel and bottom to top within one: ``pix``, ``path``, the nearest edge of
     those in the anti-aliasing band (-1 for the others: they lie inside, fully covered) and
     whether each lies inside. No gradient.
 
@@ -404,13 +405,14 @@ def _fill_fragments(a, b, e_path, opaque, H: int, W: int):
     device = a.device
     n_tx, n_ty = -(-W // TILE), -(-H // TILE)
     n_tiles, n_pix = n_tx * n_ty, TILE * TILE
-    n_paths = opaque.numel()
+    n_all = opaque.numel()
+    n_paths = n_all // n_views
     lo, hi = torch.minimum(a, b) - (0.5 + 1e-3), torch.maximum(a, b) + (0.5 + 1e-3)
     tx0, ty0, tx1, count = _tile_ranges(lo, hi, n_tx, n_ty, W, H)
     pair_edge, pair_tile = _expand_tiles(tx0, ty0, tx1, count, n_tx)
     pair_key = e_path.index_select(0, pair_edge) * n_tiles + pair_tile
     edge_key = torch.unique(pair_key)
-    init = torch.full((n_paths, 2), math.inf, dtype=a.dtype, device=device)
+    init = torch.full((n_all, 2), math.inf, dtype=a.dtype, device=device)
     plo = init.scatter_reduce(0, e_path[:, None].expand(-1, 2), lo, "amin")
     phi = (-init).scatter_reduce(0, e_path[:, None].expand(-1, 2), hi, "amax")
     has = torch.isfinite(plo[:, 0])
@@ -420,12 +422,16 @@ def _fill_fragments(a, b, e_path, opaque, H: int, W: int):
     block_key = box_key[~torch.isin(box_key, edge_key)]
     crossings = _crossings(a, b, e_path, W, H)
     block_key = block_key[(_right_of(crossings[0], block_key, 0, 1, n_tiles, n_tx, W, H)[:, 0] & 1).bool()]
-    level, tile = torch.div(block_key, n_tiles, rounding_mode="floor"), block_key % n_tiles
+    # per (view, tile) cell: the topmost inside block of an opaque path
+    level = torch.div(block_key, n_tiles, rounding_mode="floor")
+    cell = torch.div(level, n_paths, rounding_mode="floor") * n_tiles + block_key % n_tiles
     solid = opaque.index_select(0, level)
-    top = torch.full((n_tiles,), -1, dtype=level.dtype, device=device).scatter_reduce(
-        0, tile[solid], level[solid], "amax")
-    block_key = block_key[level >= top.index_select(0, tile)]
-    edge_key = edge_key[torch.div(edge_key, n_tiles, rounding_mode="floor") >= top.index_select(0, edge_key % n_tiles)]
+    top = torch.full((n_views * n_tiles,), -1, dtype=level.dtype, device=device).scatter_reduce(
+        0, cell[solid], level[solid], "amax")
+    block_key = block_key[level >= top.index_select(0, cell)]
+    level = torch.div(edge_key, n_tiles, rounding_mode="floor")
+    edge_key = edge_key[level >= top.index_select(0, torch.div(level, n_paths, rounding_mode="floor") * n_tiles
+                                                  + edge_key % n_tiles)]
     # the band: only edges with an entry left are searched
     live = torch.unique(pair_edge[torch.isin(pair_key, edge_key)])
     key, _, nearest = _nearest_edges(a.index_select(0, live), b.index_select(0, live), e_path.index_select(0, live),
@@ -437,9 +443,9 @@ def _fill_fragments(a, b, e_path, opaque, H: int, W: int):
     band_edge = torch.full((edge_key.numel() * n_pix,), -1, dtype=torch.long, device=device)
     band_edge[(slot * n_pix + by % TILE * TILE + bx % TILE)[found]] = live.index_select(0, nearest[found])
     inside = _parity(crossings, edge_key, n_tiles, n_tx, W, H).flatten()
-    pix, in_image = _entry_pixels(edge_key, n_tiles, n_tx, W, H)
+    pix, in_image = _entry_pixels(edge_key, n_paths, n_tiles, n_tx, W, H)
     take = ((inside | (band_edge >= 0)) & in_image.flatten()).nonzero().squeeze(1)
-    block_pix, block_in = _entry_pixels(block_key, n_tiles, n_tx, W, H)
+    block_pix, block_in = _entry_pixels(block_key, n_paths, n_tiles, n_tx, W, H)
     block_take = block_in.flatten().nonzero().squeeze(1)
     pix = torch.cat([pix.flatten().index_select(0, take), block_pix.flatten().index_select(0, block_take)])
     path = torch.div(torch.cat([edge_key.index_select(0, torch.div(take, n_pix, rounding_mode="floor")),
@@ -449,10 +455,11 @@ def _fill_fragments(a, b, e_path, opaque, H: int, W: int):
     inside = torch.cat([inside.index_select(0, take), inside.new_ones(block_take.shape)])
     # likewise per pixel: what lies under an opaque fill's interior there
     solid = (edge < 0) & opaque.index_select(0, path)
-    top = torch.full((H * W,), -1, dtype=path.dtype, device=device).scatter_reduce(0, pix[solid], path[solid], "amax")
+    top = torch.full((n_views * H * W,), -1, dtype=path.dtype, device=device).scatter_reduce(
+        0, pix[solid], path[solid], "amax")
     shown = (path >= top.index_select(0, pix)).nonzero().squeeze(1)
     pix, path, edge, inside = (t.index_select(0, shown) for t in (pix, path, edge, inside))
-    order = torch.argsort(pix * n_paths + path)                   # one fragment per (pixel, path)
+    order = torch.argsort(pix * n_all + path)                     # one fragment per (pixel, path)
     return tuple(t.index_select(0, order) for t in (pix, path, edge, inside))
 
 
@@ -484,32 +491,34 @@ def _composite(pix, rgb, alpha, n_pixels: int, background):
     return color + trans[:, None] * background
 
 
-def _render_view(a, b, e_path, rgb, alpha_scale, H: int, W: int, closed: bool,
-                 half_width: float, background):
-    """One view: edges ``a, b (E, 2)`` in pixels owned by ``e_path``; ``(3, H, W)``.
+def _render_views(a, b, e_path, rgb, alpha_scale, n_views: int, H: int, W: int, closed: bool,
+                  half_width: float, background):
+    """All views at once: edges ``a, b (E, 2)`` in pixels owned by ``e_path``; ``(B, 3, H, W)``.
 
-    Paths are numbered in stacking order here (path 0 at the bottom); ``rgb (n, 3)`` and
-    ``alpha_scale (n,)`` follow that numbering.
+    Path ``v * n + level`` is the path at stacking ``level`` (0 at the bottom) of view v;
+    ``rgb (B * n, 3)`` and ``alpha_scale (B * n,)`` follow that numbering, and fragments
+    are numbered by pixel ``v * H * W + y * W + x``, so the views never meet.
     """
-    device = a.device
+    device, n_paths = a.device, rgb.shape[0] // n_views
     with torch.no_grad():
         ad, bd = a.detach(), b.detach()
         if closed:
-            opaque = alpha_scale.detach() >= 1.0
-            pix, path, edge, inside = _fill_fragments(ad, bd, e_path, alpha_scale.detach() >= 1.0, H, W)
+            pix, path, edge, inside = _fill_fragments(ad, bd, e_path, alpha_scale.detach() >= 1.0, n_views, H, W)
             band = (edge >= 0).nonzero().squeeze(1)
         else:
             key, d2, edge = _nearest_edges(ad, bd, e_path, half_width + 0.5, W, H)
+            path = torch.div(key, H * W, rounding_mode="floor")
             # keys run by path (= stacking order), so a stable sort by pixel keeps each
             # pixel's fragments bottom to top
-            pix, order = torch.sort(key % (H * W), stable=True)
-            path = torch.div(key, H * W, rounding_mode="floor").index_select(0, order)
+            pix, order = torch.sort(torch.div(path, n_paths, rounding_mode="floor") * (H * W) + key % (H * W),
+                                    stable=True)
+            path = path.index_select(0, order)
             # only fragments in the anti-aliasing band need a differentiable coverage; the
             # core of a stroke is fully covered
             edge = edge.index_select(0, order)
             band = (d2.index_select(0, order) > max(half_width - 0.5, 0.0) ** 2).nonzero().squeeze(1)
         band_edge = edge.index_select(0, band)
-        band_pix = pix.index_select(0, band)
+        band_pix = pix.index_select(0, band) % (H * W)
         fx = (band_pix % W).to(a.dtype) + 0.5
         fy = torch.div(band_pix, W, rounding_mode="floor").to(a.dtype) + 0.5
         band_inside = inside.index_select(0, band) if closed else None
@@ -522,8 +531,8 @@ def _render_view(a, b, e_path, rgb, alpha_scale, H: int, W: int, closed: bool,
                       - torch.maximum(dist - 0.5, dist.new_tensor(-half_width))).clamp(0.0, 1.0)
     cover = torch.ones(pix.shape, dtype=a.dtype, device=device).index_put((band,), band_cover)
     alpha = cover * alpha_scale.index_select(0, path)
-    image = _composite(pix, rgb.index_select(0, path), alpha, H * W, background)
-    return image.reshape(H, W, 3).permute(2, 0, 1)
+    image = _composite(pix, rgb.index_select(0, path), alpha, n_views * H * W, background)
+    return image.reshape(n_views, H, W, 3).permute(0, 3, 1, 2)
 
 
 # -- public API -----------------------------------------------------------------------------
@@ -554,14 +563,15 @@ def render_batch(art: VectorArt, cameras, opacity=None, background=1.0, near: fl
         stack = torch.argsort(path_depths(art, cameras), dim=1, descending=True)
     else:
         stack = arange.expand(len(cameras), -1)
-    images = []
-    for i, cam in enumerate(cameras):
-        a, b, path = _clip_view(points, xy[i], z[i], edges, e_path, cam, art.closed, near)
-        level = torch.empty_like(arange).scatter_(0, stack[i], arange)   # path -> stacking level
-        images.append(_render_view(a, b, level.index_select(0, path), colors[stack[i], :3],
-                                   colors[stack[i], 3] * op[i, stack[i]], H, W, art.closed,
-                                   0.5 * float(art.stroke_width), bg))
-    return torch.stack(images)
+    # path -> its number in _render_views: view * n_paths + stacking level
+    level = torch.empty_like(stack).scatter_(1, stack, arange.expand_as(stack).contiguous())
+    level = level + torch.arange(len(cameras), device=device)[:, None] * art.n_paths
+    clipped = [_clip_view(points, xy[i], z[i], edges, e_path, cam, art.closed, near) for i, cam in enumerate(cameras)]
+    a, b = torch.cat([c[0] for c in clipped]), torch.cat([c[1] for c in clipped])
+    path = torch.cat([level[i].index_select(0, c[2]) for i, c in enumerate(clipped)])
+    alpha = colors[:, 3] * op
+    return _render_views(a, b, path, colors[stack.flatten(), :3], alpha.gather(1, stack).flatten(), len(cameras),
+                         H, W, art.closed, 0.5 * float(art.stroke_width), bg)
 
 
 def render(art: VectorArt, camera: Camera, opacity=None, background=1.0, near: float = NEAR_CLIP) -> torch.Tensor:
