@@ -22,9 +22,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 _MODULES = (  # property groups first: operators and panels refer to them
     "panels.settings",
     "panels.preferences",
-    "scene.store",
-    "scene.curves",
-    "scene.points",
+    "scene.result_settings",
     "scene.driver",
     "operators.dependencies",
     "operators.models",
@@ -43,10 +41,10 @@ def _modules():
 
 
 def register() -> None:
-    from .operators import dependencies
+    from .scene import packages
 
     # The extension's private site-packages (Install dependencies) before anything asks.
-    dependencies.add_site_packages(__package__)
+    packages.add_site_packages(__package__)
     try:
         for module in _modules():
             classes = tuple(getattr(module, "CLASSES", ()))
@@ -61,7 +59,7 @@ def register() -> None:
 
 
 def unregister() -> None:
-    from .operators import dependencies
+    from .scene import packages
 
     while _registered:
         module, classes = _registered.pop()
@@ -70,4 +68,4 @@ def unregister() -> None:
         for cls in reversed(classes):
             if getattr(cls, "is_registered", False):
                 bpy.utils.unregister_class(cls)
-    dependencies.remove_site_packages()
+    packages.remove_site_packages()

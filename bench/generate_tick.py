@@ -36,7 +36,7 @@ def main() -> None:
     out = {"n_paths": N_PATHS}
     try:
         for style, n_points in (("sketch", 4), ("icon", 12)):
-            job = gen.Job(gen.Inputs(source="MESH", style=style, source_name="bench"),
+            job = gen.Job(gen.Inputs(source="MESH", guidance="mesh", style=style, source_name="bench"),
                           {"steps": 10_000}, bpy.context.scene.name, f"bench {style}")
             job.state, job.matrix = "running", np.eye(4)
             drain, write, fill = [], [], []

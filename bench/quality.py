@@ -42,7 +42,7 @@ import torch  # noqa: E402
 import trimesh  # noqa: E402
 
 from core.camera import test_views  # noqa: E402
-from core.export import save_artifact  # noqa: E402
+from core.artifact import save_artifact  # noqa: E402
 from core.gaussians import SH_C0, Gaussians, from_mesh  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402

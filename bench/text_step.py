@@ -20,7 +20,8 @@ import tempfile
 import time
 import warnings
 
-sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path[:0] = [ROOT, os.path.join(ROOT, "tests", "core")]  # the random-weight models are a test helper
 
 import torch  # noqa: E402
 
@@ -55,12 +56,14 @@ def main() -> None:
     warnings.simplefilter("ignore")
 
     from core.camera import CameraSampler
-    from core.guidance.text import TextGuidance, _pick_device, random_models
+    from core.device import pick_device
+    from core.guidance.text import TextGuidance
+    from diffusion_fixtures import random_models
     from core.losses import build_loss
     from core.paths import init_from_points
     from core.raster import render_batch
 
-    device = _pick_device(args.device)
+    device = pick_device(args.device)
     dtype = torch.float16 if device.type == "cuda" else torch.float32
     t0 = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:

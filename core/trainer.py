@@ -29,7 +29,8 @@ import numpy as np
 import torch
 
 from .camera import CameraSampler, orbit_camera
-from .export import Artifact
+from .device import pick_device
+from .artifact import Artifact
 from .features import crease_strokes
 from .files import check_writable
 from .guidance.targets import palette, snap
@@ -59,7 +60,8 @@ CREASE_SHARE = 0.5
 INIT_KINDS = ("auto", "lines", "points", "regions")
 _CAMERA_FIELDS = {f.name for f in dataclasses.fields(CameraSampler)} - {"extra"}
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
-GUIDANCE_KINDS = ("mesh", "splat", "text")  # recorded with the result; the guidance object decides
+# Settings older artifacts recorded that no longer act: read and dropped.
+_RETIRED = frozenset({"guidance"})
 # Upper bounds keep one step within a laptop's memory (a 10000 px batch of 4 needs > 10 GB
 # before the first step); the seed bound is the range of Blender's Seed field.
 MAX_RESOLUTION, MAX_BATCH, MAX_PREVIEW, MAX_PATHS, MAX_SEED = 1024, 16, 512, 4096, 2 ** 31 - 1
@@ -167,7 +169,6 @@ class GenerateConfig:
     hidden_opacity: float = 0.2
     camera: dict = field(default_factory=dict)
     camera_every: int | None = None
-    guidance: str = "mesh"
     loss: str = "structure"
     clip_model: str | None = None
     vgg_model: str | None = None
@@ -201,7 +202,6 @@ class GenerateConfig:
         """Raise ValueError naming the first bad setting."""
         _one_of("style", self.style, sorted(STYLES))
         _one_of("loss", self.loss, LOSS_KINDS)
-        _one_of("guidance", self.guidance, GUIDANCE_KINDS)
         _one_of("init", self.init, INIT_KINDS)
         if not isinstance(self.device, str) or not _DEVICE.match(self.device):
             raise ValueError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'mps', got {self.device!r}")
@@ -241,6 +241,7 @@ class GenerateConfig:
         if not isinstance(d, dict):
             raise ValueError(f"GenerateConfig settings must be a dict, got {type(d).__name__}")
         known = {f.name for f in dataclasses.fields(GenerateConfig)}
+        d = {k: v for k, v in d.items() if k not in _RETIRED}
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown GenerateConfig settings {sorted(unknown, key=str)}")
@@ -663,14 +664,6 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
                             stroke_width=cfg.stroke_px()), None
 
 
-def _device(name: str) -> torch.device:
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {name!r} was asked for but CUDA is not available")
-    if name == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
-        raise ValueError("device 'mps' was asked for but MPS is not available")
-    return torch.device(name)
-
-
 def _preview(run: _Run, camera) -> np.ndarray:
     """The fixed preview view of the handed-out art as the SVG export draws it: visible pieces
     opaque, hidden ones at ``hidden_opacity``."""
@@ -716,7 +709,7 @@ def generate(config: GenerateConfig, guidance, on_event: Callable[[Event], None]
     config.validate()
     if guidance.style != config.style:
         raise ValueError(f"guidance style {guidance.style!r} differs from config style {config.style!r}")
-    device = _device(config.device)
+    device = pick_device(config.device)
     if config.checkpoint_every:
         check_writable(config.checkpoint_path, "checkpoint")
     loss_fn = build_loss(config.loss, config.style, config.clip_model, config.vgg_model, seed=config.seed + 2)

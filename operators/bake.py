@@ -1,178 +1,14 @@
-"""Bake visibility: per-path keyframes over a frame range, so renders and other tools see
-the view-dependent visibility without the add-on running.
-
-``Spline.material_index`` cannot carry it: Blender accepts keyframes on it but never
-evaluates them for curves (checked on 4.5: the value stays put on frame change). What does
-animate in every engine is a material's node values and viewport colour. So the bake gives
-each path its own material (``<object> path 007``, the path's colour) and keyframes its
-opacity: the ``Opacity`` node's factor (EEVEE, Cycles) and ``diffuse_color`` alpha
-(Workbench), 1 where the path is visible and the hidden opacity where it is not, with
-constant interpolation. Icons do the same on their fill faces. The driver leaves baked
-objects alone; ``clear`` restores the two shared slots and hands the object back to it.
-
-The contour layer differs per frame in shape, not only in opacity, so a bake writes one
-contour child per frame (``<object> contours 0007``, role ``BAKED_CONTOURS``) whose
-``hide_render`` and ``hide_viewport`` are keyed to show it on its frame only: a render of
-the range draws each frame's own contours in every engine.
-"""
+"""Bake Visibility: the view-dependent visibility of a result as keyframes over a frame
+range (``scene.bake``), so renders and other tools see it without the add-on running."""
 from __future__ import annotations
 
 import bpy
-import numpy as np
 from bpy.props import BoolProperty, IntProperty, StringProperty
 
-__all__ = ["bake_visibility", "clear_bake", "path_material_name", "CLASSES"]
+from ..scene.bake import bake_visibility, clear_bake
+from ..scene.objects import pick_result
 
-
-def path_material_name(obj_name: str, index: int, fill: bool = False) -> str:
-    return f"{obj_name} {'fill ' if fill else ''}path {index:03d}"
-
-
-def contour_frame_name(obj_name: str, frame: int) -> str:
-    return f"{obj_name} contours {frame:04d}"
-
-
-def _verdicts(context, obj, frames) -> np.ndarray:
-    """Per frame the verdicts (frames, n), and that frame's contour child (when on)."""
-    from ..scene import driver
-    from ..scene.contours import BAKED_ROLE
-
-    scene = context.scene
-    out = []
-    for frame in frames:
-        scene.frame_set(frame)
-        camera = driver.scene_camera(scene)
-        if camera is None:
-            raise ValueError("the scene needs a perspective camera to bake visibility")
-        out.append(driver.evaluate(obj, camera).visible)
-        child = driver.write_contour_layer(obj, camera, role=BAKED_ROLE,
-                                           name=contour_frame_name(obj.name, frame))
-        if child is not None:
-            _show_on_frame_only(child, frame, frames[0], frames[-1])
-    return np.array(out, dtype=bool)  # (frames, n)
-
-
-def _show_on_frame_only(child, frame: int, first: int, last: int) -> None:
-    """Key ``child`` visible on ``frame`` and hidden on its neighbours in the range (boolean
-    keys hold until the next one)."""
-    for key, hidden in ((frame - 1, True), (frame, False), (frame + 1, True)):
-        if first <= key <= last:
-            child.hide_render = child.hide_viewport = hidden
-            child.keyframe_insert("hide_render", frame=key)
-            child.keyframe_insert("hide_viewport", frame=key)
-
-
-def _keyframe_opacity(mat, frames, values) -> None:
-    """Keys where the value changes (and at the first frame): constant steps in between."""
-    socket = mat.node_tree.nodes["Opacity"].inputs[1]
-    rgba = list(mat.get("dream3dvg_rgba", mat.diffuse_color))
-    last = None
-    for frame, value in zip(frames, values):
-        if value == last:
-            continue
-        socket.default_value = value
-        mat.diffuse_color = (*rgba[:3], rgba[3] * value)
-        socket.keyframe_insert("default_value", frame=frame)
-        mat.keyframe_insert("diffuse_color", index=3, frame=frame)
-        last = value
-    for owner in (mat, mat.node_tree):
-        for fcurve in _fcurves(owner):
-            for key in fcurve.keyframe_points:
-                key.interpolation = "CONSTANT"
-
-
-def _fcurves(owner) -> list:
-    """The F-curves animating ``owner`` (Blender 4.4+ slotted actions, or the older API)."""
-    anim = owner.animation_data
-    if anim is None or anim.action is None:
-        return []
-    slot = getattr(anim, "action_slot", None)
-    if slot is not None:
-        from bpy_extras.anim_utils import action_get_channelbag_for_slot
-
-        bag = action_get_channelbag_for_slot(anim.action, slot)
-        return list(bag.fcurves) if bag is not None else []
-    return list(anim.action.fcurves)
-
-
-def _bake_slots(target, names, rgbas, frames, opacity: np.ndarray, fill: bool) -> list:
-    """One material per path on ``target``; returns the materials."""
-    from ..scene.curves import stroke_material
-
-    mats = []
-    for i, name in enumerate(names):
-        old = bpy.data.materials.get(name)
-        if old is not None:  # a previous bake: start from fresh keyframes
-            bpy.data.materials.remove(old)
-        mat = stroke_material(name, rgbas[i], 1.0, "Col" if fill else None)
-        _keyframe_opacity(mat, frames, opacity[:, i])
-        mats.append(mat)
-    target.data.materials.clear()
-    for mat in mats:
-        target.data.materials.append(mat)
-    return mats
-
-
-def bake_visibility(context, obj, frame_start: int, frame_end: int) -> np.ndarray:
-    """Bake the verdicts of frames ``frame_start..frame_end`` into keyframes on ``obj``
-    (and its fill); returns the verdicts ``(frames, n_paths)``."""
-    from ..scene import curves
-    from ..scene.contours import remove_contours
-    from ..scene.store import load_art_meta
-
-    if frame_end < frame_start:
-        raise ValueError(f"frame range {frame_start}..{frame_end} is empty")
-    scene = context.scene
-    current = scene.frame_current
-    s = obj.dream3dvg
-    if s.baked:
-        clear_bake(obj)
-    frames = list(range(frame_start, frame_end + 1))
-    try:
-        verdicts = _verdicts(context, obj, frames)
-    finally:
-        scene.frame_set(current)
-    opacity = np.where(verdicts, 1.0, float(s.hidden_opacity))
-    meta = load_art_meta(obj)
-    n = verdicts.shape[1]
-    colors = np.resize(np.asarray(meta["colors"], dtype=np.float64), (n, 4))
-    closed = bool(obj.data.splines[0].use_cyclic_u)
-    strokes = colors if not closed else np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
-    _bake_slots(obj, [path_material_name(obj.name, i) for i in range(n)], strokes, frames, opacity, False)
-    obj.data.splines.foreach_set("material_index", np.arange(n, dtype=np.int32))
-    fill = curves.fill_object(obj)
-    if fill is not None:
-        # Cycles/EEVEE read the colour from the fill's Col attribute; the per-path viewport
-        # colour makes Workbench show it too.
-        _bake_slots(fill, [path_material_name(obj.name, i, True) for i in range(n)],
-                    colors, frames, opacity, True)
-        per = len(fill.data.polygons) // n
-        fill.data.polygons.foreach_set("material_index", np.repeat(np.arange(n, dtype=np.int32), per))
-    remove_contours(obj)  # the live layer follows the driver, which leaves baked objects alone
-    s.baked = True
-    obj.data.update_tag()
-    scene.frame_set(current)
-    return verdicts
-
-
-def clear_bake(obj) -> None:
-    """Remove the baked per-path materials and give the object back to the driver."""
-    from ..scene import curves, driver
-    from ..scene.contours import BAKED_ROLE, remove_contours
-
-    remove_contours(obj, BAKED_ROLE)
-    for target in (obj, curves.fill_object(obj)):
-        if target is None:
-            continue
-        prefix = path_material_name(obj.name, 0, target is not obj)[:-3]
-        baked = [m for m in target.data.materials if m is not None and m.name.startswith(prefix)]
-        target.data.materials.clear()
-        for mat in baked:
-            if mat.users == 0:
-                bpy.data.materials.remove(mat)
-    obj.dream3dvg.baked = False
-    curves.ensure_materials_of(obj)
-    driver.curves_written(obj)
+__all__ = ["CLASSES"]
 
 
 class DREAM3DVG_OT_bake_visibility(bpy.types.Operator):
@@ -189,9 +25,7 @@ class DREAM3DVG_OT_bake_visibility(bpy.types.Operator):
                         description="Remove a bake and let the live driver take over again")
 
     def execute(self, context):
-        from .export import result_object
-
-        obj = result_object(context, self.object_name)
+        obj = pick_result(context, self.object_name)
         if obj is None:
             self.report({"ERROR"}, "No Dream3DVG result to bake: select one")
             return {"CANCELLED"}

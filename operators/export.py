@@ -1,6 +1,6 @@
 """Export SVG: the result seen by the scene camera (or the 3D viewport), one file per frame.
 
-Each file is exactly ``core.export.to_svg(art, camera, visible, hidden_opacity, contours)``
+Each file is exactly ``core.svg.to_svg(art, camera, visible, hidden_opacity, contours)``
 with the art read back from the curves (edits count), the camera carried into the result's
 normalised space, the driver's verdicts for that camera (per sample when the object splits
 per segment, else per path) and, when the result's contour layer is on, the driver's
@@ -14,28 +14,14 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
-__all__ = ["export_svg", "result_object", "frame_path", "CLASSES"]
+from ..scene.objects import pick_result
 
-
-def result_object(context, name: str = ""):
-    """The result named ``name``, else the active object if it is one (or its fill/split
-    child), else the scene's last result; None if there is none."""
-    obj = bpy.data.objects.get(name) if name else None
-    if obj is None:
-        obj = context.active_object
-        if obj is not None and obj.dream3dvg.role in {"FILL", "SPLIT", "CONTOURS", "BAKED_CONTOURS"}:
-            obj = obj.parent
-    if obj is None or obj.type != "CURVE" or not obj.dream3dvg.is_result:
-        settings = getattr(context.scene, "dream3dvg", None)
-        obj = bpy.data.objects.get(settings.result_name) if settings and settings.result_name else None
-    if obj is not None and obj.type == "CURVE" and obj.dream3dvg.is_result:
-        return obj
-    return None
+__all__ = ["export_svg", "frame_path", "CLASSES"]
 
 
 def svg_for(obj, camera, depsgraph=None) -> str:
     """The SVG of result ``obj`` for the world ``camera`` (a core Camera)."""
-    from ..core.export import to_svg
+    from ..core.svg import to_svg
     from ..scene import curves, driver
     from ..scene.contours import hex_color
 
@@ -128,7 +114,7 @@ class DREAM3DVG_OT_export_svg(bpy.types.Operator, ExportHelper):
         return ExportHelper.invoke(self, context, event)
 
     def execute(self, context):
-        obj = result_object(context, self.object_name)
+        obj = pick_result(context, self.object_name)
         if obj is None:
             self.report({"ERROR"}, "No Dream3DVG result to export: select one")
             return {"CANCELLED"}

@@ -14,7 +14,6 @@ until the worker is done.
 """
 from __future__ import annotations
 
-import dataclasses
 import queue
 import threading
 import time
@@ -26,8 +25,9 @@ import bpy
 import numpy as np
 
 from ..scene import read
+from ..scene.objects import is_result
 from ..scene.preferences import get_preferences
-from . import dependencies, models
+from ..scene.sources import SourceError, read_source
 
 _TICK_S = 0.1
 # A live snapshot rewrites every spline (a few ms for 128 paths); showing one at most every
@@ -36,8 +36,8 @@ _LIVE_INTERVAL_S = 0.5
 _JOB: "Job | None" = None
 
 
-class InputError(ValueError):
-    """The scene or the settings cannot start a generation (message shown to the user)."""
+# The scene or the settings cannot start a generation (message shown to the user).
+InputError = SourceError
 
 
 class AlreadyRunning(RuntimeError):
@@ -48,53 +48,22 @@ class AlreadyRunning(RuntimeError):
 class Inputs:
     """Everything the worker needs, as plain data (no Blender references)."""
 
-    source: str  # MESH | SPLAT | TEXT
+    source: str  # the scene.sources key (MESH, SPLAT, TEXT, ...)
+    guidance: str  # its core source (core.guidance.registry)
     style: str
     source_name: str = ""
-    vertices: np.ndarray | None = None
-    faces: np.ndarray | None = None
-    gaussians: dict | None = None
-    prompt: str = ""
-    negative_prompt: str = ""
-    model_path: str | None = None
+    data: dict = field(default_factory=dict)  # the core source's inputs (arrays, strings)
     origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    at_cursor: bool = False  # no object to overlay: the result is centred on the 3D cursor
 
 
 # -- reading the scene (main thread) -------------------------------------------------------
 
-def gather_inputs(context, settings, prefs) -> Inputs:
+def gather_inputs(context, settings) -> Inputs:
     """Read what the settings point at into ``Inputs``; raises InputError with a message."""
-    missing = dependencies.missing(dependencies.REQUIRED)
-    if missing:
-        raise InputError(dependencies.missing_message(missing))
-    base = Inputs(source=settings.source, style=settings.style,
-                  origin=read.cursor_location(context.scene))
-    try:
-        if settings.source == "MESH":
-            obj = settings.mesh_object or context.active_object
-            if obj is None or obj.type != "MESH":
-                raise InputError("Select a mesh object (or pick one in the Mesh field) to draw")
-            vertices, faces = read.mesh_arrays(obj, context.evaluated_depsgraph_get())
-            return dataclasses.replace(base, source_name=obj.name, vertices=vertices, faces=faces)
-        if settings.source == "SPLAT":
-            obj = settings.splat_object or context.active_object
-            if obj is None:
-                raise InputError("Select a splat point cloud (import one with Import PLY)")
-            return dataclasses.replace(base, source_name=obj.name, gaussians=read.read_splat(obj))
-    except read.MeshError as ex:
-        raise InputError(str(ex)) from None
-    if not settings.prompt.strip():
-        raise InputError("Type a prompt to draw")
-    missing = dependencies.missing(dependencies.TEXT)
-    if missing:
-        raise InputError(dependencies.missing_message(missing))
-    from ..core.weights import WeightsMissing
-    try:
-        path = models.resolve_text_model(prefs)
-    except WeightsMissing as ex:
-        raise InputError(str(ex)) from None
-    return dataclasses.replace(base, source_name="prompt", prompt=settings.prompt.strip(),
-                               negative_prompt=settings.negative_prompt, model_path=path)
+    source, name, data = read_source(context, settings)
+    return Inputs(source=source.key, guidance=source.guidance, style=settings.style, source_name=name,
+                  data=data, origin=read.cursor_location(context.scene), at_cursor=source.at_cursor)
 
 
 def config_values(settings, device: str = "AUTO") -> dict:
@@ -104,7 +73,7 @@ def config_values(settings, device: str = "AUTO") -> dict:
         "style": settings.style, "n_paths": int(settings.n_paths), "steps": steps,
         "resolution": int(settings.resolution), "seed": int(settings.seed),
         "tau_alpha": float(settings.tau_alpha), "a": float(settings.vote_a),
-        "hidden_opacity": float(settings.hidden_opacity), "guidance": settings.source.lower(),
+        "hidden_opacity": float(settings.hidden_opacity),
         "contour_layer": bool(settings.contour_layer),
         # Live updates every few steps (every step for short runs).
         "event_every": max(1, min(10, steps // 100)),
@@ -114,38 +83,17 @@ def config_values(settings, device: str = "AUTO") -> dict:
 
 # -- the worker (no bpy in here) -----------------------------------------------------------
 
-def resolve_device(choice: str) -> str:
-    import torch
-
-    choice = choice.upper()
-    mps = getattr(torch.backends, "mps", None)
-    if choice == "AUTO":
-        if torch.cuda.is_available():
-            return "cuda"
-        return "mps" if (mps and mps.is_available()) else "cpu"
-    return choice.lower()
-
-
 def build_guidance(inputs: Inputs, device: str = "cpu"):
-    if inputs.source == "MESH":
-        import trimesh
-        from ..core.guidance import MeshGuidance
-        mesh = trimesh.Trimesh(vertices=inputs.vertices, faces=inputs.faces, process=False)
-        return MeshGuidance(mesh, style=inputs.style)
-    if inputs.source == "SPLAT":
-        from ..core.gaussians import Gaussians
-        from ..core.guidance import SplatGuidance
-        return SplatGuidance(Gaussians.from_numpy(inputs.gaussians), style=inputs.style)
-    from ..core.guidance.text import TextGuidance
-    return TextGuidance(inputs.prompt, negative_prompt=inputs.negative_prompt, model=inputs.model_path,
-                        style=inputs.style, device=device)
+    from ..core.guidance.registry import build
+
+    return build(inputs.guidance, inputs.data, inputs.style, device)
 
 
 def placement(inputs: Inputs, transform: np.ndarray) -> np.ndarray:
-    """World matrix of the result: the guidance's normalised -> world map; text results (no
-    object to overlay) are centred on the 3D cursor."""
+    """World matrix of the result: the guidance's normalised -> world map; a result with no
+    object to overlay (text) is centred on the 3D cursor."""
     m = np.asarray(transform, dtype=np.float64).copy()
-    if inputs.source == "TEXT":
+    if inputs.at_cursor:
         m[:3, 3] += inputs.origin
     return m
 
@@ -191,9 +139,10 @@ class Job:
 
     def _work(self) -> None:
         try:
+            from ..core.device import pick_device
             from ..core.trainer import GenerateConfig, generate
 
-            device = resolve_device(self.config["device"])
+            device = str(pick_device(self.config["device"]))
             config = GenerateConfig(**dict(self.config, device=device))
             guidance = build_guidance(self.inputs, device)
             self.events.put(("matrix", placement(self.inputs, guidance.transform)))
@@ -309,7 +258,7 @@ def write_live(job: Job, art: dict) -> None:
 def write_live_fill(job: Job, art: dict) -> None:
     from ..scene import curves
     obj = bpy.data.objects.get(job.result_name)
-    if obj is not None and obj.dream3dvg.is_result:
+    if is_result(obj):
         curves.write_fill(obj, art)
 
 
@@ -335,7 +284,7 @@ def start_job(context, settings=None, prefs=None) -> Job:
     if _JOB is not None and _JOB.running:
         raise AlreadyRunning("A generation is already running: cancel it or wait for it to finish")
     settings = settings or context.scene.dream3dvg
-    inputs = gather_inputs(context, settings, prefs)
+    inputs = gather_inputs(context, settings)
     device = prefs.device if prefs else "AUTO"
     result_name = _result_name(inputs)
     options = {"tau_alpha": settings.tau_alpha, "a": settings.vote_a,
@@ -354,14 +303,9 @@ def _result_name(inputs: Inputs) -> str:
     a name taken by an object that is not a result gets a number."""
     base = f"{inputs.source_name or 'Dream3DVG'} {inputs.style}"
     name, i = base, 1
-    while (obj := bpy.data.objects.get(name)) is not None and not _is_result(obj):
+    while (obj := bpy.data.objects.get(name)) is not None and not is_result(obj):
         name, i = f"{base} {i}", i + 1
     return name
-
-
-def _is_result(obj) -> bool:
-    settings = getattr(obj, "dream3dvg", None)
-    return obj.type == "CURVE" and settings is not None and settings.is_result
 
 
 def _redraw() -> None:

@@ -9,6 +9,9 @@ import bpy
 from bpy.props import StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
+from ..scene.objects import is_result
+from ..scene.points import is_splat
+
 __all__ = ["import_ply", "export_ply", "splat_object", "CLASSES"]
 
 
@@ -34,10 +37,8 @@ def _free_name(base: str) -> str:
 
 def splat_object(context, name: str = ""):
     """The named point cloud, else the active one, else the active result's Gaussians."""
-    from ..scene.points import is_splat
-
     obj = bpy.data.objects.get(name) if name else context.active_object
-    if obj is not None and obj.type == "CURVE" and obj.dream3dvg.is_result:
+    if is_result(obj):
         obj = obj.dream3dvg.points_object
     return obj if is_splat(obj) else None
 

@@ -6,18 +6,15 @@ shown as messages, never as a traceback.
 from __future__ import annotations
 
 import textwrap
-import time
 
 import bpy
 
-from ..operators import dependencies, generate, models
-from ..scene import points
+from ..operators import generate
+from ..scene import sources
 from ..scene.driver import contours_enabled
-from .preferences import get_preferences
+from ..scene.objects import result_of
 
 _WRAP = 52
-_WEIGHTS_TTL_S = 5.0
-_weights_cache: dict = {"key": None, "at": 0.0, "problem": None}
 
 
 def draw_message(layout, text: str, icon: str = "ERROR") -> None:
@@ -27,38 +24,11 @@ def draw_message(layout, text: str, icon: str = "ERROR") -> None:
         col.label(text=line, icon=icon if i == 0 else "BLANK1")
 
 
-def _weights_problem(prefs) -> str | None:
-    """The text model's WeightsMissing message, re-checked at most every few seconds."""
-    key = (prefs.weights_source, prefs.weights_folder, prefs.hf_cache) if prefs else None
-    now = time.monotonic()
-    if _weights_cache["key"] != key or now - _weights_cache["at"] > _WEIGHTS_TTL_S:
-        _weights_cache.update(key=key, at=now, problem=models.text_weights_problem(prefs))
-    return _weights_cache["problem"]
-
-
 def _format_duration(seconds) -> str:
     if seconds is None:
         return "?"
     seconds = int(round(seconds))
     return f"{seconds // 60}m {seconds % 60:02d}s" if seconds >= 60 else f"{seconds}s"
-
-
-def _source_problem(context, settings, prefs) -> str | None:
-    if settings.source == "MESH":
-        obj = settings.mesh_object or context.active_object
-        if obj is None or obj.type != "MESH":
-            return "Select a mesh object, or pick one above"
-    elif settings.source == "SPLAT":
-        if not points.is_splat(settings.splat_object or context.active_object):
-            return "Select a splat point cloud (import one with Import PLY below)"
-    else:
-        if not settings.prompt.strip():
-            return "Type a prompt"
-        missing = dependencies.missing(dependencies.TEXT)
-        if missing:
-            return dependencies.missing_message(missing)
-        return _weights_problem(prefs)
-    return None
 
 
 def draw_progress(layout, job) -> None:
@@ -104,7 +74,6 @@ class VIEW3D_PT_dream3dvg(_Sidebar, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         settings = context.scene.dream3dvg
-        prefs = get_preferences(context)
         job = generate.current_job()
         running = job is not None and job.running
 
@@ -112,13 +81,8 @@ class VIEW3D_PT_dream3dvg(_Sidebar, bpy.types.Panel):
         col.enabled = not running
         col.row().prop(settings, "style", expand=True)
         col.row().prop(settings, "source", expand=True)
-        if settings.source == "MESH":
-            col.prop(settings, "mesh_object")
-        elif settings.source == "SPLAT":
-            col.prop(settings, "splat_object")
-        else:
-            col.prop(settings, "prompt")
-            col.prop(settings, "negative_prompt")
+        for name in sources.get(settings.source).properties:
+            col.prop(settings, name)
 
         sub = col.column(align=True)
         sub.prop(settings, "n_paths")
@@ -128,9 +92,7 @@ class VIEW3D_PT_dream3dvg(_Sidebar, bpy.types.Panel):
         if settings.style == "sketch":
             col.prop(settings, "contour_layer")
 
-        missing = dependencies.missing(dependencies.REQUIRED)
-        problem = dependencies.missing_message(missing) if missing else \
-            _source_problem(context, settings, prefs)
+        problem = sources.problem(context, settings)
         if problem and not running:
             draw_message(layout.box(), problem)
 
@@ -161,17 +123,6 @@ class VIEW3D_PT_dream3dvg_visibility(_SubPanel, bpy.types.Panel):
                    ("tau_alpha", "hidden_opacity", "split_segments", "driver_enabled"))
 
 
-def _result_of(context):
-    """The active object's result curve object (the object itself, or its fill's parent)."""
-    obj = context.active_object
-    settings = getattr(obj, "dream3dvg", None) if obj is not None else None
-    if settings is None or settings.role == "NONE":
-        return None
-    if settings.role in ("FILL", "SPLIT", "CONTOURS", "BAKED_CONTOURS") and obj.parent is not None:
-        return obj.parent
-    return obj if settings.is_result else None
-
-
 class VIEW3D_PT_dream3dvg_result(_SubPanel, bpy.types.Panel):
     """The selected result's own visibility settings (kept with the object in the .blend)."""
 
@@ -180,10 +131,10 @@ class VIEW3D_PT_dream3dvg_result(_SubPanel, bpy.types.Panel):
 
     @classmethod
     def poll(cls, context):
-        return _result_of(context) is not None
+        return result_of(context.active_object) is not None
 
     def draw(self, context):
-        obj = _result_of(context)
+        obj = result_of(context.active_object)
         settings = obj.dream3dvg
         self.layout.label(text=obj.name, icon="CURVE_DATA")
         col = draw_props(self.layout, settings, ("driver_enabled", "follow_viewport", "hidden_opacity",

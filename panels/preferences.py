@@ -6,7 +6,8 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from ..operators import dependencies
-from ..scene.preferences import ADDON_PACKAGE, get_preferences  # noqa: F401 (the panel's API too)
+from ..scene import packages
+from ..scene.preferences import ADDON_PACKAGE
 
 _LOG_LINES = 12
 
@@ -64,7 +65,7 @@ class Dream3DVGPreferences(bpy.types.AddonPreferences):
             row.operator("dream3dvg.install_dependencies", icon="IMPORT")
             if not bpy.app.online_access:
                 box.label(text="Online access is off (Preferences > System > Network)", icon="ERROR")
-            target = dependencies.site_packages(ADDON_PACKAGE)
+            target = packages.site_packages(ADDON_PACKAGE)
             if target:
                 box.label(text=f"Into: {target}")
             draw_task_log(box)
@@ -85,14 +86,14 @@ class Dream3DVGPreferences(bpy.types.AddonPreferences):
 
 
 def draw_dependency_status(layout) -> None:
-    missing = dependencies.missing(dependencies.REQUIRED)
+    missing = packages.missing(packages.REQUIRED)
     row = layout.row()
     if missing:
         row.label(text="Missing: " + ", ".join(missing), icon="ERROR")
     else:
         row.label(text="Required packages import", icon="CHECKMARK")
     row.operator("dream3dvg.refresh_dependencies", text="", icon="FILE_REFRESH")
-    optional = dependencies.missing(dependencies.OPTIONAL) + dependencies.missing(dependencies.TEXT)
+    optional = packages.missing(packages.OPTIONAL) + packages.missing(packages.TEXT)
     if optional:
         layout.label(text="Optional, not found: " + ", ".join(optional), icon="INFO")
 

@@ -2,7 +2,8 @@
 
 Scripts drive the add-on through these names (``scene.dream3dvg.n_paths = 64``, then
 ``bpy.ops.dream3dvg.generate()``). Visibility options are the defaults a new result object
-gets; the driver keeps its own copy per object.
+gets; the driver keeps its own copy per object. The *Guidance* choices and the settings of
+each source (``mesh_object``, ``prompt``, ...) come from ``scene.sources``.
 """
 from __future__ import annotations
 
@@ -10,9 +11,7 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
-
-def _is_mesh(_self, obj) -> bool:
-    return obj.type == "MESH"
+from ..scene import sources
 
 
 class Dream3DVGSettings(bpy.types.PropertyGroup):
@@ -32,19 +31,8 @@ class Dream3DVGSettings(bpy.types.PropertyGroup):
                                 "keep to creases and features; off: the paper's mode, strokes alone",
                                 default=True)
 
-    source: EnumProperty(
-        name="Guidance",
-        items=[("MESH", "Mesh", "Draw a mesh object (evaluated with its modifiers)", "MESH_DATA", 0),
-               ("SPLAT", "Splat", "Draw a Gaussian splat point cloud (imported PLY)", "POINTCLOUD_DATA", 1),
-               ("TEXT", "Text", "Draw what a text prompt describes (needs diffusion model weights)",
-                "FONT_DATA", 2)],
-        default="MESH")
-    mesh_object: PointerProperty(name="Mesh", type=bpy.types.Object, poll=_is_mesh,
-                                 description="Mesh to draw (empty: the active object)")
-    splat_object: PointerProperty(name="Splat", type=bpy.types.Object, poll=_is_mesh,
-                                  description="Splat point cloud to draw (empty: the active object)")
-    prompt: StringProperty(name="Prompt", description="What to draw", default="")
-    negative_prompt: StringProperty(name="Negative", description="What to avoid", default="")
+    source: EnumProperty(name="Guidance", items=sources.enum_items, default=0,
+                         description="Where the targets come from")
 
     tau_alpha: FloatProperty(name="Importance Threshold", description="tau_alpha: a curve whose "
                              "importance reaches this is visible without a depth vote",
@@ -68,10 +56,19 @@ class Dream3DVGSettings(bpy.types.PropertyGroup):
 CLASSES = (Dream3DVGSettings,)
 
 
+def _source_properties() -> dict:
+    return {name: prop for source in sources.all_sources() for name, prop in source.properties.items()}
+
+
 def register() -> None:
+    for name, prop in _source_properties().items():  # on the registered class: Blender adds them
+        setattr(Dream3DVGSettings, name, prop)
     bpy.types.Scene.dream3dvg = PointerProperty(type=Dream3DVGSettings)
 
 
 def unregister() -> None:
     if hasattr(bpy.types.Scene, "dream3dvg"):
         del bpy.types.Scene.dream3dvg
+    for name in _source_properties():
+        if hasattr(Dream3DVGSettings, name):
+            delattr(Dream3DVGSettings, name)

@@ -26,13 +26,16 @@ driver rewrites it whenever the camera moves, and a bake keeps one per frame.
 The object is a child of the result (role ``CONTOURS``); its splines hold result-local
 points (the child's own matrix is the identity, as for the split copy), so it follows the
 result's ``matrix_world`` like the strokes. It renders like the strokes: a round bevel and a
-flat emission material (``scene.curves.stroke_material``), so Workbench, EEVEE and Cycles
+flat emission material (``scene.materials.stroke_material``), so Workbench, EEVEE and Cycles
 all draw it.
 """
 from __future__ import annotations
 
 import bpy
 import numpy as np
+
+from .materials import stroke_material
+from .objects import attach_child, child, remove_object
 
 __all__ = ["contours_object", "write_contours", "remove_contours", "contour_points",
            "hex_color", "NEAR_FACTOR", "BAKED_ROLE"]
@@ -43,10 +46,7 @@ BAKED_ROLE = "BAKED_CONTOURS"
 
 def contours_object(obj, role: str = "CONTOURS"):
     """The live contour child of result ``obj`` (or None)."""
-    for child in obj.children:
-        if child.type == "CURVE" and child.dream3dvg.role == role:
-            return child
-    return None
+    return child(obj, role)
 
 
 def hex_color(rgb) -> str:
@@ -94,14 +94,12 @@ def _rebuild(cu, shape) -> None:
 
 
 def _new_child(obj, name: str, role: str):
-    from .curves import attach_child
-
     cu = bpy.data.curves.new(name, "CURVE")
     cu.dimensions = "3D"
-    child = attach_child(obj, name, cu, role)
-    child.matrix_parent_inverse.identity()
-    child.matrix_basis.identity()
-    return child
+    layer = attach_child(obj, name, cu, role)
+    layer.matrix_parent_inverse.identity()
+    layer.matrix_basis.identity()
+    return layer
 
 
 def write_contours(obj, polylines, camera, depth: float, width_px: float, rgb,
@@ -110,13 +108,11 @@ def write_contours(obj, polylines, camera, depth: float, width_px: float, rgb,
     ``contour_points``) into the contour child of ``obj`` (created when missing; ``role``
     and ``name`` pick another child, e.g. a bake's frame). Splines are rebuilt only when
     their count or lengths change. Returns the child."""
-    from .curves import stroke_material
-
     name = name or f"{obj.name} contours"
-    child = contours_object(obj, role) if role == "CONTOURS" else bpy.data.objects.get(name)
-    if child is None:
-        child = _new_child(obj, name, role)
-    cu = child.data
+    layer = contours_object(obj, role) if role == "CONTOURS" else bpy.data.objects.get(name)
+    if layer is None:
+        layer = _new_child(obj, name, role)
+    cu = layer.data
     pieces = contour_points(polylines, camera, depth)
     shape = [(len(p), closed) for p, closed in pieces]
     if _shape(cu) != shape:
@@ -136,16 +132,12 @@ def write_contours(obj, polylines, camera, depth: float, width_px: float, rgb,
         cu.materials.clear()
         cu.materials.append(mat)
     cu.update_tag()
-    return child
+    return layer
 
 
 def remove_contours(obj, role: str = "CONTOURS") -> int:
     """Delete the contour children of ``obj`` with ``role`` (and their data); returns how many."""
-    removed = 0
-    for child in [c for c in obj.children if c.type == "CURVE" and c.dream3dvg.role == role]:
-        data = child.data
-        bpy.data.objects.remove(child)
-        if data.users == 0:
-            bpy.data.curves.remove(data)
-        removed += 1
-    return removed
+    layers = [c for c in obj.children if c.type == "CURVE" and c.dream3dvg.role == role]
+    for layer in layers:
+        remove_object(layer)
+    return len(layers)

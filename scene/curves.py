@@ -5,17 +5,13 @@ data holds the raw normalised control points, so ``matrix_world @ point == trans
 control point`` exactly (up to float32 storage) and moving the object moves the art. The
 driver and the exporters read the points back with ``read_curves`` (user edits count).
 
-Handles: a path of s cubic segments is one BEZIER spline. Open (sketch): s + 1 points,
-point j has ``co = P[3j]``, ``handle_right = P[3j+1]``, ``handle_left = P[3j-1]``; the two
-outer handles that no segment uses mirror the first/last inner handle. Closed (icon): a
-cyclic spline of s points with the same rule, indices mod 3s. All handles are FREE, so
-Blender never moves them.
+Handles: a path of s cubic segments is one BEZIER spline laid out as ``core.bezier``
+says; all handles are FREE, so Blender never moves them.
 
 Rendering: strokes get a round bevel (uncapped) whose radius is half the stroke width at
-the reference view (``PIXEL_SIZE``); icons have no stroke (bevel 0): their fill is a child mesh object of
-Coons patches (``<name> fill``) with the colour in a ``Col`` attribute. Two material slots on
-each: 0 ``visible``, 1 ``hidden`` (alpha = the hidden opacity; 0 draws nothing). The driver
-sets per-spline / per-face material indices.
+the reference view (``PIXEL_SIZE``); icons have no stroke (bevel 0): their fill is a child
+mesh object of Coons patches (``<name> fill``) with the colour in a ``Col`` attribute. Both
+have the two material slots of ``scene.materials`` (visible, hidden).
 """
 from __future__ import annotations
 
@@ -25,15 +21,18 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-__all__ = ["CurveError", "write_curves", "read_curves", "read_art", "coons_patches",
-           "ensure_materials", "ensure_materials_of", "set_hidden_opacity", "bezier_arrays", "set_path_visibility", "fill_object",
-           "stroke_material", "PIXEL_SIZE", "COONS_GRID"]
+from ..core.bezier import COONS_GRID, bezier_arrays, coons_patches, from_bezier
+from . import driver_cache
+from .materials import HIDDEN, VISIBLE, ensure_materials, material_names
+from .objects import attach_child, fill_object, is_result
+from .store import load_art_meta, store_art_meta
+
+__all__ = ["CurveError", "write_curves", "write_fill", "read_curves", "read_art",
+           "ensure_materials_of", "set_path_visibility", "PIXEL_SIZE"]
 
 # One pixel at the reference view (the 16 test views: radius 3.5, fov 0.55, 512 px) in
 # normalised units at the object centre: stroke widths in pixels become bevel radii.
 PIXEL_SIZE = 2.0 * 3.5 * math.tan(0.5 * 0.55) / 512.0
-COONS_GRID = 8  # quads per side of an icon's fill patch
-VISIBLE, HIDDEN = 0, 1
 
 
 class CurveError(ValueError):
@@ -76,29 +75,6 @@ def _closed(style: str) -> bool:
 
 
 # -- control points <-> bezier points ---------------------------------------------------------
-
-def bezier_arrays(points: np.ndarray, closed: bool):
-    """(co, handle_left, handle_right), each (n, n_bezier_points, 3), of control points (n, m, 3)."""
-    if closed:
-        co = points[:, 0::3]
-        right = points[:, 1::3]
-        left = np.roll(points[:, 2::3], 1, axis=1)      # point j's left handle is P[3j - 1]
-        return co, left, right
-    co = points[:, 0::3]
-    right = np.concatenate([points[:, 1::3], 2 * co[:, -1:] - points[:, -2:-1]], 1)
-    left = np.concatenate([2 * co[:, :1] - points[:, 1:2], points[:, 2::3]], 1)
-    return co, left, right
-
-
-def _from_bezier(co: np.ndarray, left: np.ndarray, right: np.ndarray, closed: bool) -> np.ndarray:
-    n, k = co.shape[:2]
-    segs = k if closed else k - 1
-    out = np.empty((n, 3 * segs + (0 if closed else 1), 3), dtype=co.dtype)
-    out[:, 0::3] = co[:, :segs + (0 if closed else 1)]
-    out[:, 1::3] = right[:, :segs]
-    out[:, 2::3] = np.roll(left, -1, axis=1)[:, :segs] if closed else left[:, 1:]
-    return out
-
 
 def _spline_shape(points: np.ndarray, closed: bool) -> tuple[int, int]:
     m = points.shape[1]
@@ -161,7 +137,7 @@ def read_curves(obj) -> np.ndarray:
             s.bezier_points.foreach_get(name, arr[i])
     co, left, right = (arrays[x].reshape(n, k, 3).astype(np.float64)
                        for x in ("co", "handle_left", "handle_right"))
-    return _from_bezier(co, left, right, closed)
+    return from_bezier(co, left, right, closed)
 
 
 def read_art(obj):
@@ -170,7 +146,6 @@ def read_art(obj):
     import torch
 
     from ..core.paths import VectorArt
-    from .store import load_art_meta
 
     meta = load_art_meta(obj)
     points = read_curves(obj)
@@ -184,86 +159,12 @@ def read_art(obj):
                      torch.as_tensor(colors), meta["stroke_width"])
 
 
-# -- materials ----------------------------------------------------------------------------------
-
-def _blend_settings(mat) -> None:
-    # EEVEE (4.2+: surface_render_method, older: blend_method) must blend, not clip, alpha.
-    if hasattr(mat, "surface_render_method"):
-        mat.surface_render_method = "BLENDED"
-    if hasattr(mat, "blend_method"):
-        mat.blend_method = "BLEND"
-    mat.use_backface_culling = False
-
-
-def stroke_material(name: str, rgba, alpha: float, color_attribute: str | None = None):
-    """A flat (emission) material of ``rgba`` faded by ``alpha`` (a Mix with Transparent);
-    with ``color_attribute`` the colour and alpha come from that attribute (fills). An
-    existing material of that name only gets its values updated."""
-    mat = bpy.data.materials.get(name)
-    if mat is None or not mat.use_nodes or mat.node_tree.nodes.get("Opacity") is None:
-        mat = mat or bpy.data.materials.new(name)
-        _build_fade_nodes(mat, color_attribute)
-    nodes = mat.node_tree.nodes
-    nodes["Opacity"].inputs[1].default_value = float(alpha)
-    if not color_attribute:
-        nodes["Emission"].inputs["Color"].default_value = (*[float(c) for c in rgba[:3]], 1.0)
-        nodes["Opacity"].inputs[0].default_value = float(rgba[3])
-    # Workbench (and the solid viewport) draws the viewport colour, alpha included.
-    mat.diffuse_color = (*[float(c) for c in rgba[:3]], float(rgba[3]) * float(alpha))
-    mat["dream3dvg_rgba"] = [float(c) for c in rgba]
-    return mat
-
-
-def _build_fade_nodes(mat, color_attribute: str | None) -> None:
-    mat.use_nodes = True
-    nodes, links = mat.node_tree.nodes, mat.node_tree.links
-    nodes.clear()
-    out = nodes.new("ShaderNodeOutputMaterial")
-    emit = nodes.new("ShaderNodeEmission")
-    emit.name = "Emission"
-    clear = nodes.new("ShaderNodeBsdfTransparent")
-    mix = nodes.new("ShaderNodeMixShader")
-    fade = nodes.new("ShaderNodeMath")
-    fade.name = fade.label = "Opacity"
-    fade.operation = "MULTIPLY"
-    if color_attribute:
-        attr = nodes.new("ShaderNodeAttribute")
-        attr.attribute_name = color_attribute
-        links.new(attr.outputs["Color"], emit.inputs["Color"])
-        links.new(attr.outputs["Alpha"], fade.inputs[0])
-    links.new(fade.outputs[0], mix.inputs["Fac"])
-    links.new(clear.outputs[0], mix.inputs[1])
-    links.new(emit.outputs[0], mix.inputs[2])
-    links.new(mix.outputs[0], out.inputs["Surface"])
-    _blend_settings(mat)
-
-
-def _material_names(obj_name: str, fill: bool) -> tuple[str, str]:
-    kind = "fill " if fill else ""
-    return f"{obj_name} {kind}visible", f"{obj_name} {kind}hidden"
-
-
-def ensure_materials(obj, rgba, hidden_opacity: float, fill: bool = False) -> None:
-    """Exactly two slots on ``obj``: 0 visible (alpha 1), 1 hidden (alpha ``hidden_opacity``)."""
-    names = _material_names(obj.name, fill)
-    attribute = "Col" if fill else None
-    mats = [stroke_material(names[0], rgba, 1.0, attribute),
-            stroke_material(names[1], rgba, hidden_opacity, attribute)]
-    data = obj.data
-    if [m.name if m else None for m in data.materials] != list(names):
-        data.materials.clear()
-        for m in mats:
-            data.materials.append(m)
-
-
 def ensure_materials_of(obj) -> None:
     """The two standard slots on a result and its fill (e.g. again after a bake)."""
-    from .store import load_art_meta
-
     fill = fill_object(obj)
-    ok = [m.name if m else None for m in obj.data.materials] == list(_material_names(obj.name, False))
+    ok = [m.name if m else None for m in obj.data.materials] == list(material_names(obj.name, False))
     if ok and (fill is None or [m.name if m else None for m in fill.data.materials]
-               == list(_material_names(obj.name, True))):
+               == list(material_names(obj.name, True))):
         return
     meta = load_art_meta(obj)
     closed = _closed(meta["style"])
@@ -273,78 +174,8 @@ def ensure_materials_of(obj) -> None:
         ensure_materials(fill, (1.0, 1.0, 1.0, 1.0), hidden, fill=True)
 
 
-def set_hidden_opacity(obj, alpha: float) -> None:
-    """Fade of the hidden material(s) of a result (its curves and its fill)."""
-    for target, fill in ((obj, False), (fill_object(obj), True)):
-        if target is None or len(target.data.materials) < 2 or target.data.materials[1] is None:
-            continue
-        mat = target.data.materials[1]
-        node = mat.node_tree.nodes.get("Opacity") if mat.node_tree else None
-        if node is not None:
-            node.inputs[1].default_value = float(alpha)
-        rgba = list(mat.get("dream3dvg_rgba", mat.diffuse_color))
-        mat.diffuse_color = (*rgba[:3], float(rgba[3]) * float(alpha))
-
 
 # -- icon fills: Coons patches -----------------------------------------------------------------
-
-def _cubic(ctrl: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Cubics ``ctrl (..., 4, 3)`` at ``t (K,)`` -> (..., K, 3)."""
-    s = 1.0 - t
-    w = np.stack([s ** 3, 3 * s * s * t, 3 * s * t * t, t ** 3], -1)  # (K, 4)
-    return np.einsum("kj,...jd->...kd", w, ctrl)
-
-
-def coons_patches(points: np.ndarray, grid: int = COONS_GRID) -> tuple[np.ndarray, np.ndarray]:
-    """Bilinearly blended Coons patches of closed 4-segment paths ``(n, 12, 3)``.
-
-    Boundaries: bottom = segment 0 (u), right = segment 1 (v), top = segment 2 reversed,
-    left = segment 3 reversed. Returns vertices ``(n, (grid+1)^2, 3)`` and quads
-    ``(n * grid^2, 4)`` (indices into the flattened vertices, counter-clockwise in (u, v)).
-    """
-    n, m, _ = points.shape
-    if m != 12:
-        raise CurveError(f"Coons fills need closed paths of 4 cubic segments (12 points), got {m}")
-    loop = np.concatenate([points, points[:, :1]], 1)
-    segs = np.stack([loop[:, 3 * j:3 * j + 4] for j in range(4)], 1)     # (n, 4, 4, 3)
-    t = np.linspace(0.0, 1.0, grid + 1)
-    bottom, right = _cubic(segs[:, 0], t), _cubic(segs[:, 1], t)
-    top, left = _cubic(segs[:, 2], t)[:, ::-1], _cubic(segs[:, 3], t)[:, ::-1]
-    u, v = t[None, :, None, None], t[None, None, :, None]                  # index [i=u, j=v]
-    p00, p10 = bottom[:, None, None, 0], bottom[:, None, None, -1]
-    p01, p11 = top[:, None, None, 0], top[:, None, None, -1]
-    surface = ((1 - v) * bottom[:, :, None] + v * top[:, :, None]
-               + (1 - u) * left[:, None, :] + u * right[:, None, :]
-               - ((1 - u) * (1 - v) * p00 + u * (1 - v) * p10 + (1 - u) * v * p01 + u * v * p11))
-    verts = surface.reshape(n, (grid + 1) ** 2, 3)                         # vertex i*(g+1)+j
-    i, j = np.meshgrid(np.arange(grid), np.arange(grid), indexing="ij")
-    a = (i * (grid + 1) + j).ravel()
-    quad = np.stack([a, a + grid + 1, a + grid + 2, a + 1], 1)             # (u,v)->(u+1,v)->...
-    quads = (quad[None] + (np.arange(n) * (grid + 1) ** 2)[:, None, None]).reshape(-1, 4)
-    return verts, quads
-
-
-def fill_object(obj):
-    """The icon fill child of a result curve object, or None."""
-    if obj is None:
-        return None
-    for child in obj.children:
-        if child.type == "MESH" and child.dream3dvg.role == "FILL":
-            return child
-    return None
-
-
-def attach_child(obj, name: str, data, role: str):
-    """A new object of ``data`` parented to the result ``obj``, in its collections, with
-    its ``role`` (FILL, SPLIT); not selectable, since the result object is what users edit."""
-    child = bpy.data.objects.new(name, data)
-    for coll in obj.users_collection:
-        coll.objects.link(child)
-    child.parent = obj
-    child.dream3dvg.role = role
-    child.hide_select = True
-    return child
-
 
 def _write_fill(obj, points: np.ndarray, colors: np.ndarray, hidden_opacity: float):
     verts, quads = coons_patches(points)
@@ -410,15 +241,13 @@ def write_curves(name: str, art, transform, scene=None, options: dict | None = N
     visibility settings when it is created. ``fill=False`` leaves an icon's fill mesh for a
     later ``write_fill`` (the live preview spreads the two over timer ticks). Returns the
     object."""
-    from .store import store_art_meta
-
     points, style, colors, width = _art_arrays(art)
     closed = _closed(style)
     matrix = np.asarray(transform if transform is not None else np.eye(4), dtype=np.float64)
     if matrix.shape != (4, 4) or not np.all(np.isfinite(matrix)):
         raise CurveError(f"transform must be a finite 4x4 matrix, got shape {matrix.shape}")
     obj = bpy.data.objects.get(name)
-    if obj is not None and (obj.type != "CURVE" or not obj.dream3dvg.is_result):
+    if obj is not None and not is_result(obj):
         raise CurveError(f"an object named {name!r} exists and is not a Dream3DVG result")
     created = obj is None
     if created:
@@ -451,8 +280,7 @@ def write_curves(name: str, art, transform, scene=None, options: dict | None = N
     ensure_materials(obj, colors[0] if not closed else (0.0, 0.0, 0.0, 1.0), hidden)
     if fill and closed and points.shape[1] == 12:
         _write_fill(obj, points, colors, hidden)
-    from . import driver
-    driver.curves_written(obj)
+    driver_cache.curves_written(obj)
     return obj
 
 
@@ -484,13 +312,3 @@ def set_path_visibility(obj, visible: np.ndarray) -> bool:
                 me.update_tag()
     return wrote
 
-
-CLASSES = ()
-
-
-def register() -> None:
-    pass
-
-
-def unregister() -> None:
-    pass

@@ -34,26 +34,17 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
+from ..core.bezier import bezier_arrays
+from . import contours, curves, driver_cache, points, store
+from .objects import attach_child, child, is_result, remove_object
+from .read import camera_from_object, mesh_arrays
+
 __all__ = ["evaluate", "contour_paths", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
-           "viewport_camera", "results", "settings_changed", "curves_written", "clear_cache",
+           "viewport_camera", "results", "settings_changed", "clear_cache",
            "split_object", "VIEWPORT_INTERVAL_S", "stats"]
 
 VIEWPORT_INTERVAL_S = 0.1
 
-
-class _Entry:
-    """The cache of one result object (keyed by ``session_uid``)."""
-
-    def __init__(self):
-        self.dirty = True          # the curve points must be read again
-        self.points = None         # control points the evaluator was built from
-        self.evaluator = None
-        self.evaluator_key = None  # settings + occluder key the evaluator was built with
-        self.view_key = None       # camera + object matrix of the verdicts written last
-        self.split_key = None      # intervals of the split object written last
-
-
-_entries: dict[int, _Entry] = {}
 _occluders: dict[tuple, object] = {}
 _self_written: set[int] = set()
 _busy = False
@@ -63,35 +54,24 @@ stats = {"updates": 0, "writes": 0, "last_ms": 0.0, "contour_writes": 0, "contou
 
 
 def clear_cache() -> None:
-    _entries.clear()
+    driver_cache.clear()
     _occluders.clear()
     _extractors.clear()
     _self_written.clear()
 
 
-def _entry(obj) -> _Entry:
-    return _entries.setdefault(obj.session_uid, _Entry())
-
-
-def curves_written(obj) -> None:
-    """``scene.curves`` rewrote the splines: re-read them next time."""
-    _entry(obj).dirty = True
-    _entry(obj).view_key = None
-
-
 def settings_changed(obj) -> None:
     """A visibility setting of ``obj`` changed: rebuild and, when on, update now."""
-    entry = _entries.get(obj.session_uid)
+    entry = driver_cache.entries.get(obj.session_uid)
     if entry is not None:
         entry.evaluator_key = entry.view_key = entry.split_key = None
     s = obj.dream3dvg
     if not s.split_segments or not s.driver_enabled:
         _remove_split(obj)
     if not (s.show_contours and s.driver_enabled) and not s.baked:
-        from .contours import remove_contours
-        remove_contours(obj)
+        contours.remove_contours(obj)
     scene = bpy.context.scene
-    if s.is_result and s.driver_enabled and not s.baked and scene is not None:
+    if is_result(obj) and s.driver_enabled and not s.baked and scene is not None:
         camera = scene_camera(scene)
         if camera is not None and not s.follow_viewport:
             try:
@@ -104,8 +84,6 @@ def settings_changed(obj) -> None:
 
 def scene_camera(scene):
     """The scene camera as a ``core.camera.Camera`` at the render size, or None."""
-    from .read import camera_from_object
-
     cam = scene.camera
     if cam is None or cam.type != "CAMERA" or cam.data.type != "PERSP":
         return None
@@ -160,8 +138,6 @@ def _occluder_object(obj):
 def _occluder(obj, depsgraph):
     """(key, RayOccluder or None) for ``obj``: its guidance mesh or Gaussians proxy, in the
     object's normalised space, cached by what it was built from."""
-    from . import points
-
     occ = _occluder_object(obj)
     if occ is None:
         return None, None
@@ -180,8 +156,6 @@ def _occluder(obj, depsgraph):
             _occluders[key] = RayOccluder.from_gaussians(gaussians)
         else:
             import trimesh
-
-            from .read import mesh_arrays
 
             vertices, faces = mesh_arrays(occ, depsgraph or bpy.context.evaluated_depsgraph_get())
             inv = np.linalg.inv(np.array(obj.matrix_world, dtype=np.float64))
@@ -207,8 +181,6 @@ def _extractor(obj, depsgraph=None):
 
 def contours_enabled(obj) -> bool:
     """Does result ``obj`` draw a contour layer (the toggle on and a mesh occluder)?"""
-    from . import points
-
     occ = _occluder_object(obj)
     return bool(obj.dream3dvg.show_contours) and occ is not None and not points.is_splat(occ)
 
@@ -228,20 +200,16 @@ def contour_paths(obj, camera, depsgraph=None, polylines: bool = False):
 
 def _near_depth(obj) -> float:
     """Depth of the contour plane in ``obj``'s space: just past the scene camera's near clip."""
-    from .contours import NEAR_FACTOR
-
     cam = bpy.context.scene.camera if bpy.context.scene is not None else None
     clip = cam.data.clip_start if cam is not None and cam.type == "CAMERA" else 0.1
     scale = abs(np.linalg.det(np.array(obj.matrix_world, dtype=np.float64)[:3, :3])) ** (1.0 / 3.0)
-    return NEAR_FACTOR * clip / scale
+    return contours.NEAR_FACTOR * clip / scale
 
 
 def write_contour_layer(obj, camera, depsgraph=None, **child):
     """Write the contours of the world ``camera`` into a contour child of ``obj`` (``child``:
     ``role`` and ``name`` of another than the live one, e.g. a bake's frame); returns it, or
     None when ``obj`` has no layer."""
-    from . import contours
-
     paths = contour_paths(obj, camera, depsgraph, polylines=True)
     if paths is None:
         return None
@@ -252,8 +220,6 @@ def write_contour_layer(obj, camera, depsgraph=None, **child):
 
 def _write_contours(obj, camera, depsgraph) -> bool:
     """Rewrite (or remove) the live contour child of ``obj`` for the world ``camera``."""
-    from . import contours
-
     t0 = time.perf_counter()
     if write_contour_layer(obj, camera, depsgraph) is None:
         return contours.remove_contours(obj) > 0
@@ -271,13 +237,12 @@ def _nothing_occludes(camera):
 
 def _evaluator(obj, depsgraph=None):
     from ..core.visibility import ImportanceField, VisibilityEvaluator
-    from . import curves, store
 
-    entry = _entry(obj)
+    entry = driver_cache.entry(obj)
     if entry.dirty or entry.points is None:
-        points = curves.read_curves(obj)
-        if entry.points is None or not np.array_equal(points, entry.points):
-            entry.points = points
+        control = curves.read_curves(obj)
+        if entry.points is None or not np.array_equal(control, entry.points):
+            entry.points = control
             entry.evaluator = None
         entry.dirty = False
     s = obj.dream3dvg
@@ -316,7 +281,7 @@ def evaluate(obj, camera, depsgraph=None):
     """``core.visibility`` verdicts (a ``VisibilityResult``) of result ``obj`` seen by the
     world ``camera``: exactly what the driver writes and the exporters use. The splines are
     read again first (edits made since the last depsgraph update count)."""
-    _entry(obj).dirty = True
+    driver_cache.entry(obj).dirty = True
     return _evaluator(obj, depsgraph)(object_camera(camera, obj))
 
 
@@ -329,10 +294,8 @@ def update_object(obj, camera, depsgraph=None, force: bool = False) -> bool:
     """Set the material slots of ``obj`` for the world ``camera`` (splitting per segment when
     asked). Does nothing when neither the camera nor the object changed since the last call.
     Returns whether any slot was written."""
-    from . import curves
-
     global _busy
-    entry = _entry(obj)
+    entry = driver_cache.entry(obj)
     evaluator = _evaluator(obj, depsgraph)
     key = _view_key(obj, camera)
     if not force and key == entry.view_key:
@@ -359,9 +322,9 @@ def results(scene, viewport: bool | None = False):
     follow the viewport, False: only those that follow the camera, None: both)."""
     out = []
     for obj in scene.objects:
-        s = getattr(obj, "dream3dvg", None)
-        if s is None or not s.is_result or obj.type != "CURVE":
+        if not is_result(obj):
             continue
+        s = obj.dream3dvg
         if s.driver_enabled and not s.baked and (viewport is None or s.follow_viewport == viewport):
             out.append(obj)
     return out
@@ -396,15 +359,12 @@ def _warn(obj, exc) -> None:
 # -- per-segment split -----------------------------------------------------------------------------
 
 def split_object(obj):
-    for child in obj.children:
-        if child.type == "CURVE" and child.dream3dvg.role == "SPLIT":
-            return child
-    return None
+    """The per-segment split copy of result ``obj``, or None."""
+    return child(obj, "SPLIT")
 
 
-def _write_split(obj, entry: _Entry, result) -> bool:
+def _write_split(obj, entry: driver_cache.Entry, result) -> bool:
     from ..core.paths import sub_path
-    from . import curves
 
     intervals = result.intervals()
     key = tuple(tuple(p) for p in intervals)
@@ -415,12 +375,12 @@ def _write_split(obj, entry: _Entry, result) -> bool:
         for u0, u1, shown in path:
             pieces.append(sub_path(entry.points[i], u0, u1))
             verdicts.append(shown)
-    child = split_object(obj)
-    if child is None:
+    copy = split_object(obj)
+    if copy is None:
         cu = bpy.data.curves.new(f"{obj.name} split", "CURVE")
         cu.dimensions = "3D"
-        child = curves.attach_child(obj, f"{obj.name} split", cu, "SPLIT")
-    cu = child.data
+        copy = attach_child(obj, f"{obj.name} split", cu, "SPLIT")
+    cu = copy.data
     for attr in ("bevel_depth", "bevel_resolution", "use_fill_caps"):
         setattr(cu, attr, getattr(obj.data, attr))
     if [m for m in cu.materials] != [m for m in obj.data.materials]:
@@ -436,14 +396,14 @@ def _write_split(obj, entry: _Entry, result) -> bool:
             for p in spline.bezier_points:
                 p.handle_left_type = p.handle_right_type = "FREE"
     for spline, piece in zip(cu.splines, pieces):
-        co, left, right = (a[0].astype(np.float32) for a in curves.bezier_arrays(piece[None], False))
+        co, left, right = (a[0].astype(np.float32) for a in bezier_arrays(piece[None], False))
         spline.bezier_points.foreach_set("co", co.ravel())
         spline.bezier_points.foreach_set("handle_left", left.ravel())
         spline.bezier_points.foreach_set("handle_right", right.ravel())
     cu.splines.foreach_set("material_index", np.where(verdicts, 0, 1).astype(np.int32))
     cu.update_tag()
-    child.matrix_parent_inverse.identity()
-    child.matrix_basis.identity()
+    copy.matrix_parent_inverse.identity()
+    copy.matrix_basis.identity()
     obj.hide_render = True          # the split copy renders; the source stays editable
     obj.display_type = "WIRE"
     entry.split_key = key
@@ -451,16 +411,13 @@ def _write_split(obj, entry: _Entry, result) -> bool:
 
 
 def _remove_split(obj) -> None:
-    child = split_object(obj)
-    if child is None:
+    copy = split_object(obj)
+    if copy is None:
         return
-    data = child.data
-    bpy.data.objects.remove(child)
-    if data.users == 0:
-        bpy.data.curves.remove(data)
+    remove_object(copy)
     obj.hide_render = False
     obj.display_type = "TEXTURED"
-    entry = _entries.get(obj.session_uid)
+    entry = driver_cache.entries.get(obj.session_uid)
     if entry is not None:
         entry.split_key = None
 
@@ -474,8 +431,8 @@ def _mark_edits(depsgraph) -> None:
     if not changed:
         return
     for obj in bpy.data.objects:
-        if obj.type == "CURVE" and obj.data in changed and obj.dream3dvg.is_result:
-            entry = _entries.get(obj.session_uid)
+        if obj.data in changed and is_result(obj):
+            entry = driver_cache.entries.get(obj.session_uid)
             if entry is None:
                 continue
             if obj.session_uid in _self_written:

@@ -16,6 +16,8 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
+from .materials import stroke_material
+
 __all__ = ["PointsError", "write_points", "read_points", "transform_gaussians", "is_splat",
            "DISPLAY_GROUP"]
 
@@ -183,7 +185,6 @@ def _quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 # -- display -----------------------------------------------------------------------------------
 
 def _display_material():
-    from .curves import stroke_material
     return stroke_material("Dream3DVG splat", (1.0, 1.0, 1.0, 1.0), 1.0, color_attribute="Col")
 
 
@@ -232,13 +233,3 @@ def _ensure_display(obj) -> None:
         mod = obj.modifiers.new("Splat Display", "NODES")
     mod.node_group = _display_group()
 
-
-CLASSES = ()
-
-
-def register() -> None:
-    pass
-
-
-def unregister() -> None:
-    pass

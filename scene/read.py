@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .points import PointsError, read_points
+
 __all__ = ["MeshError", "mesh_arrays", "read_splat", "cursor_location",
            "camera_from_object"]
 
@@ -48,8 +50,6 @@ def mesh_arrays(obj, depsgraph) -> tuple[np.ndarray, np.ndarray]:
 def read_splat(obj) -> dict:
     """The Gaussians of a splat point-cloud object (scene.points layout) as
     ``Gaussians.to_numpy()`` arrays carried into world space by the object's transform."""
-    from .points import PointsError, read_points
-
     try:
         return read_points(obj, world=True)
     except PointsError as ex:

@@ -1,10 +1,10 @@
-"""What a result object keeps in the .blend: its settings, the importance field, the art's
-style and colours, and references to its occluder and Gaussians.
+"""What a result object keeps in the .blend: the importance field, the art's style and
+colours, the generation's settings, and references to its occluder and Gaussians.
 
-Everything lives in ``Object.dream3dvg`` (a PropertyGroup), so it is saved with the object,
-copied with it when it is duplicated, and survives the add-on being disabled (Blender keeps
-the ID properties and gives them back on the next register). Arrays are stored as a base64
-string of an ``.npz`` (exact float32/float64 bits, no pickle), the rest as JSON.
+Everything lives in ``Object.dream3dvg`` (``scene.result_settings``), so it is saved with
+the object, copied with it when it is duplicated, and survives the add-on being disabled.
+Arrays are stored as a base64 string of an ``.npz`` (exact float32/float64 bits, no pickle),
+the rest as JSON.
 
 The curve object's ``matrix_world`` is the normalised -> world transform (see
 ``scene.curves``); ``transform`` below records the one it was generated with.
@@ -18,86 +18,15 @@ import json
 
 import bpy
 import numpy as np
-from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty,
-                       PointerProperty, StringProperty)
+
+from . import sources
 
 __all__ = ["StoreError", "encode_arrays", "decode_arrays", "store_field", "load_field",
-           "store_art_meta", "load_art_meta", "store_artifact", "settings_of", "CLASSES"]
+           "store_art_meta", "load_art_meta", "store_artifact"]
 
 
 class StoreError(ValueError):
     """Data stored with an object is missing or damaged."""
-
-
-def _changed(self, context) -> None:
-    """A visibility setting changed: let the driver re-evaluate (imported late: no cycle)."""
-    from . import driver
-    driver.settings_changed(self.id_data)
-
-
-def _opacity_changed(self, context) -> None:
-    from . import curves
-    curves.set_hidden_opacity(self.id_data, self.hidden_opacity)
-    _changed(self, context)
-
-
-class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
-    """Per-object state of a Dream3DVG result (``Object.dream3dvg``)."""
-
-    is_result: BoolProperty(name="Dream3DVG Result", default=False,
-                            description="This curve object is a generated result the driver updates")
-    role: EnumProperty(name="Role", default="NONE", items=[
-        ("NONE", "None", ""), ("CURVES", "Curves", "The editable curves of a result"),
-        ("FILL", "Fill", "The filled Coons patches of an icon result"),
-        ("SPLIT", "Split", "Per-segment split copy of the curves, written by the driver"),
-        ("CONTOURS", "Contours", "The visible contours of the current camera, written by the driver"),
-        ("BAKED_CONTOURS", "Baked Contours", "The contours of one frame of a visibility bake"),
-        ("POINTS", "Points", "Gaussians as a point cloud")])
-    style: EnumProperty(name="Style", default="sketch",
-                        items=[("sketch", "Sketch", ""), ("icon", "Icon", "")])
-    driver_enabled: BoolProperty(name="Live Visibility", default=True, update=_changed,
-                                 description="Update visible/hidden strokes when the camera moves")
-    follow_viewport: BoolProperty(name="Follow Viewport", default=False, update=_changed,
-                                  description="Take the visibility from the 3D viewport's view "
-                                  "instead of the scene camera (preview only: renders use the camera)")
-    hidden_opacity: FloatProperty(name="Hidden Opacity", default=0.2, min=0.0, max=1.0,
-                                  subtype="FACTOR", update=_opacity_changed,
-                                  description="Opacity of hidden strokes (0 culls them)")
-    split_segments: BoolProperty(name="Split Per Segment", default=False, update=_changed,
-                                 description="Split curves where their visibility changes")
-    show_contours: BoolProperty(name="Contours", default=True, update=_changed,
-                                description="Draw the visible contours of the occluder mesh for the "
-                                "current camera beside the strokes (needs a mesh occluder)")
-    contour_width: FloatProperty(name="Contour Width", default=1.5, min=0.1, soft_max=8.0,
-                                 subtype="PIXEL", update=_changed,
-                                 description="Width of the contour lines in pixels of the camera")
-    contour_color: FloatVectorProperty(name="Contour Color", subtype="COLOR", size=3, min=0.0,
-                                       max=1.0, default=(0.0, 0.0, 0.0), update=_changed)
-    tau_alpha: FloatProperty(name="Importance Threshold", default=0.75, min=0.0, max=1.0,
-                             update=_changed)
-    vote_a: FloatProperty(name="Depth Tolerance", default=0.25, min=0.0, soft_max=1.0,
-                          description="a of the antipodal vote (kept with the result)")
-    samples: IntProperty(name="Samples", default=32, min=2, max=256, update=_changed,
-                         description="Samples per curve in the visibility test (k)")
-    occluder: PointerProperty(name="Occluder", type=bpy.types.Object, update=_changed,
-                              description="Mesh or splat that hides strokes behind it")
-    points_object: PointerProperty(name="Gaussians", type=bpy.types.Object,
-                                   description="The Gaussians point cloud of this result")
-    baked: BoolProperty(name="Baked", default=False,
-                        description="Visibility is baked to keyframes (the driver is off)")
-    transform: FloatVectorProperty(name="Transform", size=16, default=tuple(np.eye(4).ravel()),
-                                   description="Normalised -> world transform at generation")
-    field_data: StringProperty(name="Field", default="", options={"HIDDEN"},
-                               description="Importance field: JSON config + base64 npz state")
-    art_data: StringProperty(name="Art", default="", options={"HIDDEN"},
-                             description="Style, stroke width and colours (JSON + base64 npz)")
-    art_signature: StringProperty(name="Art Signature", default="", options={"HIDDEN"})
-    config_data: StringProperty(name="Config", default="", options={"HIDDEN"},
-                                description="The generation settings (JSON)")
-
-
-def settings_of(obj) -> Dream3DVGObjectSettings:
-    return obj.dream3dvg
 
 
 # -- arrays <-> text ------------------------------------------------------------------------
@@ -204,25 +133,13 @@ def store_artifact(obj, artifact, options: dict | None = None) -> None:
 
 
 def _source_from_scene(obj):
-    """The guidance object named in the scene settings (F1's ``Scene.dream3dvg``), if any."""
+    """The guidance object picked in the scene settings (``Scene.dream3dvg``), if any."""
     for scene in obj.users_scene or bpy.data.scenes:
         settings = getattr(scene, "dream3dvg", None)
         if settings is None:
             continue
-        source = getattr(settings, "source", "MESH")
-        picked = settings.mesh_object if source == "MESH" else (
-            settings.splat_object if source == "SPLAT" else None)
+        picked = sources.get(settings.source).chosen(settings)
         if picked is not None:
             return picked
     return None
 
-
-CLASSES = (Dream3DVGObjectSettings,)
-
-
-def register() -> None:
-    bpy.types.Object.dream3dvg = PointerProperty(type=Dream3DVGObjectSettings)
-
-
-def unregister() -> None:
-    del bpy.types.Object.dream3dvg

@@ -14,7 +14,7 @@ from pathlib import Path
 import torch
 
 from core.camera import test_views
-from core.export import save_artifact
+from core.artifact import save_artifact
 from core.gaussians import Gaussians, from_mesh
 from core.guidance import MeshGuidance, SplatGuidance
 from core.meshfile import load_mesh_file

@@ -31,14 +31,15 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import trimesh  # noqa: E402
 
+from core.artifact import save_artifact  # noqa: E402
 from core.camera import test_views  # noqa: E402
-from core.export import save_artifact, to_svg  # noqa: E402
 from core.contours import contour_layer  # noqa: E402
 from core.gaussians import from_mesh, save_ply  # noqa: E402
 from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.metrics import evaluate, legibility  # noqa: E402
 from core.paths import VectorArt  # noqa: E402
+from core.svg import to_svg  # noqa: E402
 from core.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField, curve_visibility  # noqa: E402
 

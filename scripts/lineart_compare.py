@@ -37,7 +37,7 @@ for extra in (ROOT, ROOT / "scripts"):
 import numpy as np  # noqa: E402
 
 from core.camera import fov_from_lens, test_views  # noqa: E402
-from core.export import load_artifact  # noqa: E402
+from core.artifact import load_artifact  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.meshfile import UP_AXES  # noqa: E402
 from core.trainer import GenerateConfig  # noqa: E402

@@ -1,15 +1,19 @@
 """Guidance sources: each gives target images and depth through one interface.
 
 ``MeshGuidance`` (a trimesh, exact ray casting) and ``SplatGuidance`` (a Gaussian splat,
-rendered) need no model weights. The text guidance (``core.guidance.text``) imports the
-diffusion stack, so it is only loaded when asked for: ``from core.guidance.text import ...``.
+rendered) need no model weights; ``core.guidance.text.TextGuidance`` needs Stable Diffusion
+(the diffusion packages are imported only when it loads a model). Each source registers
+itself by name with its ``Config`` dataclass (``core.guidance.registry``): ``build(name,
+inputs, style, device)`` makes one from the plain data the scene layer reads.
 """
 from .base import Guidance, fit_unit_sphere
 from .lines import reference_lines
-from .mesh import MeshGuidance
+from .mesh import MeshConfig, MeshGuidance
 from .raycast import Hits, MeshCaster, point_visibility, raycast
-from .splat import SplatGuidance
+from .registry import build, names, register, source
+from .splat import SplatConfig, SplatGuidance
 from .targets import CoarseToFine
 
-__all__ = ["Guidance", "fit_unit_sphere", "MeshGuidance", "SplatGuidance", "CoarseToFine",
-           "raycast", "Hits", "MeshCaster", "reference_lines", "point_visibility"]
+__all__ = ["Guidance", "fit_unit_sphere", "MeshGuidance", "MeshConfig", "SplatGuidance",
+           "SplatConfig", "CoarseToFine", "raycast", "Hits", "MeshCaster", "reference_lines",
+           "point_visibility", "build", "names", "register", "source"]

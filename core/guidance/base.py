@@ -21,6 +21,14 @@ class Guidance(ABC):
     """Where target images and depth come from. ``style`` is 'sketch' or 'icon'."""
 
     style: str = "sketch"
+    # A registered source (``core.guidance.registry``) sets its settings dataclass here.
+    Config: type | None = None
+
+    @classmethod
+    def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "Guidance":
+        """A guidance from the plain data the scene layer reads (arrays, strings): what a
+        registered source implements so the worker builds any source the same way."""
+        raise NotImplementedError(f"{cls.__name__} is not built from plain inputs")
 
     @abstractmethod
     def targets(self, cameras: list[Camera], progress: float) -> torch.Tensor:

@@ -7,18 +7,22 @@ few posterised shade levels, as a flat vector icon would be filled.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 import trimesh
 
 from ..camera import Camera
+from ..mesh_gaussians import surface_colors
 from .base import fit_unit_sphere
 from .lines import DEPTH_TOL, crease_map, luminance_lines, silhouette_lines
 from .raycast import Hits, MeshCaster, check_mesh, raycast
+from .registry import configure, register
 from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
                       palette, sample_seed, snap)
 
-__all__ = ["MeshGuidance", "DEFAULT_COLOR"]
+__all__ = ["MeshGuidance", "MeshConfig", "DEFAULT_COLOR"]
 
 # Fill colour of a mesh without colours (a mid blue that keeps its shade levels apart).
 DEFAULT_COLOR = (0.30, 0.55, 0.85)
@@ -28,13 +32,28 @@ ICON_POOL = 32  # training poses per phase of an icon (the splat guidance's pool
 def _face_colors(mesh: trimesh.Trimesh) -> np.ndarray:
     """(F, 3) colours in [0, 1] at face centres: vertex/face colours or the texture (read as
     ``core.gaussians.from_mesh`` reads them), ``DEFAULT_COLOR`` for a mesh without any."""
-    from ..mesh_gaussians import surface_colors
     if getattr(mesh.visual, "kind", None) not in ("vertex", "face", "texture"):
         return np.tile(np.asarray(DEFAULT_COLOR), (len(mesh.faces), 1))
     n = len(mesh.faces)
     return surface_colors(mesh, np.arange(n), np.full((n, 3), 1.0 / 3.0))
 
 
+@dataclass
+class MeshConfig:
+    """The settings of a :class:`MeshGuidance` (its docstring says what each does)."""
+
+    style: str = "sketch"
+    crease_angle: float = 40.0
+    schedule: CoarseToFine | None = None
+    luminance: bool = False
+    levels: int = 3
+    palette_size: int = 6
+    depth_tol: float = DEPTH_TOL
+    cache_size: int = 16
+    camera_pool: int | None = None
+
+
+@register("mesh")
 class MeshGuidance(BufferedGuidance):
     """Targets and exact depth from a ``trimesh.Trimesh``.
 
@@ -42,7 +61,8 @@ class MeshGuidance(BufferedGuidance):
     radius 1): ``.mesh`` is the normalised copy and ``.transform`` (4, 4) maps normalised
     coordinates back to the mesh's original frame. Cameras are in normalised space.
 
-    ``style`` 'sketch' or 'icon'; ``crease_angle`` (deg) the finest crease threshold;
+    Settings come as a :class:`MeshConfig` (``config``), any field given by keyword
+    replacing the config's. ``style`` 'sketch' or 'icon'; ``crease_angle`` (deg) the finest crease threshold;
     ``schedule`` the coarse-to-fine ``CoarseToFine``; ``luminance`` adds colour-boundary
     lines to sketches; ``levels`` shade levels and ``palette_size`` colours of icons;
     ``depth_tol`` the relative depth error that makes an occluding contour
@@ -54,15 +74,16 @@ class MeshGuidance(BufferedGuidance):
     once and served from the cache, which then holds a pool and ``cache_size`` more.
     """
 
-    def __init__(self, mesh: trimesh.Trimesh, style: str = "sketch", crease_angle: float = 40.0,
-                 schedule: CoarseToFine | None = None, luminance: bool = False, levels: int = 3,
-                 palette_size: int = 6, depth_tol: float = DEPTH_TOL, cache_size: int = 16,
-                 camera_pool: int | None = None):
+    Config = MeshConfig
+
+    def __init__(self, mesh: trimesh.Trimesh, config: MeshConfig | None = None, **settings):
+        cfg = self.config = configure(MeshConfig, config, settings)
         check_mesh(mesh)
-        self._camera_pool = int((ICON_POOL if style == "icon" else 0) if camera_pool is None else camera_pool)
-        self._setup(style, crease_angle, schedule, cache_size + self._camera_pool, levels)
-        self.luminance = bool(luminance)
-        self.depth_tol = float(depth_tol)
+        pool = cfg.camera_pool
+        self._camera_pool = int((ICON_POOL if cfg.style == "icon" else 0) if pool is None else pool)
+        self._setup(cfg.style, cfg.crease_angle, cfg.schedule, cfg.cache_size + self._camera_pool, cfg.levels)
+        self.luminance = bool(cfg.luminance)
+        self.depth_tol = float(cfg.depth_tol)
         # Only vertices that faces use: stray unreferenced ones must not shrink the object.
         centre, scale = fit_unit_sphere(mesh.vertices[np.unique(mesh.faces)])
         self.transform = np.eye(4)
@@ -72,7 +93,13 @@ class MeshGuidance(BufferedGuidance):
         self.mesh.apply_transform(np.linalg.inv(self.transform))
         self._caster = MeshCaster(self.mesh)
         colors = _face_colors(mesh)
-        self._face_color = snap(colors, palette(colors, self.mesh.area_faces, palette_size))
+        self._face_color = snap(colors, palette(colors, self.mesh.area_faces, cfg.palette_size))
+
+    @classmethod
+    def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "MeshGuidance":
+        """From world-space ``{"vertices" (V, 3), "faces" (F, 3)}`` (ray casting: on the CPU)."""
+        return cls(trimesh.Trimesh(vertices=inputs["vertices"], faces=inputs["faces"], process=False),
+                   style=style)
 
     @property
     def camera_pool(self) -> int:

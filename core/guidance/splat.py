@@ -17,19 +17,23 @@ depth-derived normals (as mesh icons are), on white. Both go coarse to fine as i
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from scipy import ndimage
 
 from ..camera import Camera
+from ..gaussians import Gaussians, render
+from ..splatting import project
+from ..surface_gaussians import flatten_round
 from .base import fit_unit_sphere
 from .lines import DEPTH_TOL, crease_map_central, hits_from_depth, silhouette_lines, smooth_depth
-from ..surface_gaussians import flatten_round
+from .registry import configure, register
 from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
                       palette, snap)
 
-__all__ = ["SplatGuidance", "normalise_gaussians"]
+__all__ = ["SplatGuidance", "SplatConfig", "normalise_gaussians"]
 
 # Depth smoothing (px at 256 px wide) before normals are estimated, and the size (px at
 # 256) under which crease/detail pieces count as noise: splat depth is bumpy at pixel scale.
@@ -79,7 +83,6 @@ def normalise_gaussians(g, min_opacity: float = 0.05, keep_fraction: float = 0.9
     would otherwise shrink the object). Means are translated and scaled, log-scales shifted
     by -log(scale); rotations, opacities and colours are unchanged.
     """
-    from ..gaussians import Gaussians
     if not isinstance(g, Gaussians):
         raise ValueError(f"expected core.gaussians.Gaussians, got {type(g).__name__}")
     if g.n == 0:
@@ -145,11 +148,36 @@ def region_boundaries(labels: np.ndarray, inner: np.ndarray) -> np.ndarray:
     return lines
 
 
+@dataclass
+class SplatConfig:
+    """The settings of a :class:`SplatGuidance` (its docstring says what each does)."""
+
+    style: str = "sketch"
+    crease_angle: float = 30.0
+    schedule: CoarseToFine | None = None
+    alpha_threshold: float = 0.5
+    min_region: float | None = MIN_REGION
+    palette_size: int = 6
+    levels: int = 3
+    depth_tol: float = DEPTH_TOL
+    camera_pool: int = CAMERA_POOL
+    cache_size: int | None = None
+
+    def __post_init__(self):
+        if not (0.0 < self.alpha_threshold < 1.0):
+            raise ValueError(f"alpha_threshold must be in (0, 1), got {self.alpha_threshold}")
+        if self.min_region is not None and not (0.0 <= self.min_region < 1.0):
+            raise ValueError(f"min_region must be None or in [0, 1), got {self.min_region}")
+
+
+@register("splat")
 class SplatGuidance(BufferedGuidance):
     """Targets and depth from a Gaussian splat (``core.gaussians.Gaussians``).
 
     ``.gaussians`` are the normalised Gaussians (inside the unit sphere) and ``.transform``
-    (4, 4) maps normalised coordinates back to the splat's frame. ``alpha_threshold`` is the
+    (4, 4) maps normalised coordinates back to the splat's frame. Settings come as a
+    :class:`SplatConfig` (``config``), any field given by keyword replacing the config's.
+    ``alpha_threshold`` is the
     coverage that counts as the object for lines; ``min_region`` the share of the object's
     area a colour region needs (``merge_small_regions``) for its boundaries to be drawn as
     detail lines (None: no detail lines); other options as in ``MeshGuidance``.
@@ -160,21 +188,16 @@ class SplatGuidance(BufferedGuidance):
     a pool and ``EXTRA_VIEWS`` more unless ``cache_size`` says otherwise.
     """
 
-    def __init__(self, gaussians, style: str = "sketch", crease_angle: float = 30.0,
-                 schedule: CoarseToFine | None = None, alpha_threshold: float = 0.5,
-                 min_region: float | None = MIN_REGION, palette_size: int = 6, levels: int = 3,
-                 depth_tol: float = DEPTH_TOL, camera_pool: int = CAMERA_POOL,
-                 cache_size: int | None = None):
-        if not (0.0 < alpha_threshold < 1.0):
-            raise ValueError(f"alpha_threshold must be in (0, 1), got {alpha_threshold}")
-        if min_region is not None and not (0.0 <= min_region < 1.0):
-            raise ValueError(f"min_region must be None or in [0, 1), got {min_region}")
-        self.camera_pool = int(camera_pool)
-        self._setup(style, crease_angle, schedule,
-                    self.camera_pool + EXTRA_VIEWS if cache_size is None else cache_size, levels)
-        self.alpha_threshold = float(alpha_threshold)
-        self.min_region = min_region
-        self.depth_tol = float(depth_tol)
+    Config = SplatConfig
+
+    def __init__(self, gaussians, config: SplatConfig | None = None, **settings):
+        cfg = self.config = configure(SplatConfig, config, settings)
+        self.camera_pool = int(cfg.camera_pool)
+        self._setup(cfg.style, cfg.crease_angle, cfg.schedule,
+                    self.camera_pool + EXTRA_VIEWS if cfg.cache_size is None else cfg.cache_size, cfg.levels)
+        self.alpha_threshold = float(cfg.alpha_threshold)
+        self.min_region = cfg.min_region
+        self.depth_tol = float(cfg.depth_tol)
         self._gaussians, self.transform = normalise_gaussians(gaussians)
         # Targets and depth come from the splat with its round Gaussians flattened onto
         # the surface (core.surface_gaussians): their blur would widen every occluding edge.
@@ -184,9 +207,14 @@ class SplatGuidance(BufferedGuidance):
         g = self._gaussians
         cover = (g.opacities() * g.scales().prod(1) ** (2.0 / 3.0)).detach().double().cpu().numpy()
         self._palette = palette(g.colors().detach().double().cpu().numpy().clip(0.0, 1.0),
-                                cover, int(palette_size))
+                                cover, int(cfg.palette_size))
         # The median Gaussian's radius (normalised units): the finest grain a texture has.
         self._footprint = float(self._surface.scales().max(1).values.median())
+
+    @classmethod
+    def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "SplatGuidance":
+        """From ``{"gaussians": Gaussians.to_numpy() arrays}`` (rendered on the CPU)."""
+        return cls(Gaussians.from_numpy(inputs["gaussians"]), style=style)
 
     @property
     def gaussians(self):
@@ -195,7 +223,6 @@ class SplatGuidance(BufferedGuidance):
     def render(self, camera: Camera) -> dict:
         """``core.gaussians.render`` on white, without gradients, of the normalised splat
         with its round Gaussians flattened: the render targets and depth are made from."""
-        from ..gaussians import render
         with torch.no_grad():
             return render(self._surface, camera, background=1.0)
 
@@ -211,8 +238,6 @@ class SplatGuidance(BufferedGuidance):
         layer alone covers the pixel more than ``alpha_threshold`` (elsewhere, e.g. just
         beside an occluding contour, the full depth stays).
         """
-        from ..gaussians import Gaussians, render
-        from ..splatting import project
         g = self._surface
         with torch.no_grad():
             z, xy, _, _ = project(g, camera)

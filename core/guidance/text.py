@@ -41,13 +41,16 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .. import gaussians as gs
 from .. import weights as weights_mod
 from ..camera import Camera
+from ..device import pick_device
 from . import diffusion as dm
 from .base import Guidance, fit_unit_sphere
+from .registry import configure, register
 
-__all__ = ["TextGuidance", "DiffusionModels", "STYLE_SUFFIX", "DEFAULT_MODEL", "load_diffusion",
-           "random_models", "save_models", "byte_level_tokenizer"]
+__all__ = ["TextGuidance", "TextConfig", "DiffusionModels", "STYLE_SUFFIX", "DEFAULT_MODEL",
+           "load_diffusion"]
 
 log = logging.getLogger(__name__)
 
@@ -120,19 +123,6 @@ def load_diffusion(path, device: torch.device, dtype: torch.dtype) -> DiffusionM
     return models
 
 
-def _pick_device(device: str) -> torch.device:
-    if device == "auto":
-        if torch.cuda.is_available():
-            return torch.device("cuda")
-        if getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available():
-            return torch.device("mps")
-        return torch.device("cpu")
-    dev = torch.device(device)
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r} was asked for but CUDA is not available")
-    return dev
-
-
 def _lr(pair: tuple[float, float], progress: float) -> float:
     a, b = pair
     return a * (b / a) ** min(max(progress, 0.0), 1.0)
@@ -143,85 +133,120 @@ def _tv(x: torch.Tensor) -> torch.Tensor:
     return (x[..., 1:, :] - x[..., :-1, :]).abs().mean() + (x[..., :, 1:] - x[..., :, :-1]).abs().mean()
 
 
+@dataclass
+class TextConfig:
+    """The settings of a :class:`TextGuidance` (its docstring says what each does)."""
+
+    negative_prompt: str = ""
+    model: str = DEFAULT_MODEL
+    style: str = "sketch"
+    init: object = "sphere"
+    device: str = "auto"
+    low_memory: bool = False
+    weights_dir: object = None
+    online_access: bool | None = None
+    allow_download: bool = False
+    mode: str = "joint"
+    resolution: int | None = None
+    guidance_scale: float = 7.5
+    l0: float = 1.0
+    l1: float = 7.5
+    delta_t: int = 80
+    inversion_stride: int = 200
+    style_suffix: bool = True
+    bg_augment: float = 0.5
+    n_gaussians: int = 4096
+    init_radius: float = 0.5
+    init_radii: tuple = (0.4, 0.4, 0.6)
+    front_azimuth_deg: float = -90.0
+    lambda_tv: float = 1.0
+    lambda_scale: float = 1.0
+    densify_every: int = 100
+    densify_until: float = 0.75
+    densify_grad: float = 7.5e-4
+    prune_opacity: float = 0.005
+    opacity_reset_every: int = 300
+    pretrain_steps: int = 1000
+    x0_from: str = "t"
+    seed: int = 0
+    dtype: torch.dtype | None = None
+
+    def __post_init__(self):
+        if self.style not in STYLE_SUFFIX:
+            raise ValueError(f"style must be one of {sorted(STYLE_SUFFIX)}, got {self.style!r}")
+        if self.mode not in ("joint", "sequential"):
+            raise ValueError(f"mode must be 'joint' or 'sequential', got {self.mode!r}")
+        if self.x0_from not in ("t", "s"):
+            raise ValueError(f"x0_from must be 't' (the paper) or 's' (the authors' code), got {self.x0_from!r}")
+        if not 0.0 <= self.bg_augment <= 1.0:
+            raise ValueError(f"bg_augment is a probability in [0, 1], got {self.bg_augment}")
+
+
+@register("text")
 class TextGuidance(Guidance):
     """Stable Diffusion ISM guidance that owns and optimises 3D Gaussians (see module doc).
 
-    ``init``: "sphere" (default) or "ellipsoid" (random points in a ball of ``init_radius`` /
-    an ellipsoid of semi-axes ``init_radii`` along x, y, z), "shap-e" (diffusers ShapEPipeline from the prompt; needs its
-    weights), a ``trimesh.Trimesh`` or a ``core.gaussians.Gaussians`` (normalised into the
-    unit sphere; ``.transform`` maps back). ``mode``: "joint" (both branches every step) or
-    "sequential" (``pretrain(pretrain_steps)`` runs first, then the Gaussians stay fixed).
-    ``models``: prebuilt :class:`DiffusionModels` (benchmarks); otherwise ``model`` is
-    resolved by ``core.weights.resolve_model`` (raises WeightsMissing with instructions).
-    ``x0_from``: "t" denoises x_t into x0* (paper eq. 4), "s" applies delta* to x_s with
-    abar_s (the authors' code). ``delta_t`` = t - s of ISM (LucidDreamer's default 80), ``inversion_stride`` its DDIM
-    inversion stride (200); ``resolution`` defaults to 512 (256 with ``low_memory``, which also
-    slices attention, checkpoints the VAE and steps at most 2 views at a time).
+    Settings come as a :class:`TextConfig` (``config``), any of its fields given by keyword
+    replacing the config's. ``init``: "sphere" (default) or "ellipsoid" (random points in a
+    ball of ``init_radius`` / an ellipsoid of semi-axes ``init_radii`` along x, y, z),
+    "shap-e" (diffusers ShapEPipeline from the prompt; needs its weights), a
+    ``trimesh.Trimesh`` or a ``core.gaussians.Gaussians`` (normalised into the unit sphere;
+    ``.transform`` maps back). ``mode``: "joint" (both branches every step) or "sequential"
+    (``pretrain(pretrain_steps)`` runs first, then the Gaussians stay fixed). ``models``:
+    prebuilt :class:`DiffusionModels` (benchmarks); otherwise ``model`` is resolved by
+    ``core.weights.resolve_model`` (raises WeightsMissing with instructions). ``x0_from``:
+    "t" denoises x_t into x0* (paper eq. 4), "s" applies delta* to x_s with abar_s (the
+    authors' code). ``delta_t`` = t - s of ISM (LucidDreamer's default 80),
+    ``inversion_stride`` its DDIM inversion stride (200); ``resolution`` defaults to 512 (256
+    with ``low_memory``, which also slices attention, checkpoints the VAE and steps at most 2
+    views at a time).
     """
 
-    def __init__(self, prompt: str, negative_prompt: str = "", model: str = DEFAULT_MODEL,
-                 style: str = "sketch", init="sphere", device: str = "auto", low_memory: bool = False,
-                 weights_dir=None, online_access: bool | None = None, allow_download: bool = False,
-                 mode: str = "joint", resolution: int | None = None, guidance_scale: float = 7.5,
-                 l0: float = 1.0, l1: float = 7.5, delta_t: int = 80, inversion_stride: int = 200,
-                 style_suffix: bool = True, bg_augment: float = 0.5, n_gaussians: int = 4096,
-                 init_radius: float = 0.5, init_radii=(0.4, 0.4, 0.6), front_azimuth_deg: float = -90.0, lambda_tv: float = 1.0,
-                 lambda_scale: float = 1.0, densify_every: int = 100, densify_until: float = 0.75,
-                 densify_grad: float = 7.5e-4, prune_opacity: float = 0.005, opacity_reset_every: int = 300,
-                 pretrain_steps: int = 1000, x0_from: str = "t", seed: int = 0, dtype: torch.dtype | None = None,
-                 models: DiffusionModels | None = None):
+    Config = TextConfig
+
+    def __init__(self, prompt: str, config: TextConfig | None = None, models: DiffusionModels | None = None,
+                 **settings):
         if not isinstance(prompt, str) or not prompt.strip():
             raise ValueError("TextGuidance needs a non-empty prompt (what to draw, e.g. 'a corgi sneezing')")
-        if style not in STYLE_SUFFIX:
-            raise ValueError(f"style must be one of {sorted(STYLE_SUFFIX)}, got {style!r}")
-        if mode not in ("joint", "sequential"):
-            raise ValueError(f"mode must be 'joint' or 'sequential', got {mode!r}")
-        if x0_from not in ("t", "s"):
-            raise ValueError(f"x0_from must be 't' (the paper) or 's' (the authors' code), got {x0_from!r}")
-        if not 0.0 <= bg_augment <= 1.0:
-            raise ValueError(f"bg_augment is a probability in [0, 1], got {bg_augment}")
-        self.prompt, self.negative_prompt, self.style, self.mode = prompt.strip(), negative_prompt, style, mode
-        self.low_memory = bool(low_memory)
-        self.guidance_scale, self.l0, self.l1 = float(guidance_scale), float(l0), float(l1)
-        self.delta_t, self.inversion_stride = int(delta_t), int(inversion_stride)
-        self.style_suffix, self.bg_augment = bool(style_suffix), float(bg_augment)
-        self.front_azimuth_deg = float(front_azimuth_deg)
-        self.lambda_tv, self.lambda_scale = float(lambda_tv), float(lambda_scale)
-        self.densify_every, self.densify_until, self.densify_grad = int(densify_every), float(densify_until), float(densify_grad)
-        self.prune_opacity, self.opacity_reset_every = float(prune_opacity), int(opacity_reset_every)
-        self.pretrain_steps, self.x0_from = int(pretrain_steps), x0_from
-        self.generator = torch.Generator().manual_seed(int(seed))
+        self.config = cfg = configure(TextConfig, config, settings)
+        self.prompt, self.style = prompt.strip(), cfg.style
+        self.generator = torch.Generator().manual_seed(int(cfg.seed))
         self.step_count, self.pretrained = 0, False
         self.seconds_per_step: float | None = None
         self._warned_cpu = False
 
         if models is None:
-            dev = _pick_device(device)
-            dtype = dtype or (torch.float16 if dev.type == "cuda" else torch.float32)
-            path = weights_mod.resolve_model(model, "stable-diffusion", weights_dir=weights_dir,
-                                             allow_download=allow_download, online_access=online_access)
+            dev = pick_device(cfg.device)
+            dtype = cfg.dtype or (torch.float16 if dev.type == "cuda" else torch.float32)
+            path = weights_mod.resolve_model(cfg.model, "stable-diffusion", weights_dir=cfg.weights_dir,
+                                             allow_download=cfg.allow_download, online_access=cfg.online_access)
             models = load_diffusion(path, dev, dtype)
         self.models = models
         self.device = models.device
-        if self.low_memory:
+        if cfg.low_memory:
             if hasattr(models.unet, "set_attention_slice"):
                 models.unet.set_attention_slice("auto")
             for name in ("enable_slicing", "enable_gradient_checkpointing"):
                 if hasattr(models.vae, name):
                     getattr(models.vae, name)()
-        self.resolution = int(resolution or (256 if self.low_memory else 512))
+        self.resolution = int(cfg.resolution or (256 if cfg.low_memory else 512))
         align = models.vae_factor * models.unet_factor  # 8 * 8 for SD
         if self.resolution % align:
             raise ValueError(f"resolution must be a multiple of {align}, got {self.resolution}")
-        self.max_batch = 2 if self.low_memory else 4
+        self.max_batch = 2 if cfg.low_memory else 4
         self.abar = models.abar
         self.n_steps = len(self.abar)
         self._encode_prompts()
 
         self.transform = np.eye(4)
-        self._gaussians = self._initial_gaussians(init, int(n_gaussians), init_radius, init_radii, weights_dir, online_access,
-                                                  allow_download)
+        self._gaussians = self._initial_gaussians(cfg.init, int(cfg.n_gaussians))
         self._build_optimizer()
+
+    @classmethod
+    def from_inputs(cls, inputs: dict, style: str, device: str) -> "TextGuidance":
+        """From ``{"prompt", "negative_prompt", "model"}`` (the model's resolved path)."""
+        return cls(inputs["prompt"], negative_prompt=inputs.get("negative_prompt", ""),
+                   model=inputs["model"], style=style, device=device)
 
     # -- prompts ------------------------------------------------------------------------------
     def _embed(self, texts: list[str]) -> torch.Tensor:
@@ -235,29 +260,29 @@ class TextGuidance(Guidance):
         views = [f"{self.prompt}, {v} view" for v in VIEWS]
         suffix = STYLE_SUFFIX[self.style]
         styled = [f"{self.prompt}, {v} view, {suffix}" for v in VIEWS]
-        emb = self._embed(["", self.negative_prompt] + views + (styled if self.style_suffix else []))
+        emb = self._embed(["", self.config.negative_prompt] + views + (styled if self.config.style_suffix else []))
         self.emb_empty, self.emb_negative = emb[0], emb[1]
         self.emb_views = emb[2:5]
-        self.emb_styled = emb[5:8] if self.style_suffix else None
-        if self.low_memory and self.device.type != "cpu":
+        self.emb_styled = emb[5:8] if self.config.style_suffix else None
+        if self.config.low_memory and self.device.type != "cpu":
             self.models.text_encoder.to("cpu")  # only needed once; frees ~0.7 GB for SD 2.1
 
     def view_embeddings(self, cameras: list[Camera], table: torch.Tensor) -> torch.Tensor:
         """(B, L, D) prompt embeddings interpolated front/side/back by camera azimuth."""
-        az = [math.degrees(math.atan2(c.eye[1], c.eye[0])) - self.front_azimuth_deg for c in cameras]
+        az = [math.degrees(math.atan2(c.eye[1], c.eye[0])) - self.config.front_azimuth_deg for c in cameras]
         w = dm.view_weights(az).to(self.device, table.dtype)
         return torch.einsum("bv,vld->bld", w, table)
 
     # -- Gaussians ----------------------------------------------------------------------------
-    def _initial_gaussians(self, init, n, radius, radii, weights_dir, online_access, allow_download):
-        from .. import gaussians as gs
+    def _initial_gaussians(self, init, n):
+        cfg = self.config
         if isinstance(init, gs.Gaussians):
             return self._normalised_gaussians(init)
         if isinstance(init, str) and init in ("sphere", "ellipsoid"):
-            r = np.asarray(radii if init == "ellipsoid" else (radius,) * 3, dtype=np.float64)
+            r = np.asarray(cfg.init_radii if init == "ellipsoid" else (cfg.init_radius,) * 3, dtype=np.float64)
             return self._random_gaussians(n, r)
         if isinstance(init, str) and init == "shap-e":
-            init = self._shap_e_mesh(weights_dir, online_access, allow_download)
+            init = self._shap_e_mesh()
         if hasattr(init, "vertices") and hasattr(init, "faces"):
             mesh = init.copy()
             centre, scale = fit_unit_sphere(np.asarray(mesh.vertices), margin=0.9)
@@ -281,7 +306,6 @@ class TextGuidance(Guidance):
     def _random_gaussians(self, n: int, radii: np.ndarray):
         """Points uniform in an ellipsoid, grey, opacity 0.1, scales from 3-NN distances."""
         from scipy.spatial import cKDTree
-        from .. import gaussians as gs
         if n < 4:
             raise ValueError(f"n_gaussians must be at least 4, got {n}")
         d = torch.randn(n, 3, generator=self.generator, dtype=torch.float64)
@@ -299,12 +323,13 @@ class TextGuidance(Guidance):
             sh_dc=((grey - 0.5) / gs.SH_C0).float())
         return g.to(self.device)
 
-    def _shap_e_mesh(self, weights_dir, online_access, allow_download):
+    def _shap_e_mesh(self):
         from diffusers import ShapEPipeline
         import trimesh
         # Not exercised by the tests (no Shap-E weights offline): diffusers' documented call.
-        path = weights_mod.resolve_model("openai/shap-e", "shap-e", weights_dir=weights_dir,
-                                         allow_download=allow_download, online_access=online_access)
+        cfg = self.config
+        path = weights_mod.resolve_model("openai/shap-e", "shap-e", weights_dir=cfg.weights_dir,
+                                         allow_download=cfg.allow_download, online_access=cfg.online_access)
         pipe = ShapEPipeline.from_pretrained(path, local_files_only=True,
                                              torch_dtype=self.models.dtype).to(self.device)
         out = pipe(self.prompt, guidance_scale=15.0, num_inference_steps=64, frame_size=64,
@@ -320,7 +345,6 @@ class TextGuidance(Guidance):
         g = self._gaussians.requires_grad_(True)
         groups = [{"params": [t], "name": k, "lr": _lr(LRS[k], 0.0)} for k, t in g.tensors().items()]
         self.optimizer = torch.optim.Adam(groups, eps=1e-15)
-        from .. import gaussians as gs
         self._grad_stats = gs.GradientStats.new(g.n, device=self.device)
 
     @property
@@ -330,7 +354,6 @@ class TextGuidance(Guidance):
     # -- rendering ----------------------------------------------------------------------------
     def _render(self, cameras: list[Camera], backgrounds: torch.Tensor):
         """Square renders (B,3,R,R) over ``backgrounds`` (B,3), plus alpha and depth."""
-        from .. import gaussians as gs
         rgbs, alphas, depths, outs = [], [], [], []
         for cam, bg in zip(cameras, backgrounds):
             cam = cam.with_size(self.resolution, self.resolution)
@@ -346,13 +369,12 @@ class TextGuidance(Guidance):
         u = torch.rand(b, generator=self.generator)
         colours = torch.rand(b, 3, generator=self.generator)
         bg = torch.ones(b, 3)
-        bg[u < self.bg_augment / 2] = 0.0
-        mixed = (u >= self.bg_augment / 2) & (u < self.bg_augment)
+        bg[u < self.config.bg_augment / 2] = 0.0
+        mixed = (u >= self.config.bg_augment / 2) & (u < self.config.bg_augment)
         bg[mixed] = colours[mixed]
         return bg.to(self.device)
 
     def depth(self, camera: Camera):
-        from .. import gaussians as gs
         with torch.no_grad():
             out = gs.render(self._gaussians, camera, background=1.0)
         return out["depth"].detach(), out["alpha"].detach()
@@ -395,7 +417,7 @@ class TextGuidance(Guidance):
         t = dm.sample_timestep(progress, self.n_steps, self.generator)
         empty = self.emb_empty.expand(b, -1, -1)
         pts = dm.interval_points(x0.detach(), lambda x, k: self._unet(x, k, empty), self.abar, t,
-                                 self.delta_t, self.inversion_stride)
+                                 self.config.delta_t, self.config.inversion_stride)
         embs = [self.emb_negative.expand(b, -1, -1), self.view_embeddings(cameras, self.emb_views)]
         if want_targets and self.emb_styled is not None:
             embs.append(self.view_embeddings(cameras, self.emb_styled))
@@ -404,19 +426,19 @@ class TextGuidance(Guidance):
         abar_t = self.abar[t]
         losses = {}
         if optimise:
-            grad = torch.nan_to_num(dm.ism_weight(abar_t) * (dm.cfg(eps_u, eps_c, self.guidance_scale) - pts.eps_s))
+            grad = torch.nan_to_num(dm.ism_weight(abar_t) * (dm.cfg(eps_u, eps_c, self.config.guidance_scale) - pts.eps_s))
             ism = 0.5 * F.mse_loss(x0, (x0 - grad).detach(), reduction="sum")
             tv = _tv(rgb) + _tv(depth)
             scale = self._gaussians.scales().mean()
-            total = ism + self.lambda_tv * tv + self.lambda_scale * scale
+            total = ism + self.config.lambda_tv * tv + self.config.lambda_scale * scale
             self._optimise(total, outs, progress)
             losses = {"ism": float(ism.detach()) / b, "tv": float(tv.detach()), "scale": float(scale.detach())}
         self.last_step = {"t": t, "s": pts.s, "unet_calls": pts.calls + 1, **losses}
         if not want_targets:
             return None
         # The paper denoises x_t with abar_t; the authors' code applies the same delta* to x_s.
-        x_from, abar_from = (pts.x_t, abar_t) if self.x0_from == "t" else (pts.x_s, dm.abar_at(self.abar, pts.s))
-        x0_star = dm.scheduled_x0(x_from, eps_u, eps[-1], pts.eps_s, abar_from, t, self.n_steps, self.l0, self.l1)
+        x_from, abar_from = (pts.x_t, abar_t) if self.config.x0_from == "t" else (pts.x_s, dm.abar_at(self.abar, pts.s))
+        x0_star = dm.scheduled_x0(x_from, eps_u, eps[-1], pts.eps_s, abar_from, t, self.n_steps, self.config.l0, self.config.l1)
         img = self._decode(x0_star)
         # Undo the background augmentation: img = fg a + c (1 - a)  ->  fg a + (1 - a).
         a = alpha.detach()[:, None]
@@ -425,24 +447,23 @@ class TextGuidance(Guidance):
         return img
 
     def _optimise(self, total: torch.Tensor, outs: list[dict], progress: float) -> None:
-        from .. import gaussians as gs
         for group in self.optimizer.param_groups:
             group["lr"] = _lr(LRS[group["name"]], progress)
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         self.step_count += 1
-        densify = progress <= self.densify_until
+        densify = progress <= self.config.densify_until
         if densify:
             for out, cam in outs:
                 if out.get("viewspace_points") is not None and out["viewspace_points"].grad is not None:
                     self._grad_stats.update(out, cam)
         self.optimizer.step()
-        if densify and self.step_count % self.densify_every == 0:
+        if densify and self.step_count % self.config.densify_every == 0:
             # The object lives in the unit sphere: extent 1 (3DGS's percent_dense 0.01 of it).
             self.last_densify = gs.densify_and_prune(
-                self._gaussians, self.optimizer, self._grad_stats, grad_threshold=self.densify_grad,
-                min_opacity=self.prune_opacity, extent=1.0, max_world_scale=0.1, generator=self.generator)
-        if densify and self.opacity_reset_every and self.step_count % self.opacity_reset_every == 0:
+                self._gaussians, self.optimizer, self._grad_stats, grad_threshold=self.config.densify_grad,
+                min_opacity=self.config.prune_opacity, extent=1.0, max_world_scale=0.1, generator=self.generator)
+        if densify and self.config.opacity_reset_every and self.step_count % self.config.opacity_reset_every == 0:
             gs.reset_opacity(self._gaussians, self.optimizer)
 
     def _timed(self, fn):
@@ -461,7 +482,7 @@ class TextGuidance(Guidance):
     def pretrain(self, steps: int | None = None, batch: int = 4, on_step=None) -> None:
         """Sequential mode's first stage: ISM on the Gaussians alone for ``steps`` steps."""
         from ..camera import CameraSampler
-        steps = self.pretrain_steps if steps is None else int(steps)
+        steps = self.config.pretrain_steps if steps is None else int(steps)
         sampler = CameraSampler(every=max(1, steps // 4))
         for i in range(steps):
             cams = sampler.sample(min(batch, self.max_batch), i, self.generator, self.resolution, self.resolution)
@@ -477,9 +498,9 @@ class TextGuidance(Guidance):
         sizes = {(c.width, c.height) for c in cameras}
         if len(sizes) != 1:
             raise ValueError(f"all cameras of a batch must share one image size, got {sorted(sizes)}")
-        if self.mode == "sequential" and not self.pretrained:
+        if self.config.mode == "sequential" and not self.pretrained:
             self.pretrain(batch=len(cameras))
-        optimise = self.mode == "joint"
+        optimise = self.config.mode == "joint"
         chunks = [cameras[i:i + self.max_batch] for i in range(0, len(cameras), self.max_batch)]
         imgs = self._timed(lambda: torch.cat([self._step(c, progress, optimise, True) for c in chunks]))
         w, h = sizes.pop()
@@ -499,7 +520,6 @@ class TextGuidance(Guidance):
                 "transform": self.transform.copy(), "generator": self.generator.get_state()}
 
     def load_state_dict(self, state: dict) -> None:
-        from .. import gaussians as gs
         missing = {"gaussians", "optimizer"} - set(state)
         if missing:
             raise ValueError(f"TextGuidance state lacks {sorted(missing)}")
@@ -512,65 +532,3 @@ class TextGuidance(Guidance):
             self.transform = np.asarray(state["transform"], dtype=np.float64)
         if "generator" in state:
             self.generator.set_state(state["generator"])
-
-
-# -- random-weight models (tests and benchmarks: an architecture's shapes and speed) --------
-
-def _byte_chars() -> list[str]:
-    """CLIP's (GPT-2's) byte -> printable unicode table, so any text tokenises."""
-    keep = [*range(ord("!"), ord("~") + 1), *range(ord("¡"), ord("¬") + 1), *range(ord("®"), ord("ÿ") + 1)]
-    extra = [b for b in range(256) if b not in keep]
-    return [chr(c) for c in keep] + [chr(256 + i) for i in range(len(extra))]
-
-
-def byte_level_tokenizer(folder, merges=("t h", "th e</w>", "c a", "ca t</w>")):
-    """A CLIPTokenizer whose vocabulary is the 256 byte symbols (+ end-of-word forms), a few
-    merges and the two special tokens: written to ``folder`` (vocab.json, merges.txt)."""
-    import json
-    from transformers import CLIPTokenizer
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    chars = _byte_chars()
-    vocab = {c: i for i, c in enumerate(chars + [c + "</w>" for c in chars])}
-    for m in merges:
-        vocab.setdefault(m.replace(" ", ""), len(vocab))
-    for special in ("<|startoftext|>", "<|endoftext|>"):
-        vocab[special] = len(vocab)
-    (folder / "vocab.json").write_text(json.dumps(vocab), encoding="utf-8")
-    (folder / "merges.txt").write_text("#version: 0.2\n" + "\n".join(merges) + "\n", encoding="utf-8")
-    return CLIPTokenizer(str(folder / "vocab.json"), str(folder / "merges.txt"), model_max_length=77)
-
-
-def random_models(unet_config: dict, vae_config: dict, text_config: dict, tokenizer_dir,
-                  device="cpu", dtype=torch.float32, seed: int = 0) -> DiffusionModels:
-    """:class:`DiffusionModels` of the given architecture with random weights and SD's
-    scaled-linear DDIM schedule; the text config's vocabulary must cover the byte tokenizer."""
-    from diffusers import AutoencoderKL, DDIMScheduler, UNet2DConditionModel
-    from transformers import CLIPTextConfig, CLIPTextModel
-    torch.manual_seed(seed)
-    tok = byte_level_tokenizer(tokenizer_dir)
-    ids = {"bos_token_id": tok.bos_token_id, "eos_token_id": tok.eos_token_id, "pad_token_id": tok.pad_token_id}
-    text_config = {"vocab_size": max(len(tok), text_config.get("vocab_size", 0)), **text_config, **ids}
-    dev = torch.device(device)
-    with dev:  # build in place: the SD 2.1 UNet is 865M parameters
-        unet, vae = UNet2DConditionModel(**unet_config), AutoencoderKL(**vae_config)
-        text = CLIPTextModel(CLIPTextConfig(**text_config))
-    scheduler = DDIMScheduler(beta_schedule="scaled_linear", beta_start=0.00085, beta_end=0.012,
-                              clip_sample=False, set_alpha_to_one=False)
-    for m in (unet, vae, text):
-        m.to(dev, dtype).eval().requires_grad_(False)
-    return DiffusionModels(unet, vae, text, tok, scheduler, dev, dtype)
-
-
-def save_models(models: DiffusionModels, folder) -> Path:
-    """Write ``models`` in the diffusers folder layout (what ``load_diffusion`` reads)."""
-    import json
-    folder = Path(folder)
-    for name in ("unet", "vae", "text_encoder", "tokenizer", "scheduler"):
-        getattr(models, name).save_pretrained(folder / name)
-    (folder / "model_index.json").write_text(json.dumps({
-        "_class_name": "StableDiffusionPipeline", "unet": ["diffusers", "UNet2DConditionModel"],
-        "vae": ["diffusers", "AutoencoderKL"], "text_encoder": ["transformers", "CLIPTextModel"],
-        "tokenizer": ["transformers", "CLIPTokenizer"], "scheduler": ["diffusers", "DDIMScheduler"],
-        "safety_checker": [None, None], "feature_extractor": [None, None]}), encoding="utf-8")
-    return folder

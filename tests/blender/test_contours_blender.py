@@ -177,7 +177,7 @@ def test_survives_save_and_reload(mods, scene, result, tmp_path):
 
 
 def test_bake_writes_one_contour_object_per_frame(addon, mods, scene, result):
-    bake = addon_module(addon, "operators.bake")
+    bake = addon_module(addon, "scene.bake")
     cam = scene.camera
     for frame, eye in ((1, EYES[0]), (4, [2.0, 6.0, 1.5])):  # an arc around the head
         place_camera(cam, OFFSET + np.array(eye))
@@ -200,7 +200,7 @@ def test_bake_writes_one_contour_object_per_frame(addon, mods, scene, result):
 
 
 def test_export_svg_has_the_contour_group_when_on(addon, mods, scene, result, tmp_path):
-    export, to_svg = addon_module(addon, "operators.export"), addon_module(addon, "core.export").to_svg
+    export, to_svg = addon_module(addon, "operators.export"), addon_module(addon, "core.svg").to_svg
     driver = mods["driver"]
     path = str(tmp_path / "view.svg")
     export.export_svg(bpy.context, result, path)

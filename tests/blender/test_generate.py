@@ -115,7 +115,7 @@ def test_one_run_refuses_a_second_survives_save_and_delete_and_cancels_cleanly(g
 
 def test_worker_failure_is_a_message_not_a_traceback(gen, suzanne):
     settings = _configure(suzanne)
-    inputs = gen.gather_inputs(bpy.context, settings, None)
+    inputs = gen.gather_inputs(bpy.context, settings)
     config = dict(gen.config_values(settings), resolution=8)  # below the trainer's minimum
     job = gen.Job(inputs, config, bpy.context.scene.name, "failing result")
     job.start()
@@ -126,7 +126,7 @@ def test_worker_failure_is_a_message_not_a_traceback(gen, suzanne):
 
 
 def test_result_name_never_takes_a_foreign_object(gen, suzanne):
-    inputs = gen.Inputs(source="MESH", style="sketch", source_name="Suzanne")
+    inputs = gen.Inputs(source="MESH", guidance="mesh", style="sketch", source_name="Suzanne")
     assert gen._result_name(inputs) == "Suzanne sketch"
     bpy.data.objects.new("Suzanne sketch", bpy.data.meshes.new("m"))  # a user's object
     assert gen._result_name(inputs) == "Suzanne sketch 1"
@@ -197,7 +197,7 @@ def test_headless_script_checks_the_output_before_generating(addon, tmp_path, ca
 
 
 def test_headless_script_keeps_the_result_when_the_save_fails(addon, tmp_path, capsys, monkeypatch):
-    from core.export import load_artifact
+    from core.artifact import load_artifact
 
     def refuse(**_kw):
         raise RuntimeError("Error: cannot open file for writing")

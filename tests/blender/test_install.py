@@ -142,7 +142,7 @@ def test_registers_without_torch_and_says_what_is_missing():
 
 
 def test_pins_match_requirements(addon):
-    deps = addon_module(addon, "operators.dependencies")
+    deps = addon_module(addon, "scene.packages")
     with open(os.path.join(ROOT, "requirements.txt")) as fh:
         pins = dict(line.strip().split("==") for line in fh if "==" in line)
     pins = {k.lower().replace("_", "-"): v for k, v in pins.items()}

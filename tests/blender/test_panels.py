@@ -78,13 +78,18 @@ def _context(active=None):
 
 
 def _draw_main(addon, active=None):
+    """The main panel's layout; its sub-panels draw too (every call is checked against RNA),
+    and the result sub-panel stays hidden: ``active`` is never a result here."""
     main = addon_module(addon, "panels.main")
     layout = RecordingLayout()
     context = _context(active)
     main.VIEW3D_PT_dream3dvg.draw(ProxyPanel(layout), context)
-    for sub in (main.VIEW3D_PT_dream3dvg_visibility, main.VIEW3D_PT_dream3dvg_export):
-        sub.draw(ProxyPanel(RecordingLayout()), context)
-    assert not main.VIEW3D_PT_dream3dvg_result.poll(context) or active is not None
+    export = RecordingLayout()
+    main.VIEW3D_PT_dream3dvg_visibility.draw(ProxyPanel(RecordingLayout()), context)
+    main.VIEW3D_PT_dream3dvg_export.draw(ProxyPanel(export), context)
+    assert [op for op, _ in export.operators] == ["dream3dvg.export_svg", "dream3dvg.bake_visibility",
+                                                  "dream3dvg.import_ply", "dream3dvg.export_ply"]
+    assert not main.VIEW3D_PT_dream3dvg_result.poll(context)
     return layout
 
 
@@ -106,8 +111,8 @@ def test_ready_with_a_mesh(addon, suzanne):
 
 
 def test_missing_dependency_message(addon, suzanne, monkeypatch):
-    deps = addon_module(addon, "operators.dependencies")
-    monkeypatch.setitem(deps._status_cache, "torch", False)
+    packages = addon_module(addon, "scene.packages")
+    monkeypatch.setitem(packages._status_cache, "torch", False)
     layout = _draw_main(addon, active=suzanne)
     assert "Missing Python packages: torch" in _text(layout)
     assert ("dream3dvg.generate", False) in layout.operators
@@ -122,8 +127,7 @@ def test_text_mode_shows_weights_missing(addon, monkeypatch, tmp_path):
     settings.source = "TEXT"
     assert "Type a prompt" in _text(_draw_main(addon))
     settings.prompt = "a cat"
-    main = addon_module(addon, "panels.main")
-    main._weights_cache["key"] = object()  # force a fresh check
+    addon_module(addon, "scene.text_model")._checked["key"] = object()  # force a fresh check
     weights = addon_module(addon, "core.weights")
     with pytest.raises(weights.WeightsMissing) as expected:
         weights.resolve_model(None, "stable-diffusion", online_access=False)
@@ -135,7 +139,7 @@ def test_text_mode_shows_weights_missing(addon, monkeypatch, tmp_path):
 
 def test_running_job_shows_progress_and_cancel(addon, suzanne):
     gen = addon_module(addon, "operators.generate")
-    job = gen.Job(gen.Inputs(source="MESH", style="sketch"), {"steps": 40}, "Scene", "r")
+    job = gen.Job(gen.Inputs(source="MESH", guidance="mesh", style="sketch"), {"steps": 40}, "Scene", "r")
     job.state, job.step, job.losses, job.elapsed_s, job.eta_s = "running", 10, {"total": 0.5}, 3.0, 75.0
     gen._JOB = job
     try:
@@ -149,7 +153,7 @@ def test_running_job_shows_progress_and_cancel(addon, suzanne):
 
 def test_preferences_draw_in_both_dependency_modes(addon):
     prefs_module = addon_module(addon, "panels.preferences")
-    prefs = prefs_module.get_preferences()
+    prefs = addon_module(addon, "scene.preferences").get_preferences()
     for source in ("IMPORTABLE", "INSTALL"):
         prefs.dependency_source = source
         for weights in ("HF_CACHE", "FOLDER"):

@@ -102,15 +102,15 @@ def test_splat_source_gives_world_gaussians_to_the_guidance(addon, read):
     obj = points.write_points("splat", local, matrix)
     settings = bpy.context.scene.dream3dvg
     settings.source, settings.splat_object = "SPLAT", obj
-    inputs = gen.gather_inputs(bpy.context, settings, None)
-    np.testing.assert_allclose(inputs.gaussians["means"], local["means"] * 2.0 + [2.0, 0.0, 1.0], atol=1e-5)
-    np.testing.assert_allclose(inputs.gaussians["log_scales"], -3.0 + np.log(2.0), atol=1e-5)
+    inputs = gen.gather_inputs(bpy.context, settings)
+    np.testing.assert_allclose(inputs.data["gaussians"]["means"], local["means"] * 2.0 + [2.0, 0.0, 1.0], atol=1e-5)
+    np.testing.assert_allclose(inputs.data["gaussians"]["log_scales"], -3.0 + np.log(2.0), atol=1e-5)
     guidance = gen.build_guidance(inputs)
     assert type(guidance).__name__ == "SplatGuidance"
     # The guidance's normalised frame maps back onto the world-space splat.
     normalised = guidance.gaussians.means.detach().double().numpy()
     back = normalised @ guidance.transform[:3, :3].T + guidance.transform[:3, 3]
-    np.testing.assert_allclose(back, inputs.gaussians["means"], atol=1e-4)
+    np.testing.assert_allclose(back, inputs.data["gaussians"]["means"], atol=1e-4)
     settings.splat_object = bpy.data.objects.new("plain", bpy.data.meshes.new("plain"))
     with pytest.raises(gen.InputError, match="not a splat"):
-        gen.gather_inputs(bpy.context, settings, None)
+        gen.gather_inputs(bpy.context, settings)

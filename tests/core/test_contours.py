@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from core.camera import Camera
 from core.contours import ContourExtractor, depth_contours, fit_cubics, fit_paths, sample_cubics
-from core.export import to_svg, to_svg_sequence
+from core.svg import to_svg, to_svg_sequence
 from core.guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from core.guidance.raycast import raycast
 from core.paths import random_init

@@ -19,7 +19,7 @@ import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core.export import Artifact, ArtifactError, load_artifact, save_artifact
+from core.artifact import Artifact, ArtifactError, load_artifact, save_artifact
 from core.gaussians import Gaussians
 from core.guidance.mesh import MeshGuidance
 from core.meshfile import MeshFileError, MeshFileWarning, load_mesh_file
@@ -184,7 +184,7 @@ def damage(data, blob: bytes) -> bytes:
     return bytes(blob)
 
 
-# -- core.export.load_artifact ----------------------------------------------------------------
+# -- core.artifact.load_artifact --------------------------------------------------------------
 
 def good_artifact() -> Artifact:
     art = random_init(3, "icon", torch.Generator().manual_seed(0))
@@ -228,7 +228,7 @@ def test_fuzz_load_artifact(tmp_path, artifact_arrays, data):
     path = tmp_path / "fuzzed.npz"
     with open(path, "wb") as fh:
         np.savez(fh, **arrays_now)
-    loads_or_refuses("core.export.load_artifact", ArtifactError, lambda: load_artifact(path), names=[str(path)])
+    loads_or_refuses("core.artifact.load_artifact", ArtifactError, lambda: load_artifact(path), names=[str(path)])
 
 
 @FUZZ
@@ -243,7 +243,7 @@ def test_fuzz_load_artifact_byte_damage(tmp_path, artifact_arrays, data):
         blob = compressed.getvalue()
     path = tmp_path / "damaged.npz"
     path.write_bytes(damage(data, blob))
-    loads_or_refuses("core.export.load_artifact (damaged file)", ArtifactError, lambda: load_artifact(path),
+    loads_or_refuses("core.artifact.load_artifact (damaged file)", ArtifactError, lambda: load_artifact(path),
                      names=[str(path)])
 
 

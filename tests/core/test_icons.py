@@ -10,7 +10,7 @@ import torch
 import trimesh
 
 from core.camera import orbit_camera
-from core.export import to_svg
+from core.svg import to_svg
 from core.guidance.mesh import MeshGuidance
 from core.guidance.targets import ViewBuffers
 from core.icons import regions_init, sliver_penalty

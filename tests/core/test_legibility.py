@@ -9,7 +9,7 @@ import trimesh
 from scipy import ndimage
 
 from core.camera import orbit_camera
-from core.export import to_svg
+from core.svg import to_svg
 from core.guidance.raycast import raycast
 from core.metrics import (contour_pixels, feature_pixels, legibility, object_diameter,
                           piece_lengths, visible_ink, visible_strokes)

@@ -9,7 +9,8 @@ import torch
 from core import weights as W
 from core.camera import orbit_camera
 from core.guidance import diffusion as dm
-from core.guidance.text import TextGuidance, random_models, save_models
+from core.guidance.text import TextGuidance
+from diffusion_fixtures import random_models, save_models
 
 RES = 32  # tiny VAE halves, tiny UNet halves once: latents 16 x 16
 
@@ -128,9 +129,9 @@ def test_corrupt_real_layout_is_detected(tiny_weights, tmp_path):
 
 def test_view_prompts_follow_azimuth(tiny_weights):
     g = make(tiny_weights)
-    front = orbit_camera(4.0, g.front_azimuth_deg, 75.0, 0.5, RES, RES)
-    back = orbit_camera(4.0, g.front_azimuth_deg + 180.0, 75.0, 0.5, RES, RES)
-    side = orbit_camera(4.0, g.front_azimuth_deg + 90.0, 75.0, 0.5, RES, RES)
+    front = orbit_camera(4.0, g.config.front_azimuth_deg, 75.0, 0.5, RES, RES)
+    back = orbit_camera(4.0, g.config.front_azimuth_deg + 180.0, 75.0, 0.5, RES, RES)
+    side = orbit_camera(4.0, g.config.front_azimuth_deg + 90.0, 75.0, 0.5, RES, RES)
     e = g.view_embeddings([front, side, back], g.emb_views)
     for i in range(3):
         assert torch.allclose(e[i], g.emb_views[i], atol=1e-6)

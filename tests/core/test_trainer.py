@@ -11,7 +11,7 @@ import torch
 import trimesh
 
 from core.camera import orbit_camera
-from core.export import Artifact, load_artifact, save_artifact
+from core.artifact import Artifact, load_artifact, save_artifact
 from core.guidance.mesh import MeshGuidance
 from core.paths import VectorArt
 from core.trainer import Event, GenerateConfig, TrainingDiverged, generate
@@ -178,11 +178,11 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     (dict(lr_points=-1.0), "lr_points"), (dict(camera={"zoom": 2}), "unknown camera"),
     (dict(checkpoint_every=5), "checkpoint_path"), (dict(batch=1.5), "batch"),
     (dict(surface_weight=-1.0), "surface_weight"), (dict(surface_weight=math.inf), "surface_weight"),
-    # issue 14 items 1-4: zero / too large sizes, seeds torch cannot take, unknown guidance kinds
+    # issue 14 items 1-4: zero / too large sizes, seeds torch cannot take
     (dict(n_paths=-3), "n_paths"), (dict(resolution=10000), r"resolution .*\[16, 1024\]"),
     (dict(preview_size=4096), r"preview_size .*\[16, 512\]"), (dict(batch=1000), r"batch .*\[1, 16\]"),
     (dict(seed=2 ** 70), "seed"), (dict(seed=1.5), "seed"), (dict(seed=-1), "seed"),
-    (dict(guidance="nonsense"), "guidance must be one of"), (dict(style=["sketch"]), "style"),
+    (dict(style=["sketch"]), "style"),
     (dict(camera={"every": 0}), "camera every"), (dict(camera={"radius_start": 5.0}), "camera radius_start"),
     (dict(camera=[1, 2]), "camera must be a dict"), (dict(stroke_width=0.0), "sketch's stroke width"),
     (dict(lr_points=float("nan")), "lr_points"), (dict(respawn="yes"), "respawn"),
@@ -200,6 +200,8 @@ def test_config_round_trips_through_json():
     assert GenerateConfig(steps=2000).sampler().every == 500  # the authors' 500 of 2000
     with pytest.raises(ValueError, match="unknown GenerateConfig"):
         GenerateConfig.from_dict({"n_path": 3})
+    # Artifacts written before the guidance kind was dropped from the config still load.
+    assert GenerateConfig.from_dict({**cfg.to_dict(), "guidance": "splat"}) == cfg
 
 
 def test_config_from_a_non_dict_is_a_value_error():

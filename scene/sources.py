@@ -1,0 +1,189 @@
+"""Guidance sources in Blender: one entry per source, looked up by the panel, the Generate
+operator and the result store.
+
+An entry says how its source appears (the *Guidance* choice of ``Scene.dream3dvg``: key,
+label, icon), which settings it adds to ``Scene.dream3dvg`` (drawn in the panel under the
+choice), the object it draws (the result's occluder), the message shown while it cannot
+start (``problem``), and how the scene becomes plain data for a worker thread (``read``),
+which the core source registered under ``guidance`` builds itself from
+(``core.guidance.registry``). A new source is one core file and one entry here.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import bpy
+from bpy.props import PointerProperty, StringProperty
+
+from . import read
+from .packages import REQUIRED, TEXT, missing, missing_message
+from .points import is_splat
+from .preferences import get_preferences
+from .text_model import resolve_text_model, text_weights_problem
+
+__all__ = ["Source", "SourceError", "register", "unregister", "get", "all_sources", "problem",
+           "read_source", "enum_items"]
+
+
+class SourceError(ValueError):
+    """The scene or the settings cannot start a generation (the message says what to do)."""
+
+
+@dataclass(frozen=True)
+class Source:
+    """One guidance source as Blender sees it (see the module doc).
+
+    ``problem(context, settings)``: None when a generation can start, else the message (cheap:
+    the panel calls it on every redraw). ``read(context, settings)``: ``(name, inputs)``, the
+    name a result is called after and the plain inputs of the core source's ``from_inputs``;
+    called only when ``problem`` found nothing, raises SourceError. ``chosen(settings)``: the
+    object picked in the settings, if any (a result's occluder). ``at_cursor``: the source
+    has no object to overlay, so results are centred on the 3D cursor.
+    """
+
+    key: str
+    guidance: str
+    label: str
+    description: str
+    icon: str
+    problem: Callable
+    read: Callable
+    properties: dict = field(default_factory=dict)
+    chosen: Callable = lambda settings: None
+    at_cursor: bool = False
+
+
+_SOURCES: dict[str, Source] = {}
+
+
+def register(source: Source) -> Source:
+    """Add ``source`` (its properties reach ``Scene.dream3dvg`` when the add-on registers)."""
+    if source.key in _SOURCES and _SOURCES[source.key] is not source:
+        raise ValueError(f"a guidance source {source.key!r} is registered already")
+    _SOURCES[source.key] = source
+    return source
+
+
+def unregister(key: str) -> None:
+    _SOURCES.pop(key, None)
+
+
+def all_sources() -> tuple[Source, ...]:
+    return tuple(_SOURCES.values())
+
+
+def get(key: str) -> Source:
+    if key not in _SOURCES:
+        raise SourceError(f"unknown guidance source {key!r}; known: {sorted(_SOURCES)}")
+    return _SOURCES[key]
+
+
+_items: list = []  # Blender keeps pointers into the strings of dynamic items: keep them alive
+
+
+def enum_items(_self=None, _context=None) -> list:
+    """The *Guidance* choices, numbered in registration order (stable for saved files)."""
+    _items[:] = [(s.key, s.label, s.description, s.icon, i) for i, s in enumerate(_SOURCES.values())]
+    return _items
+
+
+def problem(context, settings) -> str | None:
+    """Why a generation cannot start now (missing packages first), or None."""
+    absent = missing(REQUIRED)
+    if absent:
+        return missing_message(absent)
+    return get(settings.source).problem(context, settings)
+
+
+def read_source(context, settings) -> tuple[Source, str, dict]:
+    """(source, name, plain inputs) of what the settings point at; SourceError with the
+    same message the panel shows when it cannot start."""
+    message = problem(context, settings)
+    if message:
+        raise SourceError(message)
+    source = get(settings.source)
+    try:
+        name, inputs = source.read(context, settings)
+    except read.MeshError as ex:
+        raise SourceError(str(ex)) from None
+    return source, name, inputs
+
+
+# -- the sources ----------------------------------------------------------------------------
+
+def _is_mesh(_self, obj) -> bool:
+    return obj.type == "MESH"
+
+
+def _picked(context, settings, name: str):
+    return getattr(settings, name) or context.active_object
+
+
+def _mesh_problem(context, settings) -> str | None:
+    obj = _picked(context, settings, "mesh_object")
+    if obj is None or obj.type != "MESH":
+        return "Select a mesh object, or pick one in the Mesh field"
+    return None
+
+
+def _read_mesh(context, settings) -> tuple[str, dict]:
+    obj = _picked(context, settings, "mesh_object")
+    vertices, faces = read.mesh_arrays(obj, context.evaluated_depsgraph_get())
+    return obj.name, {"vertices": vertices, "faces": faces}
+
+
+def _splat_problem(context, settings) -> str | None:
+    obj = _picked(context, settings, "splat_object")
+    if obj is None:
+        return "Select a splat point cloud (import one with Import PLY)"
+    if not is_splat(obj):
+        return f"{obj.name!r} is not a splat point cloud (import one with Import PLY)"
+    return None
+
+
+def _read_splat(context, settings) -> tuple[str, dict]:
+    obj = _picked(context, settings, "splat_object")
+    return obj.name, {"gaussians": read.read_splat(obj)}
+
+
+def _text_problem(context, settings) -> str | None:
+    if not settings.prompt.strip():
+        return "Type a prompt to draw"
+    absent = missing(TEXT)
+    if absent:
+        return missing_message(absent)
+    return text_weights_problem(get_preferences(context))
+
+
+def _read_text(context, settings) -> tuple[str, dict]:
+    from ..core.weights import WeightsMissing
+
+    try:
+        model = resolve_text_model(get_preferences(context))
+    except WeightsMissing as ex:
+        raise SourceError(str(ex)) from None
+    return "prompt", {"prompt": settings.prompt.strip(), "negative_prompt": settings.negative_prompt,
+                      "model": model}
+
+
+register(Source(
+    key="MESH", guidance="mesh", label="Mesh", icon="MESH_DATA",
+    description="Draw a mesh object (evaluated with its modifiers)",
+    properties={"mesh_object": PointerProperty(name="Mesh", type=bpy.types.Object, poll=_is_mesh,
+                                               description="Mesh to draw (empty: the active object)")},
+    problem=_mesh_problem, read=_read_mesh, chosen=lambda settings: settings.mesh_object))
+
+register(Source(
+    key="SPLAT", guidance="splat", label="Splat", icon="POINTCLOUD_DATA",
+    description="Draw a Gaussian splat point cloud (imported PLY)",
+    properties={"splat_object": PointerProperty(name="Splat", type=bpy.types.Object, poll=_is_mesh,
+                                                description="Splat point cloud to draw (empty: the active object)")},
+    problem=_splat_problem, read=_read_splat, chosen=lambda settings: settings.splat_object))
+
+register(Source(
+    key="TEXT", guidance="text", label="Text", icon="FONT_DATA",
+    description="Draw what a text prompt describes (needs diffusion model weights)",
+    properties={"prompt": StringProperty(name="Prompt", description="What to draw", default=""),
+                "negative_prompt": StringProperty(name="Negative", description="What to avoid", default="")},
+    problem=_text_problem, read=_read_text, at_cursor=True))
