@@ -27,14 +27,15 @@ Conventions
   rendered alone can differ from its batch render by a sliver of edge coverage.
 - Rendering runs in the dtype of ``art.points`` (float32, or float64 e.g. for gradcheck).
 
-Algorithm, per view, without autograd first: the nearest-edge search visits only the pixels
-near each polyline edge (a short window per pixel column along the edge's major axis) and
-keeps, for every (path, pixel) within reach, the nearest edge. Strokes: those pixels are the
-fragments. Fills: each path's box is cut into ``TILE`` x ``TILE`` (path, tile) entries, and
-even-odd parity comes from per-row crossing counts (a sort, ``searchsorted`` per tile row and
-a small in-tile histogram). An entry no edge comes near is a block, wholly inside or outside
-(one parity test); an inside block of an opaque fill hides every entry below it in its tile
-(the transmittance under it is below 1e-6), so those are dropped before the search and the
+Algorithm, for all views at once (paths and pixels numbered per view), without autograd
+first: the nearest-edge search visits only the pixels near each polyline edge (a short
+window per pixel column along the edge's major axis) and keeps, for every (path, pixel)
+within reach, the nearest edge. Strokes: those pixels are the fragments. Fills: each path's
+box is cut into ``TILE`` x ``TILE`` (path, tile) entries, and even-odd parity comes from
+per-row crossing counts (a sort, ``searchsorted`` per tile row and a small in-tile
+histogram). An entry no edge comes near is a block, wholly inside or outside (one parity
+test); an inside block of an opaque fill hides every entry below it in its tile (the
+transmittance under it is below 1e-6), so those are dropped before the search and the
 per-pixel parity, and what lies under an opaque interior pixel is culled likewise, so opaque
 icons cost about one fragment per pixel there, however many loops lie behind. Then only the
 fragments in the anti-aliasing band get a differentiable coverage, from their nearest edge
@@ -204,7 +205,7 @@ def _clip_view(points, xy, z, edges, e_path, camera: Camera, closed: bool, near:
     return torch.cat(a), torch.cat(b), torch.cat(path)
 
 
-# -- per-view rasterisation -----------------------------------------------------------------
+# -- rasterisation -----------------------------------------------------------------
 
 def _distance2(px, py, ax, ay, bx, by):
     """Squared distance of points (px, py) to segments a-b (all broadcast together)."""
@@ -217,7 +218,7 @@ def _distance2(px, py, ax, ay, bx, by):
 
 
 def _distance2_inplace(px, py, a, b):
-    """``_distance2`` of pixel centres ``(P, T*T)`` to edges ``a, b (P, 2)``, without
+    """``_distance2`` of pixel centres ``(P, K)`` to edges ``a, b (P, 2)``, without
     autograd and with few temporaries (the hot loop of the nearest-edge search)."""
     d = b - a
     inv = 1.0 / (d * d).sum(-1).clamp_min(1e-12)
@@ -269,12 +270,14 @@ def _nearest_edges(a, b, e_path, reach: float, W: int, H: int):
     Only pixels near an edge are visited: along the edge's major axis, every pixel column
     within reach of it holds its pixel centres within reach in a window of
     ``+-reach * sqrt(2)`` around the edge's point at the column centre (clamped to the edge),
-    so ``floor(2 sqrt(2) reach) + 1`` pixels per column. The window is laid out in float64,
-    exact for float32 end points. (float32 bits of d^2, edge index) pack into one int64, so a
-    single ``scatter_reduce`` amin finds the minimum and its (lowest) argmin at once.
+    so ``floor(2 sqrt(2) reach) + 1`` pixels per column. The window is laid out in float64
+    (exact for float32 end points; MPS has none, and its float32 rounding stays inside the
+    1e-3 px margin for coordinates up to about 1e4 px). (float32 bits of d^2, edge index)
+    pack into one int64, so a single ``scatter_reduce`` amin finds the minimum and its
+    (lowest) argmin at once.
     """
     device, n_edges = a.device, a.shape[0]
-    ends = torch.stack([a, b], 1).double()                          # (E, 2 ends, xy)
+    ends = torch.stack([a, b], 1).to(torch.float32 if device.type == "mps" else torch.float64)  # (E, 2 ends, xy)
     steep = (ends[:, 1, 1] - ends[:, 0, 1]).abs() > (ends[:, 1, 0] - ends[:, 0, 0]).abs()
     uv = torch.where(steep[:, None, None], ends.flip(-1), ends)     # u: the major axis
     ua, va, ub, vb = uv[:, 0, 0], uv[:, 0, 1], uv[:, 1, 0], uv[:, 1, 1]
@@ -290,7 +293,7 @@ def _nearest_edges(a, b, e_path, reach: float, W: int, H: int):
     edge = torch.repeat_interleave(torch.arange(n_edges, device=device), count)
     col = first[edge] + torch.arange(edge.numel(), device=device) - (torch.cumsum(count, 0) - count)[edge]
     slope = torch.where(ub != ua, (vb - va) / (ub - ua), torch.zeros_like(ua))
-    uc = torch.minimum(torch.maximum(col.double() + 0.5, u_lo[edge]), u_hi[edge])
+    uc = torch.minimum(torch.maximum(col.to(ends.dtype) + 0.5, u_lo[edge]), u_hi[edge])
     v = va[edge] + (uc - ua[edge]) * slope[edge]
     w = r * math.sqrt(2.0)
     n_rows = int(2.0 * w) + 1
