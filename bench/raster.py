@@ -3,7 +3,8 @@
 Median forward and forward+backward milliseconds (CPU with ``--threads`` torch threads, 2
 by default, or ``--device cuda``) for 32/128/512 sketch paths, "short" (a fresh init:
 strokes a few px long) and "long" (canvas-spanning: control points anywhere in the unit
-sphere), at 224 and 512 px, batch 1 and 4, and for 128 filled icons. Peak memory is the peak resident set size
+sphere), at 224 and 512 px, batch 1 and 4, and for 128 filled icons (224 px batch 1 and 4,
+the icon training step, and 512 px batch 1). Peak memory is the peak resident set size
 (``resource.getrusage``, ru_maxrss) of a fresh subprocess rendering 512 long paths at
 512 px, batch 4, forward+backward, next to the current RSS of the same process before
 rendering (always on the CPU; ru_maxrss is in KiB on Linux).
@@ -114,9 +115,9 @@ def main():
                         continue
                     fwd, both = time_one(make_art(kind, n), cameras(batch, size), repeats, args.device)
                     results[f"sketch_{kind}_{n}_{size}px_b{batch}"] = {"fwd_ms": fwd, "fwd_bwd_ms": both}
-    for size in (224, 512):
-        fwd, both = time_one(make_art("icon", 128), cameras(1, size), repeats, args.device)
-        results[f"icon_128_{size}px_b1"] = {"fwd_ms": fwd, "fwd_bwd_ms": both}
+    for size, batch in ((224, 1), (224, 4), (512, 1)):
+        fwd, both = time_one(make_art("icon", 128), cameras(batch, size), repeats, args.device)
+        results[f"icon_128_{size}px_b{batch}"] = {"fwd_ms": fwd, "fwd_bwd_ms": both}
     probe = subprocess.run([sys.executable, os.path.abspath(__file__), "--memory-probe",
                             "--threads", str(args.threads)], capture_output=True, text=True, check=True)
     memory = json.loads(probe.stdout.strip().splitlines()[-1])
