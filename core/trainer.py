@@ -28,9 +28,9 @@ from typing import Callable
 import numpy as np
 import torch
 
+from .artifact import Artifact
 from .camera import CameraSampler, orbit_camera
 from .device import pick_device
-from .artifact import Artifact
 from .features import crease_strokes
 from .files import check_writable
 from .guidance.targets import palette, snap

@@ -13,8 +13,9 @@ from pathlib import Path
 
 import torch
 
-from core.camera import test_views
 from core.artifact import save_artifact
+from core.camera import test_views
+from core.device import pick_device
 from core.gaussians import Gaussians, from_mesh
 from core.guidance import MeshGuidance, SplatGuidance
 from core.meshfile import load_mesh_file
@@ -34,27 +35,28 @@ def is_splat(path: str) -> bool:
         return b"f_dc_0" in f.read(1 << 16).split(b"end_header")[0]
 
 
-def device() -> str:
-    return "cuda" if torch.cuda.is_available() else "cpu"
+def kind_of(item: Item) -> str:
+    """The item's guidance source: "text", "splat" or "mesh"."""
+    return "text" if item.prompt is not None else "splat" if is_splat(item.item) else "mesh"
 
 
-def config_of(item: Item, guidance: str) -> GenerateConfig:
+def config_of(item: Item, kind: str) -> GenerateConfig:
     s, defaults = item.settings, demo.DEFAULTS[item.settings.style]
-    return GenerateConfig(style=s.style, guidance=guidance, resolution=s.resolution, seed=s.seed,
+    return GenerateConfig(style=s.style, resolution=s.resolution, seed=s.seed,
                           n_paths=defaults["n_paths"] if s.paths is None else s.paths,
                           steps=defaults["steps"] if s.steps is None else s.steps,
-                          device=device() if guidance == "text" else "cpu")
+                          device=str(pick_device("auto")) if kind == "text" else "cpu")
 
 
 def guidance_of(item: Item):
     """(guidance, source mesh or None, config); the readers' errors name the bad input."""
-    style = item.settings.style
-    if item.prompt is not None:
+    style, kind = item.settings.style, kind_of(item)
+    if kind == "text":
         from core.guidance.text import TextGuidance  # the diffusion stack, only when asked for
 
-        config = config_of(item, "text")
+        config = config_of(item, kind)
         return TextGuidance(item.prompt, style=style, device=config.device, seed=item.settings.seed), None, config
-    if is_splat(item.item):
+    if kind == "splat":
         return SplatGuidance(load_ply(item.item), style=style), None, config_of(item, "splat")
     mesh = load_mesh_file(item.item, item.settings.up)
     return MeshGuidance(mesh, style=style), mesh, config_of(item, "mesh")
@@ -84,7 +86,7 @@ def run_item(item: Item) -> dict:
         cameras = test_views(demo.VIEW_SIZE, demo.VIEW_SIZE)
         svgs = demo.view_svgs(artifact, guidance, config, cameras)
         demo.write_views(out, svgs, cameras)
-        metrics = {"kind": config.guidance, "style": config.style, "n_paths": config.n_paths, "steps": config.steps,
+        metrics = {"kind": kind_of(item), "style": config.style, "n_paths": config.n_paths, "steps": config.steps,
                    "paths_kept": artifact.art.n_paths, "train_s": round(train_s, 2),
                    **(mesh_metrics(artifact, guidance, config, svgs, cameras) if mesh is not None else {})}
         if not item.settings.blend:
