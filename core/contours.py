@@ -35,10 +35,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .camera import NEAR, Camera
+from .guidance.base import fit_unit_sphere
 from .guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from .guidance.raycast import MeshCaster, caster_for
 
-__all__ = ["ContourExtractor", "depth_contours", "contour_layer", "fit_paths", "fit_cubics", "sample_cubics"]
+__all__ = ["CONTOUR_WEIGHT", "ContourExtractor", "depth_contours", "layer_extractor", "contour_layer", "fit_paths",
+           "fit_cubics", "sample_cubics"]
 
 _BISECTIONS = 2         # halvings of the interval where a chain's visibility flips
 _MAX_SAMPLES = 256      # samples per contour edge, at most (edges crossing the near plane)
@@ -46,6 +48,9 @@ _TANGENT_PX = 2.0       # arc length over which end tangents and corners are mea
 _GRAZE_PX = 0.05       # a contour this close to a pixel centre may graze its ray
 _NEWTON_STEPS = 1      # reparameterisations of a span that nearly fits, before it splits
 _DENSIFY_PX = 4.0       # longest polyline step given to the fit (bounds the curve between)
+# Contours are drawn this much wider than the strokes: the outline carries the heavier line,
+# as in hand line drawing, and stays legible where a fold is seen nearly edge-on.
+CONTOUR_WEIGHT = 1.5
 
 
 class ContourExtractor:
@@ -57,13 +62,17 @@ class ContourExtractor:
     point where the test ray stops; ``depth_tol``: the relative depth step across a contour
     that makes it an occluding one (``core.guidance.lines``' rule, so the layer draws what
     ``silhouette_lines`` marks; 0 draws every visible contour, as Line Art does);
+    ``jump_fraction``: a depth step between the pixel pair larger than this share of the
+    object's diameter also marks a contour (the legibility measure's contour pixels, so a
+    steep fold seen edge-on is drawn where the measure expects a line; 0 turns it off);
     ``join_px``: run ends closer than this on screen are joined; ``min_length_px``: shorter
     paths are dropped; ``tolerance_px``: fitting error; ``corner_deg``: turns sharper than
     this (over 2 px of arc) are corners of the fit.
     """
 
     def __init__(self, mesh, sample_px: float = 1.5, nudge_px: float = 0.25,
-                 margin: float = 1e-4, depth_tol: float = DEPTH_TOL, join_px: float = 1.0,
+                 margin: float = 1e-4, depth_tol: float = DEPTH_TOL, jump_fraction: float = 0.0,
+                 join_px: float = 1.0,
                  min_length_px: float = 1.0, tolerance_px: float = 0.4, corner_deg: float = 30.0):
         for name, value in (("sample_px", sample_px), ("tolerance_px", tolerance_px)):
             if not (value > 0 and np.isfinite(value)):
@@ -71,9 +80,11 @@ class ContourExtractor:
         self.caster: MeshCaster = caster_for(mesh)
         self.sample_px, self.nudge_px, self.margin = float(sample_px), float(nudge_px), float(margin)
         self.depth_tol = float(depth_tol)
+        m = self.caster.mesh
+        radius = fit_unit_sphere(np.asarray(m.vertices)[np.unique(m.faces)])[1] if len(m.faces) else 0.0
+        self._jump = 2.0 * radius * float(jump_fraction) if jump_fraction > 0 else np.inf
         self.join_px, self.min_length_px = float(join_px), float(min_length_px)
         self.tolerance_px, self.corner_deg = float(tolerance_px), float(corner_deg)
-        m = self.caster.mesh
         self._faces = faces = np.asarray(m.faces, dtype=np.int64)
         self._vertices = np.asarray(m.vertices, dtype=np.float64)
         self._normals = self.caster.face_normals
@@ -193,7 +204,8 @@ class ContourExtractor:
         # facing: it changed 1 of 5,369 pairs over the benchmark's views, at 7 ms a view).
         corners = self._faces[np.maximum(face, 0)]
         shared = (corners[:, 0, :, None] == corners[:, 1, None, :]).sum((1, 2))
-        jump = hit.all(1) & (error > self.depth_tol) & (shared < 2)
+        jump = hit.all(1) & (((error > self.depth_tol) & (shared < 2))
+                             | (np.abs(depth[:, 0] - depth[:, 1]) > self._jump))
         return (hit[:, 0] != hit[:, 1]) | jump
 
     def polylines(self, camera: Camera) -> list[tuple[np.ndarray, bool]]:
@@ -696,19 +708,26 @@ def fit_cubics(points, tolerance_px: float = 0.4, closed: bool = False,
     return fit_paths([(points, closed)], tolerance_px, corner_deg)[0]
 
 
+def layer_extractor(mesh) -> ContourExtractor:
+    """The ``ContourExtractor`` the product draws its contour layer with (export, demo and
+    the Blender driver alike): pieces under 4 px read as dashes and are left out, and a
+    fold seen nearly edge-on (a depth step of 2% of the object's size between pixels) is a
+    contour, as the legibility measure counts one."""
+    return ContourExtractor(mesh, min_length_px=4.0, jump_fraction=0.02)
+
+
 def contour_layer(guidance, config):
     """The contour layer of a result, a function of the camera giving its contour paths, or
     None: for a sketch made with ``config.contour_layer`` (a ``GenerateConfig`` or its
-    dict), the exact contours of the guidance's surface when it has one (a mesh), else
-    those of its per-view depth buffers (a splat's front layer, ``depth_contours``): the
-    silhouettes its training composited over the strokes. Pieces under 4 px read as
-    dashes and are left out."""
+    dict), the exact contours of the guidance's surface when it has one (a mesh,
+    ``layer_extractor``), else those of its per-view depth buffers (a splat's front layer,
+    ``depth_contours``): the silhouettes its training composited over the strokes."""
     get = config.get if isinstance(config, dict) else lambda name, default=None: getattr(config, name, default)
     if get("style") != "sketch" or not get("contour_layer", False):
         return None
     mesh = getattr(guidance, "surface_mesh", None)
     if mesh is not None:
-        return ContourExtractor(mesh, min_length_px=4.0)
+        return layer_extractor(mesh)
     if hasattr(guidance, "buffers"):
         def from_depth(camera: Camera) -> list[np.ndarray]:
             buf = guidance.buffers(camera)

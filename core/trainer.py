@@ -180,7 +180,7 @@ class GenerateConfig:
     init_points: int = 4096
     respawn: bool = True
     contour_layer: bool = True
-    min_on_line: float = 0.7
+    min_on_line: float = 0.85
     event_every: int = 10
     preview_size: int = 128
     checkpoint_every: int = 0

@@ -171,11 +171,11 @@ def _extractor(obj, depsgraph=None):
     if occluder is None:
         return None
     if key not in _extractors:
-        from ..core.contours import ContourExtractor
+        from ..core.contours import layer_extractor
 
         for old in [k for k in _extractors if k[0] == key[0]]:
             del _extractors[old]
-        _extractors[key] = ContourExtractor(occluder.caster)
+        _extractors[key] = layer_extractor(occluder.caster)
     return _extractors[key]
 
 

@@ -55,9 +55,10 @@ class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
     show_contours: BoolProperty(name="Contours", default=True, update=_changed,
                                 description="Draw the visible contours of the occluder mesh for the "
                                 "current camera beside the strokes (needs a mesh occluder)")
-    contour_width: FloatProperty(name="Contour Width", default=1.5, min=0.1, soft_max=8.0,
+    contour_width: FloatProperty(name="Contour Width", default=2.0, min=0.1, soft_max=8.0,
                                  subtype="PIXEL", update=_changed,
-                                 description="Width of the contour lines in pixels of the camera")
+                                 description="Width of the contour lines in pixels of the camera "
+                                 "(the default: the outline a little heavier than the strokes)")
     contour_color: FloatVectorProperty(name="Contour Color", subtype="COLOR", size=3, min=0.0,
                                        max=1.0, default=(0.0, 0.0, 0.0), update=_changed)
     tau_alpha: FloatProperty(name="Importance Threshold", default=0.75, min=0.0, max=1.0,

@@ -33,7 +33,7 @@ import trimesh  # noqa: E402
 
 from core.artifact import save_artifact  # noqa: E402
 from core.camera import test_views  # noqa: E402
-from core.contours import contour_layer  # noqa: E402
+from core.contours import CONTOUR_WEIGHT, contour_layer  # noqa: E402
 from core.gaussians import from_mesh, save_ply  # noqa: E402
 from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
@@ -124,7 +124,7 @@ def view_svgs(artifact, guidance, config: GenerateConfig, cameras, contour_color
     every loop, far to near; strokes at the
     view's size, split where the product's verdicts change, hidden pieces faint, and with
     ``config.contour_layer`` the exact visible contours of the guidance's surface under
-    them, as wide as the strokes, in ``contour_color``."""
+    them, ``CONTOUR_WEIGHT`` times as wide as the strokes, in ``contour_color``."""
     sizes = {(cam.width, cam.height) for cam in cameras}
     if len(sizes) != 1:
         raise ValueError(f"view_svgs needs cameras of one size, got {sorted(sizes)}")
@@ -134,7 +134,8 @@ def view_svgs(artifact, guidance, config: GenerateConfig, cameras, contour_color
     field = ImportanceField.from_dict(artifact.field)
     layer = contour_layer(guidance, config)
     return [to_svg(art, cam, visible=vis.sample_visible, hidden_opacity=config.hidden_opacity,
-                   contours=None if layer is None else layer(cam), contour_width=art.stroke_width,
+                   contours=None if layer is None else layer(cam),
+                   contour_width=CONTOUR_WEIGHT * art.stroke_width,
                    contour_color=contour_color)
             for cam, vis in zip(cameras, view_verdicts(art, field, guidance, config, cameras))]
 

@@ -37,6 +37,7 @@ for extra in (ROOT, ROOT / "scripts"):
 import numpy as np  # noqa: E402
 
 from core.camera import fov_from_lens, test_views  # noqa: E402
+from core.contours import CONTOUR_WEIGHT  # noqa: E402
 from core.artifact import load_artifact  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.meshfile import UP_AXES  # noqa: E402
@@ -153,9 +154,10 @@ def main(argv=None) -> int:
     camera = cameras[args.view]
 
     ours = our_tile(artifact, guidance, config, camera)
-    # Our strokes' width at this size (the training renders' width scaled, as view_svgs does).
-    stroke_px = artifact.art.stroke_width * camera.width / config.resolution
-    theirs = lineart_tile(guidance.mesh, camera, stroke_px)
+    # Our contour lines' width at this size (the training renders' stroke width scaled and
+    # weighted, as view_svgs draws them).
+    contour_px = CONTOUR_WEIGHT * artifact.art.stroke_width * camera.width / config.resolution
+    theirs = lineart_tile(guidance.mesh, camera, contour_px)
     layer = " + contour layer" if config.style == "sketch" and config.contour_layer else ""
     sheet = compose(ours, theirs, [f"Dream3DVG: {artifact.art.n_paths} strokes{layer}",
                                    "Blender Line Art (same camera)"])

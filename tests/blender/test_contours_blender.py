@@ -1,6 +1,6 @@
 """The contour layer in Blender: the ``Contours`` child the driver writes, bake, SVG, reload.
 
-Oracles: ``core.contours.ContourExtractor`` built here from the Blender mesh's own triangles
+Oracles: ``core.contours.layer_extractor`` built here from the Blender mesh's own triangles
 (not the driver's cache) for a camera made from the Blender camera, and Blender's own
 projection (``bpy_extras.object_utils.world_to_camera_view``) of the child's points: they
 lie on the core's polylines and within 1 px of its fitted cubics.
@@ -16,7 +16,7 @@ from dream3dvg_testing import addon_module
 from test_driver import OFFSET, SCALE, oracle_occluder, place_camera, sphere_strokes, transform
 
 from core.camera import Camera, fov_from_lens
-from core.contours import ContourExtractor, sample_cubics
+from core.contours import layer_extractor, sample_cubics
 
 EYES = ([6.0, 0.5, 1.0], [-4.0, 4.0, 2.5], [0.5, -6.0, -1.0])
 
@@ -63,7 +63,7 @@ def oracle(obj, mesh_obj):
                         cam.data.sensor_fit, w, h)
     local = np.linalg.inv(np.array(obj.matrix_world)) @ np.array(cam.matrix_world)
     local[:3, :3] /= np.linalg.norm(local[:3, :3], axis=0)
-    return ContourExtractor(oracle_occluder(mesh_obj, obj).caster.mesh), Camera(local, fov, w, h)
+    return layer_extractor(oracle_occluder(mesh_obj, obj).caster.mesh), Camera(local, fov, w, h)
 
 
 def projected_points(contour_obj) -> list[np.ndarray]:
@@ -210,7 +210,8 @@ def test_export_svg_has_the_contour_group_when_on(addon, mods, scene, result, tm
     paths = driver.contour_paths(result, camera)
     assert text == to_svg(mods["curves"].read_art(result), driver.object_camera(camera, result),
                           visible=driver.evaluate(result, camera).visible, hidden_opacity=0.2,
-                          contours=paths, contour_width=1.5, contour_color="#000000")
+                          contours=paths, contour_width=result.dream3dvg.contour_width,
+                          contour_color="#000000")
     result.dream3dvg.show_contours = False
     export.export_svg(bpy.context, result, path)
     assert '<g id="contours">' not in open(path, encoding="utf-8").read()

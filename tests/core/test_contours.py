@@ -8,10 +8,11 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from core.camera import Camera
-from core.contours import ContourExtractor, depth_contours, fit_cubics, fit_paths, sample_cubics
+from core.contours import ContourExtractor, depth_contours, fit_cubics, fit_paths, layer_extractor, sample_cubics
 from core.svg import to_svg, to_svg_sequence
 from core.guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from core.guidance.raycast import raycast
+from core.metrics import contour_pixels, object_diameter
 from core.paths import random_init
 
 SIZE = 256
@@ -187,6 +188,30 @@ def test_bumpy_mesh_curves_fit_their_polylines_and_match_ray_cast():
         cam = camera(eye)
         assert_fits_polylines(bumpy, cam)
         assert_matches_ray_cast(bumpy, cam, bumpy(cam), recall=0.97)
+
+
+def test_the_layer_also_draws_the_measures_depth_steps():
+    """``layer_extractor`` marks a contour where the pixel pair across it steps in depth by
+    2% of the object's size (the legibility measure's contour pixels, ``core.metrics``) as
+    well as by the tangent-plane rule: on folds seen nearly edge-on it recalls more of the
+    measure's pixels, and each drawn point stays within 1 px of a pixel one rule marks."""
+    mesh = trimesh.creation.icosphere(5, radius=1.0)
+    v = mesh.vertices
+    mesh.vertices = v * (1.0 + 0.12 * np.sin(5 * v[:, :1]) * np.cos(4 * v[:, 1:2]) * np.sin(3 * v[:, 2:]))[:, :1]
+    plain, layer = ContourExtractor(mesh, min_length_px=4.0), layer_extractor(mesh)
+    cam = camera((2.0, 2.5, -1.2))
+    hits = raycast(plain.caster, cam)
+    measure = contour_pixels(hits, object_diameter(mesh))
+    either = measure | silhouette_lines(hits, cam.eye, caster=plain.caster)
+    recall = []
+    for extractor in (plain, layer):
+        paths = extractor(cam)
+        pts = points_of(paths)
+        pts = pts[np.all((pts >= 1) & (pts <= SIZE - 1), axis=1)]
+        assert distance_to_pixels(pts, either).max() <= 1.0
+        curve = cKDTree(points_of(paths, 1024))
+        recall.append((curve.query(np.argwhere(measure)[:, ::-1] + 0.5)[0] <= 1.5).mean())
+    assert recall[1] >= recall[0] + 0.01
 
 
 def test_open_mesh_boundary_is_a_contour():
