@@ -12,9 +12,9 @@ import math
 import torch
 from scipy.ndimage import gaussian_filter
 
-from core.losses import (ClipLoss, ModifiedResNet, StructureLoss, VGG16Features, VGGLoss,
-                         augment_pairs, build_loss, gaussian_blur, load_clip, load_vgg16,
+from core.losses import (ClipLoss, StructureLoss, VGGLoss, augment_pairs, build_loss, gaussian_blur,
                          scale_weights)
+from core.networks import ModifiedResNet, VGG16Features, load_clip, load_vgg16
 from core.weights import WeightsMissing
 
 H = W = 96
