@@ -18,7 +18,7 @@ Weight-free metrics (always available, need the guidance mesh):
 
 With weights (found locally through ``core.weights``, never downloaded): ``clip_text``, the
 cosine similarity of CLIP ViT-B/32 embeddings of each view and of the prompt + the style
-suffix (METHOD.md section 5; we report the plain cosine), and ``alpips``, AlexNet LPIPS
+suffix (the paper's Sec. 4.1; we report the plain cosine), and ``alpips``, AlexNet LPIPS
 between adjacent views (LPIPS v0.1: torchvision's AlexNet + the linear heads ``alex.pth``).
 Missing weights leave the value None and say why under ``unavailable``.
 

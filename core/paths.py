@@ -280,7 +280,8 @@ def init_from_points(cloud, n_paths: int, style: str = "sketch", generator: torc
                      voxel: float = 0.02, scale: float = 1.0, icon_radius: float = 0.1,
                      colors=None, stroke_width: float = 3.0) -> VectorArt:
     """Paths seeded by farthest-point sampling of a point cloud (voxel down-sampling, outlier
-    removal, then FPS), shaped by the authors' init rules (METHOD.md section 1); ``scale``
+    removal, then FPS), shaped by the init rules of the authors' public code (the paper's Sec. 3.1 gives the
+    representation, not its init); ``scale``
     enlarges the fresh strokes/loops for renders of low resolution.
     """
     if n_paths < 1:

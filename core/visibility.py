@@ -1,6 +1,6 @@
 """View-dependent visibility of 3D paths: the importance field and the depth votes.
 
-Method (METHOD.md section 6, with the changes measured in the README):
+Method (the paper's Sec. 3.3, Eqs. 5-6, with the changes measured in the README):
 
 * ``ImportanceField`` f(p, v) = sigmoid(MLP(gamma(p), view features)) scores how much a point
   matters from a view. A curve's importance is the mean over its ``k`` samples; curves with
@@ -58,14 +58,12 @@ RULES = ("default", "antipodal", "plain")
 # a pixel, biased towards the camera by about their footprint times the slope, and its
 # coverage overshoots the silhouette. Chosen by measurement (README: visibility).
 # With exact depth, ``plane`` > 0 reads the depth at the sample's sub-pixel position (the
-# pixel's surface as a plane, from the one-sided gradient), so ``abs`` can be tight: trained
-# strokes settle a few thousandths under the surface, where a 2% tolerance called them
-# visible against exact ray casting (demo: 0.909 -> 0.974 of samples). ``override``: how far
-# behind the front surface an important curve's sample may still be drawn; 0 for exact depth
-# (the test is authoritative there: any override lowered the demo's agreement, 0.974 -> 0.844
-# with none), 0.04 (2% of the diameter) for soft depth: unbounded, as in the paper, the
-# learned field drew strokes the splat hides (bench/quality.py's splat case, 600 steps:
-# 0.930 of samples agreeing with ray casts; 0.1: 0.945; 0.04: 0.947; 0: 0.947).
+# pixel's surface as a plane, from the one-sided gradient), so ``abs`` can be tight enough
+# for trained strokes, which settle a few thousandths under the surface. ``override``: how
+# far behind the front surface an important curve's sample may still be drawn; 0 for exact
+# depth (the test is authoritative there), 2% of the diameter for soft depth (unbounded, as
+# in the paper, the learned field draws strokes the splat hides). Each measured (README:
+# how visibility is decided).
 DEFAULT_TOLERANCE = {
     "exact": {"abs": 0.004, "slope": 0.0, "edge_px": 0.0, "band": 0.0, "plane": 1.0, "override": 0.0},
     "soft": {"abs": 0.02, "slope": 1.0, "edge_px": 2.0, "band": 0.1, "plane": 0.0,
@@ -255,8 +253,8 @@ class RayOccluder:
         density falls to ``level`` x its peak (Mahalanobis radius sqrt(2 ln(1 / level)),
         1.18 sigma); all merged into one mesh. The union of the Gaussians' cores stands for
         the surface their overlapping footprints make opaque: sizing each by where its own
-        alpha reaches 0.5 left gaps wherever captures mix opacities (Suzanne with opacities
-        U(0.05, 0.99): 0.869 -> 0.976 of samples, README splat visibility).
+        alpha reaches 0.5 left gaps wherever captures mix opacities (README: how visibility
+        is decided).
 
         Round Gaussians (smallest axis > ``round_ratio`` x largest) are flattened into
         discs on the surface their ``neighbours`` nearest means span, ``thinness`` x their

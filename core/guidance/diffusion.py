@@ -8,7 +8,7 @@ is tested with closed-form stub predictors (tests/core/test_text_diffusion.py).
 
 References: DDIM (Song et al. 2021) eq. 12 with eta = 0 for both directions; Interval Score
 Matching (LucidDreamer, Liang et al. 2024); the scheduled-CFG target x0* and the time
-annealing of Dream3DVG (METHOD.md sections 3-4).
+annealing of Dream3DVG (the paper's Sec. 3.2, Eqs. 2-3).
 """
 from __future__ import annotations
 
@@ -133,7 +133,7 @@ def cfg_scale_at(t: float, n_steps: int, l0: float = 1.0, l1: float = 7.5) -> fl
 def scheduled_x0(x_t: torch.Tensor, eps_uncond_t: torch.Tensor, eps_cond_t: torch.Tensor,
                  eps_s: torch.Tensor, abar_t, t: float, n_steps: int, l0: float = 1.0,
                  l1: float = 7.5) -> torch.Tensor:
-    """Dream3DVG's coarse-to-fine target latent x0* (paper eq. 4, METHOD.md section 4).
+    """Dream3DVG's coarse-to-fine target latent x0* (the paper's Sec. 3.2, Eq. 3).
 
     delta = eps(x_t, y) - eps(x_s); delta* = eps(x_t) + [l0 + (l1 - l0)(1 - t/N)] delta;
     x0* = (x_t - sqrt(1 - abar_t) delta*) / sqrt(abar_t). ``eps_cond_t`` is the prediction

@@ -1,5 +1,5 @@
 """Text guidance: Stable Diffusion drives 3D Gaussians by Interval Score Matching and gives the
-vector branch coarse-to-fine target images x0* (Dream3DVG, METHOD.md sections 3-5).
+vector branch coarse-to-fine target images x0* (Dream3DVG, the paper's Sec. 3.2, Eqs. 2-3).
 
 Every ``targets(cameras, progress)`` call is one training step of the Gaussian branch and
 returns the targets of the vector branch from the same diffusion evaluation:
@@ -12,7 +12,7 @@ returns the targets of the vector branch from the same diffusion evaluation:
    DDIM-invert x0 to x_s in strides of 200 with the empty prompt, then one move s -> t;
 4. one UNet call at x_t with the negative prompt, the view prompt ("<prompt>, front/side/back
    view", embeddings interpolated by azimuth) and, for the targets, the view prompt plus the
-   style suffix of METHOD.md section 5;
+   style suffix of the paper's CLIP^text (Sec. 4.1);
 5. ISM: grad = w(t) (CFG_7.5(x_t) - eps(x_s, s)) injected at the latents
    (loss = 0.5 ||x0 - sg(x0 - grad)||^2), plus TV (rgb, depth) and scale regularisers, one
    Adam step, densify/prune on the 3DGS schedule;
@@ -55,14 +55,14 @@ __all__ = ["TextGuidance", "TextConfig", "DiffusionModels", "STYLE_SUFFIX", "DEF
 log = logging.getLogger(__name__)
 
 DEFAULT_MODEL = "stabilityai/stable-diffusion-2-1-base"
-STYLE_SUFFIX = {  # METHOD.md section 5 (the paper's CLIP^text wording)
+STYLE_SUFFIX = {  # the paper's CLIP^text wording (Sec. 4.1)
     "sketch": "minimal 2d line drawing, on a white background, black and white",
     "icon": "minimal 2d vector art, linear color",
 }
 VIEWS = ("front", "side", "back")
 
-# LucidDreamer's 3DGS learning rates (METHOD.md section 3): (start, end) of an exponential
-# decay over the run; opacity stays constant.
+# LucidDreamer's 3DGS learning rates (the ISM the paper's Sec. 3.2 follows): (start, end)
+# of an exponential decay over the run; opacity stays constant.
 LRS = {"means": (1.6e-4 * 3.5, 1.6e-6 * 3.5), "sh_dc": (0.005, 0.003), "opacity_logits": (0.05, 0.05),
        "log_scales": (0.005, 0.001), "quats": (0.001, 0.0002), "sh_rest": (0.005 / 20, 0.003 / 20)}
 
@@ -195,7 +195,7 @@ class TextGuidance(Guidance):
     (``pretrain(pretrain_steps)`` runs first, then the Gaussians stay fixed). ``models``:
     prebuilt :class:`DiffusionModels` (benchmarks); otherwise ``model`` is resolved by
     ``core.weights.resolve_model`` (raises WeightsMissing with instructions). ``x0_from``:
-    "t" denoises x_t into x0* (paper eq. 4), "s" applies delta* to x_s with abar_s (the
+    "t" denoises x_t into x0* (the paper's Eq. 3), "s" applies delta* to x_s with abar_s (the
     authors' code). ``delta_t`` = t - s of ISM (LucidDreamer's default 80),
     ``inversion_stride`` its DDIM inversion stride (200); ``resolution`` defaults to 512 (256
     with ``low_memory``, which also slices attention, checkpoints the VAE and steps at most 2
