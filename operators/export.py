@@ -14,6 +14,8 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, IntProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
+from ..scene import curves, driver
+from ..scene.contours import hex_color
 from ..scene.objects import pick_result
 
 __all__ = ["export_svg", "frame_path", "CLASSES"]
@@ -22,8 +24,6 @@ __all__ = ["export_svg", "frame_path", "CLASSES"]
 def svg_for(obj, camera, depsgraph=None) -> str:
     """The SVG of result ``obj`` for the world ``camera`` (a core Camera)."""
     from ..core.svg import to_svg
-    from ..scene import curves, driver
-    from ..scene.contours import hex_color
 
     s = obj.dream3dvg
     result = driver.evaluate(obj, camera, depsgraph)
@@ -44,7 +44,6 @@ def export_svg(context, obj, filepath: str, frame_start: int | None = None,
     """Write SVGs of ``obj`` for each frame (the current frame when no range is given).
     ``source``: CAMERA (the scene camera) or VIEWPORT (the active 3D view, current frame
     only). Returns the files written."""
-    from ..scene import driver
 
     name = os.path.basename(filepath or "")
     if not name or name.lower() == ".svg":  # "" or a folder would write a hidden ".svg"

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import bpy
 import numpy as np
 
-from ..scene import read
+from ..scene import curves, points, read, store
 from ..scene.objects import is_result
 from ..scene.preferences import get_preferences
 from ..scene.sources import SourceError, read_source
@@ -250,13 +250,11 @@ class Job:
 def write_live(job: Job, art: dict) -> None:
     """A live snapshot: only the curves (the cheapest thing that shows progress); an icon's
     fills follow on the next tick (``write_live_fill``)."""
-    from ..scene import curves
     curves.write_curves(job.result_name, art, job.matrix, scene=job.scene(), options=job.options,
                         fill=False)
 
 
 def write_live_fill(job: Job, art: dict) -> None:
-    from ..scene import curves
     obj = bpy.data.objects.get(job.result_name)
     if is_result(obj):
         curves.write_fill(obj, art)
@@ -265,7 +263,6 @@ def write_live_fill(job: Job, art: dict) -> None:
 def write_final(job: Job, artifact) -> None:
     """The end result: curves, the Gaussians point cloud (when the guidance has one) and the
     importance field, stored with the curve object so a saved file keeps working."""
-    from ..scene import curves, points, store
     obj = curves.write_curves(job.result_name, artifact.art, job.matrix, scene=job.scene(),
                               options=job.options)
     points_name = f"{job.result_name} gaussians"

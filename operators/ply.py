@@ -10,7 +10,7 @@ from bpy.props import StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..scene.objects import is_result
-from ..scene.points import is_splat
+from ..scene.points import is_splat, read_points, write_points
 
 __all__ = ["import_ply", "export_ply", "splat_object", "CLASSES"]
 
@@ -18,7 +18,6 @@ __all__ = ["import_ply", "export_ply", "splat_object", "CLASSES"]
 def import_ply(context, filepath: str, name: str = ""):
     """A new point-cloud object of the Gaussians in ``filepath`` (world space)."""
     from ..core.gaussians import load_ply
-    from ..scene.points import write_points
 
     gaussians = load_ply(filepath)
     name = name or os.path.splitext(os.path.basename(filepath))[0]
@@ -45,7 +44,6 @@ def splat_object(context, name: str = ""):
 
 def export_ply(obj, filepath: str) -> str:
     from ..core.gaussians import Gaussians, save_ply
-    from ..scene.points import read_points
 
     save_ply(filepath, Gaussians.from_numpy(read_points(obj, world=True)))
     return filepath

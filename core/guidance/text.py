@@ -43,7 +43,7 @@ import torch.nn.functional as F
 
 from .. import gaussians as gs
 from .. import weights as weights_mod
-from ..camera import Camera
+from ..camera import Camera, CameraSampler
 from ..device import pick_device
 from . import diffusion as dm
 from .base import Guidance, fit_unit_sphere
@@ -481,7 +481,6 @@ class TextGuidance(Guidance):
 
     def pretrain(self, steps: int | None = None, batch: int = 4, on_step=None) -> None:
         """Sequential mode's first stage: ISM on the Gaussians alone for ``steps`` steps."""
-        from ..camera import CameraSampler
         steps = self.config.pretrain_steps if steps is None else int(steps)
         sampler = CameraSampler(every=max(1, steps // 4))
         for i in range(steps):
