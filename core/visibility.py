@@ -42,7 +42,7 @@ __all__ = [
     "positional_encoding", "ImportanceField", "VisibilityResult", "VisibilityEvaluator",
     "RayOccluder", "curve_visibility", "training_opacity", "sample_parameters", "RULES",
     "DEFAULT_TOLERANCE", "is_soft", "merge_short_runs", "screen_weights", "split_by_verdict",
-    "MIN_PIECE",
+    "MIN_PIECE", "HIDDEN_PIECE",
 ]
 
 RULES = ("default", "antipodal", "plain")
@@ -80,6 +80,10 @@ MIN_PIECE = 0.02
 # ...but never more than this share of the curve's own screen length: on a short curve a
 # run of a few pixels is real occlusion (spot: 0.958 -> 0.970 of samples agreeing).
 RELATIVE_PIECE = 0.25
+# A hidden run stands from this share of the limit: a short gap between two visible pieces
+# leaves both whole (no dash), while a short visible piece is one (Spot: 0.969 -> 0.972 of
+# samples agreeing with ray casts, dash share unchanged).
+HIDDEN_PIECE = 0.5
 
 
 # -- the importance field -----------------------------------------------------------------
@@ -497,11 +501,11 @@ def _runs(row: np.ndarray, closed: bool) -> list[tuple[int, int, bool]]:
 
 
 def merge_short_runs(verdicts: np.ndarray, weights: np.ndarray, min_length,
-                     closed: bool) -> np.ndarray:
+                     closed: bool, hidden_scale: float = 1.0) -> np.ndarray:
     """``verdicts (n, k)`` with every run of equal verdicts whose length (the sum of its
-    samples' ``weights``) is below ``min_length`` (one number, or one per row) flipped to
-    its neighbours' verdict, shortest first, until each row's runs are all long enough or
-    the row is one run.
+    samples' ``weights``) is below ``min_length`` (one number, or one per row; for hidden
+    runs ``hidden_scale`` times that) flipped to its neighbours' verdict, shortest (against
+    its limit) first, until each row's runs are all long enough or the row is one run.
 
     Shortest first, so a flicker inside a long run is absorbed before it could tip the
     balance between two runs of real length."""
@@ -515,7 +519,8 @@ def merge_short_runs(verdicts: np.ndarray, weights: np.ndarray, min_length,
             runs = _runs(row, closed)
             if len(runs) < 2:
                 break
-            lengths = [w[(start + np.arange(count)) % len(row)].sum() for start, count, _ in runs]
+            lengths = [w[(start + np.arange(count)) % len(row)].sum() / (1.0 if value else hidden_scale)
+                       for start, count, value in runs]
             shortest = int(np.argmin(lengths))
             if lengths[shortest] >= min_length:
                 break
@@ -695,7 +700,7 @@ class VisibilityEvaluator:
             # a few pieces long the limit shrinks with it (a quarter of its screen length).
             length = np.where(np.isfinite(weights), weights, 0.0).sum(1)
             shortest = np.minimum(self.min_piece * max(camera.width, camera.height), RELATIVE_PIECE * length)
-            sample_visible = merge_short_runs(sample_visible, weights, shortest, closed)
+            sample_visible = merge_short_runs(sample_visible, weights, shortest, closed, HIDDEN_PIECE)
         fraction = (front & counted).sum(1) / counted.sum(1)
         drawn = (sample_visible & counted).sum(1) / counted.sum(1)
         return VisibilityResult(

@@ -50,6 +50,19 @@ def test_merge_flips_short_runs_shortest_first():
     assert len(set(per_row[2].tolist())) == 1
 
 
+def test_hidden_runs_stand_from_their_share_of_the_limit():
+    """A gap of 3 between two long visible runs stands at a limit of 5 when hidden runs need
+    half of it (the pieces either side stay whole); a visible run of 3 does not."""
+    gap = np.array([[t] * 8 + [f] * 3 + [t] * 8])
+    piece = ~gap
+    ones = np.ones(gap.shape)
+    assert merge_short_runs(gap, ones, 5.0, closed=False, hidden_scale=0.5).tolist() == gap.tolist()
+    assert merge_short_runs(gap, ones, 5.0, closed=False).tolist() == [[t] * 19]
+    assert merge_short_runs(piece, ones, 5.0, closed=False, hidden_scale=0.5).tolist() == [[f] * 19]
+    # A gap under half the limit still closes.
+    assert merge_short_runs(gap, ones, 7.0, closed=False, hidden_scale=0.5).tolist() == [[t] * 19]
+
+
 def test_screen_weights_are_half_gaps_and_the_near_plane_never_merges():
     xy = np.array([[[0.0, 0.0], [3.0, 0.0], [3.0, 4.0], [3.0, 6.0]]])
     z = np.array([[1.0, 1.0, 1.0, -1.0]])
