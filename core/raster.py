@@ -307,10 +307,10 @@ def _nearest_edges(a, b, e_path, reach: float, W: int, H: int):
         ok = (row >= 0) & (row < n_v[e][:, None])
         x, y = torch.where(s, row, c), torch.where(s, c, row)
         d2 = _distance2_inplace(x.to(a.dtype) + 0.5, y.to(a.dtype) + 0.5, a[e], b[e]).float()
-        ok &= d2 < reach * reach
-        e = e[:, None].expand_as(ok)[ok]
-        keys.append(e_path[e] * (H * W) + y[ok] * W + x[ok])
-        packs.append((d2[ok].view(torch.int32).to(torch.int64) << 32) | e)
+        ok = (ok & (d2 < reach * reach)).flatten().nonzero().squeeze(1)
+        e = e.index_select(0, torch.div(ok, n_rows, rounding_mode="floor"))
+        keys.append(e_path.index_select(0, e) * (H * W) + (y * W + x).flatten().index_select(0, ok))
+        packs.append((d2.flatten().index_select(0, ok).view(torch.int32).to(torch.int64) << 32) | e)
     key = torch.cat(keys) if keys else torch.zeros(0, dtype=torch.long, device=device)
     packed = torch.cat(packs) if packs else key
     key, inverse = torch.unique(key, return_inverse=True)
@@ -345,8 +345,8 @@ def _crossings(a, b, e_path, W: int, H: int):
     j = torch.ceil(x_cross - 0.5).clamp(0, W).long()
     path = e_path[edge]
     keys, _ = torch.sort((path * H + row) * (W + 1) + j)
-    inner = (j % TILE != 0) & (j > 0)
-    return keys, (path[inner], row[inner], j[inner])
+    inner = ((j % TILE != 0) & (j > 0)).nonzero().squeeze(1)
+    return keys, tuple(t.index_select(0, inner) for t in (path, row, j))
 
 
 def _right_of(keys, entry_key, col: int, rows: int, n_tiles: int, n_tx: int, W: int, H: int):
@@ -365,19 +365,19 @@ def _parity(crossings, entry_key, n_tiles: int, n_tx: int, W: int, H: int):
 
     A pixel is inside when an odd number of its path's edges cross the ray from its centre
     towards +x (``_crossings``): those right of the whole tile per entry row
-    (``_right_of``), plus those inside the tile, in a small per-entry histogram whose
-    suffix sums toggle the pixels left of them.
+    (``_right_of``), plus those inside the tile, in a small per-entry histogram over
+    mirrored columns whose prefix sums count the crossings right of each pixel.
     """
     keys, (path, row, j) = crossings
     n_entries = entry_key.numel()
     right = _right_of(keys, entry_key, TILE - 1, TILE, n_tiles, n_tx, W, H)
     key = path * n_tiles + torch.div(row, TILE, rounding_mode="floor") * n_tx + torch.div(j - 1, TILE, rounding_mode="floor")
     slot, found = _lookup(entry_key, key)
-    flat = (slot * TILE + row % TILE) * TILE + (j - 1) % TILE
+    flat = (slot * TILE + row % TILE) * TILE + (TILE - 1 - (j - 1) % TILE)
     hist = torch.zeros(n_entries * TILE * TILE, dtype=torch.int32, device=keys.device)
     hist.index_add_(0, flat[found], torch.ones_like(flat[found], dtype=torch.int32))
-    inside_tile = hist.reshape(n_entries, TILE, TILE).flip(-1).cumsum(-1).flip(-1)
-    return ((right[:, :, None] + inside_tile) & 1).bool().reshape(n_entries, TILE * TILE)
+    inside_tile = hist.reshape(n_entries, TILE, TILE).cumsum(-1)
+    return ((right[:, :, None] + inside_tile) & 1).bool().flip(-1).reshape(n_entries, TILE * TILE)
 
 
 def _entry_pixels(entry_key, n_paths: int, n_tiles: int, n_tx: int, W: int, H: int):
@@ -422,7 +422,7 @@ def _fill_fragments(a, b, e_path, opaque, n_views: int, H: int, W: int):
     plo, phi = torch.where(has[:, None], plo, -1.0), torch.where(has[:, None], phi, -1.0)
     owner, tile = _expand_tiles(*_tile_ranges(plo, phi, n_tx, n_ty, W, H), n_tx)
     box_key = owner * n_tiles + tile                              # sorted and unique
-    block_key = box_key[~torch.isin(box_key, edge_key)]
+    block_key = box_key[~_lookup(edge_key, box_key)[1]]
     crossings = _crossings(a, b, e_path, W, H)
     block_key = block_key[(_right_of(crossings[0], block_key, 0, 1, n_tiles, n_tx, W, H)[:, 0] & 1).bool()]
     # per (view, tile) cell: the topmost inside block of an opaque path
@@ -436,7 +436,8 @@ def _fill_fragments(a, b, e_path, opaque, n_views: int, H: int, W: int):
     edge_key = edge_key[level >= top.index_select(0, torch.div(level, n_paths, rounding_mode="floor") * n_tiles
                                                   + edge_key % n_tiles)]
     # the band: only edges with an entry left are searched
-    live = torch.unique(pair_edge[torch.isin(pair_key, edge_key)])
+    live = torch.zeros(a.shape[0], dtype=torch.bool, device=device)
+    live = live.index_fill_(0, pair_edge[_lookup(edge_key, pair_key)[1]], True).nonzero().squeeze(1)
     key, _, nearest = _nearest_edges(a.index_select(0, live), b.index_select(0, live), e_path.index_select(0, live),
                                      0.5, W, H)
     band_pix = key % (H * W)
