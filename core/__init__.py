@@ -1,2 +1,2 @@
 """The training core: cameras, 3D Bézier paths, rasterizer, Gaussians, guidance, visibility,
-trainer and export. Plain torch + numpy (+ trimesh); it never imports bpy."""
+trainer, SVG and artifact files. Plain torch + numpy (+ trimesh); it never imports bpy."""

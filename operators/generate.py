@@ -1,10 +1,11 @@
 """Generate and Cancel: one generation at a time, in a worker thread, with a live result.
 
-The main thread reads the scene into plain arrays (``scene.read``), a worker thread builds
-the guidance and runs ``core.trainer.generate``, posting events to a queue. A
-``bpy.app.timers`` tick drains the queue on the main thread (only the newest snapshot is
-applied: older ones are dropped), rewrites the result curve and the progress, and at the end
-writes the final curves, the Gaussians point cloud and the importance-field weights.
+The main thread reads the chosen source into plain data (``scene.sources``), a worker
+thread builds its guidance (``core.guidance.registry``) and runs ``core.trainer.generate``,
+posting events to a queue. A ``bpy.app.timers`` tick drains the queue on the main thread
+(only the newest snapshot is applied: older ones are dropped), rewrites the result curve and
+the progress, and at the end writes the final curves, the Gaussians point cloud and the
+importance-field weights.
 
 Blender data is only ever touched on the main thread and only looked up by name at each
 tick, so saving mid-run, renaming nothing and deleting the result object are all safe (a

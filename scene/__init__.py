@@ -1,4 +1,5 @@
-"""bpy adapters between Blender data and the core: reading meshes, splats and cameras
-(scene.read), writing curves (scene.curves) and the Gaussians point cloud (scene.points),
-storing the importance field in the .blend (scene.store), and the view-dependent visibility
-driver (scene.driver). Only numpy is imported at module load; torch lazily."""
+"""bpy adapters between Blender data and the core: the guidance sources (scene.sources,
+reading meshes, splats and cameras through scene.read), the result's objects (scene.curves,
+scene.points, scene.contours, scene.materials, scene.objects), what a result keeps in the
+.blend (scene.result_settings, scene.store), and the view-dependent visibility driver
+(scene.driver, scene.bake). Only numpy is imported at module load; torch lazily."""
