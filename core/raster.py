@@ -381,14 +381,21 @@ def _parity(crossings, entry_key, n_tiles: int, n_tx: int, W: int, H: int):
 
 
 def _entry_pixels(entry_key, n_paths: int, n_tiles: int, n_tx: int, W: int, H: int):
-    """Pixel index (``view * H * W + pixel``) of every pixel of every (path, tile) entry,
-    ``(n, T*T)``, and whether it lies in the image; ``n_paths`` paths per view."""
+    """The pixels of the (path, tile) entries that lie in the image, as flat entry pixels
+    ``entry * T*T + i`` (``(n, T*T)`` bool), and each entry's first pixel index
+    ``view * H * W + pixel`` (``n_paths`` paths per view)."""
     ox, oy = _tile_pixels(entry_key.device)
     tile = entry_key % n_tiles
-    view = torch.div(entry_key, n_tiles * n_paths, rounding_mode="floor")[:, None]
-    px = (tile % n_tx * TILE)[:, None] + ox
-    py = (torch.div(tile, n_tx, rounding_mode="floor") * TILE)[:, None] + oy
-    return (view * H + py) * W + px, (px < W) & (py < H)
+    view = torch.div(entry_key, n_tiles * n_paths, rounding_mode="floor")
+    x0, y0 = tile % n_tx * TILE, torch.div(tile, n_tx, rounding_mode="floor") * TILE
+    return (ox < (W - x0)[:, None]) & (oy < (H - y0)[:, None]), (view * H + y0) * W + x0
+
+
+def _flat_pixels(origin, flat, W: int):
+    """Pixel index of flat entry pixels ``entry * T*T + i`` from the entries' first pixels."""
+    ox, oy = _tile_pixels(origin.device)
+    return (origin.index_select(0, torch.div(flat, TILE * TILE, rounding_mode="floor"))
+            + (oy * W + ox).index_select(0, flat % (TILE * TILE)))
 
 
 def _fill_fragments(a, b, e_path, opaque, n_views: int, H: int, W: int):
@@ -447,11 +454,11 @@ def _fill_fragments(a, b, e_path, opaque, n_views: int, H: int, W: int):
     band_edge = torch.full((edge_key.numel() * n_pix,), -1, dtype=torch.long, device=device)
     band_edge[(slot * n_pix + by % TILE * TILE + bx % TILE)[found]] = live.index_select(0, nearest[found])
     inside = _parity(crossings, edge_key, n_tiles, n_tx, W, H).flatten()
-    pix, in_image = _entry_pixels(edge_key, n_paths, n_tiles, n_tx, W, H)
+    in_image, origin = _entry_pixels(edge_key, n_paths, n_tiles, n_tx, W, H)
     take = ((inside | (band_edge >= 0)) & in_image.flatten()).nonzero().squeeze(1)
-    block_pix, block_in = _entry_pixels(block_key, n_paths, n_tiles, n_tx, W, H)
+    block_in, block_origin = _entry_pixels(block_key, n_paths, n_tiles, n_tx, W, H)
     block_take = block_in.flatten().nonzero().squeeze(1)
-    pix = torch.cat([pix.flatten().index_select(0, take), block_pix.flatten().index_select(0, block_take)])
+    pix = torch.cat([_flat_pixels(origin, take, W), _flat_pixels(block_origin, block_take, W)])
     path = torch.div(torch.cat([edge_key.index_select(0, torch.div(take, n_pix, rounding_mode="floor")),
                                 block_key.index_select(0, torch.div(block_take, n_pix, rounding_mode="floor"))]),
                      n_tiles, rounding_mode="floor")
