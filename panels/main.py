@@ -81,7 +81,8 @@ class VIEW3D_PT_dream3dvg(_Sidebar, bpy.types.Panel):
         col.enabled = not running
         col.row().prop(settings, "style", expand=True)
         col.row().prop(settings, "source", expand=True)
-        for name in sources.get(settings.source).properties:
+        source = sources.find(settings.source)
+        for name in source.properties if source else ():
             col.prop(settings, name)
 
         sub = col.column(align=True)

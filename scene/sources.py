@@ -22,7 +22,7 @@ from .points import is_splat
 from .preferences import get_preferences
 from .text_model import resolve_text_model, text_weights_problem
 
-__all__ = ["Source", "SourceError", "register", "unregister", "get", "all_sources", "problem",
+__all__ = ["Source", "SourceError", "register", "unregister", "find", "all_sources", "problem",
            "read_source", "enum_items"]
 
 
@@ -73,10 +73,10 @@ def all_sources() -> tuple[Source, ...]:
     return tuple(_SOURCES.values())
 
 
-def get(key: str) -> Source:
-    if key not in _SOURCES:
-        raise SourceError(f"unknown guidance source {key!r}; known: {sorted(_SOURCES)}")
-    return _SOURCES[key]
+def find(key: str) -> Source | None:
+    """The source of a *Guidance* choice; None for a choice no registered source makes (a
+    file saved with a source this add-on does not have)."""
+    return _SOURCES.get(key)
 
 
 _items: list = []  # Blender keeps pointers into the strings of dynamic items: keep them alive
@@ -93,7 +93,10 @@ def problem(context, settings) -> str | None:
     absent = missing(REQUIRED)
     if absent:
         return missing_message(absent)
-    return get(settings.source).problem(context, settings)
+    source = find(settings.source)
+    if source is None:
+        return "Choose a guidance source"
+    return source.problem(context, settings)
 
 
 def read_source(context, settings) -> tuple[Source, str, dict]:
@@ -102,7 +105,7 @@ def read_source(context, settings) -> tuple[Source, str, dict]:
     message = problem(context, settings)
     if message:
         raise SourceError(message)
-    source = get(settings.source)
+    source = find(settings.source)
     try:
         name, inputs = source.read(context, settings)
     except read.MeshError as ex:

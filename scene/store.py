@@ -138,7 +138,8 @@ def _source_from_scene(obj):
         settings = getattr(scene, "dream3dvg", None)
         if settings is None:
             continue
-        picked = sources.get(settings.source).chosen(settings)
+        source = sources.find(settings.source)
+        picked = source.chosen(settings) if source else None
         if picked is not None:
             return picked
     return None
