@@ -35,7 +35,7 @@ import bpy
 import numpy as np
 
 from .materials import stroke_material
-from .objects import attach_child, child, remove_object
+from .objects import attach_child, child, remove_curve_child
 
 __all__ = ["contours_object", "write_contours", "remove_contours", "contour_points",
            "hex_color", "NEAR_FACTOR", "BAKED_ROLE"]
@@ -139,5 +139,5 @@ def remove_contours(obj, role: str = "CONTOURS") -> int:
     """Delete the contour children of ``obj`` with ``role`` (and their data); returns how many."""
     layers = [c for c in obj.children if c.type == "CURVE" and c.dream3dvg.role == role]
     for layer in layers:
-        remove_object(layer)
+        remove_curve_child(layer)
     return len(layers)

@@ -36,7 +36,7 @@ from bpy.app.handlers import persistent
 
 from ..core.bezier import bezier_arrays
 from . import contours, curves, driver_cache, points, store
-from .objects import attach_child, child, is_result, remove_object
+from .objects import attach_child, child, is_result, remove_curve_child
 from .read import camera_from_object, mesh_arrays
 
 __all__ = ["evaluate", "contour_paths", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
@@ -414,7 +414,7 @@ def _remove_split(obj) -> None:
     copy = split_object(obj)
     if copy is None:
         return
-    remove_object(copy)
+    remove_curve_child(copy)
     obj.hide_render = False
     obj.display_type = "TEXTURED"
     entry = driver_cache.entries.get(obj.session_uid)

@@ -9,7 +9,7 @@ from __future__ import annotations
 import bpy
 
 __all__ = ["is_result", "result_of", "pick_result", "child", "fill_object", "attach_child",
-           "remove_object", "CHILD_ROLES"]
+           "remove_curve_child", "CHILD_ROLES"]
 
 # Roles of the objects a result owns (``scene.result_settings``: ``role``).
 CHILD_ROLES = frozenset({"FILL", "SPLIT", "CONTOURS", "BAKED_CONTOURS"})
@@ -64,9 +64,10 @@ def attach_child(obj, name: str, data, role: str):
     return new
 
 
-def remove_object(obj) -> None:
-    """Delete ``obj``, and its curve or mesh data when nothing else uses it."""
+def remove_curve_child(obj) -> None:
+    """Delete the child curve object ``obj`` (split copy, contours), and its curve data when
+    nothing else uses it."""
     data = obj.data
     bpy.data.objects.remove(obj)
-    if data is not None and data.users == 0:
-        (bpy.data.meshes if isinstance(data, bpy.types.Mesh) else bpy.data.curves).remove(data)
+    if data.users == 0:
+        bpy.data.curves.remove(data)
