@@ -194,17 +194,20 @@ def test_cuda_matches_cpu():
     assert torch.allclose(cpu, gpu.cpu(), atol=1e-4)
 
 
-def plain_fills(art, cameras, opacity, background=1.0):
-    """Brute-force oracle of ``render_batch`` for fills on the same clipped polylines: every
-    pixel against every edge (nearest distance, +x ray crossings with centres in [ymin, ymax)),
-    over-composited path by path far to near. No tiles, blocks, search or culling."""
+def plain_render(art, cameras, opacity, background=1.0):
+    """Brute-force oracle of ``render_batch`` on the same clipped polylines: every pixel
+    against every edge (nearest distance; for fills +x ray crossings with centres in [ymin,
+    ymax)), over-composited path by path (fills far to near). No tiles, blocks, search or
+    culling."""
     from core.raster import NEAR_CLIP, _clip_view, _subdivisions, path_depths, sample_polylines
     points, edges, e_path = sample_polylines(art, _subdivisions(art, cameras, NEAR_CLIP))
-    order = path_depths(art, cameras).argsort(dim=1, descending=True)
+    order = path_depths(art, cameras).argsort(dim=1, descending=True) if art.closed else \
+        torch.arange(art.n_paths).expand(len(cameras), -1)
+    half = 0.5 * art.stroke_width
     images = []
     for i, cam in enumerate(cameras):
         xy, z = cam.project(points)
-        a, b, path = _clip_view(points, xy, z, edges, e_path, cam, True, NEAR_CLIP)
+        a, b, path = _clip_view(points, xy, z, edges, e_path, cam, art.closed, NEAR_CLIP)
         y, x = torch.meshgrid(torch.arange(cam.height, dtype=a.dtype) + 0.5,
                               torch.arange(cam.width, dtype=a.dtype) + 0.5, indexing="ij")
         px, py = x.reshape(-1, 1), y.reshape(-1, 1)
@@ -220,24 +223,28 @@ def plain_fills(art, cameras, opacity, background=1.0):
             if not mine.any():
                 continue
             dist = torch.sqrt(d2[:, mine].min(1).values + 1e-12)
-            inside = crossed[:, mine].sum(1) % 2 == 1
-            alpha = (0.5 + torch.where(inside, dist, -dist)).clamp(0, 1) * art.colors[p, 3] * opacity[i, p]
+            if art.closed:
+                inside = crossed[:, mine].sum(1) % 2 == 1
+                cover = (0.5 + torch.where(inside, dist, -dist)).clamp(0, 1)
+            else:  # 1 px box filter across the band |d| <= half
+                cover = (torch.clamp(dist + 0.5, max=half) - torch.clamp(dist - 0.5, min=-half)).clamp(0, 1)
+            alpha = cover * art.colors[p, 3] * opacity[i, p]
             img = img * (1 - alpha[:, None]) + alpha[:, None] * art.colors[p, :3]
         images.append(img.T.reshape(3, cam.height, cam.width))
     return torch.stack(images)
 
 
-def _fills_agree(points, colors, cameras, opacity, seed=0):
+def _agrees(points, colors, cameras, opacity, style="icon", width=0.0, seed=0):
     """Fast render and plain oracle agree on the image and on the gradients of a random
-    weighting. The alpha of opaque paths is left out: the renderer culls what lies under
+    weighting. The alpha of opaque fills is left out: the renderer culls what lies under
     their interiors, so their one-sided derivative at alpha 1 sees the background there."""
     weights = torch.rand((len(cameras), 3, cameras[0].height, cameras[0].width),
                          generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
     grads = []
-    for fn in (lambda art: render_batch(art, cameras, opacity), lambda art: plain_fills(art, cameras, opacity)):
+    for fn in (lambda art: render_batch(art, cameras, opacity), lambda art: plain_render(art, cameras, opacity)):
         p = points.clone().requires_grad_(True)
         c = colors.clone().requires_grad_(True)
-        img = fn(VectorArt(p, "icon", c))
+        img = fn(VectorArt(p, style, c, width))
         (img * weights).sum().backward()
         grads.append((img.detach(), p.grad, c.grad))
     (fast, gp, gc), (plain, pp, pc) = grads
@@ -246,8 +253,19 @@ def _fills_agree(points, colors, cameras, opacity, seed=0):
     def close(a, b):  # opaque alpha is 1 - 1e-6 in the renderer: relative to the largest
         return (a - b).abs().max() <= 1e-5 * b.abs().max() + 1e-8
 
-    translucent = (colors[:, 3] * opacity).amax(0) < 1.0
-    assert close(gp, pp) and close(gc[:, :3], pc[:, :3]) and close(gc[translucent, 3], pc[translucent, 3])
+    shows_through = (colors[:, 3] * opacity).amax(0) < 1.0 if style == "icon" else torch.ones(len(colors), dtype=bool)
+    assert close(gp, pp) and close(gc[:, :3], pc[:, :3]) and close(gc[shows_through, 3], pc[shows_through, 3])
+
+
+def test_strokes_match_the_plain_oracle():
+    # canvas-spanning strokes leave the image on all sides; 4.5 px reaches 8 pixels per column
+    gen = torch.Generator().manual_seed(6)
+    d = torch.randn((12, 4, 3), generator=gen, dtype=torch.float64)
+    points = d / d.norm(dim=-1, keepdim=True) * torch.rand((12, 4, 1), generator=gen, dtype=torch.float64)
+    colors = torch.cat([torch.rand((12, 3), generator=gen), 0.5 + 0.5 * torch.rand((12, 1), generator=gen)], 1).double()
+    cams = [orbit_camera(3.0, az, 70, 0.55, 41, 35) for az in (30, 200)]
+    for width in (1.0, 4.5):
+        _agrees(points, colors, cams, torch.full((2, 12), 0.9, dtype=torch.float64), "sketch", width)
 
 
 def test_fills_match_the_plain_oracle_on_random_icons():
@@ -257,7 +275,7 @@ def test_fills_match_the_plain_oracle_on_random_icons():
     art = random_init(24, "icon", gen, scale=4.0)
     cams = [orbit_camera(3.0, az, 70, 0.55, 45, 37) for az in (10, 130, 250)]
     opacity = torch.where(torch.rand(24, generator=gen) < 0.5, 1.0, 0.7).double().expand(3, 24)
-    _fills_agree(art.points.double(), art.colors.double(), cams, opacity)
+    _agrees(art.points.double(), art.colors.double(), cams, opacity)
 
 
 def two_turns(outer, inner, y=0.0):
@@ -285,4 +303,4 @@ def test_fills_match_the_plain_oracle_on_blocks_holes_and_clipping():
                           dtype=torch.float64)
     pts = torch.tensor(shapes) + 0.003 * torch.randn(shapes.shape, generator=torch.Generator().manual_seed(1),
                                                       dtype=torch.float64)
-    _fills_agree(pts, colors, [cam], torch.ones((1, 4), dtype=torch.float64))
+    _agrees(pts, colors, [cam], torch.ones((1, 4), dtype=torch.float64))
