@@ -187,11 +187,12 @@ def test_bad_input_is_refused_with_a_clear_error():
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_matches_cpu():
-    art = random_init(30, "sketch", torch.Generator().manual_seed(4), scale=20.0)
     cam = orbit_camera(3.5, 10, 80, 0.55, 96, 96)
-    cpu = render(art, cam)
-    gpu = render(art.to("cuda"), cam)
-    assert torch.allclose(cpu, gpu.cpu(), atol=1e-4)
+    for style, scale in (("sketch", 20.0), ("icon", 4.0)):
+        art = random_init(30, style, torch.Generator().manual_seed(4), scale=scale)
+        cpu = render(art, cam)
+        gpu = render(art.to("cuda"), cam)
+        assert torch.allclose(cpu, gpu.cpu(), atol=1e-4)
 
 
 def plain_render(art, cameras, opacity, background=1.0):
