@@ -251,8 +251,8 @@ def _agrees(points, colors, cameras, opacity, style="icon", width=0.0, seed=0):
     (fast, gp, gc), (plain, pp, pc) = grads
     assert (fast - plain).abs().max() < 1e-5
 
-    def close(a, b):  # opaque alpha is 1 - 1e-6 in the renderer: relative to the largest
-        return (a - b).abs().max() <= 1e-5 * b.abs().max() + 1e-8
+    def close(a, b):  # opaque alpha is 1 - 1e-6 in the renderer, summed over pixels: relative
+        return a.numel() == 0 or (a - b).abs().max() <= 1e-4 * b.abs().max() + 1e-8
 
     shows_through = (colors[:, 3] * opacity).amax(0) < 1.0 if style == "icon" else torch.ones(len(colors), dtype=bool)
     assert close(gp, pp) and close(gc[:, :3], pc[:, :3]) and close(gc[shows_through, 3], pc[shows_through, 3])
@@ -294,7 +294,8 @@ def two_turns(outer, inner, y=0.0):
 
 def test_fills_match_the_plain_oracle_on_blocks_holes_and_clipping():
     # big opaque squares (whole tiles inside, stacked), a ring whose centre is an even-odd
-    # hole, and a loop around the camera closed along the near plane
+    # hole, and a loop around the camera closed along the near plane, spanning the width
+    # of an image 50 px wide: rows that cross the partial tiles at its right edge
     cam = Camera.look_at((0.0, -1.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.8, 50, 42)
     flat = square_loop(2.0)
     around = np.stack([flat[:, 0], flat[:, 2] - 1.0, np.full(12, 0.1)], -1)
