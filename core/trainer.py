@@ -38,7 +38,7 @@ from .icons import PALETTE_SIZE, regions_init, sliver_penalty, target_palette
 from .losses import LOSS_KINDS, bend_penalty, build_loss, sunk_penalty
 from .paths import STYLES, VectorArt, farthest_point_seeds, init_from_points, stroke_width_problem, voxel_downsample
 from .raster import render_batch
-from .surface_lift import BAND, LIFT, SurfaceSample, lift_off_surface
+from .surface_lift import BAND, LIFT, lift_off_surface
 from .visibility import (ImportanceField, VisibilityEvaluator, curve_visibility, split_by_verdict,
                          training_opacity)
 
@@ -313,7 +313,7 @@ class _Run:
         self.recoveries = 0
         self.history: list[dict] = []
         self.elapsed = 0.0
-        self._surface = None  # SurfaceSample of the guidance's mesh, built on first use
+        self._surface = None  # the guidance's SurfaceSample (or False), built on first use
         self._output = None   # (step, art) last handed out: the final one is asked for twice
 
     def output_art(self) -> VectorArt:
@@ -329,11 +329,12 @@ class _Run:
                 art = self._snapped(art)
             self._output = (self.step, art)
             return art
-        mesh = getattr(self.guidance, "surface_mesh", None)  # duck-typed guidances have none
-        if self.cfg.surface_lift > 0 and mesh is not None:
-            if self._surface is None:
-                self._surface = SurfaceSample(mesh, seed=self.cfg.seed)
-            art = lift_off_surface(art, self._surface, lift=self.cfg.surface_lift)
+        if self.cfg.surface_lift > 0:
+            if self._surface is None:  # built once; False: the guidance knows no surface
+                make = getattr(self.guidance, "surface_sample", None)  # duck-typed guidances lack it
+                self._surface = (make(self.cfg.seed) if make is not None else None) or False
+            if self._surface:
+                art = lift_off_surface(art, self._surface, lift=self.cfg.surface_lift)
         # With the contour layer strokes draw view-independent lines, so one that lies on no
         # line in most views is noise; in the paper's mode a stroke on the silhouette of a
         # few views is the best a fixed stroke can do, and stays.

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from ..camera import Camera
+from ..surface_lift import SurfaceSample
 
 __all__ = ["Guidance", "fit_unit_sphere"]
 
@@ -52,6 +53,12 @@ class Guidance(ABC):
         """The object's surface as a ``trimesh.Trimesh`` in the guidance's space, when the
         guidance knows it exactly (a mesh), else None."""
         return None
+
+    def surface_sample(self, seed: int = 0) -> SurfaceSample | None:
+        """Points of the object's surface with outward normals (``core.surface_lift``), that
+        the handed-out strokes are lifted off; None when the guidance knows no surface."""
+        mesh = self.surface_mesh
+        return None if mesh is None else SurfaceSample.from_mesh(mesh, seed=seed)
 
     def state_dict(self) -> dict:
         """Optimised state for checkpoints (empty when the guidance is fixed)."""

@@ -16,6 +16,7 @@ depth-derived normals (as mesh icons are), on white. Both go coarse to fine as i
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -26,7 +27,8 @@ from scipy import ndimage
 from ..camera import Camera
 from ..gaussians import Gaussians, render
 from ..splatting import project
-from ..surface_gaussians import flatten_round
+from ..surface_gaussians import flatten_round, surface_normals
+from ..surface_lift import SurfaceSample, oriented_normals
 from .base import fit_unit_sphere
 from .lines import DEPTH_TOL, crease_map_central, hits_from_depth, silhouette_lines, smooth_depth
 from .registry import configure, register
@@ -42,6 +44,11 @@ SPECK = 6
 # Relative depth behind the rendered depth beyond which a Gaussian belongs to a farther
 # layer (the splat is normalised into the unit sphere, seen from ~3.5: about 0.15 units).
 LAYER_GAP = 0.05
+# Views (px) that orient the Gaussians' normals for the surface sample (each normal need
+# only know which side of its surface the object's outside is), and how far behind a
+# view's front depth a centre still counts as seen (normalised units: ~2 footprints).
+ORIENT_SIZE = 96
+ORIENT_TOL = 0.02
 # Colour regions (the detail lines): palette labels are pooled over a Gaussian window of
 # REGION_SIGMA px (at 256 px wide), or GRAIN footprints of the splat's median Gaussian if
 # wider (texture is never finer than a Gaussian: pooled over a few it is a mixture); a
@@ -220,6 +227,27 @@ class SplatGuidance(BufferedGuidance):
     def gaussians(self):
         return self._gaussians
 
+    def surface_sample(self, seed: int = 0) -> SurfaceSample:
+        """The flattened Gaussians' centres with their surface normals (the least-spread
+        axis of their neighbours), each turned towards those of 14 views (a cube's faces
+        and corners) that see it in their front layer (``core.surface_lift.oriented_normals``).
+        ``seed`` is unused: the sample is the Gaussians themselves."""
+        means = self._surface.means.detach().double().cpu().numpy()
+        normals = surface_normals(means, np.ones(len(means), dtype=bool))
+        directions = np.array([d for d in itertools.product((-1.0, 0.0, 1.0), repeat=3)
+                               if sum(map(abs, d)) in (1.0, 3.0)])  # the faces and corners of a cube
+        eyes, seen = [], []
+        for d in directions:
+            eye = 3.5 * d / np.linalg.norm(d)
+            up = (0.0, 1.0, 0.0) if abs(d[2]) == 1.0 and not d[:2].any() else (0.0, 0.0, 1.0)
+            camera = Camera.look_at(eye, (0.0, 0.0, 0.0), up, 0.55, ORIENT_SIZE, ORIENT_SIZE)
+            out = self.render(camera)
+            mask = out["alpha"].double().cpu().numpy() > self.alpha_threshold
+            depth = self.front_depth(camera, out["depth"].double().cpu().numpy(), mask)
+            z, ahead = self._depth_at_centres(camera, depth, mask)
+            eyes.append(eye), seen.append(z <= ahead + ORIENT_TOL)
+        return SurfaceSample(means, oriented_normals(means, normals, np.array(eyes), np.array(seen)))
+
     def render(self, camera: Camera) -> dict:
         """``core.gaussians.render`` on white, without gradients, of the normalised splat
         with its round Gaussians flattened: the render targets and depth are made from."""
@@ -239,15 +267,7 @@ class SplatGuidance(BufferedGuidance):
         beside an occluding contour, the full depth stays).
         """
         g = self._surface
-        with torch.no_grad():
-            z, xy, _, _ = project(g, camera)
-        z, xy = z.double().cpu().numpy(), xy.double().cpu().numpy()
-        col, row = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)
-        on = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
-        ahead = np.full(g.n, np.inf)
-        hit = on.copy()
-        hit[on] = mask[row[on], col[on]]
-        ahead[hit] = depth[row[hit], col[hit]]
+        z, ahead = self._depth_at_centres(camera, depth, mask)
         keep = torch.as_tensor(z <= ahead * (1.0 + LAYER_GAP), device=g.means.device)
         if bool(keep.all()):
             return depth
@@ -256,6 +276,19 @@ class SplatGuidance(BufferedGuidance):
             out = render(front, camera, background=1.0)
         covered = out["alpha"].double().cpu().numpy() > self.alpha_threshold
         return np.where(covered & mask, out["depth"].double().cpu().numpy(), depth)
+
+    def _depth_at_centres(self, camera: Camera, depth: np.ndarray, mask: np.ndarray):
+        """Per flattened Gaussian, ``(N,)`` each: its centre's depth and ``depth`` at the
+        pixel it falls on (inf off ``mask``)."""
+        with torch.no_grad():
+            z, xy, _, _ = project(self._surface, camera)
+        z, xy = z.double().cpu().numpy(), xy.double().cpu().numpy()
+        col, row = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)
+        hit = (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
+        hit[hit] = mask[row[hit], col[hit]]
+        ahead = np.full(len(z), np.inf)
+        ahead[hit] = depth[row[hit], col[hit]]
+        return z, ahead
 
     def _build(self, camera: Camera) -> ViewBuffers:
         out = self.render(camera)

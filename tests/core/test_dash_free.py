@@ -12,7 +12,7 @@ from core.camera import test_views as make_test_views
 from core.guidance.raycast import caster_for, point_visibility
 from core.metrics import visibility_agreement
 from core.paths import VectorArt
-from core.surface_lift import SurfaceSample, lift_off_surface
+from core.surface_lift import SurfaceSample, lift_off_surface, oriented_normals
 from core.visibility import RayOccluder, VisibilityEvaluator, merge_short_runs, screen_weights
 
 from visibility_scenes import surface_strokes, suzanne
@@ -124,14 +124,14 @@ def _wobbly(mesh, n, seed):
     art = surface_strokes(mesh, n, np.random.default_rng(seed), float_max=0.0)
     rng = np.random.default_rng(seed + 1)
     pts = art.points.double().numpy()
-    normals = SurfaceSample(mesh).signed_distance(pts.reshape(-1, 3))[1].reshape(pts.shape)
+    normals = SurfaceSample.from_mesh(mesh).signed_distance(pts.reshape(-1, 3))[1].reshape(pts.shape)
     pts = pts - normals * rng.uniform(0.0, 0.01, size=pts.shape[:2] + (1,))
     return VectorArt(torch.as_tensor(pts, dtype=torch.float32), "sketch", stroke_width=2.0)
 
 
 def test_lifted_and_merged_strokes_have_no_dashes_and_agree_with_rays(suzanne_mesh):
     art = _wobbly(suzanne_mesh, 60, 3)
-    lifted = lift_off_surface(art, SurfaceSample(suzanne_mesh))
+    lifted = lift_off_surface(art, SurfaceSample.from_mesh(suzanne_mesh))
     caster = caster_for(suzanne_mesh)
     stats = {}
     for name, a, piece in (("raw", art, 0.0), ("dash-free", lifted, None)):
@@ -157,7 +157,7 @@ def test_lifted_and_merged_strokes_have_no_dashes_and_agree_with_rays(suzanne_me
 def test_strokes_do_not_blink_along_an_orbit(suzanne_mesh):
     """120 frames of a smooth orbit: the merged verdicts flip (per sample, frame to frame)
     no more often than 1.1x exact ray casting does on the same frames."""
-    art = lift_off_surface(_wobbly(suzanne_mesh, 40, 5), SurfaceSample(suzanne_mesh))
+    art = lift_off_surface(_wobbly(suzanne_mesh, 40, 5), SurfaceSample.from_mesh(suzanne_mesh))
     ev = VisibilityEvaluator(art, occluder=RayOccluder(suzanne_mesh), k=K)
     caster = caster_for(suzanne_mesh)
     ours, exact = [], []
@@ -169,3 +169,22 @@ def test_strokes_do_not_blink_along_an_orbit(suzanne_mesh):
     print("BLINK", {"ours": int(flips(ours)), "rays": int(flips(exact))})
     assert flips(exact) > 100                          # the orbit does change visibility
     assert flips(ours) <= 1.1 * flips(exact)
+
+
+def test_normals_turn_towards_the_views_that_see_them():
+    """Points of the unit sphere with normals of random sign: a point seen by the views in
+    front of it (closed form: n . (eye - p) > 0) faces them; points no view sees (a band
+    around the equator here) take their seen neighbours' side; with no view at all, the
+    side away from the centre."""
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(3000, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    signed = p * rng.choice([-1.0, 1.0], size=(len(p), 1))
+    eyes = np.array([[0.0, 0.0, 4.0], [0.0, 0.0, -4.0], [4.0, 0.0, 1.0]])
+    seen = np.einsum("nd,vnd->vn", p, eyes[:, None] - p[None]) > 0
+    seen &= np.abs(p[:, 2]) > 0.2  # the views miss the equator's band
+    out = oriented_normals(p, signed, eyes, seen)
+    assert np.allclose(np.abs(out), np.abs(p))
+    unseen = ~seen.any(0)
+    assert unseen.sum() > 100 and (np.einsum("nd,nd->n", out, p) > 0).mean() > 0.99
+    assert np.allclose(oriented_normals(p, signed, eyes, np.zeros_like(seen)), p)

@@ -518,6 +518,23 @@ def test_splat_guidance_sketch_of_a_cube_has_outline_and_creases_without_noise()
         assert (gap.min(1) > 3.0).mean() < 0.01
 
 
+def test_splat_surface_sample_normals_point_out_of_a_torus():
+    """The splat's surface sample: its Gaussians' centres, with normals that agree with the
+    torus's own outward face normals (the mesh they were sampled from) at the nearest face,
+    the hole's inner side and the faces no axis view sees head-on included."""
+    from core.gaussians import from_mesh
+    from core.surface_lift import SurfaceSample
+
+    torus = trimesh.creation.torus(1.0, 0.4, major_sections=64, minor_sections=24)
+    splat = SplatGuidance(from_mesh(torus, n=6000, generator=torch.Generator().manual_seed(0)))
+    sample = splat.surface_sample()
+    assert np.allclose(sample.points, splat.gaussians.means.double().numpy())
+    mesh = torus.copy()
+    mesh.apply_transform(np.linalg.inv(splat.transform))  # into the splat's normalised space
+    _, outward = SurfaceSample.from_mesh(mesh).signed_distance(sample.points)
+    assert (np.einsum("ij,ij->i", outward, sample.normals) > 0.5).mean() > 0.98
+
+
 def test_splat_depth_is_the_front_layer_where_the_far_side_shows_through_gaps():
     # Evenly spaced discs leave holes in the front layer (coverage ~0.9 there): the far side
     # fills them, and the plain render's depth is pulled towards it in blotches.

@@ -283,6 +283,27 @@ def test_handed_out_strokes_are_lifted_off_the_surface():
     assert np.abs(after - before).max() < 0.05   # lifted, not moved elsewhere
 
 
+def test_strokes_of_a_splat_are_lifted_off_its_gaussians():
+    """A splat-guided sketch is lifted off the splat's surface (its Gaussians' centres with
+    normals oriented by the views that see them): on a splat of the unit sphere, samples
+    that lay near the sphere end about the lift outside it (radius, closed form)."""
+    from core.gaussians import from_mesh
+    from core.guidance.splat import SplatGuidance
+    from core.surface_lift import LIFT
+
+    ball = trimesh.creation.icosphere(subdivisions=4)
+    splat = SplatGuidance(from_mesh(ball, n=4000, generator=torch.Generator().manual_seed(0)))
+    config = dict(steps=2, init="points", contour_layer=False)  # short strokes across the surface
+    lifted = generate(tiny(**config), splat)
+    flat = generate(tiny(surface_lift=0.0, **config), splat)
+    radius = lambda art: np.linalg.norm(art.sample(64).double().numpy(), axis=-1)
+    before, after = radius(flat.art), radius(lifted.art)
+    near = np.abs(before - 1.0) < 0.03  # the Gaussians' centres lie within 0.002 of radius 1
+    assert near.mean() > 0.5 and (before[near] < 1.0).any()
+    assert after[near].min() > 1.0 + 0.8 * LIFT
+    assert np.abs(after - before).max() < 0.05
+
+
 def test_gaussians_of_the_guidance_are_reported(cube):
     from core.gaussians import from_mesh
 
