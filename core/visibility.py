@@ -26,6 +26,7 @@ sample at or behind the camera's near plane cannot be drawn and counts as hidden
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -460,6 +461,12 @@ class VisibilityResult:
     @property
     def k(self) -> int:
         return self.sample_visible.shape[1]
+
+    def all_drawn(self) -> "VisibilityResult":
+        """These verdicts with every sample and curve visible: what an icon with opaque
+        fills draws (its far-to-near order alone hides what lies behind)."""
+        return dataclasses.replace(self, sample_visible=np.ones_like(self.sample_visible),
+                                   visible=np.ones_like(self.visible))
 
     def smoothed(self, min_run: int = 2) -> np.ndarray:
         """``sample_visible`` with runs shorter than ``min_run`` samples flipped to their

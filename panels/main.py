@@ -140,6 +140,8 @@ class VIEW3D_PT_dream3dvg_result(_SubPanel, bpy.types.Panel):
         self.layout.label(text=obj.name, icon="CURVE_DATA")
         col = draw_props(self.layout, settings, ("driver_enabled", "follow_viewport", "hidden_opacity",
                                                  "split_segments", "tau_alpha", "samples", "occluder"))
+        if settings.style == "icon":
+            col.prop(settings, "opaque_fills")
         box = self.layout.box()
         box.prop(settings, "show_contours")
         sub = draw_props(box, settings, ("contour_width", "contour_color"))

@@ -277,12 +277,19 @@ def _single_threaded(evaluator, camera):
         torch.set_num_threads(threads)
 
 
+def _verdicts(obj, evaluator, camera):
+    """The evaluator's verdicts for the object-space ``camera``; an icon with opaque fills
+    draws every loop (its far-to-near order hides what lies behind, as in training)."""
+    result = _single_threaded(evaluator, camera)
+    return result.all_drawn() if result.closed and obj.dream3dvg.opaque_fills else result
+
+
 def evaluate(obj, camera, depsgraph=None):
     """``core.visibility`` verdicts (a ``VisibilityResult``) of result ``obj`` seen by the
     world ``camera``: exactly what the driver writes and the exporters use. The splines are
     read again first (edits made since the last depsgraph update count)."""
     driver_cache.entry(obj).dirty = True
-    return _evaluator(obj, depsgraph)(object_camera(camera, obj))
+    return _verdicts(obj, _evaluator(obj, depsgraph), object_camera(camera, obj))
 
 
 def _view_key(obj, camera) -> tuple:
@@ -300,7 +307,7 @@ def update_object(obj, camera, depsgraph=None, force: bool = False) -> bool:
     key = _view_key(obj, camera)
     if not force and key == entry.view_key:
         return False
-    result = _single_threaded(evaluator, object_camera(camera, obj))
+    result = _verdicts(obj, evaluator, object_camera(camera, obj))
     _busy = True
     try:
         curves.ensure_materials_of(obj)

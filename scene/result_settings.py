@@ -52,6 +52,9 @@ class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
                                   description="Opacity of hidden strokes (0 culls them)")
     split_segments: BoolProperty(name="Split Per Segment", default=False, update=_changed,
                                  description="Split curves where their visibility changes")
+    opaque_fills: BoolProperty(name="Opaque Fills", default=False, update=_changed,
+                               description="Draw every loop of an icon, nearer loops covering "
+                               "farther ones, as it was trained (off: fade the loops the object hides)")
     show_contours: BoolProperty(name="Contours", default=True, update=_changed,
                                 description="Draw the visible contours of the occluder mesh for the "
                                 "current camera beside the strokes (needs a mesh occluder)")

@@ -120,6 +120,8 @@ def store_artifact(obj, artifact, options: dict | None = None) -> None:
     # Paper mode (``contour_layer=False``) and icons were made without the contour layer.
     config = artifact.config if isinstance(artifact.config, dict) else {}
     s.show_contours = config.get("style", "sketch") == "sketch" and bool(config.get("contour_layer", True))
+    # Opaque icons were trained with every loop drawn far to near; older icons were not.
+    s.opaque_fills = config.get("style") == "icon" and bool(config.get("opaque_fills", False))
     points = bpy.data.objects.get(options.get("points_name") or f"{obj.name} gaussians")
     if points is not None and points.dream3dvg.role == "POINTS":
         s.points_object = points

@@ -252,3 +252,14 @@ def test_a_stored_generation_keeps_its_layer_choice(mods, scene, result, config,
     mods["store"].store_artifact(result, artifact, {"source_name": "Suzanne"})
     assert result.dream3dvg.show_contours is shown
     assert (child(mods, result) is not None) is shown
+
+
+@pytest.mark.parametrize("config, opaque", [({"style": "icon", "opaque_fills": True}, True),
+                                            ({"style": "icon"}, False),  # made before opaque fills
+                                            ({"style": "sketch", "opaque_fills": True}, False)])
+def test_a_stored_icon_keeps_its_opaque_fills(mods, result, config, opaque):
+    from types import SimpleNamespace
+
+    artifact = SimpleNamespace(field=None, config=config, step=1, transform=transform())
+    mods["store"].store_artifact(result, artifact, {"source_name": "Suzanne"})
+    assert result.dream3dvg.opaque_fills is opaque

@@ -353,7 +353,7 @@ def test_point_cloud_has_the_gaussian_attributes_and_round_trips(mods):
         points.read_points(bpy.context.active_object)
 
 
-def test_icon_fill_faces_follow_the_verdicts(mods, scene_with_camera):
+def test_icon_fill_faces_follow_the_verdicts(addon, mods, scene_with_camera):
     curves = mods["curves"]
     art = sphere_strokes(16, seed=6, style="icon")
     obj = curves.write_curves("icons", art, transform())
@@ -365,4 +365,15 @@ def test_icon_fill_faces_follow_the_verdicts(mods, scene_with_camera):
     assert want.visible.any() and not want.visible.all()
     faces = np.array([p.material_index for p in curves.fill_object(obj).data.polygons])
     np.testing.assert_array_equal(faces, np.repeat(np.where(want.visible, 0, 1), curves.COONS_GRID ** 2))
+    np.testing.assert_array_equal(material_indices(obj), np.where(want.visible, 0, 1))
+    # An icon with opaque fills draws every loop (as trained: far to near, nearer covering),
+    # in the slots, the fill faces and the SVG export alike; off again, the verdicts return.
+    export = addon_module(addon, "operators.export")
+    obj.dream3dvg.opaque_fills = True
+    bpy.context.view_layer.update()
+    faces = np.array([p.material_index for p in curves.fill_object(obj).data.polygons])
+    assert not faces.any() and not material_indices(obj).any()
+    assert 'data-visible="false"' not in export.svg_for(obj, mods["driver"].scene_camera(bpy.context.scene))
+    obj.dream3dvg.opaque_fills = False
+    bpy.context.view_layer.update()
     np.testing.assert_array_equal(material_indices(obj), np.where(want.visible, 0, 1))
