@@ -549,7 +549,9 @@ def _render_views(a, b, e_path, rgb, alpha_scale, n_views: int, H: int, W: int, 
 # -- public API -----------------------------------------------------------------------------
 
 def render_batch(art: VectorArt, cameras, opacity=None, background=1.0, near: float = NEAR_CLIP) -> torch.Tensor:
-    """Render ``art`` from every camera: ``(B, 3, H, W)`` (all cameras share one size).
+    """Render ``art`` from every camera: ``(B, 3, H, W)`` (all cameras share one size), laid
+    out channels-last in memory (``(B, H, W, 3)`` permuted), which the losses' depthwise
+    convolutions take about twice as fast on the CPU as a contiguous tensor.
 
     ``opacity`` is None (all 1), ``(n_paths,)`` or ``(B, n_paths)``; ``background`` a grey
     level or an RGB triple. Differentiable in ``art.points``, ``art.colors`` and ``opacity``.
