@@ -5,7 +5,9 @@ drawn from every view where they show, so strokes laid on them are right from th
 step. They are chained into polylines (split where three or more meet and at sharp turns),
 cut into pieces no longer than a stroke should be, each fitted with one cubic by least
 squares (chord-length parameters, end points fixed) and ranked by salience (length times
-the mean turn of the faces), most salient first.
+the mean turn of the faces), most salient first. A path of several cubics covers a piece
+that many times longer: the piece is cut into equal spans of arc length, one cubic fitted
+per span, the cubics meeting (C0) at points of the crease.
 """
 from __future__ import annotations
 
@@ -60,11 +62,16 @@ def _split_at_turns(points: np.ndarray, max_turn_deg: float) -> list[np.ndarray]
 
 
 def _split_by_length(points: np.ndarray, max_length: float) -> list[np.ndarray]:
-    """Pieces of a polyline of about equal arc length, each at most ``max_length`` (a piece
-    keeps the original vertices inside it, with an interpolated vertex at each cut)."""
+    """Pieces of a polyline of about equal arc length, each at most ``max_length``."""
+    arc = np.linalg.norm(np.diff(points, axis=0), axis=1).sum()
+    return _split_even(points, max(1, int(np.ceil(arc / max_length - 1e-9))))
+
+
+def _split_even(points: np.ndarray, count: int) -> list[np.ndarray]:
+    """``count`` pieces of a polyline of equal arc length (a piece keeps the original
+    vertices inside it, with an interpolated vertex at each cut)."""
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
     arc = np.concatenate([[0.0], np.cumsum(seg)])
-    count = max(1, int(np.ceil(arc[-1] / max_length - 1e-9)))
     cuts = np.linspace(0.0, arc[-1], count + 1)
     pieces = []
     for lo, hi in zip(cuts[:-1], cuts[1:]):
@@ -107,17 +114,24 @@ def _fit_cubic(points: np.ndarray) -> np.ndarray:
     return np.stack([p0, inner[0], inner[1], p3])
 
 
+def _fit_path(points: np.ndarray, segments: int) -> np.ndarray:
+    """(3 segments + 1, 3) open path: one ``_fit_cubic`` per span of equal arc length."""
+    cubics = [_fit_cubic(span) for span in _split_even(points, segments)]
+    return np.concatenate([cubics[0], *(c[1:] for c in cubics[1:])])
+
+
 def crease_strokes(mesh: trimesh.Trimesh, n: int, max_length: float, min_length: float,
-                   crease_angle: float = 40.0) -> np.ndarray:
-    """``(k <= n, 4, 3)`` cubic strokes along the mesh's creases, most salient first: pieces
-    of at most ``max_length`` (arc length), none shorter than ``min_length``."""
+                   crease_angle: float = 40.0, segments: int = 1) -> np.ndarray:
+    """``(k <= n, 3 segments + 1, 3)`` strokes of ``segments`` cubics along the mesh's
+    creases, most salient first: pieces of at most ``segments`` x ``max_length`` (arc
+    length), none shorter than ``min_length``."""
     pieces = []
     for points, turn in crease_polylines(mesh, crease_angle):
-        for piece in _split_by_length(points, max_length):
+        for piece in _split_by_length(points, segments * max_length):
             length = float(np.linalg.norm(np.diff(piece, axis=0), axis=1).sum())
             if length >= min_length:
                 pieces.append((length * turn, piece))
     pieces.sort(key=lambda item: -item[0])
     if not pieces:
-        return np.zeros((0, 4, 3))
-    return np.stack([_fit_cubic(piece) for _, piece in pieces[:n]])
+        return np.zeros((0, 3 * segments + 1, 3))
+    return np.stack([_fit_path(piece, segments) for _, piece in pieces[:n]])

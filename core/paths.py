@@ -12,10 +12,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-__all__ = ["VectorArt", "bezier", "sub_path", "STYLES", "voxel_downsample", "remove_outliers",
+__all__ = ["VectorArt", "bezier", "sub_path", "STYLES", "MAX_SEGMENTS", "voxel_downsample", "remove_outliers",
            "farthest_point_seeds", "init_from_points", "random_init", "stroke_width_problem"]
 
-STYLES = {"sketch": (False, 1), "icon": (True, 4)}  # style -> (closed, segments per path)
+# style -> (closed, segments per path). A sketch's 1 is the default, the paper's one cubic
+# (``GenerateConfig.segments`` may ask for more); an icon's loop is always 4.
+STYLES = {"sketch": (False, 1), "icon": (True, 4)}
+MAX_SEGMENTS = 8  # cubics per sketch stroke at most: 25 control points outlast any feature
 
 # Bernstein basis of a cubic; rows are t-powers (1, t, t^2, t^3), columns control points.
 _CUBIC = torch.tensor([[1.0, 0.0, 0.0, 0.0],
@@ -254,12 +257,13 @@ def _unit_vectors(n: int, generator: torch.Generator) -> torch.Tensor:
 
 
 def _paths_at_seeds(seeds: torch.Tensor, style: str, generator: torch.Generator,
-                    scale: float, icon_radius: float) -> torch.Tensor:
+                    scale: float, icon_radius: float, segments: int = 1) -> torch.Tensor:
     n = seeds.shape[0]
     if style == "sketch":
-        # The authors' rule: each next control point steps 0.001 + U^3 * 0.01 per axis. We
-        # draw a random sign per axis so fresh strokes have no common orientation.
-        step = 0.001 + torch.rand((n, 3, 3), generator=generator, dtype=torch.float64) ** 3 * 0.01
+        # The authors' rule: each next control point steps 0.001 + U^3 * 0.01 per axis (over
+        # all 3 * segments points, as their num_segments does). We draw a random sign per
+        # axis so fresh strokes have no common orientation.
+        step = 0.001 + torch.rand((n, 3 * segments, 3), generator=generator, dtype=torch.float64) ** 3 * 0.01
         sign = torch.randint(0, 2, (n, 1, 3), generator=generator).to(torch.float64) * 2 - 1
         offsets = torch.cat([torch.zeros((n, 1, 3), dtype=torch.float64), (step * sign * scale).cumsum(1)], 1)
         return seeds[:, None] + offsets
@@ -278,11 +282,12 @@ def _paths_at_seeds(seeds: torch.Tensor, style: str, generator: torch.Generator,
 
 def init_from_points(cloud, n_paths: int, style: str = "sketch", generator: torch.Generator | None = None,
                      voxel: float = 0.02, scale: float = 1.0, icon_radius: float = 0.1,
-                     colors=None, stroke_width: float = 3.0) -> VectorArt:
+                     colors=None, stroke_width: float = 3.0, segments: int = 1) -> VectorArt:
     """Paths seeded by farthest-point sampling of a point cloud (voxel down-sampling, outlier
     removal, then FPS), shaped by the init rules of the authors' public code (the paper's Sec. 3.1 gives the
     representation, not its init); ``scale``
-    enlarges the fresh strokes/loops for renders of low resolution.
+    enlarges the fresh strokes/loops for renders of low resolution; ``segments``: cubics per
+    sketch stroke (icons' loops are 4).
     """
     if n_paths < 1:
         raise ValueError(f"n_paths must be >= 1, got {n_paths}")
@@ -296,7 +301,7 @@ def init_from_points(cloud, n_paths: int, style: str = "sketch", generator: torc
     down = voxel_downsample(pts, voxel) if voxel > 0 else pts
     down = remove_outliers(down)
     seeds = torch.as_tensor(farthest_point_seeds(down, n_paths, generator))
-    points = _paths_at_seeds(seeds, style, generator, scale, icon_radius).to(torch.float32)
+    points = _paths_at_seeds(seeds, style, generator, scale, icon_radius, segments).to(torch.float32)
     if colors is None and style == "icon":
         colors = torch.cat([torch.rand((n_paths, 3), generator=generator), torch.ones(n_paths, 1)], 1)
     return VectorArt(points, style, colors, stroke_width)
@@ -304,13 +309,14 @@ def init_from_points(cloud, n_paths: int, style: str = "sketch", generator: torc
 
 def random_init(n_paths: int, style: str = "sketch", generator: torch.Generator | None = None,
                 radius: float = 1.0, scale: float = 1.0, icon_radius: float = 0.1,
-                stroke_width: float = 3.0) -> VectorArt:
-    """Paths seeded uniformly inside a sphere of ``radius`` around the origin."""
+                stroke_width: float = 3.0, segments: int = 1) -> VectorArt:
+    """Paths seeded uniformly inside a sphere of ``radius`` around the origin (``segments``
+    as for ``init_from_points``)."""
     generator = generator if generator is not None else torch.Generator().manual_seed(0)
     direction = _unit_vectors(n_paths, generator)
     r = radius * torch.rand((n_paths, 1), generator=generator, dtype=torch.float64) ** (1.0 / 3.0)
     seeds = direction * r
-    points = _paths_at_seeds(seeds, style, generator, scale, icon_radius).to(torch.float32)
+    points = _paths_at_seeds(seeds, style, generator, scale, icon_radius, segments).to(torch.float32)
     colors = None
     if style == "icon":
         colors = torch.cat([torch.rand((n_paths, 3), generator=generator), torch.ones(n_paths, 1)], 1)

@@ -36,7 +36,8 @@ from .files import check_writable
 from .guidance.targets import palette, snap
 from .icons import PALETTE_SIZE, regions_init, sliver_penalty, target_palette
 from .losses import LOSS_KINDS, bend_penalty, build_loss, sunk_penalty
-from .paths import STYLES, VectorArt, farthest_point_seeds, init_from_points, stroke_width_problem, voxel_downsample
+from .paths import (MAX_SEGMENTS, STYLES, VectorArt, farthest_point_seeds, init_from_points, stroke_width_problem,
+                    voxel_downsample)
 from .raster import render_batch
 from .surface_lift import BAND, LIFT, lift_off_surface
 from .visibility import (ImportanceField, VisibilityEvaluator, curve_visibility, split_by_verdict,
@@ -68,7 +69,8 @@ MAX_RESOLUTION, MAX_BATCH, MAX_PREVIEW, MAX_PATHS, MAX_SEED = 1024, 16, 512, 409
 _INTEGER_RANGES = {"n_paths": (1, MAX_PATHS), "steps": (1, None), "batch": (1, MAX_BATCH),
                    "resolution": (16, MAX_RESOLUTION), "seed": (0, MAX_SEED), "event_every": (1, None),
                    "preview_size": (16, MAX_PREVIEW), "init_points": (1, 1_000_000),
-                   "checkpoint_every": (0, None), "max_recoveries": (0, None), "palette_size": (0, 64)}
+                   "checkpoint_every": (0, None), "max_recoveries": (0, None), "palette_size": (0, 64),
+                   "segments": (1, MAX_SEGMENTS)}
 
 
 def _one_of(name: str, value, choices) -> None:
@@ -140,6 +142,11 @@ class GenerateConfig:
     guidance's lines (within 3 px at 256 px, silhouettes included) at least that share of
     the time over 16 views; the others draw nothing a line drawing has (0 keeps all);
     strokes shorter than half ``init_length`` go too (dashes from most views).
+    ``segments``: cubics per sketch stroke (open, joined C0; icons' loops are always 4). 1 is
+    the paper's one-cubic stroke; more let a stroke follow a long feature: crease strokes
+    then cover up to ``segments`` x ``CREASE_STROKE`` x ``init_length`` of a crease, while
+    fresh line and respawned strokes keep ``init_length`` (straight, they would cut across
+    a curved line) with their control points evenly along it.
 
     Icons (``core.icons``): ``opaque_fills`` fixes every fill's alpha at 1 and draws all
     loops opaque in training: the far-to-near order alone hides what lies behind, so the
@@ -192,6 +199,7 @@ class GenerateConfig:
     palette_size: int = PALETTE_SIZE
     shape_weight: float = 1.0
     bend_weight: float = 0.05
+    segments: int = STYLES["sketch"][1]
 
     def __post_init__(self):
         if self.lr_points is None and isinstance(self.style, str) and self.style in LR_POINTS:
@@ -544,23 +552,25 @@ def _line_direction(down: np.ndarray, tree, seed: np.ndarray, radius: float, fal
     return fallback / max(np.linalg.norm(fallback), 1e-12)
 
 
-def _straight(seed: np.ndarray, direction: np.ndarray, length: float) -> np.ndarray:
-    """(4, 3) control points of a straight stroke of ``length`` centred on ``seed``."""
-    return seed[None] + direction[None] * (np.array([-0.5, -1.0 / 6.0, 1.0 / 6.0, 0.5]) * length)[:, None]
+def _straight(seed: np.ndarray, direction: np.ndarray, length: float, segments: int = 1) -> np.ndarray:
+    """(3 segments + 1, 3) control points of a straight stroke of ``length`` centred on
+    ``seed``, evenly spaced (each cubic then moves at constant speed)."""
+    return seed[None] + direction[None] * (np.linspace(-0.5, 0.5, 3 * segments + 1) * length)[:, None]
 
 
 def strokes_along_lines(cloud: np.ndarray, n_paths: int, length: float, generator: torch.Generator,
-                        stroke_width: float, voxel: float = 0.02) -> VectorArt:
-    """Straight strokes of ``length`` centred on ``n_paths`` farthest-point seeds of a line
-    cloud, each along the main axis of the cloud around its seed (PCA of the points within
-    ``length``), so a fresh stroke already lies along its line."""
+                        stroke_width: float, voxel: float = 0.02, segments: int = 1) -> VectorArt:
+    """Straight strokes of ``length`` (of ``segments`` cubics) centred on ``n_paths``
+    farthest-point seeds of a line cloud, each along the main axis of the cloud around its
+    seed (PCA of the points within ``length``), so a fresh stroke already lies along its line."""
     from scipy.spatial import cKDTree
 
     down = voxel_downsample(cloud, voxel)
     seeds = farthest_point_seeds(down, n_paths, generator)
     tree = cKDTree(down)
     fallbacks = torch.randn((n_paths, 3), generator=generator, dtype=torch.float64).numpy()
-    points = [_straight(s, _line_direction(down, tree, s, length, f), length) for s, f in zip(seeds, fallbacks)]
+    points = [_straight(s, _line_direction(down, tree, s, length, f), length, segments)
+              for s, f in zip(seeds, fallbacks)]
     return VectorArt(torch.as_tensor(np.stack(points), dtype=torch.float32), "sketch", stroke_width=stroke_width)
 
 
@@ -582,11 +592,12 @@ class _Respawner:
         self.length = float(length)
 
     def lay(self, p: np.ndarray, dead: np.ndarray) -> np.ndarray:
-        """``p (n, 4, 3)`` with the strokes ``dead`` laid, one after the other, where the
+        """``p (n, 3 s + 1, 3)`` with the strokes ``dead`` laid, one after the other, where the
         line cloud is farthest from every other stroke (the others: all but ``dead``)."""
         from scipy.spatial import cKDTree
 
         p = p.copy()
+        segments = (p.shape[1] - 1) // 3
         alive = np.setdiff1d(np.arange(len(p)), dead)
         t = np.linspace(0.0, 1.0, 8)[:, None, None, None]  # 8 points on each control-polygon leg
         samples = (p[alive, :-1] * (1 - t) + p[alive, 1:] * t).reshape(-1, 3)
@@ -594,7 +605,7 @@ class _Respawner:
         for i in dead:
             seed = self.down[int(np.argmax(gap))]
             p[i] = _straight(seed, _line_direction(self.down, self.tree, seed, self.length, p[i, -1] - p[i, 0]
-                                                   + np.array([1e-3, 0.0, 0.0])), self.length)
+                                                   + np.array([1e-3, 0.0, 0.0])), self.length, segments)
             gap = np.minimum(gap, np.linalg.norm(self.down - seed, axis=1))
         return p
 
@@ -624,7 +635,7 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
     ``init="points"``: the authors' rule, seeds by farthest-point sampling of
     ``guidance.initial_points`` with tiny random strokes / small loops. ``init="lines"``
     (sketches): cubics fitted to the guidance mesh's creases, most salient first
-    (``core.features``, up to ``CREASE_STROKE`` x ``init_length`` long, for at most
+    (``core.features``, up to ``CREASE_STROKE`` x ``init_length`` long per cubic, for at most
     ``CREASE_SHARE`` of the strokes), then straight
     strokes along the lines of the guidance's own targets (``line_points``) where those
     have no stroke yet: strokes start where the loss wants them. ``"auto"`` takes "lines" for
@@ -649,11 +660,12 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
             raise ValueError("init='lines' is for sketches; icons start from points")
         cloud = line_points(guidance, cfg.resolution, silhouettes=not cfg.contour_layer)
         mesh = getattr(guidance, "surface_mesh", None)
-        creases = np.zeros((0, 4, 3)) if mesh is None else crease_strokes(
+        creases = np.zeros((0, 3 * cfg.segments + 1, 3)) if mesh is None else crease_strokes(
             mesh, int(CREASE_SHARE * cfg.n_paths), CREASE_STROKE * cfg.init_length, cfg.init_length / 2,
-            guidance.crease_angle)
+            guidance.crease_angle, cfg.segments)
         if len(cloud) >= 3:
-            art = strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px())
+            art = strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px(),
+                                      segments=cfg.segments)
             if len(creases):  # the creases first, the rest where the line cloud has no stroke
                 p = art.points.double().numpy()
                 p[:len(creases)] = creases
@@ -662,7 +674,7 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
             return art, cloud
     cloud = np.asarray(guidance.initial_points(cfg.init_points, generator), dtype=np.float64)
     return init_from_points(cloud, cfg.n_paths, cfg.style, generator=generator, scale=cfg.init_scale,
-                            stroke_width=cfg.stroke_px()), None
+                            stroke_width=cfg.stroke_px(), segments=cfg.segments), None
 
 
 def _preview(run: _Run, camera) -> np.ndarray:

@@ -56,3 +56,35 @@ def test_fit_recovers_a_cubic_from_its_samples_and_pieces_keep_their_length():
     arc = lambda p: np.linalg.norm(np.diff(p, axis=0), axis=1).sum()
     assert all(arc(p) <= 1.0 + 1e-9 for p in pieces)
     assert abs(sum(arc(p) for p in pieces) - arc(curve)) < 1e-9
+
+
+def _path_samples(path, k=33):
+    """(3 s + 1, 3) open path -> (s * k, 3) points on each of its cubics."""
+    t = np.linspace(0, 1, k)[:, None]
+    return np.concatenate([(1 - t) ** 3 * c[0] + 3 * t * (1 - t) ** 2 * c[1] + 3 * t ** 2 * (1 - t) * c[2]
+                           + t ** 3 * c[3] for c in (path[j:j + 4] for j in range(0, len(path) - 1, 3))])
+
+
+def test_strokes_of_several_cubics_follow_a_box_edge_whole_and_a_rim_closely():
+    box = trimesh.creation.box((2.0, 1.0, 0.5))
+    edges = box.vertices[box.face_adjacency_edges[np.degrees(box.face_adjacency_angles) > 40]]
+    strokes = crease_strokes(box, 12, max_length=0.8, min_length=0.3, segments=3)
+    assert strokes.shape == (12, 10, 3)
+    # Pieces may be 3 x 0.8 long: every edge is one piece, the 2.0 ones first, in three
+    # cubics of equal length meeting on the edge (straight lines: exact).
+    for path in strokes:
+        assert _on_segments(_path_samples(path), edges[:, 0], edges[:, 1]).max() < 1e-9
+    lengths = np.linalg.norm(strokes[:, -1] - strokes[:, 0], axis=1)
+    assert np.allclose(sorted(lengths, reverse=True), [2.0] * 4 + [1.0] * 4 + [0.5] * 4)
+    joins = strokes[:, ::3]
+    assert np.allclose(np.linalg.norm(np.diff(joins, axis=1), axis=-1), lengths[:, None] / 3)
+    # The rims of a cylinder (radius 1, 128 sides, z = +-0.5): three cubics per piece lie on
+    # the circle within the polygon's own sagitta; one cubic over the same 120 degrees cannot.
+    cylinder = trimesh.creation.cylinder(radius=1.0, height=1.0, sections=128)
+
+    def off_circle(segments):
+        paths = crease_strokes(cylinder, 6, max_length=3.0 / segments, min_length=0.3, segments=segments)
+        p = np.concatenate([_path_samples(path) for path in paths])
+        return np.hypot(np.linalg.norm(p[:, :2], axis=1) - 1.0, np.abs(p[:, 2]) - 0.5).max()
+    sagitta = 1.0 - np.cos(np.pi / 128)  # how far the polygon's sides lie inside the circle
+    assert off_circle(3) < 2 * sagitta and off_circle(1) > 10 * off_circle(3)

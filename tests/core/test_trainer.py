@@ -170,6 +170,54 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
         GenerateConfig(init="sphere")
 
 
+def test_strokes_of_several_cubics_start_on_the_creases_and_straight_along_the_lines(cube):
+    """``segments=3``: crease strokes of three cubics lie on the cube's edges (each edge is
+    one stroke: up to 3 x 3 x init_length may be); the others are straight, of
+    ``init_length``, with their 10 control points evenly along the line."""
+    from core.trainer import CREASE_SHARE, initial_art, strokes_along_lines
+
+    edges = cube_edges(cube.mesh)
+    cfg = GenerateConfig(n_paths=16, resolution=96, init="lines", init_length=0.2, segments=3)
+    art = initial_art(cfg, cube)
+    assert art.points.shape == (16, 10, 3) and art.n_segments == 3
+    on_creases = int(CREASE_SHARE * 16)
+    samples = art.sample(31).double().numpy()
+    assert distance_to_segments(samples[:on_creases].reshape(-1, 3), edges[:, 0], edges[:, 1]).min(1).max() < 1e-5
+    spans = np.linalg.norm(np.diff(art.points[:on_creases, ::3].double().numpy(), axis=1), axis=-1)
+    edge = np.linalg.norm(edges[0, 1] - edges[0, 0])  # 2 / sqrt(3) in the normalised space
+    assert np.allclose(spans, edge / 3, atol=1e-5)  # each edge whole, in three equal cubics
+    rest = art.points[on_creases:].double()
+    steps = rest[:, 1:] - rest[:, :-1]
+    torch.testing.assert_close(steps, steps[:, :1].expand_as(steps), atol=1e-6, rtol=0)
+    torch.testing.assert_close(steps.norm(dim=-1).sum(1), torch.full((16 - on_creases,), 0.2, dtype=torch.float64),
+                               atol=1e-5, rtol=0)
+    line = np.stack([np.linspace(-1, 1, 200), np.zeros(200), np.zeros(200)], 1)
+    along = strokes_along_lines(line, 4, 0.3, torch.Generator().manual_seed(0), 1.0, segments=2)
+    assert along.points.shape == (4, 7, 3) and along.points[..., 1:].abs().max() < 1e-6  # on the x axis
+
+
+def test_a_sketch_of_three_cubic_strokes_trains_saves_and_reloads(cube, tmp_path):
+    events = []
+    result = generate(tiny(segments=3, steps=4, event_every=2, init="lines", init_length=0.3), cube,
+                      on_event=events.append)
+    assert result.art.points.shape == (6, 10, 3) and torch.isfinite(result.art.points).all()
+    assert [e.art["points"].shape for e in events] == [(6, 10, 3)] * 2
+    assert all(np.isfinite(h["total"]) for h in result.history)
+    moved = result.art.points - torch.as_tensor(result.extra["initial_points"])
+    assert moved.abs().max() > 0  # the optimiser moved the points of every cubic's shape
+    back = load_artifact(save_artifact(tmp_path / "three.npz", result))
+    assert torch.equal(back.art.points, result.art.points) and back.art.n_segments == 3
+    assert GenerateConfig.from_dict(back.config).segments == 3
+
+
+def test_a_checkpoint_resumes_only_a_run_of_its_segments(cube, tmp_path):
+    path = tmp_path / "two.pt"
+    generate(tiny(segments=2, checkpoint_every=6, checkpoint_path=str(path)), cube)
+    with pytest.raises(ValueError, match=r"points have shape \(6, 7, 3\)"):
+        generate(tiny(), cube, resume=path)
+    assert generate(tiny(segments=2), cube, resume=path).art.points.shape == (6, 7, 3)
+
+
 # -- config -----------------------------------------------------------------------------
 
 @pytest.mark.parametrize("bad, message", [
@@ -186,6 +234,7 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     (dict(camera={"every": 0}), "camera every"), (dict(camera={"radius_start": 5.0}), "camera radius_start"),
     (dict(camera=[1, 2]), "camera must be a dict"), (dict(stroke_width=0.0), "sketch's stroke width"),
     (dict(lr_points=float("nan")), "lr_points"), (dict(respawn="yes"), "respawn"),
+    (dict(segments=0), r"segments .*\[1, 8\]"), (dict(segments=9), "segments"), (dict(segments=2.0), "segments"),
 ])
 def test_config_rejects_bad_values(bad, message):
     with pytest.raises(ValueError, match=message):
