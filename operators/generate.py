@@ -76,6 +76,7 @@ def config_values(settings, device: str = "AUTO") -> dict:
         "tau_alpha": float(settings.tau_alpha), "a": float(settings.vote_a),
         "hidden_opacity": float(settings.hidden_opacity),
         "contour_layer": bool(settings.contour_layer),
+        "segments": int(settings.segments),
         # Live updates every few steps (every step for short runs).
         "event_every": max(1, min(10, steps // 100)),
         "device": device,

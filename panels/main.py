@@ -92,6 +92,7 @@ class VIEW3D_PT_dream3dvg(_Sidebar, bpy.types.Panel):
         sub.prop(settings, "seed")
         if settings.style == "sketch":
             col.prop(settings, "contour_layer")
+            col.prop(settings, "segments")
 
         problem = sources.problem(context, settings)
         if problem and not running:

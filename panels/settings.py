@@ -30,6 +30,9 @@ class Dream3DVGSettings(bpy.types.PropertyGroup):
                                 "silhouettes of each camera are drawn beside the strokes, which then "
                                 "keep to creases and features; off: the paper's mode, strokes alone",
                                 default=True)
+    segments: IntProperty(name="Segments", description="Sketches: cubic Bézier segments per stroke; "
+                          "1 is the paper's one-cubic stroke, more let a stroke follow a long feature",
+                          default=1, min=1, max=8)
 
     source: EnumProperty(name="Guidance", items=sources.enum_items, default=0,
                          description="Where the targets come from")

@@ -77,7 +77,7 @@ def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
     config = GenerateConfig(style=args.style, event_every=5, batch=args.batch, resolution=args.resolution,
                             seed=args.seed, n_paths=defaults["n_paths"] if args.paths is None else args.paths,
                             steps=defaults["steps"] if args.steps is None else args.steps,
-                            contour_layer=not args.paper)
+                            contour_layer=not args.paper, segments=args.segments)
     mesh = load_mesh(args.mesh, args.up)
     return mesh, MeshGuidance(mesh, style=args.style), config
 
@@ -225,6 +225,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--paper", action="store_true",
                         help="the paper's mode: strokes alone, no view-dependent contour layer")
+    parser.add_argument("--segments", type=int, default=1,
+                        help="cubic segments per sketch stroke (1: the paper's one cubic)")
     args = parser.parse_args(argv)
     torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
 

@@ -31,8 +31,9 @@ def transform() -> np.ndarray:
     return m
 
 
-def sphere_strokes(n=40, seed=0, style="sketch", length=0.5) -> VectorArt:
-    """Short strokes (or small loops) lying just outside the unit sphere, all around it."""
+def sphere_strokes(n=40, seed=0, style="sketch", length=0.5, segments=1) -> VectorArt:
+    """Short strokes of ``segments`` cubics (or small loops) lying just outside the unit
+    sphere, all around it."""
     g = torch.Generator().manual_seed(seed)
     centre = torch.randn((n, 3), generator=g, dtype=torch.float64)
     centre /= centre.norm(dim=1, keepdim=True)
@@ -40,7 +41,7 @@ def sphere_strokes(n=40, seed=0, style="sketch", length=0.5) -> VectorArt:
     tangent /= tangent.norm(dim=1, keepdim=True)
     other = torch.linalg.cross(centre, tangent)
     if style == "sketch":
-        t = torch.linspace(-0.5 * length, 0.5 * length, 4, dtype=torch.float64)[None, :, None]
+        t = torch.linspace(-0.5 * length, 0.5 * length, 3 * segments + 1, dtype=torch.float64)[None, :, None]
         pts = centre[:, None] + t * tangent[:, None]
     else:
         ang = torch.arange(12, dtype=torch.float64)[None, :, None] / 12 * 2 * math.pi
@@ -124,12 +125,12 @@ def world_control_points(obj) -> np.ndarray:
     return np.array(out)
 
 
-@pytest.mark.parametrize("style", ["sketch", "icon"])
-def test_spline_points_are_the_control_points_after_matrix_world(mods, style):
-    art = sphere_strokes(12, style=style)
+@pytest.mark.parametrize("style, segments, knots", [("sketch", 1, 2), ("sketch", 2, 3), ("icon", 4, 4)])
+def test_spline_points_are_the_control_points_after_matrix_world(mods, style, segments, knots):
+    art = sphere_strokes(12, style=style, segments=segments)
     obj = mods["curves"].write_curves("result", art, transform())
     assert all(s.type == "BEZIER" for s in obj.data.splines)
-    assert [len(s.bezier_points) for s in obj.data.splines] == [2 if style == "sketch" else 4] * 12
+    assert [len(s.bezier_points) for s in obj.data.splines] == [knots] * 12
     assert all(s.use_cyclic_u == (style == "icon") for s in obj.data.splines)
     want = art.points.double().numpy() @ transform()[:3, :3].T + transform()[:3, 3]
     np.testing.assert_allclose(world_control_points(obj), want, atol=1e-5)

@@ -15,6 +15,7 @@ import mathutils
 import numpy as np
 import pytest
 
+from core.paths import MAX_SEGMENTS
 from dream3dvg_testing import ROOT, addon_module, load_script
 
 TINY = {"n_paths": 6, "steps": 3, "resolution": 32, "seed": 1}
@@ -227,3 +228,12 @@ def test_the_contour_layer_setting_reaches_the_config(gen, suzanne):
     settings.contour_layer = False                               # the paper's mode
     assert gen.config_values(settings)["contour_layer"] is False
     settings.contour_layer = True
+
+
+def test_the_segments_setting_reaches_the_config(gen, suzanne):
+    settings = _configure(suzanne)
+    assert gen.config_values(settings)["segments"] == 1  # the paper's one cubic per stroke
+    settings.segments = 3
+    assert gen.config_values(settings)["segments"] == 3
+    settings.segments = 99                               # the property clamps to the core's range
+    assert gen.config_values(settings)["segments"] == MAX_SEGMENTS

@@ -60,6 +60,7 @@ def demo(*args, tmp_path):
     (["--steps", "0"], r"steps must be an integer >= 1, got 0"),
     (["--steps", "-5"], r"steps must be an integer >= 1, got -5"),
     (["--resolution", "10000"], r"resolution must be an integer in \[16, 1024\], got 10000"),
+    (["--segments", "9"], r"segments must be an integer in \[1, 8\], got 9"),
     (["--mesh", "missing.obj"], r"mesh file missing.obj does not exist"),
 ])
 def test_demo_input_errors_print_the_message_alone_and_exit_2(tmp_path, args, message):
