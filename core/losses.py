@@ -317,10 +317,16 @@ def sunk_penalty(points: torch.Tensor, cameras, depth_fn, band: float = 0.05,
 def bend_penalty(points: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     """Mean over cubic segments of how much their control polygon bends, scale-free: the
     squared second differences (P0 - 2 P1 + P2, P1 - 2 P2 + P3) over the squared polygon
-    length. 0 for a straight, evenly spaced cubic; large for loops and hairpins. ``points``
-    ``(n, 3 s + 1, 3)`` of open paths. Why: feature lines of a shape are straight or gently
-    curved, and a stroke that curls to cover two lines at once reads as a scribble."""
+    length, plus half of the one at each joint with a neighbour (the kink where two cubics
+    of a path meet, shared between them). 0 for a straight, evenly spaced path; large for
+    loops and hairpins. ``points`` ``(n, 3 s + 1, 3)`` of open paths. Why: feature lines
+    of a shape are straight or gently curved, and a stroke that curls to cover two lines
+    at once reads as a scribble."""
     segs = points.unfold(1, 4, 3).transpose(-1, -2)                       # (n, s, 4, 3)
     second = segs[:, :, :-2] - 2 * segs[:, :, 1:-1] + segs[:, :, 2:]      # (n, s, 2, 3)
     length = (segs[:, :, 1:] - segs[:, :, :-1]).norm(dim=-1).sum(-1)     # (n, s)
-    return ((second ** 2).sum((-1, -2)) / (length ** 2 + eps)).mean()
+    bend = (second ** 2).sum((-1, -2))                                     # (n, s)
+    if segs.shape[1] > 1:
+        joint = (points[:, 2:-3:3] - 2 * points[:, 3:-3:3] + points[:, 4::3]).pow(2).sum(-1)  # (n, s - 1)
+        bend = bend + 0.5 * (F.pad(joint, (0, 1)) + F.pad(joint, (1, 0)))
+    return (bend / (length ** 2 + eps)).mean()

@@ -756,7 +756,8 @@ def _losses(run: _Run, cameras, targets: torch.Tensor, contours: torch.Tensor | 
         render = render * (1.0 - contours.to(render))
     total, parts = run.loss_fn(render, targets, p)
     if config.surface_weight > 0:
-        parts = dict(parts, sunk=sunk_penalty(art.sample(32), cameras, run.guidance.depth))
+        # 32 samples per cubic: a stroke of several cubics is held off the surface as densely.
+        parts = dict(parts, sunk=sunk_penalty(art.sample(32 * art.n_segments), cameras, run.guidance.depth))
         total = total + config.surface_weight * parts["sunk"]
     if config.style == "sketch" and config.bend_weight > 0:
         parts = dict(parts, bend=bend_penalty(art.points))

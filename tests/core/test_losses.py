@@ -254,7 +254,14 @@ def test_bend_penalty_is_zero_for_straight_strokes_and_grows_with_curling():
     assert float(bend_penalty(hairpin)) > 20 * float(bend_penalty(arc))
     # Scale-free: the same shape twice as large costs the same.
     assert math.isclose(float(bend_penalty(2 * arc)), float(bend_penalty(arc)), rel_tol=1e-5)
-    # Several segments per path: the mean over segments (the arc, then a straight one).
+    # Several segments per path: the mean over segments (the arc, then a straight one), the
+    # kink where they meet, P2 - 2 P3 + P4 = (0, 0.3, 0), shared half and half.
     two = torch.cat([arc, straight[:, 1:] + torch.tensor([3.0, 0, 0])], 1)
     assert two.shape == (1, 7, 3)
-    assert math.isclose(float(bend_penalty(two)), 0.5 * float(bend_penalty(arc)), rel_tol=1e-5)
+    want = 0.5 * ((2 * 0.09 + 0.5 * 0.09) / length ** 2 + 0.5 * 0.09 / 3.0 ** 2)
+    assert math.isclose(float(bend_penalty(two)), want, rel_tol=1e-5)
+    # Two straight, evenly spaced arms folded back at their joint: only the joint bends,
+    # (2 a)^2 over (3 a)^2 per arm, half of it each.
+    folded = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [2, 0, 0], [1, 0, 0], [0, 0, 0]]])
+    assert math.isclose(float(bend_penalty(folded)), 0.5 * 4 / 9, rel_tol=1e-5)
+    assert float(bend_penalty(torch.linspace(0, 6, 7)[None, :, None].expand(1, 7, 3).contiguous())) == 0.0
