@@ -19,7 +19,8 @@ defaults, measured by ``core.metrics.icon_legibility`` on the 16 exported test v
 (silhouette IoU, sliver share, mean fill opacity, colours used, mean Delta E against the
 posterised shaded target). ``--paths`` and ``--resolution`` shrink a run for development.
 
-``--paper`` runs the paper's mode (strokes alone, no contour layer). ``--case NAME``
+``--paper`` runs the paper's mode (strokes alone, no contour layer); ``--segments N``
+gives sketch strokes N cubics (1, the paper's, by default). ``--case NAME``
 (repeatable) picks cases, ``--steps N`` overrides the steps, ``--quick`` runs
 a few steps (checks the benchmark runs), ``--out DIR`` keeps each case's SVGs and contact
 sheet in ``DIR/<case>/``. Targets are issue 10's, where it sets them.
@@ -155,7 +156,7 @@ def run_icon_case(name: str, steps: int, out: Path | None, paths: int | None = N
             "total_s": time.perf_counter() - started}
 
 
-def run_case(name: str, steps: int, out: Path | None, paper: bool = False) -> dict:
+def run_case(name: str, steps: int, out: Path | None, paper: bool = False, segments: int = 1) -> dict:
     started = time.perf_counter()
     make_mesh, make_guidance = CASES[name]
     mesh = make_mesh()
@@ -164,7 +165,7 @@ def run_case(name: str, steps: int, out: Path | None, paper: bool = False) -> di
     scored = mesh.copy()
     scored.apply_transform(np.linalg.inv(guidance.transform))
     config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"], steps=steps,
-                            event_every=steps + 1, contour_layer=not paper)
+                            event_every=steps + 1, contour_layer=not paper, segments=segments)
     artifact, train_s, cameras, svgs = exported(config, guidance, out, name)
     legible = legibility(svgs, scored, cameras)
     rays = evaluate(at_size(artifact.art, config, VIEW_SIZE), scored, field=ImportanceField.from_dict(artifact.field),
@@ -192,6 +193,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="keep each case's SVGs and contact sheet in OUT/<case>/")
     parser.add_argument("--paper", action="store_true",
                         help="the paper's mode: strokes alone, without the view-dependent contour layer")
+    parser.add_argument("--segments", type=int, default=1, help="cubics per sketch stroke (1: the paper's)")
     args = parser.parse_args()
     if args.steps is not None and args.steps < 1:
         parser.error("--steps must be at least 1")
@@ -206,7 +208,7 @@ def main() -> None:
         elif icon:
             line.update(_rounded(run_icon_case(name, steps, args.out, args.paths, args.resolution)))
         else:
-            line.update(_rounded(run_case(name, steps, args.out, args.paper)))
+            line.update(_rounded(run_case(name, steps, args.out, args.paper, args.segments)), segments=args.segments)
         line["targets"] = ICON_TARGETS if icon else (TARGETS if args.paper else LAYER_TARGETS).get(name)
         print(json.dumps(line), flush=True)
 
