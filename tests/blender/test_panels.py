@@ -52,6 +52,12 @@ def test_ready_with_a_mesh(addon, suzanne):
     assert "Select" not in _text(layout) and "Missing" not in _text(layout)
 
 
+def test_contour_layer_and_segments_show_for_sketches_only(addon, suzanne):
+    assert {"contour_layer", "segments"} <= set(_draw_main(addon, active=suzanne).props)
+    bpy.context.scene.dream3dvg.style = "icon"  # an icon's loop is always 4 cubics
+    assert not {"contour_layer", "segments"} & set(_draw_main(addon, active=suzanne).props)
+
+
 def test_missing_dependency_message(addon, suzanne, monkeypatch):
     packages = addon_module(addon, "scene.packages")
     monkeypatch.setitem(packages._status_cache, "torch", False)
