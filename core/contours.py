@@ -48,6 +48,8 @@ _TANGENT_PX = 2.0       # arc length over which end tangents and corners are mea
 _GRAZE_PX = 0.05       # a contour this close to a pixel centre may graze its ray
 _NEWTON_STEPS = 1      # reparameterisations of a span that nearly fits, before it splits
 _DENSIFY_PX = 4.0       # longest polyline step given to the fit (bounds the curve between)
+# A splat's depth contour continues over steps of this share of its threshold (hysteresis).
+HYSTERESIS = 0.5
 # Contours are drawn this much wider than the strokes: the outline carries the heavier line,
 # as in hand line drawing, and stays legible where a fold is seen nearly edge-on.
 CONTOUR_WEIGHT = 1.5
@@ -302,7 +304,7 @@ class ContourExtractor:
 
 def depth_contours(depth, mask, camera: Camera, depth_tol: float = DEPTH_TOL,
                    tolerance_px: float = 0.4, min_length_px: float = 3.0,
-                   corner_deg: float = 30.0) -> list[np.ndarray]:
+                   corner_deg: float = 30.0, hysteresis: float = HYSTERESIS) -> list[np.ndarray]:
     """Occluding contours of a depth map (a splat's front layer) as cubic Bézier paths.
 
     ``depth`` (H, W) viewing-axis depth and ``mask`` (H, W) its valid pixels (e.g. alpha
@@ -311,10 +313,20 @@ def depth_contours(depth, mask, camera: Camera, depth_tol: float = DEPTH_TOL,
     centres (8-connected, split at junctions), smoothed (a 5-tap binomial) so the pixel
     staircase becomes a line that stays within its pixels, joined where ends meet, and
     fitted like the mesh's (``fit_paths``). Pieces shorter than ``min_length_px`` are
-    noise of the splat and dropped. Same return as ``ContourExtractor.__call__``.
+    noise of the splat and dropped. Hysteresis, as in Canny's edges: a line continues over
+    pixels whose step only passes ``hysteresis * depth_tol`` when they join it, so a
+    contour whose step hovers near the threshold is one line, not dashes.
+    Same return as ``ContourExtractor.__call__``.
     """
+    from scipy import ndimage
+
     depth, mask = (np.asarray(a.detach().cpu() if hasattr(a, "detach") else a) for a in (depth, mask))
-    lines = silhouette_lines(hits_from_depth(depth, mask.astype(bool), camera), camera.eye, depth_tol)
+    hits = hits_from_depth(depth, mask.astype(bool), camera)
+    lines = silhouette_lines(hits, camera.eye, depth_tol)
+    if 0 < hysteresis < 1:
+        weak = silhouette_lines(hits, camera.eye, hysteresis * depth_tol) | lines
+        labels, _ = ndimage.label(weak, structure=np.ones((3, 3)))
+        lines = np.isin(labels, np.unique(labels[lines]))
     edges = _pixel_edges(lines)
     if not len(edges):
         return []

@@ -303,9 +303,28 @@ def test_depth_map_contours_of_a_sphere_and_a_torus():
     cam = camera((2.6, -2.2, 1.6))
     hits = raycast(ring, cam)
     paths = depth_contours(hits.depth, hits.mask, cam)
-    lines = silhouette_lines(hits_from_depth(hits.depth, hits.mask, cam), cam.eye)
-    assert distance_to_pixels(points_of(paths), lines).max() <= 1.0
+    flat = hits_from_depth(hits.depth, hits.mask, cam)
+    lines = silhouette_lines(flat, cam.eye)
+    # Every point within 1 px of a pixel stepping by half the threshold (the hysteresis)...
+    assert distance_to_pixels(points_of(paths), silhouette_lines(flat, cam.eye, 0.5 * DEPTH_TOL)).max() <= 1.0
+    # ...and the full threshold's pixels drawn.
     assert (cKDTree(points_of(paths, 1024)).query(np.argwhere(lines)[:, ::-1] + 0.5)[0] <= 1.5).mean() > 0.97
+
+
+def test_depth_map_contour_whose_step_hovers_at_the_threshold_is_one_line():
+    """Two planes facing the camera, the far one's step swinging smoothly between 1.5x and
+    0.75x the threshold along the contour: without hysteresis the contour is dashes, with
+    it one line down the whole step."""
+    cam = Camera.look_at((0.0, -4.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), FOV, 64, 64)
+    rows = np.arange(64)[:, None]
+    step = (1.125 + 0.375 * np.cos(2.0 * np.pi * rows / 16.0)) * DEPTH_TOL
+    depth = np.where(np.arange(64)[None, :] < 32, 4.0, 4.0 * (1.0 + step))
+    mask = np.ones((64, 64), dtype=bool)
+    dashes = depth_contours(depth, mask, cam, hysteresis=1.0)
+    (line,) = depth_contours(depth, mask, cam)
+    assert len(dashes) >= 3
+    xy = points_of([line])
+    assert xy[:, 1].min() < 4 and xy[:, 1].max() > 60 and np.abs(xy[:, 0] - 31.5).max() < 1.0
 
 
 def test_the_contour_layer_of_each_guidance_draws_its_training_silhouettes():
