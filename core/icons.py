@@ -128,13 +128,22 @@ def regions_init(guidance, cameras, n_paths: int, generator: torch.Generator,
                      torch.as_tensor(np.array(colours), dtype=torch.float32), stroke_width)
 
 
+# An outline that turns sharper than this (degrees) between samples doubles back: a spike
+# poking out of a loop that is fat overall, which the quotient alone does not see.
+SPIKE_TURN = 120.0
+
+
 def sliver_penalty(art: VectorArt, cameras, k: int = 48, quotient: float = SLIVER_QUOTIENT) -> torch.Tensor:
     """Mean over views and loops of ``max(0, quotient - 4 pi |A| / P^2)`` of each loop's
-    projection (``k`` samples, shoelace area, polygon length): it pushes needles, spikes
-    and self-crossing loops (whose lobes cancel in the signed area) towards fat shapes."""
+    projection (``k`` samples, shoelace area, polygon length), plus the mean over its
+    samples of how far the outline's turn there exceeds ``SPIKE_TURN`` (in cosine): it
+    pushes needles, self-crossing loops (whose lobes cancel in the signed area) and
+    spikes on fat loops towards clean shapes."""
     xy, _ = project_many(cameras, art.sample(k))                  # (B, n, k, 2)
-    nxt = xy.roll(-1, dims=-2)
-    area = 0.5 * (xy[..., 0] * nxt[..., 1] - xy[..., 1] * nxt[..., 0]).sum(-1).abs()
-    perimeter = (nxt - xy).norm(dim=-1).sum(-1)
-    q = 4.0 * math.pi * area / (perimeter ** 2 + 1e-6)
-    return torch.relu(quotient - q).mean()
+    step = xy.roll(-1, dims=-2) - xy
+    area = 0.5 * (xy[..., 0] * step[..., 1] - xy[..., 1] * step[..., 0]).sum(-1).abs()
+    length = step.norm(dim=-1)
+    q = 4.0 * math.pi * area / (length.sum(-1) ** 2 + 1e-6)
+    ahead = step.roll(-1, dims=-2)
+    turn = (step * ahead).sum(-1) / (length * length.roll(-1, dims=-1) + 1e-9)   # cosine
+    return torch.relu(quotient - q).mean() + torch.relu(math.cos(math.radians(SPIKE_TURN)) - turn).mean()

@@ -118,6 +118,26 @@ def test_sliver_penalty_fattens_a_needle_and_spares_a_disc():
     assert first > 0.1 and float(sliver_penalty(VectorArt(needle.detach(), "icon"), cams)) < 0.5 * first
 
 
+def test_spike_on_a_fat_loop_is_penalised_and_pulled_in():
+    """A disc with one point drawn out into a spike is fat overall (4 pi A / P^2 near 0.6,
+    no sliver), yet its outline doubles back at the tip: the penalty sees the spike alone,
+    and a few steps on it shorten the spike."""
+    t = torch.arange(12) / 12 * 2 * math.pi
+    cams = [orbit_camera(3.5, 0.0, 90.0, 0.55, 128, 128)]
+    spiky = torch.stack([torch.zeros(12), 0.3 * torch.cos(t), 0.3 * torch.sin(t)], -1)
+    spiky[[11, 0, 1]] = torch.tensor([[0.0, 0.6, -0.02], [0.0, 0.9, 0.0], [0.0, 0.6, 0.02]])
+    assert isoperimetric_quotients(to_svg(VectorArt(spiky[None], "icon"), cams[0]))[0] > 0.5
+    points = spiky[None].clone().requires_grad_(True)
+    first = float(sliver_penalty(VectorArt(points.detach(), "icon"), cams))
+    opt = torch.optim.Adam([points], lr=0.01)
+    for _ in range(20):
+        opt.zero_grad()
+        sliver_penalty(VectorArt(points, "icon"), cams).backward()
+        opt.step()
+    assert first > 0.005 and float(sliver_penalty(VectorArt(points.detach(), "icon"), cams)) < 0.5 * first
+    assert float(points.detach()[0, 0, 1]) < 0.9   # the tip came in
+
+
 @pytest.fixture(scope="module")
 def ball():
     return MeshGuidance(trimesh.creation.icosphere(subdivisions=3, radius=1.0), style="icon")
