@@ -32,10 +32,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .camera import NEAR, Camera
-from .guidance.base import fit_unit_sphere
+from .guidance.base import object_diameter
 from .guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from .guidance.raycast import MeshCaster, caster_for
 
@@ -48,6 +49,8 @@ _TANGENT_PX = 2.0       # arc length over which end tangents and corners are mea
 _GRAZE_PX = 0.05       # a contour this close to a pixel centre may graze its ray
 _NEWTON_STEPS = 1      # reparameterisations of a span that nearly fits, before it splits
 _DENSIFY_PX = 4.0       # longest polyline step given to the fit (bounds the curve between)
+# The contour layer leaves out pieces shorter than this (px): they read as dashes.
+LAYER_MIN_PX = 4.0
 # A splat's depth contour continues over steps of this share of its threshold (hysteresis).
 HYSTERESIS = 0.5
 # Contours are drawn this much wider than the strokes: the outline carries the heavier line,
@@ -83,8 +86,7 @@ class ContourExtractor:
         self.sample_px, self.nudge_px, self.margin = float(sample_px), float(nudge_px), float(margin)
         self.depth_tol = float(depth_tol)
         m = self.caster.mesh
-        radius = fit_unit_sphere(np.asarray(m.vertices)[np.unique(m.faces)])[1] if len(m.faces) else 0.0
-        self._jump = 2.0 * radius * float(jump_fraction) if jump_fraction > 0 else np.inf
+        self._jump = float(jump_fraction) * object_diameter(m) if jump_fraction > 0 and len(m.faces) else np.inf
         self.join_px, self.min_length_px = float(join_px), float(min_length_px)
         self.tolerance_px, self.corner_deg = float(tolerance_px), float(corner_deg)
         self._faces = faces = np.asarray(m.faces, dtype=np.int64)
@@ -318,8 +320,6 @@ def depth_contours(depth, mask, camera: Camera, depth_tol: float = DEPTH_TOL,
     contour whose step hovers near the threshold is one line, not dashes.
     Same return as ``ContourExtractor.__call__``.
     """
-    from scipy import ndimage
-
     depth, mask = (np.asarray(a.detach().cpu() if hasattr(a, "detach") else a) for a in (depth, mask))
     hits = hits_from_depth(depth, mask.astype(bool), camera)
     lines = silhouette_lines(hits, camera.eye, depth_tol)
@@ -722,10 +722,10 @@ def fit_cubics(points, tolerance_px: float = 0.4, closed: bool = False,
 
 def layer_extractor(mesh) -> ContourExtractor:
     """The ``ContourExtractor`` the product draws its contour layer with (export, demo and
-    the Blender driver alike): pieces under 4 px read as dashes and are left out, and a
+    the Blender driver alike): pieces under ``LAYER_MIN_PX`` are left out, and a
     fold seen nearly edge-on (a depth step of 2% of the object's size between pixels) is a
     contour, as the legibility measure counts one."""
-    return ContourExtractor(mesh, min_length_px=4.0, jump_fraction=0.02)
+    return ContourExtractor(mesh, min_length_px=LAYER_MIN_PX, jump_fraction=0.02)
 
 
 def contour_layer(guidance, config):
@@ -743,6 +743,6 @@ def contour_layer(guidance, config):
     if hasattr(guidance, "buffers"):
         def from_depth(camera: Camera) -> list[np.ndarray]:
             buf = guidance.buffers(camera)
-            return depth_contours(buf.depth, buf.mask, camera, min_length_px=4.0)
+            return depth_contours(buf.depth, buf.mask, camera, min_length_px=LAYER_MIN_PX)
         return from_depth
     return None

@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .camera import Camera, test_views
-from .guidance.base import fit_unit_sphere
+from .guidance.base import object_diameter
 from .guidance.lines import crease_lines, mark_nearer
 from .guidance.raycast import Hits, caster_for, raycast
 from .paths import VectorArt
@@ -361,12 +361,6 @@ _COMMAND = re.compile(r"([A-Za-z])([^A-Za-z]*)")
 _NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
 _ARITY = {"M": 2, "L": 2, "C": 6, "Z": 0}   # numbers per command (absolute, as core.svg writes)
 _CHORDS = np.linspace(0.0, 1.0, 65)          # a cubic's length: 64 chords, well under 0.1 px off
-
-
-def object_diameter(mesh) -> float:
-    """Twice the largest distance of a used vertex from the bounding-box centre: the diameter
-    of the sphere the guidances fit the object into (2 in their normalised space)."""
-    return 2.0 * fit_unit_sphere(mesh.vertices[np.unique(mesh.faces)])[1]
 
 
 def contour_pixels(hits: Hits, diameter: float, jump_fraction: float = 0.02) -> np.ndarray:

@@ -15,7 +15,7 @@ import torch
 from ..camera import Camera
 from ..surface_lift import SurfaceSample
 
-__all__ = ["Guidance", "fit_unit_sphere"]
+__all__ = ["Guidance", "fit_unit_sphere", "object_diameter"]
 
 
 class Guidance(ABC):
@@ -83,3 +83,9 @@ def fit_unit_sphere(points: np.ndarray, margin: float = 1.0) -> tuple[np.ndarray
     if radius < 1e-12:
         raise ValueError("the object has no extent (all points coincide)")
     return centre, radius / margin
+
+
+def object_diameter(mesh) -> float:
+    """Twice the largest distance of a used vertex from the bounding-box centre: the diameter
+    of the sphere the guidances fit the object into (2 in their normalised space)."""
+    return 2.0 * fit_unit_sphere(mesh.vertices[np.unique(mesh.faces)])[1]
