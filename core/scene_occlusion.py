@@ -1,0 +1,249 @@
+"""Occlusion by every mesh of a scene, in world space: strokes hidden by OTHER objects.
+
+* ``CasterCache`` holds one ``MeshCaster`` (an embree BVH) per distinct geometry, shared by
+  every object that uses it and every result that asks: building a BVH is the expensive
+  part, so it happens once per geometry and again only when that geometry's key changes.
+* ``Instance`` places a caster in the world by a local -> world affine matrix. The BVH stays
+  in the mesh's local space and the transform is applied per query (the segment is carried
+  into local space), so an object that only moves costs no rebuild.
+* ``SceneOccluder`` answers "does any instance's surface cross the segment eye -> point?".
+  Each instance first culls the segments whose slab test misses its world AABB, so a query
+  only pays embree for the objects that lie along its rays.
+* ``FramedOccluder`` asks the same from another frame (e.g. a result's local space).
+"""
+from __future__ import annotations
+
+import threading
+from dataclasses import dataclass
+from typing import Callable, Iterable, NamedTuple, Sequence
+
+import numpy as np
+import trimesh
+
+from .guidance.raycast import MeshCaster
+
+__all__ = ["CasterCache", "Instance", "SceneOccluder", "FramedOccluder"]
+
+# The world AABB is padded by this share of its diagonal before culling: embree works in
+# float32 (~1e-7 of the mesh size), so a hit it reports may lie a hair outside the exact box.
+_BOX_PAD = 1e-6
+
+
+class CasterCache:
+    """MeshCaster per geometry key, shared by every result (one BVH per distinct geometry)."""
+
+    def __init__(self):
+        self._casters: dict = {}
+        self._lock = threading.Lock()  # the trainer's worker and Blender's main thread may both ask
+        self.builds = 0
+
+    def get(self, key, build: Callable[[], tuple]) -> MeshCaster:
+        """The caster of ``key``; ``build() -> (vertices (V, 3), faces (F, 3))`` in the mesh's
+        local space is called only when the key is new."""
+        with self._lock:  # held while building, so two askers never build one key twice
+            caster = self._casters.get(key)
+            if caster is None:
+                vertices, faces = build()
+                mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64),
+                                       np.asarray(faces, dtype=np.int64), process=False)
+                caster = self._casters[key] = MeshCaster(mesh)
+                self.builds += 1
+            return caster
+
+    def retain(self, keys: Iterable) -> None:
+        """Forget every caster whose key is not in ``keys`` (geometry gone or changed)."""
+        keep = set(keys)
+        with self._lock:
+            for key in [k for k in self._casters if k not in keep]:
+                del self._casters[key]
+
+    def clear(self) -> None:
+        with self._lock:
+            self._casters.clear()
+
+    def __len__(self) -> int:
+        return len(self._casters)
+
+    def __contains__(self, key) -> bool:
+        return key in self._casters
+
+
+@dataclass(frozen=True, eq=False)  # eq=False: arrays have no truth value; identity hash
+class Instance:
+    """One object of the scene: ``caster`` (local space) placed by ``matrix`` local -> world."""
+
+    name: str
+    matrix: np.ndarray
+    caster: MeshCaster
+
+
+class _Placed(NamedTuple):
+    """An instance with what every query needs precomputed."""
+
+    instance: Instance
+    to_local: np.ndarray  # (4, 4) world -> local
+    lo: np.ndarray        # (3,) padded world AABB
+    hi: np.ndarray
+
+
+def _check_affine(matrix, what: str) -> np.ndarray:
+    """``matrix`` as a (4, 4) float64 invertible affine map, else a ValueError naming ``what``."""
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (4, 4):
+        raise ValueError(f"{what}: matrix must be (4, 4), got {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"{what}: matrix has NaN or Inf entries")
+    if not np.allclose(m[3], (0.0, 0.0, 0.0, 1.0)):
+        raise ValueError(f"{what}: matrix is not affine (last row {m[3].tolist()})")
+    # Relative test: a condition number this large leaves no usable inverse in float64.
+    if np.linalg.cond(m[:3, :3]) > 1e12:
+        raise ValueError(f"{what}: matrix is singular")
+    return m
+
+
+def _check_points(points) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError(f"points must have shape (N, 3), got {p.shape}")
+    return p
+
+
+def _check_eye(eye) -> np.ndarray:
+    e = np.asarray(eye, dtype=np.float64).reshape(-1)
+    if e.shape != (3,):
+        raise ValueError(f"eye must have shape (3,), got {e.shape}")
+    return e
+
+
+def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """``points (..., 3)`` mapped by the affine ``matrix (4, 4)``."""
+    return points @ matrix[:3, :3].T + matrix[:3, 3]
+
+
+def world_box(matrix: np.ndarray, bounds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The world AABB (lo, hi) of a local box ``bounds (2, 3)``: the box of its 8 corners
+    mapped (an affine map sends the box to a parallelepiped spanned by them), padded."""
+    corners = np.array(np.meshgrid(*bounds.T, indexing="ij")).reshape(3, -1).T
+    world = transform_points(matrix, corners)
+    lo, hi = world.min(0), world.max(0)
+    pad = _BOX_PAD * max(float(np.linalg.norm(hi - lo)), 1e-300)
+    return lo - pad, hi + pad
+
+
+def segments_meet_box(eye: np.ndarray, points: np.ndarray, lo: np.ndarray,
+                      hi: np.ndarray) -> np.ndarray:
+    """Bool ``(N,)``: does the segment eye -> point meet the box [lo, hi]? (slab test)
+
+    Per axis the segment e + t d, t in [0, 1], lies between the slabs for t in an interval;
+    it meets the box when the three intervals overlap within [0, 1]. An axis the segment
+    runs parallel to admits all t when the eye lies between its slabs, none otherwise."""
+    d = points - eye
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_lo, t_hi = (lo - eye) / d, (hi - eye) / d
+    parallel = d == 0.0
+    inside = (eye >= lo) & (eye <= hi)
+    enter = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t_lo, t_hi))
+    leave = np.where(parallel, np.inf, np.maximum(t_lo, t_hi))  # enter = inf already excludes
+    return np.maximum(enter.max(1), 0.0) <= np.minimum(leave.min(1), 1.0)
+
+
+def _place(instance: Instance) -> _Placed:
+    matrix = _check_affine(instance.matrix, f"instance {instance.name!r}")
+    lo, hi = world_box(matrix, np.asarray(instance.caster.mesh.bounds, dtype=np.float64))
+    return _Placed(instance, np.linalg.inv(matrix), lo, hi)
+
+
+class SceneOccluder:
+    """Occlusion of world segments eye -> point by a set of placed instances."""
+
+    _cull = True  # tests switch the AABB cull off on an instance to show it changes nothing
+
+    def __init__(self, instances: Sequence[Instance]):
+        self._placed = tuple(_place(i) for i in instances)
+
+    @classmethod
+    def _of(cls, placed: Sequence[_Placed]) -> "SceneOccluder":
+        out = cls.__new__(cls)
+        out._placed = tuple(placed)
+        return out
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(p.instance.name for p in self._placed)
+
+    @property
+    def instances(self) -> tuple[Instance, ...]:
+        return tuple(p.instance for p in self._placed)
+
+    def __len__(self) -> int:
+        return len(self._placed)
+
+    def without(self, names: Iterable[str]) -> "SceneOccluder":
+        """The same casters and precomputations, the instances named in ``names`` left out."""
+        drop = {names} if isinstance(names, str) else set(names)
+        return self._of(p for p in self._placed if p.instance.name not in drop)
+
+    def only(self, names: Iterable[str]) -> "SceneOccluder":
+        """The same, keeping only the instances named in ``names``."""
+        keep = {names} if isinstance(names, str) else set(names)
+        return self._of(p for p in self._placed if p.instance.name in keep)
+
+    def occluded(self, eye, points, margin: float = 0.0) -> np.ndarray:
+        """Bool ``(N,)``: does some instance's surface cross the segment from ``eye (3,)`` to
+        each of ``points (N, 3)`` (world space) closer than the point's distance minus
+        ``margin`` (world units)?"""
+        eye, points = _check_eye(eye), _check_points(points)
+        margin = float(margin)
+        world_len = np.linalg.norm(points - eye, axis=1)
+        hidden = np.zeros(len(points), dtype=bool)
+        # A segment no longer than the margin has nothing in range to be hidden by.
+        todo = np.flatnonzero(world_len - margin > 0)
+        for placed in self._placed:
+            if len(todo) == 0:
+                break
+            if self._cull:
+                todo_here = todo[segments_meet_box(eye, points[todo], placed.lo, placed.hi)]
+            else:
+                todo_here = todo
+            if len(todo_here) == 0:
+                continue
+            # An affine map keeps a segment a segment and the hit's fraction along it, so
+            # "hit before |p - e| - margin" is "hit before local length * (1 - margin / |p - e|)".
+            local_eye = transform_points(placed.to_local, eye)
+            local_pts = transform_points(placed.to_local, points[todo_here])
+            ratio = (np.linalg.norm(local_pts - local_eye, axis=1)
+                     / np.maximum(world_len[todo_here], 1e-300))
+            hit = placed.instance.caster.occluded(local_eye, local_pts, margin * ratio)
+            hidden[todo_here[hit]] = True
+            todo = todo[~hidden[todo]]  # a hidden point needs no other instance
+        return hidden
+
+    def visible(self, points, eye) -> np.ndarray:
+        return ~self.occluded(eye, points, 0.0)
+
+    def in_frame(self, to_world) -> "FramedOccluder":
+        return FramedOccluder(self, to_world)
+
+
+class FramedOccluder:
+    """``SceneOccluder`` queried from a frame that ``to_world (4, 4)`` maps to world.
+
+    Eye and points are in that frame; a margin in its units is scaled to world units by the
+    cube root of |det| of the linear part (exact for a uniform scale, a mean otherwise)."""
+
+    def __init__(self, occluder: SceneOccluder, to_world):
+        self.occluder = occluder
+        self.to_world = _check_affine(to_world, "frame")
+        self.scale = float(np.cbrt(abs(np.linalg.det(self.to_world[:3, :3]))))
+
+    def occluded(self, eye, points, margin: float = 0.0) -> np.ndarray:
+        eye, points = _check_eye(eye), _check_points(points)
+        return self.occluder.occluded(transform_points(self.to_world, eye),
+                                      transform_points(self.to_world, points),
+                                      float(margin) * self.scale)
+
+    def visible(self, points, eye) -> np.ndarray:
+        return ~self.occluded(eye, points, 0.0)
+
+    def __len__(self) -> int:
+        return len(self.occluder)
