@@ -134,9 +134,10 @@ class ContourExtractor:
         return np.sort(np.concatenate(parts))
 
     # -- 3. visibility -----------------------------------------------------------------------
-    def _visible(self, camera: Camera, a, b, inward, frac) -> np.ndarray:
-        """Bool per point ``a + frac (b - a)`` of a contour edge: is it seen from the camera,
-        and would the exact ray cast mark a contour there (``_steps``)?"""
+    def _visible(self, camera: Camera, a, b, inward, frac, blocker=None) -> np.ndarray:
+        """Bool per point ``a + frac (b - a)`` of a contour edge: is it seen from the camera
+        (past the mesh and past ``blocker``, other geometry in the same space), and would the
+        exact ray cast mark a contour there (``_steps``)?"""
         eye = camera.eye
         p = a + frac[:, None] * (b - a)
         ray = p - eye
@@ -146,8 +147,11 @@ class ContourExtractor:
         away = -_unit(_reject(_reject(inward, r), _unit(_reject(b - a, r))))
         depth = np.einsum("ij,j->i", ray, camera.forward)
         pixel = (np.maximum(depth, 0.0) / camera.focal)[:, None] * away  # one pixel, across
-        seen = ~self.caster.occluded(eye, p + self.nudge_px * pixel, margin=self.margin * dist)
+        test = p + self.nudge_px * pixel
+        seen = ~self.caster.occluded(eye, test, margin=self.margin * dist)
         seen &= depth > NEAR
+        if blocker is not None and seen.any():
+            seen[seen] = ~blocker.occluded(eye, test[seen], margin=self.margin * dist[seen])
         if self.depth_tol > 0 and seen.any():
             seen[seen] = self._steps(camera, p[seen], away[seen])
         return seen
@@ -212,21 +216,23 @@ class ContourExtractor:
                              | (np.abs(depth[:, 0] - depth[:, 1]) > self._jump))
         return (hit[:, 0] != hit[:, 1]) | jump
 
-    def polylines(self, camera: Camera) -> list[tuple[np.ndarray, bool]]:
-        """The visible contours as pixel polylines: ``[(points (n, 2), closed), ...]``."""
+    def polylines(self, camera: Camera, blocker=None) -> list[tuple[np.ndarray, bool]]:
+        """The visible contours as pixel polylines: ``[(points (n, 2), closed), ...]``;
+        ``blocker`` (``occluded(eye, points, margin)`` in the mesh's space, e.g. the rest of
+        the scene, ``core.scene_occlusion``) hides them too, cut where it starts."""
         if not isinstance(camera, Camera):
             raise TypeError(f"camera must be a core.camera.Camera, got {type(camera).__name__}")
         edge_ids = self.generator(camera.eye)
         if len(edge_ids) == 0:
             return []
         chains = _chains(self._edges[edge_ids])
-        runs = self._visible_runs(camera, edge_ids, chains)
+        runs = self._visible_runs(camera, edge_ids, chains, blocker)
         sizes = np.cumsum([len(r) for r in runs])[:-1]
         pieces = np.split(camera.project(np.concatenate(runs))[0], sizes) if runs else []
         paths = _join(pieces, self.join_px)
         return [path for path, length in zip(paths, _lengths(paths)) if length >= self.min_length_px]
 
-    def _visible_runs(self, camera: Camera, edge_ids, chains) -> list[np.ndarray]:
+    def _visible_runs(self, camera: Camera, edge_ids, chains, blocker=None) -> list[np.ndarray]:
         """3D polylines of the visible parts of ``chains`` (lists of (vertices, slots))."""
         verts = np.concatenate([v for v, _ in chains])
         n_edges = np.array([len(v) - 1 for v, _ in chains])
@@ -246,7 +252,7 @@ class ContourExtractor:
 
         def visible(c, u):
             g, f = point(c, u)
-            return self._visible(camera, a[g], b[g], inward[g], f)
+            return self._visible(camera, a[g], b[g], inward[g], f, blocker)
 
         ends_px = camera.project(np.stack([a, b], 1))[0]
         length_px = _norms(ends_px[:, 1] - ends_px[:, 0])
@@ -280,7 +286,8 @@ class ContourExtractor:
     @staticmethod
     def _flip(visible, chain, u_in, u_out, at_end, u_end) -> np.ndarray:
         """Where visibility flips between a visible sample ``u_in`` and a hidden ``u_out``
-        (bisection); a run reaching the chain's end (``at_end``) stops at ``u_end``."""
+        (bisection, the last visible parameter); a run reaching the chain's end (``at_end``)
+        stops at ``u_end``."""
         lo, hi = u_in.astype(np.float64), np.where(at_end, u_end, u_out)
         flip = ~at_end
         for _ in range(_BISECTIONS):
@@ -290,14 +297,15 @@ class ContourExtractor:
             seen = visible(chain[flip], mid)
             lo[flip] = np.where(seen, mid, lo[flip])
             hi[flip] = np.where(seen, hi[flip], mid)
-        return np.where(at_end, u_end, 0.5 * (lo + hi))
+        # The last parameter seen: an end cut by another object stays on the seen side.
+        return np.where(at_end, u_end, lo)
 
     # -- 4. fitting -------------------------------------------------------------------------
-    def __call__(self, camera: Camera) -> list[np.ndarray]:
+    def __call__(self, camera: Camera, blocker=None) -> list[np.ndarray]:
         """The visible contours as cubic Bézier paths: a list of ``(m, 4, 2)`` pixel control
         points per path (consecutive segments share end points; a closed path ends where it
-        starts)."""
-        return self.fit(self.polylines(camera))
+        starts); ``blocker`` as in ``polylines``."""
+        return self.fit(self.polylines(camera, blocker))
 
     def fit(self, polylines) -> list[np.ndarray]:
         """``fit_paths`` of ``polylines`` with this extractor's tolerance and corners."""

@@ -115,6 +115,14 @@ def _check_eye(eye) -> np.ndarray:
     return e
 
 
+def _check_margin(margin, n: int) -> np.ndarray:
+    """``margin`` (a number or one per point) as ``(n,)`` finite float64."""
+    m = np.asarray(margin, dtype=np.float64)
+    if m.ndim > 1 or (m.ndim == 1 and len(m) != n) or not np.all(np.isfinite(m)):
+        raise ValueError(f"margin must be a finite number or one per point ({n}), got shape {m.shape}")
+    return np.broadcast_to(m, (n,))
+
+
 def transform_points(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     """``points (..., 3)`` mapped by the affine ``matrix (4, 4)``."""
     return points @ matrix[:3, :3].T + matrix[:3, 3]
@@ -188,12 +196,12 @@ class SceneOccluder:
         keep = {names} if isinstance(names, str) else set(names)
         return self._of(p for p in self._placed if p.instance.name in keep)
 
-    def occluded(self, eye, points, margin: float = 0.0) -> np.ndarray:
+    def occluded(self, eye, points, margin=0.0) -> np.ndarray:
         """Bool ``(N,)``: does some instance's surface cross the segment from ``eye (3,)`` to
         each of ``points (N, 3)`` (world space) closer than the point's distance minus
-        ``margin`` (world units)?"""
+        ``margin`` (world units; one for all or one per point)?"""
         eye, points = _check_eye(eye), _check_points(points)
-        margin = float(margin)
+        margin = _check_margin(margin, len(points))
         world_len = np.linalg.norm(points - eye, axis=1)
         hidden = np.zeros(len(points), dtype=bool)
         # A segment no longer than the margin has nothing in range to be hidden by.
@@ -213,7 +221,7 @@ class SceneOccluder:
             local_pts = transform_points(placed.to_local, points[todo_here])
             ratio = (np.linalg.norm(local_pts - local_eye, axis=1)
                      / np.maximum(world_len[todo_here], 1e-300))
-            hit = placed.instance.caster.occluded(local_eye, local_pts, margin * ratio)
+            hit = placed.instance.caster.occluded(local_eye, local_pts, margin[todo_here] * ratio)
             hidden[todo_here[hit]] = True
             todo = todo[~hidden[todo]]  # a hidden point needs no other instance
         return hidden
@@ -236,11 +244,11 @@ class FramedOccluder:
         self.to_world = _check_affine(to_world, "frame")
         self.scale = float(np.cbrt(abs(np.linalg.det(self.to_world[:3, :3]))))
 
-    def occluded(self, eye, points, margin: float = 0.0) -> np.ndarray:
+    def occluded(self, eye, points, margin=0.0) -> np.ndarray:
         eye, points = _check_eye(eye), _check_points(points)
         return self.occluder.occluded(transform_points(self.to_world, eye),
                                       transform_points(self.to_world, points),
-                                      float(margin) * self.scale)
+                                      _check_margin(margin, len(points)) * self.scale)
 
     def visible(self, points, eye) -> np.ndarray:
         return ~self.occluded(eye, points, 0.0)

@@ -8,6 +8,8 @@ H"`` with the camera's image size, the conventions of ``core.camera``.
 """
 from __future__ import annotations
 
+import re
+from html import escape
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +19,7 @@ from .camera import Camera
 from .paths import VectorArt
 from .raster import NEAR_CLIP, path_depths
 
-__all__ = ["to_svg", "to_svg_sequence"]
+__all__ = ["to_svg", "svg_elements", "scene_svg", "group_id", "to_svg_sequence"]
 
 _CHECKS = np.linspace(0.0, 1.0, 34)[1:-1]   # interior parameters where a fitted piece is checked
 _MAX_DEPTH = 24                              # bisections of one cubic, at most
@@ -162,12 +164,12 @@ def _visibility(visible, art: VectorArt):
     return [_pieces(v[i], u, s) for i in range(n)]
 
 
-def _contour_group(contours, width: float, color: str) -> list[str]:
+def _contour_group(contours, width: float, color: str, prefix: str = "") -> list[str]:
     """SVG lines of the ``<g id="contours">`` group: one stroked path per contour path
     ``(m, 4, 2)`` of pixel cubics (``core.contours``); a path ending at its start closes."""
     if not (width > 0 and np.isfinite(width)):
         raise ValueError(f"contour_width must be positive, got {width}")
-    lines = ['<g id="contours">']
+    lines = [f'<g id="{prefix}contours">']
     paint = (f'fill="none" stroke="{color}" stroke-width="{_num(width)}" '
              f'stroke-linecap="round" stroke-linejoin="round"')
     for i, path in enumerate(contours):
@@ -180,8 +182,16 @@ def _contour_group(contours, width: float, color: str) -> list[str]:
         d += ["C" + " ".join(f"{_num(x)} {_num(y)}" for x, y in q[1:]) for q in ctrl]
         if np.allclose(ctrl[-1, 3], ctrl[0, 0]) and len(ctrl) > 1:
             d.append("Z")
-        lines.append(f'<path id="contour-{i}" data-visible="true" d="{"".join(d)}" {paint}/>')
+        lines.append(f'<path id="{prefix}contour-{i}" data-visible="true" d="{"".join(d)}" {paint}/>')
     lines.append("</g>")
+    return lines
+
+
+def _header(width: int, height: int, background) -> list[str]:
+    lines = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
+             f'viewBox="0 0 {width} {height}">']
+    if background is not None:
+        lines.append(f'<rect width="{width}" height="{height}" fill="{background}"/>')
     return lines
 
 
@@ -203,6 +213,17 @@ def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float =
     cubics each, ``core.contours.ContourExtractor``), drawn as a ``<g id="contours">`` of
     ``contour_width`` px ``contour_color`` strokes under the strokes (written first).
     """
+    body = svg_elements(art, camera, visible, hidden_opacity, tolerance_px, near, contours,
+                        contour_width, contour_color)
+    return "\n".join(_header(camera.width, camera.height, background) + body + ["</svg>"]) + "\n"
+
+
+def svg_elements(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float = 0.2,
+                 tolerance_px: float = 0.25, near: float = NEAR_CLIP, contours=None,
+                 contour_width: float = 1.0, contour_color: str = "#000000",
+                 prefix: str = "") -> list[str]:
+    """The SVG lines ``to_svg`` draws between its header and its end (same arguments), with
+    every ``id`` starting with ``prefix`` (several results in one drawing, ``scene_svg``)."""
     if not isinstance(art, VectorArt):
         raise TypeError(f"art must be a VectorArt, got {type(art).__name__}")
     if not isinstance(camera, Camera):
@@ -220,17 +241,14 @@ def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float =
     cam_ctrl = segs @ view[:3, :3].T + view[:3, 3]
     k = camera.intrinsics()
     colors = art.colors.detach().cpu().to(torch.float64).numpy()
-    W, H = camera.width, camera.height
     order = range(art.n_paths)
     if art.closed and art.n_paths:
         order = np.argsort(-path_depths(art, [camera])[0].cpu().numpy(), kind="stable")
         # Hidden fills go under every visible one, so a faint loop never veils the front.
         order = sorted(order, key=lambda i: pieces[i][0][2])
-    lines = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{W}" height="{H}" viewBox="0 0 {W} {H}">']
-    if background is not None:
-        lines.append(f'<rect width="{W}" height="{H}" fill="{background}"/>')
+    lines = []
     if contours is not None:
-        lines += _contour_group(contours, contour_width, contour_color)
+        lines += _contour_group(contours, contour_width, contour_color, prefix)
     for i in order:
         i = int(i)
         cubics = [_ProjectedCubic(c, k[0, 0], k[0, 2], k[1, 2]) for c in cam_ctrl[i]]
@@ -247,12 +265,29 @@ def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float =
             d = _path_data(cubics, _runs(cubics, u0, u1, near, art.closed), tolerance_px, art.closed)
             if not d:
                 continue
-            ident = f"path-{i}-{j}" if split else f"path-{i}"
+            ident = f"{prefix}path-{i}-{j}" if split else f"{prefix}path-{i}"
             fade = "" if shown else f' opacity="{_num(hidden_opacity)}"'
             lines.append(f'<path id="{ident}" data-path="{i}" data-visible="{str(shown).lower()}" '
                          f'd="{d}" {paint}{fade}/>')
-    lines.append("</svg>")
-    return "\n".join(lines) + "\n"
+    return lines
+
+
+def group_id(name: str) -> str:
+    """An XML id from an object name (letters, digits, ``_ . -``; never starting with a digit)."""
+    ident = re.sub(r"[^A-Za-z0-9_.-]", "_", name) or "_"
+    return ident if not ident[0].isdigit() and ident[0] not in ".-" else "_" + ident
+
+
+def scene_svg(groups, width: int, height: int, background=None) -> str:
+    """One drawing of several results: ``groups`` = ``[(name, elements)]`` (``svg_elements``
+    made with ``prefix=group_id(name) + "-"``) in the order to draw them (far to near), each
+    a ``<g id="..." data-name="...">``."""
+    lines = _header(width, height, background)
+    for name, elements in groups:
+        lines.append(f'<g id="{group_id(name)}" data-name="{escape(name, quote=True)}">')
+        lines += elements
+        lines.append("</g>")
+    return "\n".join(lines + ["</svg>"]) + "\n"
 
 
 def to_svg_sequence(art: VectorArt, cameras, visibilities, directory, prefix: str = "view",

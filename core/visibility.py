@@ -43,7 +43,7 @@ __all__ = [
     "positional_encoding", "ImportanceField", "VisibilityResult", "VisibilityEvaluator",
     "RayOccluder", "curve_visibility", "training_opacity", "sample_parameters", "RULES",
     "DEFAULT_TOLERANCE", "is_soft", "merge_short_runs", "screen_weights", "split_by_verdict",
-    "MIN_PIECE", "HIDDEN_PIECE",
+    "MIN_PIECE", "HIDDEN_PIECE", "SCENE_MARGIN",
 ]
 
 RULES = ("default", "antipodal", "plain")
@@ -85,6 +85,9 @@ RELATIVE_PIECE = 0.25
 # leaves both whole (no dash), while a short visible piece is one (Spot: 0.969 -> 0.972 of
 # samples agreeing with ray casts, dash share unchanged).
 HIDDEN_PIECE = 0.5
+# A sample this close behind another object's surface (normalised units, as the guidance
+# occluder's own tolerance) is not hidden by it: strokes may touch what they stand on.
+SCENE_MARGIN = 0.004
 
 
 # -- the importance field -----------------------------------------------------------------
@@ -658,14 +661,16 @@ class VisibilityEvaluator:
             out[rows] = f.reshape(-1, self.k).mean(1).double().numpy()
         return out
 
-    def front(self, camera: Camera) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def front(self, camera: Camera, blocker=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(n*k,)`` bools: the samples that pass the depth (or ray) test, those that fall
         inside the image in front of the near plane (the ones the view can draw), and those
         an important curve may draw (all of them, except where the default rule's depth is
-        authoritative: see ``DEFAULT_TOLERANCE["exact"]["override"]``)."""
-        return self._front(camera, *camera.project(self.samples))
+        authoritative: see ``DEFAULT_TOLERANCE["exact"]["override"]``). ``blocker``: other
+        geometry in the same space (``occluded(eye, points, margin)``, e.g. the rest of the
+        scene, ``core.scene_occlusion``); a sample it hides fails and cannot be revived."""
+        return self._front(camera, *camera.project(self.samples), blocker)
 
-    def _front(self, camera: Camera, xy: np.ndarray, z: np.ndarray):
+    def _front(self, camera: Camera, xy: np.ndarray, z: np.ndarray, blocker=None):
         pts = self.samples
         in_frame = (xy[:, 0] >= 0) & (xy[:, 0] < camera.width) & (xy[:, 1] >= 0) & \
             (xy[:, 1] < camera.height) & (z > NEAR)
@@ -686,12 +691,17 @@ class VisibilityEvaluator:
                 front, revivable = _front_default(camera, camera.antipodal(self.center), maps,
                                                   lambda c: _depth_maps(self.depth_fn, c), xy, z, pts,
                                                   self._default_tolerance(maps[1]))
+        if blocker is not None:
+            # Another object in front is not the guidance: no importance draws through it.
+            clear = ~blocker.occluded(camera.eye, pts, SCENE_MARGIN)
+            front, revivable = front & clear, revivable & clear
         return front & (z > NEAR), in_frame, revivable & (z > NEAR)
 
-    def __call__(self, camera: Camera) -> VisibilityResult:
+    def __call__(self, camera: Camera, blocker=None) -> VisibilityResult:
+        """Verdicts for ``camera``; ``blocker`` as in ``front``."""
         n, n_segments, closed = self.art_shape
         xy, z = camera.project(self.samples)
-        front, in_frame, revivable = (v.reshape(n, self.k) for v in self._front(camera, xy, z))
+        front, in_frame, revivable = (v.reshape(n, self.k) for v in self._front(camera, xy, z, blocker))
         # The vote counts the samples the view can draw; a curve wholly out of frame votes
         # with all its samples (so it is visible: nothing in the view occludes it).
         counted = np.where(in_frame.any(1, keepdims=True), in_frame, True)

@@ -1,10 +1,14 @@
-"""Export SVG: the result seen by the scene camera (or the 3D viewport), one file per frame.
+"""Export SVG: the scene's results (or one) seen by the scene camera (or the 3D viewport),
+one file per frame.
 
-Each file is exactly ``core.svg.to_svg(art, camera, visible, hidden_opacity, contours)``
-with the art read back from the curves (edits count), the camera carried into the result's
-normalised space, the driver's verdicts for that camera (per sample when the object splits
-per segment, else per path) and, when the result's contour layer is on, the driver's
-contours of that camera as the ``<g id="contours">`` group.
+One result's file is exactly ``core.svg.to_svg(art, camera, visible, hidden_opacity,
+contours)`` with the art read back from the curves (edits count), the camera carried into
+the result's normalised space, the driver's verdicts for that camera (per sample when the
+object splits per segment, else per path; the rest of the scene hides what it covers) and,
+when the result's contour layer is on, the driver's contours of that camera as the
+``<g id="contours">`` group. The whole scene (the default) is one drawing with a
+``<g id="<result>">`` of the same elements per result shown in renders, far results first
+(``core.svg.scene_svg``), so nearer icons cover farther ones.
 """
 from __future__ import annotations
 
@@ -16,21 +20,56 @@ from bpy_extras.io_utils import ExportHelper
 
 from ..scene import curves, driver
 from ..scene.contours import hex_color
-from ..scene.objects import pick_result
+from ..scene.objects import is_result, pick_result
 
-__all__ = ["export_svg", "frame_path", "CLASSES"]
+__all__ = ["export_svg", "svg_for", "scene_svg_for", "drawn_results", "frame_path", "CLASSES"]
+
+
+def _svg_arguments(obj, camera, depsgraph=None) -> tuple:
+    """``(art, camera, options)`` for ``core.svg.to_svg`` / ``svg_elements`` of result ``obj``
+    seen by the world ``camera``: what the driver shows for it."""
+    s = obj.dream3dvg
+    result = driver.evaluate(obj, camera, depsgraph)
+    visible = result.sample_visible if s.split_segments else result.visible
+    options = dict(visible=visible, hidden_opacity=s.hidden_opacity,
+                   contours=driver.contour_paths(obj, camera, depsgraph),
+                   contour_width=s.contour_width, contour_color=hex_color(s.contour_color))
+    return curves.read_art(obj), driver.object_camera(camera, obj), options
 
 
 def svg_for(obj, camera, depsgraph=None) -> str:
     """The SVG of result ``obj`` for the world ``camera`` (a core Camera)."""
     from ..core.svg import to_svg
 
-    s = obj.dream3dvg
-    result = driver.evaluate(obj, camera, depsgraph)
-    visible = result.sample_visible if s.split_segments else result.visible
-    return to_svg(curves.read_art(obj), driver.object_camera(camera, obj), visible=visible,
-                  hidden_opacity=s.hidden_opacity, contours=driver.contour_paths(obj, camera, depsgraph),
-                  contour_width=s.contour_width, contour_color=hex_color(s.contour_color))
+    art, local, options = _svg_arguments(obj, camera, depsgraph)
+    return to_svg(art, local, **options)
+
+
+def drawn_results(scene) -> list:
+    """The results of ``scene`` a render draws (their own curves, or their split copy)."""
+    out = []
+    for obj in scene.objects:
+        if not is_result(obj) or obj.hide_get():
+            continue
+        if not obj.hide_render or driver.split_object(obj) is not None:
+            out.append(obj)
+    return out
+
+
+def scene_svg_for(scene, camera, depsgraph=None) -> str:
+    """One SVG of every result ``scene`` draws, seen by the world ``camera``: a group per
+    result, far to near (by the depth of its origin), each cut by the rest of the scene."""
+    import numpy as np
+
+    from ..core.svg import group_id, scene_svg, svg_elements
+
+    groups = []
+    for obj in drawn_results(scene):
+        art, local, options = _svg_arguments(obj, camera, depsgraph)
+        depth = float(np.dot(np.array(obj.matrix_world.translation) - camera.eye, camera.forward))
+        groups.append((depth, obj.name, svg_elements(art, local, prefix=group_id(obj.name) + "-", **options)))
+    groups.sort(key=lambda g: -g[0])
+    return scene_svg([(name, lines) for _, name, lines in groups], camera.width, camera.height)
 
 
 def frame_path(filepath: str, frame: int, several: bool) -> str:
@@ -41,9 +80,9 @@ def frame_path(filepath: str, frame: int, several: bool) -> str:
 
 def export_svg(context, obj, filepath: str, frame_start: int | None = None,
                frame_end: int | None = None, source: str = "CAMERA") -> list[str]:
-    """Write SVGs of ``obj`` for each frame (the current frame when no range is given).
-    ``source``: CAMERA (the scene camera) or VIEWPORT (the active 3D view, current frame
-    only). Returns the files written."""
+    """Write SVGs of result ``obj`` (None: the whole scene, ``scene_svg_for``) for each frame
+    (the current frame when no range is given). ``source``: CAMERA (the scene camera) or
+    VIEWPORT (the active 3D view, current frame only). Returns the files written."""
 
     name = os.path.basename(filepath or "")
     if not name or name.lower() == ".svg":  # "" or a folder would write a hidden ".svg"
@@ -58,7 +97,7 @@ def export_svg(context, obj, filepath: str, frame_start: int | None = None,
         if camera is None:
             raise ValueError("the viewport is orthographic: only perspective views can be exported")
         path = frame_path(filepath, scene.frame_current, False)
-        _write(path, svg_for(obj, camera))
+        _write(path, _drawing(scene, obj, camera))
         return [path]
     if scene.camera is None:
         raise ValueError("the scene has no camera")
@@ -76,12 +115,16 @@ def export_svg(context, obj, filepath: str, frame_start: int | None = None,
             if camera is None:
                 raise ValueError(f"camera {scene.camera.name!r} is not a perspective camera")
             path = frame_path(filepath, frame, end > start)
-            _write(path, svg_for(obj, camera))
+            _write(path, _drawing(scene, obj, camera))
             written.append(path)
     finally:
         if scene.frame_current != current:
             scene.frame_set(current)
     return written
+
+
+def _drawing(scene, obj, camera) -> str:
+    return scene_svg_for(scene, camera) if obj is None else svg_for(obj, camera)
 
 
 def _write(path: str, text: str) -> None:
@@ -91,7 +134,7 @@ def _write(path: str, text: str) -> None:
 
 
 class DREAM3DVG_OT_export_svg(bpy.types.Operator, ExportHelper):
-    """Export the result as SVG as the camera (or the viewport) sees it, one file per frame"""
+    """Export the scene's results (or the selected one) as SVG as the camera (or the viewport) sees them, one file per frame"""
 
     bl_idname = "dream3dvg.export_svg"
     bl_label = "Export SVG"
@@ -99,6 +142,10 @@ class DREAM3DVG_OT_export_svg(bpy.types.Operator, ExportHelper):
 
     filename_ext = ".svg"
     filter_glob: StringProperty(default="*.svg", options={"HIDDEN"})
+    scope: EnumProperty(name="Export", default="SCENE", items=[
+        ("SCENE", "Whole Scene", "Every result a render draws, in one drawing, each hidden where "
+         "other objects cover it"),
+        ("RESULT", "Selected Result", "Only the selected (or named) result")])
     object_name: StringProperty(name="Object", description="Result to export (empty: the active one)")
     source: EnumProperty(name="View", default="CAMERA", items=[
         ("CAMERA", "Scene Camera", "The scene camera, for each frame of the range"),
@@ -113,9 +160,10 @@ class DREAM3DVG_OT_export_svg(bpy.types.Operator, ExportHelper):
         return ExportHelper.invoke(self, context, event)
 
     def execute(self, context):
-        obj = pick_result(context, self.object_name)
-        if obj is None:
-            self.report({"ERROR"}, "No Dream3DVG result to export: select one")
+        obj = pick_result(context, self.object_name) if self.scope == "RESULT" else None
+        if obj is None and (self.scope == "RESULT" or not drawn_results(context.scene)):
+            self.report({"ERROR"}, "No Dream3DVG result to export: select one" if self.scope == "RESULT"
+                        else "The scene draws no Dream3DVG result to export")
             return {"CANCELLED"}
         try:
             rng = (self.frame_start, self.frame_end) if self.use_range else (None, None)

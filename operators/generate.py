@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import bpy
 import numpy as np
 
-from ..scene import curves, points, read, store
+from ..scene import curves, deform, points, read, store
 from ..scene.objects import is_result
 from ..scene.preferences import get_preferences
 from ..scene.sources import SourceError, read_source
@@ -271,6 +271,9 @@ def write_final(job: Job, artifact) -> None:
     if artifact.gaussians is not None:
         points.write_points(points_name, artifact.gaussians, job.matrix, scene=job.scene())
     store.store_artifact(obj, artifact, options=dict(job.options, points_name=points_name))
+    data = job.inputs.data
+    if "faces" in data and "vertices" in data:  # a mesh: its strokes follow it from now on
+        deform.bind(obj, data["vertices"], data["faces"])
 
 
 def current_job() -> "Job | None":

@@ -143,6 +143,12 @@ class VIEW3D_PT_dream3dvg_result(_SubPanel, bpy.types.Panel):
                                                  "split_segments", "tau_alpha", "samples", "occluder"))
         if settings.style == "icon":
             col.prop(settings, "opaque_fills")
+        scene_box = self.layout.box()
+        scene_box.prop(settings, "occluders")
+        if settings.occluders == "COLLECTION":
+            scene_box.prop(settings, "occluder_collection")
+        if settings.binding_data:
+            scene_box.prop(settings, "follow_deformation")
         box = self.layout.box()
         box.prop(settings, "show_contours")
         sub = draw_props(box, settings, ("contour_width", "contour_color"))

@@ -27,7 +27,7 @@ from .materials import HIDDEN, VISIBLE, ensure_materials, material_names
 from .objects import attach_child, fill_object, is_result
 from .store import load_art_meta, store_art_meta
 
-__all__ = ["CurveError", "write_curves", "write_fill", "read_curves", "read_art",
+__all__ = ["CurveError", "write_curves", "write_points", "write_fill", "read_curves", "read_art",
            "ensure_materials_of", "set_path_visibility", "PIXEL_SIZE"]
 
 # One pixel at the reference view (the 16 test views: radius 3.5, fov 0.55, 512 px) in
@@ -112,6 +112,17 @@ def _set_points(cu, points: np.ndarray, closed: bool) -> None:
         bp.foreach_set("handle_left", hl)
         bp.foreach_set("handle_right", hr)
     cu.update_tag()
+
+
+def write_points(obj, points: np.ndarray) -> None:
+    """Move the splines of result ``obj`` to the control points ``(n, m, 3)`` (normalised
+    space) in place; the spline count and shape must match (``CurveError`` otherwise)."""
+    cu = obj.data
+    closed = bool(cu.splines[0].use_cyclic_u) if len(cu.splines) else False
+    n, k = _spline_shape(points, closed)
+    if not _cyclic_flags_match(cu, n, closed) or any(len(s.bezier_points) != k for s in cu.splines):
+        raise CurveError(f"{obj.name!r}: {n} paths of {k} points do not fit its splines")
+    _set_points(cu, points, closed)
 
 
 def read_curves(obj) -> np.ndarray:

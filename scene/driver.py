@@ -35,11 +35,11 @@ import numpy as np
 from bpy.app.handlers import persistent
 
 from ..core.bezier import bezier_arrays
-from . import contours, curves, driver_cache, points, store
+from . import contours, curves, deform, driver_cache, occluders, points, store
 from .objects import attach_child, child, is_result, remove_curve_child
 from .read import camera_from_object, mesh_arrays
 
-__all__ = ["evaluate", "contour_paths", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
+__all__ = ["evaluate", "scene_blocker", "contour_paths", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
            "viewport_camera", "results", "settings_changed", "clear_cache",
            "split_object", "VIEWPORT_INTERVAL_S", "stats"]
 
@@ -55,6 +55,8 @@ stats = {"updates": 0, "writes": 0, "last_ms": 0.0, "contour_writes": 0, "contou
 
 def clear_cache() -> None:
     driver_cache.clear()
+    occluders.clear()
+    deform.forget()
     _occluders.clear()
     _extractors.clear()
     _self_written.clear()
@@ -144,8 +146,11 @@ def _occluder(obj, depsgraph):
     relative = np.linalg.inv(np.array(obj.matrix_world, dtype=np.float64)) @ \
         np.array(occ.matrix_world, dtype=np.float64)
     splat = points.is_splat(occ)
-    key = (occ.name, occ.data.name, len(occ.data.vertices), len(occ.data.polygons), splat,
-           np.round(relative, 9).tobytes())
+    depsgraph = depsgraph or bpy.context.evaluated_depsgraph_get()
+    # The evaluated geometry's content, not the names and counts: a bent or edited mesh
+    # must never be judged by a stale BVH.
+    shape = (len(occ.data.vertices),) if splat else occluders.fingerprint(occ.evaluated_get(depsgraph), occ.name)
+    key = (occ.name, occ.data.name, shape, splat, np.round(relative, 9).tobytes())
     if key not in _occluders:
         from ..core.visibility import RayOccluder
 
@@ -157,7 +162,7 @@ def _occluder(obj, depsgraph):
         else:
             import trimesh
 
-            vertices, faces = mesh_arrays(occ, depsgraph or bpy.context.evaluated_depsgraph_get())
+            vertices, faces = mesh_arrays(occ, depsgraph)
             inv = np.linalg.inv(np.array(obj.matrix_world, dtype=np.float64))
             local = vertices @ inv[:3, :3].T + inv[:3, 3]
             _occluders[key] = RayOccluder(trimesh.Trimesh(local, faces, process=False))
@@ -185,9 +190,10 @@ def contours_enabled(obj) -> bool:
     return bool(obj.dream3dvg.show_contours) and occ is not None and not points.is_splat(occ)
 
 
-def contour_paths(obj, camera, depsgraph=None, polylines: bool = False):
+def contour_paths(obj, camera, depsgraph=None, polylines: bool = False, blocker=False):
     """The visible contours of result ``obj``'s occluder seen by the world ``camera``
-    (``core.contours``): pixel cubics ``(m, 4, 2)`` per path (the SVG's), or with
+    (``core.contours``), cut where the rest of the scene hides them (``blocker``: False
+    asks ``scene_blocker``): pixel cubics ``(m, 4, 2)`` per path (the SVG's), or with
     ``polylines`` the ``[(points (n, 2), closed)]`` they are fitted to (the scene's layer);
     None when ``obj`` has no layer."""
     if not contours_enabled(obj):
@@ -195,7 +201,10 @@ def contour_paths(obj, camera, depsgraph=None, polylines: bool = False):
     extractor = _extractor(obj, depsgraph)
     if extractor is None:
         return None
-    return _single_threaded(extractor.polylines if polylines else extractor, contour_camera(camera, obj))
+    if blocker is False:
+        blocker = scene_blocker(obj, depsgraph)
+    extract = extractor.polylines if polylines else extractor
+    return _single_threaded(lambda c: extract(c, blocker), contour_camera(camera, obj))
 
 
 def _near_depth(obj) -> float:
@@ -206,11 +215,11 @@ def _near_depth(obj) -> float:
     return contours.NEAR_FACTOR * clip / scale
 
 
-def write_contour_layer(obj, camera, depsgraph=None, **child):
+def write_contour_layer(obj, camera, depsgraph=None, blocker=False, **child):
     """Write the contours of the world ``camera`` into a contour child of ``obj`` (``child``:
     ``role`` and ``name`` of another than the live one, e.g. a bake's frame); returns it, or
-    None when ``obj`` has no layer."""
-    paths = contour_paths(obj, camera, depsgraph, polylines=True)
+    None when ``obj`` has no layer. ``blocker`` as in ``contour_paths``."""
+    paths = contour_paths(obj, camera, depsgraph, polylines=True, blocker=blocker)
     if paths is None:
         return None
     s = obj.dream3dvg
@@ -218,10 +227,10 @@ def write_contour_layer(obj, camera, depsgraph=None, **child):
                                    s.contour_width, s.contour_color, **child)
 
 
-def _write_contours(obj, camera, depsgraph) -> bool:
+def _write_contours(obj, camera, depsgraph, blocker) -> bool:
     """Rewrite (or remove) the live contour child of ``obj`` for the world ``camera``."""
     t0 = time.perf_counter()
-    if write_contour_layer(obj, camera, depsgraph) is None:
+    if write_contour_layer(obj, camera, depsgraph, blocker) is None:
         return contours.remove_contours(obj) > 0
     stats["contour_writes"] += 1
     stats["contour_ms"] = 1e3 * (time.perf_counter() - t0)
@@ -277,43 +286,66 @@ def _single_threaded(evaluator, camera):
         torch.set_num_threads(threads)
 
 
-def _verdicts(obj, evaluator, camera):
-    """The evaluator's verdicts for the object-space ``camera``; an icon with opaque fills
-    draws every loop (its far-to-near order hides what lies behind, as in training)."""
-    result = _single_threaded(evaluator, camera)
+def _verdicts(obj, evaluator, camera, blocker):
+    """The evaluator's verdicts for the object-space ``camera`` (``blocker``: the rest of
+    the scene, or None); an icon with opaque fills draws every loop (its far-to-near order
+    hides what lies behind, as in training)."""
+    result = _single_threaded(lambda c: evaluator(c, blocker), camera)
     return result.all_drawn() if result.closed and obj.dream3dvg.opaque_fills else result
+
+
+def scene_blocker(obj, depsgraph=None, occluder=None):
+    """What hides result ``obj`` besides its guidance (``scene.occluders.blocker_for``) in
+    its normalised space, or None; ``occluder``: the scene's, when already at hand."""
+    if obj.dream3dvg.occluders == "GUIDANCE":
+        return None
+    if occluder is None:
+        occluder = occluders.scene_occluder(bpy.context.scene, depsgraph)
+    return occluders.blocker_for(obj, occluder)
+
+
+def _follow(obj, depsgraph) -> None:
+    """Re-pose ``obj``'s strokes on its deformed guidance (``scene.deform``) when it changed."""
+    if deform.follow(obj, depsgraph or bpy.context.evaluated_depsgraph_get()):
+        _self_written.add(obj.session_uid)
 
 
 def evaluate(obj, camera, depsgraph=None):
     """``core.visibility`` verdicts (a ``VisibilityResult``) of result ``obj`` seen by the
-    world ``camera``: exactly what the driver writes and the exporters use. The splines are
-    read again first (edits made since the last depsgraph update count)."""
+    world ``camera``, with the rest of the scene hiding what it covers: exactly what the
+    driver writes and the exporters use. The strokes follow their deformed guidance and
+    the splines are read again first (edits made since the last depsgraph update count)."""
+    _follow(obj, depsgraph)
     driver_cache.entry(obj).dirty = True
-    return _verdicts(obj, _evaluator(obj, depsgraph), object_camera(camera, obj))
+    return _verdicts(obj, _evaluator(obj, depsgraph), object_camera(camera, obj),
+                     scene_blocker(obj, depsgraph))
 
 
 def _view_key(obj, camera) -> tuple:
     return (camera.c2w.tobytes(), camera.fov, camera.width, camera.height,
-            np.array(obj.matrix_world, dtype=np.float64).tobytes())
+            np.array(obj.matrix_world, dtype=np.float64).tobytes(), occluders.stats["scene_builds"])
 
 
-def update_object(obj, camera, depsgraph=None, force: bool = False) -> bool:
+def update_object(obj, camera, depsgraph=None, force: bool = False, occluder=None) -> bool:
     """Set the material slots of ``obj`` for the world ``camera`` (splitting per segment when
-    asked). Does nothing when neither the camera nor the object changed since the last call.
-    Returns whether any slot was written."""
+    asked; ``occluder``: the scene's, when already at hand). Does nothing when neither the
+    camera, the object nor the scene changed since the last call. Returns whether any slot
+    was written."""
     global _busy
     entry = driver_cache.entry(obj)
+    _follow(obj, depsgraph)
     evaluator = _evaluator(obj, depsgraph)
+    blocker = scene_blocker(obj, depsgraph, occluder)
     key = _view_key(obj, camera)
     if not force and key == entry.view_key:
         return False
-    result = _verdicts(obj, evaluator, object_camera(camera, obj))
+    result = _verdicts(obj, evaluator, object_camera(camera, obj), blocker)
     _busy = True
     try:
         curves.ensure_materials_of(obj)
         wrote_curve = curves.set_path_visibility(obj, result.visible)
         wrote_split = obj.dream3dvg.split_segments and not result.closed and _write_split(obj, entry, result)
-        wrote_contours = _write_contours(obj, camera, depsgraph)
+        wrote_contours = _write_contours(obj, camera, depsgraph, blocker)
     finally:
         _busy = False
     entry.view_key = key
@@ -347,9 +379,10 @@ def update_scene(scene, depsgraph=None, force: bool = False) -> int:
         return 0
     t0 = time.perf_counter()
     wrote = 0
+    occluder = occluders.scene_occluder(scene, depsgraph)
     for obj in objs:
         try:
-            wrote += update_object(obj, camera, depsgraph, force)
+            wrote += update_object(obj, camera, depsgraph, force, occluder)
         except ValueError as exc:  # a damaged or hand-edited result: say so once, keep going
             _warn(obj, exc)
     stats["updates"] += 1
@@ -454,6 +487,7 @@ def _on_depsgraph_update(scene, depsgraph) -> None:
     if _busy:
         return
     _mark_edits(depsgraph)
+    occluders.mark_geometry(depsgraph)
     update_scene(scene, depsgraph)
 
 
@@ -461,6 +495,7 @@ def _on_depsgraph_update(scene, depsgraph) -> None:
 def _on_frame_change(scene, depsgraph=None) -> None:
     if _busy:
         return
+    occluders.mark_frame(scene)
     update_scene(scene, depsgraph)
 
 

@@ -15,7 +15,15 @@ from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorPro
 from . import driver
 from .materials import set_hidden_opacity
 
-__all__ = ["Dream3DVGObjectSettings", "CLASSES"]
+__all__ = ["Dream3DVGObjectSettings", "OCCLUDER_MODES", "CLASSES"]
+
+
+OCCLUDER_MODES = (
+    ("SCENE", "Scene", "Every mesh of the scene shown in renders (and every result's guidance) "
+     "hides the strokes behind it"),
+    ("COLLECTION", "Collection", "Only the meshes of the Occluder Collection (and the guidance) hide strokes"),
+    ("GUIDANCE", "Guidance Only", "Only the result's own guidance hides its strokes"),
+)
 
 
 def _changed(self, context) -> None:
@@ -72,6 +80,16 @@ class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
                          description="Samples per curve in the visibility test (k)")
     occluder: PointerProperty(name="Occluder", type=bpy.types.Object, update=_changed,
                               description="Mesh or splat that hides strokes behind it")
+    occluders: EnumProperty(name="Occluders", default="SCENE", items=OCCLUDER_MODES, update=_changed,
+                            description="What hides this result's strokes and contours besides its guidance")
+    occluder_collection: PointerProperty(name="Occluder Collection", type=bpy.types.Collection,
+                                         update=_changed,
+                                         description="The meshes that hide strokes when Occluders is Collection")
+    follow_deformation: BoolProperty(name="Follow Deformation", default=True, update=_changed,
+                                     description="Strokes follow the guidance mesh as it deforms "
+                                     "(armature, shape keys, modifiers, edits) and moves")
+    binding_data: StringProperty(name="Binding", default="", options={"HIDDEN"},
+                                 description="The strokes bound to the guidance's surface (base64 npz)")
     points_object: PointerProperty(name="Gaussians", type=bpy.types.Object,
                                    description="The Gaussians point cloud of this result")
     baked: BoolProperty(name="Baked", default=False,

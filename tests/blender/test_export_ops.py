@@ -56,7 +56,7 @@ def test_export_svg_is_core_to_svg_for_each_frame(result, tmp_path, split):
     obj.dream3dvg.split_segments = split
     obj.dream3dvg.show_contours = False  # the strokes alone here; test_contours_blender checks the layer
     path = tmp_path / "view.svg"
-    assert bpy.ops.dream3dvg.export_svg(filepath=str(path), object_name="result", use_range=True,
+    assert bpy.ops.dream3dvg.export_svg(filepath=str(path), object_name="result", scope="RESULT", use_range=True,
                                         frame_start=1, frame_end=3) == {"FINISHED"}
     files = sorted(tmp_path.glob("view_*.svg"))
     assert [f.name for f in files] == ["view_0001.svg", "view_0002.svg", "view_0003.svg"]
@@ -73,6 +73,8 @@ def test_export_svg_is_core_to_svg_for_each_frame(result, tmp_path, split):
 
 def test_export_svg_without_a_result_is_a_message(addon, tmp_path):
     with pytest.raises(RuntimeError, match="No Dream3DVG result"):
+        bpy.ops.dream3dvg.export_svg(filepath=str(tmp_path / "x.svg"), scope="RESULT")
+    with pytest.raises(RuntimeError, match="draws no Dream3DVG result"):
         bpy.ops.dream3dvg.export_svg(filepath=str(tmp_path / "x.svg"))
 
 
@@ -167,5 +169,5 @@ def test_export_svg_without_a_file_name_is_refused(result, tmp_path, monkeypatch
     """Issue 14 item 9: an empty path wrote a hidden ./.svg."""
     monkeypatch.chdir(tmp_path)
     with pytest.raises(RuntimeError, match="needs a file name"):
-        bpy.ops.dream3dvg.export_svg(filepath=name, object_name="result")
+        bpy.ops.dream3dvg.export_svg(filepath=name, object_name="result", scope="RESULT")
     assert list(tmp_path.rglob("*.svg")) == []
