@@ -14,15 +14,21 @@ The contour layer differs per frame in shape, not only in opacity, so a bake wri
 contour child per frame (``<object> contours 0007``, role ``BAKED_CONTOURS``) whose
 ``hide_render`` and ``hide_viewport`` are keyed to show it on its frame only: a render of
 the range draws each frame's own contours in every engine.
+
+Strokes that follow a deforming guidance (``scene.deform``) are keyed too: every spline
+point on every frame of the range, so the render shows the bent strokes without the add-on.
 """
 from __future__ import annotations
+
+import re
 
 import bpy
 import numpy as np
 
+from ..core.bezier import bezier_arrays
 from . import driver, driver_cache
 from .contours import BAKED_ROLE, remove_contours
-from .curves import ensure_materials_of
+from .curves import ensure_materials_of, read_curves, write_points
 from .materials import stroke_material
 from .objects import fill_object
 from .store import load_art_meta
@@ -38,21 +44,23 @@ def contour_frame_name(obj_name: str, frame: int) -> str:
     return f"{obj_name} contours {frame:04d}"
 
 
-def _verdicts(context, obj, frames) -> np.ndarray:
-    """Per frame the verdicts (frames, n), and that frame's contour child (when on)."""
+def _verdicts(context, obj, frames) -> tuple[np.ndarray, np.ndarray]:
+    """Per frame the verdicts (frames, n) and the control points (frames, n, m, 3) (the
+    strokes follow a deforming guidance), and that frame's contour child (when on)."""
     scene = context.scene
-    out = []
+    out, points = [], []
     for frame in frames:
         scene.frame_set(frame)
         camera = driver.scene_camera(scene)
         if camera is None:
             raise ValueError("the scene needs a perspective camera to bake visibility")
         out.append(driver.evaluate(obj, camera).visible)
+        points.append(read_curves(obj))
         child = driver.write_contour_layer(obj, camera, role=BAKED_ROLE,
                                            name=contour_frame_name(obj.name, frame))
         if child is not None:
             _show_on_frame_only(child, frame, frames[0], frames[-1])
-    return np.array(out, dtype=bool)  # (frames, n)
+    return np.array(out, dtype=bool), np.array(points)
 
 
 def _show_on_frame_only(child, frame: int, first: int, last: int) -> None:
@@ -84,18 +92,62 @@ def _keyframe_opacity(mat, frames, values) -> None:
                 key.interpolation = "CONSTANT"
 
 
-def _fcurves(owner) -> list:
-    """The F-curves animating ``owner`` (Blender 4.4+ slotted actions, or the older API)."""
+def _channels(owner):
+    """The F-curve collection animating ``owner`` (Blender 4.4+ slotted actions, or the
+    older API), or None."""
     anim = owner.animation_data
     if anim is None or anim.action is None:
-        return []
+        return None
     slot = getattr(anim, "action_slot", None)
     if slot is not None:
         from bpy_extras.anim_utils import action_get_channelbag_for_slot
 
         bag = action_get_channelbag_for_slot(anim.action, slot)
-        return list(bag.fcurves) if bag is not None else []
-    return list(anim.action.fcurves)
+        return bag.fcurves if bag is not None else None
+    return anim.action.fcurves
+
+
+def _fcurves(owner) -> list:
+    """The F-curves animating ``owner``."""
+    channels = _channels(owner)
+    return list(channels) if channels is not None else []
+
+
+_POINT_PATH = re.compile(r"splines\[(\d+)\]\.bezier_points\[(\d+)\]\.(co|handle_left|handle_right)$")
+
+
+def _keyframe_points(obj, frames, points: np.ndarray) -> None:
+    """Key every spline point of ``obj`` on each of ``frames`` to ``points`` (frames, n, m,
+    3): the deformed strokes per frame, so a render without the add-on shows them. The
+    first frame's keys make the F-curves; the others are written into them at once."""
+    closed = bool(obj.data.splines[0].use_cyclic_u)
+    arrays = [bezier_arrays(p, closed) for p in points]   # per frame (co, left, right)
+    write_points(obj, points[0])
+    for spline in obj.data.splines:
+        for bp in spline.bezier_points:
+            for prop in ("co", "handle_left", "handle_right"):
+                bp.keyframe_insert(prop, frame=frames[0])
+    which = {"co": 0, "handle_left": 1, "handle_right": 2}
+    for fcurve in _fcurves(obj.data):
+        match = _POINT_PATH.match(fcurve.data_path)
+        if match is None:
+            continue
+        i, j, prop = int(match[1]), int(match[2]), which[match[3]]
+        values = np.array([a[prop][i, j, fcurve.array_index] for a in arrays])
+        fcurve.keyframe_points.add(len(frames) - 1)
+        fcurve.keyframe_points.foreach_set("co", np.stack([frames, values], 1).astype(np.float32).ravel())
+        fcurve.update()
+
+
+def _clear_point_keys(obj) -> None:
+    """Remove the baked point keys of ``obj``'s curve (other animation of it stays)."""
+    channels = _channels(obj.data)
+    if channels is None:
+        return
+    for fcurve in [f for f in channels if _POINT_PATH.match(f.data_path)]:
+        channels.remove(fcurve)
+    if not len(channels):
+        obj.data.animation_data_clear()
 
 
 def _bake_slots(target, names, rgbas, frames, opacity: np.ndarray, fill: bool) -> list:
@@ -126,9 +178,11 @@ def bake_visibility(context, obj, frame_start: int, frame_end: int) -> np.ndarra
         clear_bake(obj)
     frames = list(range(frame_start, frame_end + 1))
     try:
-        verdicts = _verdicts(context, obj, frames)
+        verdicts, points = _verdicts(context, obj, frames)
     finally:
         scene.frame_set(current)
+    if not np.allclose(points, points[:1]):
+        _keyframe_points(obj, frames, points)
     opacity = np.where(verdicts, 1.0, float(s.hidden_opacity))
     meta = load_art_meta(obj)
     n = verdicts.shape[1]
@@ -155,6 +209,7 @@ def bake_visibility(context, obj, frame_start: int, frame_end: int) -> np.ndarra
 def clear_bake(obj) -> None:
     """Remove the baked per-path materials and give the object back to the driver."""
     remove_contours(obj, BAKED_ROLE)
+    _clear_point_keys(obj)
     for target in (obj, fill_object(obj)):
         if target is None:
             continue

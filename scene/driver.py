@@ -14,7 +14,15 @@ of the field, one ray per sample and a foreach_set, written only when a verdict 
 
 Frames: curves live in the object's normalised space (``scene.curves``), so a world camera
 is carried into it by the inverse of the object's ``matrix_world``; the occluder (the
-guidance mesh, or a proxy of the Gaussians) is carried into the same space.
+guidance mesh, or a proxy of the Gaussians) is carried into the same space, and cached by
+its evaluated geometry's content (``scene.occluders.fingerprint``), so a bent or edited
+guidance is never judged by a stale BVH.
+
+The scene: what else hides a result (its ``occluders`` setting: every other visible mesh,
+a collection, or none) is ``scene.occluders``' shared ``SceneOccluder``, handed to the
+verdicts and the contour extractor as a ``blocker`` in the result's space; its rebuild
+count is part of the view key, so an object moving in front re-evaluates. Strokes bound to
+a deforming guidance are re-posed first (``scene.deform``).
 
 Contours: results with ``show_contours`` and a mesh occluder also get the visible contours
 of that mesh for the same camera (``core.contours``, its ``ContourExtractor`` cached per

@@ -400,3 +400,25 @@ def test_binding_survives_save_and_reload(mods, scene, tmp_path):
     obj, cyl = bpy.data.objects["cylinder sketch"], bpy.data.objects["Cylinder"]
     bpy.context.scene.frame_set(10)
     assert near_surface_share(obj, cyl, 0.02) >= 0.95
+
+
+def test_bake_keys_the_deformed_strokes(mods, scene):
+    """After a bake the add-on is not needed: with its handlers gone, each frame's strokes
+    still lie on the bent surface and the visibility keys hold the ray casts' verdicts."""
+    cyl, rig = bent_cylinder()
+    obj = make_result(mods, "cylinder sketch", cyl, n=24, seed=5)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    mods["deform"].bind(obj, *addon_module_read(mods).mesh_arrays(cyl, depsgraph))
+    assert bpy.ops.dream3dvg.bake_visibility(object_name=obj.name, frame_start=1, frame_end=10) == {"FINISHED"}
+    driver = mods["driver"]
+    handlers = [h for h in bpy.app.handlers.frame_change_post if h.__module__ == driver.__name__]
+    for h in handlers:
+        bpy.app.handlers.frame_change_post.remove(h)
+    try:
+        for frame in (3, 10):
+            scene.frame_set(frame)
+            assert near_surface_share(obj, cyl, 0.02) >= 0.95
+    finally:
+        bpy.app.handlers.frame_change_post.extend(handlers)
+    assert bpy.ops.dream3dvg.bake_visibility(object_name=obj.name, clear=True) == {"FINISHED"}
+    assert obj.data.animation_data is None
