@@ -34,9 +34,9 @@ def _frames(text: str | None, scene) -> range:
         start, _, end = text.partition("-")
         first, last = int(start), int(end or start)
     except ValueError:
-        raise SystemExit(f"export_scene: --frames must be N or A-B, got {text!r}") from None
+        raise ValueError(f"--frames must be N or A-B, got {text!r}") from None
     if last < first:
-        raise SystemExit(f"export_scene: --frames {text!r} is empty")
+        raise ValueError(f"--frames {text!r} is empty")
     return range(first, last + 1)
 
 

@@ -422,3 +422,32 @@ def test_bake_keys_the_deformed_strokes(mods, scene):
         bpy.app.handlers.frame_change_post.extend(handlers)
     assert bpy.ops.dream3dvg.bake_visibility(object_name=obj.name, clear=True) == {"FINISHED"}
     assert obj.data.animation_data is None
+
+
+def test_export_scene_script_writes_one_drawing_per_frame(mods, scene, torus_and_sphere, tmp_path):
+    import subprocess
+    import sys
+
+    from dream3dvg_testing import ROOT
+
+    import resvg_py
+
+    blend = tmp_path / "scene.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    script = [sys.executable, f"{ROOT}/scripts/export_scene.py"]
+    out = tmp_path / "svgs"
+    done = subprocess.run(script + [str(blend), "--out", str(out), "--frames", "1-2"],
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    files = sorted(out.glob("*.svg"))
+    assert [f.name for f in files] == ["Scene_0001.svg", "Scene_0002.svg"]
+    for f in files:
+        text = f.read_text()
+        assert 'id="torus_sketch"' in text and 'id="sphere_sketch"' in text
+        assert bytes(resvg_py.svg_to_bytes(svg_string=text))[:4] == b"\x89PNG"
+    bad = subprocess.run(script + [str(tmp_path / "missing.blend"), "--out", str(out)],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "is not a file" in bad.stderr
+    bad = subprocess.run(script + [str(blend), "--out", str(out), "--frames", "5-2"],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2 and "empty" in bad.stderr
