@@ -13,7 +13,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .gaussian_model import Gaussians
 from .paths import VectorArt
+from .visibility import ImportanceField
 
 __all__ = ["Artifact", "save_artifact", "load_artifact", "ArtifactError", "ARTIFACT_VERSION"]
 
@@ -65,12 +67,47 @@ def _split_arrays(prefix: str, d: dict, arrays: dict) -> dict:
 
 
 def _checked_transform(transform) -> np.ndarray:
-    """The (4, 4) float64 normalised -> world map; ValueError unless it is finite and 4x4."""
+    """The (4, 4) float64 normalised -> world map; ValueError unless it is finite, 4x4 and
+    invertible (a singular one flattens the result, and every export inverts it)."""
     transform = np.asarray(transform, dtype=np.float64)
     if transform.shape != (4, 4) or not np.all(np.isfinite(transform)):
         raise ValueError(f"artifact transform must be a finite 4x4 matrix, got shape {transform.shape}"
                          + ("" if transform.shape != (4, 4) else " with NaN or Inf"))
+    if np.linalg.matrix_rank(transform) < 4:
+        raise ValueError("artifact transform is singular (it maps the result onto a plane, a line or a point)")
     return transform
+
+
+def _checked_art(art: VectorArt) -> VectorArt:
+    if art.n_paths == 0:
+        raise ValueError("artifact art has no paths")
+    return art
+
+
+def _checked_field(config, state: dict) -> None:
+    """ValueError naming the part of ``state`` that is not the state of the importance field
+    ``config`` builds: a name missing or extra, a shape, NaN or Inf."""
+    try:
+        with torch.device("meta"):  # the config's shapes without memory: a config may ask for terabytes
+            expected = ImportanceField.from_config(config).state_dict()
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"artifact field config {config!r} builds no importance field: {exc}") from None
+    if set(state) != set(expected):
+        raise ValueError(f"artifact field state has {sorted(state)}, its config needs {sorted(expected)}")
+    for name, tensor in expected.items():
+        value = np.asarray(state[name])
+        if value.shape != tuple(tensor.shape) or not np.issubdtype(value.dtype, np.floating):
+            raise ValueError(f"artifact field state {name!r} is {value.dtype} {value.shape}, "
+                             f"its config needs float {tuple(tensor.shape)}")
+        if not np.all(np.isfinite(value)):
+            raise ValueError(f"artifact field state {name!r} contains NaN or Inf")
+
+
+def _checked_gaussians(gaussians: dict) -> None:
+    try:
+        Gaussians.from_numpy(gaussians)  # its checks: every part there, shapes that agree, finite
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"artifact gaussians: {exc}") from None
 
 
 def save_artifact(path, artifact: Artifact) -> Path:
@@ -78,7 +115,7 @@ def save_artifact(path, artifact: Artifact) -> Path:
     if not isinstance(artifact, Artifact):
         raise TypeError(f"save_artifact needs an Artifact, got {type(artifact).__name__}")
     transform = _checked_transform(artifact.transform)
-    art = artifact.art.to_numpy()
+    art = _checked_art(artifact.art).to_numpy()
     arrays = {"art/points": art["points"], "art/colors": art["colors"], "transform": transform}
     meta = {"format": _FORMAT, "version": ARTIFACT_VERSION,
             "art": {"style": art["style"], "stroke_width": art["stroke_width"]},
@@ -90,7 +127,9 @@ def save_artifact(path, artifact: Artifact) -> Path:
             raise ValueError("artifact field must be {'config': dict, 'state': {name: array}}")
         meta["field"] = {"config": artifact.field.get("config", {}),
                          "state": _split_arrays("field", artifact.field["state"], arrays)}
+        _checked_field(meta["field"]["config"], _join_arrays("field", meta["field"]["state"], arrays))
     if artifact.gaussians is not None:
+        _checked_gaussians(artifact.gaussians)
         meta["gaussians"] = _split_arrays("gaussians", artifact.gaussians, arrays)
     try:
         text = json.dumps(meta)
@@ -137,12 +176,16 @@ def load_artifact(path) -> Artifact:
         raise ArtifactError(f"{path} is artifact version {meta.get('version')!r}; this build reads "
                             f"version {ARTIFACT_VERSION} (re-run the generation or use a matching build)")
     try:
-        art = VectorArt.from_numpy({"points": arrays["art/points"], "colors": arrays["art/colors"],
-                                    "style": meta["art"]["style"], "stroke_width": meta["art"]["stroke_width"]})
+        art = _checked_art(VectorArt.from_numpy({"points": arrays["art/points"], "colors": arrays["art/colors"],
+                                                 "style": meta["art"]["style"],
+                                                 "stroke_width": meta["art"]["stroke_width"]}))
         field = None
         if meta["field"] is not None:
             field = {"config": meta["field"]["config"], "state": _join_arrays("field", meta["field"]["state"], arrays)}
+            _checked_field(field["config"], field["state"])
         gaussians = _join_arrays("gaussians", meta["gaussians"], arrays) if meta["gaussians"] is not None else None
+        if gaussians is not None:
+            _checked_gaussians(gaussians)
         return Artifact(art=art, field=field, gaussians=gaussians, config=meta["config"],
                         step=int(meta["step"]), history=meta["history"],
                         transform=_checked_transform(arrays["transform"]),

@@ -132,6 +132,7 @@ def crease_strokes(mesh: trimesh.Trimesh, n: int, max_length: float, min_length:
             if length >= min_length:
                 pieces.append((length * turn, piece))
     pieces.sort(key=lambda item: -item[0])
-    if not pieces:
+    kept = pieces[:max(n, 0)]
+    if not kept:  # no crease, or none asked for (the crease share of a one-path sketch is 0)
         return np.zeros((0, 3 * segments + 1, 3))
-    return np.stack([_fit_path(piece, segments) for _, piece in pieces[:n]])
+    return np.stack([_fit_path(piece, segments) for _, piece in kept])

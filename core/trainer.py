@@ -470,7 +470,7 @@ def _check_checkpoint(state: dict, path: Path, run: _Run) -> None:
             raise ValueError(f"checkpoint {path} has no valid {key!r} (wanted {kind.__name__}, "
                              f"got {type(state.get(key)).__name__})")
     cfg, saved = run.cfg, state["config"]
-    for key in ("style", "n_paths", "steps", "batch", "resolution", "seed", "loss"):
+    for key in ("style", "n_paths", "steps", "batch", "resolution", "seed", "loss", "contour_layer", "opaque_fills"):
         if saved.get(key) != getattr(cfg, key):
             raise ValueError(f"checkpoint {path} was made with {key}={saved.get(key)!r}, "
                              f"this run has {key}={getattr(cfg, key)!r}")
@@ -484,8 +484,23 @@ def _check_checkpoint(state: dict, path: Path, run: _Run) -> None:
         _integer("recoveries", state.get("recoveries"), 0, None)
         _number("lr_scale", state.get("lr_scale"), 0.0, 1.0, low_open=True)
         _number("elapsed", state.get("elapsed"), 0.0, math.inf)
+        for key in ("field", "optimizer"):
+            _finite_tensors(key, state[key])
     except ValueError as exc:
         raise ValueError(f"checkpoint {path}: {exc}") from None
+
+
+def _finite_tensors(where: str, value) -> None:
+    """ValueError naming the first tensor inside ``value`` (nested dicts and lists) with NaN
+    or Inf: a run resumed from it diverges at its first step."""
+    if isinstance(value, dict):
+        for name, inner in value.items():
+            _finite_tensors(f"{where}[{name!r}]", inner)
+    elif isinstance(value, (list, tuple)):
+        for i, inner in enumerate(value):
+            _finite_tensors(f"{where}[{i}]", inner)
+    elif torch.is_tensor(value) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+        raise ValueError(f"{where} contains NaN or Inf")
 
 
 def _stroke_lines(guidance, camera, silhouettes: bool) -> np.ndarray:

@@ -10,12 +10,16 @@ auto`` or ``ray://host:port`` uses a running cluster (item files must be readabl
 nodes; results come back to this machine). Each item is one ``core.trainer.generate``
 (``scripts/batch_work.py``); ``DIR/results.jsonl`` gets a line per finished item,
 ``DIR/<slug>/`` its outputs, ``DIR/index.html`` the gallery. A rerun skips the items
-already done. Exit code 0 when every item is done, 1 when some failed, 2 for bad input.
+already done. Exit code 0 when every item is done, 1 when some failed, 2 for bad input
+(every setting, item file and the resources are checked before Ray starts), 130 when
+interrupted (Ctrl-C; the finished items are kept and a rerun resumes).
 """
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import socket
 import sys
 import time
 from dataclasses import asdict
@@ -28,8 +32,9 @@ if str(ROOT) not in sys.path:
 import ray  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from core.files import check_writable  # noqa: E402
 from scripts.batch_gallery import write_gallery  # noqa: E402
-from scripts.batch_items import STYLES, ItemError, Settings, parse_items  # noqa: E402
+from scripts.batch_items import STYLES, ItemError, Settings, check_settings, parse_items  # noqa: E402
 from scripts.batch_store import ARTIFACT, GALLERY, RESULTS, VIEWS, Store  # noqa: E402
 
 # Ray reruns an item whose worker died (killed, out of memory) this many times; an error of
@@ -37,6 +42,10 @@ from scripts.batch_store import ARTIFACT, GALLERY, RESULTS, VIEWS, Store  # noqa
 MAX_RETRIES = 3
 # Not shipped to a cluster with the code (working_dir).
 UPLOAD_EXCLUDES = [".git", ".venv", "out", "dist", "docs", "**/__pycache__"]
+# Seconds to reach a cluster's address: Ray itself retries an address where nothing
+# listens for ever.
+CONNECT_TIMEOUT = 10.0
+INTERRUPTED = 130  # the shell's code for Ctrl-C
 
 
 @ray.remote(max_retries=MAX_RETRIES)
@@ -55,9 +64,25 @@ def generate_item(item) -> dict:
     return {**result, "seconds": round(time.perf_counter() - started, 2)}
 
 
+def reach(address: str) -> None:
+    """ItemError unless something listens at ``address`` (``host:port`` or
+    ``ray://host:port``; ``auto`` is Ray's to find) within ``CONNECT_TIMEOUT``."""
+    if address == "auto":
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise ItemError(f"--address {address!r} is none of auto, HOST:PORT, ray://HOST:PORT")
+    try:
+        socket.create_connection((host, int(port)), timeout=CONNECT_TIMEOUT).close()
+    except OSError as exc:
+        raise ItemError(f"--address {address}: no Ray cluster answers there within {CONNECT_TIMEOUT:g} s "
+                        f"({exc.strerror or exc})") from None
+
+
 def start_ray(address: str | None, workers: int | None) -> bool:
-    """Join ``address`` or start a local Ray of ``workers`` CPUs; False when Ray already runs
-    in this process (the tests' shared cluster), which is then used as it is."""
+    """Join ``address`` (``reach`` it first) or start a local Ray of ``workers`` CPUs; False
+    when Ray already runs in this process (the tests' shared cluster), which is then used as
+    it is. ItemError when ``auto`` finds no cluster."""
     if ray.is_initialized():
         return False
     env = {"OMP_WAIT_POLICY": "PASSIVE"}  # spinning OpenMP threads starve the working ones
@@ -65,10 +90,36 @@ def start_ray(address: str | None, workers: int | None) -> bool:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
         ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False,
                  runtime_env={"env_vars": env})
-    else:
+        return True
+    try:
         ray.init(address=address, log_to_driver=False,
                  runtime_env={"env_vars": env, "working_dir": str(ROOT), "excludes": UPLOAD_EXCLUDES})
+    except ConnectionError as exc:  # "auto" with no cluster running
+        raise ItemError(f"--address {address}: {exc}") from None
     return True
+
+
+def check_resources(args) -> None:
+    """ItemError naming a flag whose resources are no count, or more than a worker has: an
+    item asking for more CPUs than any node holds waits for ever. The local Ray is checked
+    before it starts, a cluster once joined (``check_fits``)."""
+    if args.workers is not None and args.workers < 1:
+        raise ItemError(f"--workers must be at least 1, got {args.workers}")
+    for flag, value in (("--item-cpus", args.item_cpus), ("--text-gpus", args.text_gpus)):
+        if not math.isfinite(value) or value <= 0:
+            raise ItemError(f"{flag} must be a number > 0, got {value:g}")
+    if args.address is None:
+        check_fits(args.item_cpus, args.workers or os.cpu_count(), "the local Ray (--workers)")
+
+
+def check_fits(item_cpus: float, cpus: float, where: str) -> None:
+    if item_cpus > cpus:
+        raise ItemError(f"--item-cpus {item_cpus:g} is more than the {cpus:g} CPUs of {where}: "
+                        "no item could ever start")
+
+
+def largest_node_cpus() -> float:
+    return max((node["Resources"].get("CPU", 0.0) for node in ray.nodes() if node["Alive"]), default=0.0)
 
 
 def resources(item, item_cpus: float, text_gpus: float | None) -> dict:
@@ -80,7 +131,7 @@ def resources(item, item_cpus: float, text_gpus: float | None) -> dict:
 
 
 def line_of(item, **fields) -> dict:
-    return {"item": item.item, "slug": item.slug, "settings": asdict(item.settings), **fields}
+    return {"item": item.item, "slug": item.slug, "sha1": item.digest, "settings": asdict(item.settings), **fields}
 
 
 def record_of(item, result: dict, store: Store) -> dict:
@@ -88,6 +139,8 @@ def record_of(item, result: dict, store: Store) -> dict:
     if "error" in result:
         return line_of(item, status="failed", error=result["error"], seconds=result["seconds"])
     folder = store.install(item.slug, result["files"])
+    if "warning" in result["metrics"]:
+        tqdm.write(f"{item.item}: warning: {result['metrics']['warning']}", file=sys.stderr)
     return line_of(item, status="done", seconds=result["seconds"], artifact=str(folder / ARTIFACT),
                    views=str(folder / VIEWS), metrics=result["metrics"])
 
@@ -138,33 +191,60 @@ def parse_args(argv):
     return parser, parser.parse_args(argv)
 
 
+def open_store(out: str) -> Store:
+    """The store of ``--out``; ValueError naming it when it is a file or cannot be written."""
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise ValueError(f"--out {out} is a file, not a folder")
+    check_writable(Path(out) / RESULTS, "--out results file")
+    return Store(out)
+
+
 def main(argv=None) -> int:
     parser, args = parse_args(argv)
-    defaults = Settings(style=args.style, paths=args.paths, steps=args.steps, resolution=args.resolution,
-                        seed=args.seed, up=args.up, blend=not args.no_blend)
     try:
-        items = parse_items(args.items, defaults)
-    except ItemError as exc:
+        defaults = check_settings(Settings(style=args.style, paths=args.paths, steps=args.steps,
+                                           resolution=args.resolution, seed=args.seed, up=args.up,
+                                           blend=not args.no_blend), lambda name: f"--{name}")
+        check_resources(args)
+        if args.address is not None:
+            reach(args.address)
+        items = parse_items(args.items, defaults, local=args.address is None)
+        store = open_store(args.out)
+    except ValueError as exc:  # ItemError included: the message alone, before any work
         parser.exit(2, f"{parser.prog}: error: {exc}\n")
     started = time.perf_counter()
-    store = Store(args.out)
     done = store.done()
     todo = [item for item in items if item.slug not in done]
     if len(todo) < len(items):
         print(f"resuming: {len(items) - len(todo)} of {len(items)} items already done, skipped")
     counts = {"done": 0, "failed": 0}
-    if todo:
-        owned = start_ray(args.address, args.workers)
-        try:
-            counts = run(todo, store, args.item_cpus, args.text_gpus)
-        finally:
-            if owned:
-                ray.shutdown()
+    try:
+        if todo:
+            counts = run_on_ray(todo, store, args)
+    except ItemError as exc:
+        parser.exit(2, f"{parser.prog}: error: {exc}\n")
+    except KeyboardInterrupt:  # every finished item is already on disk: say so, no traceback
+        write_gallery(store)
+        print(f"\ninterrupted: the finished items are kept in {store.out / RESULTS}; "
+              "the same command resumes", file=sys.stderr)
+        return INTERRUPTED
     write_gallery(store)
     print(f"batch: {counts['done']} done, {counts['failed']} failed, {len(items) - len(todo)} skipped "
           f"in {time.perf_counter() - started:.1f} s; {store.out / RESULTS}, {store.out / GALLERY}")
     return 1 if counts["failed"] else 0
 
+
+def run_on_ray(todo, store: Store, args) -> dict:
+    """``run`` on the Ray of ``--address`` / ``--workers``; ItemError for a cluster that
+    cannot be reached or has no node big enough for ``--item-cpus``."""
+    owned = start_ray(args.address, args.workers)
+    try:
+        if args.address is not None:
+            check_fits(args.item_cpus, largest_node_cpus(), f"any node of the cluster at {args.address}")
+        return run(todo, store, args.item_cpus, args.text_gpus)
+    finally:
+        if owned:
+            ray.shutdown()
 
 if __name__ == "__main__":
     sys.exit(main())

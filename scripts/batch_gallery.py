@@ -41,7 +41,11 @@ SORT_SCRIPT = """document.querySelectorAll("#results th").forEach((th, col) => t
 def _cell(value, fmt: str) -> str:
     if value is None:
         return '<td data-v=""></td>'
-    return f'<td data-v="{html.escape(str(value))}">{html.escape(fmt.format(value))}</td>'
+    try:
+        text = fmt.format(value)
+    except (TypeError, ValueError):  # a value of another type, from a hand-edited line: shown as it is
+        text = str(value)
+    return f'<td data-v="{html.escape(str(value))}">{html.escape(text)}</td>'
 
 
 def _links(slug: str, record: dict) -> str:

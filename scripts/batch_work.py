@@ -7,11 +7,14 @@ for the results.
 from __future__ import annotations
 
 import json
+import sys
 import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
+import trimesh
 
 from core.artifact import save_artifact
 from core.camera import test_views
@@ -25,6 +28,14 @@ from core.trainer import GenerateConfig, generate
 from scripts import demo
 from scripts.batch_items import Item
 from scripts.batch_store import ARTIFACT, BLEND, METRICS
+
+# A mesh whose largest connected part spans less than this share of the whole is drawn as
+# dots: it is normalised as one object, so far-apart parts leave each a few pixels.
+SPREAD_SHARE = 0.1
+
+
+class BlendError(RuntimeError):
+    """The item's .blend could not be written: the item is not done."""
 
 
 def is_splat(path: str) -> bool:
@@ -72,6 +83,39 @@ def mesh_metrics(artifact, guidance, config, svgs, cameras) -> dict:
             **{k: legible.get(k) for k in ("contour_recall", "precision", "dash_share")}}
 
 
+def spread_warning(mesh: trimesh.Trimesh) -> str | None:
+    """Why the drawing of ``mesh`` would be dots, or None: its parts (connected by faces) lie
+    so far apart that the largest spans less than ``SPREAD_SHARE`` of the whole."""
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    if labels.max() == 0:
+        return None
+    corners = mesh.vertices[mesh.faces]  # (faces, 3, 3)
+    low = np.full((labels.max() + 1, 3), np.inf)
+    high = np.full((labels.max() + 1, 3), -np.inf)
+    np.minimum.at(low, labels, corners.min(1))
+    np.maximum.at(high, labels, corners.max(1))
+    largest = np.linalg.norm(high - low, axis=1).max()
+    whole = np.linalg.norm(high.max(0) - low.min(0))
+    if largest >= SPREAD_SHARE * whole:
+        return None
+    return (f"its {labels.max() + 1} parts lie far apart: the largest spans {largest / whole:.1%} of the whole, "
+            "so each is drawn a few pixels wide; draw the parts as separate items")
+
+
+def write_blend(path: Path, artifact, mesh: trimesh.Trimesh) -> None:
+    """``demo.write_blend`` for one of many items in this process; BlendError when it fails.
+    The demo registers the add-on in a fresh bpy session, once per process: its classes are
+    unregistered after each file, so the next item registers them again."""
+    try:
+        error = demo.write_blend(path, artifact, Gaussians.from_numpy(artifact.gaussians), mesh)
+    finally:
+        addon = sys.modules.get("dream3dvg")
+        if addon is not None:
+            addon.unregister()
+    if error:
+        raise BlendError(f"{BLEND} not written: {error} (--no-blend skips the .blend files)")
+
+
 def run_item(item: Item) -> dict:
     """``{"files": {relative path: bytes}, "metrics": {...}}`` of one finished item."""
     started = time.perf_counter()
@@ -89,13 +133,16 @@ def run_item(item: Item) -> dict:
         metrics = {"kind": kind_of(item), "style": config.style, "n_paths": config.n_paths, "steps": config.steps,
                    "paths_kept": artifact.art.n_paths, "train_s": round(train_s, 2),
                    **(mesh_metrics(artifact, guidance, config, svgs, cameras) if mesh is not None else {})}
+        warning = spread_warning(mesh) if mesh is not None else None
+        if warning:
+            metrics["warning"] = warning
         if not item.settings.blend:
             metrics["blend"] = "skipped"
         elif mesh is None:
             metrics["blend"] = "skipped: only mesh items have a source object to save"
         else:
-            error = demo.write_blend(out / BLEND, artifact, Gaussians.from_numpy(artifact.gaussians), mesh)
-            metrics["blend"] = error or "written"
+            write_blend(out / BLEND, artifact, mesh)
+            metrics["blend"] = "written"
         metrics["total_s"] = round(time.perf_counter() - started, 2)
         (out / METRICS).write_text(json.dumps({**metrics, "config": config.to_dict()}, indent=1), encoding="utf-8")
         files = {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}

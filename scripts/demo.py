@@ -32,13 +32,14 @@ import torch  # noqa: E402
 import trimesh  # noqa: E402
 
 from core.artifact import save_artifact  # noqa: E402
+from core.files import check_writable  # noqa: E402
 from core.camera import test_views  # noqa: E402
 from core.contours import CONTOUR_WEIGHT, contour_layer  # noqa: E402
 from core.gaussians import from_mesh, save_ply  # noqa: E402
 from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.metrics import evaluate, legibility  # noqa: E402
-from core.paths import VectorArt  # noqa: E402
+from core.paths import STYLES, VectorArt  # noqa: E402
 from core.svg import to_svg  # noqa: E402
 from core.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField, curve_visibility  # noqa: E402
@@ -73,13 +74,26 @@ def load_mesh(path: str | None, up: str = "Z") -> trimesh.Trimesh:
 def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
     """The mesh, its guidance and the config of the command line; ValueError names bad input.
     An unset ``--paths`` / ``--steps`` takes the style's default (0 is refused, not defaulted)."""
+    if args.segments is not None and args.style != "sketch":
+        raise ValueError(f"--segments is for sketches; an icon's loops are always {STYLES['icon'][1]} cubics")
+    if args.mesh is not None and Path(args.mesh).is_dir():
+        raise ValueError(f"--mesh {args.mesh} is a folder, not a mesh file")
     defaults = DEFAULTS[args.style]
     config = GenerateConfig(style=args.style, event_every=5, batch=args.batch, resolution=args.resolution,
                             seed=args.seed, n_paths=defaults["n_paths"] if args.paths is None else args.paths,
                             steps=defaults["steps"] if args.steps is None else args.steps,
-                            contour_layer=not args.paper, segments=args.segments)
+                            contour_layer=not args.paper,
+                            segments=STYLES["sketch"][1] if args.segments is None else args.segments)
     mesh = load_mesh(args.mesh, args.up)
     return mesh, MeshGuidance(mesh, style=args.style), config
+
+
+def check_out(out: Path) -> Path:
+    """``--out`` as a folder the outputs can be written into; ValueError naming it otherwise."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a folder")
+    check_writable(out / "metrics.json", "--out metrics file")
+    return out
 
 
 def train(config: GenerateConfig, guidance, progress: bool = True):
@@ -225,17 +239,17 @@ def main(argv=None) -> dict:
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     parser.add_argument("--paper", action="store_true",
                         help="the paper's mode: strokes alone, no view-dependent contour layer")
-    parser.add_argument("--segments", type=int, default=1,
-                        help="cubic segments per sketch stroke (1: the paper's one cubic)")
+    parser.add_argument("--segments", type=int,
+                        help="cubic segments per sketch stroke (default 1: the paper's one cubic)")
     args = parser.parse_args(argv)
     torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
 
     started = time.perf_counter()
     try:
         mesh, guidance, config = read_inputs(args)
+        out = check_out(Path(args.out))
     except ValueError as exc:  # input errors: the message alone; tracebacks stay for real bugs
         parser.exit(2, f"{parser.prog}: error: {exc}\n")
-    out = Path(args.out)
     (out / "views").mkdir(parents=True, exist_ok=True)
     artifact = train(config, guidance, progress=not args.quiet)
     train_s = time.perf_counter() - started

@@ -8,8 +8,9 @@ first). ``--mesh`` names a mesh object, or a mesh file (any format trimesh reads
 for Y-up files such as most OBJ) to add. When the named mesh is not in the file and the name
 is "Suzanne", a monkey is added, so both forms work from nothing. The add-on is used as
 installed when Blender has it enabled, otherwise this source tree is enabled as a temporary
-extension. Prints one JSON line with the outcome; exits 2 when the input is refused (before
-any work) and 1 when the generation or the save fails. A result that could not be saved is
+extension. Prints one JSON line with the outcome and the settings used; exits 2 when the
+input is refused (before any work; a value the add-on's setting would clamp is refused, not
+clamped) and 1 when the generation or the save fails. A result that could not be saved is
 kept as an artifact (.npz) next to ``--out`` or in the temporary folder, named in the line.
 """
 from __future__ import annotations
@@ -23,6 +24,8 @@ import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+# The scene setting each numeric flag sets.
+SETTING_OF = {"paths": "n_paths", "steps": "steps", "resolution": "resolution", "seed": "seed"}
 
 
 def parse_args(argv: list[str]) -> argparse.Namespace:
@@ -94,6 +97,8 @@ def mesh_object(args, addon_name: str):
     there is none. Raises ValueError for a mesh file that cannot be drawn."""
     import bpy
 
+    if os.path.isdir(args.mesh):
+        raise ValueError(f"--mesh {args.mesh} is a folder, not a mesh file or an object's name")
     if os.path.isfile(args.mesh):
         mesh = addon_module(addon_name, "core.meshfile").load_mesh_file(args.mesh, args.up)
         name = os.path.splitext(os.path.basename(args.mesh))[0]
@@ -124,12 +129,24 @@ def keep_result(out: str, addon_name: str) -> str | None:
     return None
 
 
+def check_ranges(settings, args) -> None:
+    """ValueError naming the flag whose value its scene setting would clamp (Blender clamps
+    silently: ``--resolution 8`` would train at 32)."""
+    for flag, name in SETTING_OF.items():
+        rna, value = settings.bl_rna.properties[name], getattr(args, flag)
+        if not rna.hard_min <= value <= rna.hard_max:
+            raise ValueError(f"--{flag} must be in [{rna.hard_min}, {rna.hard_max}] (the {rna.name} setting), "
+                             f"got {value}")
+
+
 def generate(args, addon_name: str) -> int:
     import bpy
 
     out = os.path.abspath(args.out)
+    settings = bpy.context.scene.dream3dvg
     try:
         addon_module(addon_name, "core.files").check_writable(out, ".blend output")
+        check_ranges(settings, args)
         obj = mesh_object(args, addon_name)
     except ValueError as ex:
         report(ok=False, error=str(ex))
@@ -137,10 +154,9 @@ def generate(args, addon_name: str) -> int:
     if obj is None:
         report(ok=False, error=f"no object named {args.mesh!r}")
         return 2
-    settings = bpy.context.scene.dream3dvg
-    settings.source, settings.mesh_object = "MESH", obj
-    settings.style, settings.n_paths, settings.steps = args.style, args.paths, args.steps
-    settings.resolution, settings.seed = args.resolution, args.seed
+    settings.source, settings.mesh_object, settings.style = "MESH", obj, args.style
+    for flag, name in SETTING_OF.items():
+        setattr(settings, name, getattr(args, flag))
     addon = bpy.context.preferences.addons.get(addon_name)
     if addon is not None:
         addon.preferences.device = args.device
@@ -158,8 +174,10 @@ def generate(args, addon_name: str) -> int:
                note=f"the result is kept as the artifact {kept}" if kept else "the result could not be kept")
         return 1
     result = bpy.data.objects.get(settings.result_name)
+    used = {"style": settings.style, **{flag: getattr(settings, name) for flag, name in SETTING_OF.items()},
+            "device": args.device}
     report(ok=True, out=out, object=settings.result_name, splines=len(result.data.splines) if result else 0,
-           status=settings.status, seconds=round(time.perf_counter() - t0, 2))
+           status=settings.status, settings=used, seconds=round(time.perf_counter() - t0, 2))
     return 0
 
 

@@ -67,6 +67,8 @@ MIN_REGION = 0.02
 # Poses per phase of the training cameras (CameraSampler.pool), chosen by measurement
 # (README: splat guidance).
 CAMERA_POOL = 32
+# Below one 8-bit level, no Gaussian (nor a few stacked) shows in a render.
+VISIBLE_OPACITY = 1.0 / 255.0
 # The cached views beside a camera pool: the 16 test views, or a preview and its antipodal.
 EXTRA_VIEWS = 16
 
@@ -95,6 +97,10 @@ def normalise_gaussians(g, min_opacity: float = 0.05, keep_fraction: float = 0.9
     if g.n == 0:
         raise ValueError("the splat has no Gaussians")
     g.check_finite()
+    most = float(g.opacities().max())
+    if most < VISIBLE_OPACITY:  # it renders as a blank image, and opacity-weighted sampling has no weight
+        raise ValueError(f"every Gaussian of the splat is transparent (highest opacity {most:.3g}, "
+                         f"below {VISIBLE_OPACITY:.3g}): there is nothing to draw")
     centre, scale = fit_unit_sphere(_fit_points(g, min_opacity, keep_fraction))
     transform = np.eye(4)
     transform[:3, :3] *= scale
