@@ -27,6 +27,7 @@ from core.paths import random_init
 from core.ply import PlyFormatError, load_ply, save_ply
 from core.losses import build_loss
 from core.trainer import GenerateConfig, _Run, generate
+from core.visibility import ImportanceField
 
 torch.set_num_threads(2)
 TRIED: Counter = Counter()   # cases per loader
@@ -188,9 +189,12 @@ def damage(data, blob: bytes) -> bytes:
 
 def good_artifact() -> Artifact:
     art = random_init(3, "icon", torch.Generator().manual_seed(0))
-    return Artifact(art=art, field={"config": {"hidden": 8}, "state": {"w": np.ones((2, 2))}},
-                    gaussians={"means": np.zeros((2, 3), np.float32), "sh_rest": None}, config={"steps": 3},
-                    step=3, history=[{"step": 1}], extra={"mask": np.array([True, False])})
+    rng = np.random.default_rng(0)
+    gaussians = {"means": rng.normal(size=(4, 3)), "log_scales": rng.normal(size=(4, 3)) - 3,
+                 "quats": rng.normal(size=(4, 4)), "opacity_logits": rng.normal(size=4),
+                 "sh_dc": rng.normal(size=(4, 3)), "sh_rest": None}
+    return Artifact(art=art, field=ImportanceField(hidden=(8, 4)).to_dict(), gaussians=gaussians,
+                    config={"steps": 3}, step=3, history=[{"step": 1}], extra={"mask": np.array([True, False])})
 
 
 @pytest.fixture(scope="module")
@@ -247,6 +251,47 @@ def test_fuzz_load_artifact_byte_damage(tmp_path, artifact_arrays, data):
                      names=[str(path)])
 
 
+def reshaped(data, array: np.ndarray) -> np.ndarray:
+    """``array`` as it is, with one axis longer or shorter, one more axis, or NaN/Inf in it."""
+    change = data.draw(st.sampled_from(["same", "same", "axis", "extra", "nan", "inf"]))
+    if change == "axis" and array.ndim:
+        axis = data.draw(st.integers(0, array.ndim - 1))
+        shape = list(array.shape)
+        shape[axis] = max(0, shape[axis] + data.draw(st.sampled_from([-1, 1])))
+        return np.zeros(shape, array.dtype)
+    if change == "extra":
+        return array[..., None]
+    if change in ("nan", "inf") and array.size:
+        array = array.copy()
+        array.flat[data.draw(st.integers(0, array.size - 1))] = np.nan if change == "nan" else np.inf
+    return array
+
+
+@FUZZ
+@given(st.data())
+def test_fuzz_artifact_fields(tmp_path, artifact_arrays, data):
+    """The field's, the Gaussians' and the transform's arrays reshaped or poisoned: the file
+    loads exactly when every array keeps its shape and is finite and the transform is
+    invertible (the oracle: the shapes of the good file, numpy's determinant of an integer
+    matrix), else ArtifactError names the file."""
+    arrays_now = dict(artifact_arrays)
+    names = sorted(k for k in arrays_now if k.startswith(("field/", "gaussians/")))
+    intact = True
+    for key in data.draw(st.lists(st.sampled_from(names), max_size=3, unique=True)):
+        arrays_now[key] = reshaped(data, arrays_now[key])
+        intact &= arrays_now[key].shape == artifact_arrays[key].shape and bool(np.isfinite(arrays_now[key]).all())
+    if data.draw(st.booleans()):
+        arrays_now["transform"] = np.array(data.draw(st.lists(st.integers(-1, 1), min_size=16, max_size=16)),
+                                           float).reshape(4, 4)
+        intact &= round(np.linalg.det(arrays_now["transform"])) != 0
+    path = tmp_path / "fields.npz"
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays_now)
+    loaded = loads_or_refuses("core.artifact.load_artifact (fields)", ArtifactError, lambda: load_artifact(path),
+                              names=[str(path)])
+    assert (loaded is not None) == intact
+
+
 # -- checkpoints (what generate(resume=...) reads) ---------------------------------------------
 
 CONFIG = dict(n_paths=3, steps=4, batch=1, resolution=32, event_every=1000, preview_size=16, init_points=256,
@@ -298,6 +343,29 @@ def test_fuzz_checkpoint(tmp_path, checkpoint, run, data):
         loads_or_refuses("trainer checkpoint (resume)", ValueError, lambda: run.load_checkpoint(path),
                          names=[str(path)])
     assert 0 <= run.step <= run.cfg.steps
+
+
+@FUZZ
+@given(st.data())
+def test_fuzz_checkpoint_tensors(tmp_path, checkpoint, run, data):
+    """NaN or Inf put into the field's weights or the optimizer's moments: a checkpoint loads
+    exactly when none was, else the message names the file and the poisoned tensor."""
+    state = dict(checkpoint, field={k: v.clone() for k, v in checkpoint["field"].items()},
+                 optimizer={"param_groups": checkpoint["optimizer"]["param_groups"],
+                            "state": {i: {k: v.clone() for k, v in moments.items()}
+                                      for i, moments in checkpoint["optimizer"]["state"].items()}})
+    places = [("field", k) for k in state["field"]] + [("optimizer", i, k) for i, m in state["optimizer"]["state"].items()
+                                                        for k in m if k != "step"]
+    poisoned = data.draw(st.lists(st.sampled_from(places), max_size=2, unique=True))
+    for place in poisoned:
+        tensor = state["field"][place[1]] if place[0] == "field" else state["optimizer"]["state"][place[1]][place[2]]
+        tensor.view(-1)[data.draw(st.integers(0, tensor.numel() - 1))] = data.draw(st.sampled_from([np.nan, np.inf]))
+    path = tmp_path / "poisoned.pt"
+    torch.save(state, path)
+    name, before = "trainer checkpoint (poisoned tensors)", LOADED["trainer checkpoint (poisoned tensors)"]
+    with torch.random.fork_rng():
+        loads_or_refuses(name, ValueError, lambda: run.load_checkpoint(path), names=[str(path)])
+    assert (LOADED[name] > before) == (not poisoned)
 
 
 # -- mesh files and the mesh guidance -----------------------------------------------------------
