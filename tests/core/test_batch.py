@@ -3,9 +3,11 @@ bad items, resume, a worker killed mid-item, .jsonl overrides, and the gallery i
 headless browser. Items are tiny (4 steps, 64 px, small meshes)."""
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -15,7 +17,9 @@ import trimesh
 
 ray = pytest.importorskip("ray")
 from scripts import batch  # noqa: E402
-from scripts.batch_store import RESULTS  # noqa: E402
+from scripts.batch_items import Item, Settings  # noqa: E402
+from scripts.batch_store import BLEND, DAMAGED, RESULTS  # noqa: E402
+from scripts.batch_work import run_item, spread_warning  # noqa: E402
 
 TINY = ["--steps", "4", "--paths", "4", "--resolution", "64", "--no-blend"]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -178,3 +182,114 @@ def test_the_gallery_loads_its_images_and_sorts_in_headless_chromium(first_run):
 def test_core_never_imports_ray():
     core = Path(batch.ROOT) / "core"
     assert not [p.name for p in core.rglob("*.py") if "import ray" in p.read_text() or "from ray" in p.read_text()]
+
+
+# -- issue 22: bad input refused before Ray, every .blend written, damage survived, Ctrl-C --------
+
+@pytest.fixture
+def no_ray(monkeypatch):
+    """A batch that must stop before Ray: starting it fails the test."""
+    def started(*_args):
+        raise AssertionError("Ray was started for a refused batch")
+    monkeypatch.setattr(batch, "start_ray", started)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--steps", "0"], r"--steps: steps must be an integer >= 1, got 0"),
+    (["--steps", "1000001"], r"--steps: steps must be at most 100000"),
+    (["--resolution", "8"], r"--resolution: resolution must be an integer in \[16, 1024\], got 8"),
+    (["--seed", "-7"], r"--seed: seed must be an integer in \[0, "),
+    (["--item-cpus", "100"], r"--item-cpus 100 is more than the \d+ CPUs of the local Ray"),
+    (["--item-cpus", "0"], r"--item-cpus must be a number > 0, got 0"),
+    (["--item-cpus", "nan"], r"--item-cpus must be a number > 0, got nan"),
+    (["--workers", "-1"], r"--workers must be at least 1, got -1"),
+    (["--address", "127.0.0.1:1"], r"--address 127.0.0.1:1: no Ray cluster answers there .*refused"),
+    (["--address", "nonsense"], r"--address 'nonsense' is none of auto"),
+])
+def test_bad_flags_stop_before_ray_with_exit_2(meshes, tmp_path, capsys, no_ray, args, message):
+    with pytest.raises(SystemExit) as stop:
+        batch.main([str(meshes / "ball.obj"), "--out", str(tmp_path / "out"), *args])
+    assert stop.value.code == 2 and re.search(message, capsys.readouterr().err)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("line, message", [
+    ('{"item": "ball.obj", "up": {}}', r":1: value\['up'\]: \{\} is not one of \['Z', 'Y'\]"),
+    ('{"item": "ball.obj", "paths": [4]}', r":1: value\['paths'\]: \[4\] is not of type 'integer'"),
+    ('{"item": "ball.obj", "blend": "no"}', r":1: value\['blend'\]: 'no' is not of type 'boolean'"),
+    ('{"item": "ball.obj", "steps": "ten"}', r":1: value\['steps'\]: 'ten' is not of type 'integer'"),
+    ('{"item": "ball.obj", "steps": 0}', r":1: 'steps': steps must be an integer >= 1, got 0"),
+    ('{"item": "."}', r":1: .* is a folder, not a mesh or splat file"),
+    ('{"item": "gone.obj"}', r":1: .*gone.obj does not exist"),
+])
+def test_bad_list_lines_stop_before_ray_naming_the_line(meshes, tmp_path, capsys, no_ray, line, message):
+    listing = meshes / "bad.jsonl"
+    listing.write_text(line + "\n")
+    with pytest.raises(SystemExit) as stop:
+        batch.main([str(listing), "--out", str(tmp_path / "out")])
+    assert stop.value.code == 2 and re.search(re.escape(str(listing)) + message, capsys.readouterr().err)
+
+
+def test_an_out_that_is_a_file_or_unwritable_stops_with_exit_2(meshes, tmp_path, capsys, no_ray):
+    (tmp_path / "file").write_text("x")
+    for out, message in ((tmp_path / "file", "is a file, not a folder"), ("/proc/batch", "cannot write")):
+        with pytest.raises(SystemExit) as stop:
+            batch.main([str(meshes / "ball.obj"), "--out", str(out)])
+        assert stop.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_every_mesh_item_of_one_worker_gets_its_blend(meshes, tmp_path):
+    """Two mesh items in one process (as a Ray worker runs them): each .blend is written and
+    holds its own source mesh, read back by Blender."""
+    bpy = pytest.importorskip("bpy")
+    settings = Settings(steps=2, paths=4, resolution=64)
+    for name in ("ball.obj", "box.stl"):
+        files = run_item(Item(str(meshes / name), settings))["files"]
+        (tmp_path / name).with_suffix(".blend").write_bytes(files[BLEND])
+    for name in ("ball.obj", "box.stl"):
+        bpy.ops.wm.open_mainfile(filepath=str((tmp_path / name).with_suffix(".blend")))
+        source = bpy.data.objects["Dream3DVG demo source"].data
+        assert len(source.vertices) == len(trimesh.load(meshes / name, process=True).vertices)
+        assert len(bpy.data.objects["Dream3DVG demo"].data.splines) >= 1
+
+
+def test_parts_far_apart_are_warned_of():
+    far = trimesh.util.concatenate([trimesh.creation.box(), trimesh.creation.box().apply_translation([1000, 0, 0])])
+    assert "2 parts lie far apart" in spread_warning(far)
+    near = trimesh.util.concatenate([trimesh.creation.box(), trimesh.creation.box().apply_translation([3, 0, 0])])
+    assert spread_warning(near) is None and spread_warning(trimesh.creation.box()) is None
+
+
+def test_a_damaged_results_file_is_set_aside_and_the_cut_item_alone_is_redone(first_run, tmp_path, capsys):
+    source, items, _ = first_run
+    out = tmp_path / "copy"
+    shutil.copytree(source, out)
+    text = (out / RESULTS).read_text().splitlines()
+    done = [json.loads(line) for line in text if json.loads(line)["status"] == "done"]
+    cut = done[-1]
+    lines = [line for line in text if json.loads(line)["slug"] != cut["slug"]]
+    junk = ["[]", '{"slug": "x"}']
+    # A crash mid-write: the cut item's line half written, then hand edits.
+    (out / RESULTS).write_text("\n".join(lines + junk) + "\n" + json.dumps(cut)[:40])
+    capsys.readouterr()
+    assert batch.main([*items, "--out", str(out), *TINY]) == 1
+    err = capsys.readouterr().err
+    assert "3 damaged line(s)" in err and DAMAGED in err
+    records = [json.loads(line) for line in (out / RESULTS).read_text().splitlines()]  # every line valid
+    redone = records[len(lines):]
+    assert sorted((r["item"], r["status"]) for r in redone) == sorted([(cut["item"], "done"), (items[3], "failed")])
+    assert (out / DAMAGED).read_text().splitlines() == junk + [json.dumps(cut)[:40]]
+
+
+def test_ctrl_c_ends_with_a_message_and_keeps_what_is_done(meshes, tmp_path):
+    out = tmp_path / "batch"
+    proc = subprocess.Popen([sys.executable, str(Path(batch.ROOT) / "scripts" / "batch.py"), str(meshes / "ball.obj"),
+                             "--out", str(out), "--workers", "1", "--steps", "5000", "--resolution", "32",
+                             "--no-blend"], stderr=subprocess.PIPE, text=True, cwd=batch.ROOT)
+    deadline = time.monotonic() + 120
+    while not _workers_running_an_item() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGINT)
+    err = proc.communicate(timeout=60)[1]
+    assert proc.returncode == 130 and "Traceback" not in err and "interrupted" in err, err
+    assert not (out / ".partial").exists()
