@@ -140,7 +140,9 @@ def _usable_faces(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def _nearest_on_surface(points: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(index into ``tri``, closest point) of the nearest triangle to each point, exactly.
 
-    Candidates come from the nearest face centroids (cKDTree; trimesh's own query needs rtree),
+    Candidates come from the nearest face centroids (cKDTree; trimesh's own
+    ``proximity.closest_point`` needs rtree and, with it, took 5.9 s for 2,300 samples on a
+    20k-face sphere here, against 0.4 s for this),
     and only those whose lower bound is under the best distance so far are measured exactly.
     Two bounds: a face whose centroid is ``c`` away and whose corners lie within ``r`` of it is
     no nearer than ``c - r``; and a triangle lies within its altitude ``h`` of its longest edge
