@@ -1,6 +1,7 @@
 """Mesh files and the demo's command line refuse bad input with the message alone (issue 14
 items 1, 13, 16): the demo runs as a subprocess, as `make demo` does."""
 import contextlib
+import json
 import os
 import re
 import subprocess
@@ -62,9 +63,37 @@ def demo(*args, tmp_path):
     (["--resolution", "10000"], r"resolution must be an integer in \[16, 1024\], got 10000"),
     (["--segments", "9"], r"segments must be an integer in \[1, 8\], got 9"),
     (["--mesh", "missing.obj"], r"mesh file missing.obj does not exist"),
+    (["--mesh", "scripts"], r"--mesh scripts is a folder, not a mesh file"),
+    (["--style", "icon", "--segments", "8"], r"--segments is for sketches; an icon's loops are always 4 cubics"),
 ])
 def test_demo_input_errors_print_the_message_alone_and_exit_2(tmp_path, args, message):
     proc = demo(*args, tmp_path=tmp_path)
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr and re.search(message, proc.stderr), proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("out, message", [("file", r"--out .*file is a file, not a folder"),
+                                          ("/proc/demo", r"cannot write the --out metrics file /proc/demo/metrics.json")])
+def test_demo_refuses_an_out_it_cannot_write_into(tmp_path, out, message):
+    (tmp_path / "file").write_text("x")
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "demo.py"), "--quiet", "--no-blend",
+                           "--steps", "1", "--out", str(tmp_path / out) if out == "file" else out],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and re.search(message, proc.stderr), proc.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--resolution", "8"], r"--resolution must be in \[32, 1024\] \(the Resolution setting\), got 8"),
+    (["--seed", "-7"], r"--seed must be in \[0, 2147483647\] \(the Seed setting\), got -7"),
+    (["--paths", "5000"], r"--paths must be in \[1, 4096\] \(the Paths setting\), got 5000"),
+    (["--mesh", "scripts"], r"--mesh scripts is a folder"),
+])
+def test_the_headless_script_refuses_what_blender_would_clamp(tmp_path, args, message):
+    """Refused with exit 2 before any work, where Blender's settings would clamp silently."""
+    pytest.importorskip("bpy")
+    proc = subprocess.run([sys.executable, os.path.join(ROOT, "scripts", "generate_headless.py"), *args,
+                           "--out", str(tmp_path / "x.blend")], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    report = json.loads([line for line in proc.stdout.splitlines() if line.startswith("{")][-1])
+    assert proc.returncode == 2 and not report["ok"] and re.search(message, report["error"]), proc.stdout
+    assert not (tmp_path / "x.blend").exists()
