@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from core.trainer import MAX_PATHS, MAX_RESOLUTION, MAX_SEED
 from scripts.batch_items import MAX_STEPS, ItemError, Settings, parse_items
 from scripts.batch_store import DAMAGED, RESULTS, Store
-from tests.core.test_fuzz import TRIED, damage, loads_or_refuses
+from tests.core.test_fuzz import LOADED, TRIED, damage, loads_or_refuses
 
 PROPERTY = settings(max_examples=200, deadline=None, derandomize=True, database=None,
                     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
@@ -26,7 +26,8 @@ CHOICES = {"style": ("sketch", "icon"), "up": ("Z", "Y")}
 @pytest.fixture(scope="module", autouse=True)
 def report_counts():
     yield
-    print("\nproperty cases:", json.dumps({k: v for k, v in TRIED.items() if k.startswith("batch")}))
+    print("\nproperty cases (tried, read):",
+          json.dumps({k: (v, LOADED[k]) for k, v in TRIED.items() if k.startswith("batch")}))
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +58,13 @@ json_leaf = st.one_of(st.none(), st.booleans(), st.integers(-5, 5), st.integers(
                       st.sampled_from(["sketch", "icon", "Z", "Y", "no", "ten", "box.obj", "text:a cat", "text:"]))
 json_value = st.one_of(json_leaf, st.lists(json_leaf, max_size=2), st.dictionaries(st.text(max_size=3), json_leaf, max_size=2))
 keys = st.sampled_from(["item", "style", "paths", "steps", "resolution", "seed", "up", "blend", "stpes", ""])
+# Values at and just past each bound, and the type slips a hand-written list makes.
+near_valid = {"style": st.sampled_from(["sketch", "icon", "Sketch"]), "paths": st.one_of(st.integers(0, 4097), st.booleans()),
+              "steps": st.sampled_from([0, 1, 600, MAX_STEPS, MAX_STEPS + 1, 3.0]), "resolution": st.integers(15, 1025),
+              "seed": st.sampled_from([-1, 0, 7, MAX_SEED, MAX_SEED + 1]), "up": st.sampled_from(["Z", "Y", "X", "z"]),
+              "blend": st.one_of(st.booleans(), st.sampled_from(["no", 0, 1]))}
 lines = st.one_of(st.dictionaries(keys, json_value, max_size=5),
+                  st.fixed_dictionaries({"item": st.sampled_from(["box.obj", "text:a cat"])}, optional=near_valid),
                   st.fixed_dictionaries({"item": st.sampled_from(["box.obj", "text:a cat", "missing.obj", "."])},
                                         optional={k: json_value for k in ("style", "paths", "steps", "up", "blend")}),
                   json_value)
@@ -141,6 +148,7 @@ def test_a_damaged_results_file_keeps_every_line_and_resumes(tmp_path_factory, n
     written = [line for line in blob.split(b"\n") if line.strip()]
     TRIED["batch results.jsonl damage"] += 1
     store = Store(out)
+    LOADED["batch results.jsonl damage"] += not store.damaged  # read as it was: no line set aside
     kept = [line for line in (out / RESULTS).read_bytes().split(b"\n") if line.strip()]
     aside = [line for line in (out / DAMAGED).read_bytes().split(b"\n") if line.strip()] if (out / DAMAGED).exists() else []
     assert sorted(kept + aside) == sorted(written)  # nothing lost, nothing made up

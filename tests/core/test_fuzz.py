@@ -356,7 +356,8 @@ def test_fuzz_checkpoint_tensors(tmp_path, checkpoint, run, data):
                                       for i, moments in checkpoint["optimizer"]["state"].items()}})
     places = [("field", k) for k in state["field"]] + [("optimizer", i, k) for i, m in state["optimizer"]["state"].items()
                                                         for k in m if k != "step"]
-    poisoned = data.draw(st.lists(st.sampled_from(places), max_size=2, unique=True))
+    poisoned = data.draw(st.lists(st.sampled_from(places), min_size=1, max_size=2, unique=True)) \
+        if data.draw(st.booleans()) else []
     for place in poisoned:
         tensor = state["field"][place[1]] if place[0] == "field" else state["optimizer"]["state"][place[1]][place[2]]
         tensor.view(-1)[data.draw(st.integers(0, tensor.numel() - 1))] = data.draw(st.sampled_from([np.nan, np.inf]))
