@@ -244,9 +244,15 @@ def test_svg_sequence_writes_one_file_per_camera(tmp_path):
 # -- artifacts ----------------------------------------------------------------------------
 
 def make_artifact():
+    import trimesh
+
+    from core.gaussians import from_mesh
+    from core.visibility import ImportanceField
+
     art = random_init(6, "icon", torch.Generator().manual_seed(0))
-    return Artifact(art=art, field={"config": {"hidden": 128}, "state": {"w0": np.arange(6.0).reshape(2, 3)}},
-                    gaussians={"means": np.ones((4, 3), np.float32), "sh_rest": None},
+    field = ImportanceField(hidden=(8, 4), seed=2).to_dict()
+    gaussians = from_mesh(trimesh.creation.box(), n=40, generator=torch.Generator().manual_seed(0)).to_numpy()
+    return Artifact(art=art, field=field, gaussians=gaussians,
                     config={"prompt": "a cat", "steps": 10}, step=7,
                     history=[{"step": 1, "loss": 0.5}], transform=np.diag([2.0, 2.0, 2.0, 1.0]),
                     extra={"note": "x", "mask": np.array([True, False])})
@@ -258,8 +264,11 @@ def test_artifact_round_trip(tmp_path):
     b = load_artifact(tmp_path / "run.npz")
     assert torch.equal(a.art.points, b.art.points) and torch.equal(a.art.colors, b.art.colors)
     assert (b.art.style, b.art.stroke_width) == ("icon", a.art.stroke_width)
-    assert b.field["config"] == {"hidden": 128} and np.array_equal(b.field["state"]["w0"], a.field["state"]["w0"])
-    assert np.array_equal(b.gaussians["means"], a.gaussians["means"]) and b.gaussians["sh_rest"] is None
+    assert b.field["config"] == a.field["config"]
+    for name, value in a.field["state"].items():
+        assert np.array_equal(b.field["state"][name], np.asarray(value))
+    for name, value in a.gaussians.items():
+        assert (b.gaussians[name] is None) if value is None else np.array_equal(b.gaussians[name], value)
     assert (b.config, b.step, b.history) == (a.config, 7, a.history)
     assert np.array_equal(b.transform, a.transform)
     assert b.extra["note"] == "x" and np.array_equal(b.extra["mask"], [True, False])
