@@ -36,6 +36,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .camera import NEAR, Camera
+from .detail import detail_depth, detail_px, large_enough
 from .guidance.base import object_diameter
 from .guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from .guidance.raycast import MeshCaster, caster_for
@@ -314,7 +315,8 @@ class ContourExtractor:
 
 def depth_contours(depth, mask, camera: Camera, depth_tol: float = DEPTH_TOL,
                    tolerance_px: float = 0.4, min_length_px: float = 3.0,
-                   corner_deg: float = 30.0, hysteresis: float = HYSTERESIS) -> list[np.ndarray]:
+                   corner_deg: float = 30.0, hysteresis: float = HYSTERESIS,
+                   detail: float = 0.0) -> list[np.ndarray]:
     """Occluding contours of a depth map (a splat's front layer) as cubic Bézier paths.
 
     ``depth`` (H, W) viewing-axis depth and ``mask`` (H, W) its valid pixels (e.g. alpha
@@ -325,11 +327,16 @@ def depth_contours(depth, mask, camera: Camera, depth_tol: float = DEPTH_TOL,
     fitted like the mesh's (``fit_paths``). Pieces shorter than ``min_length_px`` are
     noise of the splat and dropped. Hysteresis, as in Canny's edges: a line continues over
     pixels whose step only passes ``hysteresis * depth_tol`` when they join it, so a
-    contour whose step hovers near the threshold is one line, not dashes.
+    contour whose step hovers near the threshold is one line, not dashes. With ``detail``
+    (a share of the object's size, ``core.detail``) depth and mask are smoothed at that
+    scale first and paths spanning less than it are dropped: a sprinkle is no contour.
     Same return as ``ContourExtractor.__call__``.
     """
     depth, mask = (np.asarray(a.detach().cpu() if hasattr(a, "detach") else a) for a in (depth, mask))
-    hits = hits_from_depth(depth, mask.astype(bool), camera)
+    mask = mask.astype(bool)
+    if detail > 0:
+        depth, mask = detail_depth(depth, mask, camera, detail)
+    hits = hits_from_depth(depth, mask, camera)
     lines = silhouette_lines(hits, camera.eye, depth_tol)
     if 0 < hysteresis < 1:
         weak = silhouette_lines(hits, camera.eye, hysteresis * depth_tol) | lines
@@ -341,7 +348,9 @@ def depth_contours(depth, mask, camera: Camera, depth_tol: float = DEPTH_TOL,
     centres = np.argwhere(lines)[:, ::-1] + 0.5
     pieces = [_smooth3(_smooth3(centres[verts])) for verts, _ in _chains(edges)]
     paths = _join(pieces, 1.5)
-    kept = [path for path, length in zip(paths, _lengths(paths)) if length >= min_length_px]
+    least = detail_px(camera, detail)
+    kept = [path for path, length in zip(paths, _lengths(paths))
+            if length >= min_length_px and large_enough(path[0], least)]
     return fit_paths(kept, tolerance_px, corner_deg)
 
 
@@ -749,8 +758,10 @@ def contour_layer(guidance, config):
     if mesh is not None:
         return layer_extractor(mesh)
     if hasattr(guidance, "buffers"):
+        detail = getattr(guidance, "detail", 0.0)  # a splat's Detail setting (core.detail)
+
         def from_depth(camera: Camera) -> list[np.ndarray]:
             buf = guidance.buffers(camera)
-            return depth_contours(buf.depth, buf.mask, camera, min_length_px=LAYER_MIN_PX)
+            return depth_contours(buf.depth, buf.mask, camera, min_length_px=LAYER_MIN_PX, detail=detail)
         return from_depth
     return None

@@ -17,6 +17,7 @@ depth-derived normals (as mesh icons are), on white. Both go coarse to fine as i
 from __future__ import annotations
 
 import itertools
+import logging
 import math
 from dataclasses import dataclass
 
@@ -25,22 +26,22 @@ import torch
 from scipy import ndimage
 
 from ..camera import Camera
+from ..capture import MIN_OPACITY, object_mask
 from ..gaussians import Gaussians, render
 from ..splatting import project
 from ..surface_gaussians import flatten_round, surface_normals
 from ..surface_lift import SurfaceSample, oriented_normals
 from .base import fit_unit_sphere
-from .lines import DEPTH_TOL, crease_map_central, hits_from_depth, silhouette_lines, smooth_depth
+from ..detail import DETAIL, check_detail, detail_depth, detail_px
+from .lines import DEPTH_TOL, crease_map_central, hits_from_depth, silhouette_lines
 from .registry import configure, register
 from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
                       palette, snap)
 
 __all__ = ["SplatGuidance", "SplatConfig", "normalise_gaussians"]
 
-# Depth smoothing (px at 256 px wide) before normals are estimated, and the size (px at
-# 256) under which crease/detail pieces count as noise: splat depth is bumpy at pixel scale.
-DEPTH_SIGMA = 2.0
-SPECK = 6
+log = logging.getLogger(__name__)
+
 # Relative depth behind the rendered depth beyond which a Gaussian belongs to a farther
 # layer (the splat is normalised into the unit sphere, seen from ~3.5: about 0.15 units).
 LAYER_GAP = 0.05
@@ -175,8 +176,18 @@ class SplatConfig:
     depth_tol: float = DEPTH_TOL
     camera_pool: int = CAMERA_POOL
     cache_size: int | None = None
+    detail: float = DETAIL
+    crop: tuple | None = None
+    floaters: bool = True
+    ground: bool = True
+    min_opacity: float = MIN_OPACITY
 
     def __post_init__(self):
+        check_detail(self.detail)
+        if self.crop is not None and np.shape(self.crop) != (4, 4):
+            raise ValueError(f"crop must be None or a 4x4 matrix (the box's), got shape {np.shape(self.crop)}")
+        if not 0.0 <= self.min_opacity < 1.0:
+            raise ValueError(f"min_opacity must be in [0, 1), got {self.min_opacity}")
         if not (0.0 < self.alpha_threshold < 1.0):
             raise ValueError(f"alpha_threshold must be in (0, 1), got {self.alpha_threshold}")
         if self.min_region is not None and not (0.0 <= self.min_region < 1.0):
@@ -194,6 +205,13 @@ class SplatGuidance(BufferedGuidance):
     coverage that counts as the object for lines; ``min_region`` the share of the object's
     area a colour region needs (``merge_small_regions``) for its boundaries to be drawn as
     detail lines (None: no detail lines); other options as in ``MeshGuidance``.
+    ``detail`` is the smallest feature worth a line, a share of the object's size
+    (``core.detail``): depth and outline are smoothed at that scale for the targets and the
+    contour layer, and smaller line pieces and contours are dropped. A capture is cut to
+    its object first (``core.capture.object_mask``): ``crop`` (None or a 4x4 matrix mapping
+    the cube [-1, 1]^3 onto a box, in the splat's frame), ``min_opacity``, ``floaters``
+    (drop stray Gaussians and clusters apart from the object) and ``ground`` (drop a
+    ground plane the object stands on).
 
     The Gaussians never change during a run, so each view is rendered once: ``camera_pool``
     is the number of poses per phase the trainer's sampler draws from
@@ -211,9 +229,11 @@ class SplatGuidance(BufferedGuidance):
         self.alpha_threshold = float(cfg.alpha_threshold)
         self.min_region = cfg.min_region
         self.depth_tol = float(cfg.depth_tol)
-        self._gaussians, self.transform = normalise_gaussians(gaussians)
+        self.detail = float(cfg.detail)
+        self._gaussians, self.transform = normalise_gaussians(self._object(gaussians, cfg))
         # Targets and depth come from the splat with its round Gaussians flattened onto
         # the surface (core.surface_gaussians): their blur would widen every occluding edge.
+        log.info("splat: flattening round Gaussians onto the surface")
         self._surface = flatten_round(self._gaussians)
         # One palette for all views (from the Gaussians' colours, weighted by how much each
         # covers: opacity x disc area), so a colour region keeps its colour across views.
@@ -223,6 +243,23 @@ class SplatGuidance(BufferedGuidance):
                                 cover, int(cfg.palette_size))
         # The median Gaussian's radius (normalised units): the finest grain a texture has.
         self._footprint = float(self._surface.scales().max(1).values.median())
+
+    @staticmethod
+    def _object(g, cfg: SplatConfig):
+        """The Gaussians of the object alone (``core.capture.object_mask``: crop, opacity,
+        ground, floaters), ``g`` itself when all are."""
+        if not isinstance(g, Gaussians):
+            raise ValueError(f"expected core.gaussians.Gaussians, got {type(g).__name__}")
+        if g.n == 0:
+            raise ValueError("the splat has no Gaussians")
+        g.check_finite()
+        keep = object_mask(g.means.detach().cpu().numpy(), g.opacities().detach().cpu().numpy(),
+                           cfg.crop, cfg.min_opacity, cfg.floaters, cfg.ground)
+        log.info("splat: %d of %d Gaussians are the object", int(keep.sum()), g.n)
+        if keep.all():
+            return g
+        rows = torch.as_tensor(np.flatnonzero(keep), device=g.means.device)
+        return Gaussians(**{k: v.detach()[rows] for k, v in g.tensors().items()})
 
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "SplatGuidance":
@@ -302,8 +339,8 @@ class SplatGuidance(BufferedGuidance):
         alpha = out["alpha"].double().cpu().numpy()
         mask = alpha > self.alpha_threshold
         depth = self.front_depth(camera, out["depth"].double().cpu().numpy(), mask)
-        scale = camera.width / 256.0
-        hits = hits_from_depth(smooth_depth(depth, mask, DEPTH_SIGMA * scale), mask, camera)
+        # Lines at the scale of the drawing: depth and outline smoothed at the Detail.
+        hits = hits_from_depth(*detail_depth(depth, mask, camera, self.detail), camera)
         alpha32 = alpha.astype(np.float32)
         if self.style == "icon":
             # Un-composite from the white page first, so soft edges snap to the object colour.
@@ -319,7 +356,7 @@ class SplatGuidance(BufferedGuidance):
             depth=depth.astype(np.float32), mask=mask,
             silhouette=silhouette_lines(hits, camera.eye, self.depth_tol),
             crease_cos=crease_map_central(hits).astype(np.float32),
-            detail=detail, alpha=alpha32, speck=max(2, int(round(SPECK * scale))))
+            detail=detail, alpha=alpha32, speck=max(2, int(round(detail_px(camera, self.detail)))))
 
     def region_lines(self, camera: Camera, rgb: np.ndarray, alpha: np.ndarray,
                      mask: np.ndarray) -> np.ndarray:
