@@ -34,7 +34,7 @@ KEEP_SHARE = 0.1
 NEIGHBOURS = 8
 SPARSE = 6.0
 GROUND_SHARE = 0.1
-GROUND_TOL = 0.005    # inlier distance from the plane, of the robust size
+GROUND_TOL = 0.005    # inlier distance from the plane, of the robust size (at most)
 GROUND_BEYOND = 1.3   # the plane's in-plane reach over the object's footprint
 ONE_SIDE = 0.97
 RANSAC_TRIES = 200
@@ -104,7 +104,15 @@ def _ground(points: np.ndarray, size: float, rng: np.random.Generator) -> np.nda
     if best is None or best_count < GROUND_SHARE * len(sample):
         return none
     a, normal = best
-    height = (points - a) @ normal
+    for _ in range(3):
+        # Refit to the inliers and narrow to the ground's own thickness (3 x its median
+        # spread), so an object lying on it loses no more than the sliver that touches it.
+        height = (points - a) @ normal
+        near = points[np.abs(height) < tol]
+        a = near.mean(0)
+        normal = np.linalg.svd(near - a, full_matrices=False)[2][2]
+        height = (points - a) @ normal
+        tol = min(tol, max(3.0 * float(np.median(np.abs(height[np.abs(height) < tol]))), 1e-4 * size))
     on = np.abs(height) < tol
     off = height[~on]
     if len(off) == 0 or max((off > 0).mean(), (off < 0).mean()) < ONE_SIDE:

@@ -36,7 +36,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from .camera import NEAR, Camera
-from .detail import detail_depth, detail_px, large_enough
+from .guidance.detail import detail_depth, detail_px, large_enough
 from .guidance.base import object_diameter
 from .guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from .guidance.raycast import MeshCaster, caster_for
@@ -328,7 +328,7 @@ def depth_contours(depth, mask, camera: Camera, depth_tol: float = DEPTH_TOL,
     noise of the splat and dropped. Hysteresis, as in Canny's edges: a line continues over
     pixels whose step only passes ``hysteresis * depth_tol`` when they join it, so a
     contour whose step hovers near the threshold is one line, not dashes. With ``detail``
-    (a share of the object's size, ``core.detail``) depth and mask are smoothed at that
+    (a share of the object's size, ``core.guidance.detail``) depth and mask are smoothed at that
     scale first and paths spanning less than it are dropped: a sprinkle is no contour.
     Same return as ``ContourExtractor.__call__``.
     """

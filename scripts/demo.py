@@ -1,8 +1,11 @@
 """Sketch (or iconify) a mesh end to end without Blender's UI: `make demo`.
 
-    .venv/bin/python scripts/demo.py [--mesh FILE [--up Y]] [--style sketch|icon] [--steps N] [--out DIR]
+    .venv/bin/python scripts/demo.py [--mesh FILE [--up Y] | --splat FILE.ply] [--style sketch|icon] [--steps N] [--out DIR]
 
-Without ``--mesh`` it sketches Suzanne, made with Blender's own operator through the bpy
+``--splat`` sketches a 3DGS capture (``SplatGuidance`` at its defaults: Detail 0.025,
+floaters and ground dropped; the metrics are then its contour paths and visible pieces
+per view, as ``bench/capture.py`` counts them, and the .blend holds its point cloud).
+Without ``--mesh`` or ``--splat`` it sketches Suzanne, made with Blender's own operator through the bpy
 module. Writes into ``--out`` (default ``out/demo/``): the artifact (``dream3dvg_demo.npz``),
 one SVG per test view (``views/view_XX.svg``, strokes split where their visibility changes,
 hidden parts faint, the exact contour layer under the strokes unless ``--paper``), a contact
@@ -38,14 +41,18 @@ from core.contours import CONTOUR_WEIGHT, contour_layer  # noqa: E402
 from core.gaussians import from_mesh, save_ply  # noqa: E402
 from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
-from core.metrics import evaluate, legibility  # noqa: E402
+from core.guidance.splat import SplatGuidance  # noqa: E402
+from core.metrics import evaluate, legibility, piece_lengths  # noqa: E402
+from core.ply import load_ply  # noqa: E402
 from core.paths import STYLES, VectorArt  # noqa: E402
 from core.svg import to_svg  # noqa: E402
 from core.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField, curve_visibility  # noqa: E402
 
-# Defaults measured to finish in a few minutes on 2 CPU cores (see README).
-DEFAULTS = {"sketch": dict(n_paths=64, steps=600), "icon": dict(n_paths=64, steps=600)}
+# Defaults measured on 2 CPU cores (see README): a sketch, whose strokes start on the
+# mesh's feature lines and only settle, in about a minute; three cubics let one stroke
+# follow a long feature (a brow, a lip, a groove).
+DEFAULTS = {"sketch": dict(n_paths=64, steps=200, segments=3), "icon": dict(n_paths=64, steps=600)}
 VIEW_SIZE = 256
 LAYER_COLOR = "#2f6fd6"  # the contour layer on the layers sheet
 
@@ -84,6 +91,10 @@ def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
                             steps=defaults["steps"] if args.steps is None else args.steps,
                             contour_layer=not args.paper,
                             segments=STYLES["sketch"][1] if args.segments is None else args.segments)
+    if args.splat is not None:
+        if args.mesh is not None:
+            raise ValueError("--mesh and --splat are two inputs: give one")
+        return None, SplatGuidance(load_ply(args.splat), style=args.style), config
     mesh = load_mesh(args.mesh, args.up)
     return mesh, MeshGuidance(mesh, style=args.style), config
 
@@ -154,6 +165,15 @@ def view_svgs(artifact, guidance, config: GenerateConfig, cameras, contour_color
             for cam, vis in zip(cameras, view_verdicts(art, field, guidance, config, cameras))]
 
 
+def layer_counts(guidance, config: GenerateConfig, cameras, svgs: list[str]) -> dict:
+    """Contour paths (the layer's) and visible SVG pieces (strokes and contours) per view."""
+    layer = contour_layer(guidance, config)
+    paths = [len(layer(cam)) for cam in cameras] if layer is not None else [0] * len(cameras)
+    pieces = [len(piece_lengths(svg)) for svg in svgs]
+    return {"contour_paths_per_view": float(np.mean(paths)), "contour_paths_most": max(paths),
+            "visible_pieces_per_view": float(np.mean(pieces)), "visible_pieces_most": max(pieces)}
+
+
 def _label(cam) -> str:
     eye = cam.eye
     azimuth = math.degrees(math.atan2(eye[1], eye[0])) % 360
@@ -190,8 +210,9 @@ def write_views(out: Path, svgs: list[str], cameras) -> None:
 
 
 def write_blend(path: Path, artifact, gaussians, mesh: trimesh.Trimesh) -> str | None:
-    """The result, its Gaussians and the source ``mesh`` (original frame) as a .blend, through
-    the add-on's scene writers; returns None, or the reason when that is impossible."""
+    """The result, its Gaussians and the source ``mesh`` (original frame; None for a splat) as
+    a .blend, through the add-on's scene writers; returns None, or the reason when that is
+    impossible."""
     try:
         import importlib.util
 
@@ -210,13 +231,15 @@ def write_blend(path: Path, artifact, gaussians, mesh: trimesh.Trimesh) -> str |
         addon.register()
         # The source mesh and the Gaussians first: storing the artifact makes the mesh the
         # occluder of the saved file's visibility driver.
-        source = bpy.data.meshes.new("Dream3DVG demo source")
-        source.from_pydata(mesh.vertices.tolist(), [], mesh.faces.tolist())
-        bpy.context.scene.collection.objects.link(bpy.data.objects.new("Dream3DVG demo source", source))
+        if mesh is not None:  # a splat has none: its point cloud is its source
+            source = bpy.data.meshes.new("Dream3DVG demo source")
+            source.from_pydata(mesh.vertices.tolist(), [], mesh.faces.tolist())
+            bpy.context.scene.collection.objects.link(bpy.data.objects.new("Dream3DVG demo source", source))
         write_points("Dream3DVG demo gaussians", gaussians, artifact.transform)
         obj = write_curves("Dream3DVG demo", artifact.art, artifact.transform)
-        store_artifact(obj, artifact, options={"source_name": "Dream3DVG demo source",
-                                               "points_name": "Dream3DVG demo gaussians"})
+        # A splat's occluder is its point cloud (the store's fallback without a source).
+        source = {"source_name": "Dream3DVG demo source"} if mesh is not None else {}
+        store_artifact(obj, artifact, options={**source, "points_name": "Dream3DVG demo gaussians"})
         bpy.ops.wm.save_as_mainfile(filepath=str(path.resolve()))
         return None
     except Exception as exc:  # the .blend is an extra: report why and keep the other outputs
@@ -226,6 +249,7 @@ def write_blend(path: Path, artifact, gaussians, mesh: trimesh.Trimesh) -> str |
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--mesh", help="mesh file (any format trimesh reads); default Suzanne")
+    parser.add_argument("--splat", help="a 3DGS .ply capture to sketch instead of a mesh")
     parser.add_argument("--up", choices=UP_AXES, default="Z",
                         help="the mesh file's up axis (OBJ from most tools: Y; Blender: Z)")
     parser.add_argument("--style", choices=("sketch", "icon"), default="sketch")
@@ -240,7 +264,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--paper", action="store_true",
                         help="the paper's mode: strokes alone, no view-dependent contour layer")
     parser.add_argument("--segments", type=int,
-                        help="cubic segments per sketch stroke (default 1: the paper's one cubic)")
+                        help=f"cubic segments per sketch stroke (default {DEFAULTS['sketch']['segments']}; "
+                             "1: the paper's one cubic)")
     args = parser.parse_args(argv)
     torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
 
@@ -254,8 +279,11 @@ def main(argv=None) -> dict:
     artifact = train(config, guidance, progress=not args.quiet)
     train_s = time.perf_counter() - started
 
-    gaussians = from_mesh(guidance.mesh, generator=torch.Generator().manual_seed(args.seed))
-    artifact.gaussians = gaussians.to_numpy()
+    if mesh is None:
+        gaussians = guidance.gaussians
+    else:
+        gaussians = from_mesh(guidance.mesh, generator=torch.Generator().manual_seed(args.seed))
+        artifact.gaussians = gaussians.to_numpy()
     save_artifact(out / "dream3dvg_demo.npz", artifact)
     save_ply(out / "gaussians.ply", gaussians)
 
@@ -265,6 +293,8 @@ def main(argv=None) -> dict:
     if contour_layer(guidance, config) is not None:  # the two layers apart: contours in blue
         layers = view_svgs(artifact, guidance, config, cameras, contour_color=LAYER_COLOR)
         contact_sheet(layers, [_label(c) for c in cameras]).save(out / "contact_sheet_layers.png")
+    if mesh is None:  # no mesh to score against: what the drawing holds
+        return _splat_summary(args, artifact, guidance, config, cameras, svgs, out, train_s, started)
     legible = legibility(svgs, guidance.mesh, cameras) if args.style == "sketch" else {}
 
     after, before = measure(artifact, guidance, config)
@@ -284,6 +314,21 @@ def main(argv=None) -> dict:
     short = {k: summary[k] for k in ("train_s", "contour_recall", "precision", "dash_share",
                                      "visibility_accuracy", "paths_kept", "blend")}
     print(f"wrote {out}: " + json.dumps(short))
+    return summary
+
+
+def _splat_summary(args, artifact, guidance, config, cameras, svgs, out: Path, train_s: float,
+                   started: float) -> dict:
+    """The metrics of a splat's demo (``layer_counts``), written and printed as ``main``'s."""
+    blend_error = None if args.no_blend else write_blend(out / "dream3dvg_demo.blend", artifact,
+                                                         guidance.gaussians, None)
+    summary = {"splat": args.splat, "style": args.style, "n_paths": config.n_paths, "steps": config.steps,
+               "gaussians": guidance.gaussians.n, "train_s": round(train_s, 1),
+               "total_s": round(time.perf_counter() - started, 1), "paths_kept": artifact.art.n_paths,
+               **(layer_counts(guidance, config, cameras, svgs) if args.style == "sketch" else {}),
+               "blend": "skipped" if args.no_blend else (blend_error or "written"), "config": config.to_dict()}
+    (out / "metrics.json").write_text(json.dumps(summary, indent=1), encoding="utf-8")
+    print(f"wrote {out}: " + json.dumps({k: v for k, v in summary.items() if k != "config"}))
     return summary
 
 

@@ -32,7 +32,7 @@ from ..splatting import project
 from ..surface_gaussians import flatten_round, surface_normals
 from ..surface_lift import SurfaceSample, oriented_normals
 from .base import fit_unit_sphere
-from ..detail import DETAIL, check_detail, detail_depth, detail_px
+from .detail import DETAIL, check_detail, detail_depth, detail_px
 from .lines import DEPTH_TOL, crease_map_central, hits_from_depth, silhouette_lines
 from .registry import configure, register
 from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
@@ -206,7 +206,7 @@ class SplatGuidance(BufferedGuidance):
     area a colour region needs (``merge_small_regions``) for its boundaries to be drawn as
     detail lines (None: no detail lines); other options as in ``MeshGuidance``.
     ``detail`` is the smallest feature worth a line, a share of the object's size
-    (``core.detail``): depth and outline are smoothed at that scale for the targets and the
+    (``core.guidance.detail``): depth and outline are smoothed at that scale for the targets and the
     contour layer, and smaller line pieces and contours are dropped. A capture is cut to
     its object first (``core.capture.object_mask``): ``crop`` (None or a 4x4 matrix mapping
     the cube [-1, 1]^3 onto a box, in the splat's frame), ``min_opacity``, ``floaters``

@@ -16,8 +16,8 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from .camera import Camera
-from .guidance.lines import smooth_depth
+from ..camera import Camera
+from .lines import smooth_depth
 
 __all__ = ["DETAIL", "OBJECT_SIZE", "check_detail", "detail_px", "detail_depth", "smooth_at_detail",
            "smooth_mask", "large_enough"]
