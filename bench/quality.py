@@ -9,7 +9,8 @@ and the times. Cases:
 
 - ``suzanne``: Blender's monkey; ``spot``: ``../shared/meshes/spot.obj`` (CC0, Y up, turned
   to Blender's Z up; skipped when absent); ``torus_knot``: a tube along a (2, 3) torus knot;
-  ``chair``: seat, back and four legs (overlapping boxes);
+  ``chair``: seat, back and four legs (overlapping boxes); ``sculpted_head`` and ``gourd``:
+  smooth organic shapes made in ``bench/sculpts.py`` (no 40 degree crease; ridges and valleys);
 - ``splat``: Gaussians of Suzanne (``core.gaussians.from_mesh``) each coloured black or white
   at random (texture the sketch should not draw), guided by ``SplatGuidance`` and scored
   against the mesh's lines (the mesh mapped into the splat guidance's normalised space).
@@ -30,6 +31,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -47,9 +49,10 @@ from core.artifact import save_artifact  # noqa: E402
 from core.gaussians import SH_C0, Gaussians, from_mesh  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402
-from core.metrics import evaluate, icon_legibility, legibility  # noqa: E402
+from core.metrics import evaluate, icon_legibility, legibility, stroke_legibility  # noqa: E402
 from core.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
+from bench.sculpts import gourd, sculpted_head  # noqa: E402
 from scripts.demo import DEFAULTS, VIEW_SIZE, at_size, suzanne, view_svgs, write_views  # noqa: E402
 
 SPOT = ROOT.parent / "shared" / "meshes" / "spot.obj"
@@ -123,9 +126,17 @@ def textured_splat_guidance(mesh: trimesh.Trimesh) -> SplatGuidance:
 
 # name: (the mesh, the guidance made from it)
 CASES = {"suzanne": (suzanne, mesh_guidance), "spot": (spot, mesh_guidance),
+         "sculpted_head": (sculpted_head, mesh_guidance), "gourd": (gourd, mesh_guidance),
          "torus_knot": (torus_knot, mesh_guidance), "chair": (chair, mesh_guidance),
          "splat": (suzanne, textured_splat_guidance)}
 ICON_CASES = {"suzanne_icon": suzanne, "spot_icon": spot}
+# What the strokes add to the contour layer (issue 20): redundancy at most, inner recall,
+# strokes-only precision and mean visible piece (px at 256) at least, training s at most.
+_STROKES = dict(redundancy=0.15, inner_recall=0.70, stroke_precision=0.90, mean_piece_px=40, train_s=90)
+_ORGANIC = dict(redundancy=0.20, inner_recall=0.60, stroke_precision=0.85, mean_piece_px=35, train_s=90,
+                contour_recall=0.95, precision=0.93, dash_share=0.02)
+STROKE_TARGETS = {"suzanne": dict(_STROKES, inner_recall=0.85), "spot": _STROKES,
+                  "sculpted_head": _ORGANIC, "gourd": _ORGANIC}
 ICON_TARGETS = dict(iou=0.95, sliver_share=0.05, fill_opacity=0.95, delta_e=12.0)
 
 
@@ -156,7 +167,8 @@ def run_icon_case(name: str, steps: int, out: Path | None, paths: int | None = N
             "total_s": time.perf_counter() - started}
 
 
-def run_case(name: str, steps: int, out: Path | None, paper: bool = False, segments: int = 1) -> dict:
+def run_case(name: str, steps: int, out: Path | None, paper: bool = False,
+             segments: int = DEFAULTS["sketch"]["segments"]) -> dict:
     started = time.perf_counter()
     make_mesh, make_guidance = CASES[name]
     mesh = make_mesh()
@@ -168,11 +180,13 @@ def run_case(name: str, steps: int, out: Path | None, paper: bool = False, segme
                             event_every=steps + 1, contour_layer=not paper, segments=segments)
     artifact, train_s, cameras, svgs = exported(config, guidance, out, name)
     legible = legibility(svgs, scored, cameras)
+    added = stroke_legibility(svgs, scored, cameras)
     rays = evaluate(at_size(artifact.art, config, VIEW_SIZE), scored, field=ImportanceField.from_dict(artifact.field),
                     cameras=cameras, depth_fn=guidance.depth, tau_alpha=config.tau_alpha, a=config.a,
                     vote_fraction=config.vote_fraction)
     return {"contour_recall": legible["contour_recall"], "precision": legible["precision"],
             "dash_share": legible["dash_share"], "visibility_accuracy": rays["mean"]["visibility_accuracy"],
+            **{k: added[k] for k in ("redundancy", "inner_recall", "stroke_precision", "mean_piece_px")},
             "paths": artifact.art.n_paths, "visible_strokes_per_view": legible["visible_strokes_per_view"],
             "visible_pieces": legible["pieces"], "steps": steps, "train_s": train_s,
             "total_s": time.perf_counter() - started}
@@ -193,7 +207,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, help="keep each case's SVGs and contact sheet in OUT/<case>/")
     parser.add_argument("--paper", action="store_true",
                         help="the paper's mode: strokes alone, without the view-dependent contour layer")
-    parser.add_argument("--segments", type=int, default=1, help="cubics per sketch stroke (1: the paper's)")
+    parser.add_argument("--segments", type=int, default=DEFAULTS["sketch"]["segments"],
+                        help=f"cubics per sketch stroke ({DEFAULTS['sketch']['segments']}; 1: the paper's)")
     args = parser.parse_args()
     if args.steps is not None and args.steps < 1:
         parser.error("--steps must be at least 1")
@@ -210,6 +225,9 @@ def main() -> None:
         else:
             line.update(_rounded(run_case(name, steps, args.out, args.paper, args.segments)), segments=args.segments)
         line["targets"] = ICON_TARGETS if icon else (TARGETS if args.paper else LAYER_TARGETS).get(name)
+        if not icon and not args.paper and name in STROKE_TARGETS:
+            line["targets"] = {**(line["targets"] or {}), **STROKE_TARGETS[name]}
+        line["load"] = round(os.getloadavg()[0], 2)
         print(json.dumps(line), flush=True)
 
 

@@ -1,8 +1,13 @@
 """The mesh's own 3D feature lines, as the cubic strokes a sketch starts from.
 
-Creases (edges whose faces meet at more than a crease angle) are view-independent lines:
-drawn from every view where they show, so strokes laid on them are right from the first
-step. They are chained into polylines (split where three or more meet and at sharp turns),
+Creases (edges whose faces meet at more than a crease angle) and the ridges and valleys of
+the surface at the drawing's scale (``core.ridges``: brows, lips, eye sockets, the fold
+where a leg meets the body, which a smooth or scanned mesh has instead of creases) are
+view-independent lines: drawn from every view where they show, so strokes laid on them
+are right from the first step. A ridge counts as a crease of the angle its normals turn
+by across two ``scale`` (its width in the drawing), so the two kinds rank together, and
+ridges that run along a crease (the ball fit sees a crease as a narrow ridge) are left to
+the crease. Creases are chained into polylines (split where three or more meet and at sharp turns),
 cut into pieces no longer than a stroke should be, each fitted with one cubic by least
 squares (chord-length parameters, end points fixed) and ranked by salience (length times
 the mean turn of the faces), most salient first. A path of several cubics covers a piece
@@ -14,39 +19,19 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-__all__ = ["crease_polylines", "crease_strokes"]
+from scipy.spatial import cKDTree
 
+from .curvature import principal_curvatures
+from .edge_chains import chain_edges
+from .ridges import ridge_polylines
 
-def _chains(edges: np.ndarray) -> list[np.ndarray]:
-    """Vertex index sequences of the edge graph, split at vertices of degree != 2; a cycle
-    comes back closed (first index repeated at the end)."""
-    degree = np.bincount(edges.ravel())
-    neighbours: dict[int, list[int]] = {}
-    for a, b in edges:
-        neighbours.setdefault(int(a), []).append(int(b))
-        neighbours.setdefault(int(b), []).append(int(a))
-    used: set[tuple[int, int]] = set()
+__all__ = ["crease_polylines", "ridge_lines", "feature_polylines", "line_strokes", "DETAIL", "RIDGE_TURN"]
 
-    def walk(start: int, nxt: int) -> list[int]:
-        chain = [start]
-        prev, cur = start, nxt
-        while True:
-            used.add((min(prev, cur), max(prev, cur)))
-            chain.append(cur)
-            if degree[cur] != 2 or cur == start:
-                return chain
-            step = [v for v in neighbours[cur] if (min(cur, v), max(cur, v)) not in used]
-            if not step:
-                return chain
-            prev, cur = cur, step[0]
-
-    out = []
-    ends = [v for v in neighbours if degree[v] != 2]
-    for start in ends + list(neighbours):  # open chains first, then what is left: cycles
-        for nxt in neighbours[start]:
-            if (min(start, nxt), max(start, nxt)) not in used:
-                out.append(np.array(walk(start, nxt)))
-    return out
+# The drawing's scale as a share of the object's diameter: curvature is measured over it.
+DETAIL = 0.025
+# Degrees a ridge's normals must turn across its width (two scales) to be drawn: about
+# half the crease angle, since a ridge's turn is spread where a crease's is on one edge.
+RIDGE_TURN = 20.0
 
 
 def _split_at_turns(points: np.ndarray, max_turn_deg: float) -> list[np.ndarray]:
@@ -93,7 +78,7 @@ def crease_polylines(mesh: trimesh.Trimesh, crease_angle: float = 40.0,
     edges = mesh.face_adjacency_edges[sharp]
     turn_of = {(min(a, b), max(a, b)): t for (a, b), t in zip(edges.tolist(), angles[sharp])}
     out = []
-    for chain in _chains(edges):
+    for chain in chain_edges(edges):
         turns = [turn_of[(min(a, b), max(a, b))] for a, b in zip(chain[:-1], chain[1:])]
         for piece in _split_at_turns(mesh.vertices[chain], max_turn_deg):
             out.append((piece, float(np.mean(turns))))
@@ -120,19 +105,63 @@ def _fit_path(points: np.ndarray, segments: int) -> np.ndarray:
     return np.concatenate([cubics[0], *(c[1:] for c in cubics[1:])])
 
 
-def crease_strokes(mesh: trimesh.Trimesh, n: int, max_length: float, min_length: float,
-                   crease_angle: float = 40.0, segments: int = 1) -> np.ndarray:
-    """``(k <= n, 3 segments + 1, 3)`` strokes of ``segments`` cubics along the mesh's
-    creases, most salient first: pieces of at most ``segments`` x ``max_length`` (arc
-    length), none shorter than ``min_length``."""
+def _resample(points: np.ndarray, spacing: float) -> np.ndarray:
+    """The polyline at about ``spacing`` steps of arc length, lightly smoothed (ridge lines
+    zig-zag across the triangles they cross), its ends kept."""
+    count = max(1, int(round(np.linalg.norm(np.diff(points, axis=0), axis=1).sum() / spacing)))
+    even = np.vstack([piece[0] for piece in _split_even(points, count)] + [points[-1:]])
+    if len(even) > 2:
+        even[1:-1] = 0.25 * even[:-2] + 0.5 * even[1:-1] + 0.25 * even[2:]
+    return even
+
+
+def _runs_away_from(points: np.ndarray, tree: cKDTree | None, radius: float) -> list[np.ndarray]:
+    """The runs of a polyline farther than ``radius`` from every point of ``tree``."""
+    if tree is None:
+        return [points]
+    far = tree.query(points)[0] > radius
+    cuts = np.flatnonzero(np.diff(far.astype(int))) + 1
+    return [run for run, keep in zip(np.split(points, cuts), far[np.r_[0, cuts]]) if keep and len(run) > 1]
+
+
+def ridge_lines(mesh: trimesh.Trimesh, creases: list[tuple[np.ndarray, float]], scale: float,
+                ridge_turn: float = RIDGE_TURN, max_turn_deg: float = 50.0) -> list[tuple[np.ndarray, float]]:
+    """``[(points (m, 3), turn in degrees), ...]``: the ridges and valleys at ``scale`` (a
+    length: ``DETAIL`` x the object's diameter by default) whose normals turn by at least
+    ``ridge_turn`` across two scales, away from the ``creases`` (``crease_polylines``), cut
+    at turns sharper than ``max_turn_deg``. ``scale`` 0: none."""
+    if scale <= 0:
+        return []
+    tree = cKDTree(np.concatenate([_resample(p, 0.5 * scale) for p, _ in creases])) if creases else None
+    lines = []
+    for points, k, _kind in ridge_polylines(mesh, principal_curvatures(mesh, scale),
+                                            np.radians(ridge_turn) / (2 * scale), 2 * scale):
+        for run in _runs_away_from(_resample(points, 0.5 * scale), tree, 1.5 * scale):
+            lines += [(piece, float(np.degrees(k * 2 * scale))) for piece in _split_at_turns(run, max_turn_deg)]
+    return lines
+
+
+def feature_polylines(mesh: trimesh.Trimesh, crease_angle: float, scale: float
+                      ) -> list[tuple[np.ndarray, float]]:
+    """``[(points (m, 3), turn in degrees), ...]``: the creases and then the ridges and valleys
+    (``ridge_lines``) of ``mesh``."""
+    creases = crease_polylines(mesh, crease_angle)
+    return creases + ridge_lines(mesh, creases, scale)
+
+
+def line_strokes(lines: list[tuple[np.ndarray, float]], n: int, max_length: float, min_length: float,
+                 segments: int = 1) -> np.ndarray:
+    """``(k <= n, 3 segments + 1, 3)`` strokes of ``segments`` cubics along feature ``lines``
+    (``feature_polylines``), most salient first: pieces of at most ``segments`` x
+    ``max_length`` (arc length), none shorter than ``min_length``."""
     pieces = []
-    for points, turn in crease_polylines(mesh, crease_angle):
+    for points, turn in lines:
         for piece in _split_by_length(points, segments * max_length):
             length = float(np.linalg.norm(np.diff(piece, axis=0), axis=1).sum())
             if length >= min_length:
                 pieces.append((length * turn, piece))
     pieces.sort(key=lambda item: -item[0])
     kept = pieces[:max(n, 0)]
-    if not kept:  # no crease, or none asked for (the crease share of a one-path sketch is 0)
+    if not kept:  # no feature, or none asked for (the feature share of a one-path sketch is 0)
         return np.zeros((0, 3 * segments + 1, 3))
     return np.stack([_fit_path(piece, segments) for _, piece in kept])

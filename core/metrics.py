@@ -28,6 +28,16 @@ else counts, whichever group it is in), rendered with resvg (ink = coverage > 0.
 ``contour_recall`` (share of contour pixels with ink within 3 px), ``precision`` (share of ink
 within 3 px of a feature pixel) and ``dash_share`` (share of pieces shorter than 4 px of arc
 length). Contour and feature pixels: ``contour_pixels``, ``feature_pixels``.
+
+What the strokes add to the contour layer (``stroke_legibility``), on the strokes' and the
+layer's visible ink apart: ``inner_recall`` (share of inner-feature pixels with stroke ink
+within 3 px), ``redundancy`` (share of stroke ink within 3 px of the layer's ink),
+``stroke_precision`` (share of stroke ink within 3 px of a contour or inner-feature pixel)
+and ``mean_piece_px`` (mean length of the strokes' visible pieces). Inner-feature pixels
+(``inner_pixels``) are defined here on the ray-cast image, not from the mesh's ridge
+lines the strokes start on: creases, plus pixels where the interpolated normals turn by
+at least ``ridge_deg`` per two ``scale`` of surface (a directional curvature from the hit
+points three pixels either side) and most in that direction, away from the contours.
 """
 from __future__ import annotations
 
@@ -43,7 +53,7 @@ from torch import nn
 
 from .camera import Camera, test_views
 from .guidance.base import object_diameter
-from .guidance.lines import crease_lines, mark_nearer
+from .guidance.lines import crease_lines, drop_specks, mark_nearer
 from .guidance.raycast import Hits, caster_for, raycast
 from .paths import VectorArt
 from .visibility import MIN_PIECE, ImportanceField, VisibilityEvaluator, VisibilityResult, split_by_verdict
@@ -52,7 +62,7 @@ __all__ = [
     "ink_mask", "chamfer_px", "drawn_pieces", "visibility_agreement", "adjacent_pairs", "AlexLPIPS",
     "load_alex_lpips", "ClipTextScore", "STYLE_SUFFIX", "evaluate", "object_diameter",
     "contour_pixels", "feature_pixels", "visible_ink", "visible_rgba", "piece_lengths", "visible_strokes",
-    "legibility", "isoperimetric_quotients", "srgb_to_lab", "icon_legibility",
+    "legibility", "inner_pixels", "stroke_legibility", "isoperimetric_quotients", "srgb_to_lab", "icon_legibility",
 ]
 
 STYLE_SUFFIX = {"sketch": "minimal 2d line drawing, on a white background, black and white",
@@ -381,12 +391,16 @@ def feature_pixels(hits: Hits, diameter: float, crease_deg: float = 40.0,
     return contour_pixels(hits, diameter, jump_fraction) | crease_lines(hits, crease_deg)
 
 
-def _visible_root(svg: str) -> ET.Element:
-    """The parsed SVG without the elements marked ``data-visible="false"``."""
+def _visible_root(svg: str, layer: str | None = None) -> ET.Element:
+    """The parsed SVG without the elements marked ``data-visible="false"``; ``layer``
+    "strokes" keeps only the strokes' paths (those with a ``data-path``), "contours" only
+    the others (the contour layer's)."""
     root = ET.fromstring(svg)
     for parent in root.iter():
         for child in list(parent):
-            if child.get("data-visible") == "false":
+            stroke = child.get("data-path") is not None
+            if child.get("data-visible") == "false" or (
+                    child.tag.rsplit("}", 1)[-1] == "path" and layer == ("contours" if stroke else "strokes")):
                 parent.remove(child)
     return root
 
@@ -395,21 +409,22 @@ def _paths(root: ET.Element) -> list[ET.Element]:
     return [el for el in root.iter() if el.tag.rsplit("}", 1)[-1] == "path"]
 
 
-def visible_rgba(svg: str) -> np.ndarray:
+def visible_rgba(svg: str, layer: str | None = None) -> np.ndarray:
     """(H, W, 4) float RGBA in [0, 1] at the SVG's own size: resvg's render of the visible
-    elements on a transparent canvas (straight, not premultiplied, colour)."""
+    elements (of ``layer``, see ``_visible_root``) on a transparent canvas (straight, not
+    premultiplied, colour)."""
     import resvg_py
     from PIL import Image
 
-    text = ET.tostring(_visible_root(svg), encoding="unicode")  # prefixed names: still SVG
+    text = ET.tostring(_visible_root(svg, layer), encoding="unicode")  # prefixed names: still SVG
     png = bytes(resvg_py.svg_to_bytes(svg_string=text, skip_system_fonts=True))
     return np.asarray(Image.open(io.BytesIO(png)).convert("RGBA"), dtype=np.float64) / 255.0
 
 
-def visible_ink(svg: str, threshold: float = 0.25) -> np.ndarray:
+def visible_ink(svg: str, threshold: float = 0.25, layer: str | None = None) -> np.ndarray:
     """(H, W) bool at the SVG's own size: coverage (resvg's alpha on a transparent canvas)
-    of the visible elements above ``threshold``."""
-    return visible_rgba(svg)[..., 3] > threshold
+    of the visible elements (of ``layer``) above ``threshold``."""
+    return visible_rgba(svg, layer)[..., 3] > threshold
 
 
 def _bezier_points(ctrl: np.ndarray) -> np.ndarray:
@@ -453,9 +468,9 @@ def _subpaths(d: str) -> list[np.ndarray]:
     return [np.concatenate(run) for run in runs]
 
 
-def piece_lengths(svg: str) -> np.ndarray:
-    """Arc lengths (px) of the visible path elements (the pieces a viewer sees)."""
-    return np.array([_path_length(p.get("d", "")) for p in _paths(_visible_root(svg))])
+def piece_lengths(svg: str, layer: str | None = None) -> np.ndarray:
+    """Arc lengths (px) of the visible path elements (of ``layer``): the pieces a viewer sees."""
+    return np.array([_path_length(p.get("d", "")) for p in _paths(_visible_root(svg, layer))])
 
 
 def visible_strokes(svg: str) -> int:
@@ -521,6 +536,86 @@ def legibility(svgs, mesh, cameras, radius_px: float = 3.0, dash_px: float = 4.0
             "pieces": total["pieces"],
             "visible_strokes_per_view": float(np.mean([v["visible_strokes"] for v in views])),
             "diameter": diameter, "views": views}
+
+
+def _turn_rate(hits: Hits, offset: int, max_gap: float) -> list[np.ndarray]:
+    """Per direction (x, y, two diagonals), the angle (radians) between the normals of the
+    hits ``offset`` px either side of each pixel over the distance of their points (0 where
+    either misses or they lie ``max_gap`` or more apart): a normal curvature, free of the
+    foreshortening near outlines."""
+    h, w = hits.mask.shape
+    pad = offset
+    normal = np.pad(hits.normal, ((pad, pad), (pad, pad), (0, 0)))
+    point = np.pad(hits.points, ((pad, pad), (pad, pad), (0, 0)))
+    mask = np.pad(hits.mask, pad)
+    out = []
+    for dy, dx in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        a = (slice(pad - offset * dy, pad - offset * dy + h), slice(pad - offset * dx, pad - offset * dx + w))
+        b = (slice(pad + offset * dy, pad + offset * dy + h), slice(pad + offset * dx, pad + offset * dx + w))
+        gap = np.linalg.norm(point[a] - point[b], axis=-1)
+        angle = np.arccos(np.clip((normal[a] * normal[b]).sum(-1), -1.0, 1.0))
+        ok = mask[a] & mask[b] & (gap > 0) & (gap < max_gap)
+        out.append(np.where(ok, angle / np.maximum(gap, 1e-12), 0.0))
+    return out
+
+
+def inner_pixels(hits: Hits, smooth: Hits, diameter: float, crease_deg: float = 40.0, ridge_deg: float = 20.0,
+                 scale: float = 0.025, radius_px: float = 3.0, jump_fraction: float = 0.02) -> np.ndarray:
+    """(H, W) bool: the inner features a line drawing adds to its contours, farther than
+    ``radius_px`` from every contour pixel: creases of ``hits`` (face normals) and the
+    ridges and valleys of ``smooth`` (the same view cast with normals smoothed across
+    edges flatter than ``crease_deg``): pixels whose normal curvature reaches
+    ``ridge_deg`` per two ``scale`` x ``diameter`` in some direction, kept where it is
+    largest across that direction (non-maximum suppression, a 1-px line), in pieces of
+    10 px or more."""
+    threshold = math.radians(ridge_deg) / (2 * scale * diameter)
+    rates = _turn_rate(smooth, 3, 4 * scale * diameter)
+    ridge = np.zeros(hits.mask.shape, dtype=bool)
+    best = np.argmax(np.stack(rates), axis=0)
+    for k, ((dy, dx), rate) in enumerate(zip(((0, 1), (1, 0), (1, 1), (1, -1)), rates)):
+        pad = np.pad(rate, 1)
+        h, w = rate.shape
+        ahead = pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+        behind = pad[1 - dy:1 - dy + h, 1 - dx:1 - dx + w]
+        ridge |= (best == k) & (rate >= threshold) & (rate >= ahead) & (rate > behind)
+    contour = contour_pixels(hits, diameter, jump_fraction)
+    # Pieces under 10 px are the tessellation's ripples in the interpolated normals.
+    return (crease_lines(hits, crease_deg) | drop_specks(ridge, 10)) & hits.mask & ~_within(contour, radius_px)
+
+
+def stroke_legibility(svgs, mesh, cameras, radius_px: float = 3.0, ink_threshold: float = 0.25,
+                      crease_deg: float = 40.0, ridge_deg: float = 20.0, scale: float = 0.025,
+                      jump_fraction: float = 0.02) -> dict:
+    """What the strokes of one SVG per camera add to the contour layer, against ``mesh``
+    (as ``legibility``): ``inner_recall``, ``redundancy``, ``stroke_precision`` (pooled over
+    views) and ``mean_piece_px`` (see the module's docstring; ``inner_pixels`` with
+    ``ridge_deg`` and ``scale``)."""
+    svgs, cameras = list(svgs), list(cameras)
+    if len(svgs) != len(cameras) or not cameras:
+        raise ValueError(f"stroke_legibility needs one SVG per camera, got {len(svgs)} and {len(cameras)}")
+    caster = caster_for(mesh)
+    diameter = object_diameter(caster.mesh)
+    total = dict(inner=0, recalled=0, ink=0, redundant=0, precise=0)
+    pieces = []
+    for svg, camera in zip(svgs, cameras):
+        hits = raycast(caster, camera)
+        inner = inner_pixels(hits, raycast(caster, camera, smooth_angle=crease_deg), diameter, crease_deg,
+                             ridge_deg, scale, radius_px, jump_fraction)
+        features = inner | contour_pixels(hits, diameter, jump_fraction)
+        strokes = visible_ink(svg, ink_threshold, "strokes")
+        contours = visible_ink(svg, ink_threshold, "contours")
+        total["inner"] += int(inner.sum())
+        total["recalled"] += int((inner & _within(strokes, radius_px)).sum())
+        total["ink"] += int(strokes.sum())
+        total["redundant"] += int((strokes & _within(contours, radius_px)).sum())
+        total["precise"] += int((strokes & _within(features, radius_px)).sum())
+        pieces.append(piece_lengths(svg, "strokes"))
+    lengths = np.concatenate(pieces)
+    return {"inner_recall": _share(total["recalled"], total["inner"]),
+            "redundancy": _share(total["redundant"], total["ink"]),
+            "stroke_precision": _share(total["precise"], total["ink"]),
+            "mean_piece_px": float(lengths.mean()) if len(lengths) else None,
+            "inner_pixels": total["inner"], "stroke_ink": total["ink"]}
 
 
 # -- icons ----------------------------------------------------------------------------------

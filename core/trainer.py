@@ -31,8 +31,9 @@ import torch
 from .artifact import Artifact
 from .camera import CameraSampler, orbit_camera
 from .device import pick_device
-from .features import crease_strokes
+from .features import DETAIL, feature_polylines, line_strokes
 from .files import check_writable
+from .guidance.base import object_diameter
 from .guidance.targets import palette, snap
 from .icons import PALETTE_SIZE, regions_init, sliver_penalty, target_palette
 from .losses import LOSS_KINDS, bend_penalty, build_loss, sunk_penalty
@@ -55,9 +56,13 @@ LR_POINTS = {"sketch": 0.003, "icon": 0.01}
 # How much longer than a fresh line stroke a stroke laid on a crease may be: creases are
 # exact 3D lines, so a longer cubic fits them from the start.
 CREASE_STROKE = 3.0
-# At most this share of the strokes starts on creases (the most salient), the rest where
-# the lines have no stroke yet: salience alone would spend them all on a few sharp parts.
-CREASE_SHARE = 0.5
+# At most this share of the strokes starts on feature lines (creases, ridges, valleys; the
+# most salient first), the rest where the lines have no stroke yet: salience alone would
+# spend them all on a few strong features.
+CREASE_SHARE = 0.75
+# A finished stroke whose visible samples lie on the silhouettes (within 3 px at 256 px) in
+# more than this share of the views repeats the contour layer: it goes.
+MAX_ON_CONTOUR = 0.5
 INIT_KINDS = ("auto", "lines", "points", "regions")
 _CAMERA_FIELDS = {f.name for f in dataclasses.fields(CameraSampler)} - {"extra"}
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
@@ -141,7 +146,11 @@ class GenerateConfig:
     sketch with the contour layer keeps only strokes whose visible samples lie on the
     guidance's lines (within 3 px at 256 px, silhouettes included) at least that share of
     the time over 16 views; the others draw nothing a line drawing has (0 keeps all);
-    strokes shorter than half ``init_length`` go too (dashes from most views).
+    strokes shorter than half ``init_length`` go too (dashes from most views), and so do
+    strokes on the silhouettes in more than ``MAX_ON_CONTOUR`` of the time (they repeat
+    the layer). ``detail``: the drawing's scale as a share of the object's diameter
+    (``core.features.DETAIL``): strokes start on the ridges and valleys found at it (0:
+    creases only); a mesh guidance's own ``detail`` should match.
     ``segments``: cubics per sketch stroke (open, joined C0; icons' loops are always 4). 1 is
     the paper's one-cubic stroke; more let a stroke follow a long feature: crease strokes
     then cover up to ``segments`` x ``CREASE_STROKE`` x ``init_length`` of a crease, while
@@ -200,6 +209,7 @@ class GenerateConfig:
     shape_weight: float = 1.0
     bend_weight: float = 0.05
     segments: int = STYLES["sketch"][1]
+    detail: float = DETAIL
 
     def __post_init__(self):
         if self.lr_points is None and isinstance(self.style, str) and self.style in LR_POINTS:
@@ -222,7 +232,7 @@ class GenerateConfig:
         for name, lo, hi in (("lr_decay", 1e-6, 1.0), ("tau_alpha", 0.0, 1.0), ("vote_fraction", 0.0, 1.0),
                              ("hidden_opacity", 0.0, 1.0), ("a", 0.0, math.inf),
                              ("surface_weight", 0.0, math.inf), ("shape_weight", 0.0, math.inf),
-                             ("bend_weight", 0.0, math.inf), ("surface_lift", 0.0, BAND),
+                             ("bend_weight", 0.0, math.inf), ("surface_lift", 0.0, BAND), ("detail", 0.0, 0.5),
                              ("min_on_line", 0.0, 1.0)):
             _number(name, getattr(self, name), lo, hi)
         if self.stroke_width is not None:
@@ -348,11 +358,11 @@ class _Run:
         # few views is the best a fixed stroke can do, and stays.
         if (self.step >= self.cfg.steps and self.cfg.min_on_line > 0 and self.cfg.contour_layer
                 and hasattr(self.guidance, "lines")):
-            share = _on_line_share(art, self.guidance, copy.deepcopy(self.field).cpu(), self.cfg)
+            share, on_contour = _on_line_share(art, self.guidance, copy.deepcopy(self.field).cpu(), self.cfg)
             # A stroke shorter than half a fresh one (~6 px in a 256 px test view) is a dash
             # or a dot from most views, wherever it lies.
             share[_polygon_length(art.points.numpy()) < 0.5 * self.cfg.init_length] = 0.0
-            keep = share >= self.cfg.min_on_line
+            keep = (share >= self.cfg.min_on_line) & (on_contour <= MAX_ON_CONTOUR)
             if not keep.any():  # an empty drawing helps nobody: keep the best stroke
                 keep[int(np.argmax(share))] = True
             art = art.subset(torch.as_tensor(np.flatnonzero(keep)))
@@ -536,27 +546,30 @@ def _line_views(resolution: int) -> list:
             for polar in (60.0, 100.0) for azimuth in range(0, 360, 45)]
 
 
-def _on_line_share(art: VectorArt, guidance, field, cfg: GenerateConfig, k: int = 32) -> np.ndarray:
-    """``(n,)`` share of each stroke's visible samples, over the 16 line views, that lie
-    within 3 px (at 256 px) of the guidance's lines; 0 for a stroke no view shows."""
+def _on_line_share(art: VectorArt, guidance, field, cfg: GenerateConfig, k: int = 32
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """``(n,)`` twice: the share of each stroke's visible samples, over the 16 line views,
+    that lie within 3 px (at 256 px) of the guidance's lines, and of its silhouettes alone;
+    0 for a stroke no view shows."""
     from scipy.ndimage import distance_transform_edt
 
-    on, seen = np.zeros(art.n_paths), np.zeros(art.n_paths)
+    on, contour, seen = np.zeros(art.n_paths), np.zeros(art.n_paths), np.zeros(art.n_paths)
     radius = 3.0 * cfg.resolution / 256
     evaluator = VisibilityEvaluator(art, field, depth_fn=guidance.depth, tau_alpha=cfg.tau_alpha, a=cfg.a,
                                     vote_fraction=cfg.vote_fraction, k=k)
     for cam in _line_views(cfg.resolution):
         vis = evaluator(cam)
-        near = distance_transform_edt(~guidance.lines(cam)) <= radius
+        lines, inner = guidance.lines(cam), guidance.lines(cam, silhouettes=False)
         xy = cam.project(evaluator.samples)[0].reshape(art.n_paths, k, 2)
         col, row = (np.floor(xy[..., i]).astype(int) for i in (0, 1))
         inside = (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
         shown = vis.sample_visible & inside
-        hit = np.zeros_like(shown)
-        hit[shown] = near[row[shown], col[shown]]
-        on += hit.sum(1)
+        for total, drawn in ((on, lines), (contour, lines & ~inner)):
+            hit = np.zeros_like(shown)
+            hit[shown] = (distance_transform_edt(~drawn) <= radius)[row[shown], col[shown]]
+            total += hit.sum(1)
         seen += shown.sum(1)
-    return np.where(seen > 0, on / np.maximum(seen, 1), 0.0)
+    return tuple(np.where(seen > 0, t / np.maximum(seen, 1), 0.0) for t in (on, contour))
 
 
 def _line_direction(down: np.ndarray, tree, seed: np.ndarray, radius: float, fallback: np.ndarray) -> np.ndarray:
@@ -675,9 +688,9 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
             raise ValueError("init='lines' is for sketches; icons start from points")
         cloud = line_points(guidance, cfg.resolution, silhouettes=not cfg.contour_layer)
         mesh = getattr(guidance, "surface_mesh", None)
-        creases = np.zeros((0, 3 * cfg.segments + 1, 3)) if mesh is None else crease_strokes(
-            mesh, int(CREASE_SHARE * cfg.n_paths), CREASE_STROKE * cfg.init_length, cfg.init_length / 2,
-            guidance.crease_angle, cfg.segments)
+        creases = np.zeros((0, 3 * cfg.segments + 1, 3)) if mesh is None else line_strokes(
+            feature_polylines(mesh, guidance.crease_angle, cfg.detail * object_diameter(mesh)), int(CREASE_SHARE * cfg.n_paths),
+            CREASE_STROKE * cfg.init_length, cfg.init_length / 2, cfg.segments)
         if len(cloud) >= 3:
             art = strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px(),
                                       segments=cfg.segments)

@@ -28,7 +28,7 @@ from .raycast import Hits, camera_rays, caster_for, raycast
 __all__ = [
     "silhouette_lines", "crease_map", "crease_map_central", "crease_lines", "mark_nearer",
     "luminance_lines", "reference_lines", "hits_from_depth", "smooth_depth", "drop_specks",
-    "ink", "DEPTH_TOL",
+    "ink", "polyline_lines", "DEPTH_TOL",
 ]
 
 # Relative depth error (of the tangent-plane prediction) that makes a depth discontinuity.
@@ -139,6 +139,33 @@ def crease_map_central(hits: Hits) -> np.ndarray:
 def crease_lines(hits: Hits, crease_angle: float = 30.0) -> np.ndarray:
     """(H, W) bool: pixels where the surface normal turns by more than ``crease_angle`` deg."""
     return crease_map(hits) < math.cos(math.radians(crease_angle))
+
+
+def polyline_lines(polylines, camera: Camera, hits: Hits, spacing: float = 0.002,
+                   depth_tol: float = 0.01) -> np.ndarray:
+    """(H, W) bool: the visible pixels of 3D polylines on the surface (ridges, valleys):
+    points every ``spacing`` along them whose camera depth is within ``depth_tol``
+    (relative) of the ray-cast depth at their pixel."""
+    out = np.zeros(hits.mask.shape, dtype=bool)
+    samples = [_densify(p, spacing) for p in polylines if len(p) > 1]
+    if not samples:
+        return out
+    xy, z = camera.project(np.concatenate(samples))
+    col, row = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)
+    inside = (z > 0) & (col >= 0) & (col < out.shape[1]) & (row >= 0) & (row < out.shape[0])
+    col, row, z = col[inside], row[inside], z[inside]
+    seen = hits.mask[row, col] & (z <= hits.depth[row, col] * (1.0 + depth_tol))
+    out[row[seen], col[seen]] = True
+    return out
+
+
+def _densify(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Points along a polyline no farther than ``spacing`` apart."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    steps = np.maximum(1, np.ceil(seg / spacing)).astype(int)
+    t = np.concatenate([np.arange(n) / n for n in steps])
+    start = np.repeat(np.arange(len(seg)), steps)
+    return np.vstack([points[start] + t[:, None] * (points[start + 1] - points[start]), points[-1:]])
 
 
 def drop_specks(lines: np.ndarray, min_size: int) -> np.ndarray:

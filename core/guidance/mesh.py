@@ -1,8 +1,9 @@
 """Guidance from a mesh the user already has: exact depth, line drawings and flat icons.
 
 Everything comes from an exact ray cast (embree) of the mesh after normalising it into the
-unit sphere. Sketch targets are black line drawings on white (silhouettes + creases, coarse
-to fine, see ``core.guidance.targets``); icon targets are flat-shaded colour images with a
+unit sphere. Sketch targets are black line drawings on white (silhouettes + creases + the
+ridges and valleys at the drawing's scale, ``core.features.ridge_lines``, coarse to fine,
+see ``core.guidance.targets``); icon targets are flat-shaded colour images with a
 few posterised shade levels, as a flat vector icon would be filled.
 """
 from __future__ import annotations
@@ -14,9 +15,10 @@ import torch
 import trimesh
 
 from ..camera import Camera
+from ..features import DETAIL, crease_polylines, ridge_lines
 from ..mesh_gaussians import surface_colors
-from .base import fit_unit_sphere
-from .lines import DEPTH_TOL, crease_map, luminance_lines, silhouette_lines
+from .base import fit_unit_sphere, object_diameter
+from .lines import DEPTH_TOL, crease_map, luminance_lines, polyline_lines, silhouette_lines
 from .raycast import Hits, MeshCaster, check_mesh, raycast
 from .registry import configure, register
 from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
@@ -51,6 +53,7 @@ class MeshConfig:
     depth_tol: float = DEPTH_TOL
     cache_size: int = 16
     camera_pool: int | None = None
+    detail: float = DETAIL
 
 
 @register("mesh")
@@ -72,6 +75,10 @@ class MeshGuidance(BufferedGuidance):
     per phase the trainer's sampler draws from (``core.camera.CameraSampler.pool``): an
     icon's ray cast and shading cost more than its step's render, so each pose is cast
     once and served from the cache, which then holds a pool and ``cache_size`` more.
+
+    ``detail``: the drawing's scale (share of the object's diameter) at which the ridges and
+    valleys of sketch targets are found (0: none); the trainer's ``GenerateConfig.detail``
+    should be the same, as its strokes start on those lines.
     """
 
     Config = MeshConfig
@@ -94,6 +101,9 @@ class MeshGuidance(BufferedGuidance):
         self._caster = MeshCaster(self.mesh)
         colors = _face_colors(mesh)
         self._face_color = snap(colors, palette(colors, self.mesh.area_faces, cfg.palette_size))
+        self.detail = float(cfg.detail)
+        self.ridges = [] if cfg.style == "icon" else [p for p, _ in ridge_lines(
+            self.mesh, crease_polylines(self.mesh, self.crease_angle), self.detail * object_diameter(self.mesh))]
 
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "MeshGuidance":
@@ -131,9 +141,9 @@ class MeshGuidance(BufferedGuidance):
         if self.style == "icon":
             color = np.where(hits.mask[..., None], flat_shade(hits, camera, base, self.levels), 1.0)
             return ViewBuffers(depth=depth, mask=hits.mask, color=color.astype(np.float32))
-        detail = None
+        detail = polyline_lines(self.ridges, camera, hits)
         if self.luminance:
-            detail = luminance_lines(np.where(hits.mask[..., None], base, 1.0)) & hits.mask
+            detail |= luminance_lines(np.where(hits.mask[..., None], base, 1.0)) & hits.mask
         return ViewBuffers(
             depth=depth, mask=hits.mask,
             silhouette=silhouette_lines(hits, camera.eye, self.depth_tol, self._caster),

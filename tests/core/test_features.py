@@ -2,7 +2,7 @@
 import numpy as np
 import trimesh
 
-from core.features import _fit_cubic, _split_by_length, crease_polylines, crease_strokes
+from core.features import _fit_cubic, _split_by_length, crease_polylines, line_strokes
 
 
 def _on_segments(points, a, b):
@@ -20,10 +20,10 @@ def test_a_box_has_its_twelve_edges_as_creases_and_no_diagonal():
     assert abs(total - 4 * (2.0 + 1.0 + 0.5)) < 1e-9
 
 
-def test_crease_strokes_lie_on_the_edges_longest_first_and_never_too_long():
+def test_crease_line_strokes_lie_on_the_edges_longest_first_and_never_too_long():
     box = trimesh.creation.box((2.0, 1.0, 0.5))
     edges = box.vertices[box.face_adjacency_edges[np.degrees(box.face_adjacency_angles) > 40]]
-    strokes = crease_strokes(box, 10, max_length=0.8, min_length=0.3)
+    strokes = line_strokes(crease_polylines(box, 40.0), 10, max_length=0.8, min_length=0.3)
     assert strokes.shape == (10, 4, 3)
     t = np.linspace(0, 1, 33)[:, None]
     samples = np.stack([(1 - t) ** 3 * s[0] + 3 * t * (1 - t) ** 2 * s[1] + 3 * t ** 2 * (1 - t) * s[2] + t ** 3 * s[3]
@@ -68,7 +68,7 @@ def _path_samples(path, k=33):
 def test_strokes_of_several_cubics_follow_a_box_edge_whole_and_a_rim_closely():
     box = trimesh.creation.box((2.0, 1.0, 0.5))
     edges = box.vertices[box.face_adjacency_edges[np.degrees(box.face_adjacency_angles) > 40]]
-    strokes = crease_strokes(box, 12, max_length=0.8, min_length=0.3, segments=3)
+    strokes = line_strokes(crease_polylines(box, 40.0), 12, max_length=0.8, min_length=0.3, segments=3)
     assert strokes.shape == (12, 10, 3)
     # Pieces may be 3 x 0.8 long: every edge is one piece, the 2.0 ones first, in three
     # cubics of equal length meeting on the edge (straight lines: exact).
@@ -83,7 +83,7 @@ def test_strokes_of_several_cubics_follow_a_box_edge_whole_and_a_rim_closely():
     cylinder = trimesh.creation.cylinder(radius=1.0, height=1.0, sections=128)
 
     def off_circle(segments):
-        paths = crease_strokes(cylinder, 6, max_length=3.0 / segments, min_length=0.3, segments=segments)
+        paths = line_strokes(crease_polylines(cylinder, 40.0), 6, max_length=3.0 / segments, min_length=0.3, segments=segments)
         p = np.concatenate([_path_samples(path) for path in paths])
         return np.hypot(np.linalg.norm(p[:, :2], axis=1) - 1.0, np.abs(p[:, 2]) - 0.5).max()
     sagitta = 1.0 - np.cos(np.pi / 128)  # how far the polygon's sides lie inside the circle

@@ -8,7 +8,7 @@ import torch
 import trimesh
 
 from core.artifact import Artifact, ArtifactError, load_artifact, save_artifact
-from core.features import crease_strokes
+from core.features import crease_polylines, line_strokes
 from core.gaussians import Gaussians, from_mesh
 from core.guidance import MeshGuidance, SplatGuidance
 from core.paths import random_init
@@ -25,8 +25,8 @@ def box():
 
 
 def test_no_crease_stroke_asked_for_is_an_empty_set_and_a_one_path_sketch_trains(box):
-    assert crease_strokes(box, 0, max_length=0.8, min_length=0.3).shape == (0, 4, 3)
-    assert len(crease_strokes(box, 1, max_length=0.8, min_length=0.3)) == 1  # the box has 12 creases
+    assert line_strokes(crease_polylines(box, 40.0), 0, max_length=0.8, min_length=0.3).shape == (0, 4, 3)
+    assert len(line_strokes(crease_polylines(box, 40.0), 1, max_length=0.8, min_length=0.3)) == 1  # the box has 12 creases
     artifact = generate(GenerateConfig(n_paths=1, init="lines", **TINY), MeshGuidance(box, style="sketch"))
     assert artifact.art.n_paths == 1 and torch.isfinite(artifact.art.points).all()
 

@@ -188,3 +188,29 @@ def test_empty_drawing_recalls_nothing_and_has_no_precision(ball):
     assert out["contour_recall"] == 0.0 and out["precision"] is None and out["dash_share"] is None
     with pytest.raises(ValueError, match="one SVG per camera"):
         legibility([svg(), svg()], mesh, [cam])
+
+
+def test_stroke_measures_tell_a_stroke_on_an_inner_crease_from_one_on_the_outline():
+    """A box seen from above a corner: its vertical front edge is an inner crease, its top
+    back edges are outline. A stroke on the inner edge adds to the contour layer (no
+    redundancy, its crease recalled, all ink precise); one on the outline only repeats it."""
+    from core.contours import contour_layer
+    from core.guidance.mesh import MeshGuidance
+    from core.metrics import stroke_legibility
+    from core.trainer import GenerateConfig
+
+    guidance = MeshGuidance(trimesh.creation.box((1.0, 1.0, 1.0)))
+    h = 1.0 / math.sqrt(3.0)  # the normalised box's half side
+    cam = orbit_camera(3.5, 45.0, 60.0, 0.55, 128, 128)
+    layer = contour_layer(guidance, GenerateConfig())(cam)
+
+    def scored(a, b):
+        line = torch.tensor(np.linspace(a, b, 4)[None], dtype=torch.float32) * h
+        svg = to_svg(VectorArt(line, "sketch", stroke_width=1.5), cam, contours=layer, contour_width=2.25)
+        return stroke_legibility([svg], guidance.mesh, [cam])
+
+    inner = scored([1.0, 1.0, -0.9], [1.0, 1.0, 0.9])     # the edge nearest the camera
+    outline = scored([-0.1, -1.0, 1.0], [1.0, -1.0, 1.0])  # half a top back edge: outline
+    assert inner["redundancy"] < 0.05 and inner["stroke_precision"] > 0.95
+    assert 0.0 < inner["inner_recall"] < 1.0  # one of the three inner edges
+    assert outline["redundancy"] > 0.95 and outline["inner_recall"] == 0.0

@@ -1,0 +1,69 @@
+"""Principal curvatures at a scale and the ridge/valley lines, against closed forms: a
+sphere (1/r both ways), a cylinder (1/r around, 0 along, no ridge), a torus (1/r across
+the tube, cos v / (R + r cos v) along it) and surfaces of revolution with a Gaussian bump
+or groove (one ridge / valley ring at its crest, of radius r(0))."""
+import numpy as np
+import trimesh
+
+from core.curvature import principal_curvatures
+from core.ridges import ridge_polylines
+
+
+def _grid(f, nu, nv, closed_v):
+    """A quad grid (u around, v along or around) of ``f(u, v) -> (.., 3)``, triangulated."""
+    u = np.linspace(0, 2 * np.pi, nu, endpoint=False)
+    v = np.linspace(0, 2 * np.pi, nv, endpoint=False) if closed_v else np.linspace(-1.5, 1.5, nv)
+    uu, vv = np.meshgrid(u, v, indexing="ij")
+    i, j = np.meshgrid(np.arange(nu), np.arange(nv if closed_v else nv - 1), indexing="ij")
+    a, b = i * nv + j, ((i + 1) % nu) * nv + j
+    c, d = ((i + 1) % nu) * nv + (j + 1) % nv, i * nv + (j + 1) % nv
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    mesh = trimesh.Trimesh(f(uu, vv).reshape(-1, 3), faces, process=False)
+    mesh.fix_normals()
+    return mesh
+
+
+def _revolution(radius, nu=128, nz=121):
+    return _grid(lambda u, z: np.stack([radius(z) * np.cos(u), radius(z) * np.sin(u), z], -1), nu, nz, False)
+
+
+def test_a_sphere_curves_by_one_over_its_radius_both_ways():
+    c = principal_curvatures(trimesh.creation.icosphere(subdivisions=4, radius=2.0), 0.1)
+    for k in (c.k_max, c.k_min):  # the icosphere's uneven vertices: a few percent at most
+        assert abs(k.mean() - 0.5) < 0.005 and np.abs(k - 0.5).max() < 0.025
+
+
+def test_a_cylinder_curves_around_and_not_along_and_has_no_ridge():
+    cyl = _revolution(lambda z: np.ones_like(z))
+    c = principal_curvatures(cyl, 0.1)
+    side = np.abs(cyl.vertices[:, 2]) < 1.2  # away from the open ends
+    assert np.allclose(c.k_max[side], 1.0, atol=0.01) and np.allclose(c.k_min[side], 0.0, atol=0.01)
+    assert np.abs(c.d_max[side, 2]).max() < 0.01  # the curved direction goes around
+    assert ridge_polylines(cyl, c, 0.5) == []
+
+
+def test_a_torus_has_its_closed_form_curvatures_outside_and_inside():
+    R, r = 2.0, 0.5
+    torus = _grid(lambda u, v: np.stack([(R + r * np.cos(v)) * np.cos(u), (R + r * np.cos(v)) * np.sin(u),
+                                         r * np.sin(v)], -1), 160, 48, True)
+    c = principal_curvatures(torus, 0.05)
+    rho = np.linalg.norm(torus.vertices[:, :2], axis=1)
+    outer, inner = rho > R + 0.98 * r, rho < R - 0.98 * r
+    assert np.allclose(c.k_max[outer | inner], 1 / r, rtol=0.03)
+    assert np.allclose(c.k_min[outer], 1 / (R + r), rtol=0.05)
+    assert np.allclose(c.k_min[inner], -1 / (R - r), rtol=0.05)  # saddle: curves the other way
+
+
+def test_a_bump_is_a_ridge_ring_and_a_groove_a_valley_ring_at_the_crest():
+    for sign, kind in ((1, "ridge"), (-1, "valley")):
+        mesh = _revolution(lambda z: 1 + sign * 0.15 * np.exp(-z ** 2 / (2 * 0.1 ** 2)))
+        lines = [(p, k) for p, k, what in ridge_polylines(mesh, principal_curvatures(mesh, 0.05), 8.0)
+                 if what == kind]
+        assert len(lines) == 1, kind
+        points, k = lines[0]
+        assert np.abs(points[:, 2]).max() < 0.02  # at the crest, z = 0
+        assert np.allclose(np.linalg.norm(points[:, :2], axis=1), 1 + sign * 0.15, atol=0.01)
+        length = np.linalg.norm(np.diff(points, axis=0), axis=1).sum()
+        assert abs(length - 2 * np.pi * (1 + sign * 0.15)) < 0.05  # the whole ring, closed
+        # The profile's curvature at the crest, 0.15 / 0.1^2, smoothed by the 0.05 fit.
+        assert 8.0 < k < 15.0
