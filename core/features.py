@@ -25,10 +25,7 @@ from .curvature import principal_curvatures
 from .edge_chains import chain_edges
 from .ridges import ridge_polylines
 
-__all__ = ["crease_polylines", "ridge_lines", "feature_polylines", "line_strokes", "DETAIL", "RIDGE_TURN"]
-
-# The drawing's scale as a share of the object's diameter: curvature is measured over it.
-DETAIL = 0.025
+__all__ = ["crease_polylines", "ridge_lines", "feature_polylines", "line_strokes", "RIDGE_TURN"]
 # Degrees a ridge's normals must turn across its width (two scales) to be drawn: about
 # half the crease angle, since a ridge's turn is spread where a crease's is on one edge.
 RIDGE_TURN = 20.0
@@ -127,7 +124,7 @@ def _runs_away_from(points: np.ndarray, tree: cKDTree | None, radius: float) -> 
 def ridge_lines(mesh: trimesh.Trimesh, creases: list[tuple[np.ndarray, float]], scale: float,
                 ridge_turn: float = RIDGE_TURN, max_turn_deg: float = 50.0) -> list[tuple[np.ndarray, float]]:
     """``[(points (m, 3), turn in degrees), ...]``: the ridges and valleys at ``scale`` (a
-    length: ``DETAIL`` x the object's diameter by default) whose normals turn by at least
+    length: ``core.guidance.detail.DETAIL`` x the object's diameter by default) whose normals turn by at least
     ``ridge_turn`` across two scales, away from the ``creases`` (``crease_polylines``), cut
     at turns sharper than ``max_turn_deg``. ``scale`` 0: none."""
     if scale <= 0:

@@ -31,9 +31,10 @@ import torch
 from .artifact import Artifact
 from .camera import CameraSampler, orbit_camera
 from .device import pick_device
-from .features import DETAIL, feature_polylines, line_strokes
+from .features import feature_polylines, line_strokes
 from .files import check_writable
 from .guidance.base import object_diameter
+from .guidance.detail import DETAIL
 from .guidance.targets import palette, snap
 from .icons import PALETTE_SIZE, regions_init, sliver_penalty, target_palette
 from .losses import LOSS_KINDS, bend_penalty, build_loss, sunk_penalty
@@ -149,7 +150,7 @@ class GenerateConfig:
     strokes shorter than half ``init_length`` go too (dashes from most views), and so do
     strokes on the silhouettes in more than ``MAX_ON_CONTOUR`` of the time (they repeat
     the layer). ``detail``: the drawing's scale as a share of the object's diameter
-    (``core.features.DETAIL``): strokes start on the ridges and valleys found at it (0:
+    (``core.guidance.detail.DETAIL``, the Detail setting): strokes start on the ridges and valleys found at it (0:
     creases only); a mesh guidance's own ``detail`` should match.
     ``segments``: cubics per sketch stroke (open, joined C0; icons' loops are always 4). 1 is
     the paper's one-cubic stroke; more let a stroke follow a long feature: crease strokes

@@ -90,13 +90,14 @@ def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
                             seed=args.seed, n_paths=defaults["n_paths"] if args.paths is None else args.paths,
                             steps=defaults["steps"] if args.steps is None else args.steps,
                             contour_layer=not args.paper,
-                            segments=STYLES["sketch"][1] if args.segments is None else args.segments)
+                            segments=defaults.get("segments", STYLES["sketch"][1]) if args.segments is None
+                            else args.segments)
     if args.splat is not None:
         if args.mesh is not None:
             raise ValueError("--mesh and --splat are two inputs: give one")
         return None, SplatGuidance(load_ply(args.splat), style=args.style), config
     mesh = load_mesh(args.mesh, args.up)
-    return mesh, MeshGuidance(mesh, style=args.style), config
+    return mesh, MeshGuidance(mesh, style=args.style, detail=config.detail), config
 
 
 def check_out(out: Path) -> Path:

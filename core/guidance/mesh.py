@@ -15,9 +15,10 @@ import torch
 import trimesh
 
 from ..camera import Camera
-from ..features import DETAIL, crease_polylines, ridge_lines
+from ..features import crease_polylines, ridge_lines
 from ..mesh_gaussians import surface_colors
 from .base import fit_unit_sphere, object_diameter
+from .detail import DETAIL
 from .lines import DEPTH_TOL, crease_map, luminance_lines, polyline_lines, silhouette_lines
 from .raycast import Hits, MeshCaster, check_mesh, raycast
 from .registry import configure, register
