@@ -59,8 +59,12 @@ LR_POINTS = {"sketch": 0.003, "icon": 0.01}
 CREASE_STROKE = 3.0
 # At most this share of the strokes starts on feature lines (creases, ridges, valleys; the
 # most salient first), the rest where the lines have no stroke yet: salience alone would
-# spend them all on a few strong features.
-CREASE_SHARE = 0.75
+# spend them all on a few strong features. With the contour layer the outline is drawn and
+# the features are what is left to draw; in the paper's mode strokes draw the silhouettes
+# too, and half start on the line drawing of 16 views.
+CREASE_SHARE = {True: 0.9, False: 0.5}
+# Feature strokes weighed for each one kept: those on the silhouettes make way for the next.
+CANDIDATES = 3
 # A finished stroke whose visible samples lie on the silhouettes (within 3 px at 256 px) in
 # more than this share of the views repeats the contour layer: it goes.
 MAX_ON_CONTOUR = 0.5
@@ -689,9 +693,7 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
             raise ValueError("init='lines' is for sketches; icons start from points")
         cloud = line_points(guidance, cfg.resolution, silhouettes=not cfg.contour_layer)
         mesh = getattr(guidance, "surface_mesh", None)
-        creases = np.zeros((0, 3 * cfg.segments + 1, 3)) if mesh is None else line_strokes(
-            feature_polylines(mesh, guidance.crease_angle, cfg.detail * object_diameter(mesh)), int(CREASE_SHARE * cfg.n_paths),
-            CREASE_STROKE * cfg.init_length, cfg.init_length / 2, cfg.segments)
+        creases = np.zeros((0, 3 * cfg.segments + 1, 3)) if mesh is None else _feature_strokes(cfg, guidance, mesh)
         if len(cloud) >= 3:
             art = strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px(),
                                       segments=cfg.segments)
@@ -704,6 +706,22 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
     cloud = np.asarray(guidance.initial_points(cfg.init_points, generator), dtype=np.float64)
     return init_from_points(cloud, cfg.n_paths, cfg.style, generator=generator, scale=cfg.init_scale,
                             stroke_width=cfg.stroke_px(), segments=cfg.segments), None
+
+
+def _feature_strokes(cfg: GenerateConfig, guidance, mesh) -> np.ndarray:
+    """Strokes on the mesh's feature lines (``core.features``), the most salient first, for
+    at most ``CREASE_SHARE`` of the paths; with the contour layer, only those that lie on
+    the silhouettes at most ``MAX_ON_CONTOUR`` of the time (the layer draws the others):
+    the next most salient take their place."""
+    layered = cfg.contour_layer and hasattr(guidance, "lines")
+    n = int(CREASE_SHARE[layered] * cfg.n_paths)
+    lines = feature_polylines(mesh, guidance.crease_angle, cfg.detail * object_diameter(mesh))
+    strokes = line_strokes(lines, CANDIDATES * n if layered else n, CREASE_STROKE * cfg.init_length,
+                           cfg.init_length / 2, cfg.segments)
+    if layered and len(strokes):
+        art = VectorArt(torch.as_tensor(strokes, dtype=torch.float32), "sketch", stroke_width=cfg.stroke_px())
+        strokes = strokes[_on_line_share(art, guidance, None, cfg)[1] <= MAX_ON_CONTOUR]
+    return strokes[:n]
 
 
 def _preview(run: _Run, camera) -> np.ndarray:

@@ -41,6 +41,7 @@ from core.contours import CONTOUR_WEIGHT, contour_layer  # noqa: E402
 from core.gaussians import from_mesh, save_ply  # noqa: E402
 from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
+from core.layer_overlap import off_the_layer  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402
 from core.metrics import evaluate, legibility, piece_lengths  # noqa: E402
 from core.ply import load_ply  # noqa: E402
@@ -52,7 +53,7 @@ from core.visibility import ImportanceField, curve_visibility  # noqa: E402
 # Defaults measured on 2 CPU cores (see README): a sketch, whose strokes start on the
 # mesh's feature lines and only settle, in about a minute; three cubics let one stroke
 # follow a long feature (a brow, a lip, a groove).
-DEFAULTS = {"sketch": dict(n_paths=64, steps=200, segments=3), "icon": dict(n_paths=64, steps=600)}
+DEFAULTS = {"sketch": dict(n_paths=64, steps=150, segments=3), "icon": dict(n_paths=64, steps=600)}
 VIEW_SIZE = 256
 LAYER_COLOR = "#2f6fd6"  # the contour layer on the layers sheet
 
@@ -150,7 +151,8 @@ def view_svgs(artifact, guidance, config: GenerateConfig, cameras, contour_color
     every loop, far to near; strokes at the
     view's size, split where the product's verdicts change, hidden pieces faint, and with
     ``config.contour_layer`` the exact visible contours of the guidance's surface under
-    them, ``CONTOUR_WEIGHT`` times as wide as the strokes, in ``contour_color``."""
+    them, ``CONTOUR_WEIGHT`` times as wide as the strokes, in ``contour_color``; stroke
+    pieces on the layer's lines hidden in that view (``core.layer_overlap``)."""
     sizes = {(cam.width, cam.height) for cam in cameras}
     if len(sizes) != 1:
         raise ValueError(f"view_svgs needs cameras of one size, got {sorted(sizes)}")
@@ -159,11 +161,15 @@ def view_svgs(artifact, guidance, config: GenerateConfig, cameras, contour_color
         return [to_svg(art, cam) for cam in cameras]
     field = ImportanceField.from_dict(artifact.field)
     layer = contour_layer(guidance, config)
-    return [to_svg(art, cam, visible=vis.sample_visible, hidden_opacity=config.hidden_opacity,
-                   contours=None if layer is None else layer(cam),
-                   contour_width=CONTOUR_WEIGHT * art.stroke_width,
-                   contour_color=contour_color)
-            for cam, vis in zip(cameras, view_verdicts(art, field, guidance, config, cameras))]
+    svgs = []
+    for cam, vis in zip(cameras, view_verdicts(art, field, guidance, config, cameras)):
+        contours = None if layer is None else layer(cam)
+        if contours is not None:
+            vis = off_the_layer(art, cam, vis, contours)
+        svgs.append(to_svg(art, cam, visible=vis.sample_visible, hidden_opacity=config.hidden_opacity,
+                           contours=contours, contour_width=CONTOUR_WEIGHT * art.stroke_width,
+                           contour_color=contour_color))
+    return svgs
 
 
 def layer_counts(guidance, config: GenerateConfig, cameras, svgs: list[str]) -> dict:

@@ -1,13 +1,15 @@
 """Our sketch beside Blender's own Line Art of the same mesh, same camera: a README picture.
 
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python scripts/lineart_compare.py --artifact out/demo/dream3dvg_demo.npz \
-        --out docs/lineart_side_by_side.png [--view 14] [--mesh FILE [--up Y]]
+        --out docs/lineart_side_by_side.png [--view 14 [--view 13 ...]] [--mesh FILE [--up Y] | --case NAME]
 
-Left: the SVG of test view ``--view`` (``core.camera.test_views(512, 512)``) exactly as
+Left: the SVG of test view ``--view`` (``core.camera.test_views(512, 512)``; repeated: one
+row per view) exactly as
 ``scripts/demo.py`` exports it (``view_svgs``: strokes split by visibility, hidden pieces
 faint, the contour layer under them), rasterised by resvg. The guidance is rebuilt as the
 demo builds it: Suzanne (``scripts.demo.suzanne``) unless ``--mesh`` names the file the
-artifact was made from.
+artifact was made from, or ``--case`` a mesh of ``bench/quality.py`` (``--out DIR`` there
+keeps each case's artifact).
 
 Right: Blender's Line Art of the guidance's normalised mesh (``guidance.mesh``) from a
 Blender camera with ``matrix_world = camera.c2w`` and the same FoV (sensor fit AUTO, as
@@ -114,17 +116,20 @@ def lineart_tile(mesh, camera, stroke_px: float):
     return tile.convert("RGB")
 
 
-def compose(left, right, labels):
+def compose(rows, labels):
+    """``rows`` of (ours, Line Art) tiles side by side, one row per view, labels under them."""
     from PIL import Image, ImageDraw, ImageFont
 
-    w, h = left.size
-    sheet = Image.new("RGB", (2 * w, h + LABEL_H), "white")
+    w, h = rows[0][0].size
+    sheet = Image.new("RGB", (2 * w, len(rows) * h + LABEL_H), "white")
     draw = ImageDraw.Draw(sheet)
     font = ImageFont.load_default(size=16)
-    for i, (tile, text) in enumerate(zip((left, right), labels)):
-        sheet.paste(tile, (i * w, 0))
-        draw.rectangle([i * w, 0, i * w + w - 1, h - 1], outline=(200, 200, 200))
-        draw.text((i * w + w / 2, h + LABEL_H / 2), text, fill=(40, 40, 40), font=font, anchor="mm")
+    for r, row in enumerate(rows):
+        for i, tile in enumerate(row):
+            sheet.paste(tile, (i * w, r * h))
+            draw.rectangle([i * w, r * h, i * w + w - 1, r * h + h - 1], outline=(200, 200, 200))
+    for i, text in enumerate(labels):
+        draw.text((i * w + w / 2, len(rows) * h + LABEL_H / 2), text, fill=(40, 40, 40), font=font, anchor="mm")
     return sheet
 
 
@@ -137,35 +142,50 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--artifact", required=True, help="the demo's dream3dvg_demo.npz")
     parser.add_argument("--out", default=str(ROOT / "docs" / "lineart_side_by_side.png"))
-    parser.add_argument("--view", type=int, default=14, help="test view index, 0..15")
+    parser.add_argument("--view", type=int, action="append", help="test view index, 0..15 (repeatable; 14)")
     parser.add_argument("--mesh", help="the mesh file the artifact was made from; default Suzanne")
+    parser.add_argument("--case", help="a bench/quality.py case the artifact was made from (instead of --mesh)")
     parser.add_argument("--up", choices=UP_AXES, default="Z", help="the mesh file's up axis")
     args = parser.parse_args(argv)
     cameras = test_views(SIZE, SIZE)
+    views = args.view or [14]
     # Input errors: the message alone and exit 2 (returned, not raised: bpy may be loaded).
-    if not 0 <= args.view < len(cameras):
-        return _input_error(parser, f"--view must be in 0..{len(cameras) - 1}, got {args.view}")
+    bad = [v for v in views if not 0 <= v < len(cameras)]
+    if bad:
+        return _input_error(parser, f"--view must be in 0..{len(cameras) - 1}, got {bad[0]}")
+    if args.case is not None and args.mesh is not None:
+        return _input_error(parser, "--mesh and --case both name the mesh: give one")
     try:
         artifact = load_artifact(args.artifact)
         config = GenerateConfig.from_dict(artifact.config)
-        guidance = MeshGuidance(load_mesh(args.mesh, args.up), style=config.style)
-    except ValueError as exc:  # ArtifactError, a bad config, an unreadable mesh
+        mesh = _case_mesh(args.case) if args.case is not None else load_mesh(args.mesh, args.up)
+        guidance = MeshGuidance(mesh, style=config.style, detail=config.detail)
+    except ValueError as exc:  # ArtifactError, a bad config, an unreadable mesh, an unknown case
         return _input_error(parser, str(exc))
-    camera = cameras[args.view]
 
-    ours = our_tile(artifact, guidance, config, camera)
-    # Our contour lines' width at this size (the training renders' stroke width scaled and
-    # weighted, as view_svgs draws them).
-    contour_px = CONTOUR_WEIGHT * artifact.art.stroke_width * camera.width / config.resolution
-    theirs = lineart_tile(guidance.mesh, camera, contour_px)
+    rows = []
+    for view in views:
+        camera = cameras[view]
+        # Our contour lines' width at this size (the training renders' stroke width scaled
+        # and weighted, as view_svgs draws them).
+        contour_px = CONTOUR_WEIGHT * artifact.art.stroke_width * camera.width / config.resolution
+        rows.append((our_tile(artifact, guidance, config, camera), lineart_tile(guidance.mesh, camera, contour_px)))
     layer = " + contour layer" if config.style == "sketch" and config.contour_layer else ""
-    sheet = compose(ours, theirs, [f"Dream3DVG: {artifact.art.n_paths} strokes{layer}",
-                                   "Blender Line Art (same camera)"])
+    sheet = compose(rows, [f"Dream3DVG: {artifact.art.n_paths} strokes{layer}", "Blender Line Art (same camera)"])
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     sheet.save(out)
-    print(f"wrote {out} (view {args.view})")
+    print(f"wrote {out} (views {views})")
     return 0
+
+
+def _case_mesh(name: str):
+    """The mesh of a ``bench/quality.py`` case; ValueError naming the known ones."""
+    from bench.quality import CASES
+
+    if name not in CASES:
+        raise ValueError(f"--case must be one of {sorted(CASES)}, got {name!r}")
+    return CASES[name][0]()
 
 
 if __name__ == "__main__":

@@ -149,7 +149,8 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     # within 4% of the diagonal (3 px at 96 px): most line points, few surface samples
     assert len(cloud) > 500 and float((off < 0.04).mean()) >= 0.85
     assert float((surface_off < 0.04).mean()) < 0.4
-    cfg = GenerateConfig(n_paths=16, resolution=96, init="lines", init_length=0.2)
+    # The paper's mode: no contour layer weeds out creases that are mostly outline.
+    cfg = GenerateConfig(n_paths=16, resolution=96, init="lines", init_length=0.2, contour_layer=False)
     art = initial_art(cfg, cube)
     again = initial_art(cfg, cube)
     assert torch.equal(art.points, again.points) and art.points.shape == (16, 4, 3)
@@ -157,7 +158,7 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     # line cloud where it has no stroke yet.
     from core.trainer import CREASE_SHARE
 
-    on_creases = int(CREASE_SHARE * 16)
+    on_creases = int(CREASE_SHARE[False] * 16)
     samples = art.sample(16).double().numpy()
     off_edges = distance_to_segments(samples[:on_creases].reshape(-1, 3), edges[:, 0], edges[:, 1]).min(1)
     assert off_edges.max() < 1e-5
@@ -177,10 +178,11 @@ def test_strokes_of_several_cubics_start_on_the_creases_and_straight_along_the_l
     from core.trainer import CREASE_SHARE, initial_art, strokes_along_lines
 
     edges = cube_edges(cube.mesh)
-    cfg = GenerateConfig(n_paths=16, resolution=96, init="lines", init_length=0.2, segments=3)
+    cfg = GenerateConfig(n_paths=16, resolution=96, init="lines", init_length=0.2, segments=3,
+                         contour_layer=False)
     art = initial_art(cfg, cube)
     assert art.points.shape == (16, 10, 3) and art.n_segments == 3
-    on_creases = int(CREASE_SHARE * 16)
+    on_creases = int(CREASE_SHARE[False] * 16)
     samples = art.sample(31).double().numpy()
     assert distance_to_segments(samples[:on_creases].reshape(-1, 3), edges[:, 0], edges[:, 1]).min(1).max() < 1e-5
     spans = np.linalg.norm(np.diff(art.points[:on_creases, ::3].double().numpy(), axis=1), axis=-1)

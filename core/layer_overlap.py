@@ -1,0 +1,59 @@
+"""Stroke pieces that lie on the contour layer, hidden in that view.
+
+A view-independent stroke on a fold or an eye ring is an inner line from most views and
+the outline from a few: there the contour layer already draws it, heavier, and the stroke
+would draw it twice. Per view, the samples of a visible stroke within ``radius_px`` of the
+layer's paths are hidden like occluded ones, and runs too short to stand are merged into
+their neighbours as the visibility verdicts are (``core.visibility``); a hidden run as
+short as a crossing too, so a stroke that only crosses an outline keeps its piece whole.
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .camera import Camera
+from .paths import VectorArt
+from .visibility import MIN_PIECE, VisibilityResult, merge_short_runs, screen_weights
+
+__all__ = ["off_the_layer", "LAYER_RADIUS"]
+
+LAYER_RADIUS = 3.0 / 256  # of the image side: 3 px at 256 px, where two lines read as one
+_STEP_PX = 0.5  # spacing of the points taken along the layer's cubics
+
+
+def _contour_points(contours) -> np.ndarray:
+    """(N, 2) pixel points at most ``_STEP_PX`` apart along the layer's cubics (``(m, 4, 2)``
+    per path)."""
+    cubics = [np.asarray(c, dtype=np.float64).reshape(-1, 4, 2) for c in contours]
+    if not cubics:
+        return np.zeros((0, 2))
+    cubics = np.concatenate(cubics)
+    # The control polygon bounds the cubic's length: its steps are at most that long.
+    counts = np.ceil(np.linalg.norm(np.diff(cubics, axis=1), axis=-1).sum(1) / _STEP_PX).astype(int) + 1
+    points = []
+    for cubic, count in zip(cubics, counts):
+        t = np.linspace(0.0, 1.0, count)[:, None]
+        points.append(np.hstack([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t ** 2 * (1 - t), t ** 3]) @ cubic)
+    return np.concatenate(points)
+
+
+def off_the_layer(art: VectorArt, camera: Camera, result: VisibilityResult, contours,
+                  radius: float = LAYER_RADIUS, min_piece: float = MIN_PIECE) -> VisibilityResult:
+    """``result`` (the verdicts of ``art`` from ``camera``) with the samples within
+    ``radius`` x the image side of the ``contours`` (that view's layer) hidden."""
+    points = _contour_points(contours)
+    if len(points) == 0:
+        return result
+    n, k = result.sample_visible.shape
+    xy, z = camera.project(art.sample(k).detach().double().cpu().numpy().reshape(-1, 3))
+    side = max(camera.width, camera.height)
+    near = (cKDTree(points).query(xy)[0] <= radius * side).reshape(n, k)
+    shown = result.sample_visible & ~near
+    weights = screen_weights(xy.reshape(n, k, 2), z.reshape(n, k), result.closed)
+    # A hidden run as short as where a stroke crosses the layer (four radii) merges back:
+    # the crossing does not cut the stroke in two.
+    shown = merge_short_runs(shown, weights, min_piece * side, result.closed, 4 * radius / max(min_piece, 1e-9))
+    return dataclasses.replace(result, sample_visible=shown, visible=result.visible & shown.any(1))

@@ -1,0 +1,34 @@
+"""Stroke pieces on the contour layer are hidden in that view; a stroke that only crosses
+the layer, or runs beside it farther than the radius, keeps its piece whole."""
+import numpy as np
+import torch
+
+from core.camera import orbit_camera
+from core.guidance.raycast import camera_rays
+from core.layer_overlap import off_the_layer
+from core.paths import VectorArt
+from core.visibility import curve_visibility
+
+CAM = orbit_camera(3.5, 0.0, 90.0, 0.55, 128, 128)
+
+
+def _stroke(a, b):
+    """A straight cubic whose picture runs from pixel ``a`` to pixel ``b`` (at depth 3.5)."""
+    rays = camera_rays(CAM)
+    ends = [CAM.eye + 3.5 * rays[int(y), int(x)] for x, y in (a, b)]
+    return np.linspace(ends[0], ends[1], 4)
+
+
+def test_only_the_stroke_on_the_layer_is_hidden():
+    layer = [np.array([[[10.5, 64.5], [50.5, 64.5], [80.5, 64.5], [118.5, 64.5]]])]  # a horizontal line
+    strokes = np.stack([_stroke((20, 64), (100, 64)),    # along it
+                        _stroke((64, 20), (64, 110)),    # across it
+                        _stroke((20, 80), (100, 80))])   # beside it, 16 px away
+    art = VectorArt(torch.as_tensor(strokes, dtype=torch.float32), "sketch", stroke_width=1.5)
+    nothing = (np.zeros((128, 128)), np.zeros((128, 128)))  # no surface: every sample is in front
+    result = curve_visibility(art, CAM, depth_fn=lambda camera: nothing)
+    assert result.sample_visible.all()
+    out = off_the_layer(art, CAM, result, layer)
+    assert not out.sample_visible[0].any() and not out.visible[0]
+    assert out.sample_visible[1].all() and out.sample_visible[2].all()  # the crossing gap merges back
+    assert off_the_layer(art, CAM, result, []) is result
