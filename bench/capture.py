@@ -5,7 +5,9 @@ defaults (``scripts.demo.DEFAULTS``; ``SplatGuidance`` defaults: Detail 0.025, f
 ground dropped) and exports the 16 test views as the demo does (``scripts.demo.view_svgs``).
 Per case: contour paths and visible SVG pieces per view (mean and most), the share of
 visible stroke samples farther than 2% of the object's size from an opaque Gaussian
-(opacity >= 0.5; strokes through empty space) and the farthest, the times (load and
+(opacity >= 0.5; strokes through empty space) and the farthest, measured after
+``SplatGuidance.strokes_on_object`` (the hook the trainer is to call on finished strokes;
+``off_object_share_as_trained`` before it), the times (load and
 preparation included in ``total_s``), the peak RSS and the 1-minute load average. Cases:
 
 - ``donut``: the trained file ``../shared/meshes/donut_fused.ply`` (45.6k Gaussians, MIT);
@@ -42,22 +44,22 @@ import torch  # noqa: E402
 from scipy import ndimage  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from bench.quality import SPOT, exported, spot  # noqa: E402
+from bench.quality import SPOT, spot  # noqa: E402
+from core.artifact import save_artifact  # noqa: E402
 from core.camera import test_views  # noqa: E402
 from core.guidance.detail import OBJECT_SIZE  # noqa: E402
 from core.gaussians import SH_C0, Gaussians, render, save_ply  # noqa: E402
-from core.guidance.splat import SplatGuidance  # noqa: E402
+from core.guidance.splat import NEAR, OPAQUE, SplatGuidance  # noqa: E402
 from core.metrics import legibility, visible_ink  # noqa: E402
 from core.ply import load_ply  # noqa: E402
 from core.synthetic_capture import capture_like  # noqa: E402
-from core.trainer import GenerateConfig  # noqa: E402
+from core.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
-from scripts.demo import DEFAULTS, VIEW_SIZE, at_size, layer_counts, view_verdicts  # noqa: E402
+from scripts.demo import (DEFAULTS, VIEW_SIZE, at_size, layer_counts, view_svgs, view_verdicts,  # noqa: E402
+                          write_views)
 
 DONUT = ROOT.parent / "shared" / "meshes" / "donut_fused.ply"
 QUICK_STEPS = 5
-NEAR = 0.02       # of the object's size: a visible stroke sample farther from opaque Gaussians is in empty space
-OPAQUE = 0.5
 ICING_DRAWN = 0.5
 TARGETS = {
     "donut": dict(contour_paths_per_view=20, visible_pieces_per_view=35, icing_drawn_views=8, total_s=150,
@@ -82,9 +84,10 @@ def capture_file(n: int, folder: Path) -> tuple[Path, object]:
     return path, mesh
 
 
-def off_object(art, verdicts, guidance, k: int = 32) -> tuple[float, float]:
+def off_object(art, cameras, field, guidance, config, k: int = 32) -> tuple[float, float]:
     """(share of visible stroke samples farther than ``NEAR`` of the object's size from an
     opaque Gaussian's centre, the farthest as a share of the size) over the views."""
+    verdicts = view_verdicts(art, field, guidance, config, cameras)
     g = guidance.gaussians
     opaque = g.means.detach().double().numpy()[g.opacities().detach().numpy() >= OPAQUE]
     samples = art.sample(k).detach().double().numpy()
@@ -129,12 +132,22 @@ def run_case(name: str, steps: int, out: Path | None, folder: Path) -> dict:
     config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"], steps=steps,
                             event_every=steps + 1)
     prepared = time.perf_counter() - made
-    artifact, train_s, cameras, svgs = exported(config, guidance, out, name)
-    art = at_size(artifact.art, config, VIEW_SIZE)
-    verdicts = view_verdicts(art, ImportanceField.from_dict(artifact.field), guidance, config, cameras)
-    off, farthest = off_object(art, verdicts, guidance)
-    line = {"gaussians": loaded.n, "object_gaussians": guidance.gaussians.n, "paths": art.n_paths,
-            **layer_counts(guidance, config, cameras, svgs), "off_object_share": off, "off_object_farthest": farthest}
+    trained = time.perf_counter()
+    artifact = generate(config, guidance)
+    train_s = time.perf_counter() - trained
+    cameras = test_views(VIEW_SIZE, VIEW_SIZE)
+    field = ImportanceField.from_dict(artifact.field)
+    as_trained = off_object(at_size(artifact.art, config, VIEW_SIZE), cameras, field, guidance, config)
+    # What the trainer hands out once it calls the guidance's hook on finished strokes.
+    artifact.art = guidance.strokes_on_object(artifact.art)
+    svgs = view_svgs(artifact, guidance, config, cameras)
+    if out is not None:
+        write_views(out / name, svgs, cameras)
+        save_artifact(out / name / "artifact.npz", artifact)
+    off, farthest = off_object(at_size(artifact.art, config, VIEW_SIZE), cameras, field, guidance, config)
+    line = {"gaussians": loaded.n, "object_gaussians": guidance.gaussians.n, "paths": artifact.art.n_paths,
+            **layer_counts(guidance, config, cameras, svgs), "off_object_share": off, "off_object_farthest": farthest,
+            "off_object_share_as_trained": as_trained[0]}
     if mesh is not None:
         scored = mesh.copy()
         scored.apply_transform(np.linalg.inv(guidance.transform))

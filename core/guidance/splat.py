@@ -24,15 +24,17 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from ..camera import Camera
 from ..capture import MIN_OPACITY, object_mask
 from ..gaussians import Gaussians, render
+from ..paths import VectorArt
 from ..splatting import project
 from ..surface_gaussians import flatten_round, surface_normals
 from ..surface_lift import SurfaceSample, oriented_normals
 from .base import fit_unit_sphere
-from .detail import DETAIL, check_detail, detail_depth, detail_px
+from .detail import DETAIL, OBJECT_SIZE, check_detail, detail_depth, detail_px
 from .lines import DEPTH_TOL, crease_map_central, hits_from_depth, silhouette_lines
 from .registry import configure, register
 from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
@@ -65,6 +67,13 @@ REGION_SIGMA = 3.0
 GRAIN = 3.0
 DOMINANT = 0.75
 MIN_REGION = 0.02
+# The finest crease strokes draw: a capture's depth turns by 30 degrees at every sprinkle
+# and drip, by more only at its folds (a donut's hole, its icing's rim).
+CREASE_ANGLE = 55.0
+# A stroke sample farther than this share of the object's size from every opaque Gaussian
+# (opacity >= OPAQUE) lies in empty space (``SplatGuidance.on_object``).
+NEAR = 0.02
+OPAQUE = 0.5
 # Poses per phase of the training cameras (CameraSampler.pool), chosen by measurement
 # (README: splat guidance).
 CAMERA_POOL = 32
@@ -167,7 +176,7 @@ class SplatConfig:
     """The settings of a :class:`SplatGuidance` (its docstring says what each does)."""
 
     style: str = "sketch"
-    crease_angle: float = 30.0
+    crease_angle: float = CREASE_ANGLE
     schedule: CoarseToFine | None = None
     alpha_threshold: float = 0.5
     min_region: float | None = MIN_REGION
@@ -241,6 +250,7 @@ class SplatGuidance(BufferedGuidance):
         cover = (g.opacities() * g.scales().prod(1) ** (2.0 / 3.0)).detach().double().cpu().numpy()
         self._palette = palette(g.colors().detach().double().cpu().numpy().clip(0.0, 1.0),
                                 cover, int(cfg.palette_size))
+        self._opaque = None  # the KD-tree of on_object, built on first use
         # The median Gaussian's radius (normalised units): the finest grain a texture has.
         self._footprint = float(self._surface.scales().max(1).values.median())
 
@@ -290,6 +300,26 @@ class SplatGuidance(BufferedGuidance):
             z, ahead = self._depth_at_centres(camera, depth, mask)
             eyes.append(eye), seen.append(z <= ahead + ORIENT_TOL)
         return SurfaceSample(means, oriented_normals(means, normals, np.array(eyes), np.array(seen)))
+
+    def on_object(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: ``points (N, 3)`` (normalised) within ``NEAR`` of the object's size of
+        the centre of an opaque Gaussian (opacity >= ``OPAQUE``): not in empty space."""
+        if self._opaque is None:
+            g = self._gaussians
+            self._opaque = cKDTree(g.means.detach().double().cpu().numpy()[
+                g.opacities().detach().cpu().numpy() >= OPAQUE])
+        return self._opaque.query(np.asarray(points, dtype=np.float64).reshape(-1, 3))[0] <= NEAR * OBJECT_SIZE
+
+    def strokes_on_object(self, art: VectorArt, k: int = 32) -> VectorArt:
+        """``art`` without the sketch strokes any of whose ``k`` samples lies in empty space
+        (``on_object``): a stroke across a donut's hole draws nothing of the object from
+        any view (the trainer's hook for finished strokes); at least one stroke stays."""
+        samples = art.sample(k).detach().cpu().double().numpy()
+        inside = self.on_object(samples.reshape(-1, 3)).reshape(art.n_paths, k).mean(1)
+        keep = inside == 1.0
+        if not keep.any():
+            keep[int(np.argmax(inside))] = True
+        return art if keep.all() else art.subset(torch.as_tensor(np.flatnonzero(keep)))
 
     def render(self, camera: Camera) -> dict:
         """``core.gaussians.render`` on white, without gradients, of the normalised splat
@@ -356,7 +386,7 @@ class SplatGuidance(BufferedGuidance):
             depth=depth.astype(np.float32), mask=mask,
             silhouette=silhouette_lines(hits, camera.eye, self.depth_tol),
             crease_cos=crease_map_central(hits).astype(np.float32),
-            detail=detail, alpha=alpha32, speck=max(2, int(round(detail_px(camera, self.detail)))))
+            detail=detail, alpha=alpha32, speck=max(2, int(round(2.0 * detail_px(camera, self.detail)))))
 
     def region_lines(self, camera: Camera, rgb: np.ndarray, alpha: np.ndarray,
                      mask: np.ndarray) -> np.ndarray:

@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 import trimesh
 from plyfile import PlyData, PlyElement
 
@@ -151,3 +152,17 @@ def test_detail_scale_follows_the_camera():
     far = Camera.look_at((0.0, 0.0, 4.0), (0.0, 0.0, 0.0), (0.0, 1.0, 0.0), 0.55, 256, 256)
     assert detail_px(near, 0.05) == pytest.approx(2.0 * detail_px(far, 0.05))
     assert detail_px(far, 0.05) == pytest.approx(0.05 * OBJECT_SIZE * 128 / math.tan(0.275) / 4.0)
+
+
+def test_strokes_through_empty_space_are_dropped(torus):
+    from core.paths import VectorArt
+
+    guidance = SplatGuidance(capture_like(torus, n=6000, bumps=0, floaters=50), style="sketch")
+    to_normalised = np.linalg.inv(guidance.transform)
+    along = np.stack([np.full(4, 1.0), np.linspace(-0.1, 0.1, 4), np.full(4, 0.35)], 1)  # on the tube's top
+    across = np.stack([np.linspace(-1.0, 1.0, 4), np.zeros(4), np.full(4, 0.35)], 1)   # over the hole
+    points = np.stack([along, across]) @ to_normalised[:3, :3].T + to_normalised[:3, 3]
+    art = VectorArt(torch.as_tensor(points, dtype=torch.float32), "sketch")
+    kept = guidance.strokes_on_object(art)
+    assert kept.n_paths == 1
+    assert np.allclose(kept.points.numpy(), points[0], atol=1e-6)
