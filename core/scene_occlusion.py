@@ -10,6 +10,8 @@
   Each instance first culls the segments whose slab test misses its world AABB, so a query
   only pays embree for the objects that lie along its rays.
 * ``FramedOccluder`` asks the same from another frame (e.g. a result's local space).
+* ``CasterCache.lazy`` defers a BVH until a query first reaches its instance's box (a
+  guidance deformed every frame that only its own result looks at is never built twice).
 """
 from __future__ import annotations
 
@@ -20,13 +22,15 @@ from typing import Callable, Iterable, NamedTuple, Sequence
 import numpy as np
 import trimesh
 
-from .guidance.raycast import MeshCaster
+from .guidance.raycast import MeshCaster, check_mesh
 
-__all__ = ["CasterCache", "Instance", "SceneOccluder", "FramedOccluder"]
+__all__ = ["CasterCache", "LazyCaster", "Instance", "SceneOccluder", "FramedOccluder"]
 
 # The world AABB is padded by this share of its diagonal before culling: embree works in
 # float32 (~1e-7 of the mesh size), so a hit it reports may lie a hair outside the exact box.
 _BOX_PAD = 1e-6
+# Elements (boxes x points) per batch of the vectorised slab test: ~2 MB per temporary.
+_BATCH_ELEMENTS = 1 << 18
 
 
 class CasterCache:
@@ -42,13 +46,29 @@ class CasterCache:
         local space is called only when the key is new."""
         with self._lock:  # held while building, so two askers never build one key twice
             caster = self._casters.get(key)
+            if isinstance(caster, LazyCaster):
+                return caster._built_locked()
+            if caster is None:
+                caster = self._casters[key] = self._build(*build())
+            return caster
+
+    def lazy(self, key, build: Callable[[], tuple]):
+        """The caster of ``key`` as ``get`` gives it, except that a new key's BVH is built
+        only when first queried (``LazyCaster``); ``build`` is called now (the arrays are
+        read while they are current), the BVH later."""
+        with self._lock:
+            caster = self._casters.get(key)
             if caster is None:
                 vertices, faces = build()
-                mesh = trimesh.Trimesh(np.asarray(vertices, dtype=np.float64),
-                                       np.asarray(faces, dtype=np.int64), process=False)
-                caster = self._casters[key] = MeshCaster(mesh)
-                self.builds += 1
+                caster = self._casters[key] = LazyCaster(self, vertices, faces)
             return caster
+
+    def _build(self, vertices, faces) -> MeshCaster:
+        return self._build_mesh(_trimesh(vertices, faces))
+
+    def _build_mesh(self, mesh) -> MeshCaster:
+        self.builds += 1
+        return MeshCaster(mesh)
 
     def retain(self, keys: Iterable) -> None:
         """Forget every caster whose key is not in ``keys`` (geometry gone or changed)."""
@@ -66,6 +86,51 @@ class CasterCache:
 
     def __contains__(self, key) -> bool:
         return key in self._casters
+
+
+def _trimesh(vertices, faces):
+    return trimesh.Trimesh(np.asarray(vertices, dtype=np.float64),
+                           np.asarray(faces, dtype=np.int64), process=False)
+
+
+def _checked(mesh, chunk: int = 1024):
+    """``check_mesh(mesh)`` (the same errors), its area test stopping at the first chunk
+    of faces with some area (the rest is computed only when that chunk has none)."""
+    if len(mesh.vertices) == 0 or len(mesh.faces) == 0 or not np.all(np.isfinite(mesh.vertices)):
+        return check_mesh(mesh)
+    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    if np.any(trimesh.triangles.area(triangles=vertices[faces[:chunk]]) > 0):
+        return mesh
+    return check_mesh(mesh)
+
+
+class LazyCaster:
+    """A ``MeshCaster`` to be: its mesh (checked as ``MeshCaster`` checks it, so a bad mesh
+    fails where it always did) and bounds now, its BVH on the first query (counted in its
+    ``CasterCache``'s builds then). Answers as the ``MeshCaster`` it becomes."""
+
+    def __init__(self, cache: CasterCache, vertices, faces):
+        self._cache = cache
+        self.mesh = _checked(_trimesh(vertices, faces))
+        self._caster = None
+
+    def _built_locked(self) -> MeshCaster:
+        if self._caster is None:
+            self._caster = self._cache._build_mesh(self.mesh)
+        return self._caster
+
+    def built(self) -> MeshCaster:
+        if self._caster is None:
+            with self._cache._lock:
+                return self._built_locked()
+        return self._caster
+
+    @property
+    def is_built(self) -> bool:
+        return self._caster is not None
+
+    def occluded(self, origin, points, margin=0.0) -> np.ndarray:
+        return self.built().occluded(origin, points, margin)
 
 
 @dataclass(frozen=True, eq=False)  # eq=False: arrays have no truth value; identity hash
@@ -155,6 +220,47 @@ def segments_meet_box(eye: np.ndarray, points: np.ndarray, lo: np.ndarray,
     return np.maximum(enter.max(1), 0.0) <= np.minimum(leave.min(1), 1.0)
 
 
+def segments_meet_boxes(eye: np.ndarray, points: np.ndarray, lo: np.ndarray,
+                        hi: np.ndarray) -> np.ndarray:
+    """Bool ``(B, N)``: ``segments_meet_box`` of one eye's segments against each of the
+    boxes ``lo, hi (B, 3)`` at once (the same arithmetic per element, an axis at a time)."""
+    d = points - eye
+    enter = leave = None
+    for k in range(3):
+        dk = d[:, k]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_lo, t_hi = (lo[:, k] - eye[k])[:, None] / dk, (hi[:, k] - eye[k])[:, None] / dk
+        parallel = dk == 0.0
+        inside = ((eye[k] >= lo[:, k]) & (eye[k] <= hi[:, k]))[:, None]
+        e = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t_lo, t_hi))
+        f = np.where(parallel, np.inf, np.maximum(t_lo, t_hi))
+        enter = e if enter is None else np.maximum(enter, e)
+        leave = f if leave is None else np.minimum(leave, f)
+    return np.maximum(enter, 0.0) <= np.minimum(leave, 1.0)
+
+
+def _clear(lo: np.ndarray, hi: np.ndarray, eye: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Bool ``(B,)``: does box b lie clear of every segment eye -> ``pts`` by far more than
+    rounding? Then the slab test (whose every step rounds by ~1e-16 relative) finds that
+    no segment meets it too, so leaving it out changes no verdict. Two tests: the box
+    apart from the AABB of the eye and the points along some axis; or the box's bounding
+    sphere apart from the cone of the segments (each lies within ``r`` of the segment from
+    the eye to the centre ``c`` of the points, ``r`` their largest distance from ``c``)."""
+    q_lo, q_hi = pts.min(0), pts.max(0)
+    p_lo, p_hi = np.minimum(q_lo, eye), np.maximum(q_hi, eye)
+    tol = 1e-9 * (1.0 + max(np.abs(p_lo).max(), np.abs(p_hi).max(),
+                            np.abs(lo).max(initial=0.0), np.abs(hi).max(initial=0.0)))
+    apart = ((lo > p_hi + tol) | (hi < p_lo - tol)).any(1)
+    c = 0.5 * (q_lo + q_hi)
+    off = pts - c
+    r = float(np.sqrt(np.einsum("ij,ij->i", off, off).max()))
+    axis = c - eye
+    centre, radius = 0.5 * (lo + hi), 0.5 * np.sqrt(((hi - lo) ** 2).sum(1))
+    t = np.clip((centre - eye) @ axis / max(float(axis @ axis), 1e-300), 0.0, 1.0)
+    dist = np.sqrt(((centre - eye - t[:, None] * axis) ** 2).sum(1))
+    return apart | (dist > r + radius + tol)
+
+
 def _place(instance: Instance) -> _Placed:
     matrix = _check_affine(instance.matrix, f"instance {instance.name!r}")
     lo, hi = world_box(matrix, np.asarray(instance.caster.mesh.bounds, dtype=np.float64))
@@ -166,13 +272,26 @@ class SceneOccluder:
 
     _cull = True  # tests switch the AABB cull off on an instance to show it changes nothing
 
-    def __init__(self, instances: Sequence[Instance]):
-        self._placed = tuple(_place(i) for i in instances)
+    def __init__(self, instances: Sequence[Instance], reuse: "SceneOccluder | None" = None):
+        """``reuse``: an occluder whose placements of the very same ``Instance`` objects are
+        taken as they are (a scene where one object changed re-places only that one)."""
+        known = {id(p.instance): p for p in reuse._placed} if reuse is not None else {}
+        placed = []
+        for instance in instances:
+            p = known.get(id(instance))
+            placed.append(p if p is not None and p.instance is instance else _place(instance))
+        self._placed = tuple(placed)
+        self._boxes()
+
+    def _boxes(self) -> None:
+        self._lo = np.array([p.lo for p in self._placed]).reshape(-1, 3)
+        self._hi = np.array([p.hi for p in self._placed]).reshape(-1, 3)
 
     @classmethod
     def _of(cls, placed: Sequence[_Placed]) -> "SceneOccluder":
         out = cls.__new__(cls)
         out._placed = tuple(placed)
+        out._boxes()
         return out
 
     @property
@@ -206,15 +325,25 @@ class SceneOccluder:
         hidden = np.zeros(len(points), dtype=bool)
         # A segment no longer than the margin has nothing in range to be hidden by.
         todo = np.flatnonzero(world_len - margin > 0)
-        for placed in self._placed:
-            if len(todo) == 0:
-                break
-            if self._cull:
-                todo_here = todo[segments_meet_box(eye, points[todo], placed.lo, placed.hi)]
+        if len(todo) == 0 or not self._placed:
+            return hidden
+        # ``alive``: the segments of ``todo`` not hidden yet (``todo[alive]`` is what the
+        # next instance is asked about, in order); ``meets``: instance -> its slab test on them
+        meets = self._meets(eye, points[todo]) if self._cull else None
+        alive = np.ones(len(todo), dtype=bool)
+        for k, placed in enumerate(self._placed):
+            if meets is not None:
+                row = meets.get(k)
+                if row is None:  # clear of every segment
+                    continue
+                ask = np.flatnonzero(alive & row)
             else:
-                todo_here = todo
-            if len(todo_here) == 0:
+                ask = np.flatnonzero(alive)
+            if len(ask) == 0:
+                if not alive.any():
+                    break
                 continue
+            todo_here = todo[ask]
             # An affine map keeps a segment a segment and the hit's fraction along it, so
             # "hit before |p - e| - margin" is "hit before local length * (1 - margin / |p - e|)".
             local_eye = transform_points(placed.to_local, eye)
@@ -223,8 +352,20 @@ class SceneOccluder:
                      / np.maximum(world_len[todo_here], 1e-300))
             hit = placed.instance.caster.occluded(local_eye, local_pts, margin[todo_here] * ratio)
             hidden[todo_here[hit]] = True
-            todo = todo[~hidden[todo]]  # a hidden point needs no other instance
+            alive[ask[hit]] = False  # a hidden point needs no other instance
         return hidden
+
+    def _meets(self, eye, pts) -> dict:
+        """Instance index -> bool per segment eye -> ``pts``: does it meet the instance's
+        world box (``segments_meet_box``, batched over instances)? Instances clear of all
+        the segments (``_clear``) are left out: none of them meets those."""
+        near = np.flatnonzero(~_clear(self._lo, self._hi, eye, pts))
+        out = {}
+        step = max(1, _BATCH_ELEMENTS // max(len(pts), 1))
+        for s in range(0, len(near), step):
+            batch = near[s:s + step]
+            out.update(zip(batch.tolist(), segments_meet_boxes(eye, pts, self._lo[batch], self._hi[batch])))
+        return out
 
     def visible(self, points, eye) -> np.ndarray:
         return ~self.occluded(eye, points, 0.0)

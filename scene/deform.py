@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import curves, driver_cache, store
-from .occluders import fingerprint, local_arrays
+from .occluders import current_arrays, fingerprint
 from .points import is_splat
 
 __all__ = ["bind", "follow", "forget", "binding_of"]
@@ -32,8 +32,14 @@ def forget() -> None:
     _posed.clear()
 
 
+_inverse: list = [None, None]     # matrix_world bytes -> its inverse, the last one asked
+
+
 def _to_local(obj, world_vertices: np.ndarray) -> np.ndarray:
-    inv = np.linalg.inv(np.array(obj.matrix_world, dtype=np.float64))
+    m = np.array(obj.matrix_world, dtype=np.float64)
+    if _inverse[0] != m.tobytes():
+        _inverse[:] = [m.tobytes(), np.linalg.inv(m)]
+    inv = _inverse[1]
     return world_vertices @ inv[:3, :3].T + inv[:3, 3]
 
 
@@ -85,7 +91,7 @@ def follow(obj, depsgraph) -> bool:
     if _posed.get(obj.session_uid) == key:
         return False
     binding = binding_of(obj)
-    vertices, _ = local_arrays(evaluated)
+    vertices, _ = current_arrays(evaluated, occ.name)  # as the fingerprint above read them
     if len(vertices) != binding.n_vertices:
         raise ValueError(f"guidance {occ.name!r} has {len(vertices)} vertices, the strokes were "
                          f"bound to {binding.n_vertices}: Follow Deformation paused (generate again)")

@@ -37,17 +37,18 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 
 import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
 from ..core.bezier import bezier_arrays
-from . import contours, curves, deform, driver_cache, occluders, points, store
+from . import contours, curves, deform, driver_cache, grease_pencil, occluders, points, store
 from .objects import attach_child, child, is_result, remove_curve_child
-from .read import camera_from_object, mesh_arrays
+from .read import camera_from_object
 
-__all__ = ["evaluate", "scene_blocker", "contour_paths", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
+__all__ = ["evaluate", "scene_blocker", "write_pencil", "paused", "contour_paths", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
            "viewport_camera", "results", "settings_changed", "clear_cache",
            "split_object", "VIEWPORT_INTERVAL_S", "stats"]
 
@@ -55,6 +56,7 @@ VIEWPORT_INTERVAL_S = 0.1
 
 _occluders: dict[tuple, object] = {}
 _self_written: set[int] = set()
+_paused: set[int] = set()  # session_uids the handlers skip for now (``paused``)
 _busy = False
 _warned: set[tuple] = set()  # (object name, message) already printed
 _extractors: dict[tuple, object] = {}  # occluder key -> ContourExtractor
@@ -67,6 +69,7 @@ def clear_cache() -> None:
     deform.forget()
     _occluders.clear()
     _extractors.clear()
+    _inverses.clear()
     _self_written.clear()
 
 
@@ -120,7 +123,7 @@ def object_camera(camera, obj):
     """``camera`` (world) carried into the normalised space of result ``obj``."""
     from ..core.camera import Camera
 
-    inv = np.linalg.inv(np.array(obj.matrix_world, dtype=np.float64))
+    inv = _inverse(obj.matrix_world)
     return Camera(inv @ camera.c2w, camera.fov, camera.width, camera.height)
 
 
@@ -145,14 +148,62 @@ def _occluder_object(obj):
     return None
 
 
+_inverses: dict[bytes, np.ndarray] = {}  # matrix bytes -> its inverse (read only)
+
+
+def _inverse(matrix) -> np.ndarray:
+    """``np.linalg.inv`` of a (4, 4) matrix, computed once per distinct matrix (do not
+    write into the result)."""
+    m = np.array(matrix, dtype=np.float64)
+    key = m.tobytes()
+    inv = _inverses.get(key)
+    if inv is None:
+        if len(_inverses) > 512:
+            _inverses.clear()
+        inv = _inverses[key] = np.linalg.inv(m)
+    return inv
+
+
+# trimesh's cached topology of a mesh: a function of its faces alone
+_TOPOLOGY = ("edges_unique", "edges_unique_idx", "edges_unique_inverse")
+
+
+def _share_topology(old, mesh) -> None:
+    """Give ``mesh`` the topology ``old`` already computed when their faces are the same
+    (a deformed guidance: only the vertices moved), so the contour extractor built on it
+    finds its edges ready instead of sorting them again."""
+    if old is None or old.faces.shape != mesh.faces.shape or not np.array_equal(old.faces, mesh.faces):
+        return
+    for name in _TOPOLOGY:
+        value = old._cache[name]
+        if value is None:
+            return
+        mesh._cache[name] = value
+
+
+def _mesh_arrays(occ, depsgraph):
+    """``read.mesh_arrays(occ, depsgraph)`` (world vertices, faces; the same errors) from
+    the arrays the guidance's current fingerprint was read from."""
+    from .read import MeshError
+
+    evaluated = occ.evaluated_get(depsgraph)
+    vertices, faces = occluders.current_arrays(evaluated, occ.name)
+    if len(faces) == 0:
+        raise MeshError(f"mesh {occ.name!r} has no faces to draw")
+    m = np.array(evaluated.matrix_world, dtype=np.float64)
+    vertices = vertices @ m[:3, :3].T + m[:3, 3]
+    if not np.all(np.isfinite(vertices)):
+        raise MeshError(f"mesh {occ.name!r} has NaN or Inf vertex coordinates")
+    return vertices, faces
+
+
 def _occluder(obj, depsgraph):
     """(key, RayOccluder or None) for ``obj``: its guidance mesh or Gaussians proxy, in the
     object's normalised space, cached by what it was built from."""
     occ = _occluder_object(obj)
     if occ is None:
         return None, None
-    relative = np.linalg.inv(np.array(obj.matrix_world, dtype=np.float64)) @ \
-        np.array(occ.matrix_world, dtype=np.float64)
+    relative = _inverse(obj.matrix_world) @ np.array(occ.matrix_world, dtype=np.float64)
     splat = points.is_splat(occ)
     depsgraph = depsgraph or bpy.context.evaluated_depsgraph_get()
     # The evaluated geometry's content, not the names and counts: a bent or edited mesh
@@ -162,7 +213,10 @@ def _occluder(obj, depsgraph):
     if key not in _occluders:
         from ..core.visibility import RayOccluder
 
+        previous = None
         for old in [k for k in _occluders if k[0] == occ.name]:
+            if not old[3]:
+                previous = _occluders[old].mesh
             del _occluders[old]
         if splat:
             gaussians = points.transform_gaussians(points.read_points(occ), relative)
@@ -170,10 +224,12 @@ def _occluder(obj, depsgraph):
         else:
             import trimesh
 
-            vertices, faces = mesh_arrays(occ, depsgraph)
-            inv = np.linalg.inv(np.array(obj.matrix_world, dtype=np.float64))
+            vertices, faces = _mesh_arrays(occ, depsgraph)
+            inv = _inverse(obj.matrix_world)
             local = vertices @ inv[:3, :3].T + inv[:3, 3]
-            _occluders[key] = RayOccluder(trimesh.Trimesh(local, faces, process=False))
+            mesh = trimesh.Trimesh(local, faces, process=False)
+            _share_topology(previous, mesh)
+            _occluders[key] = RayOccluder(mesh)
     return key, _occluders[key]
 
 
@@ -271,8 +327,10 @@ def _evaluator(obj, depsgraph=None):
         field = ImportanceField.from_dict(stored).eval() if stored is not None else None
         source = {"occluder": occluder} if occluder is not None else \
             {"depth_fn": _nothing_occludes, "rule": "plain"}
-        entry.evaluator = VisibilityEvaluator(art, field, tau_alpha=s.tau_alpha, a=s.vote_a,
-                                              k=s.samples, **source)
+        # on one torch thread, as the verdicts (small matrices; see _single_threaded)
+        entry.evaluator = _single_threaded(
+            lambda _: VisibilityEvaluator(art, field, tau_alpha=s.tau_alpha, a=s.vote_a,
+                                          k=s.samples, **source), None)
         entry.evaluator_key = key
         entry.view_key = entry.split_key = None
     return entry.evaluator
@@ -354,6 +412,8 @@ def update_object(obj, camera, depsgraph=None, force: bool = False, occluder=Non
         wrote_curve = curves.set_path_visibility(obj, result.visible)
         wrote_split = obj.dream3dvg.split_segments and not result.closed and _write_split(obj, entry, result)
         wrote_contours = _write_contours(obj, camera, depsgraph, blocker)
+        if grease_pencil.pencil_object(obj) is not None:
+            write_pencil(obj, camera, depsgraph, result=result, blocker=blocker)
     finally:
         _busy = False
     entry.view_key = key
@@ -364,6 +424,47 @@ def update_object(obj, camera, depsgraph=None, force: bool = False, occluder=Non
     return bool(wrote_curve or wrote_split or wrote_contours)
 
 
+def write_pencil(obj, camera, depsgraph=None, frame: int | None = None, result=None,
+                 blocker=False) -> None:
+    """Draw result ``obj`` seen by the world ``camera`` into its Grease Pencil child
+    (``scene.grease_pencil``): the pieces Export SVG draws, and its contour layer. ``frame``:
+    a bake's keyframe; None: the live drawing, one keyframe at the scene's start frame.
+    ``result``: the verdicts when already at hand; ``blocker`` as in ``contour_paths``."""
+    from ..core.pencil import piece_polylines
+
+    pencil = grease_pencil.pencil_object(obj)
+    if pencil is None:
+        return
+    scene = bpy.context.scene
+    if result is None:
+        result = evaluate(obj, camera, depsgraph)
+    s = obj.dream3dvg
+    art = curves.read_art(obj)
+    local = contour_camera(camera, obj)  # unit axes: depths in the result's units, as radii are
+    lines = piece_polylines(art, local, result.sample_visible if s.split_segments else result.visible,
+                            grease_pencil.TOLERANCE_PX)
+    if frame is None:
+        frame = scene.frame_start
+        grease_pencil.clear_frames(pencil, keep=frame)
+    contour_lines = None
+    if contours_enabled(obj) and (extractor := _extractor(obj, depsgraph)) is not None:
+        if blocker is False:
+            blocker = scene_blocker(obj, depsgraph)
+        contour_lines = _single_threaded(lambda c: extractor.polylines(c, blocker, with_depth=True), local)
+    grease_pencil.write_frame(pencil, obj, lines, local, art.stroke_width, contour_lines,
+                              s.contour_width, s.contour_color, s.hidden_opacity, art.colors.numpy(), frame)
+
+
+@contextmanager
+def paused(obj):
+    """Leave ``obj`` alone inside the block (a bake walking the frames writes it itself)."""
+    _paused.add(obj.session_uid)
+    try:
+        yield
+    finally:
+        _paused.discard(obj.session_uid)
+
+
 def results(scene, viewport: bool | None = False):
     """The result objects of ``scene`` the driver updates (``viewport``: only those that
     follow the viewport, False: only those that follow the camera, None: both)."""
@@ -372,13 +473,16 @@ def results(scene, viewport: bool | None = False):
         if not is_result(obj):
             continue
         s = obj.dream3dvg
-        if s.driver_enabled and not s.baked and (viewport is None or s.follow_viewport == viewport):
+        if s.driver_enabled and not s.baked and obj.session_uid not in _paused and \
+                (viewport is None or s.follow_viewport == viewport):
             out.append(obj)
     return out
 
 
-def update_scene(scene, depsgraph=None, force: bool = False) -> int:
-    """Update every camera-driven result of ``scene``; returns how many wrote."""
+def update_scene(scene, depsgraph=None, force: bool = False, camera_moved: bool = False) -> int:
+    """Update every camera-driven result of ``scene``; returns how many wrote.
+    ``camera_moved``: the depsgraph handler saw only the camera move (the scene's occluder
+    stands as it is, ``occluders.scene_occluder``)."""
     objs = results(scene)
     if not objs:
         return 0
@@ -387,7 +491,7 @@ def update_scene(scene, depsgraph=None, force: bool = False) -> int:
         return 0
     t0 = time.perf_counter()
     wrote = 0
-    occluder = occluders.scene_occluder(scene, depsgraph)
+    occluder = occluders.scene_occluder(scene, depsgraph, camera_moved)
     for obj in objs:
         try:
             wrote += update_object(obj, camera, depsgraph, force, occluder)
@@ -492,18 +596,19 @@ def _mark_edits(depsgraph) -> None:
 
 @persistent
 def _on_depsgraph_update(scene, depsgraph) -> None:
+    camera_moved = occluders.note_updates(scene, depsgraph)  # every update, ours too
     if _busy:
         return
     _mark_edits(depsgraph)
     occluders.mark_geometry(depsgraph)
-    update_scene(scene, depsgraph)
+    update_scene(scene, depsgraph, camera_moved=camera_moved)
 
 
 @persistent
 def _on_frame_change(scene, depsgraph=None) -> None:
+    occluders.mark_frame(scene, depsgraph)  # every frame: its updates say what to read again
     if _busy:
         return
-    occluders.mark_frame(scene)
     update_scene(scene, depsgraph)
 
 
