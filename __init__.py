@@ -30,6 +30,7 @@ _MODULES = (  # property groups first: operators and panels refer to them
     "operators.export",
     "operators.ply",
     "operators.bake",
+    "operators.pencil",
     "panels.main",
 )
 

@@ -217,10 +217,12 @@ class ContourExtractor:
                              | (np.abs(depth[:, 0] - depth[:, 1]) > self._jump))
         return (hit[:, 0] != hit[:, 1]) | jump
 
-    def polylines(self, camera: Camera, blocker=None) -> list[tuple[np.ndarray, bool]]:
+    def polylines(self, camera: Camera, blocker=None, with_depth: bool = False) -> list[tuple[np.ndarray, bool]]:
         """The visible contours as pixel polylines: ``[(points (n, 2), closed), ...]``;
         ``blocker`` (``occluded(eye, points, margin)`` in the mesh's space, e.g. the rest of
-        the scene, ``core.scene_occlusion``) hides them too, cut where it starts."""
+        the scene, ``core.scene_occlusion``) hides them too, cut where it starts.
+        ``with_depth``: points ``(n, 3)``, the third column each point's depth on the mesh
+        (a drawing placed on the surface, as Grease Pencil line art is)."""
         if not isinstance(camera, Camera):
             raise TypeError(f"camera must be a core.camera.Camera, got {type(camera).__name__}")
         edge_ids = self.generator(camera.eye)
@@ -229,7 +231,11 @@ class ContourExtractor:
         chains = _chains(self._edges[edge_ids])
         runs = self._visible_runs(camera, edge_ids, chains, blocker)
         sizes = np.cumsum([len(r) for r in runs])[:-1]
-        pieces = np.split(camera.project(np.concatenate(runs))[0], sizes) if runs else []
+        if runs:
+            xy, depth = camera.project(np.concatenate(runs))
+            pieces = np.split(np.column_stack([xy, depth]) if with_depth else xy, sizes)
+        else:
+            pieces = []
         paths = _join(pieces, self.join_px)
         return [path for path, length in zip(paths, _lengths(paths)) if length >= self.min_length_px]
 
@@ -453,7 +459,7 @@ def _lengths(paths: list[tuple[np.ndarray, bool]]) -> np.ndarray:
     """Arc length of each ``(points, closed)`` path (a closed one back to its start)."""
     if not paths:
         return np.zeros(0)
-    loops = [np.vstack([p, p[:1]]) if closed else p for p, closed in paths]
+    loops = [np.vstack([p[:, :2], p[:1, :2]]) if closed else p[:, :2] for p, closed in paths]
     n = np.array([len(p) for p in loops])
     step = np.r_[0.0, _norms(np.diff(np.concatenate(loops), axis=0))]
     step[np.cumsum(n)[:-1]] = 0.0  # no step from one path into the next
@@ -463,7 +469,7 @@ def _lengths(paths: list[tuple[np.ndarray, bool]]) -> np.ndarray:
 def _end_directions(pieces: list[np.ndarray]) -> np.ndarray:
     """Unit directions (2 k, 2) leaving each piece at its start and at its end (chords to
     the third point in, which spans a pixel or two)."""
-    chords = [[p[0] - p[min(2, len(p) - 1)], p[-1] - p[max(len(p) - 3, 0)]] for p in pieces]
+    chords = [[p[0, :2] - p[min(2, len(p) - 1), :2], p[-1, :2] - p[max(len(p) - 3, 0), :2]] for p in pieces]
     return _unit(np.array(chords).reshape(-1, 2))
 
 
@@ -471,11 +477,12 @@ def _join(pieces: list[np.ndarray], join_px: float) -> list[tuple[np.ndarray, bo
     """Pieces whose ends meet within ``join_px`` joined into paths: ``[(points, closed)]``.
 
     Pairs of ends are taken closest first, ties broken towards straight continuation (at a
-    junction several ends meet); a piece whose two ends meet closes into a loop.
+    junction several ends meet); a piece whose two ends meet closes into a loop. Only the
+    first two columns (pixels) count; more (a depth) ride along.
     """
     if not pieces:
         return []
-    ends = np.array([[p[0], p[-1]] for p in pieces]).reshape(-1, 2)
+    ends = np.array([[p[0, :2], p[-1, :2]] for p in pieces]).reshape(-1, 2)
     directions = _end_directions(pieces)
     long_enough = _lengths([(p, False) for p in pieces]) > 3.0 * join_px
     pairs = np.array(sorted(cKDTree(ends).query_pairs(join_px)), dtype=np.int64).reshape(-1, 2)

@@ -19,7 +19,7 @@ from .camera import Camera
 from .paths import VectorArt
 from .raster import NEAR_CLIP, path_depths
 
-__all__ = ["to_svg", "svg_elements", "scene_svg", "group_id", "to_svg_sequence"]
+__all__ = ["to_svg", "svg_elements", "scene_svg", "group_id", "visibility_pieces", "to_svg_sequence"]
 
 _CHECKS = np.linspace(0.0, 1.0, 34)[1:-1]   # interior parameters where a fitted piece is checked
 _MAX_DEPTH = 24                              # bisections of one cubic, at most
@@ -147,8 +147,9 @@ def _pieces(verdict: np.ndarray, u: np.ndarray, n_segments: int):
     return [(cuts[i], cuts[i + 1], flags[i]) for i in range(len(flags))]
 
 
-def _visibility(visible, art: VectorArt):
-    """Per path: a list of (u0, u1, visible) pieces of its parameter range."""
+def visibility_pieces(visible, art: VectorArt):
+    """Per path: a list of (u0, u1, visible) pieces of its parameter range, as the SVG
+    draws them (``visible``: None, per path ``(n,)`` or per sample ``(n, k)``)."""
     n, s = art.n_paths, art.n_segments
     if visible is None:
         return [[(0.0, float(s), True)] for _ in range(n)]
@@ -235,7 +236,7 @@ def svg_elements(art: VectorArt, camera: Camera, visible=None, hidden_opacity: f
     pts = art.points.detach().cpu().to(torch.float64)
     if not bool(torch.isfinite(pts).all()):
         raise ValueError("control points contain NaN or Inf")
-    pieces = _visibility(visible, art)
+    pieces = visibility_pieces(visible, art)
     segs = art.segments().detach().cpu().to(torch.float64).numpy()      # (n, s, 4, 3)
     view = camera.view_matrix_cv()
     cam_ctrl = segs @ view[:3, :3].T + view[:3, 3]

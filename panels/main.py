@@ -155,6 +155,8 @@ class VIEW3D_PT_dream3dvg_result(_SubPanel, bpy.types.Panel):
         sub.active = settings.show_contours
         if settings.show_contours and not contours_enabled(obj):
             draw_message(box, "Contours need a mesh occluder", icon="INFO")
+        if settings.style == "sketch":
+            self.layout.operator("dream3dvg.convert_grease_pencil", icon="OUTLINER_OB_GREASEPENCIL")
         if settings.baked:
             col.label(text="Visibility is baked to keyframes", icon="KEYFRAME")
 

@@ -15,6 +15,10 @@ contour child per frame (``<object> contours 0007``, role ``BAKED_CONTOURS``) wh
 ``hide_render`` and ``hide_viewport`` are keyed to show it on its frame only: a render of
 the range draws each frame's own contours in every engine.
 
+A result drawn as Grease Pencil (``scene.grease_pencil``) gets a keyframe per frame in its
+layers instead (strokes, hidden strokes and contours of that frame): one object for any
+range.
+
 Strokes that follow a deforming guidance (``scene.deform``) are keyed too: every spline
 point on every frame of the range, so the render shows the bent strokes without the add-on.
 """
@@ -29,6 +33,7 @@ from ..core.bezier import bezier_arrays
 from . import driver, driver_cache
 from .contours import BAKED_ROLE, remove_contours
 from .curves import ensure_materials_of, read_curves, write_points
+from .grease_pencil import clear_frames, pencil_object
 from .materials import stroke_material
 from .objects import fill_object
 from .store import load_art_meta
@@ -49,13 +54,20 @@ def _verdicts(context, obj, frames) -> tuple[np.ndarray, np.ndarray]:
     strokes follow a deforming guidance), and that frame's contour child (when on)."""
     scene = context.scene
     out, points = [], []
+    pencil = pencil_object(obj)
+    if pencil is not None:
+        clear_frames(pencil)
     for frame in frames:
         scene.frame_set(frame)
         camera = driver.scene_camera(scene)
         if camera is None:
             raise ValueError("the scene needs a perspective camera to bake visibility")
-        out.append(driver.evaluate(obj, camera).visible)
+        result = driver.evaluate(obj, camera)
+        out.append(result.visible)
         points.append(read_curves(obj))
+        if pencil is not None:  # one keyframe per frame in its layers, not an object per frame
+            driver.write_pencil(obj, camera, frame=frame, result=result)
+            continue
         child = driver.write_contour_layer(obj, camera, role=BAKED_ROLE,
                                            name=contour_frame_name(obj.name, frame))
         if child is not None:
@@ -177,10 +189,11 @@ def bake_visibility(context, obj, frame_start: int, frame_end: int) -> np.ndarra
     if s.baked:
         clear_bake(obj)
     frames = list(range(frame_start, frame_end + 1))
-    try:
-        verdicts, points = _verdicts(context, obj, frames)
-    finally:
-        scene.frame_set(current)
+    with driver.paused(obj):
+        try:
+            verdicts, points = _verdicts(context, obj, frames)
+        finally:
+            scene.frame_set(current)
     if not np.allclose(points, points[:1]):
         _keyframe_points(obj, frames, points)
     opacity = np.where(verdicts, 1.0, float(s.hidden_opacity))
@@ -210,6 +223,9 @@ def clear_bake(obj) -> None:
     """Remove the baked per-path materials and give the object back to the driver."""
     remove_contours(obj, BAKED_ROLE)
     _clear_point_keys(obj)
+    pencil = pencil_object(obj)
+    if pencil is not None:  # the driver writes its live frame again
+        clear_frames(pencil)
     for target in (obj, fill_object(obj)):
         if target is None:
             continue

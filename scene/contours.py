@@ -63,19 +63,21 @@ def _distinct(points: np.ndarray, closed: bool) -> np.ndarray:
     return points[keep]
 
 
-def contour_points(polylines, camera, depth: float) -> list[tuple[np.ndarray, bool]]:
+def contour_points(polylines, camera, depth: float | None) -> list[tuple[np.ndarray, bool]]:
     """Each pixel polyline ``(points (n, 2), closed)`` as ``(points (n', 3), closed)`` in the
     space of ``camera`` (a ``core.camera.Camera`` with an orthonormal ``c2w``), on the plane
-    ``depth`` in front of its eye; repeated points dropped, lone points too."""
+    ``depth`` in front of its eye (None: each point at its own depth, a third column);
+    repeated points dropped, lone points too."""
     paths = [(p, c) for p, c in ((_distinct(np.asarray(p, dtype=np.float64), bool(c)), c)
                                  for p, c in polylines) if len(p) >= 2]
     if not paths:
         return []
     flat = np.concatenate([p for p, _ in paths])
+    d = flat[:, 2] if depth is None else np.full(len(flat), float(depth))
     # Pixels (x right, y down) -> camera space (x right, y up, looking along -z), all at once.
-    scale = depth / camera.focal
+    scale = d / camera.focal
     cam = np.stack([(flat[:, 0] - 0.5 * camera.width) * scale, (0.5 * camera.height - flat[:, 1]) * scale,
-                    np.full(len(flat), -depth)], 1)
+                    -d], 1)
     points = cam @ camera.c2w[:3, :3].T + camera.c2w[:3, 3]
     pieces = np.split(points, np.cumsum([len(p) for p, _ in paths])[:-1])
     return [(q, bool(c) and len(q) > 2) for q, (_, c) in zip(pieces, paths)]

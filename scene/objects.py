@@ -12,7 +12,7 @@ __all__ = ["is_result", "result_of", "pick_result", "child", "fill_object", "att
            "remove_curve_child", "CHILD_ROLES"]
 
 # Roles of the objects a result owns (``scene.result_settings``: ``role``).
-CHILD_ROLES = frozenset({"FILL", "SPLIT", "CONTOURS", "BAKED_CONTOURS"})
+CHILD_ROLES = frozenset({"FILL", "SPLIT", "CONTOURS", "BAKED_CONTOURS", "PENCIL"})
 
 
 def is_result(obj) -> bool:

@@ -47,7 +47,8 @@ class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
         ("SPLIT", "Split", "Per-segment split copy of the curves, written by the driver"),
         ("CONTOURS", "Contours", "The visible contours of the current camera, written by the driver"),
         ("BAKED_CONTOURS", "Baked Contours", "The contours of one frame of a visibility bake"),
-        ("POINTS", "Points", "Gaussians as a point cloud")])
+        ("POINTS", "Points", "Gaussians as a point cloud"),
+        ("PENCIL", "Grease Pencil", "The result drawn as Grease Pencil, written by the driver")])
     style: EnumProperty(name="Style", default="sketch",
                         items=[("sketch", "Sketch", ""), ("icon", "Icon", "")])
     driver_enabled: BoolProperty(name="Live Visibility", default=True, update=_changed,
