@@ -6,9 +6,13 @@ import numpy as np
 __all__ = ["chain_edges"]
 
 
-def chain_edges(edges: np.ndarray) -> list[np.ndarray]:
+def chain_edges(edges: np.ndarray, points: np.ndarray | None = None, through_deg: float = 0.0
+                ) -> list[np.ndarray]:
     """Vertex index sequences of the edge graph, split at vertices of degree != 2; a cycle
-    comes back closed (first index repeated at the end)."""
+    comes back closed (first index repeated at the end). With the vertices' ``points``, a
+    chain goes on through a vertex where three or more edges meet along the free edge that
+    turns least, when it turns by at most ``through_deg`` degrees: a crease crossed by
+    another (an eye ring where a fold meets it) stays one line."""
     degree = np.bincount(edges.ravel())
     neighbours: dict[int, list[int]] = {}
     for a, b in edges:
@@ -22,17 +26,33 @@ def chain_edges(edges: np.ndarray) -> list[np.ndarray]:
         while True:
             used.add((min(prev, cur), max(prev, cur)))
             chain.append(cur)
-            if degree[cur] != 2 or cur == start:
+            if cur == start or degree[cur] < 2:
                 return chain
             step = [v for v in neighbours[cur] if (min(cur, v), max(cur, v)) not in used]
+            if degree[cur] > 2:
+                step = _straightest(points, prev, cur, step, through_deg)
             if not step:
                 return chain
             prev, cur = cur, step[0]
 
     out = []
-    ends = [v for v in neighbours if degree[v] != 2]
-    for start in ends + list(neighbours):  # open chains first, then what is left: cycles
+    # Open chains from their free ends first (so a chain passes through junctions rather than
+    # starting at one), then from the junctions, then what is left: cycles.
+    ends = [v for v in neighbours if degree[v] == 1] + [v for v in neighbours if degree[v] > 2]
+    for start in ends + list(neighbours):
         for nxt in neighbours[start]:
             if (min(start, nxt), max(start, nxt)) not in used:
                 out.append(np.array(walk(start, nxt)))
     return out
+
+
+def _straightest(points, prev: int, cur: int, step: list[int], through_deg: float) -> list[int]:
+    """``[the vertex of step the chain turns least towards]`` if that turn is at most
+    ``through_deg`` degrees (never without ``points``), else ``[]``."""
+    if points is None or not step:
+        return []
+    heading = points[cur] - points[prev]
+    ahead = points[step] - points[cur]
+    cos = ahead @ heading / np.maximum(np.linalg.norm(ahead, axis=1) * np.linalg.norm(heading), 1e-300)
+    best = int(np.argmax(cos))
+    return [step[best]] if cos[best] >= np.cos(np.radians(through_deg)) else []

@@ -29,6 +29,8 @@ __all__ = ["crease_polylines", "ridge_lines", "feature_polylines", "line_strokes
 # Degrees a ridge's normals must turn across its width (two scales) to be drawn: about
 # half the crease angle, since a ridge's turn is spread where a crease's is on one edge.
 RIDGE_TURN = 20.0
+# A crease goes on through a junction along the edge that turns least, up to this (degrees).
+THROUGH_TURN = 30.0
 
 
 def _split_at_turns(points: np.ndarray, max_turn_deg: float) -> list[np.ndarray]:
@@ -75,7 +77,7 @@ def crease_polylines(mesh: trimesh.Trimesh, crease_angle: float = 40.0,
     edges = mesh.face_adjacency_edges[sharp]
     turn_of = {(min(a, b), max(a, b)): t for (a, b), t in zip(edges.tolist(), angles[sharp])}
     out = []
-    for chain in chain_edges(edges):
+    for chain in chain_edges(edges, mesh.vertices, THROUGH_TURN):
         turns = [turn_of[(min(a, b), max(a, b))] for a, b in zip(chain[:-1], chain[1:])]
         for piece in _split_at_turns(mesh.vertices[chain], max_turn_deg):
             out.append((piece, float(np.mean(turns))))

@@ -53,7 +53,7 @@ def off_the_layer(art: VectorArt, camera: Camera, result: VisibilityResult, cont
     near = (cKDTree(points).query(xy)[0] <= radius * side).reshape(n, k)
     shown = result.sample_visible & ~near
     weights = screen_weights(xy.reshape(n, k, 2), z.reshape(n, k), result.closed)
-    # A hidden run as short as where a stroke crosses the layer (four radii) merges back:
+    # A hidden run as short as where a stroke crosses the layer square (two radii) merges back:
     # the crossing does not cut the stroke in two.
-    shown = merge_short_runs(shown, weights, min_piece * side, result.closed, 4 * radius / max(min_piece, 1e-9))
+    shown = merge_short_runs(shown, weights, min_piece * side, result.closed, 2 * radius / max(min_piece, 1e-9))
     return dataclasses.replace(result, sample_visible=shown, visible=result.visible & shown.any(1))

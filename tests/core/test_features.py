@@ -88,3 +88,19 @@ def test_strokes_of_several_cubics_follow_a_box_edge_whole_and_a_rim_closely():
         return np.hypot(np.linalg.norm(p[:, :2], axis=1) - 1.0, np.abs(p[:, 2]) - 0.5).max()
     sagitta = 1.0 - np.cos(np.pi / 128)  # how far the polygon's sides lie inside the circle
     assert off_circle(3) < 2 * sagitta and off_circle(1) > 10 * off_circle(3)
+
+
+def test_a_chain_goes_straight_through_a_crossing_and_stops_at_a_corner():
+    from core.edge_chains import chain_edges
+
+    # Two lines crossing at vertex 0 (a plus sign); at vertex 7 three edges 90, 45 and 135
+    # degrees apart.
+    points = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0],
+                       [5, 0, 0], [6, 0, 0], [6, 1, 0], [7, -1, 0]], dtype=float)
+    edges = np.array([[0, 1], [1, 2], [0, 3], [0, 4], [0, 5], [6, 7], [7, 8], [7, 9]])
+    plain = chain_edges(edges)
+    through = chain_edges(edges, points, through_deg=30.0)
+    assert len(plain) == 7 and max(len(c) for c in plain) == 3
+    lines = sorted(sorted(c.tolist()) for c in through)
+    assert [0, 1, 2, 3] in lines and [0, 4, 5] in lines  # the plus: two straight lines
+    assert sum(7 in c for c in through) == 3  # no way through 7 turns under 30 degrees
