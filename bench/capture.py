@@ -128,9 +128,9 @@ def run_case(name: str, steps: int, out: Path | None, folder: Path) -> dict:
         path, mesh = capture_file(20_000 if name == "capture" else 600_000, folder)
     made = time.perf_counter()  # the input file exists: from here on it is the user's time
     loaded = load_ply(path)
-    guidance = SplatGuidance(loaded, style="sketch")
     config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"], steps=steps,
-                            event_every=steps + 1)
+                            segments=DEFAULTS["sketch"].get("segments", 1), event_every=steps + 1)
+    guidance = SplatGuidance(loaded, style="sketch", detail=config.detail)
     prepared = time.perf_counter() - made
     trained = time.perf_counter()
     artifact = generate(config, guidance)

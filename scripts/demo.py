@@ -96,7 +96,7 @@ def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
     if args.splat is not None:
         if args.mesh is not None:
             raise ValueError("--mesh and --splat are two inputs: give one")
-        return None, SplatGuidance(load_ply(args.splat), style=args.style), config
+        return None, SplatGuidance(load_ply(args.splat), style=args.style, detail=config.detail), config
     mesh = load_mesh(args.mesh, args.up)
     return mesh, MeshGuidance(mesh, style=args.style, detail=config.detail), config
 
