@@ -1,5 +1,6 @@
 # Two commands do all set-up on a fresh clone: `make demo` and `make test`.
-# Both create or refresh .venv from the pinned requirements.txt first.
+# Both create or refresh .venv from the pinned requirements-dev.txt first (the runtime list
+# requirements.txt, which Blender's Install dependencies also follows, plus the test tools).
 PYTHON ?= python3.11
 VENV ?= .venv
 PY := $(VENV)/bin/python
@@ -9,10 +10,10 @@ export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: test demo bench venv zip
 
-$(VENV)/.stamp: requirements.txt
+$(VENV)/.stamp: requirements.txt requirements-dev.txt
 	@command -v $(PYTHON) >/dev/null 2>&1 || { echo "needs $(PYTHON) (Python 3.11, as Blender 4.2-5.0 bundle)"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --disable-pip-version-check -q -r requirements.txt
+	$(PY) -m pip install --disable-pip-version-check -q -r requirements-dev.txt
 	touch $@
 
 venv: $(VENV)/.stamp
