@@ -67,9 +67,9 @@ REGION_SIGMA = 3.0
 GRAIN = 3.0
 DOMINANT = 0.75
 MIN_REGION = 0.02
-# The finest crease strokes draw: a capture's depth turns by 30 degrees at every sprinkle
-# and drip, by more only at its folds (a donut's hole, its icing's rim).
-CREASE_ANGLE = 55.0
+# The finest crease strokes draw. 55 cleans a capture's sprinkles and drips further, but
+# the Detail's closing splits a cube's 90-degree edge into two 45-degree turns: 30 keeps them.
+CREASE_ANGLE = 30.0
 # A stroke sample farther than this share of the object's size from every opaque Gaussian
 # (opacity >= OPAQUE) lies in empty space (``SplatGuidance.on_object``).
 NEAR = 0.02
