@@ -46,11 +46,28 @@ UPLOAD_EXCLUDES = [".git", ".venv", "out", "dist", "docs", "**/__pycache__"]
 # listens for ever.
 CONNECT_TIMEOUT = 10.0
 INTERRUPTED = 130  # the shell's code for Ctrl-C
+SHOWN = 4  # running items named on the progress line; the others are counted
+
+
+@ray.remote(num_cpus=0)
+class Progress:
+    """The latest (phase, step, steps, eta_s) of each started item by slug, posted by the
+    workers and read by the driver at each poll: Ray does not tell the driver which tasks run."""
+
+    def __init__(self):
+        self.states = {}
+
+    def post(self, slug, phase, step=None, steps=None, eta_s=None):
+        self.states[slug] = (phase, step, steps, eta_s)
+
+    def latest(self):
+        return self.states
 
 
 @ray.remote(max_retries=MAX_RETRIES)
-def generate_item(item) -> dict:
-    """The item's outputs, or its error message; seconds either way."""
+def generate_item(item, progress) -> dict:
+    """The item's outputs, or its error message; seconds either way. Torch uses as many
+    threads as the item has CPUs."""
     import torch
 
     from scripts.batch_work import run_item
@@ -58,7 +75,7 @@ def generate_item(item) -> dict:
     torch.set_num_threads(max(1, int(ray.get_runtime_context().get_assigned_resources().get("CPU", 1))))
     started = time.perf_counter()
     try:
-        result = run_item(item)
+        result = run_item(item, lambda *state: progress.post.remote(item.slug, *state))
     except Exception as exc:  # the item's own failure: recorded with its message, not retried
         result = {"error": f"{type(exc).__name__}: {exc}"}
     return {**result, "seconds": round(time.perf_counter() - started, 2)}
@@ -106,9 +123,9 @@ def check_resources(args) -> None:
     if args.workers is not None and args.workers < 1:
         raise ItemError(f"--workers must be at least 1, got {args.workers}")
     for flag, value in (("--item-cpus", args.item_cpus), ("--text-gpus", args.text_gpus)):
-        if not math.isfinite(value) or value <= 0:
+        if value is not None and (not math.isfinite(value) or value <= 0):
             raise ItemError(f"{flag} must be a number > 0, got {value:g}")
-    if args.address is None:
+    if args.address is None and args.item_cpus is not None:
         check_fits(args.item_cpus, args.workers or os.cpu_count(), "the local Ray (--workers)")
 
 
@@ -120,6 +137,25 @@ def check_fits(item_cpus: float, cpus: float, where: str) -> None:
 
 def largest_node_cpus() -> float:
     return max((node["Resources"].get("CPU", 0.0) for node in ray.nodes() if node["Alive"]), default=0.0)
+
+
+def cpu_shares(items: int, free: float, largest: float) -> list[int]:
+    """The CPUs of each of ``items`` items: 1 each when there are at least as many items as
+    free CPUs, else the free CPUs split as evenly as whole CPUs go, at most a node's each
+    (an item runs on one node)."""
+    whole = int(free)
+    if items >= whole:
+        return [1] * items
+    return [min(int(largest), whole // items + (i < whole % items)) for i in range(items)]
+
+
+def progress_text(item, state) -> str:
+    """One item's part of the progress line: its phase, and in training its step and ETA."""
+    phase, step, steps, eta_s = state
+    name = item.item if item.prompt is not None else Path(item.item).name
+    if phase != "train":
+        return f"{name}: {phase}"
+    return f"{name}: train {step}/{steps} ETA {tqdm.format_interval(eta_s)}"
 
 
 def resources(item, item_cpus: float, text_gpus: float | None) -> dict:
@@ -145,17 +181,21 @@ def record_of(item, result: dict, store: Store) -> dict:
                    views=str(folder / VIEWS), metrics=result["metrics"])
 
 
-def run(items, store: Store, item_cpus: float = 1, text_gpus: float = 1) -> dict:
-    """Run ``items`` on Ray, appending each line as its item finishes; counts of each status."""
+def run(items, store: Store, item_cpus: float | None = None, text_gpus: float = 1) -> dict:
+    """Run ``items`` on Ray, appending each line as its item finishes; counts of each status.
+    ``item_cpus`` None: fewer items than free CPUs share those (``cpu_shares``), else 1 each."""
     counts = {"done": 0, "failed": 0}
-    cluster = ray.cluster_resources()
-    if cluster.get("GPU", 0) == 0:
+    if ray.cluster_resources().get("GPU", 0) == 0:
         if any(item.prompt is not None for item in items):
             print("no GPU in the Ray cluster: text items run on CPUs (minutes per step)", file=sys.stderr)
         text_gpus = None
-    # Ray does not tell the driver which tasks have started: the cluster's CPU slots bound it.
-    slots = max(1, int(cluster.get("CPU", 1) // item_cpus))
-    pending = {generate_item.options(**resources(item, item_cpus, text_gpus)).remote(item): item for item in items}
+    on_cpus = [item for item in items if item.prompt is None or text_gpus is None]
+    shares = ([item_cpus] * len(on_cpus) if item_cpus is not None else
+              cpu_shares(len(on_cpus), ray.available_resources().get("CPU", 0), largest_node_cpus()))
+    cpus = dict(zip(on_cpus, shares))
+    progress = Progress.remote()
+    pending = {generate_item.options(**resources(item, cpus.get(item), text_gpus)).remote(item, progress): item
+               for item in items}
     with tqdm(total=len(items), unit="item", dynamic_ncols=True, file=sys.stderr) as bar:
         while pending:
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
@@ -169,7 +209,11 @@ def run(items, store: Store, item_cpus: float = 1, text_gpus: float = 1) -> dict
                 write_gallery(store)
                 counts[record["status"]] += 1
                 bar.update(1)
-            bar.set_postfix(done=counts["done"], failed=counts["failed"], running=min(len(pending), slots))
+            states = ray.get(progress.latest.remote())
+            running = [progress_text(item, states[item.slug]) for item in pending.values() if item.slug in states]
+            more = f" (+{len(running) - SHOWN} more)" if len(running) > SHOWN else ""
+            bar.set_postfix_str(f"done {counts['done']}, failed {counts['failed']}, running {len(running)}"
+                                + "".join(f"; {text}" for text in running[:SHOWN]) + more)
     return counts
 
 
@@ -186,7 +230,9 @@ def parse_args(argv):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--up", choices=("Z", "Y"), default="Z", help="up axis of the mesh files")
     parser.add_argument("--no-blend", action="store_true", help="skip the .blend files")
-    parser.add_argument("--item-cpus", type=float, default=1, help="CPUs each mesh/splat item asks Ray for")
+    parser.add_argument("--item-cpus", type=float,
+                        help="CPUs each mesh/splat item asks Ray for (default: fewer items than free CPUs "
+                             "share them, else 1 each)")
     parser.add_argument("--text-gpus", type=float, default=1, help="GPUs each text item asks Ray for")
     return parser, parser.parse_args(argv)
 
@@ -239,7 +285,7 @@ def run_on_ray(todo, store: Store, args) -> dict:
     cannot be reached or has no node big enough for ``--item-cpus``."""
     owned = start_ray(args.address, args.workers)
     try:
-        if args.address is not None:
+        if args.address is not None and args.item_cpus is not None:
             check_fits(args.item_cpus, largest_node_cpus(), f"any node of the cluster at {args.address}")
         return run(todo, store, args.item_cpus, args.text_gpus)
     finally:

@@ -10,6 +10,7 @@ import json
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -116,12 +117,19 @@ def write_blend(path: Path, artifact, mesh: trimesh.Trimesh) -> None:
         raise BlendError(f"{BLEND} not written: {error} (--no-blend skips the .blend files)")
 
 
-def run_item(item: Item) -> dict:
-    """``{"files": {relative path: bytes}, "metrics": {...}}`` of one finished item."""
+def run_item(item: Item, report=None) -> dict:
+    """``{"files": {relative path: bytes}, "metrics": {...}}`` of one finished item.
+    ``report(phase, step=None, steps=None, eta_s=None)``, when given, hears of each phase
+    (load, train, views, metrics, blend) and of each training step."""
+    report = report or (lambda *_args, **_kw: None)
     started = time.perf_counter()
+    report("load")
     guidance, mesh, config = guidance_of(item)
-    artifact = generate(config, guidance)
+    # An event every step: the command line shows each step (an event costs one small preview).
+    config = replace(config, event_every=1)
+    artifact = generate(config, guidance, on_event=lambda e: report("train", e.step, e.total, e.eta_s))
     train_s = time.perf_counter() - started
+    report("views")
     with tempfile.TemporaryDirectory(prefix="dream3dvg-item-") as tmp:
         out = Path(tmp)
         if mesh is not None:  # the demo stores the mesh's Gaussians with the result too
@@ -131,8 +139,10 @@ def run_item(item: Item) -> dict:
         svgs = demo.view_svgs(artifact, guidance, config, cameras)
         demo.write_views(out, svgs, cameras)
         metrics = {"kind": kind_of(item), "style": config.style, "n_paths": config.n_paths, "steps": config.steps,
-                   "paths_kept": artifact.art.n_paths, "train_s": round(train_s, 2),
-                   **(mesh_metrics(artifact, guidance, config, svgs, cameras) if mesh is not None else {})}
+                   "paths_kept": artifact.art.n_paths, "train_s": round(train_s, 2), "threads": torch.get_num_threads()}
+        if mesh is not None:
+            report("metrics")
+            metrics.update(mesh_metrics(artifact, guidance, config, svgs, cameras))
         warning = spread_warning(mesh) if mesh is not None else None
         if warning:
             metrics["warning"] = warning
@@ -141,6 +151,7 @@ def run_item(item: Item) -> dict:
         elif mesh is None:
             metrics["blend"] = "skipped: only mesh items have a source object to save"
         else:
+            report("blend")
             write_blend(out / BLEND, artifact, mesh)
             metrics["blend"] = "written"
         metrics["total_s"] = round(time.perf_counter() - started, 2)

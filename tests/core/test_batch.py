@@ -293,3 +293,35 @@ def test_ctrl_c_ends_with_a_message_and_keeps_what_is_done(meshes, tmp_path):
     err = proc.communicate(timeout=60)[1]
     assert proc.returncode == 130 and "Traceback" not in err and "interrupted" in err, err
     assert not (out / ".partial").exists()
+
+
+# -- issue 23 items 4-5: the cores of a small batch, per-item progress, the gallery's rerun -------
+
+@pytest.mark.parametrize("items, free, largest, shares", [
+    (1, 2, 2, [2]), (2, 2, 2, [1, 1]), (5, 2, 2, [1] * 5), (3, 8, 8, [3, 3, 2]),
+    (1, 32, 8, [8]), (2, 3.5, 4, [2, 1]), (1, 0, 2, [1]), (0, 4, 4, []),
+])
+def test_fewer_items_than_free_cpus_share_them(items, free, largest, shares):
+    assert batch.cpu_shares(items, free, largest) == shares
+
+
+def test_a_lone_item_trains_on_every_cpu_and_shows_each_step(meshes, tmp_path, capsys):
+    """On the 2-CPU cluster one item gets 2 torch threads (the worker's own count), and the
+    command line names its phases in order and its steps, each with an ETA."""
+    out, steps = tmp_path / "batch", 12
+    capsys.readouterr()
+    assert batch.main([str(meshes / "ball.obj"), "--out", str(out), "--steps", str(steps), "--paths", "4",
+                       "--resolution", "64", "--no-blend"]) == 0
+    [record] = lines(out)
+    assert record["metrics"]["threads"] == 2
+    err = capsys.readouterr().err
+    shown = [int(s) for s in re.findall(rf"ball\.obj: train (\d+)/{steps} ETA \d\d:\d\d", err)]
+    assert shown and shown == sorted(shown) and shown[-1] <= steps
+    phases = [m for m in re.findall(r"ball\.obj: (load|train|views|metrics)", err)]
+    firsts = sorted(set(phases), key=phases.index)
+    assert firsts == [p for p in ("load", "train", "views", "metrics") if p in firsts] and "train" in firsts
+
+
+def test_items_as_many_as_cpus_get_one_thread_each(first_run):
+    out, _, _ = first_run
+    assert {r["metrics"]["threads"] for r in lines(out) if r["status"] == "done"} == {1}
