@@ -1,7 +1,7 @@
 """Our sketch beside Blender's own Line Art of the same mesh, same camera: a README picture.
 
     OMP_WAIT_POLICY=PASSIVE .venv/bin/python scripts/lineart_compare.py --artifact out/demo/dream3dvg_demo.npz \
-        --out docs/lineart_side_by_side.png [--view 14 [--view 13 ...]] [--mesh FILE [--up Y] | --case NAME]
+        --out docs/lineart_suzanne.png [--view 14 [--view 13 ...]] [--mesh FILE [--up Y] | --case NAME]
 
 Left: the SVG of test view ``--view`` (``core.camera.test_views(512, 512)``; repeated: one
 row per view) exactly as
@@ -141,7 +141,7 @@ def _input_error(parser, message: str) -> int:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--artifact", required=True, help="the demo's dream3dvg_demo.npz")
-    parser.add_argument("--out", default=str(ROOT / "docs" / "lineart_side_by_side.png"))
+    parser.add_argument("--out", default=str(ROOT / "docs" / "lineart_suzanne.png"))
     parser.add_argument("--view", type=int, action="append", help="test view index, 0..15 (repeatable; 14)")
     parser.add_argument("--mesh", help="the mesh file the artifact was made from; default Suzanne")
     parser.add_argument("--case", help="a bench/quality.py case the artifact was made from (instead of --mesh)")
