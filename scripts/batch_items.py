@@ -54,6 +54,16 @@ class Settings:
 SETTINGS = tuple(f.name for f in fields(Settings))
 
 
+def flags_of(settings: Settings) -> list[str]:
+    """The ``scripts/batch.py`` flags that give an item exactly ``settings`` (so its slug)."""
+    flags = ["--style", settings.style]
+    for name in ("paths", "steps", "resolution", "seed", "up"):
+        value = getattr(settings, name)
+        if value is not None:  # None: the style's default, which no flag is
+            flags += [f"--{name}", str(value)]
+    return flags + ([] if settings.blend else ["--no-blend"])
+
+
 @dataclass(frozen=True)
 class Item:
     item: str  # as results.jsonl names it: an absolute file path or text:PROMPT

@@ -4,6 +4,7 @@ headless browser. Items are tiny (4 steps, 64 px, small meshes)."""
 import json
 import os
 import re
+import shlex
 import shutil
 import signal
 import subprocess
@@ -17,7 +18,7 @@ import trimesh
 
 ray = pytest.importorskip("ray")
 from scripts import batch  # noqa: E402
-from scripts.batch_items import Item, Settings  # noqa: E402
+from scripts.batch_items import Item, Settings, parse_items  # noqa: E402
 from scripts.batch_store import BLEND, DAMAGED, RESULTS  # noqa: E402
 from scripts.batch_work import run_item, spread_warning  # noqa: E402
 
@@ -325,3 +326,53 @@ def test_a_lone_item_trains_on_every_cpu_and_shows_each_step(meshes, tmp_path, c
 def test_items_as_many_as_cpus_get_one_thread_each(first_run):
     out, _, _ = first_run
     assert {r["metrics"]["threads"] for r in lines(out) if r["status"] == "done"} == {1}
+
+
+FILTER_PROBE = """<script>window.addEventListener("load", () => {
+  const rows = () => [...document.querySelectorAll("#results tbody tr")].filter(r => !r.hidden)
+    .map(r => r.cells[1].textContent), figures = () => [...document.querySelectorAll("figure")].filter(f => !f.hidden).length;
+  const filter = document.getElementById("filter"), found = {};
+  const commands = [...document.querySelectorAll("#results tbody tr")].map(r => [r.cells[1].textContent,
+    r.querySelector("td.rerun code").textContent, r.querySelector("td.settings").textContent, r.cells[4].textContent]);
+  for (const words of ["BOX.stl", "failed mesh", "ball zzz", ""]) {
+    filter.value = words; filter.dispatchEvent(new Event("input"));
+    found[words] = {rows: rows(), figures: figures()};
+  }
+  const button = document.querySelector("button.copy");
+  button.click();
+  document.body.insertAdjacentHTML("beforeend", `<pre id="probe">${JSON.stringify({found, commands,
+    selected: getSelection().toString(), label: button.textContent})}</pre>`);
+});</script>"""
+
+
+@pytest.mark.skipif(CHROMIUM is None, reason="no chromium binary (apt-get install chromium) for the browser test")
+def test_the_gallery_filters_and_its_rerun_commands_run_just_that_item(first_run, meshes):
+    out, items, _ = first_run
+    probe = out / "probe_filter.html"
+    probe.write_text((out / "index.html").read_text().replace("</body>", FILTER_PROBE + "</body>"))
+    dom = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000",
+                          "--dump-dom", probe.as_uri()], capture_output=True, text=True, timeout=60).stdout
+    found = json.loads(dom.rsplit('<pre id="probe">', 1)[1].split("</pre>")[0])
+    by_name = {Path(item).name: item for item in items}
+    assert found["found"]["BOX.stl"] == {"rows": [by_name["box.stl"]], "figures": 1}
+    assert found["found"]["failed mesh"] == {"rows": [by_name["bad.obj"]], "figures": 0}
+    assert found["found"]["ball zzz"] == {"rows": [], "figures": 0}
+    assert found["found"][""] == {"rows": [r["item"] for r in lines(out)], "figures": 3}
+    assert found["selected"] == found["commands"][0][1] and found["label"] in ("copied", "selected: press Ctrl-C")
+    records = {r["item"]: r for r in lines(out)}
+    for item, command, settings, train_s in found["commands"]:
+        record = records[item]
+        assert "steps=4" in settings and "blend=False" in settings
+        if record["status"] == "done":
+            assert float(train_s) == pytest.approx(record["metrics"]["train_s"], abs=0.05) and 0 < float(train_s)
+        # The command names the same item with the same settings: the slug, a hash of both, agrees.
+        argv = shlex.split(command)
+        assert argv[:2] == [sys.executable, str(Path(batch.ROOT) / "scripts" / "batch.py")]
+        _, args = batch.parse_args(argv[2:])
+        defaults = Settings(style=args.style, paths=args.paths, steps=args.steps, resolution=args.resolution,
+                            seed=args.seed, up=args.up, blend=not args.no_blend)
+        [again] = parse_items(args.items, defaults)
+        assert again.slug == record["slug"] and Path(args.out) == out.resolve()
+    done_command = next(c for item, c, _, _ in found["commands"] if records[item]["status"] == "done")
+    run = subprocess.run(shlex.split(done_command), capture_output=True, text=True, timeout=300, cwd="/")
+    assert run.returncode == 0 and "1 of 1 items already done, skipped" in run.stdout, run.stderr
