@@ -171,6 +171,10 @@ class DREAM3DVG_OT_export_svg(bpy.types.Operator, ExportHelper):
         except (ValueError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
+        problems = [p for o in ([obj] if obj is not None else drawn_results(context.scene))
+                    if (p := driver.contour_problem(o)) is not None]
+        if problems:
+            self.report({"WARNING"}, "; ".join(problems))
         self.report({"INFO"}, f"Wrote {len(written)} SVG file(s): {written[0]}")
         return {"FINISHED"}
 

@@ -26,6 +26,7 @@ import bpy
 import numpy as np
 
 from ..scene import curves, deform, points, read, store
+from ..scene.bake import clear_bake
 from ..scene.objects import is_result
 from ..scene.preferences import get_preferences
 from ..scene.sources import SourceError, read_source
@@ -249,9 +250,19 @@ class Job:
 
 # -- the scene writers (scene.curves / scene.points / scene.store) ----------------------------
 
+def _unbake(job: Job) -> None:
+    """A new generation replaces the strokes a bake keyed: the bake goes (its keys, per-path
+    materials and contour objects), and the driver takes the result back, saying so."""
+    obj = bpy.data.objects.get(job.result_name)
+    if is_result(obj) and obj.dream3dvg.baked:
+        clear_bake(obj)
+        print(f"Dream3DVG: the visibility bake of {obj.name!r} was cleared by a new generation")
+
+
 def write_live(job: Job, art: dict) -> None:
     """A live snapshot: only the curves (the cheapest thing that shows progress); an icon's
     fills follow on the next tick (``write_live_fill``)."""
+    _unbake(job)
     curves.write_curves(job.result_name, art, job.matrix, scene=job.scene(), options=job.options,
                         fill=False)
 
@@ -265,6 +276,7 @@ def write_live_fill(job: Job, art: dict) -> None:
 def write_final(job: Job, artifact) -> None:
     """The end result: curves, the Gaussians point cloud (when the guidance has one) and the
     importance field, stored with the curve object so a saved file keeps working."""
+    _unbake(job)
     obj = curves.write_curves(job.result_name, artifact.art, job.matrix, scene=job.scene(),
                               options=job.options)
     points_name = f"{job.result_name} gaussians"

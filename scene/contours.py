@@ -25,7 +25,9 @@ driver rewrites it whenever the camera moves, and a bake keeps one per frame.
 
 The object is a child of the result (role ``CONTOURS``); its splines hold result-local
 points (the child's own matrix is the identity, as for the split copy), so it follows the
-result's ``matrix_world`` like the strokes. It renders like the strokes: a round bevel and a
+result's ``matrix_world`` like the strokes; a result scaled non-uniformly gives its child
+the matrix that makes it a similarity of the world (``driver.contour_frame``), so the view
+plane stays flat to the camera and the line as wide across as along. It renders like the strokes: a round bevel and a
 flat emission material (``scene.materials.stroke_material``), so Workbench, EEVEE and Cycles
 all draw it.
 """
@@ -104,16 +106,19 @@ def _new_child(obj, name: str, role: str):
     return layer
 
 
-def write_contours(obj, polylines, camera, depth: float, width_px: float, rgb,
+def write_contours(obj, polylines, camera, depth: float, width_px: float, rgb, frame=None,
                    role: str = "CONTOURS", name: str | None = None):
-    """Write the pixel ``polylines`` of ``camera`` (result-local, orthonormal, see
-    ``contour_points``) into the contour child of ``obj`` (created when missing; ``role``
-    and ``name`` pick another child, e.g. a bake's frame). Splines are rebuilt only when
-    their count or lengths change. Returns the child."""
+    """Write the pixel ``polylines`` of ``camera`` (orthonormal, see ``contour_points``, in
+    the result's space mapped by ``frame``: the child's own matrix, None the identity) into
+    the live contour child of ``obj`` (created when missing), or with another ``role`` (a
+    bake's frame) into a new child ``name``: children are found by role, never by name.
+    Splines are rebuilt only when their count or lengths change. Returns the child."""
     name = name or f"{obj.name} contours"
-    layer = contours_object(obj, role) if role == "CONTOURS" else bpy.data.objects.get(name)
+    layer = contours_object(obj, role) if role == "CONTOURS" else None
     if layer is None:
         layer = _new_child(obj, name, role)
+    if frame is not None and not np.allclose(np.array(layer.matrix_basis), frame, rtol=0.0, atol=1e-9):
+        layer.matrix_basis = [list(row) for row in frame]
     cu = layer.data
     pieces = contour_points(polylines, camera, depth)
     shape = [(len(p), closed) for p, closed in pieces]
@@ -140,6 +145,10 @@ def write_contours(obj, polylines, camera, depth: float, width_px: float, rgb,
 def remove_contours(obj, role: str = "CONTOURS") -> int:
     """Delete the contour children of ``obj`` with ``role`` (and their data); returns how many."""
     layers = [c for c in obj.children if c.type == "CURVE" and c.dream3dvg.role == role]
+    mats = {m for layer in layers for m in layer.data.materials if m is not None}
     for layer in layers:
         remove_curve_child(layer)
+    for mat in mats:  # its name follows the result's: a rename would leave it behind
+        if mat.users == 0:
+            bpy.data.materials.remove(mat)
     return len(layers)

@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import math
 import time
-from contextlib import contextmanager
 
 import bpy
 import numpy as np
@@ -48,7 +47,7 @@ from . import contours, curves, deform, driver_cache, grease_pencil, occluders, 
 from .objects import attach_child, child, is_result, remove_curve_child
 from .read import camera_from_object
 
-__all__ = ["evaluate", "scene_blocker", "write_pencil", "paused", "contour_paths", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
+__all__ = ["evaluate", "scene_blocker", "write_pencil", "pause", "contour_paths", "contour_problem", "contour_layer", "contour_frame", "world_inverse", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
            "viewport_camera", "results", "settings_changed", "clear_cache",
            "split_object", "VIEWPORT_INTERVAL_S", "stats"]
 
@@ -58,7 +57,7 @@ _occluders: dict[tuple, object] = {}
 _self_written: set[int] = set()
 _paused: set[int] = set()  # session_uids the handlers skip for now (``paused``)
 _busy = False
-_warned: set[tuple] = set()  # (object name, message) already printed
+_warned: set[str] = set()  # messages already printed
 _extractors: dict[tuple, object] = {}  # occluder key -> ContourExtractor
 stats = {"updates": 0, "writes": 0, "last_ms": 0.0, "contour_writes": 0, "contour_ms": 0.0}
 
@@ -84,13 +83,14 @@ def settings_changed(obj) -> None:
     if not (s.show_contours and s.driver_enabled) and not s.baked:
         contours.remove_contours(obj)
     scene = bpy.context.scene
-    if is_result(obj) and s.driver_enabled and not s.baked and scene is not None:
-        camera = scene_camera(scene)
+    # A result being made has its settings before its splines: nothing to judge yet.
+    if is_result(obj) and len(obj.data.splines) and s.driver_enabled and not s.baked and scene is not None:
+        camera = _driving_camera(scene)
         if camera is not None and not s.follow_viewport:
             try:
                 update_object(obj, camera)
             except ValueError as exc:
-                _warn(obj, exc)
+                _failed(obj, exc)
 
 
 # -- cameras ----------------------------------------------------------------------------------
@@ -119,23 +119,56 @@ def viewport_camera(region, region_3d):
     return Camera(c2w, 2.0 * math.atan(1.0 / focal), w, h)
 
 
+def world_inverse(obj) -> np.ndarray:
+    """The inverse of ``obj.matrix_world`` (read only); a ValueError naming ``obj`` when it
+    has none (scaled to zero along some axis)."""
+    m = np.array(obj.matrix_world, dtype=np.float64)
+    size = np.abs(m[:3, :3]).max() if np.all(np.isfinite(m)) else 0.0
+    if not abs(np.linalg.det(m[:3, :3])) > 1e-12 * size ** 3:
+        raise ValueError(f"{obj.name!r} is scaled to zero (or its matrix is not finite): "
+                         f"give it a non-zero scale on every axis")
+    return _inverse(m)
+
+
 def object_camera(camera, obj):
     """``camera`` (world) carried into the normalised space of result ``obj``."""
     from ..core.camera import Camera
 
-    inv = _inverse(obj.matrix_world)
-    return Camera(inv @ camera.c2w, camera.fov, camera.width, camera.height)
+    return Camera(world_inverse(obj) @ camera.c2w, camera.fov, camera.width, camera.height)
+
+
+def contour_frame(obj) -> np.ndarray:
+    """Where the contour layer of ``obj`` is drawn, as a matrix ``B`` in the result's space.
+
+    The layer needs a rigid camera (its rays, depths and pixel sizes are lengths), which the
+    result's own space gives only when ``matrix_world`` scales uniformly: then ``B`` is the
+    identity. A non-uniform scale (or shear) would bend the camera, so the layer is drawn in
+    the nearest similarity instead (the rotation of the polar decomposition, the mean scale,
+    the same origin): ``matrix_world @ B``. Read only."""
+    m = np.array(obj.matrix_world, dtype=np.float64)
+    linear = m[:3, :3]
+    u, sigma, vt = np.linalg.svd(linear)
+    scale = float(np.cbrt(np.prod(sigma)))
+    if np.allclose(sigma, scale, rtol=1e-6, atol=0.0):
+        return _IDENTITY
+    similar = np.eye(4)
+    similar[:3, :3] = scale * (u @ vt)
+    similar[:3, 3] = m[:3, 3]
+    return world_inverse(obj) @ similar
+
+
+_IDENTITY = np.eye(4)
+_IDENTITY.setflags(write=False)
 
 
 def contour_camera(camera, obj):
-    """``object_camera`` with unit axes (results are scaled uniformly: the same pixels), so
-    that depths and pixel sizes are lengths in the object's space, as core.contours expects."""
+    """``camera`` (world) in the contour layer's space of ``obj`` (``contour_frame``) with
+    unit axes, so that depths and pixel sizes are lengths there, as core.contours expects."""
     from ..core.camera import Camera
 
-    local = object_camera(camera, obj)
-    c2w = local.c2w.copy()
+    c2w = _inverse(contour_frame(obj)) @ object_camera(camera, obj).c2w
     c2w[:3, :3] /= np.linalg.norm(c2w[:3, :3], axis=0)
-    return Camera(c2w, local.fov, local.width, local.height)
+    return Camera(c2w, camera.fov, camera.width, camera.height)
 
 
 # -- occluders ----------------------------------------------------------------------------------
@@ -200,10 +233,12 @@ def _mesh_arrays(occ, depsgraph):
 def _occluder(obj, depsgraph):
     """(key, RayOccluder or None) for ``obj``: its guidance mesh or Gaussians proxy, in the
     object's normalised space, cached by what it was built from."""
+    from .read import MeshError
+
     occ = _occluder_object(obj)
     if occ is None:
         return None, None
-    relative = _inverse(obj.matrix_world) @ np.array(occ.matrix_world, dtype=np.float64)
+    relative = world_inverse(obj) @ np.array(occ.matrix_world, dtype=np.float64)
     splat = points.is_splat(occ)
     depsgraph = depsgraph or bpy.context.evaluated_depsgraph_get()
     # The evaluated geometry's content, not the names and counts: a bent or edited mesh
@@ -211,6 +246,7 @@ def _occluder(obj, depsgraph):
     shape = (len(occ.data.vertices),) if splat else occluders.fingerprint(occ.evaluated_get(depsgraph), occ.name)
     key = (occ.name, occ.data.name, shape, splat, np.round(relative, 9).tobytes())
     if key not in _occluders:
+        from ..core.guidance.raycast import check_mesh
         from ..core.visibility import RayOccluder
 
         previous = None
@@ -225,11 +261,14 @@ def _occluder(obj, depsgraph):
             import trimesh
 
             vertices, faces = _mesh_arrays(occ, depsgraph)
-            inv = _inverse(obj.matrix_world)
+            inv = world_inverse(obj)
             local = vertices @ inv[:3, :3].T + inv[:3, 3]
             mesh = trimesh.Trimesh(local, faces, process=False)
             _share_topology(previous, mesh)
-            _occluders[key] = RayOccluder(mesh)
+            try:
+                _occluders[key] = RayOccluder(check_mesh(mesh))
+            except ValueError as exc:  # e.g. every face degenerate: name the mesh
+                raise MeshError(f"occluder {occ.name!r} of {obj.name!r}: {exc}") from None
     return key, _occluders[key]
 
 
@@ -239,19 +278,47 @@ def _extractor(obj, depsgraph=None):
     key, occluder = _occluder(obj, depsgraph)
     if occluder is None:
         return None
+    frame = contour_frame(obj)
+    key = (*key, frame.tobytes())
     if key not in _extractors:
         from ..core.contours import layer_extractor
 
         for old in [k for k in _extractors if k[0] == key[0]]:
             del _extractors[old]
-        _extractors[key] = layer_extractor(occluder.caster)
+        mesh = occluder.caster
+        if frame is not _IDENTITY:  # the occluder carried into the layer's own space
+            import trimesh
+
+            local, inv = occluder.caster.mesh, _inverse(frame)
+            vertices = np.asarray(local.vertices) @ inv[:3, :3].T + inv[:3, 3]
+            mesh = trimesh.Trimesh(vertices, local.faces, process=False)
+            _share_topology(local, mesh)
+        _extractors[key] = layer_extractor(mesh)
     return _extractors[key]
+
+
+def _layer_blocker(obj, blocker):
+    """``blocker`` (in the result's space) queried from the contour layer's space."""
+    frame = contour_frame(obj)
+    if blocker is None or frame is _IDENTITY:
+        return blocker
+    return blocker.occluder.in_frame(blocker.to_world @ frame)
 
 
 def contours_enabled(obj) -> bool:
     """Does result ``obj`` draw a contour layer (the toggle on and a mesh occluder)?"""
     occ = _occluder_object(obj)
     return bool(obj.dream3dvg.show_contours) and occ is not None and not points.is_splat(occ)
+
+
+def contour_problem(obj) -> str | None:
+    """Why result ``obj``, its Contours on, draws no contour layer (no mesh occluder: deleted,
+    or a splat), or None."""
+    if not obj.dream3dvg.show_contours or contours_enabled(obj):
+        return None
+    occ = _occluder_object(obj)
+    why = f"its occluder {occ.name!r} is a splat" if occ is not None else "it has no occluder mesh (deleted?)"
+    return f"{obj.name!r} draws no contour layer: {why}; the layer needs a mesh as its Occluder"
 
 
 def contour_paths(obj, camera, depsgraph=None, polylines: bool = False, blocker=False):
@@ -267,6 +334,7 @@ def contour_paths(obj, camera, depsgraph=None, polylines: bool = False, blocker=
         return None
     if blocker is False:
         blocker = scene_blocker(obj, depsgraph)
+    blocker = _layer_blocker(obj, blocker)
     extract = extractor.polylines if polylines else extractor
     return _single_threaded(lambda c: extract(c, blocker), contour_camera(camera, obj))
 
@@ -279,16 +347,23 @@ def _near_depth(obj) -> float:
     return contours.NEAR_FACTOR * clip / scale
 
 
-def write_contour_layer(obj, camera, depsgraph=None, blocker=False, **child):
-    """Write the contours of the world ``camera`` into a contour child of ``obj`` (``child``:
-    ``role`` and ``name`` of another than the live one, e.g. a bake's frame); returns it, or
-    None when ``obj`` has no layer. ``blocker`` as in ``contour_paths``."""
+def contour_layer(obj, camera, depsgraph=None, blocker=False) -> dict | None:
+    """What ``contours.write_contours`` needs to draw the contours of the world ``camera``
+    into a contour child of ``obj`` (plain data: a bake keeps one per frame), or None when
+    ``obj`` has no layer. ``blocker`` as in ``contour_paths``."""
     paths = contour_paths(obj, camera, depsgraph, polylines=True, blocker=blocker)
     if paths is None:
         return None
     s = obj.dream3dvg
-    return contours.write_contours(obj, paths, contour_camera(camera, obj), _near_depth(obj),
-                                   s.contour_width, s.contour_color, **child)
+    return dict(polylines=paths, camera=contour_camera(camera, obj), depth=_near_depth(obj),
+                width_px=s.contour_width, rgb=tuple(s.contour_color), frame=contour_frame(obj))
+
+
+def write_contour_layer(obj, camera, depsgraph=None, blocker=False):
+    """Write the contours of the world ``camera`` into the live contour child of ``obj``;
+    returns it, or None when ``obj`` has no layer."""
+    layer = contour_layer(obj, camera, depsgraph, blocker)
+    return None if layer is None else contours.write_contours(obj, **layer)
 
 
 def _write_contours(obj, camera, depsgraph, blocker) -> bool:
@@ -406,6 +481,8 @@ def update_object(obj, camera, depsgraph=None, force: bool = False, occluder=Non
     if not force and key == entry.view_key:
         return False
     result = _verdicts(obj, evaluator, object_camera(camera, obj), blocker)
+    if (problem := contour_problem(obj)) is not None:
+        _say_once(problem)
     _busy = True
     try:
         curves.ensure_materials_of(obj)
@@ -435,6 +512,9 @@ def write_pencil(obj, camera, depsgraph=None, frame: int | None = None, result=N
     pencil = grease_pencil.pencil_object(obj)
     if pencil is None:
         return
+    if contour_frame(obj) is not _IDENTITY:  # its strokes sit on the result's own axes
+        raise ValueError(f"{obj.name!r} is scaled non-uniformly: its Grease Pencil drawing needs "
+                         "a uniform scale (apply the scale, or scale it the same on every axis)")
     scene = bpy.context.scene
     if result is None:
         result = evaluate(obj, camera, depsgraph)
@@ -455,14 +535,10 @@ def write_pencil(obj, camera, depsgraph=None, frame: int | None = None, result=N
                               s.contour_width, s.contour_color, s.hidden_opacity, art.colors.numpy(), frame)
 
 
-@contextmanager
-def paused(obj):
-    """Leave ``obj`` alone inside the block (a bake walking the frames writes it itself)."""
-    _paused.add(obj.session_uid)
-    try:
-        yield
-    finally:
-        _paused.discard(obj.session_uid)
+def pause(obj, on: bool = True) -> None:
+    """Leave ``obj`` alone from now on (``on``), or no longer: a bake walking the frames
+    writes it itself."""
+    (_paused.add if on else _paused.discard)(obj.session_uid)
 
 
 def results(scene, viewport: bool | None = False):
@@ -486,7 +562,7 @@ def update_scene(scene, depsgraph=None, force: bool = False, camera_moved: bool 
     objs = results(scene)
     if not objs:
         return 0
-    camera = scene_camera(scene)
+    camera = _driving_camera(scene)
     if camera is None:
         return 0
     t0 = time.perf_counter()
@@ -496,16 +572,35 @@ def update_scene(scene, depsgraph=None, force: bool = False, camera_moved: bool 
         try:
             wrote += update_object(obj, camera, depsgraph, force, occluder)
         except ValueError as exc:  # a damaged or hand-edited result: say so once, keep going
-            _warn(obj, exc)
+            _failed(obj, exc)
     stats["updates"] += 1
     stats["last_ms"] = 1e3 * (time.perf_counter() - t0)
     return wrote
 
 
-def _warn(obj, exc) -> None:
-    if (obj.name, str(exc)) not in _warned:
-        _warned.add((obj.name, str(exc)))
-        print(f"Dream3DVG: visibility of {obj.name!r} not updated: {exc}")
+def _driving_camera(scene):
+    """``scene_camera(scene)`` for a handler: a camera it cannot use (scaled to zero) is
+    named once and judged by no one, never an exception out of the handler."""
+    try:
+        return scene_camera(scene)
+    except ValueError as exc:
+        _say_once(f"camera {scene.camera.name!r} is not used: {exc}")
+        return None
+
+
+def _failed(obj, exc) -> None:
+    """``obj`` could not be judged: say so once, and draw no outline of an earlier view."""
+    _say_once(f"visibility of {obj.name!r} not updated: {exc}")
+    entry = driver_cache.entries.get(obj.session_uid)
+    if entry is not None:
+        entry.view_key = None
+    contours.remove_contours(obj)
+
+
+def _say_once(message: str) -> None:
+    if message not in _warned:
+        _warned.add(message)
+        print(f"Dream3DVG: {message}")
 
 
 # -- per-segment split -----------------------------------------------------------------------------
@@ -646,7 +741,7 @@ def _viewport_tick():
             region = next((r for r in area.regions if r.type == "WINDOW"), None)
             r3d = area.spaces.active.region_3d
             if r3d.view_perspective == "CAMERA":
-                camera = scene_camera(scene)
+                camera = _driving_camera(scene)
             else:
                 camera = viewport_camera(region, r3d)
             if camera is None:
@@ -655,7 +750,7 @@ def _viewport_tick():
                 try:
                     update_object(obj, camera)
                 except ValueError as exc:
-                    _warn(obj, exc)
+                    _failed(obj, exc)
             return VIEWPORT_INTERVAL_S
     return VIEWPORT_INTERVAL_S
 

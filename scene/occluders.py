@@ -41,6 +41,7 @@ _dirty: set[str] = set()               # objects whose geometry must be fingerpr
 _scene: dict = {"key": None, "occluder": None, "instances": {}, "depsgraph": None,
                 "scene": None, "clean": False}
 _blockers: dict[int, tuple] = {}       # result session_uid -> (what it was made of, blocker)
+_checked: dict = {}                    # geometry key -> can it be ray cast (``_castable``)
 stats = {"scene_builds": 0, "scene_gathers": 0}
 
 
@@ -59,6 +60,7 @@ def clear() -> None:
     _fingerprints.clear()
     _dirty.clear()
     _blockers.clear()
+    _checked.clear()
     _scene.update(key=None, occluder=None, instances={}, depsgraph=None, scene=None, clean=False)
 
 
@@ -179,6 +181,28 @@ def _shown(owner, guidances) -> bool:
     return owner.name in guidances or not (owner.hide_render or owner.hide_get())
 
 
+def _castable(key, evaluated, name: str) -> bool:
+    """Can the geometry ``key`` of mesh ``name`` hide anything (``check_mesh``: finite, a
+    face with area)? One that cannot is left out of the scene, named once; judged once per
+    geometry."""
+    ok = _checked.get(key)
+    if ok is None:
+        import trimesh
+
+        from ..core.guidance.raycast import check_mesh
+
+        try:
+            check_mesh(trimesh.Trimesh(*current_arrays(evaluated, name), process=False))
+            ok = True
+        except ValueError as exc:
+            ok = False
+            print(f"Dream3DVG: mesh {name!r} hides nothing (left out of the occluders): {exc}")
+        if len(_checked) > 4096:
+            _checked.clear()
+        _checked[key] = ok
+    return ok
+
+
 def scene_occluder(scene, depsgraph=None, camera_moved: bool = False):
     """The scene's occluder for the evaluated ``depsgraph`` (built anew only when an
     instance, a matrix or a geometry changed). Instances are named by the object a user
@@ -213,6 +237,8 @@ def scene_occluder(scene, depsgraph=None, camera_moved: bool = False):
             continue
         name = original.name
         key = fingerprint(evaluated, name)
+        if not _castable(key, evaluated, name):
+            continue
         live.add(key)
         # one caster per key
         build = casters.lazy if name in seen else casters.get

@@ -15,7 +15,7 @@ from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorPro
 from . import driver
 from .materials import set_hidden_opacity
 
-__all__ = ["Dream3DVGObjectSettings", "OCCLUDER_MODES", "CLASSES"]
+__all__ = ["Dream3DVGObjectSettings", "OCCLUDER_MODES", "MAX_CONTOUR_WIDTH_PX", "CLASSES"]
 
 
 OCCLUDER_MODES = (
@@ -24,6 +24,38 @@ OCCLUDER_MODES = (
     ("COLLECTION", "Collection", "Only the meshes of the Occluder Collection (and the guidance) hide strokes"),
     ("GUIDANCE", "Guidance Only", "Only the result's own guidance hides its strokes"),
 )
+
+
+# Wider contour lines than this many pixels are no outline but a smear over the drawing.
+MAX_CONTOUR_WIDTH_PX = 64.0
+
+
+def _refused(settings, name: str) -> bool:
+    """Put a NaN or Inf of setting ``name`` (Python can set one; Blender clamps only the
+    panel's input) back to its default, and a contour width over ``MAX_CONTOUR_WIDTH_PX``
+    down to it, with a message; returns whether it did (the write re-enters the update)."""
+    value = getattr(settings, name)
+    prop = settings.bl_rna.properties[name]
+    fixed = None
+    if not np.all(np.isfinite(np.atleast_1d(np.asarray(value, dtype=np.float64)))):
+        fixed = tuple(prop.default_array) if prop.is_array else prop.default
+    elif name == "contour_width" and value > MAX_CONTOUR_WIDTH_PX:
+        fixed = MAX_CONTOUR_WIDTH_PX
+    if fixed is None:
+        return False
+    shown = tuple(value) if prop.is_array else value
+    print(f"Dream3DVG: {prop.name} of {settings.id_data.name!r} cannot be {shown}: set to {fixed}")
+    setattr(settings, name, fixed)
+    return True
+
+
+def _checked(name: str, then=None):
+    """An update callback for setting ``name``: refused values fixed first, then ``then``
+    (default: let the driver re-evaluate)."""
+    def update(self, context) -> None:
+        if not _refused(self, name):
+            (then or _changed)(self, context)
+    return update
 
 
 def _changed(self, context) -> None:
@@ -57,7 +89,7 @@ class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
                                   description="Take the visibility from the 3D viewport's view "
                                   "instead of the scene camera (preview only: renders use the camera)")
     hidden_opacity: FloatProperty(name="Hidden Opacity", default=0.2, min=0.0, max=1.0,
-                                  subtype="FACTOR", update=_opacity_changed,
+                                  subtype="FACTOR", update=_checked("hidden_opacity", _opacity_changed),
                                   description="Opacity of hidden strokes (0 culls them)")
     split_segments: BoolProperty(name="Split Per Segment", default=False, update=_changed,
                                  description="Split curves where their visibility changes")
@@ -68,13 +100,13 @@ class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
                                 description="Draw the visible contours of the occluder mesh for the "
                                 "current camera beside the strokes (needs a mesh occluder)")
     contour_width: FloatProperty(name="Contour Width", default=2.0, min=0.1, soft_max=8.0,
-                                 subtype="PIXEL", update=_changed,
+                                 subtype="PIXEL", update=_checked("contour_width"),
                                  description="Width of the contour lines in pixels of the camera "
-                                 "(the default: the outline a little heavier than the strokes)")
+                                 "(the default: the outline a little heavier than the strokes; at most 64)")
     contour_color: FloatVectorProperty(name="Contour Color", subtype="COLOR", size=3, min=0.0,
-                                       max=1.0, default=(0.0, 0.0, 0.0), update=_changed)
+                                       max=1.0, default=(0.0, 0.0, 0.0), update=_checked("contour_color"))
     tau_alpha: FloatProperty(name="Importance Threshold", default=0.75, min=0.0, max=1.0,
-                             update=_changed)
+                             update=_checked("tau_alpha"))
     vote_a: FloatProperty(name="Depth Tolerance", default=0.25, min=0.0, soft_max=1.0,
                           description="a of the antipodal vote (kept with the result)")
     samples: IntProperty(name="Samples", default=32, min=2, max=256, update=_changed,
