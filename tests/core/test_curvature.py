@@ -67,3 +67,20 @@ def test_a_bump_is_a_ridge_ring_and_a_groove_a_valley_ring_at_the_crest():
         assert abs(length - 2 * np.pi * (1 + sign * 0.15)) < 0.05  # the whole ring, closed
         # The profile's curvature at the crest, 0.15 / 0.1^2, smoothed by the 0.05 fit.
         assert 8.0 < k < 15.0
+
+
+def test_a_mesh_guidance_draws_the_ridge_ring_of_a_bump_and_nothing_on_a_cylinder():
+    """Sketch targets carry the ridges: seen from the side, the bump's crest (z = 0, the
+    image's middle rows) is a line inside the outline, and so are the valleys at its feet
+    (z = +-0.2, 2.5 px away); a plain cylinder has no inner line."""
+    from core.camera import orbit_camera
+    from core.guidance.mesh import MeshGuidance
+
+    cam = orbit_camera(6.0, 0.0, 90.0, 0.55, 64, 64)
+    bump = MeshGuidance(_revolution(lambda z: 1 + 0.15 * np.exp(-z ** 2 / (2 * 0.1 ** 2))))
+    inner = bump.lines(cam, silhouettes=False)
+    rows = np.nonzero(inner)[0]
+    assert (np.isin(rows, (31, 32)).sum() >= 20 and np.isin(rows, (29, 34)).sum() >= 20
+            and np.abs(rows - 31.5).max() <= 3)
+    cylinder = MeshGuidance(_revolution(lambda z: np.ones_like(z)))
+    assert not cylinder.lines(cam, silhouettes=False).any()
