@@ -107,10 +107,14 @@ def test_splat_source_gives_world_gaussians_to_the_guidance(addon, read):
     np.testing.assert_allclose(inputs.data["gaussians"]["log_scales"], -3.0 + np.log(2.0), atol=1e-5)
     guidance = gen.build_guidance(inputs)
     assert type(guidance).__name__ == "SplatGuidance"
-    # The guidance's normalised frame maps back onto the world-space splat.
+    # The guidance's normalised frame maps back onto the world-space splat (the Gaussians it
+    # keeps: a capture's strays are left out, core.capture).
+    from scipy.spatial import cKDTree
+
     normalised = guidance.gaussians.means.detach().double().numpy()
     back = normalised @ guidance.transform[:3, :3].T + guidance.transform[:3, 3]
-    np.testing.assert_allclose(back, inputs.data["gaussians"]["means"], atol=1e-4)
+    gap, _ = cKDTree(inputs.data["gaussians"]["means"]).query(back)
+    assert len(back) >= n // 2 and gap.max() < 1e-4
     settings.splat_object = bpy.data.objects.new("plain", bpy.data.meshes.new("plain"))
     with pytest.raises(gen.InputError, match="not a splat"):
         gen.gather_inputs(bpy.context, settings)
