@@ -80,7 +80,7 @@ def build(output_dir: Path | str | None = None, blender: str | None = None, root
         scripts = find_scripts_dir()
         if scripts is None or not (scripts / CLI_RELATIVE).is_file():
             raise BuildError("Blender's extension packager not found: install the bpy module "
-                             "(requirements.txt) or pass --blender /path/to/blender")
+                             "(requirements-dev.txt) or pass --blender /path/to/blender")
         cmd = [sys.executable, "-c", _BOOTSTRAP, str(scripts / CLI_RELATIVE), str(scripts / TAGS_RELATIVE), *args]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     target = out / zip_name(root)

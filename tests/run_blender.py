@@ -3,7 +3,7 @@
     blender -b --factory-startup --python tests/run_blender.py [-- PYTEST_ARGS...]
 
 Blender's bundled Python must be able to import the requirements (pytest, torch, trimesh,
-...): install them into it (``<blender python> -m pip install -r requirements.txt``, bpy
+...): install them into it (``<blender python> -m pip install -r requirements-dev.txt``, bpy
 excluded) or point ``PYTHONPATH`` at a Python 3.11 site-packages that has them (Blender
 4.2-5.0 ship Python 3.11). The repository root goes on ``sys.path`` first, pytest runs on
 ``tests/`` with the repository's ``pytest.ini``, and Blender exits with pytest's exit code.
