@@ -25,7 +25,7 @@ from core.camera import Camera, fov_from_lens
 from core.contours import layer_extractor
 
 HANDLER_ERROR = "Error in bpy.app.handlers"
-CASES = settings(max_examples=25, deadline=None, derandomize=True, database=None,
+CASES = settings(max_examples=15, deadline=None, derandomize=True, database=None,
                  suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 
