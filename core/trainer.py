@@ -66,8 +66,10 @@ CREASE_SHARE = {True: 0.9, False: 0.5}
 # Feature strokes weighed for each one kept: those on the silhouettes make way for the next.
 CANDIDATES = 3
 # A finished stroke whose visible samples lie on the silhouettes (within 3 px at 256 px) in
-# more than this share of the views repeats the contour layer: it goes.
-MAX_ON_CONTOUR = 0.5
+# more than this share of the views repeats the contour layer: it goes. Below it, the
+# export hides its pieces where the layer draws them (``core.layer_overlap``): a nose's
+# crest is the outline from the side and an inner line from the front.
+MAX_ON_CONTOUR = 0.8
 INIT_KINDS = ("auto", "lines", "points", "regions")
 _CAMERA_FIELDS = {f.name for f in dataclasses.fields(CameraSampler)} - {"extra"}
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
