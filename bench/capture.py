@@ -5,9 +5,8 @@ defaults (``scripts.demo.DEFAULTS``; ``SplatGuidance`` defaults: Detail 0.025, f
 ground dropped) and exports the 16 test views as the demo does (``scripts.demo.view_svgs``).
 Per case: contour paths and visible SVG pieces per view (mean and most), the share of
 visible stroke samples farther than 2% of the object's size from an opaque Gaussian
-(opacity >= 0.5; strokes through empty space) and the farthest, measured after
-``SplatGuidance.strokes_on_object`` (the hook the trainer is to call on finished strokes;
-``off_object_share_as_trained`` before it), the times (load and
+(opacity >= 0.5; strokes through empty space) and the farthest (the trainer drops finished
+strokes across empty space: ``SplatGuidance.strokes_on_object``), the times (load and
 preparation included in ``total_s``), the peak RSS and the 1-minute load average. Cases:
 
 - ``donut``: the trained file ``../shared/meshes/donut_fused.ply`` (45.6k Gaussians, MIT);
@@ -137,17 +136,13 @@ def run_case(name: str, steps: int, out: Path | None, folder: Path) -> dict:
     train_s = time.perf_counter() - trained
     cameras = test_views(VIEW_SIZE, VIEW_SIZE)
     field = ImportanceField.from_dict(artifact.field)
-    as_trained = off_object(at_size(artifact.art, config, VIEW_SIZE), cameras, field, guidance, config)
-    # What the trainer hands out once it calls the guidance's hook on finished strokes.
-    artifact.art = guidance.strokes_on_object(artifact.art)
     svgs = view_svgs(artifact, guidance, config, cameras)
     if out is not None:
         write_views(out / name, svgs, cameras)
         save_artifact(out / name / "artifact.npz", artifact)
     off, farthest = off_object(at_size(artifact.art, config, VIEW_SIZE), cameras, field, guidance, config)
     line = {"gaussians": loaded.n, "object_gaussians": guidance.gaussians.n, "paths": artifact.art.n_paths,
-            **layer_counts(guidance, config, cameras, svgs), "off_object_share": off, "off_object_farthest": farthest,
-            "off_object_share_as_trained": as_trained[0]}
+            **layer_counts(guidance, config, cameras, svgs), "off_object_share": off, "off_object_farthest": farthest}
     if mesh is not None:
         scored = mesh.copy()
         scored.apply_transform(np.linalg.inv(guidance.transform))

@@ -360,6 +360,12 @@ class _Run:
                 self._surface = (make(self.cfg.seed) if make is not None else None) or False
             if self._surface:
                 art = lift_off_surface(art, self._surface, lift=self.cfg.surface_lift)
+        # A finished stroke that crosses empty space (a splat's hole) draws nothing of the
+        # object from any view: the guidance that can tell drops it (``strokes_on_object``);
+        # the paper's mode keeps its strokes, as it keeps those on no line.
+        on_object = getattr(self.guidance, "strokes_on_object", None)  # duck-typed guidances lack it
+        if self.step >= self.cfg.steps and self.cfg.contour_layer and on_object is not None:
+            art = on_object(art)
         # With the contour layer strokes draw view-independent lines, so one that lies on no
         # line in most views is noise; in the paper's mode a stroke on the silhouette of a
         # few views is the best a fixed stroke can do, and stays.

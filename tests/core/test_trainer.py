@@ -494,3 +494,17 @@ def test_an_unwritable_checkpoint_path_fails_before_training(cube, tmp_path):
     with pytest.raises(ValueError, match="is a folder"):
         generate(tiny(checkpoint_every=2, checkpoint_path=str(tmp_path)), guidance)
     assert calls == []
+
+
+def test_finished_strokes_go_through_the_guidances_on_object_hook():
+    """A guidance that knows where its object is (``strokes_on_object``, a splat's) drops the
+    finished strokes that cross empty space; the paper's mode keeps them all."""
+    class KeepFirst(MeshGuidance):
+        def strokes_on_object(self, art):
+            return art.subset(torch.tensor([0]))
+
+    box = KeepFirst(trimesh.creation.box(), style="sketch")
+    kept = generate(tiny(steps=2, min_on_line=0.0), box)
+    assert kept.art.n_paths == 1
+    paper = generate(tiny(steps=2, min_on_line=0.0, contour_layer=False), box)
+    assert paper.art.n_paths == tiny().n_paths
