@@ -120,6 +120,7 @@ def soak(addon) -> dict:
         runs.append(generation(gen, i))
         if i % 5 == 4 and not runs[-1]["cancel"]:
             undone.append(try_undo())
+    scene = bpy.context.scene  # an undo gives the scene anew
     times = []
     path = os.path.join(tempfile.mkdtemp(), "soak.blend")
     for k in range(MOVES):
