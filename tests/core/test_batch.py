@@ -309,7 +309,7 @@ def test_fewer_items_than_free_cpus_share_them(items, free, largest, shares):
 def test_a_lone_item_trains_on_every_cpu_and_shows_each_step(meshes, tmp_path, capsys):
     """On the 2-CPU cluster one item gets 2 torch threads (the worker's own count), and the
     command line names its phases in order and its steps, each with an ETA."""
-    out, steps = tmp_path / "batch", 12
+    out, steps = tmp_path / "batch", 80  # training spans several of the command line's 1 s polls
     capsys.readouterr()
     assert batch.main([str(meshes / "ball.obj"), "--out", str(out), "--steps", str(steps), "--paths", "4",
                        "--resolution", "64", "--no-blend"]) == 0
@@ -357,7 +357,8 @@ def test_the_gallery_filters_and_its_rerun_commands_run_just_that_item(first_run
     assert found["found"]["BOX.stl"] == {"rows": [by_name["box.stl"]], "figures": 1}
     assert found["found"]["failed mesh"] == {"rows": [by_name["bad.obj"]], "figures": 0}
     assert found["found"]["ball zzz"] == {"rows": [], "figures": 0}
-    assert found["found"][""] == {"rows": [r["item"] for r in lines(out)], "figures": 3}
+    # One row per item (an item run again, as the retry test does, keeps its row).
+    assert found["found"][""] == {"rows": list(dict.fromkeys(r["item"] for r in lines(out))), "figures": 3}
     assert found["selected"] == found["commands"][0][1] and found["label"] in ("copied", "selected: press Ctrl-C")
     records = {r["item"]: r for r in lines(out)}
     for item, command, settings, train_s in found["commands"]:
