@@ -7,6 +7,9 @@ view), each range on a fresh result. Per range: ``total_s`` (the whole bake, fro
 to the keys, materials and one contour object per frame written) and ``ms_per_frame``.
 Issue 22 measured 1.2 / 2.2 / 21 / 90 s before (one contour object made and keyed during
 the walk, so every later frame evaluated all of them); the target is a flat ms_per_frame.
+``--pencil``: each result drawn as Grease Pencil first (Convert to Grease Pencil), so the
+bake writes a keyframe per frame into its layers instead of an object per frame (issue 23:
+1000 frames <= 60 s, one object); ``pencil_frames`` counts its Strokes layer's keyframes.
 """
 import json
 import os
@@ -50,6 +53,7 @@ def keyed_orbit(cam, frames: int) -> None:
 
 
 def main():
+    pencil = "--pencil" in sys.argv[1:]
     torch.set_num_threads(2)
     from extension_dev import DevExtension
 
@@ -60,6 +64,7 @@ def main():
         addon = ext.enable()
         curves = __import__(f"{addon.__name__}.scene.curves", fromlist=["x"])
         bake = __import__(f"{addon.__name__}.scene.bake", fromlist=["x"])
+        convert = __import__(f"{addon.__name__}.operators.pencil", fromlist=["x"]).convert
         scene = bpy.context.scene
         scene.render.resolution_x = scene.render.resolution_y = 256
         cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
@@ -73,17 +78,20 @@ def main():
             obj.dream3dvg.occluder = monkey
             keyed_orbit(cam, frames)
             scene.frame_set(1)
+            drawing = convert(bpy.context, obj) if pencil else None
             t0 = time.perf_counter()
             verdicts = bake.bake_visibility(bpy.context, obj, 1, frames, allow_many=True)
             total = time.perf_counter() - t0
             made = sum(1 for c in obj.children if c.dream3dvg.role == "BAKED_CONTOURS")
             rows[str(frames)] = {"total_s": round(total, 2), "ms_per_frame": round(1e3 * total / frames, 1),
-                                 "contour_objects": made, "paths": int(verdicts.shape[1])}
+                                 "contour_objects": made, "paths": int(verdicts.shape[1]),
+                                 "objects": len(obj.children),
+                                 **({"pencil_frames": len(drawing.data.layers["Strokes"].frames)} if pencil else {})}
             bake.clear_bake(obj)  # the next range is timed on a scene of its own
             for c in list(obj.children):
                 bpy.data.objects.remove(c)
             bpy.data.objects.remove(obj)
-        print(json.dumps({"bench": "bake", "ranges": rows, "threads": torch.get_num_threads(),
+        print(json.dumps({"bench": "bake", "pencil": pencil, "ranges": rows, "threads": torch.get_num_threads(),
                           "load_avg": [round(x, 2) for x in load_before[:1] + os.getloadavg()[:1]]}))
     finally:
         ext.close()
