@@ -28,6 +28,8 @@ Contours: results with ``show_contours`` and a mesh occluder also get the visibl
 of that mesh for the same camera (``core.contours``, its ``ContourExtractor`` cached per
 occluder like the BVH, sharing it) written into their ``Contours`` child
 (``scene.contours``) in the same pass, under the same view key: no camera change, no write.
+A result converted to Grease Pencil has its drawing (``scene.grease_pencil``) rewritten in
+that pass too, from the same verdicts (``write_pencil``).
 
 Re-entrancy: our own writes tag the curve for an update, which calls the handler again; the
 cached view key makes that call a no-op, and ``_self_written`` keeps it from reading the
