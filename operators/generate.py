@@ -64,6 +64,8 @@ class Inputs:
 def gather_inputs(context, settings) -> Inputs:
     """Read what the settings point at into ``Inputs``; raises InputError with a message."""
     source, name, data = read_source(context, settings)
+    # The drawing's scale goes to the guidance too (its lines are found at it), as to the trainer.
+    data = dict(data, detail=float(settings.detail))
     return Inputs(source=source.key, guidance=source.guidance, style=settings.style, source_name=name,
                   data=data, origin=read.cursor_location(context.scene), at_cursor=source.at_cursor)
 
@@ -78,6 +80,7 @@ def config_values(settings, device: str = "AUTO") -> dict:
         "hidden_opacity": float(settings.hidden_opacity),
         "contour_layer": bool(settings.contour_layer),
         "segments": int(settings.segments),
+        "detail": float(settings.detail),
         # Live updates every few steps (every step for short runs).
         "event_every": max(1, min(10, steps // 100)),
         "device": device,

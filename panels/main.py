@@ -93,6 +93,7 @@ class VIEW3D_PT_dream3dvg(_Sidebar, bpy.types.Panel):
         if settings.style == "sketch":
             col.prop(settings, "contour_layer")
             col.prop(settings, "segments")
+            col.prop(settings, "detail")
 
         problem = sources.problem(context, settings)
         if problem and not running:

@@ -33,6 +33,10 @@ class Dream3DVGSettings(bpy.types.PropertyGroup):
     segments: IntProperty(name="Segments", description="Sketches: cubic Bézier segments per stroke; "
                           "1 is the paper's one-cubic stroke, more let a stroke follow a long feature",
                           default=1, min=1, max=8)
+    detail: FloatProperty(name="Detail", description="Sketches: the smallest feature worth a line, "
+                          "as a share of the object's size (ridges and valleys are found, and a "
+                          "splat's depth and outlines smoothed, at this scale; 0: creases only)",
+                          default=0.025, min=0.0, max=0.2, precision=3, step=0.1)
 
     source: EnumProperty(name="Guidance", items=sources.enum_items, default=0,
                          description="Where the targets come from")

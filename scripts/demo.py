@@ -40,6 +40,7 @@ from core.camera import test_views  # noqa: E402
 from core.contours import CONTOUR_WEIGHT, contour_layer  # noqa: E402
 from core.gaussians import from_mesh, save_ply  # noqa: E402
 from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
+from core.guidance.detail import DETAIL  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.layer_overlap import off_the_layer  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402
@@ -92,7 +93,7 @@ def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
                             steps=defaults["steps"] if args.steps is None else args.steps,
                             contour_layer=not args.paper,
                             segments=defaults.get("segments", STYLES["sketch"][1]) if args.segments is None
-                            else args.segments)
+                            else args.segments, detail=args.detail)
     if args.splat is not None:
         if args.mesh is not None:
             raise ValueError("--mesh and --splat are two inputs: give one")
@@ -273,6 +274,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--segments", type=int,
                         help=f"cubic segments per sketch stroke (default {DEFAULTS['sketch']['segments']}; "
                              "1: the paper's one cubic)")
+    parser.add_argument("--detail", type=float, default=DETAIL,
+                        help=f"the smallest feature worth a line, a share of the object's size "
+                             f"(default {DETAIL}; 0: creases only)")
     args = parser.parse_args(argv)
     torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
 

@@ -108,9 +108,10 @@ class MeshGuidance(BufferedGuidance):
 
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "MeshGuidance":
-        """From world-space ``{"vertices" (V, 3), "faces" (F, 3)}`` (ray casting: on the CPU)."""
+        """From world-space ``{"vertices" (V, 3), "faces" (F, 3)}`` and optionally the
+        ``"detail"`` scale (ray casting: on the CPU)."""
         return cls(trimesh.Trimesh(vertices=inputs["vertices"], faces=inputs["faces"], process=False),
-                   style=style)
+                   style=style, detail=inputs.get("detail", DETAIL))
 
     @property
     def camera_pool(self) -> int:

@@ -273,8 +273,9 @@ class SplatGuidance(BufferedGuidance):
 
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "SplatGuidance":
-        """From ``{"gaussians": Gaussians.to_numpy() arrays}`` (rendered on the CPU)."""
-        return cls(Gaussians.from_numpy(inputs["gaussians"]), style=style)
+        """From ``{"gaussians": Gaussians.to_numpy() arrays}`` and optionally the ``"detail"``
+        scale (rendered on the CPU)."""
+        return cls(Gaussians.from_numpy(inputs["gaussians"]), style=style, detail=inputs.get("detail", DETAIL))
 
     @property
     def gaussians(self):

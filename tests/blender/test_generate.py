@@ -237,3 +237,12 @@ def test_the_segments_setting_reaches_the_config(gen, suzanne):
     assert gen.config_values(settings)["segments"] == 3
     settings.segments = 99                               # the property clamps to the core's range
     assert gen.config_values(settings)["segments"] == MAX_SEGMENTS
+
+
+def test_the_detail_setting_reaches_the_config_and_the_guidance(gen, suzanne):
+    settings = bpy.context.scene.dream3dvg
+    assert gen.config_values(settings)["detail"] == pytest.approx(0.025)
+    settings.detail = 0.05
+    assert gen.config_values(settings)["detail"] == pytest.approx(0.05)
+    guidance = gen.build_guidance(gen.gather_inputs(bpy.context, settings))
+    assert guidance.detail == pytest.approx(0.05)

@@ -62,6 +62,7 @@ def demo(*args, tmp_path):
     (["--steps", "-5"], r"steps must be an integer >= 1, got -5"),
     (["--resolution", "10000"], r"resolution must be an integer in \[16, 1024\], got 10000"),
     (["--segments", "9"], r"segments must be an integer in \[1, 8\], got 9"),
+    (["--detail", "0.9"], r"detail must be"),
     (["--mesh", "missing.obj"], r"mesh file missing.obj does not exist"),
     (["--mesh", "scripts"], r"--mesh scripts is a folder, not a mesh file"),
     (["--style", "icon", "--segments", "8"], r"--segments is for sketches; an icon's loops are always 4 cubics"),
