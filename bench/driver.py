@@ -39,6 +39,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from mathutils import Matrix  # noqa: E402
 
+from bench.lineart import add_lineart, lineart_strokes  # noqa: E402
 from core.camera import orbit_camera  # noqa: E402
 from core.paths import VectorArt  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
@@ -82,27 +83,6 @@ def contour_mesh():
     bpy.ops.object.join()
     monkey.data.calc_loop_triangles()
     return monkey
-
-
-def add_lineart(mesh, scene):
-    """A Grease Pencil v3 object with a Line Art modifier drawing ``mesh`` for the scene camera."""
-    gp = bpy.data.grease_pencils_v3.new("Line Art")
-    obj = bpy.data.objects.new("Line Art", gp)
-    scene.collection.objects.link(obj)
-    gp.layers.new("Lines").frames.new(scene.frame_current)
-    ink = bpy.data.materials.new("Line Art ink")
-    bpy.data.materials.create_gpencil_data(ink)
-    gp.materials.append(ink)
-    mod = obj.modifiers.new("Line Art", "LINEART")
-    mod.source_type, mod.source_object = "OBJECT", mesh
-    mod.target_layer, mod.target_material = "Lines", ink
-    return obj
-
-
-def lineart_strokes(obj) -> int:
-    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
-    return sum(len(layer.current_frame().drawing.strokes) for layer in evaluated.data.layers
-               if layer.current_frame() is not None)
 
 
 class Orbit:
@@ -192,7 +172,7 @@ def contours_case(mods, rng, orbit) -> dict:
     child = mods["contours"].contours_object(obj)
     paths = len(child.data.splines) if child is not None else 0
     obj.dream3dvg.driver_enabled = False
-    lineart = add_lineart(mesh, bpy.context.scene)
+    lineart = add_lineart(bpy.context.scene, mesh)
     line_art_timed = orbit.moves(mods["driver"])
     line_art = line_art_timed["change"]
     ours = ms(timed["change"])

@@ -47,6 +47,7 @@ import torch  # noqa: E402
 from mathutils import Matrix, Vector  # noqa: E402
 from mathutils.bvhtree import BVHTree  # noqa: E402
 
+from bench.lineart import add_lineart, lineart_strokes  # noqa: E402
 from core.camera import Camera  # noqa: E402
 from core.paths import VectorArt  # noqa: E402
 
@@ -192,27 +193,6 @@ def make_result(mods, name, mesh_obj, seed):
     obj.dream3dvg.occluder = mesh_obj
     obj.lineart.usage = "EXCLUDE"   # Line Art draws meshes; our strokes are not its business
     return obj
-
-
-def add_lineart(scene):
-    """A Grease Pencil v3 object whose Line Art modifier draws the whole scene."""
-    gp = bpy.data.grease_pencils_v3.new("Line Art")
-    obj = bpy.data.objects.new("Line Art", gp)
-    scene.collection.objects.link(obj)
-    gp.layers.new("Lines").frames.new(scene.frame_current)
-    ink = bpy.data.materials.new("Line Art ink")
-    bpy.data.materials.create_gpencil_data(ink)
-    gp.materials.append(ink)
-    mod = obj.modifiers.new("Line Art", "LINEART")
-    mod.source_type = "SCENE"
-    mod.target_layer, mod.target_material = "Lines", ink
-    return obj
-
-
-def lineart_strokes(obj) -> int:
-    evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
-    return sum(len(layer.current_frame().drawing.strokes) for layer in evaluated.data.layers
-               if layer.current_frame() is not None)
 
 
 class Orbit:

@@ -703,12 +703,6 @@ def _on_depsgraph_update(scene, depsgraph) -> None:
 
 @persistent
 def _on_frame_change(scene, depsgraph=None) -> None:
-    if depsgraph is not None and depsgraph.mode == "RENDER":
-        # A render's own depsgraph leaves out what is hidden from render, a sketch's
-        # guidance first of all: judged there, its strokes would snap back to the rest pose.
-        # The view layer's depsgraph holds the same frame for a still render (an animation
-        # render of a deforming sketch wants a bake: README).
-        return
     occluders.mark_frame(scene, depsgraph)  # every frame: its updates say what to read again
     if _busy:
         return

@@ -65,7 +65,7 @@ def lineart_tile(mesh, camera, stroke_px: float):
     from mathutils import Matrix
     from PIL import Image
 
-    from bench.driver import add_lineart
+    from bench.lineart import add_lineart
 
     bpy.ops.wm.read_factory_settings(use_empty=True)  # suzanne() leaves its monkey behind
     scene = bpy.context.scene
@@ -88,7 +88,7 @@ def lineart_tile(mesh, camera, stroke_px: float):
     if abs(fov - camera.fov) > 1e-5:
         raise RuntimeError(f"Blender camera FoV {fov} differs from the view's {camera.fov}")
 
-    lineart = add_lineart(source, scene)
+    lineart = add_lineart(scene, source)
     mod = lineart.modifiers["Line Art"]
     mod.use_loose = mod.use_edge_mark = mod.use_intersection = False
     # Lines as wide as our strokes at the object's distance (Line Art's default 0.0025 is

@@ -452,19 +452,3 @@ def test_export_scene_script_writes_one_drawing_per_frame(mods, scene, torus_and
                          capture_output=True, text=True, timeout=300)
     assert bad.returncode == 2 and "empty" in bad.stderr
 
-
-def test_a_render_keeps_the_strokes_on_a_guidance_hidden_from_render(mods, scene, tmp_path):
-    """A render runs the frame handlers with its own depsgraph, where a guidance hidden from
-    render is not evaluated: the strokes must stay on the bent surface, not the rest pose."""
-    cyl, rig = bent_cylinder()
-    obj = make_result(mods, "cylinder sketch", cyl, n=24, seed=6)
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    mods["deform"].bind(obj, *addon_module_read(mods).mesh_arrays(cyl, depsgraph))
-    cyl.hide_render = True
-    scene.frame_set(10)
-    assert near_surface_share(obj, cyl, 0.02) >= 0.95
-    scene.render.engine = "BLENDER_WORKBENCH"
-    scene.render.resolution_x = scene.render.resolution_y = 32
-    scene.render.filepath = str(tmp_path / "frame.png")
-    bpy.ops.render.render(write_still=True)
-    assert near_surface_share(obj, cyl, 0.02) >= 0.95
