@@ -540,7 +540,9 @@ def line_points(guidance, resolution: int, silhouettes: bool = True) -> np.ndarr
     fixed views (8 azimuths at polar 60 and 100 degrees): the line pixels on the object
     (alpha > 0.5), lifted to 3D with the guidance's depth."""
     pts = []
-    for cam in _line_views(resolution):
+    views = _line_views(resolution)
+    prefetch(guidance, views)
+    for cam in views:
         ink = _stroke_lines(guidance, cam, silhouettes)
         depth, alpha = (np.asarray(t.detach().cpu() if torch.is_tensor(t) else t, dtype=np.float64)
                         for t in guidance.depth(cam))
@@ -551,6 +553,14 @@ def line_points(guidance, resolution: int, silhouettes: bool = True) -> np.ndarr
         to_world = np.linalg.inv(cam.view_matrix_cv())
         pts.append(cv @ to_world[:3, :3].T + to_world[:3, 3])
     return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+
+def prefetch(guidance, cameras) -> None:
+    """The guidance's views of ``cameras`` built ahead, in threads where it can
+    (``BufferedGuidance.prefetch``); a guidance without views builds nothing."""
+    ahead = getattr(guidance, "prefetch", None)
+    if ahead is not None:
+        ahead(cameras)
 
 
 def _line_views(resolution: int) -> list:
@@ -570,7 +580,9 @@ def _on_line_share(art: VectorArt, guidance, field, cfg: GenerateConfig, k: int 
     radius = 3.0 * cfg.resolution / 256
     evaluator = VisibilityEvaluator(art, field, depth_fn=guidance.depth, tau_alpha=cfg.tau_alpha, a=cfg.a,
                                     vote_fraction=cfg.vote_fraction, k=k)
-    for cam in _line_views(cfg.resolution):
+    views = _line_views(cfg.resolution)
+    prefetch(guidance, views)
+    for cam in views:
         vis = evaluator(cam)
         lines, inner = guidance.lines(cam), guidance.lines(cam, silhouettes=False)
         xy = cam.project(evaluator.samples)[0].reshape(art.n_paths, k, 2)
@@ -835,6 +847,8 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
             return _artifact(run, cancelled=True)
         step, p = run.step, run.step / config.steps
         run.set_lr()
+        if sampler.pool:  # a phase's poses built at once (a no-op once they are held)
+            prefetch(guidance, sampler.poses(step, config.resolution, config.resolution))
         cameras = sampler.sample(config.batch, step, run.camera_gen, config.resolution, config.resolution)
         targets, contours = _targets(run, cameras, p)
         losses = _losses(run, cameras, targets, contours, p)

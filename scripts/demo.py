@@ -48,7 +48,7 @@ from core.metrics import evaluate, legibility, piece_lengths  # noqa: E402
 from core.ply import load_ply  # noqa: E402
 from core.paths import STYLES, VectorArt  # noqa: E402
 from core.svg import to_svg  # noqa: E402
-from core.trainer import GenerateConfig, generate  # noqa: E402
+from core.trainer import GenerateConfig, generate, prefetch  # noqa: E402
 from core.visibility import ImportanceField, curve_visibility  # noqa: E402
 
 # Defaults measured on 2 CPU cores (see README): a sketch, whose strokes start on the
@@ -143,6 +143,7 @@ def measure(artifact, guidance, config: GenerateConfig, size: int = VIEW_SIZE) -
 
 def view_verdicts(art: VectorArt, field: ImportanceField, guidance, config: GenerateConfig, cameras):
     """Per test view the visibility result of the product's rule (field + guidance depth)."""
+    prefetch(guidance, [c for cam in cameras for c in (cam, cam.antipodal())])  # the rule's two depth maps
     return [curve_visibility(art, cam, field=field, depth_fn=guidance.depth, tau_alpha=config.tau_alpha,
                              a=config.a, vote_fraction=config.vote_fraction) for cam in cameras]
 

@@ -27,6 +27,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..camera import Camera
+from ..parallel_views import map_views
 from ..capture import MIN_OPACITY, object_mask
 from ..gaussians import Gaussians, render
 from ..paths import VectorArt
@@ -229,6 +230,7 @@ class SplatGuidance(BufferedGuidance):
     """
 
     Config = SplatConfig
+    parallel_builds = True  # a view is a render and numpy maps of read-only state
 
     def __init__(self, gaussians, config: SplatConfig | None = None, **settings):
         cfg = self.config = configure(SplatConfig, config, settings)
@@ -290,17 +292,20 @@ class SplatGuidance(BufferedGuidance):
         normals = surface_normals(means, np.ones(len(means), dtype=bool))
         directions = np.array([d for d in itertools.product((-1.0, 0.0, 1.0), repeat=3)
                                if sum(map(abs, d)) in (1.0, 3.0)])  # the faces and corners of a cube
-        eyes, seen = [], []
-        for d in directions:
-            eye = 3.5 * d / np.linalg.norm(d)
-            up = (0.0, 1.0, 0.0) if abs(d[2]) == 1.0 and not d[:2].any() else (0.0, 0.0, 1.0)
-            camera = Camera.look_at(eye, (0.0, 0.0, 0.0), up, 0.55, ORIENT_SIZE, ORIENT_SIZE)
-            out = self.render(camera)
-            mask = out["alpha"].double().cpu().numpy() > self.alpha_threshold
-            depth = self.front_depth(camera, out["depth"].double().cpu().numpy(), mask)
-            z, ahead = self._depth_at_centres(camera, depth, mask)
-            eyes.append(eye), seen.append(z <= ahead + ORIENT_TOL)
+        eyes = [3.5 * d / np.linalg.norm(d) for d in directions]
+        seen = map_views(self._seen_centres, eyes)
         return SurfaceSample(means, oriented_normals(means, normals, np.array(eyes), np.array(seen)))
+
+    def _seen_centres(self, eye: np.ndarray) -> np.ndarray:
+        """(N,) bool: the flattened Gaussians whose centres a view from ``eye`` (towards the
+        origin) sees in its front layer."""
+        up = (0.0, 1.0, 0.0) if abs(eye[2]) > 0 and not eye[:2].any() else (0.0, 0.0, 1.0)
+        camera = Camera.look_at(eye, (0.0, 0.0, 0.0), up, 0.55, ORIENT_SIZE, ORIENT_SIZE)
+        out = self.render(camera)
+        mask = out["alpha"].double().cpu().numpy() > self.alpha_threshold
+        depth = self.front_depth(camera, out["depth"].double().cpu().numpy(), mask)
+        z, ahead = self._depth_at_centres(camera, depth, mask)
+        return z <= ahead + ORIENT_TOL
 
     def on_object(self, points: np.ndarray) -> np.ndarray:
         """(N,) bool: ``points (N, 3)`` (normalised) within ``NEAR`` of the object's size of

@@ -18,6 +18,7 @@ All images are float arrays in [0, 1] on a white background.
 """
 from __future__ import annotations
 
+import threading
 from abc import abstractmethod
 from collections import OrderedDict
 from dataclasses import dataclass, replace
@@ -28,6 +29,7 @@ from scipy import ndimage
 from scipy.cluster.vq import kmeans2
 
 from ..camera import Camera
+from ..parallel_views import map_views
 from .base import Guidance
 from .lines import drop_specks, ink
 
@@ -115,23 +117,39 @@ def _camera_key(camera: Camera) -> tuple:
 
 
 class ViewCache:
-    """Least-recently-used buffers per camera (same pose, fov and size = same key)."""
+    """Least-recently-used buffers per camera (same pose, fov and size = same key); views
+    may be built in threads (``prefetch``), so the table is locked, the builds are not."""
 
     def __init__(self, build, size: int = 16):
         self._build = build
         self._size = int(size)
         self._items: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
 
     def __call__(self, camera: Camera) -> ViewBuffers:
         key = _camera_key(camera)
-        buf = self._items.pop(key, None)
+        with self._lock:
+            buf = self._items.pop(key, None)
         if buf is None:
             buf = self._build(camera)
-        if self._size > 0:
-            self._items[key] = buf
-            while len(self._items) > self._size:
-                self._items.popitem(last=False)
+        self._keep(key, buf)
         return buf
+
+    def _keep(self, key, buf: ViewBuffers) -> None:
+        if self._size > 0:
+            with self._lock:
+                self._items[key] = buf
+                while len(self._items) > self._size:
+                    self._items.popitem(last=False)
+
+    def prefetch(self, cameras) -> None:
+        """Builds the views of ``cameras`` not held yet, several at once
+        (``core.parallel_views``), no more than the cache holds."""
+        with self._lock:
+            missing = {key: cam for cam in cameras if (key := _camera_key(cam)) not in self._items}
+        cams = list(missing.values())[:self._size]
+        for cam, buf in zip(cams, map_views(self._build, cams)):
+            self._keep(_camera_key(cam), buf)
 
 
 def check_cameras(cameras) -> list[Camera]:
@@ -265,6 +283,9 @@ class BufferedGuidance(Guidance):
     Subclasses call ``_setup`` and implement ``_build(camera) -> ViewBuffers``.
     """
 
+    # Whether ``_build`` may run in several threads at once (``prefetch``).
+    parallel_builds = False
+
     def _setup(self, style: str, crease_angle: float, schedule: CoarseToFine | None,
                cache_size: int, levels: int) -> None:
         if style not in ("sketch", "icon"):
@@ -286,6 +307,12 @@ class BufferedGuidance(Guidance):
     def buffers(self, camera: Camera) -> ViewBuffers:
         """The (cached) buffers of one view."""
         return self._views(camera)
+
+    def prefetch(self, cameras) -> None:
+        """Builds the views of ``cameras`` ahead of their use, in threads where the guidance's
+        ``_build`` is thread-safe (``parallel_builds``); otherwise they are built when asked."""
+        if self.parallel_builds:
+            self._views.prefetch(cameras)
 
     def targets(self, cameras, progress: float, schedule: CoarseToFine | None = None) -> torch.Tensor:
         """(B, 3, H, W) float32 in [0, 1], white background, for ``progress`` in [0, 1]
