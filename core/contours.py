@@ -59,6 +59,36 @@ HYSTERESIS = 0.5
 CONTOUR_WEIGHT = 1.5
 
 
+_last_edge_faces: tuple = (None, None, None)  # inverse array, valid mask, what they gave
+
+
+def _edge_faces(inverse, valid: np.ndarray, n_edges: int) -> tuple:
+    """Per edge its face count, and the manifold, boundary and non-manifold edges with their
+    faces, from trimesh's ``edges_unique_inverse`` and the faces with a side (``valid``,
+    per face edge). A function of the topology alone: a mesh deforming frame by frame
+    shares its inverse array (``scene.driver``), so the last answer is kept for it."""
+    global _last_edge_faces
+    last = _last_edge_faces
+    if last[0] is inverse and np.array_equal(last[1], valid):
+        return last[2]
+    edge_of = np.asarray(inverse)[valid]
+    face_of = np.repeat(np.arange(len(valid) // 3), 3)[valid]
+    face_count = np.bincount(edge_of, minlength=n_edges)
+    # Manifold edges (two faces) take one comparison; boundary and non-manifold edges
+    # are a contour when their faces' facing signs are mixed (or there is one face).
+    by_edge = np.argsort(edge_of, kind="stable")
+    first = np.r_[0, np.cumsum(face_count)[:-1]]
+    manifold = np.flatnonzero(face_count == 2)
+    manifold_faces = face_of[by_edge][first[manifold][:, None] + [0, 1]]
+    odd = np.flatnonzero(face_count > 2)
+    other = np.isin(edge_of, odd)
+    # Non-manifold edges: each one's faces, as (rank among them, face) for a bincount.
+    out = (face_count, manifold, manifold_faces, np.flatnonzero(face_count == 1), odd,
+           np.searchsorted(odd, edge_of[other]), face_of[other])
+    _last_edge_faces = (inverse, valid, out)
+    return out
+
+
 class ContourExtractor:
     """The visible occluding contours of one mesh: ``ContourExtractor(mesh)(camera)``.
 
@@ -97,25 +127,15 @@ class ContourExtractor:
         self._edges = np.asarray(m.edges_unique, dtype=np.int64)
         # Face edge k of face f is (v_k, v_k+1), trimesh's order; its opposite corner v_k+2.
         valid = np.repeat(np.linalg.norm(self._normals, axis=1) > 0, 3)  # degenerate: no side
-        edge_of = np.asarray(m.edges_unique_inverse)[valid]
-        face_of = np.repeat(np.arange(len(faces)), 3)[valid]
+        inverse = m.edges_unique_inverse
+        edge_of = np.asarray(inverse)[valid]
         n_edges = len(self._edges)
-        self._face_count = np.bincount(edge_of, minlength=n_edges)
-        # Manifold edges (two faces) take one comparison; boundary and non-manifold edges
-        # are a contour when their faces' facing signs are mixed (or there is one face).
-        by_edge = np.argsort(edge_of, kind="stable")
-        first = np.r_[0, np.cumsum(self._face_count)[:-1]]
-        self._manifold = np.flatnonzero(self._face_count == 2)
-        self._manifold_faces = face_of[by_edge][first[self._manifold][:, None] + [0, 1]]
-        self._boundary_edges = np.flatnonzero(self._face_count == 1)
-        odd = np.flatnonzero(self._face_count > 2)
-        other = np.isin(edge_of, odd)
-        # Non-manifold edges: each one's faces, as (rank among them, face) for a bincount.
-        self._odd, self._odd_rank = odd, np.searchsorted(odd, edge_of[other])
-        self._odd_face = face_of[other]
+        (self._face_count, self._manifold, self._manifold_faces, self._boundary_edges, self._odd,
+         self._odd_rank, self._odd_face) = _edge_faces(inverse, valid, n_edges)
         opposite = self._vertices[faces[:, [2, 0, 1]].ravel()]
-        corner_sum = np.zeros((n_edges, 3))
-        np.add.at(corner_sum, edge_of, opposite[valid])
+        # bincount adds in the same order as np.add.at, several times faster
+        corner_sum = np.stack([np.bincount(edge_of, weights=c, minlength=n_edges)
+                               for c in opposite[valid].T], 1)
         midpoint = self._vertices[self._edges].mean(1)
         # From the edge towards its faces' far corners: the side its faces lie on.
         self._inward = np.where(self._face_count[:, None] > 0,

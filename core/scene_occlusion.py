@@ -22,7 +22,8 @@ from typing import Callable, Iterable, NamedTuple, Sequence
 import numpy as np
 import trimesh
 
-from .guidance.raycast import MeshCaster, check_mesh
+from .guidance.raycast import MeshCaster
+from .quick_caster import check_quickly, quick_caster
 
 __all__ = ["CasterCache", "LazyCaster", "Instance", "SceneOccluder", "FramedOccluder"]
 
@@ -68,7 +69,7 @@ class CasterCache:
 
     def _build_mesh(self, mesh) -> MeshCaster:
         self.builds += 1
-        return MeshCaster(mesh)
+        return quick_caster(mesh)
 
     def retain(self, keys: Iterable) -> None:
         """Forget every caster whose key is not in ``keys`` (geometry gone or changed)."""
@@ -93,17 +94,6 @@ def _trimesh(vertices, faces):
                            np.asarray(faces, dtype=np.int64), process=False)
 
 
-def _checked(mesh, chunk: int = 1024):
-    """``check_mesh(mesh)`` (the same errors), its area test stopping at the first chunk
-    of faces with some area (the rest is computed only when that chunk has none)."""
-    if len(mesh.vertices) == 0 or len(mesh.faces) == 0 or not np.all(np.isfinite(mesh.vertices)):
-        return check_mesh(mesh)
-    vertices, faces = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    if np.any(trimesh.triangles.area(triangles=vertices[faces[:chunk]]) > 0):
-        return mesh
-    return check_mesh(mesh)
-
-
 class LazyCaster:
     """A ``MeshCaster`` to be: its mesh (checked as ``MeshCaster`` checks it, so a bad mesh
     fails where it always did) and bounds now, its BVH on the first query (counted in its
@@ -111,7 +101,7 @@ class LazyCaster:
 
     def __init__(self, cache: CasterCache, vertices, faces):
         self._cache = cache
-        self.mesh = _checked(_trimesh(vertices, faces))
+        self.mesh = check_quickly(_trimesh(vertices, faces))
         self._caster = None
 
     def _built_locked(self) -> MeshCaster:

@@ -249,7 +249,8 @@ class RayOccluder:
 
         if not (tolerance >= 0.0 and np.isfinite(tolerance)):
             raise ValueError(f"tolerance must be >= 0, got {tolerance}")
-        self.caster = MeshCaster(mesh)  # checks the mesh; builds the BVH now, not on a move
+        # a mesh is checked and its BVH built now, not on a move; a caster is taken as it is
+        self.caster = mesh if isinstance(mesh, MeshCaster) else MeshCaster(mesh)
         self.tolerance = float(tolerance)
         self.exact = bool(exact)
 
