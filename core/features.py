@@ -31,6 +31,11 @@ __all__ = ["crease_polylines", "ridge_lines", "feature_polylines", "line_strokes
 RIDGE_TURN = 20.0
 # A crease goes on through a junction along the edge that turns least, up to this (degrees).
 THROUGH_TURN = 30.0
+# The curvature behind the ridges is fitted over this share of the drawing's scale: a fit
+# over the whole scale (a ball of two scales) flattens a feature as wide as the scale (an
+# eyeball, a lip's edge, a nostril), so its rim is never found; at half the scale such a
+# rim is resolved, and the threshold (a turn per two scales) still decides what is drawn.
+RESOLVE = 0.5
 
 
 def _split_at_turns(points: np.ndarray, max_turn_deg: float) -> list[np.ndarray]:
@@ -131,21 +136,77 @@ def ridge_lines(mesh: trimesh.Trimesh, creases: list[tuple[np.ndarray, float]], 
     at turns sharper than ``max_turn_deg``. ``scale`` 0: none."""
     if scale <= 0:
         return []
-    tree = cKDTree(np.concatenate([_resample(p, 0.5 * scale) for p, _ in creases])) if creases else None
+    fit = RESOLVE * scale  # lengths of the fit: a ridge's width, its shortest piece, its spacing
+    tree = cKDTree(np.concatenate([_resample(p, 0.5 * fit) for p, _ in creases])) if creases else None
     lines = []
-    for points, k, _kind in ridge_polylines(mesh, principal_curvatures(mesh, scale),
-                                            np.radians(ridge_turn) / (2 * scale), 2 * scale):
-        for run in _runs_away_from(_resample(points, 0.5 * scale), tree, 1.5 * scale):
+    for points, k, _kind in ridge_polylines(mesh, principal_curvatures(mesh, fit),
+                                            np.radians(ridge_turn) / (2 * scale), 2 * fit):
+        for run in _runs_away_from(_resample(points, 0.5 * fit), tree, 1.5 * fit):
             lines += [(piece, float(np.degrees(k * 2 * scale))) for piece in _split_at_turns(run, max_turn_deg)]
     return lines
 
 
+def _end_direction(points: np.ndarray, at_start: bool, reach: float) -> np.ndarray:
+    """Unit direction in which the polyline leaves through one end (over ``reach`` of arc)."""
+    run = points if at_start else points[::-1]
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(run, axis=0), axis=1))])
+    inner = run[min(int(np.searchsorted(arc, reach)), len(run) - 1)]
+    out = run[0] - inner
+    return out / max(np.linalg.norm(out), 1e-12)
+
+
+def join_lines(lines: list[tuple[np.ndarray, float]], gap: float, max_turn_deg: float = 45.0
+               ) -> list[tuple[np.ndarray, float]]:
+    """``lines`` with ends less than ``gap`` apart joined where one line runs on into the
+    other (both ends' directions within ``max_turn_deg`` of the step across the gap), the
+    nearest ends first: the pieces of one feature (a ridge cut where it meets a crease, an
+    eye ring found as two arcs) become one line; a chain whose last end meets its first is
+    closed (its first point repeated at the end). Turns are averaged by length."""
+    lines = [(np.asarray(p, dtype=np.float64), float(t)) for p, t in lines if len(p) >= 2]
+    if len(lines) < 1 or gap <= 0:
+        return lines
+    # End 2 i is line i's first point, 2 i + 1 its last; ``out`` the direction it leaves in.
+    ends = np.array([p[k] for p, _ in lines for k in (0, -1)])
+    out = np.array([_end_direction(p, first, gap) for p, _ in lines for first in (True, False)])
+    limit = np.cos(np.radians(max_turn_deg))
+    pairs = sorted(((float(np.linalg.norm(ends[i] - ends[j])), i, j)
+                    for i, j in cKDTree(ends).query_pairs(gap)), key=lambda item: item[0])
+    link = {}
+    for dist, i, j in pairs:
+        if i in link or j in link or i // 2 == j // 2 and len(lines[i // 2][0]) < 3:
+            continue
+        across = (ends[j] - ends[i]) / dist if dist > 1e-12 else out[i]
+        if min(out[i] @ across, -(out[j] @ across), -(out[i] @ out[j])) >= limit:
+            link[i], link[j] = j, i
+    joined, seen = [], set()
+    # Walk each chain from an unlinked end (open chains), then what is left (closed ones).
+    starts = [e for e in range(len(ends)) if e not in link] + list(range(len(ends)))
+    for start in starts:
+        if start // 2 in seen:
+            continue
+        parts, end = [], start
+        while end // 2 not in seen:
+            seen.add(end // 2)
+            points, turn = lines[end // 2]
+            parts.append((points if end % 2 == 0 else points[::-1], turn))
+            end = link.get(end ^ 1, -1)  # the other end of this line, and what it links to
+            if end < 0:
+                break
+        points = np.vstack([p for p, _ in parts])
+        if end >= 0 and end == start:  # round to the start: closed
+            points = np.vstack([points, points[:1]])
+        length = np.array([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p, _ in parts])
+        joined.append((points, float((length * [t for _, t in parts]).sum() / max(length.sum(), 1e-12))))
+    return joined
+
+
 def feature_polylines(mesh: trimesh.Trimesh, crease_angle: float, scale: float
                       ) -> list[tuple[np.ndarray, float]]:
-    """``[(points (m, 3), turn in degrees), ...]``: the creases and then the ridges and valleys
-    (``ridge_lines``) of ``mesh``."""
+    """``[(points (m, 3), turn in degrees), ...]``: the creases and the ridges and valleys
+    (``ridge_lines``) of ``mesh``, pieces of one feature joined (``join_lines`` across two
+    ``scale``)."""
     creases = crease_polylines(mesh, crease_angle)
-    return creases + ridge_lines(mesh, creases, scale)
+    return join_lines(creases + ridge_lines(mesh, creases, scale), 2.0 * scale)
 
 
 def line_strokes(lines: list[tuple[np.ndarray, float]], n: int, max_length: float, min_length: float,

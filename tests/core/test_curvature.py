@@ -84,3 +84,21 @@ def test_a_mesh_guidance_draws_the_ridge_ring_of_a_bump_and_nothing_on_a_cylinde
             and np.abs(rows - 31.5).max() <= 3)
     cylinder = MeshGuidance(_revolution(lambda z: np.ones_like(z)))
     assert not cylinder.lines(cam, silhouettes=False).any()
+
+
+def test_a_bump_as_wide_as_the_drawings_scale_has_its_crest_and_the_valleys_at_its_feet():
+    """``core.features.ridge_lines`` at scale 0.05 on a Gaussian bump of width w = 0.05 (an
+    eyeball, a lip): the crest ring (z = 0) and the two valley rings at its feet, where the
+    profile's concave curvature r'' = h / w^2 (z^2 / w^2 - 1) exp(-z^2 / 2 w^2) peaks
+    (|z| = sqrt(3) w; there r'' = 2 e^-1.5 h / w^2 = 5.4, over the 20 degrees per two
+    scales, 3.5). A fit over the whole scale flattens the bump and misses both feet."""
+    from core.features import ridge_lines
+
+    w, h = 0.05, 0.03
+    mesh = _revolution(lambda z: 1 + h * np.exp(-z ** 2 / (2 * w ** 2)), nu=160, nz=241)
+    rings = ridge_lines(mesh, [], 0.05)
+    height = sorted(float(np.abs(p[:, 2]).mean()) for p, _ in rings)
+    assert len(rings) == 3
+    assert height[0] < 0.005 and all(abs(z - np.sqrt(3) * w) < 0.015 for z in height[1:])
+    for points, _ in rings:  # whole rings
+        assert np.linalg.norm(np.diff(points, axis=0), axis=1).sum() > 0.95 * 2 * np.pi

@@ -104,3 +104,35 @@ def test_a_chain_goes_straight_through_a_crossing_and_stops_at_a_corner():
     lines = sorted(sorted(c.tolist()) for c in through)
     assert [0, 1, 2, 3] in lines and [0, 4, 5] in lines  # the plus: two straight lines
     assert sum(7 in c for c in through) == 3  # no way through 7 turns under 30 degrees
+
+
+def _arc(a0, a1, n=20, radius=1.0):
+    t = np.linspace(a0, a1, n)
+    return np.stack([radius * np.cos(t), radius * np.sin(t), np.zeros_like(t)], 1)
+
+
+def test_pieces_of_one_line_join_and_a_line_turning_away_does_not():
+    """Two pieces of a straight line 0.05 apart become one line (turn averaged by length);
+    a piece starting at the gap but at right angles stays apart; nothing joins across more
+    than the gap."""
+    from core.features import join_lines
+
+    x = np.linspace(0.0, 1.0, 11)[:, None] * [1.0, 0.0, 0.0]
+    first, second = x, x + [1.05, 0.0, 0.0]
+    across = np.linspace(0.0, 0.5, 6)[:, None] * [0.0, 1.0, 0.0] + [1.02, 0.01, 0.0]
+    joined = join_lines([(first, 10.0), (second[::-1], 30.0), (across, 50.0)], gap=0.1)
+    assert len(joined) == 2
+    line, turn = max(joined, key=lambda item: len(item[0]))
+    assert len(line) == 22 and np.allclose(sorted(line[[0, -1], 0]), [0.0, 2.05]) and abs(turn - 20.0) < 1e-9
+    assert len(join_lines([(first, 10.0), (second + [0.1, 0.0, 0.0], 30.0)], gap=0.1)) == 2
+
+
+def test_two_arcs_of_a_ring_close_into_one_ring():
+    """Two halves of a circle with small gaps at both ends: one closed line through both."""
+    from core.features import join_lines
+
+    joined = join_lines([(_arc(0.03, np.pi - 0.03), 20.0), (_arc(np.pi + 0.03, 2 * np.pi - 0.03), 20.0)], gap=0.1)
+    assert len(joined) == 1
+    ring = joined[0][0]
+    assert np.allclose(ring[0], ring[-1]) and len(ring) == 41
+    assert np.allclose(np.linalg.norm(ring[:, :2], axis=1), 1.0)
