@@ -26,7 +26,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-__all__ = ["object_mask", "crop_box", "MIN_OPACITY"]
+__all__ = ["object_mask", "crop_box", "in_box", "MIN_OPACITY"]
 
 MIN_OPACITY = 0.02
 LINK = 0.03
@@ -49,6 +49,16 @@ def crop_box(lo, hi) -> np.ndarray:
     m = np.diag([*(0.5 * (hi - lo)), 1.0])
     m[:3, 3] = 0.5 * (lo + hi)
     return m
+
+
+def in_box(points: np.ndarray, box) -> np.ndarray:
+    """(N,) bool: ``points (N, 3)`` inside the box that the 4x4 matrix ``box`` maps [-1, 1]^3
+    onto; ValueError for a flat box (a matrix without an inverse)."""
+    box = np.asarray(box, dtype=np.float64)
+    if box.shape != (4, 4) or not np.all(np.isfinite(box)) or abs(np.linalg.det(box[:3, :3])) < 1e-12:
+        raise ValueError("the crop box is flat or not a 4x4 box matrix: give it a size along all three axes")
+    local = (np.c_[points, np.ones(len(points))] @ np.linalg.inv(box).T)[:, :3]
+    return np.all(np.abs(local) <= 1.0, axis=1)
 
 
 def _robust_size(points: np.ndarray) -> float:
@@ -129,13 +139,17 @@ def object_mask(means: np.ndarray, opacities: np.ndarray, crop: np.ndarray | Non
                 seed: int = 0) -> np.ndarray:
     """(N,) bool: the Gaussians (``means (N, 3)``, ``opacities (N,)``) of the object (the
     module doc); ``floaters`` / ``ground`` False keep what steps 4-5 / 3 would drop. Never
-    empty: when nothing passes, every Gaussian of at least ``min_opacity`` stays (or all)."""
+    empty: when nothing passes, every Gaussian of at least ``min_opacity`` stays (or all);
+    ValueError when the ``crop`` box holds none of them (or is flat)."""
     means = np.asarray(means, dtype=np.float64)
     opacities = np.asarray(opacities, dtype=np.float64)
     keep = opacities >= min_opacity
     if crop is not None:
-        local = (np.c_[means, np.ones(len(means))] @ np.linalg.inv(np.asarray(crop, dtype=np.float64)).T)[:, :3]
-        keep &= np.all(np.abs(local) <= 1.0, axis=1)
+        keep &= in_box(means, crop)
+        if not keep.any():  # the user's box missed the object: say so rather than draw nothing
+            lo, hi = means.min(0), means.max(0)
+            raise ValueError(f"the crop box holds none of the splat's {len(means)} Gaussians of opacity >= "
+                             f"{min_opacity:g} (they span {np.round(lo, 3).tolist()} to {np.round(hi, 3).tolist()})")
     if keep.sum() < 4:
         return keep if keep.any() else np.ones(len(means), dtype=bool)
     rows = np.flatnonzero(keep)

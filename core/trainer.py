@@ -712,8 +712,7 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
         if cfg.style != "sketch":
             raise ValueError("init='lines' is for sketches; icons start from points")
         cloud = line_points(guidance, cfg.resolution, silhouettes=not cfg.contour_layer)
-        mesh = getattr(guidance, "surface_mesh", None)
-        creases = np.zeros((0, 3 * cfg.segments + 1, 3)) if mesh is None else _feature_strokes(cfg, guidance, mesh)
+        creases = _feature_strokes(cfg, guidance)
         if len(cloud) >= 3:
             art = strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px(),
                                       segments=cfg.segments)
@@ -728,14 +727,25 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
                             stroke_width=cfg.stroke_px(), segments=cfg.segments), None
 
 
-def _feature_strokes(cfg: GenerateConfig, guidance, mesh) -> np.ndarray:
-    """Strokes on the mesh's feature lines (``core.features``), the most salient first, for
+def _feature_lines(cfg: GenerateConfig, guidance) -> list:
+    """The guidance's 3D feature lines: a mesh's creases, ridges and valleys
+    (``core.features``), else those the guidance finds itself (``feature_lines``: a splat's
+    colour-region boundaries), else none."""
+    mesh = getattr(guidance, "surface_mesh", None)
+    if mesh is not None:
+        return feature_polylines(mesh, guidance.crease_angle, cfg.detail * object_diameter(mesh))
+    own = getattr(guidance, "feature_lines", None)  # duck-typed guidances lack it
+    return [] if own is None else own(_line_views(cfg.resolution))
+
+
+def _feature_strokes(cfg: GenerateConfig, guidance) -> np.ndarray:
+    """Strokes on the guidance's feature lines (``_feature_lines``), the most salient first, for
     at most ``CREASE_SHARE`` of the paths; with the contour layer, only those that lie on
     the silhouettes at most ``MAX_ON_CONTOUR`` of the time (the layer draws the others):
     the next most salient take their place."""
     layered = cfg.contour_layer and hasattr(guidance, "lines")
     n = int(CREASE_SHARE[layered] * cfg.n_paths)
-    lines = feature_polylines(mesh, guidance.crease_angle, cfg.detail * object_diameter(mesh))
+    lines = _feature_lines(cfg, guidance)
     strokes = line_strokes(lines, CANDIDATES * n if layered else n, CREASE_STROKE * cfg.init_length,
                            cfg.init_length / 2, cfg.segments)
     if layered and len(strokes):

@@ -16,10 +16,10 @@ __all__ = ["import_ply", "export_ply", "splat_object", "CLASSES"]
 
 
 def import_ply(context, filepath: str, name: str = ""):
-    """A new point-cloud object of the Gaussians in ``filepath`` (world space)."""
-    from ..core.gaussians import load_ply
+    """A new point-cloud object of the Gaussians in ``filepath`` (a 3DGS .ply or a .splat; world space)."""
+    from ..core.splat_file import load_capture
 
-    gaussians = load_ply(filepath)
+    gaussians = load_capture(filepath)
     name = name or os.path.splitext(os.path.basename(filepath))[0]
     if name in bpy.data.objects:  # never replace an unrelated object of the same name
         name = _free_name(name)
@@ -50,14 +50,14 @@ def export_ply(obj, filepath: str) -> str:
 
 
 class DREAM3DVG_OT_import_ply(bpy.types.Operator, ImportHelper):
-    """Import a 3D Gaussian splat (.ply, 3DGS layout) as a point cloud"""
+    """Import a 3D Gaussian splat (.ply, 3DGS layout, or .splat) as a point cloud"""
 
     bl_idname = "dream3dvg.import_ply"
     bl_label = "Import PLY Splat"
     bl_options = {"REGISTER", "UNDO"}
 
     filename_ext = ".ply"
-    filter_glob: StringProperty(default="*.ply", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.ply;*.splat", options={"HIDDEN"})
 
     def execute(self, context):
         try:

@@ -10,7 +10,7 @@ import numpy as np
 
 from .points import PointsError, read_points
 
-__all__ = ["MeshError", "mesh_arrays", "read_splat", "cursor_location",
+__all__ = ["MeshError", "mesh_arrays", "read_splat", "bounds_box", "cursor_location",
            "camera_from_object"]
 
 
@@ -54,6 +54,34 @@ def read_splat(obj) -> dict:
         return read_points(obj, world=True)
     except PointsError as ex:
         raise MeshError(str(ex)) from None
+
+
+def bounds_box(obj) -> np.ndarray:
+    """(4, 4) world matrix that maps the cube [-1, 1]^3 onto the box ``obj`` is (a splat's
+    *Bounds*, ``core.capture``): an empty shown as a cube, or a mesh of 8 vertices on the
+    corners of its local bounds (a cube, scaled, rotated or moved); MeshError otherwise."""
+    name = getattr(obj, "name", obj)
+    world = np.array(obj.matrix_world, dtype=np.float64)
+    if obj.type == "EMPTY" and obj.empty_display_type == "CUBE":
+        box = world @ np.diag([obj.empty_display_size] * 3 + [1.0])
+    elif obj.type == "MESH" and len(obj.data.vertices) == 8:
+        co = np.empty(24, dtype=np.float32)
+        obj.data.vertices.foreach_get("co", co)
+        co = co.reshape(8, 3).astype(np.float64)
+        lo, hi = co.min(0), co.max(0)
+        tol = 1e-6 * max(1.0, float(np.abs(co).max()))
+        on_corner = np.isclose(co, lo, atol=tol) | np.isclose(co, hi, atol=tol)
+        if not on_corner.all() or len({tuple(c) for c in (co > 0.5 * (lo + hi)).tolist()}) != 8:
+            raise MeshError(f"Bounds {name!r} is not a box: its 8 vertices are not the corners of its bounds")
+        local = np.diag([*(0.5 * (hi - lo)), 1.0])
+        local[:3, 3] = 0.5 * (lo + hi)
+        box = world @ local
+    else:
+        raise MeshError(f"Bounds {name!r} is not a box: use a cube mesh (Add > Mesh > Cube) or an "
+                        "empty shown as a cube")
+    if abs(np.linalg.det(box[:3, :3])) < 1e-12:
+        raise MeshError(f"Bounds {name!r} is flat: give the box a size along all three axes")
+    return box
 
 
 def cursor_location(scene) -> np.ndarray:

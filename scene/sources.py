@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import bpy
-from bpy.props import PointerProperty, StringProperty
+from bpy.props import EnumProperty, PointerProperty, StringProperty
 
 from . import read
 from .packages import REQUIRED, TEXT, missing, missing_message
@@ -136,18 +136,29 @@ def _read_mesh(context, settings) -> tuple[str, dict]:
     return obj.name, {"vertices": vertices, "faces": faces}
 
 
+def _is_bounds(_self, obj) -> bool:
+    return obj.type in ("MESH", "EMPTY")
+
+
 def _splat_problem(context, settings) -> str | None:
     obj = _picked(context, settings, "splat_object")
     if obj is None:
         return "Select a splat point cloud (import one with Import PLY)"
     if not is_splat(obj):
         return f"{obj.name!r} is not a splat point cloud (import one with Import PLY)"
+    if settings.splat_bounds is not None:
+        try:
+            read.bounds_box(settings.splat_bounds)
+        except read.MeshError as ex:
+            return str(ex)
     return None
 
 
 def _read_splat(context, settings) -> tuple[str, dict]:
     obj = _picked(context, settings, "splat_object")
-    return obj.name, {"gaussians": read.read_splat(obj)}
+    bounds = settings.splat_bounds
+    return obj.name, {"gaussians": read.read_splat(obj), "ground": settings.splat_ground == "DROP",
+                      "crop": None if bounds is None else read.bounds_box(bounds)}
 
 
 def _text_problem(context, settings) -> str | None:
@@ -181,7 +192,13 @@ register(Source(
     key="SPLAT", guidance="splat", label="Splat", icon="POINTCLOUD_DATA",
     description="Draw a Gaussian splat point cloud (imported PLY)",
     properties={"splat_object": PointerProperty(name="Splat", type=bpy.types.Object, poll=_is_mesh,
-                                                description="Splat point cloud to draw (empty: the active object)")},
+                                                description="Splat point cloud to draw (empty: the active object)"),
+                "splat_bounds": PointerProperty(name="Bounds", type=bpy.types.Object, poll=_is_bounds,
+                                                description="A box (cube mesh or cube empty): only the Gaussians "
+                                                            "inside it are drawn (empty: the whole capture)"),
+                "splat_ground": EnumProperty(name="Ground", default="DROP",
+                                             items=[("DROP", "Drop", "A ground plane under the object is left out"),
+                                                    ("KEEP", "Keep", "A ground plane is drawn as part of the capture")])},
     problem=_splat_problem, read=_read_splat, chosen=lambda settings: settings.splat_object))
 
 register(Source(

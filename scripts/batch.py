@@ -33,8 +33,9 @@ import ray  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from core.files import check_writable  # noqa: E402
+from core.guidance.detail import DETAIL  # noqa: E402
 from scripts.batch_gallery import write_gallery  # noqa: E402
-from scripts.batch_items import STYLES, ItemError, Settings, check_settings, parse_items  # noqa: E402
+from scripts.batch_items import GROUNDS, STYLES, ItemError, Settings, check_settings, parse_items  # noqa: E402
 from scripts.batch_store import ARTIFACT, GALLERY, RESULTS, VIEWS, Store  # noqa: E402
 
 # Ray reruns an item whose worker died (killed, out of memory) this many times; an error of
@@ -230,6 +231,12 @@ def parse_args(argv):
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--up", choices=("Z", "Y"), default="Z", help="up axis of the mesh files")
     parser.add_argument("--no-blend", action="store_true", help="skip the .blend files")
+    parser.add_argument("--detail", type=float, default=DETAIL,
+                        help=f"the smallest feature worth a line, a share of the object's size (default {DETAIL})")
+    parser.add_argument("--crop", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+                        help="splats: keep the Gaussians inside this box (corners in the file's frame)")
+    parser.add_argument("--ground", choices=GROUNDS, default="drop",
+                        help="splats: a ground plane under the object is dropped (default) or kept")
     parser.add_argument("--item-cpus", type=float,
                         help="CPUs each mesh/splat item asks Ray for (default: fewer items than free CPUs "
                              "share them, else 1 each)")
@@ -250,7 +257,9 @@ def main(argv=None) -> int:
     try:
         defaults = check_settings(Settings(style=args.style, paths=args.paths, steps=args.steps,
                                            resolution=args.resolution, seed=args.seed, up=args.up,
-                                           blend=not args.no_blend), lambda name: f"--{name}")
+                                           blend=not args.no_blend, detail=args.detail,
+                                           crop=None if args.crop is None else tuple(args.crop), ground=args.ground),
+                                  lambda name: f"--{name}")
         check_resources(args)
         if args.address is not None:
             reach(args.address)

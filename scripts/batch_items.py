@@ -17,6 +17,8 @@ from pathlib import Path
 
 import jsonschema
 
+from core.capture import crop_box
+from core.guidance.detail import DETAIL
 from core.meshfile import UP_AXES
 from core.trainer import GenerateConfig
 
@@ -26,13 +28,17 @@ STYLES = ("sketch", "icon")
 # A step takes a third of a second on two CPU cores: more than this is days per item, a typo.
 MAX_STEPS = 100_000
 # The GenerateConfig setting each item setting is checked as.
-CONFIG_NAMES = {"paths": "n_paths", "steps": "steps", "resolution": "resolution", "seed": "seed"}
+CONFIG_NAMES = {"paths": "n_paths", "steps": "steps", "resolution": "resolution", "seed": "seed", "detail": "detail"}
+# What a splat item does with a ground plane under its object (``SplatConfig.ground``).
+GROUNDS = ("drop", "keep")
 # One line of a .jsonl list: the JSON types; the ranges are GenerateConfig's (``_checked``).
 LINE_SCHEMA = {
     "type": "object", "required": ["item"], "additionalProperties": False,
     "properties": {"item": {"type": "string", "minLength": 1}, "style": {"enum": list(STYLES)},
                    "paths": {"type": "integer"}, "steps": {"type": "integer"}, "resolution": {"type": "integer"},
-                   "seed": {"type": "integer"}, "up": {"enum": list(UP_AXES)}, "blend": {"type": "boolean"}},
+                   "seed": {"type": "integer"}, "up": {"enum": list(UP_AXES)}, "blend": {"type": "boolean"},
+                   "detail": {"type": "number"}, "ground": {"enum": list(GROUNDS)},
+                   "crop": {"type": "array", "items": {"type": "number"}, "minItems": 6, "maxItems": 6}},
 }
 
 
@@ -49,6 +55,9 @@ class Settings:
     seed: int = 0
     up: str = "Z"
     blend: bool = True
+    detail: float = DETAIL
+    crop: tuple | None = None  # splats: the box (x0, y0, z0, x1, y1, z1) in the file's frame
+    ground: str = "drop"
 
 
 SETTINGS = tuple(f.name for f in fields(Settings))
@@ -57,10 +66,12 @@ SETTINGS = tuple(f.name for f in fields(Settings))
 def flags_of(settings: Settings) -> list[str]:
     """The ``scripts/batch.py`` flags that give an item exactly ``settings`` (so its slug)."""
     flags = ["--style", settings.style]
-    for name in ("paths", "steps", "resolution", "seed", "up"):
+    for name in ("paths", "steps", "resolution", "seed", "up", "detail", "ground"):
         value = getattr(settings, name)
         if value is not None:  # None: the style's default, which no flag is
             flags += [f"--{name}", str(value)]
+    if settings.crop is not None:
+        flags += ["--crop", *map(str, settings.crop)]
     return flags + ([] if settings.blend else ["--no-blend"])
 
 
@@ -95,6 +106,12 @@ def check_settings(settings: Settings, name_of) -> Settings:
             raise ItemError(f"{name_of(name)}: {exc}") from None
     if settings.steps is not None and settings.steps > MAX_STEPS:
         raise ItemError(f"{name_of('steps')}: steps must be at most {MAX_STEPS}, got {settings.steps}")
+    if settings.crop is not None:
+        try:
+            crop_box(settings.crop[:3], settings.crop[3:])
+        except ValueError as exc:
+            raise ItemError(f"{name_of('crop')}: {exc}") from None
+        settings = replace(settings, crop=tuple(float(v) for v in settings.crop))  # a list's array: hashable
     return settings
 
 

@@ -24,7 +24,8 @@ from core.gaussians import Gaussians, from_mesh
 from core.guidance import MeshGuidance, SplatGuidance
 from core.meshfile import load_mesh_file
 from core.metrics import legibility
-from core.ply import load_ply
+from core.capture import crop_box
+from core.splat_file import load_capture
 from core.trainer import GenerateConfig, generate
 from scripts import demo
 from scripts.batch_items import Item
@@ -40,7 +41,9 @@ class BlendError(RuntimeError):
 
 
 def is_splat(path: str) -> bool:
-    """A .ply whose header has the 3DGS colour property (other .ply files are meshes)."""
+    """A .splat file, or a .ply whose header has the 3DGS colour property (other .ply files are meshes)."""
+    if path.lower().endswith(".splat"):
+        return True
     if not path.lower().endswith(".ply"):
         return False
     with open(path, "rb") as f:
@@ -56,7 +59,7 @@ def config_of(item: Item, kind: str) -> GenerateConfig:
     s, defaults = item.settings, demo.DEFAULTS[item.settings.style]
     return GenerateConfig(style=s.style, resolution=s.resolution, seed=s.seed,
                           n_paths=defaults["n_paths"] if s.paths is None else s.paths,
-                          steps=defaults["steps"] if s.steps is None else s.steps,
+                          steps=defaults["steps"] if s.steps is None else s.steps, detail=s.detail,
                           device=str(pick_device("auto")) if kind == "text" else "cpu")
 
 
@@ -68,10 +71,15 @@ def guidance_of(item: Item):
 
         config = config_of(item, kind)
         return TextGuidance(item.prompt, style=style, device=config.device, seed=item.settings.seed), None, config
+    s = item.settings
     if kind == "splat":
-        return SplatGuidance(load_ply(item.item), style=style), None, config_of(item, "splat")
-    mesh = load_mesh_file(item.item, item.settings.up)
-    return MeshGuidance(mesh, style=style), mesh, config_of(item, "mesh")
+        crop = None if s.crop is None else crop_box(s.crop[:3], s.crop[3:])
+        return (SplatGuidance(load_capture(item.item), style=style, detail=s.detail, crop=crop, ground=s.ground == "drop"),
+                None, config_of(item, "splat"))
+    if s.crop is not None:
+        raise ValueError(f"{item.item}: --crop cuts a splat; this is a mesh (crop it in Blender)")
+    mesh = load_mesh_file(item.item, s.up)
+    return MeshGuidance(mesh, style=style, detail=s.detail), mesh, config_of(item, "mesh")
 
 
 def mesh_metrics(artifact, guidance, config, svgs, cameras) -> dict:

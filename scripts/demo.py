@@ -35,6 +35,7 @@ import torch  # noqa: E402
 import trimesh  # noqa: E402
 
 from core.artifact import save_artifact  # noqa: E402
+from core.capture import crop_box  # noqa: E402
 from core.files import check_writable  # noqa: E402
 from core.camera import test_views  # noqa: E402
 from core.contours import CONTOUR_WEIGHT, contour_layer  # noqa: E402
@@ -45,7 +46,7 @@ from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.layer_overlap import off_the_layer  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402
 from core.metrics import evaluate, legibility, piece_lengths  # noqa: E402
-from core.ply import load_ply  # noqa: E402
+from core.splat_file import load_capture  # noqa: E402
 from core.paths import STYLES, VectorArt  # noqa: E402
 from core.svg import to_svg  # noqa: E402
 from core.trainer import GenerateConfig, generate, prefetch  # noqa: E402
@@ -97,7 +98,11 @@ def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
     if args.splat is not None:
         if args.mesh is not None:
             raise ValueError("--mesh and --splat are two inputs: give one")
-        return None, SplatGuidance(load_ply(args.splat), style=args.style, detail=config.detail), config
+        crop = None if args.crop is None else crop_box(args.crop[:3], args.crop[3:])
+        return None, SplatGuidance(load_capture(args.splat), style=args.style, detail=config.detail, crop=crop,
+                                   ground=args.ground == "drop"), config
+    if args.crop is not None:
+        raise ValueError("--crop cuts a splat (--splat FILE); crop a mesh before")
     mesh = load_mesh(args.mesh, args.up)
     return mesh, MeshGuidance(mesh, style=args.style, detail=config.detail), config
 
@@ -258,7 +263,11 @@ def write_blend(path: Path, artifact, gaussians, mesh: trimesh.Trimesh) -> str |
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--mesh", help="mesh file (any format trimesh reads); default Suzanne")
-    parser.add_argument("--splat", help="a 3DGS .ply capture to sketch instead of a mesh")
+    parser.add_argument("--splat", help="a 3DGS .ply or .splat capture to sketch instead of a mesh")
+    parser.add_argument("--crop", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+                        help="--splat: keep the Gaussians inside this box (corners in the file's frame)")
+    parser.add_argument("--ground", choices=("drop", "keep"), default="drop",
+                        help="--splat: a ground plane under the object is dropped (default) or kept")
     parser.add_argument("--up", choices=UP_AXES, default="Z",
                         help="the mesh file's up axis (OBJ from most tools: Y; Blender: Z)")
     parser.add_argument("--style", choices=("sketch", "icon"), default="sketch")

@@ -34,7 +34,9 @@ from ..paths import VectorArt
 from ..splatting import project
 from ..surface_gaussians import flatten_round, surface_normals
 from ..surface_lift import SurfaceSample, oriented_normals
+from ..features import _runs_away_from
 from .base import fit_unit_sphere
+from .chains import lift_chain, pixel_chains
 from .detail import DETAIL, OBJECT_SIZE, check_detail, detail_depth, detail_px
 from .lines import DEPTH_TOL, crease_map_central, hits_from_depth, silhouette_lines
 from .registry import configure, register
@@ -68,6 +70,14 @@ REGION_SIGMA = 3.0
 GRAIN = 3.0
 DOMINANT = 0.75
 MIN_REGION = 0.02
+# Regions are told apart by colour with the shading divided out (``shading_free``): a
+# donut's dough, lit from one side, split into two palette colours and its icing edge was
+# no boundary from above. SHADE_FLOOR keeps black apart from white (their chromaticity is one).
+SHADE_FLOOR = 0.1
+# Palette colours of the regions closer than this (shading-free units: tan and pink are
+# 0.15 apart, one tan lit and in shadow 0.01) are one colour: k-means splits a shaded part
+# into several when the splat has fewer colours than the palette has places.
+SAME_COLOUR = 0.04
 # The finest crease strokes draw. 55 cleans a capture's sprinkles and drips further, but
 # the Detail's closing splits a cube's 90-degree edge into two 45-degree turns: 30 keeps them.
 CREASE_ANGLE = 30.0
@@ -130,18 +140,50 @@ def _own_colour(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     return np.clip((rgb - (1.0 - a)) / np.maximum(a, 1e-3), 0.0, 1.0)
 
 
+def shading_free(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) colours with most of their shading divided out: ``rgb / (r + g + b + SHADE_FLOOR)``
+    (a surface in light and in shadow gets nearly one value; black stays apart from white)."""
+    rgb = np.asarray(rgb, dtype=np.float64)
+    return rgb / (rgb.sum(-1, keepdims=True) + SHADE_FLOOR)
+
+
+def region_palette(colors: np.ndarray, weights: np.ndarray, k: int) -> np.ndarray:
+    """At most ``k`` shading-free colours (``shading_free``) that stand for ``colors (N, 3)``,
+    none within ``SAME_COLOUR`` of a heavier one (``targets.palette``, then merged)."""
+    free = shading_free(colors)
+    centres = palette(free, weights, k)
+    nearest = np.argmin(((free[:, None] - centres[None]) ** 2).sum(-1), axis=1)
+    mass = np.bincount(nearest, weights=np.clip(weights, 0.0, None), minlength=len(centres))
+    kept = []
+    for i in np.argsort(-mass):
+        if all(np.linalg.norm(centres[i] - centres[j]) >= SAME_COLOUR for j in kept):
+            kept.append(i)
+    return centres[kept]
+
+
 def pooled_labels(colour: np.ndarray, mask: np.ndarray, centres: np.ndarray, sigma: float,
-                  dominant: float = DOMINANT) -> np.ndarray:
-    """(H, W) int: per pixel of ``mask`` the palette label (index into ``centres``) that
-    covers more than ``dominant`` of a Gaussian window of ``sigma`` px (the object's pixels
-    only), ``len(centres)`` (texture) where none does; -1 off the object."""
+                  dominant: float = DOMINANT) -> tuple[np.ndarray, np.ndarray]:
+    """``(labels (H, W) int, share (K, H, W))``: per pixel of ``mask`` the share of a Gaussian
+    window of ``sigma`` px (the object's pixels only) each palette colour (``centres``, K)
+    covers, and the label (index into ``centres``) covering more than ``dominant`` of it,
+    ``len(centres)`` (texture) where none does, -1 off the object."""
     nearest = np.argmin(((colour[..., None, :] - centres) ** 2).sum(-1), axis=-1)
     onehot = (nearest[None] == np.arange(len(centres))[:, None, None]) & mask
     window = ndimage.gaussian_filter(mask.astype(np.float64), sigma)
     share = ndimage.gaussian_filter(onehot.astype(np.float64), (0, sigma, sigma))
     share /= np.maximum(window, 1e-9)
     labels = np.where(share.max(0) > dominant, share.argmax(0), len(centres))
-    return np.where(mask, labels, -1)
+    return np.where(mask, labels, -1), share
+
+
+def _regions(labels: np.ndarray):
+    """(H, W) int id of each connected region of equal ``labels`` (-1 off them), their count."""
+    ids, count = np.full(labels.shape, -1), 0
+    for value in np.unique(labels[labels >= 0]):
+        regions, n = ndimage.label(labels == value)
+        ids = np.where(regions > 0, regions - 1 + count, ids)
+        count += n
+    return ids, count
 
 
 def merge_small_regions(labels: np.ndarray, core_px: int, min_pixels: float) -> np.ndarray:
@@ -158,6 +200,28 @@ def merge_small_regions(labels: np.ndarray, core_px: int, min_pixels: float) -> 
         return np.where(labels >= 0, 0, -1)
     _, (rows, cols) = ndimage.distance_transform_edt(~kept, return_indices=True)
     return np.where(labels >= 0, labels[rows, cols], -1)
+
+
+def colour_parts(labels: np.ndarray, share: np.ndarray) -> np.ndarray:
+    """(H, W) int: the part each pixel of the merged ``labels`` (-1 off the object) belongs
+    to, as the palette colour the part is mostly made of. A region's part is the colour most
+    of its pixels' windows hold most of (a sprinkled icing's is its pink, a speckled
+    texture's one of its two colours); each other palette colour joins the part whose regions
+    hold most of it (the sprinkles join the icing). Each pixel then takes the part whose
+    colours cover most of its window: two parts meet where each covers half of it, so the
+    line sits on the boundary however textured either side is."""
+    ids, count = _regions(labels)
+    inside = ids >= 0
+    main = share.argmax(0)[inside]
+    k = len(share)
+    votes = np.zeros((count, k))
+    np.add.at(votes, (ids[inside], main), 1.0)
+    identity = votes.argmax(1)                                           # per region
+    mass = np.stack([np.bincount(ids[inside], weights=share[c][inside], minlength=count) for c in range(k)], 1)
+    owner = identity[mass.argmax(0)]                                     # per palette colour
+    parts = np.unique(identity)
+    cover = np.stack([share[owner == part].sum(0) for part in parts])
+    return np.where(inside, parts[cover.argmax(0)], -1)
 
 
 def region_boundaries(labels: np.ndarray, inner: np.ndarray) -> np.ndarray:
@@ -232,8 +296,10 @@ class SplatGuidance(BufferedGuidance):
     Config = SplatConfig
     parallel_builds = True  # a view is a render and numpy maps of read-only state
 
-    def __init__(self, gaussians, config: SplatConfig | None = None, **settings):
+    def __init__(self, gaussians, config: SplatConfig | None = None, progress=None, **settings):
         cfg = self.config = configure(SplatConfig, config, settings)
+        # Preparation takes minutes for a capture of millions: each phase is reported.
+        self.progress = progress or (lambda phase, done, total: None)
         self.camera_pool = int(cfg.camera_pool)
         self._setup(cfg.style, cfg.crease_angle, cfg.schedule,
                     self.camera_pool + EXTRA_VIEWS if cfg.cache_size is None else cfg.cache_size, cfg.levels)
@@ -241,20 +307,26 @@ class SplatGuidance(BufferedGuidance):
         self.min_region = cfg.min_region
         self.depth_tol = float(cfg.depth_tol)
         self.detail = float(cfg.detail)
-        self._gaussians, self.transform = normalise_gaussians(self._object(gaussians, cfg))
+        self.progress("clean", 0, 1)
+        kept = self._object(gaussians, cfg)
+        self.progress("normalise", 0, 1)
+        self._gaussians, self.transform = normalise_gaussians(kept)
         # Targets and depth come from the splat with its round Gaussians flattened onto
         # the surface (core.surface_gaussians): their blur would widen every occluding edge.
-        log.info("splat: flattening round Gaussians onto the surface")
+        self.progress("flatten", 0, 1)
         self._surface = flatten_round(self._gaussians)
         # One palette for all views (from the Gaussians' colours, weighted by how much each
         # covers: opacity x disc area), so a colour region keeps its colour across views.
         g = self._gaussians
         cover = (g.opacities() * g.scales().prod(1) ** (2.0 / 3.0)).detach().double().cpu().numpy()
-        self._palette = palette(g.colors().detach().double().cpu().numpy().clip(0.0, 1.0),
-                                cover, int(cfg.palette_size))
+        colors = g.colors().detach().double().cpu().numpy().clip(0.0, 1.0)
+        self._palette = palette(colors, cover, int(cfg.palette_size))
+        self._regions = region_palette(colors, cover, int(cfg.palette_size))
         self._opaque = None  # the KD-tree of on_object, built on first use
         # The median Gaussian's radius (normalised units): the finest grain a texture has.
         self._footprint = float(self._surface.scales().max(1).values.median())
+        self._built = 0  # views rendered so far (progress of the targets)
+        self.progress("flatten", 1, 1)
 
     @staticmethod
     def _object(g, cfg: SplatConfig):
@@ -276,8 +348,10 @@ class SplatGuidance(BufferedGuidance):
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "SplatGuidance":
         """From ``{"gaussians": Gaussians.to_numpy() arrays}`` and optionally the ``"detail"``
-        scale (rendered on the CPU)."""
-        return cls(Gaussians.from_numpy(inputs["gaussians"]), style=style, detail=inputs.get("detail", DETAIL))
+        scale, the ``"crop"`` box (4x4, the splat's frame) and ``"ground"`` (drop a ground
+        plane; rendered on the CPU)."""
+        return cls(Gaussians.from_numpy(inputs["gaussians"]), style=style, detail=inputs.get("detail", DETAIL),
+                   crop=inputs.get("crop"), ground=bool(inputs.get("ground", True)))
 
     @property
     def gaussians(self):
@@ -370,6 +444,8 @@ class SplatGuidance(BufferedGuidance):
         return z, ahead
 
     def _build(self, camera: Camera) -> ViewBuffers:
+        self._built += 1
+        self.progress("views", self._built, self.camera_pool + EXTRA_VIEWS)
         out = self.render(camera)
         rgb = out["rgb"].permute(1, 2, 0).double().cpu().numpy().clip(0.0, 1.0)
         alpha = out["alpha"].double().cpu().numpy()
@@ -397,14 +473,37 @@ class SplatGuidance(BufferedGuidance):
     def region_lines(self, camera: Camera, rgb: np.ndarray, alpha: np.ndarray,
                      mask: np.ndarray) -> np.ndarray:
         """(H, W) bool: boundaries between the colour regions of ``camera``'s render
-        (palette labels pooled over a window of ``REGION_SIGMA`` or ``GRAIN``, regions
-        under ``min_region`` of the object merged away), inside the object only: at its
-        border the outline is a silhouette already."""
+        (labels of a palette of shading-free colours, ``region_palette``, pooled over a
+        window of ``REGION_SIGMA`` or ``GRAIN``, regions under ``min_region`` of the object
+        merged away, the rest gathered into ``colour_parts``), inside the object only: at
+        its border the outline is a silhouette already."""
         scale = camera.width / 256.0
         sigma = max(REGION_SIGMA * scale, GRAIN * self._footprint * camera.focal / np.linalg.norm(camera.eye))
-        labels = pooled_labels(_own_colour(rgb, alpha), mask, self._palette, sigma)
-        labels = merge_small_regions(labels, max(1, round(sigma)), self.min_region * mask.sum())
-        return region_boundaries(labels, ndimage.binary_erosion(mask, iterations=2))
+        labels, share = pooled_labels(shading_free(_own_colour(rgb, alpha)), mask, self._regions, sigma)
+        core, least = max(1, round(sigma)), self.min_region * mask.sum()
+        parts = colour_parts(merge_small_regions(labels, core, least), share)
+        return region_boundaries(merge_small_regions(parts, core, least), ndimage.binary_erosion(mask, iterations=2))
+
+    def feature_lines(self, cameras) -> list[tuple[np.ndarray, float]]:
+        """``[(points (m, 3), salience), ...]``: the colour-region boundaries (``region_lines``)
+        of ``cameras`` as 3D polylines (``core.guidance.chains``: each piece's longest pixel
+        path lifted with the front-layer depth, cut where the depth jumps by the Detail),
+        the parts a view shares with an earlier one left out; salience 1 (length alone
+        ranks them). The strokes a splat's sketch starts from (a donut's icing edge)."""
+        size = self.detail * OBJECT_SIZE
+        lines, kept = [], []
+        for camera in cameras:
+            buf = self.buffers(camera)
+            if buf.detail is None:
+                continue
+            tree = cKDTree(np.concatenate(kept)) if kept else None
+            for chain in pixel_chains(buf.detail, max(2, buf.speck)):
+                for run in lift_chain(chain, buf.depth, camera, size):
+                    for piece in _runs_away_from(run, tree, size):
+                        if np.linalg.norm(np.diff(piece, axis=0), axis=1).sum() >= 2.0 * size:
+                            lines.append((piece, 1.0))
+                            kept.append(piece)
+        return lines
 
     def initial_points(self, n: int, generator: torch.Generator) -> np.ndarray:
         """(n, 3) Gaussian means drawn with probability proportional to opacity."""

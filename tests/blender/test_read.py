@@ -118,3 +118,79 @@ def test_splat_source_gives_world_gaussians_to_the_guidance(addon, read):
     settings.splat_object = bpy.data.objects.new("plain", bpy.data.meshes.new("plain"))
     with pytest.raises(gen.InputError, match="not a splat"):
         gen.gather_inputs(bpy.context, settings)
+
+
+def _splat_scene(addon, n: int = 400):
+    """A world-space splat of ``n`` Gaussians spread over [-2, 2]^3, picked as the source."""
+    points = addon_module(addon, "scene.points")
+    rng = np.random.default_rng(2)
+    local = {"means": rng.uniform(-2.0, 2.0, (n, 3)).astype(np.float32),
+             "log_scales": np.full((n, 3), -3.0, np.float32), "quats": np.tile(np.float32([1, 0, 0, 0]), (n, 1)),
+             "opacity_logits": np.full(n, 2.0, np.float32), "sh_dc": rng.normal(size=(n, 3)).astype(np.float32)}
+    settings = bpy.context.scene.dream3dvg
+    settings.source, settings.splat_object = "SPLAT", points.write_points("splat", local, np.eye(4))
+    return settings, local["means"].astype(np.float64)
+
+
+def test_a_bounds_box_crops_the_splat_to_what_blender_says_is_inside(addon, read):
+    """Bounds: a rotated, scaled cube and a cube empty; inside = Blender's own inverse matrix
+    puts the point within the cube's local bounds."""
+    gen = addon_module(addon, "operators.generate")
+    settings, means = _splat_scene(addon)
+    bpy.ops.mesh.primitive_cube_add(size=1.0, location=(0.3, -0.2, 0.1))
+    cube = bpy.context.active_object
+    cube.rotation_euler = (0.3, 0.0, 0.8)
+    cube.scale = (2.0, 1.5, 1.0)
+    bpy.ops.object.empty_add(type="CUBE", location=(-0.5, 0.5, 0.0))
+    empty = bpy.context.active_object
+    empty.empty_display_size = 0.8
+    bpy.context.view_layer.update()
+    for bounds, half in ((cube, 0.5), (empty, 0.8)):
+        settings.splat_bounds = bounds
+        inputs = gen.gather_inputs(bpy.context, settings)
+        inverse = bounds.matrix_world.inverted()
+        inside = np.array([max(abs(c) for c in inverse @ Vector(p)) <= half for p in means])
+        from core.capture import object_mask
+
+        keep = object_mask(means, np.full(len(means), 0.9), inputs.data["crop"], floaters=False, ground=False)
+        assert inside.sum() > 10 and np.array_equal(keep, inside)
+        assert gen.build_guidance(inputs).gaussians.n <= inside.sum()
+    bpy.ops.mesh.primitive_uv_sphere_add()
+    settings.splat_bounds = bpy.context.active_object
+    assert "not a box" in addon_module(addon, "scene.sources").problem(bpy.context, settings)
+    with pytest.raises(gen.InputError, match="not a box"):
+        gen.gather_inputs(bpy.context, settings)
+    bpy.ops.object.empty_add(type="CUBE", location=(40.0, 0.0, 0.0))  # far from every Gaussian
+    settings.splat_bounds = bpy.context.active_object
+    with pytest.raises(ValueError, match="crop box holds none"):
+        gen.build_guidance(gen.gather_inputs(bpy.context, settings))
+    settings.splat_bounds = None
+
+
+def test_the_ground_setting_reaches_the_guidance(addon):
+    gen = addon_module(addon, "operators.generate")
+    settings, _ = _splat_scene(addon)
+    assert settings.splat_ground == "DROP"
+    assert gen.build_guidance(gen.gather_inputs(bpy.context, settings)).config.ground is True
+    settings.splat_ground = "KEEP"
+    assert gen.build_guidance(gen.gather_inputs(bpy.context, settings)).config.ground is False
+    settings.splat_ground = "DROP"
+
+
+def test_a_splat_file_imports_as_a_point_cloud(addon, tmp_path):
+    """A .splat written record by record with struct (antimatter15's layout) imports with
+    its positions; a truncated one is a message."""
+    import struct
+
+    rng = np.random.default_rng(4)
+    pos = rng.normal(size=(30, 3)).astype(np.float32)
+    path = tmp_path / "scan.splat"
+    path.write_bytes(b"".join(struct.pack("<3f3f4B4B", *p, 0.05, 0.05, 0.05, 200, 120, 90, 230, 255, 128, 128, 128)
+                              for p in pos))
+    assert bpy.ops.dream3dvg.import_ply(filepath=str(path)) == {"FINISHED"}
+    obj = bpy.context.active_object
+    assert obj.name == "scan" and len(obj.data.vertices) == 30
+    np.testing.assert_allclose([tuple(v.co) for v in obj.data.vertices], pos, atol=1e-6)
+    path.write_bytes(path.read_bytes()[:-5])
+    with pytest.raises(RuntimeError, match="truncated"):
+        bpy.ops.dream3dvg.import_ply(filepath=str(path))
