@@ -9,6 +9,7 @@ how busy the machine was, since its 2 cores may be shared.
 """
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import re
@@ -23,6 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 DONUT = ROOT.parent / "shared" / "meshes" / "donut_fused.ply"
 # Few, small steps: on 2 cores shared with other runs a full-size donut step takes seconds.
 FLAGS = ["--steps", "12", "--paths", "32", "--resolution", "96", "--no-blend"]
+# ``--defaults``: the item as a user runs it (the batch's default settings).
+DEFAULT_FLAGS = ["--no-blend"]
 STEP = re.compile(r"donut_fused\.ply: train (\d+)/\d+")
 
 
@@ -41,10 +44,10 @@ def gap(times: list[float]) -> float:
     return round(max((b - a for a, b in zip(times, times[1:])), default=float("nan")), 2)
 
 
-def measure(workers: int, out: Path) -> dict:
+def measure(workers: int, out: Path, flags: list[str]) -> dict:
     # Its stdout is dropped: the bench prints its JSON line alone.
     proc = subprocess.Popen([sys.executable, str(ROOT / "scripts" / "batch.py"), str(DONUT), "--out", str(out),
-                             "--workers", str(workers), *FLAGS],
+                             "--workers", str(workers), *flags],
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=ROOT)
     seen = []
     reader = threading.Thread(target=lambda: seen.extend(shown_lines(proc)))
@@ -65,12 +68,15 @@ def measure(workers: int, out: Path) -> dict:
 
 
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--defaults", action="store_true", help="the batch's default settings, not the small run")
+    flags = DEFAULT_FLAGS if parser.parse_args().defaults else FLAGS
     if not DONUT.is_file():
         sys.exit(f"{DONUT} is missing: the bench needs ../shared/meshes")
     with tempfile.TemporaryDirectory() as tmp:
         load = os.getloadavg()[0]
-        one, two = (measure(workers, Path(tmp) / f"out{workers}") for workers in (1, 2))
-    print(json.dumps({"bench": "batch_one", "item": DONUT.name, "flags": " ".join(FLAGS), "cpus_1": one, "cpus_2": two,
+        one, two = (measure(workers, Path(tmp) / f"out{workers}", flags) for workers in (1, 2))
+    print(json.dumps({"bench": "batch_one", "item": DONUT.name, "flags": " ".join(flags), "cpus_1": one, "cpus_2": two,
                       "ratio_2_to_1": round(two["item_s"] / one["item_s"], 2),
                       "train_ratio_2_to_1": round(two["train_s"] / one["train_s"], 2),
                       "cpu_count": os.cpu_count(), "loadavg_1min_before": round(load, 2),
