@@ -523,20 +523,38 @@ def merge_short_runs(verdicts: np.ndarray, weights: np.ndarray, min_length,
     out = np.array(verdicts, dtype=bool, copy=True)
     limits = np.broadcast_to(np.asarray(min_length, dtype=np.float64), (len(out),))
     weights = np.asarray(weights, dtype=np.float64)
-    for row, w, min_length in zip(out, weights, limits):
-        if row.all() or not row.any() or min_length <= 0:
-            continue  # one run (the common case) or no merging: nothing to do
-        while True:
-            runs = _runs(row, closed)
-            if len(runs) < 2:
-                break
-            lengths = [w[(start + np.arange(count)) % len(row)].sum() / (1.0 if value else hidden_scale)
-                       for start, count, value in runs]
+    # rows of one run (the common case) or no merging: nothing to do
+    for i in np.flatnonzero(out.any(1) & ~out.all(1) & (limits > 0)):
+        row, w, min_length = out[i], weights[i], limits[i]  # row: a view, written in place
+        # [start, count, value, weight] per run, merged in the list (not re-read per flip)
+        runs = [[start, count, value, w[(start + np.arange(count)) % len(row)].sum()]
+                for start, count, value in _runs(row, closed)]
+        flipped = False
+        while len(runs) > 1:
+            lengths = [r[3] / (1.0 if r[2] else hidden_scale) for r in runs]
             shortest = int(np.argmin(lengths))
             if lengths[shortest] >= min_length:
                 break
-            start, count, value = runs[shortest]
-            row[(start + np.arange(count)) % len(row)] = not value
+            runs[shortest][2] = not runs[shortest][2]
+            runs, flipped = _joined(runs, closed), True
+        if flipped:
+            for start, count, value, _ in runs:
+                row[(start + np.arange(count)) % len(row)] = value
+    return out
+
+
+def _joined(runs: list, closed: bool) -> list:
+    """``runs`` ([start, count, value, weight]) with neighbours of one value joined; on a
+    closed curve the last joins the first across the wrap, as ``_runs`` joins them."""
+    out = [runs[0]]
+    for run in runs[1:]:
+        if run[2] == out[-1][2]:
+            out[-1] = [out[-1][0], out[-1][1] + run[1], run[2], out[-1][3] + run[3]]
+        else:
+            out.append(run)
+    if closed and len(out) > 1 and out[0][2] == out[-1][2]:
+        last = out.pop()
+        out[0] = [last[0], last[1] + out[0][1], last[2], last[3] + out[0][3]]
     return out
 
 
@@ -694,7 +712,11 @@ class VisibilityEvaluator:
                                                   self._default_tolerance(maps[1]))
         if blocker is not None:
             # Another object in front is not the guidance: no importance draws through it.
-            clear = ~blocker.occluded(camera.eye, pts, SCENE_MARGIN)
+            # Asked only where a sample could still be drawn (the rest fails anyway).
+            ask = np.flatnonzero((front | revivable) & (z > NEAR))
+            clear = np.ones(len(pts), dtype=bool)
+            if len(ask):
+                clear[ask] = ~blocker.occluded(camera.eye, pts[ask], SCENE_MARGIN)
             front, revivable = front & clear, revivable & clear
         return front & (z > NEAR), in_frame, revivable & (z > NEAR)
 
