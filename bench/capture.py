@@ -7,7 +7,9 @@ Per case: contour paths and visible SVG pieces per view (mean and most), the sha
 visible stroke samples farther than 2% of the object's size from an opaque Gaussian
 (opacity >= 0.5; strokes through empty space) and the farthest (the trainer drops finished
 strokes across empty space: ``SplatGuidance.strokes_on_object``), the times (load and
-preparation included in ``total_s``), the peak RSS and the 1-minute load average. Cases:
+preparation included in ``total_s``), when each phase of the preparation was first reported
+(``progress_phases``, seconds) and the longest time without a report (preparation or a
+training step, ``longest_silence_s``), the peak RSS and the 1-minute load average. Cases:
 
 - ``donut``: the trained file ``../shared/meshes/donut_fused.ply`` (45.6k Gaussians, MIT);
   also the icing's edge in the 8 views from above: its pixels are where the render of the
@@ -50,12 +52,12 @@ from core.guidance.detail import OBJECT_SIZE  # noqa: E402
 from core.gaussians import SH_C0, Gaussians, render, save_ply  # noqa: E402
 from core.guidance.splat import NEAR, OPAQUE, SplatGuidance  # noqa: E402
 from core.metrics import legibility, visible_ink  # noqa: E402
-from core.ply import load_ply  # noqa: E402
+from core.splat_file import load_capture  # noqa: E402
 from core.synthetic_capture import capture_like  # noqa: E402
 from core.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
-from scripts.demo import (DEFAULTS, VIEW_SIZE, at_size, layer_counts, view_svgs, view_verdicts,  # noqa: E402
-                          write_views)
+from scripts.demo import (DEFAULTS, VIEW_SIZE, at_size, layer_counts, preparation_report, view_svgs,  # noqa: E402
+                          view_verdicts, write_views)
 
 DONUT = ROOT.parent / "shared" / "meshes" / "donut_fused.ply"
 QUICK_STEPS = 5
@@ -126,14 +128,22 @@ def run_case(name: str, steps: int, out: Path | None, folder: Path) -> dict:
     else:
         path, mesh = capture_file(20_000 if name == "capture" else 600_000, folder)
     made = time.perf_counter()  # the input file exists: from here on it is the user's time
-    loaded = load_ply(path)
+    phases, reports, printer = {}, [made], preparation_report()
+
+    def report(phase, done, total):  # what the demo shows, and when each phase began
+        phases.setdefault(phase, round(time.perf_counter() - made, 2))
+        reports.append(time.perf_counter())
+        printer(phase, done, total)
+    report("load", 0, 1)
+    loaded = load_capture(path)
     config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"], steps=steps,
-                            segments=DEFAULTS["sketch"].get("segments", 1), event_every=steps + 1)
-    guidance = SplatGuidance(loaded, style="sketch", detail=config.detail)
+                            segments=DEFAULTS["sketch"].get("segments", 1), event_every=10)
+    guidance = SplatGuidance(loaded, style="sketch", detail=config.detail, progress=report)
     prepared = time.perf_counter() - made
     trained = time.perf_counter()
-    artifact = generate(config, guidance)
+    artifact = generate(config, guidance, on_event=lambda _event: reports.append(time.perf_counter()))
     train_s = time.perf_counter() - trained
+    reports.append(time.perf_counter())
     cameras = test_views(VIEW_SIZE, VIEW_SIZE)
     field = ImportanceField.from_dict(artifact.field)
     svgs = view_svgs(artifact, guidance, config, cameras)
@@ -154,6 +164,7 @@ def run_case(name: str, steps: int, out: Path | None, folder: Path) -> dict:
         line.update(icing_recall=float(np.nanmean(recall)), icing_recall_least=float(np.nanmin(recall)),
                     icing_drawn_views=int(sum(r >= ICING_DRAWN for r in recall)), icing_views=len(above))
     line.update(steps=steps, prepare_s=prepared, train_s=train_s, total_s=time.perf_counter() - made,
+                progress_phases=phases, longest_silence_s=float(np.diff(reports).max()),
                 make_input_s=made - started,
                 peak_rss_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
                 load_avg_1min=[round(load, 2), round(os.getloadavg()[0], 2)])

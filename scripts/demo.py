@@ -99,12 +99,28 @@ def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
         if args.mesh is not None:
             raise ValueError("--mesh and --splat are two inputs: give one")
         crop = None if args.crop is None else crop_box(args.crop[:3], args.crop[3:])
+        report = preparation_report(not args.quiet)
+        report("load", 0, 1)
         return None, SplatGuidance(load_capture(args.splat), style=args.style, detail=config.detail, crop=crop,
-                                   ground=args.ground == "drop"), config
+                                   ground=args.ground == "drop", progress=report), config
     if args.crop is not None:
         raise ValueError("--crop cuts a splat (--splat FILE); crop a mesh before")
     mesh = load_mesh(args.mesh, args.up)
     return mesh, MeshGuidance(mesh, style=args.style, detail=config.detail), config
+
+
+def preparation_report(enabled: bool = True, every_s: float = 1.0):
+    """``progress(phase, done, total)`` for ``SplatGuidance``: a line on stderr per phase of
+    a capture's preparation (load, clean, normalise, flatten) and for the views it renders,
+    at most one a second (a capture of millions prepares for minutes)."""
+    started, last = time.perf_counter(), {"phase": None, "at": -every_s}
+
+    def report(phase: str, done: int, total: int) -> None:
+        now = time.perf_counter()
+        if enabled and (phase != last["phase"] or now - last["at"] >= every_s):
+            print(f"preparing: {phase} {done}/{total} ({now - started:.0f} s)", file=sys.stderr, flush=True)
+            last.update(phase=phase, at=now)
+    return report
 
 
 def check_out(out: Path) -> Path:

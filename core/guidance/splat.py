@@ -90,8 +90,11 @@ OPAQUE = 0.5
 CAMERA_POOL = 32
 # Below one 8-bit level, no Gaussian (nor a few stacked) shows in a render.
 VISIBLE_OPACITY = 1.0 / 255.0
-# The cached views beside a camera pool: the 16 test views, or a preview and its antipodal.
-EXTRA_VIEWS = 16
+# The cached views beside a camera pool: the trainer's 16 line views (strokes laid and
+# judged from) and their antipodes (the visibility vote's), the 16 test views and theirs
+# (the export). With 16 the line views' antipodes were rendered twice (a 45k donut: 16 views
+# of ~0.6 s each), at about 1 MB a view at 256 px.
+EXTRA_VIEWS = 64
 
 
 def _fit_points(g, min_opacity: float, keep_fraction: float) -> np.ndarray:
