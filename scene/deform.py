@@ -15,6 +15,7 @@ its strokes as always, while moving or bending the guidance carries them along.
 """
 from __future__ import annotations
 
+import bpy
 import numpy as np
 
 from . import curves, driver_cache, store
@@ -77,15 +78,17 @@ def _guidance(obj):
     return occ
 
 
-def follow(obj, depsgraph) -> bool:
+def follow(obj, depsgraph=None) -> bool:
     """Re-pose ``obj``'s strokes from its evaluated guidance when that changed since the
-    last pose; returns whether the splines were written. Raises ValueError (the driver
+    last pose (``depsgraph``: the evaluated one, None asks for it); returns whether the
+    splines were written. Raises ValueError (the driver
     says it once) when the guidance's topology no longer matches the binding."""
     s = obj.dream3dvg
     occ = _guidance(obj)
     if not s.follow_deformation or occ is None or not s.binding_data:
         return False
-    evaluated = occ.evaluated_get(depsgraph)
+    # asked only now: getting the evaluated depsgraph evaluates what is pending
+    evaluated = occ.evaluated_get(depsgraph or bpy.context.evaluated_depsgraph_get())
     key = (fingerprint(evaluated, occ.name), np.array(evaluated.matrix_world).tobytes(),
            np.array(obj.matrix_world).tobytes(), hash(s.binding_data))
     if _posed.get(obj.session_uid) == key:

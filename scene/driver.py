@@ -449,7 +449,7 @@ def scene_blocker(obj, depsgraph=None, occluder=None):
 
 def _follow(obj, depsgraph) -> None:
     """Re-pose ``obj``'s strokes on its deformed guidance (``scene.deform``) when it changed."""
-    if deform.follow(obj, depsgraph or bpy.context.evaluated_depsgraph_get()):
+    if deform.follow(obj, depsgraph):
         _self_written.add(obj.session_uid)
 
 
