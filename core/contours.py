@@ -37,7 +37,7 @@ from scipy.spatial import cKDTree
 
 from .camera import NEAR, Camera
 from .guidance.detail import detail_depth, detail_px, large_enough
-from .guidance.base import object_diameter
+from .guidance.base import fit_unit_sphere
 from .guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from .guidance.raycast import MeshCaster, caster_for
 
@@ -62,11 +62,12 @@ CONTOUR_WEIGHT = 1.5
 _last_edge_faces: tuple = (None, None, None)  # inverse array, valid mask, what they gave
 
 
-def _edge_faces(inverse, valid: np.ndarray, n_edges: int) -> tuple:
+def _edge_faces(inverse, valid: np.ndarray, n_edges: int, faces: np.ndarray) -> tuple:
     """Per edge its face count, and the manifold, boundary and non-manifold edges with their
     faces, from trimesh's ``edges_unique_inverse`` and the faces with a side (``valid``,
-    per face edge). A function of the topology alone: a mesh deforming frame by frame
-    shares its inverse array (``scene.driver``), so the last answer is kept for it."""
+    per face edge); last, the vertices ``faces`` use. A function of the topology alone: a
+    mesh deforming frame by frame shares its inverse array (``scene.driver``), so the last
+    answer is kept for it."""
     global _last_edge_faces
     last = _last_edge_faces
     if last[0] is inverse and np.array_equal(last[1], valid):
@@ -84,7 +85,7 @@ def _edge_faces(inverse, valid: np.ndarray, n_edges: int) -> tuple:
     other = np.isin(edge_of, odd)
     # Non-manifold edges: each one's faces, as (rank among them, face) for a bincount.
     out = (face_count, manifold, manifold_faces, np.flatnonzero(face_count == 1), odd,
-           np.searchsorted(odd, edge_of[other]), face_of[other])
+           np.searchsorted(odd, edge_of[other]), face_of[other], np.unique(faces))
     _last_edge_faces = (inverse, valid, out)
     return out
 
@@ -117,7 +118,6 @@ class ContourExtractor:
         self.sample_px, self.nudge_px, self.margin = float(sample_px), float(nudge_px), float(margin)
         self.depth_tol = float(depth_tol)
         m = self.caster.mesh
-        self._jump = float(jump_fraction) * object_diameter(m) if jump_fraction > 0 and len(m.faces) else np.inf
         self.join_px, self.min_length_px = float(join_px), float(min_length_px)
         self.tolerance_px, self.corner_deg = float(tolerance_px), float(corner_deg)
         self._faces = faces = np.asarray(m.faces, dtype=np.int64)
@@ -131,7 +131,10 @@ class ContourExtractor:
         edge_of = np.asarray(inverse)[valid]
         n_edges = len(self._edges)
         (self._face_count, self._manifold, self._manifold_faces, self._boundary_edges, self._odd,
-         self._odd_rank, self._odd_face) = _edge_faces(inverse, valid, n_edges)
+         self._odd_rank, self._odd_face, used) = _edge_faces(inverse, valid, n_edges, faces)
+        # ``object_diameter(m)``, its used vertices kept with the topology
+        self._jump = float(jump_fraction) * (2.0 * fit_unit_sphere(self._vertices[used])[1]) \
+            if jump_fraction > 0 and len(faces) else np.inf
         opposite = self._vertices[faces[:, [2, 0, 1]].ravel()]
         # bincount adds in the same order as np.add.at, several times faster
         corner_sum = np.stack([np.bincount(edge_of, weights=c, minlength=n_edges)
