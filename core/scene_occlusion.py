@@ -216,16 +216,16 @@ def segments_meet_boxes(eye: np.ndarray, points: np.ndarray, lo: np.ndarray,
     boxes ``lo, hi (B, 3)`` at once (the same arithmetic per element, an axis at a time)."""
     d = points - eye
     enter = leave = None
-    for k in range(3):
-        dk = d[:, k]
-        with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore"):  # once, not per axis: it is slow
+        for k in range(3):
+            dk = d[:, k]
             t_lo, t_hi = (lo[:, k] - eye[k])[:, None] / dk, (hi[:, k] - eye[k])[:, None] / dk
-        parallel = dk == 0.0
-        inside = ((eye[k] >= lo[:, k]) & (eye[k] <= hi[:, k]))[:, None]
-        e = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t_lo, t_hi))
-        f = np.where(parallel, np.inf, np.maximum(t_lo, t_hi))
-        enter = e if enter is None else np.maximum(enter, e)
-        leave = f if leave is None else np.minimum(leave, f)
+            parallel = dk == 0.0
+            inside = ((eye[k] >= lo[:, k]) & (eye[k] <= hi[:, k]))[:, None]
+            e = np.where(parallel, np.where(inside, -np.inf, np.inf), np.minimum(t_lo, t_hi))
+            f = np.where(parallel, np.inf, np.maximum(t_lo, t_hi))
+            enter = e if enter is None else np.maximum(enter, e)
+            leave = f if leave is None else np.minimum(leave, f)
     return np.maximum(enter, 0.0) <= np.minimum(leave, 1.0)
 
 

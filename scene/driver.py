@@ -71,6 +71,7 @@ def clear_cache() -> None:
     _occluders.clear()
     _extractors.clear()
     _inverses.clear()
+    _frames.clear()
     _self_written.clear()
 
 
@@ -146,8 +147,19 @@ def contour_frame(obj) -> np.ndarray:
     result's own space gives only when ``matrix_world`` scales uniformly: then ``B`` is the
     identity. A non-uniform scale (or shear) would bend the camera, so the layer is drawn in
     the nearest similarity instead (the rotation of the polar decomposition, the mean scale,
-    the same origin): ``matrix_world @ B``. Read only."""
+    the same origin): ``matrix_world @ B``. Read only; computed once per distinct matrix
+    (the driver asks several times per result and camera)."""
     m = np.array(obj.matrix_world, dtype=np.float64)
+    key = m.tobytes()
+    frame = _frames.get(key)
+    if frame is None:
+        if len(_frames) > 512:
+            _frames.clear()
+        frame = _frames[key] = _similar_frame(obj, m)
+    return frame
+
+
+def _similar_frame(obj, m: np.ndarray) -> np.ndarray:
     linear = m[:3, :3]
     u, sigma, vt = np.linalg.svd(linear)
     scale = float(np.cbrt(np.prod(sigma)))
@@ -156,11 +168,14 @@ def contour_frame(obj) -> np.ndarray:
     similar = np.eye(4)
     similar[:3, :3] = scale * (u @ vt)
     similar[:3, 3] = m[:3, 3]
-    return world_inverse(obj) @ similar
+    frame = world_inverse(obj) @ similar
+    frame.setflags(write=False)
+    return frame
 
 
 _IDENTITY = np.eye(4)
 _IDENTITY.setflags(write=False)
+_frames: dict[bytes, np.ndarray] = {}  # matrix_world bytes -> contour_frame (read only)
 
 
 def contour_camera(camera, obj):
