@@ -4,8 +4,8 @@ A capture's depth carries features at every scale: a donut's sprinkles are bumps
 its size, its icing a step of a few percent, its hole and outline the whole object. A line
 drawing draws the large ones. At a detail of ``d`` (default ``DETAIL``) depth is smoothed
 over ``d`` of the object's size before contours and creases are read from it, but only
-among neighbours less than ``d`` of the size apart in depth (an occluding contour's far
-side never bleeds into its near side), the coverage mask is smoothed at the same scale
+among neighbours less than half ``d`` of the size apart in depth (an occluding contour's
+far side never bleeds into its near side), the coverage mask is smoothed at the same scale
 (the fuzz of a trained outline), and line pieces and contour paths smaller than ``d`` are
 dropped. Sizes are in the guidances' normalised space (the object inside the unit sphere).
 """
@@ -24,6 +24,10 @@ __all__ = ["DETAIL", "OBJECT_SIZE", "check_detail", "detail_px", "detail_depth",
 
 DETAIL = 0.025
 OBJECT_SIZE = 2.0  # the diameter of the unit sphere the guidances normalise into
+# The smoothing keeps depth steps higher than this share of the Detail sharp (narrow bumps
+# are the closing's to remove): at the whole Detail (5% of the size) the small occluding
+# steps of a leg or a head over the body, 2% of the size, were smoothed away.
+STEP_SHARE = 0.5
 
 
 def check_detail(detail) -> float:
@@ -44,8 +48,8 @@ def detail_depth(depth: np.ndarray, mask: np.ndarray, camera: Camera,
     narrower than ``detail_px`` are removed by a grey closing and opening over a disc of
     that diameter, which keeps steps and slopes wider than it exactly (a sprinkle goes
     however high it stands; the hole's rim stays sharp); then pixel noise is smoothed over a
-    quarter of it among neighbours within ``detail`` of the size of the pixel's tangent
-    plane (``smooth_at_detail``). The outline is smoothed over half of it (``smooth_mask``)."""
+    quarter of it among neighbours within ``STEP_SHARE`` x ``detail`` of the size of the
+    pixel's tangent plane (``smooth_at_detail``). The outline is smoothed over half of it (``smooth_mask``)."""
     size = detail_px(camera, detail)
     mask, depth = smooth_mask(mask, depth, 0.5 * size)
     r = int(round(0.5 * size))
@@ -54,7 +58,7 @@ def detail_depth(depth: np.ndarray, mask: np.ndarray, camera: Camera,
         _, (rows, cols) = ndimage.distance_transform_edt(~mask, return_indices=True)
         filled = np.asarray(depth, dtype=np.float32)[rows, cols]  # the outline stays out of it
         depth = ndimage.grey_opening(ndimage.grey_closing(filled, footprint=disc), footprint=disc)
-    return smooth_at_detail(depth, mask, 0.25 * size, detail * OBJECT_SIZE), mask
+    return smooth_at_detail(depth, mask, 0.25 * size, STEP_SHARE * detail * OBJECT_SIZE), mask
 
 
 def smooth_at_detail(depth: np.ndarray, mask: np.ndarray, sigma: float, step: float) -> np.ndarray:

@@ -31,6 +31,7 @@ from ..parallel_views import map_views
 from ..capture import MIN_OPACITY, object_mask
 from ..gaussians import Gaussians, render
 from ..paths import VectorArt
+from ..splat_lod import merge_small
 from ..splatting import project
 from ..surface_gaussians import flatten_round, surface_normals
 from ..surface_lift import SurfaceSample, oriented_normals
@@ -85,6 +86,11 @@ CREASE_ANGLE = 30.0
 # (opacity >= OPAQUE) lies in empty space (``SplatGuidance.on_object``).
 NEAR = 0.02
 OPAQUE = 0.5
+# A capture of more Gaussians than this is rendered with its small ones merged per cell of
+# MERGE_CELL (normalised units: a pixel at the object's centre in a 256 px view is 0.0077;
+# ``core.splat_lod``): a render of 624k Gaussians took 4.8 s, of the 129k left 1.3 s.
+MERGE_ABOVE = 250_000
+MERGE_CELL = 0.0075
 # Poses per phase of the training cameras (CameraSampler.pool), chosen by measurement
 # (README: splat guidance).
 CAMERA_POOL = 32
@@ -316,8 +322,13 @@ class SplatGuidance(BufferedGuidance):
         self._gaussians, self.transform = normalise_gaussians(kept)
         # Targets and depth come from the splat with its round Gaussians flattened onto
         # the surface (core.surface_gaussians): their blur would widen every occluding edge.
+        rendered = self._gaussians
+        if rendered.n > MERGE_ABOVE:
+            self.progress("merge", 0, 1)
+            rendered = merge_small(rendered, MERGE_CELL)
+            log.info("splat: %d Gaussians rendered as %d", self._gaussians.n, rendered.n)
         self.progress("flatten", 0, 1)
-        self._surface = flatten_round(self._gaussians)
+        self._surface = flatten_round(rendered)
         # One palette for all views (from the Gaussians' colours, weighted by how much each
         # covers: opacity x disc area), so a colour region keeps its colour across views.
         g = self._gaussians
