@@ -20,7 +20,11 @@ from .visibility import MIN_PIECE, VisibilityResult, merge_short_runs, screen_we
 
 __all__ = ["off_the_layer", "LAYER_RADIUS"]
 
-LAYER_RADIUS = 3.0 / 256  # of the image side: 3 px at 256 px, where two lines read as one
+# Of the image side: a stroke whose centre lies within 3 px of the layer's ink reads as the
+# same line; the layer's ink reaches about 1 px from its centre at 256 px (2.25 px wide).
+# At 3 px from the centre (the ink's edge ignored) 17% of Suzanne's visible stroke ink
+# still lay within 3 px of the layer's ink, at 4 px 12%.
+LAYER_RADIUS = 4.0 / 256
 _STEP_PX = 0.5  # spacing of the points taken along the layer's cubics
 
 

@@ -70,6 +70,17 @@ CANDIDATES = 3
 # export hides its pieces where the layer draws them (``core.layer_overlap``): a nose's
 # crest is the outline from the side and an inner line from the front.
 MAX_ON_CONTOUR = 0.8
+# A stroke laid on a feature line (a crease, ridge or valley: an exact 3D line) moves at
+# this share of the others' steps: it only settles. At full steps the line targets' pull
+# took it off its line (sculpted head, 150 steps: 0.81 of the inner pixels drawn after
+# the first step, 0.64 at the end; 0.76 at this rate).
+FEATURE_RATE = 0.1
+# The stopping rule: every tenth of the steps, training stops once no stroke collapsed
+# since the last check (the kept strokes stand) and the mean loss of that tenth is within
+# this share of the tenth before's (the coarse-to-fine targets are part of it: while they
+# sharpen the loss moves).
+STOP_CHANGE = 0.01
+STOP_WINDOW = 10  # steps at least in each mean: a step's loss depends on its random cameras
 INIT_KINDS = ("auto", "lines", "points", "regions")
 _CAMERA_FIELDS = {f.name for f in dataclasses.fields(CameraSampler)} - {"extra"}
 _DEVICE = re.compile(r"^(cpu|mps|cuda(:\d+)?)$")
@@ -157,7 +168,9 @@ class GenerateConfig:
     strokes on the silhouettes in more than ``MAX_ON_CONTOUR`` of the time (they repeat
     the layer). ``detail``: the drawing's scale as a share of the object's diameter
     (``core.guidance.detail.DETAIL``, the Detail setting): strokes start on the ridges and valleys found at it (0:
-    creases only); a mesh guidance's own ``detail`` should match.
+    creases only); a mesh guidance's own ``detail`` should match. Strokes laid on such
+    feature lines move at ``FEATURE_RATE`` of the others' steps. ``stop_early``: training
+    ends before ``steps`` once the loss and the kept strokes stop changing (``STOP_CHANGE``).
     ``segments``: cubics per sketch stroke (open, joined C0; icons' loops are always 4). 1 is
     the paper's one-cubic stroke; more let a stroke follow a long feature: crease strokes
     then cover up to ``segments`` x ``CREASE_STROKE`` x ``init_length`` of a crease, while
@@ -217,6 +230,7 @@ class GenerateConfig:
     bend_weight: float = 0.05
     segments: int = STYLES["sketch"][1]
     detail: float = DETAIL
+    stop_early: bool = True
 
     def __post_init__(self):
         if self.lr_points is None and isinstance(self.style, str) and self.style in LR_POINTS:
@@ -250,7 +264,7 @@ class GenerateConfig:
         for name in ("clip_model", "vgg_model", "checkpoint_path"):
             if getattr(self, name) is not None and not isinstance(getattr(self, name), str):
                 raise ValueError(f"{name} must be None or a path, got {getattr(self, name)!r}")
-        for name in ("respawn", "contour_layer", "opaque_fills"):
+        for name in ("respawn", "contour_layer", "opaque_fills", "stop_early"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name} must be True or False, got {getattr(self, name)!r}")
         _check_camera(self.camera)
@@ -291,7 +305,9 @@ class Event:
     """Progress of a running generation, posted every ``event_every`` steps and at the end.
 
     ``art`` is ``VectorArt.to_numpy()``; ``preview`` an ``(h, w, 3)`` uint8 render of a fixed
-    view with visible strokes opaque and hidden ones at ``hidden_opacity``.
+    view with visible strokes opaque and hidden ones at ``hidden_opacity``. ``phase``: "placing"
+    while collapsed strokes are still moved to undrawn lines, then "settling", and "done"
+    (``step`` may then be short of ``total``: the stopping rule ended training).
     """
 
     step: int
@@ -302,6 +318,7 @@ class Event:
     elapsed_s: float
     eta_s: float
     gaussians: dict | None = None
+    phase: str = "training"
 
 
 class TrainingDiverged(RuntimeError):
@@ -321,8 +338,9 @@ class _Run:
 
     def __init__(self, cfg: GenerateConfig, guidance, loss_fn, device: torch.device):
         self.cfg, self.guidance, self.loss_fn, self.device = cfg, guidance, loss_fn, device
-        art, cloud = _initial(cfg, guidance)
+        art, cloud, features = _initial(cfg, guidance)
         self.respawn = _Respawner(cloud, cfg.init_length) if cloud is not None and cfg.respawn else None
+        self.anchored = (torch.arange(art.n_paths) < features).to(device)  # on feature lines: FEATURE_RATE
         self.initial = art.detach()
         self.points = art.points.to(device).clone().requires_grad_(True)
         self.colors = art.colors.to(device).clone().requires_grad_(cfg.style == "icon")
@@ -338,8 +356,13 @@ class _Run:
         self.recoveries = 0
         self.history: list[dict] = []
         self.elapsed = 0.0
+        self.stopped = False  # the stopping rule ended training
         self._surface = None  # the guidance's SurfaceSample (or False), built on first use
         self._output = None   # (step, art) last handed out: the final one is asked for twice
+
+    @property
+    def finished(self) -> bool:
+        return self.step >= self.cfg.steps or self.stopped
 
     def output_art(self) -> VectorArt:
         """The art handed out (events, artifact) on the CPU: sketch strokes lifted off the
@@ -350,7 +373,7 @@ class _Run:
             return self._output[1]
         art = self.art().detach().to("cpu")
         if self.cfg.style == "icon":
-            if self.step >= self.cfg.steps and self.cfg.palette_size > 0:
+            if self.finished and self.cfg.palette_size > 0:
                 art = self._snapped(art)
             self._output = (self.step, art)
             return art
@@ -364,12 +387,12 @@ class _Run:
         # object from any view: the guidance that can tell drops it (``strokes_on_object``);
         # the paper's mode keeps its strokes, as it keeps those on no line.
         on_object = getattr(self.guidance, "strokes_on_object", None)  # duck-typed guidances lack it
-        if self.step >= self.cfg.steps and self.cfg.contour_layer and on_object is not None:
+        if self.finished and self.cfg.contour_layer and on_object is not None:
             art = on_object(art)
         # With the contour layer strokes draw view-independent lines, so one that lies on no
         # line in most views is noise; in the paper's mode a stroke on the silhouette of a
         # few views is the best a fixed stroke can do, and stays.
-        if (self.step >= self.cfg.steps and self.cfg.min_on_line > 0 and self.cfg.contour_layer
+        if (self.finished and self.cfg.min_on_line > 0 and self.cfg.contour_layer
                 and hasattr(self.guidance, "lines")):
             share, on_contour = _on_line_share(art, self.guidance, copy.deepcopy(self.field).cpu(), self.cfg)
             # A stroke shorter than half a fresh one (~6 px in a 256 px test view) is a dash
@@ -632,6 +655,11 @@ def _polygon_length(points: np.ndarray) -> np.ndarray:
     return np.linalg.norm(np.diff(points, axis=1), axis=-1).sum(1)
 
 
+def _collapsed(p: np.ndarray, length: float) -> np.ndarray:
+    """Indices of the strokes whose control polygon is shorter than a quarter of ``length``."""
+    return np.nonzero(_polygon_length(p) < 0.25 * length)[0]
+
+
 class _Respawner:
     """Moves strokes that collapsed (control polygon shorter than a quarter of ``length``:
     strokes the loss shrank because no line wanted them) onto the part of the line cloud
@@ -662,18 +690,19 @@ class _Respawner:
             gap = np.minimum(gap, np.linalg.norm(self.down - seed, axis=1))
         return p
 
-    def __call__(self, points: torch.Tensor, optimizer: torch.optim.Optimizer) -> int:
+    def __call__(self, points: torch.Tensor, optimizer: torch.optim.Optimizer) -> np.ndarray:
+        """The indices of the strokes moved (none when all or none collapsed)."""
         with torch.no_grad():
             p = points.detach().cpu().double().numpy()
-            dead = np.nonzero(_polygon_length(p) < 0.25 * self.length)[0]
+            dead = _collapsed(p, self.length)
             if len(dead) == 0 or len(dead) == len(p):
-                return 0
+                return dead[:0]
             points[dead] = torch.as_tensor(self.lay(p, dead)[dead], dtype=points.dtype, device=points.device)
             state = optimizer.state.get(points, {})
             for key in ("exp_avg", "exp_avg_sq"):
                 if key in state:
                     state[key][dead] = 0
-        return len(dead)
+        return dead
 
 
 def initial_art(cfg: GenerateConfig, guidance) -> VectorArt:
@@ -681,9 +710,10 @@ def initial_art(cfg: GenerateConfig, guidance) -> VectorArt:
     return _initial(cfg, guidance)[0]
 
 
-def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | None]:
-    """The untrained paths of ``cfg`` (deterministic in ``cfg.seed``) and the line cloud
-    they were laid on (None for the points rule).
+def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | None, int]:
+    """The untrained paths of ``cfg`` (deterministic in ``cfg.seed``), the line cloud
+    they were laid on (None for the points rule) and how many of them, the first, lie on
+    feature lines.
 
     ``init="points"``: the authors' rule, seeds by farthest-point sampling of
     ``guidance.initial_points`` with tiny random strokes / small loops. ``init="lines"``
@@ -707,7 +737,7 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
         art = regions_init(guidance, _line_views(cfg.resolution), cfg.n_paths, generator,
                            cfg.palette_size or PALETTE_SIZE, cfg.stroke_px())
         if art is not None:
-            return art, None
+            return art, None, 0
     if kind == "lines":
         if cfg.style != "sketch":
             raise ValueError("init='lines' is for sketches; icons start from points")
@@ -721,10 +751,10 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
                 p[:len(creases)] = creases
                 p = _Respawner(cloud, cfg.init_length).lay(p, np.arange(len(creases), len(p)))
                 art = VectorArt(torch.as_tensor(p, dtype=torch.float32), "sketch", stroke_width=cfg.stroke_px())
-            return art, cloud
+            return art, cloud, len(creases)
     cloud = np.asarray(guidance.initial_points(cfg.init_points, generator), dtype=np.float64)
     return init_from_points(cloud, cfg.n_paths, cfg.style, generator=generator, scale=cfg.init_scale,
-                            stroke_width=cfg.stroke_px(), segments=cfg.segments), None
+                            stroke_width=cfg.stroke_px(), segments=cfg.segments), None, 0
 
 
 def _feature_lines(cfg: GenerateConfig, guidance) -> list:
@@ -780,7 +810,8 @@ def _artifact(run: _Run, cancelled: bool) -> Artifact:
     return Artifact(art=art, field=run.field.to_dict(),
                     gaussians=_gaussians(run.guidance), config=run.cfg.to_dict(), step=run.step,
                     history=list(run.history), transform=transform,
-                    extra={"cancelled": cancelled, "recoveries": run.recoveries, "lr_scale": run.lr_scale,
+                    extra={"cancelled": cancelled, "stopped_early": run.stopped, "recoveries": run.recoveries,
+                           "lr_scale": run.lr_scale,
                            "elapsed_s": run.elapsed, "initial_points": run.initial.points.numpy()})
 
 
@@ -870,13 +901,23 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
             grads = [t.grad for g in run.optimizer.param_groups for t in g["params"] if t.grad is not None]
             ok = all(bool(torch.isfinite(gr).all()) for gr in grads)
         if ok:
+            before = run.points.detach()[run.anchored].clone()
             run.optimizer.step()
+            with torch.no_grad():  # strokes on feature lines take FEATURE_RATE of their step
+                run.points[run.anchored] = before + FEATURE_RATE * (run.points[run.anchored] - before)
             if config.style == "icon":
                 with torch.no_grad():
                     run.colors.clamp_(0.0, 1.0)
             ok = run.finite()
-        if ok and run.respawn is not None and (step + 1) % max(1, config.steps // 10) == 0 and p < 0.7:
-            run.respawn(run.points, run.optimizer)
+        check = (step + 1) % max(1, config.steps // 10) == 0
+        placing = run.respawn is not None and p < 0.7
+        moved = 0
+        if ok and check and placing:
+            dead = run.respawn(run.points, run.optimizer)
+            run.anchored[torch.as_tensor(dead, dtype=torch.long)] = False  # laid on the line cloud now
+            moved = len(dead)
+        elif ok and check and run.respawn is not None:
+            moved = len(_collapsed(run.points.detach().cpu().double().numpy(), config.init_length))
         if ok:
             last_good = run.snapshot()
         else:
@@ -893,11 +934,27 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
         record = {"step": run.step, **{k: None if v is None else float(v.detach()) for k, v in values.items()},
                   "elapsed_s": run.elapsed}
         run.history.append(record)
+        run.stopped = config.stop_early and ok and check and moved == 0 and _settled(run.history, config.steps)
         if config.checkpoint_every and run.step % config.checkpoint_every == 0:
             run.save_checkpoint(config.checkpoint_path)
-        if on_event is not None and (run.step % config.event_every == 0 or run.step == config.steps):
-            eta = run.elapsed / run.step * (config.steps - run.step)
+        if on_event is not None and (run.step % config.event_every == 0 or run.finished):
+            eta = 0.0 if run.finished else run.elapsed / run.step * (config.steps - run.step)
             losses = {k: v for k, v in record.items() if k not in ("step", "elapsed_s")}
+            phase = "done" if run.finished else "placing" if placing else "settling"
             on_event(Event(run.step, config.steps, losses, run.output_art().to_numpy(), _preview(run, preview_cam),
-                           run.elapsed, eta, _gaussians(guidance)))
+                           run.elapsed, eta, _gaussians(guidance), phase))
+        if run.stopped:
+            break
     return _artifact(run, cancelled=False)
+
+
+def _settled(history: list[dict], steps: int) -> bool:
+    """Whether the mean total loss of the last tenth of ``steps`` (``STOP_WINDOW`` steps at
+    least) is within ``STOP_CHANGE`` of the one before's (False before two such windows, or
+    with a failed step among them)."""
+    window = max(STOP_WINDOW, steps // 10)
+    totals = [h["total"] for h in history[-2 * window:]]
+    if len(totals) < 2 * window or any(t is None for t in totals):
+        return False
+    before, last = np.mean(totals[:window]), np.mean(totals[window:])
+    return abs(last - before) <= STOP_CHANGE * abs(before)

@@ -116,6 +116,7 @@ class Job:
         self.cancel = threading.Event()
         self.state = "starting"  # starting | running | done | cancelled | failed
         self.step, self.total = 0, int(config["steps"])
+        self.phase = ""  # the trainer's (Event.phase): placing, settling, done
         self.losses: dict = {}
         self.elapsed_s, self.eta_s = 0.0, None
         self.message = ""
@@ -182,6 +183,7 @@ class Job:
                 final = (kind, payload)
         if latest is not None:
             self.step, self.total = int(latest.step), int(latest.total)
+            self.phase = str(getattr(latest, "phase", ""))
             self.losses = dict(latest.losses)
             self.elapsed_s, self.eta_s = float(latest.elapsed_s), float(latest.eta_s)
             self._pending = latest.art

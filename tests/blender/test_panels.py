@@ -89,12 +89,13 @@ def test_running_job_shows_progress_and_cancel(addon, suzanne):
     gen = addon_module(addon, "operators.generate")
     job = gen.Job(gen.Inputs(source="MESH", guidance="mesh", style="sketch"), {"steps": 40}, "Scene", "r")
     job.state, job.step, job.losses, job.elapsed_s, job.eta_s = "running", 10, {"total": 0.5}, 3.0, 75.0
+    job.phase = "settling"  # the trainer's Event.phase
     gen._JOB = job
     try:
         layout = _draw_main(addon, active=suzanne)
     finally:
         gen._JOB = None
-    assert layout.progress_calls == [(0.25, "Step 10/40")]
+    assert layout.progress_calls == [(0.25, "Step 10/40, settling")]
     assert [op for op, _ in layout.operators] == ["dream3dvg.cancel"]
     assert "ETA 1m 15s" in _text(layout)
 

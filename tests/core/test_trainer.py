@@ -508,3 +508,47 @@ def test_finished_strokes_go_through_the_guidances_on_object_hook():
     assert kept.art.n_paths == 1
     paper = generate(tiny(steps=2, min_on_line=0.0, contour_layer=False), box)
     assert paper.art.n_paths == tiny().n_paths
+
+
+def test_strokes_on_feature_lines_move_at_their_rate(cube, monkeypatch):
+    """Strokes laid on the cube's creases move at ``FEATURE_RATE`` of the others' steps: at
+    rate 0 they come out exactly where they were laid (on the edges), while the strokes
+    laid on the line cloud move."""
+    import core.trainer as trainer
+
+    monkeypatch.setattr(trainer, "FEATURE_RATE", 0.0)
+    cfg = GenerateConfig(n_paths=16, steps=8, batch=2, resolution=64, init="lines", init_length=0.2,
+                         contour_layer=False, min_on_line=0.0, surface_lift=0.0, respawn=False,
+                         stop_early=False, event_every=1000)
+    start = trainer.initial_art(cfg, cube).points
+    end = generate(cfg, cube).art.points
+    on_creases = int(trainer.CREASE_SHARE[False] * 16)
+    assert torch.equal(end[:on_creases], start[:on_creases])
+    assert (end[on_creases:] - start[on_creases:]).norm(dim=-1).amax(1).min() > 0
+
+
+def test_training_stops_once_the_loss_settles_on_the_trajectory_of_the_full_run():
+    """The stopping rule, checked on the run's own history (targets at their finest from
+    the start, so the loss can settle): at the step it stopped, the mean loss of the last
+    window (a tenth of the steps) is within ``STOP_CHANGE`` of the window before's; without
+    the rule the same run goes on past that step along the same trajectory."""
+    import core.trainer as trainer
+    from core.guidance.targets import CoarseToFine
+
+    guidance = MeshGuidance(trimesh.creation.box(), style="sketch",
+                            schedule=CoarseToFine(fine_at=0.0, crease_start=0.0, crease_full=0.0))
+    cfg = GenerateConfig(n_paths=8, steps=300, batch=1, resolution=32, init="lines", contour_layer=False,
+                         min_on_line=0.0, event_every=1000)
+    events = []
+    stopped = generate(cfg, guidance, on_event=events.append)
+    window = cfg.steps // 10
+    assert stopped.extra["stopped_early"] and stopped.step < cfg.steps and stopped.step % window == 0
+    calls = []
+    going = generate(dataclasses.replace(cfg, stop_early=False), guidance,
+                     cancel=lambda: calls.append(1) or len(calls) > stopped.step + 1)
+    assert going.step == stopped.step + 1 and not going.extra["stopped_early"]
+    totals = np.array([h["total"] for h in going.history])
+    last, before = (totals[stopped.step - k * window:stopped.step - (k - 1) * window].mean() for k in (1, 2))
+    assert abs(last - before) <= trainer.STOP_CHANGE * before
+    assert [h["total"] for h in stopped.history] == list(totals[:stopped.step])
+    assert events[-1].phase == "done" and events[-1].step == stopped.step and events[-1].total == cfg.steps
