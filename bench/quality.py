@@ -1,7 +1,8 @@
 """Legibility benchmark of sketches: prints ONE JSON line per case.
 
-Each case is a sketch at the demo's defaults (``scripts.demo.DEFAULTS``: 64 paths, 600
-steps; ``GenerateConfig`` otherwise: 224 px, batch 4), its 16 test views exported at 256 px
+Each case is a sketch at the demo's defaults (``scripts.demo.DEFAULTS``: 64 paths of 3
+cubics, 150 steps or fewer where the stopping rule ends training, ``steps_run``;
+``GenerateConfig`` otherwise: 224 px, batch 4), its 16 test views exported at 256 px
 exactly as the demo writes them (``scripts.demo.view_svgs``), then measured
 (``core.metrics.legibility``: contour recall@3px, precision@3px, dash share; and
 ``core.metrics.evaluate``'s visibility accuracy against ray casts), with the strokes used
@@ -21,7 +22,7 @@ defaults, measured by ``core.metrics.icon_legibility`` on the 16 exported test v
 posterised shaded target). ``--paths`` and ``--resolution`` shrink a run for development.
 
 ``--paper`` runs the paper's mode (strokes alone, no contour layer); ``--segments N``
-gives sketch strokes N cubics (1, the paper's, by default). ``--case NAME``
+gives sketch strokes N cubics (the demo's 3 by default; 1 is the paper's). ``--case NAME``
 (repeatable) picks cases, ``--steps N`` overrides the steps, ``--quick`` runs
 a few steps (checks the benchmark runs), ``--out DIR`` keeps each case's SVGs and contact
 sheet in ``DIR/<case>/``. Targets are issue 10's, where it sets them.
@@ -188,7 +189,7 @@ def run_case(name: str, steps: int, out: Path | None, paper: bool = False,
             "dash_share": legible["dash_share"], "visibility_accuracy": rays["mean"]["visibility_accuracy"],
             **{k: added[k] for k in ("redundancy", "inner_recall", "stroke_precision", "mean_piece_px")},
             "paths": artifact.art.n_paths, "visible_strokes_per_view": legible["visible_strokes_per_view"],
-            "visible_pieces": legible["pieces"], "steps": steps, "train_s": train_s,
+            "visible_pieces": legible["pieces"], "steps": steps, "steps_run": artifact.step, "train_s": train_s,
             "total_s": time.perf_counter() - started}
 
 

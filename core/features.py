@@ -7,7 +7,10 @@ view-independent lines: drawn from every view where they show, so strokes laid o
 are right from the first step. A ridge counts as a crease of the angle its normals turn
 by across two ``scale`` (its width in the drawing), so the two kinds rank together, and
 ridges that run along a crease (the ball fit sees a crease as a narrow ridge) are left to
-the crease. Creases are chained into polylines (split where three or more meet and at sharp turns),
+the crease; the curvature is fitted over half the scale (``RESOLVE``), so a feature as wide
+as the scale keeps its rims. Pieces of one feature (a ridge cut where it meets a crease, a
+ring found as arcs) are joined end to end where one runs on into the other (``join_lines``).
+Creases are chained into polylines (split where three or more meet and at sharp turns),
 cut into pieces no longer than a stroke should be, each fitted with one cubic by least
 squares (chord-length parameters, end points fixed) and ranked by salience (length times
 the mean turn of the faces), most salient first. A path of several cubics covers a piece
