@@ -66,11 +66,11 @@ class _QuickCaster(MeshCaster):
         self._plane = np.einsum("ij,ij->i", self._v0, self.face_normals)
         lo, hi = vertices.min(0), vertices.max(0)
         self._origin, self._scale = 0.5 * (lo + hi), 1.0 / max(float((hi - lo).max()), 1e-300)
-        from embreex.mesh_construction import TriangleMesh
+        from embreex.mesh_construction import TriangleMesh  # there: rtcore_scene imported
 
         self._scene = rtcore_scene.EmbreeScene()
         TriangleMesh(scene=self._scene, indices=_rows(faces),
-                             vertices=((vertices - self._origin) * self._scale).astype(np.float32))
+                     vertices=((vertices - self._origin) * self._scale).astype(np.float32))
 
 
 def quick_caster(mesh) -> MeshCaster:
