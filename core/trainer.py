@@ -934,7 +934,7 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
         record = {"step": run.step, **{k: None if v is None else float(v.detach()) for k, v in values.items()},
                   "elapsed_s": run.elapsed}
         run.history.append(record)
-        run.stopped = config.stop_early and ok and check and moved == 0 and _settled(run.history, config.steps)
+        run.stopped = bool(config.stop_early and ok and check and moved == 0 and _settled(run.history, config.steps))
         if config.checkpoint_every and run.step % config.checkpoint_every == 0:
             run.save_checkpoint(config.checkpoint_path)
         if on_event is not None and (run.step % config.event_every == 0 or run.finished):
