@@ -32,3 +32,15 @@ def test_only_the_stroke_on_the_layer_is_hidden():
     assert not out.sample_visible[0].any() and not out.visible[0]
     assert out.sample_visible[1].all() and out.sample_visible[2].all()  # the crossing gap merges back
     assert off_the_layer(art, CAM, result, []) is result
+
+
+def test_a_stroke_whose_ink_touches_the_layers_ink_within_3_px_is_hidden():
+    """Centres 3.5 px apart at 256 px (1.75 px at this 128 px camera): the layer's ink
+    (2.25 px wide) comes within 3 px of the stroke's centre, and the two read as one line."""
+    layer = [np.array([[[10.5, 62.75], [50.5, 62.75], [80.5, 62.75], [118.5, 62.75]]])]
+    art = VectorArt(torch.as_tensor(_stroke((20, 64), (100, 64))[None], dtype=torch.float32), "sketch",
+                    stroke_width=1.5)
+    nothing = (np.zeros((128, 128)), np.zeros((128, 128)))
+    result = curve_visibility(art, CAM, depth_fn=lambda camera: nothing)
+    assert result.sample_visible.all()
+    assert not off_the_layer(art, CAM, result, layer).sample_visible.any()
