@@ -1,7 +1,7 @@
-"""``quick_caster`` against trimesh's own pure-python ray intersector and ``MeshCaster``.
+"""``quick_caster`` against a brute-force ray/triangle test and ``MeshCaster``.
 
-The first face each ray hits comes from ``trimesh.ray.ray_triangle`` (no embree) on a
-deformed mesh; the quick caster must name the same faces (off rays that graze an edge,
+The first face each ray hits comes from Moller-Trumbore against every face (no embree) of
+a deformed mesh; the quick caster must name the same faces (off rays that graze an edge,
 where float32 embree may rightly pick the neighbour), give exactly ``MeshCaster``'s answers
 (the same triangles reach embree), reuse its tuples for a mesh of the same faces, and
 refuse what ``check_mesh`` refuses with the same message.
@@ -9,7 +9,6 @@ refuse what ``check_mesh`` refuses with the same message.
 import numpy as np
 import pytest
 import trimesh
-from trimesh.ray.ray_triangle import ray_triangle_id
 
 from core import quick_caster as qc
 from core.guidance.raycast import MeshCaster, check_mesh
@@ -21,7 +20,7 @@ def bent_sphere(k):
     return trimesh.Trimesh(v, base.faces, process=False)
 
 
-def test_first_hits_equal_trimesh_and_meshcaster_and_tuples_are_shared():
+def test_first_hits_equal_a_brute_force_test_and_meshcaster_and_tuples_are_shared():
     rng = np.random.default_rng(3)
     built = []
     for k in (3.0, 5.0):
@@ -32,8 +31,7 @@ def test_first_hits_equal_trimesh_and_meshcaster_and_tuples_are_shared():
         targets = rng.uniform(-1.0, 1.0, (2000, 3))
         rays = targets - eye
         face, t = quick.first_hits(eye, rays)
-        want = _first_faces(mesh, eye, rays)
-        grazing = _near_edge(mesh, eye, rays, want)
+        want, grazing = _first_faces(mesh, eye, rays)
         assert (face >= 0).mean() > 0.3  # rays that hit and rays that miss
         assert not ((face != want) & ~grazing).any()
         assert grazing.mean() < 0.02
@@ -44,44 +42,27 @@ def test_first_hits_equal_trimesh_and_meshcaster_and_tuples_are_shared():
     assert built[0] is built[1]  # one topology: its tuples made once
 
 
-class _EveryTriangle:
-    """Stands in for trimesh's r-tree (not a dependency): every triangle is a candidate."""
-
-    def __init__(self, mesh):
-        self.bounds = np.asarray(mesh.bounds).ravel()
-        self._all = range(len(mesh.faces))
-
-    def intersection(self, bounds):
-        return self._all
-
-
-def _first_faces(mesh, eye, rays):
-    """The nearest face each ray hits (-1: none), from all of trimesh's hits."""
-    unit = rays / np.linalg.norm(rays, axis=1, keepdims=True)
-    tri, ray, loc = ray_triangle_id(mesh.triangles, np.broadcast_to(eye, rays.shape), unit,
-                                    tree=_EveryTriangle(mesh), multiple_hits=True)
-    t = np.einsum("ij,ij->i", loc - eye, unit[ray])
-    out, best = np.full(len(rays), -1), np.full(len(rays), np.inf)
-    for f, r, d in zip(tri, ray, t):
-        if 0 < d < best[r]:
-            out[r], best[r] = f, d
-    return out
-
-
-def _near_edge(mesh, eye, rays, faces, tol=1e-5):
-    """Rays whose hit on their oracle face lies within ``tol`` (barycentric) of its edges."""
-    out = np.zeros(len(rays), bool)
-    hit = faces >= 0
-    tri = mesh.triangles[faces[hit]]
-    d = rays[hit] / np.linalg.norm(rays[hit], axis=1, keepdims=True)
-    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
-    p = np.cross(d, e2)
-    det = np.einsum("ij,ij->i", e1, p)
-    s = eye - tri[:, 0]
-    u = np.einsum("ij,ij->i", s, p) / det
-    v = np.einsum("ij,ij->i", d, np.cross(s, e1)) / det
-    out[hit] = np.minimum.reduce([u, v, 1 - u - v]) < tol
-    return out
+def _first_faces(mesh, eye, rays, tol=1e-5):
+    """The nearest face each ray hits (-1: none) by Moller-Trumbore against every face, and
+    whether the ray passes within ``tol`` (barycentric) of some face's edge in front of the
+    eye (where float32 embree may rightly pick the neighbour or miss)."""
+    tri = mesh.triangles
+    e1, e2, s = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0], eye - tri[:, 0]
+    q = np.cross(s, e1)
+    faces, grazing = np.full(len(rays), -1), np.zeros(len(rays), bool)
+    for c in range(0, len(rays), 200):
+        d = rays[c:c + 200]
+        p = np.cross(d[:, None, :], e2[None])
+        det = np.einsum("nfk,fk->nf", p, e1)
+        u = np.einsum("fk,nfk->nf", s, p) / det
+        v = np.einsum("nk,fk->nf", d, q) / det
+        t = np.einsum("fk,fk->f", e2, q)[None] / det
+        inner = np.minimum(np.minimum(u, v), 1.0 - u - v)
+        t_hit = np.where((inner >= 0) & (t > 0), t, np.inf)
+        first = t_hit.argmin(1)
+        faces[c:c + 200] = np.where(np.isfinite(t_hit.min(1)), first, -1)
+        grazing[c:c + 200] = ((np.abs(inner) < tol) & (t > 0)).any(1)
+    return faces, grazing
 
 
 @pytest.mark.parametrize("vertices, faces", [
