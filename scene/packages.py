@@ -27,6 +27,7 @@ REQUIRED = {
 }
 OPTIONAL = {
     "embreex": ("embreex", "4.4.0.post1", "fast ray casting (Embree)"),
+    "xxhash": ("xxhash", "4.1.0", "fast content hashes of meshes (trimesh: 0.2 ms for 20k faces, its hashlib fallback 1-3 ms)"),
 }
 TEXT = {
     "diffusers": ("diffusers", "0.43.0", "text prompts (Stable Diffusion)"),
