@@ -957,4 +957,4 @@ def _settled(history: list[dict], steps: int) -> bool:
     if len(totals) < 2 * window or any(t is None for t in totals):
         return False
     before, last = np.mean(totals[:window]), np.mean(totals[window:])
-    return abs(last - before) <= STOP_CHANGE * abs(before)
+    return bool(abs(last - before) <= STOP_CHANGE * abs(before))  # a plain bool: artifacts are JSON

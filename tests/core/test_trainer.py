@@ -527,7 +527,7 @@ def test_strokes_on_feature_lines_move_at_their_rate(cube, monkeypatch):
     assert (end[on_creases:] - start[on_creases:]).norm(dim=-1).amax(1).min() > 0
 
 
-def test_training_stops_once_the_loss_settles_on_the_trajectory_of_the_full_run():
+def test_training_stops_once_the_loss_settles_on_the_trajectory_of_the_full_run(tmp_path):
     """The stopping rule, checked on the run's own history (targets at their finest from
     the start, so the loss can settle): at the step it stopped, the mean loss of the last
     window (a tenth of the steps) is within ``STOP_CHANGE`` of the window before's; without
@@ -552,3 +552,5 @@ def test_training_stops_once_the_loss_settles_on_the_trajectory_of_the_full_run(
     assert abs(last - before) <= trainer.STOP_CHANGE * before
     assert [h["total"] for h in stopped.history] == list(totals[:stopped.step])
     assert events[-1].phase == "done" and events[-1].step == stopped.step and events[-1].total == cfg.steps
+    save_artifact(tmp_path / "stopped.npz", stopped)  # what it records stays JSON
+    assert load_artifact(tmp_path / "stopped.npz").extra["stopped_early"] is True
