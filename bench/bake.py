@@ -26,7 +26,7 @@ import torch  # noqa: E402
 from mathutils import Matrix  # noqa: E402
 
 from core.camera import Camera  # noqa: E402
-from core.paths import VectorArt  # noqa: E402
+from core.vector.paths import VectorArt  # noqa: E402
 
 RANGES = (50, 100, 400, 1000)
 

@@ -1,6 +1,6 @@
 """Capture benchmark (issue 21): sketches of splats as people capture them. ONE JSON line per case.
 
-Each case loads a .ply as a user would (``core.ply.load_ply``), sketches it at the demo's
+Each case loads a .ply as a user would (``core.gaussians.ply.load_ply``), sketches it at the demo's
 defaults (``scripts.demo.DEFAULTS``; ``SplatGuidance`` defaults: Detail 0.025, floaters and
 ground dropped) and exports the 16 test views as the demo does (``scripts.demo.view_svgs``).
 Per case: contour paths and visible SVG pieces per view (mean and most), the share of
@@ -16,9 +16,9 @@ training step, ``longest_silence_s``), the peak RSS and the 1-minute load averag
   Gaussians labelled dough (tan: red over blue by 0.15) against the rest (pink icing, its
   sprinkles) crosses one half inside the object, ``icing_recall`` the share with visible
   ink within 3 px, and the edge counts as drawn in a view from ``ICING_DRAWN`` of it.
-- ``capture``: ``core.synthetic_capture.capture_like`` of Spot (``../shared/meshes/spot.obj``):
+- ``capture``: ``core.gaussians.synthetic_capture.capture_like`` of Spot (``../shared/meshes/spot.obj``):
   texture, several scales, bumps, floaters, a ground, unnormalised quaternions, written with
-  SH degree 3 and read back; scored against Spot's own lines (``core.metrics.legibility``).
+  SH degree 3 and read back; scored against Spot's own lines (``core.training.metrics.legibility``).
 - ``million``: the same with about 1 M Gaussians (600k on Spot, a 300k ground, bumps and
   floaters); the time and memory case.
 
@@ -46,15 +46,15 @@ from scipy import ndimage  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
 from bench.quality import SPOT, spot  # noqa: E402
-from core.artifact import save_artifact  # noqa: E402
+from core.training.artifact import save_artifact  # noqa: E402
 from core.camera import test_views  # noqa: E402
 from core.guidance.detail import OBJECT_SIZE  # noqa: E402
 from core.gaussians import SH_C0, Gaussians, render, save_ply  # noqa: E402
 from core.guidance.splat import NEAR, OPAQUE, SplatGuidance  # noqa: E402
-from core.metrics import legibility, visible_ink  # noqa: E402
-from core.splat_file import load_capture  # noqa: E402
-from core.synthetic_capture import capture_like  # noqa: E402
-from core.trainer import GenerateConfig, generate  # noqa: E402
+from core.training.metrics import legibility, visible_ink  # noqa: E402
+from core.gaussians.splat_file import load_capture  # noqa: E402
+from core.gaussians.synthetic_capture import capture_like  # noqa: E402
+from core.training.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
 from scripts.demo import (DEFAULTS, VIEW_SIZE, at_size, layer_counts, preparation_report, view_svgs,  # noqa: E402
                           view_verdicts, write_views)

@@ -41,7 +41,7 @@ from mathutils import Matrix  # noqa: E402
 
 from bench.lineart import add_lineart, lineart_strokes  # noqa: E402
 from core.camera import orbit_camera  # noqa: E402
-from core.paths import VectorArt  # noqa: E402
+from core.vector.paths import VectorArt  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
 
 N_CURVES, N_GAUSSIANS = 128, 20000

@@ -22,7 +22,7 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 
 from core.guidance.mesh import MeshGuidance  # noqa: E402
-from core.trainer import GenerateConfig, generate  # noqa: E402
+from core.training.trainer import GenerateConfig, generate  # noqa: E402
 from scripts.demo import measure, suzanne  # noqa: E402
 
 

@@ -4,8 +4,8 @@ Each case is a sketch at the demo's defaults (``scripts.demo.DEFAULTS``: 64 path
 cubics, 150 steps or fewer where the stopping rule ends training, ``steps_run``;
 ``GenerateConfig`` otherwise: 224 px, batch 4), its 16 test views exported at 256 px
 exactly as the demo writes them (``scripts.demo.view_svgs``), then measured
-(``core.metrics.legibility``: contour recall@3px, precision@3px, dash share; and
-``core.metrics.evaluate``'s visibility accuracy against ray casts), with the strokes used
+(``core.training.metrics.legibility``: contour recall@3px, precision@3px, dash share; and
+``core.training.metrics.evaluate``'s visibility accuracy against ray casts), with the strokes used
 and the times. Cases:
 
 - ``suzanne``: Blender's monkey; ``spot``: ``../shared/meshes/spot.obj`` (CC0, Y up, turned
@@ -17,7 +17,7 @@ and the times. Cases:
   against the mesh's lines (the mesh mapped into the splat guidance's normalised space).
 
 Icon cases (issue 12): ``suzanne_icon`` and ``spot_icon``, icons at the demo's icon
-defaults, measured by ``core.metrics.icon_legibility`` on the 16 exported test views
+defaults, measured by ``core.training.metrics.icon_legibility`` on the 16 exported test views
 (silhouette IoU, sliver share, mean fill opacity, colours used, mean Delta E against the
 posterised shaded target). ``--paths`` and ``--resolution`` shrink a run for development.
 
@@ -46,12 +46,12 @@ import torch  # noqa: E402
 import trimesh  # noqa: E402
 
 from core.camera import test_views  # noqa: E402
-from core.artifact import save_artifact  # noqa: E402
+from core.training.artifact import save_artifact  # noqa: E402
 from core.gaussians import SH_C0, Gaussians, from_mesh  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402
-from core.metrics import evaluate, icon_legibility, legibility, stroke_legibility  # noqa: E402
-from core.trainer import GenerateConfig, generate  # noqa: E402
+from core.training.metrics import evaluate, icon_legibility, legibility, stroke_legibility  # noqa: E402
+from core.training.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
 from bench.sculpts import gourd, sculpted_head  # noqa: E402
 from scripts.demo import DEFAULTS, VIEW_SIZE, at_size, suzanne, view_svgs, write_views  # noqa: E402

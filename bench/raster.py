@@ -31,8 +31,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import torch  # noqa: E402
 
 from core.camera import orbit_camera  # noqa: E402
-from core.paths import VectorArt, random_init  # noqa: E402
-from core.raster import render_batch  # noqa: E402
+from core.vector.paths import VectorArt, random_init  # noqa: E402
+from core.vector.raster import render_batch  # noqa: E402
 
 
 def make_art(kind: str, n: int, seed: int = 0) -> VectorArt:

@@ -49,7 +49,7 @@ from mathutils.bvhtree import BVHTree  # noqa: E402
 
 from bench.lineart import add_lineart, lineart_strokes  # noqa: E402
 from core.camera import Camera  # noqa: E402
-from core.paths import VectorArt  # noqa: E402
+from core.vector.paths import VectorArt  # noqa: E402
 
 N_STROKES = 64
 MOVES = 60          # camera positions round the orbit

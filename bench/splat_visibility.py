@@ -25,7 +25,7 @@ from core.camera import test_views  # noqa: E402
 from core.gaussians import from_mesh  # noqa: E402
 from core.guidance.raycast import caster_for, point_visibility  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402
-from core.metrics import visibility_agreement  # noqa: E402
+from core.training.metrics import visibility_agreement  # noqa: E402
 from core.visibility import RayOccluder, VisibilityEvaluator  # noqa: E402
 from visibility_scenes import surface_strokes, suzanne  # noqa: E402
 

@@ -3,7 +3,7 @@ the speed does not depend on the values). Prints ONE JSON line.
 
 One step = TextGuidance.targets(cameras, p) (render the Gaussians, VAE encode with gradient,
 strided DDIM inversion + one CFG UNet call, ISM backward + Adam, x0* decode) plus the vector
-branch's rasterisation, loss and backward against the returned targets, as in core.trainer.
+branch's rasterisation, loss and backward against the returned targets, as in core.training.trainer.
 
     python bench/text_step.py                       # 512 px, batch 4, 3 timed steps (GPU)
     python bench/text_step.py --steps 1 --batch 1 --res 256   # a quick CPU form
@@ -59,9 +59,9 @@ def main() -> None:
     from core.device import pick_device
     from core.guidance.text import TextGuidance
     from diffusion_fixtures import random_models
-    from core.losses import build_loss
-    from core.paths import init_from_points
-    from core.raster import render_batch
+    from core.vector.losses import build_loss
+    from core.vector.paths import init_from_points
+    from core.vector.raster import render_batch
 
     device = pick_device(args.device)
     dtype = torch.float16 if device.type == "cuda" else torch.float32

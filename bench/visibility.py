@@ -18,7 +18,7 @@ import trimesh  # noqa: E402
 
 from core.camera import orbit_camera  # noqa: E402
 from core.gaussians import from_mesh  # noqa: E402
-from core.paths import random_init  # noqa: E402
+from core.vector.paths import random_init  # noqa: E402
 from core.visibility import ImportanceField, RayOccluder, VisibilityEvaluator  # noqa: E402
 
 

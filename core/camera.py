@@ -102,7 +102,7 @@ class Camera:
 
         Torch input stays differentiable (same dtype and device); numpy input gives numpy.
         Points at or behind the camera get depth <= 0 and a finite but meaningless xy:
-        callers that draw must clip (see ``core.raster``).
+        callers that draw must clip (see ``core.vector.raster``).
         """
         if isinstance(points, np.ndarray):
             return _project_np(self, points)

@@ -1,14 +1,14 @@
 """Export SVG: the scene's results (or one) seen by the scene camera (or the 3D viewport),
 one file per frame.
 
-One result's file is exactly ``core.svg.to_svg(art, camera, visible, hidden_opacity,
+One result's file is exactly ``core.vector.svg.to_svg(art, camera, visible, hidden_opacity,
 contours)`` with the art read back from the curves (edits count), the camera carried into
 the result's normalised space, the driver's verdicts for that camera (per sample when the
 object splits per segment, else per path; the rest of the scene hides what it covers) and,
 when the result's contour layer is on, the driver's contours of that camera as the
 ``<g id="contours">`` group. The whole scene (the default) is one drawing with a
 ``<g id="<result>">`` of the same elements per result shown in renders, far results first
-(``core.svg.scene_svg``), so nearer icons cover farther ones.
+(``core.vector.svg.scene_svg``), so nearer icons cover farther ones.
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ __all__ = ["export_svg", "svg_for", "scene_svg_for", "drawn_results", "frame_pat
 
 
 def _svg_arguments(obj, camera, depsgraph=None) -> tuple:
-    """``(art, camera, options)`` for ``core.svg.to_svg`` / ``svg_elements`` of result ``obj``
+    """``(art, camera, options)`` for ``core.vector.svg.to_svg`` / ``svg_elements`` of result ``obj``
     seen by the world ``camera``: what the driver shows for it."""
     s = obj.dream3dvg
     result = driver.evaluate(obj, camera, depsgraph)
@@ -39,7 +39,7 @@ def _svg_arguments(obj, camera, depsgraph=None) -> tuple:
 
 def svg_for(obj, camera, depsgraph=None) -> str:
     """The SVG of result ``obj`` for the world ``camera`` (a core Camera)."""
-    from ..core.svg import to_svg
+    from ..core.vector.svg import to_svg
 
     art, local, options = _svg_arguments(obj, camera, depsgraph)
     return to_svg(art, local, **options)
@@ -61,7 +61,7 @@ def scene_svg_for(scene, camera, depsgraph=None) -> str:
     result, far to near (by the depth of its origin), each cut by the rest of the scene."""
     import numpy as np
 
-    from ..core.svg import group_id, scene_svg, svg_elements
+    from ..core.vector.svg import group_id, scene_svg, svg_elements
 
     groups = []
     for obj in drawn_results(scene):

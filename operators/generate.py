@@ -1,7 +1,7 @@
 """Generate and Cancel: one generation at a time, in a worker thread, with a live result.
 
 The main thread reads the chosen source into plain data (``scene.sources``), a worker
-thread builds its guidance (``core.guidance.registry``) and runs ``core.trainer.generate``,
+thread builds its guidance (``core.guidance.registry``) and runs ``core.training.trainer.generate``,
 posting events to a queue. A ``bpy.app.timers`` tick drains the queue on the main thread
 (only the newest snapshot is applied: older ones are dropped), rewrites the result curve and
 the progress, and at the end writes the final curves, the Gaussians point cloud and the
@@ -147,7 +147,7 @@ class Job:
     def _work(self) -> None:
         try:
             from ..core.device import pick_device
-            from ..core.trainer import GenerateConfig, generate
+            from ..core.training.trainer import GenerateConfig, generate
 
             device = str(pick_device(self.config["device"]))
             config = GenerateConfig(**dict(self.config, device=device))

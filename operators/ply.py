@@ -17,7 +17,7 @@ __all__ = ["import_ply", "export_ply", "splat_object", "CLASSES"]
 
 def import_ply(context, filepath: str, name: str = ""):
     """A new point-cloud object of the Gaussians in ``filepath`` (a 3DGS .ply or a .splat; world space)."""
-    from ..core.splat_file import load_capture
+    from ..core.gaussians.splat_file import load_capture
 
     gaussians = load_capture(filepath)
     name = name or os.path.splitext(os.path.basename(filepath))[0]

@@ -7,7 +7,7 @@ import re
 
 import numpy as np
 
-from ..core.bezier import bezier_arrays
+from ..core.vector.bezier import bezier_arrays
 from .curves import write_points
 
 __all__ = ["show_on_frame_only", "keyframe_opacity", "keyframe_points", "clear_point_keys"]

@@ -1,6 +1,6 @@
 """The view-dependent contour layer in Blender: a ``Contours`` curve object per result.
 
-``core.contours`` gives the visible occluding contours of the guidance mesh for one camera
+``core.visibility.contours`` gives the visible occluding contours of the guidance mesh for one camera
 in that camera's pixels: the polylines of the mesh's contour generator (``.polylines``) and
 the cubic Béziers fitted to them (``__call__``, what the SVG export writes). The layer is
 placed here as flat 2D paths in a plane parallel to the image, ``NEAR_FACTOR`` x the

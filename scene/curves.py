@@ -5,7 +5,7 @@ data holds the raw normalised control points, so ``matrix_world @ point == trans
 control point`` exactly (up to float32 storage) and moving the object moves the art. The
 driver and the exporters read the points back with ``read_curves`` (user edits count).
 
-Handles: a path of s cubic segments is one BEZIER spline laid out as ``core.bezier``
+Handles: a path of s cubic segments is one BEZIER spline laid out as ``core.vector.bezier``
 says; all handles are FREE, so Blender never moves them.
 
 Rendering: strokes get a round bevel (uncapped) whose radius is half the stroke width at
@@ -21,7 +21,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from ..core.bezier import COONS_GRID, bezier_arrays, coons_patches, from_bezier
+from ..core.vector.bezier import COONS_GRID, bezier_arrays, coons_patches, from_bezier
 from . import driver_cache
 from .materials import HIDDEN, VISIBLE, ensure_materials, material_names
 from .objects import attach_child, fill_object, is_result
@@ -43,7 +43,7 @@ class CurveError(ValueError):
 
 def _art_arrays(art) -> tuple[np.ndarray, str, np.ndarray, float]:
     """(points (n, m, 3) float64, style, colors (n, 4), stroke_width) of a VectorArt or its dict."""
-    from ..core.paths import STYLES
+    from ..core.vector.paths import STYLES
 
     if isinstance(art, dict):
         points, style = np.asarray(art["points"], dtype=np.float64), str(art["style"])
@@ -70,7 +70,7 @@ def _art_arrays(art) -> tuple[np.ndarray, str, np.ndarray, float]:
 
 
 def _closed(style: str) -> bool:
-    from ..core.paths import STYLES
+    from ..core.vector.paths import STYLES
     return STYLES[style][0]
 
 
@@ -156,7 +156,7 @@ def read_art(obj):
     (paths the user added take the first path's colour)."""
     import torch
 
-    from ..core.paths import VectorArt
+    from ..core.vector.paths import VectorArt
 
     meta = load_art_meta(obj)
     points = read_curves(obj)

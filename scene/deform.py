@@ -2,7 +2,7 @@
 edit mode) or moves: *Follow Deformation* per result.
 
 At generation each stroke is bound to the guidance's surface as it was then
-(``core.surface_binding.StrokeBinding``: per sample a triangle, barycentric coordinates and
+(``core.vector.surface_binding.StrokeBinding``: per sample a triangle, barycentric coordinates and
 an offset in that triangle's frame), stored with the result (``binding_data``) so a saved
 file keeps following. On a frame change or an edit the driver asks ``follow``: when the
 evaluated guidance changed (``scene.occluders.fingerprint``) or moved, the strokes are
@@ -47,7 +47,7 @@ def _to_local(obj, world_vertices: np.ndarray) -> np.ndarray:
 def bind(obj, world_vertices: np.ndarray, faces: np.ndarray) -> None:
     """Bind result ``obj``'s current strokes to the guidance surface ``world_vertices`` /
     ``faces`` (world space, the evaluated mesh the strokes were generated on)."""
-    from ..core.surface_binding import StrokeBinding
+    from ..core.vector.surface_binding import StrokeBinding
 
     points = curves.read_curves(obj)
     closed = bool(obj.data.splines[0].use_cyclic_u)
@@ -59,7 +59,7 @@ def bind(obj, world_vertices: np.ndarray, faces: np.ndarray) -> None:
 
 def binding_of(obj):
     """The ``StrokeBinding`` stored with ``obj`` (decoded once per text), or None."""
-    from ..core.surface_binding import StrokeBinding
+    from ..core.vector.surface_binding import StrokeBinding
 
     text = obj.dream3dvg.binding_data
     if not text:

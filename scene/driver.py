@@ -25,7 +25,7 @@ count is part of the view key, so an object moving in front re-evaluates. Stroke
 a deforming guidance are re-posed first (``scene.deform``).
 
 Contours: results with ``show_contours`` and a mesh occluder also get the visible contours
-of that mesh for the same camera (``core.contours``, its ``ContourExtractor`` cached per
+of that mesh for the same camera (``core.visibility.contours``, its ``ContourExtractor`` cached per
 occluder like the BVH, sharing it) written into their ``Contours`` child
 (``scene.contours``) in the same pass, under the same view key: no camera change, no write.
 A result converted to Grease Pencil has its drawing (``scene.grease_pencil``) rewritten in
@@ -44,7 +44,7 @@ import bpy
 import numpy as np
 from bpy.app.handlers import persistent
 
-from ..core.bezier import bezier_arrays
+from ..core.vector.bezier import bezier_arrays
 from . import contours, curves, deform, driver_cache, grease_pencil, occluders, points, store
 from .objects import attach_child, child, is_result, remove_curve_child
 from .read import camera_from_object
@@ -180,7 +180,7 @@ _frames: dict[bytes, np.ndarray] = {}  # matrix_world bytes -> contour_frame (re
 
 def contour_camera(camera, obj):
     """``camera`` (world) in the contour layer's space of ``obj`` (``contour_frame``) with
-    unit axes, so that depths and pixel sizes are lengths there, as core.contours expects."""
+    unit axes, so that depths and pixel sizes are lengths there, as core.visibility.contours expects."""
     from ..core.camera import Camera
 
     c2w = _inverse(contour_frame(obj)) @ object_camera(camera, obj).c2w
@@ -263,7 +263,7 @@ def _occluder(obj, depsgraph):
     shape = (len(occ.data.vertices),) if splat else occluders.fingerprint(occ.evaluated_get(depsgraph), occ.name)
     key = (occ.name, occ.data.name, shape, splat, np.round(relative, 9).tobytes())
     if key not in _occluders:
-        from ..core.quick_caster import quick_caster
+        from ..core.guidance.quick_caster import quick_caster
         from ..core.visibility import RayOccluder
 
         previous = None
@@ -298,7 +298,7 @@ def _extractor(obj, depsgraph=None):
     frame = contour_frame(obj)
     key = (*key, frame.tobytes())
     if key not in _extractors:
-        from ..core.contours import layer_extractor
+        from ..core.visibility.contours import layer_extractor
 
         for old in [k for k in _extractors if k[0] == key[0]]:
             del _extractors[old]
@@ -340,7 +340,7 @@ def contour_problem(obj) -> str | None:
 
 def contour_paths(obj, camera, depsgraph=None, polylines: bool = False, blocker=False):
     """The visible contours of result ``obj``'s occluder seen by the world ``camera``
-    (``core.contours``), cut where the rest of the scene hides them (``blocker``: False
+    (``core.visibility.contours``), cut where the rest of the scene hides them (``blocker``: False
     asks ``scene_blocker``): pixel cubics ``(m, 4, 2)`` per path (the SVG's), or with
     ``polylines`` the ``[(points (n, 2), closed)]`` they are fitted to (the scene's layer);
     None when ``obj`` has no layer."""
@@ -524,7 +524,7 @@ def write_pencil(obj, camera, depsgraph=None, frame: int | None = None, result=N
     (``scene.grease_pencil``): the pieces Export SVG draws, and its contour layer. ``frame``:
     a bake's keyframe; None: the live drawing, one keyframe at the scene's start frame.
     ``result``: the verdicts when already at hand; ``blocker`` as in ``contour_paths``."""
-    from ..core.pencil import piece_polylines
+    from ..core.vector.pencil import piece_polylines
 
     pencil = grease_pencil.pencil_object(obj)
     if pencil is None:
@@ -628,7 +628,7 @@ def split_object(obj):
 
 
 def _write_split(obj, entry: driver_cache.Entry, result) -> bool:
-    from ..core.paths import sub_path
+    from ..core.vector.paths import sub_path
 
     intervals = result.intervals()
     key = tuple(tuple(p) for p in intervals)

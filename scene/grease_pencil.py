@@ -5,7 +5,7 @@ Blender's own Grease Pencil tools style, animate and export.
 three layers: **Strokes** (the visible pieces), **Hidden** (the hidden ones, at the
 result's *Hidden Opacity* as the layer's opacity) and **Contours** (the contour layer).
 Each stroke piece is what Export SVG draws for the same camera, sampled by
-``core.pencil`` so that its projection stays within 0.5 px of the Bézier; its radius gives
+``core.vector.pencil`` so that its projection stays within 0.5 px of the Bézier; its radius gives
 the result's width in pixels of that camera (``0.5 * width * depth / focal``), so a
 render, a Grease Pencil SVG export and our SVG agree. The contour layer lies on the surface it
 outlines (a hair in front of it, each point on its own pixel's ray), as Line Art's strokes
@@ -114,7 +114,7 @@ def _materials(pencil, obj_name: str, colors: np.ndarray, contour_rgb) -> np.nda
 
 def write_frame(pencil, obj, lines, camera, width_px: float, contour_polylines,
                 contour_width_px: float, contour_rgb, hidden_opacity: float, colors, frame: int) -> None:
-    """Write one frame of the drawing: ``lines`` (``core.pencil.PieceLine`` in the result's
+    """Write one frame of the drawing: ``lines`` (``core.vector.pencil.PieceLine`` in the result's
     space, ``camera`` the result-space camera with unit axes they were sampled for) into
     Strokes / Hidden, ``contour_polylines`` (pixel polylines of ``camera`` with each point's
     depth on the surface, ``ContourExtractor.polylines(with_depth=True)``, or None) into

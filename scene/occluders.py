@@ -1,7 +1,7 @@
 """What hides a result's strokes besides its own guidance: the other meshes of the scene.
 
 The evaluated depsgraph's mesh instances (modifiers applied, collection instances
-included) become one ``core.scene_occlusion.SceneOccluder`` shared by every result: one BVH
+included) become one ``core.visibility.scene_occlusion.SceneOccluder`` shared by every result: one BVH
 per distinct geometry (``CasterCache``, keyed by the evaluated mesh's content), a transform
 per instance. A camera move reuses it as it is; a moved object changes only its matrix; a
 BVH is rebuilt only when its geometry changed (a depsgraph geometry update, or on a frame
@@ -31,7 +31,7 @@ from .points import is_splat
 __all__ = ["scene_occluder", "blocker_for", "fingerprint", "local_arrays", "current_arrays",
            "mark_geometry", "mark_frame", "note_updates", "clear", "stats"]
 
-_casters = None   # core.scene_occlusion.CasterCache, made on first use (the add-on registers without torch)
+_casters = None   # core.visibility.scene_occlusion.CasterCache, made on first use (the add-on registers without torch)
 # object name -> (geometry key of its evaluated mesh, the flat arrays the key was made of)
 _fingerprints: dict[str, tuple] = {}
 _dirty: set[str] = set()               # objects whose geometry must be fingerprinted again
@@ -48,7 +48,7 @@ stats = {"scene_builds": 0, "scene_gathers": 0}
 def _cache():
     global _casters
     if _casters is None:
-        from ..core.scene_occlusion import CasterCache
+        from ..core.visibility.scene_occlusion import CasterCache
 
         _casters = CasterCache()
     return _casters
@@ -189,7 +189,7 @@ def _castable(key, evaluated, name: str) -> bool:
     if ok is None:
         import trimesh
 
-        from ..core.quick_caster import check_quickly
+        from ..core.guidance.quick_caster import check_quickly
 
         try:
             check_quickly(trimesh.Trimesh(*current_arrays(evaluated, name), process=False))
@@ -213,7 +213,7 @@ def scene_occluder(scene, depsgraph=None, camera_moved: bool = False):
     the occluder gathered then is still this one, and the instances are not walked again.
     The BVH of a geometry that replaces an object's earlier one (a deformed or edited mesh)
     is built when a query first needs it (``CasterCache.lazy``), one seen first at once."""
-    from ..core.scene_occlusion import Instance, SceneOccluder
+    from ..core.visibility.scene_occlusion import Instance, SceneOccluder
 
     casters = _cache()
     depsgraph = depsgraph or bpy.context.evaluated_depsgraph_get()

@@ -58,7 +58,7 @@ def read_splat(obj) -> dict:
 
 def bounds_box(obj) -> np.ndarray:
     """(4, 4) world matrix that maps the cube [-1, 1]^3 onto the box ``obj`` is (a splat's
-    *Bounds*, ``core.capture``): an empty shown as a cube, or a mesh of 8 vertices on the
+    *Bounds*, ``core.gaussians.capture``): an empty shown as a cube, or a mesh of 8 vertices on the
     corners of its local bounds (a cube, scaled, rotated or moved); MeshError otherwise."""
     name = getattr(obj, "name", obj)
     world = np.array(obj.matrix_world, dtype=np.float64)

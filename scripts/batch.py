@@ -7,7 +7,7 @@ ITEM: a mesh file trimesh reads, a 3DGS ``.ply`` splat, ``text:PROMPT``, or a ``
 items (``{"item": ..., "style": ..., "steps": ...}`` per line; relative paths are relative to
 the list). Without ``--address`` a local Ray of ``--workers`` CPUs is started; ``--address
 auto`` or ``ray://host:port`` uses a running cluster (item files must be readable on its
-nodes; results come back to this machine). Each item is one ``core.trainer.generate``
+nodes; results come back to this machine). Each item is one ``core.training.trainer.generate``
 (``scripts/batch_work.py``); ``DIR/results.jsonl`` gets a line per finished item,
 ``DIR/<slug>/`` its outputs, ``DIR/index.html`` the gallery. A rerun skips the items
 already done. Exit code 0 when every item is done, 1 when some failed, 2 for bad input

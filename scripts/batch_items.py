@@ -17,10 +17,10 @@ from pathlib import Path
 
 import jsonschema
 
-from core.capture import crop_box
+from core.gaussians.capture import crop_box
 from core.guidance.detail import DETAIL
 from core.meshfile import UP_AXES
-from core.trainer import GenerateConfig
+from core.training.trainer import GenerateConfig
 
 TEXT_PREFIX = "text:"
 LIST_SUFFIX = ".jsonl"

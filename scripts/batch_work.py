@@ -1,4 +1,4 @@
-"""One batch item on a Ray worker: the guidance of the item, ``core.trainer.generate`` (the
+"""One batch item on a Ray worker: the guidance of the item, ``core.training.trainer.generate`` (the
 call the panel makes) and the outputs ``scripts/demo.py`` writes, made in a private temporary
 folder and handed back as bytes. The worker never writes into ``--out``: the driver alone
 does, so a worker that dies leaves nothing behind there and the cluster needs no shared disk
@@ -17,16 +17,16 @@ import numpy as np
 import torch
 import trimesh
 
-from core.artifact import save_artifact
+from core.training.artifact import save_artifact
 from core.camera import test_views
 from core.device import pick_device
 from core.gaussians import Gaussians, from_mesh
 from core.guidance import MeshGuidance, SplatGuidance
 from core.meshfile import load_mesh_file
-from core.metrics import legibility
-from core.capture import crop_box
-from core.splat_file import load_capture
-from core.trainer import GenerateConfig, generate
+from core.training.metrics import legibility
+from core.gaussians.capture import crop_box
+from core.gaussians.splat_file import load_capture
+from core.training.trainer import GenerateConfig, generate
 from scripts import demo
 from scripts.batch_items import Item
 from scripts.batch_store import ARTIFACT, BLEND, METRICS

@@ -34,22 +34,22 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import trimesh  # noqa: E402
 
-from core.artifact import save_artifact  # noqa: E402
-from core.capture import crop_box  # noqa: E402
+from core.training.artifact import save_artifact  # noqa: E402
+from core.gaussians.capture import crop_box  # noqa: E402
 from core.files import check_writable  # noqa: E402
 from core.camera import test_views  # noqa: E402
-from core.contours import CONTOUR_WEIGHT, contour_layer  # noqa: E402
+from core.visibility.contours import CONTOUR_WEIGHT, contour_layer  # noqa: E402
 from core.gaussians import from_mesh, save_ply  # noqa: E402
 from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
 from core.guidance.detail import DETAIL  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
-from core.layer_overlap import off_the_layer  # noqa: E402
+from core.visibility.layer_overlap import off_the_layer  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402
-from core.metrics import evaluate, legibility, piece_lengths  # noqa: E402
-from core.splat_file import load_capture  # noqa: E402
-from core.paths import STYLES, VectorArt  # noqa: E402
-from core.svg import to_svg  # noqa: E402
-from core.trainer import GenerateConfig, generate, prefetch  # noqa: E402
+from core.training.metrics import evaluate, legibility, piece_lengths  # noqa: E402
+from core.gaussians.splat_file import load_capture  # noqa: E402
+from core.vector.paths import STYLES, VectorArt  # noqa: E402
+from core.vector.svg import to_svg  # noqa: E402
+from core.training.trainer import GenerateConfig, generate, prefetch  # noqa: E402
 from core.visibility import ImportanceField, curve_visibility  # noqa: E402
 
 # Defaults measured on 2 CPU cores (see README): a sketch, whose strokes start on the
@@ -152,7 +152,7 @@ def at_size(art: VectorArt, config: GenerateConfig, size: int) -> VectorArt:
 
 
 def measure(artifact, guidance, config: GenerateConfig, size: int = VIEW_SIZE) -> tuple[dict, dict]:
-    """``core.metrics.evaluate`` of the result (with its field) and of its untrained
+    """``core.training.metrics.evaluate`` of the result (with its field) and of its untrained
     initialisation (every curve to the depth test) on the test views at ``size`` px."""
     art = at_size(artifact.art, config, size)
     initial = at_size(VectorArt(torch.as_tensor(artifact.extra["initial_points"]), art.style,
@@ -175,7 +175,7 @@ def view_svgs(artifact, guidance, config: GenerateConfig, cameras, contour_color
     view's size, split where the product's verdicts change, hidden pieces faint, and with
     ``config.contour_layer`` the exact visible contours of the guidance's surface under
     them, ``CONTOUR_WEIGHT`` times as wide as the strokes, in ``contour_color``; stroke
-    pieces on the layer's lines hidden in that view (``core.layer_overlap``)."""
+    pieces on the layer's lines hidden in that view (``core.visibility.layer_overlap``)."""
     sizes = {(cam.width, cam.height) for cam in cameras}
     if len(sizes) != 1:
         raise ValueError(f"view_svgs needs cameras of one size, got {sorted(sizes)}")

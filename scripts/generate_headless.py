@@ -119,7 +119,7 @@ def keep_result(out: str, addon_name: str) -> str | None:
     """Save the last generation's artifact next to ``out``, else in the temporary folder;
     returns where, or None when neither could be written."""
     artifact = addon_module(addon_name, "operators.generate").current_job().artifact
-    save_artifact = addon_module(addon_name, "core.artifact").save_artifact
+    save_artifact = addon_module(addon_name, "core.training.artifact").save_artifact
     stem = os.path.splitext(os.path.basename(out))[0] + ".npz"
     for folder in (os.path.dirname(out), tempfile.gettempdir()):
         try:

@@ -7,7 +7,7 @@ Builds a scene in bpy and renders it with Workbench (flat colour, white backgrou
 
 - a ribbed "worm" (a surface of revolution with sawtooth rings, so the sketch has creases
   to draw besides its outline) skinned to a three-bone armature that bends it over the clip;
-- a real sketch of it: the product's training (``core.trainer.generate`` on a
+- a real sketch of it: the product's training (``core.training.trainer.generate`` on a
   ``MeshGuidance`` of the worm's evaluated mesh at rest, the entry ``scripts/demo.py`` and
   the Generate operator use), written with the add-on's scene writers and bound to that
   mesh (``scene.deform.bind``), as ``operators.generate.write_final`` does;
@@ -328,8 +328,8 @@ def main(argv=None) -> dict:
         curves, store, deform, read, contours, driver = (
             mod(f"scene.{n}") for n in ("curves", "store", "deform", "read", "contours", "driver"))
         trainer, mesh_guidance, camera_mod, paths = (mod(n) for n in
-                                                     ("core.trainer", "core.guidance.mesh", "core.camera",
-                                                      "core.paths"))
+                                                     ("core.training.trainer", "core.guidance.mesh", "core.camera",
+                                                      "core.vector.paths"))
         scene = bpy.context.scene
         worm = worm_mesh()
         rig_worm(worm, args.frames, args.bend)

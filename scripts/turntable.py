@@ -3,7 +3,7 @@
     .venv/bin/python scripts/turntable.py ARTIFACT.npz [--mesh suzanne|FILE] [--frames 24]
         [--size 256] [--engine WORKBENCH|CYCLES] [--out out/turntable.gif]
 
-Loads the artifact (``core.artifact.load_artifact``), writes its curves with the add-on's
+Loads the artifact (``core.training.artifact.load_artifact``), writes its curves with the add-on's
 scene writers (the add-on enabled from this tree, as in the tests), orbits a camera round
 it, bakes the per-frame visibility (``dream3dvg.bake_visibility``: hidden strokes drawn at
 the result's hidden opacity), renders every frame and writes an animated GIF plus a strip
@@ -109,7 +109,7 @@ def main(argv=None) -> dict:
 
     from PIL import Image
 
-    from core.artifact import load_artifact
+    from core.training.artifact import load_artifact
     from extension_dev import DevExtension
 
     started = time.perf_counter()

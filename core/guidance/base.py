@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from ..camera import Camera
-from ..surface_lift import SurfaceSample
+from ..vector.surface_lift import SurfaceSample
 
 __all__ = ["Guidance", "fit_unit_sphere", "object_diameter"]
 
@@ -55,7 +55,7 @@ class Guidance(ABC):
         return None
 
     def surface_sample(self, seed: int = 0) -> SurfaceSample | None:
-        """Points of the object's surface with outward normals (``core.surface_lift``), that
+        """Points of the object's surface with outward normals (``core.vector.surface_lift``), that
         the handed-out strokes are lifted off; None when the guidance knows no surface."""
         mesh = self.surface_mesh
         return None if mesh is None else SurfaceSample.from_mesh(mesh, seed=seed)

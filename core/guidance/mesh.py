@@ -2,7 +2,7 @@
 
 Everything comes from an exact ray cast (embree) of the mesh after normalising it into the
 unit sphere. Sketch targets are black line drawings on white (silhouettes + creases + the
-ridges and valleys at the drawing's scale, ``core.features.ridge_lines``, coarse to fine,
+ridges and valleys at the drawing's scale, ``core.guidance.features.ridge_lines``, coarse to fine,
 see ``core.guidance.targets``); icon targets are flat-shaded colour images with a
 few posterised shade levels, as a flat vector icon would be filled.
 """
@@ -15,8 +15,8 @@ import torch
 import trimesh
 
 from ..camera import Camera
-from ..features import crease_polylines, ridge_lines
-from ..mesh_gaussians import surface_colors
+from .features import crease_polylines, ridge_lines
+from ..gaussians.mesh_gaussians import surface_colors
 from .base import fit_unit_sphere, object_diameter
 from .detail import DETAIL
 from .lines import DEPTH_TOL, crease_map, luminance_lines, polyline_lines, silhouette_lines

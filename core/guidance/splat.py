@@ -1,7 +1,7 @@
 """Guidance from a Gaussian splat (a 3DGS capture): renders give targets and depth.
 
 The splat is rendered with ``core.gaussians.render``, its round Gaussians flattened onto
-the surface first (``core.surface_gaussians``: their blur would otherwise widen every
+the surface first (``core.gaussians.surface_gaussians``: their blur would otherwise widen every
 occluding edge, in the targets and in the depth visibility reads; flat Gaussians, as in
 most trained captures, are left as they are). Sketch targets are line drawings made from
 the render: silhouettes from alpha (> ``alpha_threshold``) and from depth jumps,
@@ -28,14 +28,14 @@ from scipy.spatial import cKDTree
 
 from ..camera import Camera
 from ..parallel_views import map_views
-from ..capture import MIN_OPACITY, object_mask
+from ..gaussians.capture import MIN_OPACITY, object_mask
 from ..gaussians import Gaussians, render
-from ..paths import VectorArt
-from ..splat_lod import merge_small
-from ..splatting import project
-from ..surface_gaussians import flatten_round, surface_normals
-from ..surface_lift import SurfaceSample, oriented_normals
-from ..features import _runs_away_from
+from ..vector.paths import VectorArt
+from ..gaussians.splat_lod import merge_small
+from ..gaussians.splatting import project
+from ..gaussians.surface_gaussians import flatten_round, surface_normals
+from ..vector.surface_lift import SurfaceSample, oriented_normals
+from .features import _runs_away_from
 from .base import fit_unit_sphere
 from .chains import lift_chain, pixel_chains
 from .detail import DETAIL, OBJECT_SIZE, check_detail, detail_depth, detail_px
@@ -88,7 +88,7 @@ NEAR = 0.02
 OPAQUE = 0.5
 # A capture of more Gaussians than this is rendered with its small ones merged per cell of
 # MERGE_CELL (normalised units: a pixel at the object's centre in a 256 px view is 0.0077;
-# ``core.splat_lod``): a render of 624k Gaussians took 4.8 s, of the 129k left 1.3 s.
+# ``core.gaussians.splat_lod``): a render of 624k Gaussians took 4.8 s, of the 129k left 1.3 s.
 MERGE_ABOVE = 250_000
 MERGE_CELL = 0.0075
 # Poses per phase of the training cameras (CameraSampler.pool), chosen by measurement
@@ -291,7 +291,7 @@ class SplatGuidance(BufferedGuidance):
     ``detail`` is the smallest feature worth a line, a share of the object's size
     (``core.guidance.detail``): depth and outline are smoothed at that scale for the targets and the
     contour layer, and smaller line pieces and contours are dropped. A capture is cut to
-    its object first (``core.capture.object_mask``): ``crop`` (None or a 4x4 matrix mapping
+    its object first (``core.gaussians.capture.object_mask``): ``crop`` (None or a 4x4 matrix mapping
     the cube [-1, 1]^3 onto a box, in the splat's frame), ``min_opacity``, ``floaters``
     (drop stray Gaussians and clusters apart from the object) and ``ground`` (drop a
     ground plane the object stands on).
@@ -321,7 +321,7 @@ class SplatGuidance(BufferedGuidance):
         self.progress("normalise", 0, 1)
         self._gaussians, self.transform = normalise_gaussians(kept)
         # Targets and depth come from the splat with its round Gaussians flattened onto
-        # the surface (core.surface_gaussians): their blur would widen every occluding edge.
+        # the surface (core.gaussians.surface_gaussians): their blur would widen every occluding edge.
         rendered = self._gaussians
         if rendered.n > MERGE_ABOVE:
             self.progress("merge", 0, 1)
@@ -344,7 +344,7 @@ class SplatGuidance(BufferedGuidance):
 
     @staticmethod
     def _object(g, cfg: SplatConfig):
-        """The Gaussians of the object alone (``core.capture.object_mask``: crop, opacity,
+        """The Gaussians of the object alone (``core.gaussians.capture.object_mask``: crop, opacity,
         ground, floaters), ``g`` itself when all are."""
         if not isinstance(g, Gaussians):
             raise ValueError(f"expected core.gaussians.Gaussians, got {type(g).__name__}")
@@ -374,7 +374,7 @@ class SplatGuidance(BufferedGuidance):
     def surface_sample(self, seed: int = 0) -> SurfaceSample:
         """The flattened Gaussians' centres with their surface normals (the least-spread
         axis of their neighbours), each turned towards those of 14 views (a cube's faces
-        and corners) that see it in their front layer (``core.surface_lift.oriented_normals``).
+        and corners) that see it in their front layer (``core.vector.surface_lift.oriented_normals``).
         ``seed`` is unused: the sample is the Gaussians themselves."""
         means = self._surface.means.detach().double().cpu().numpy()
         normals = surface_normals(means, np.ones(len(means), dtype=bool))

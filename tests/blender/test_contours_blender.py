@@ -1,6 +1,6 @@
 """The contour layer in Blender: the ``Contours`` child the driver writes, bake, SVG, reload.
 
-Oracles: ``core.contours.layer_extractor`` built here from the Blender mesh's own triangles
+Oracles: ``core.visibility.contours.layer_extractor`` built here from the Blender mesh's own triangles
 (not the driver's cache) for a camera made from the Blender camera, and Blender's own
 projection (``bpy_extras.object_utils.world_to_camera_view``) of the child's points: they
 lie on the core's polylines and within 1 px of its fitted cubics.
@@ -16,7 +16,7 @@ from dream3dvg_testing import addon_module
 from test_driver import OFFSET, SCALE, oracle_occluder, place_camera, sphere_strokes, transform
 
 from core.camera import Camera, fov_from_lens
-from core.contours import layer_extractor, sample_cubics
+from core.visibility.contours import layer_extractor, sample_cubics
 
 EYES = ([6.0, 0.5, 1.0], [-4.0, 4.0, 2.5], [0.5, -6.0, -1.0])
 
@@ -88,7 +88,7 @@ def distance_to_line(points, line) -> np.ndarray:
 def assert_matches_core(contour_obj, obj, mesh_obj) -> None:
     """The child's splines, projected by Blender, are the core's polylines (in order) and lie
     within 1 px of its fitted cubics."""
-    from core.contours import fit_paths
+    from core.visibility.contours import fit_paths
 
     extractor, camera = oracle(obj, mesh_obj)
     lines = extractor.polylines(camera)
@@ -200,7 +200,7 @@ def test_bake_writes_one_contour_object_per_frame(addon, mods, scene, result):
 
 
 def test_export_svg_has_the_contour_group_when_on(addon, mods, scene, result, tmp_path):
-    export, to_svg = addon_module(addon, "operators.export"), addon_module(addon, "core.svg").to_svg
+    export, to_svg = addon_module(addon, "operators.export"), addon_module(addon, "core.vector.svg").to_svg
     driver = mods["driver"]
     path = str(tmp_path / "view.svg")
     export.export_svg(bpy.context, result, path)

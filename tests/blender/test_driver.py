@@ -2,7 +2,7 @@
 
 Oracles: the core's own control points and ``core.visibility.curve_visibility`` with a
 RayOccluder built here from the Blender mesh's own triangles (independently of the driver's
-cache), Blender's matrix math, and core.paths.bezier for the fills and split pieces.
+cache), Blender's matrix math, and core.vector.paths.bezier for the fills and split pieces.
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from mathutils import Matrix
 from dream3dvg_testing import addon_module
 
 from core.camera import Camera
-from core.paths import VectorArt, bezier
+from core.vector.paths import VectorArt, bezier
 from core.visibility import ImportanceField, RayOccluder, curve_visibility
 
 SCALE, OFFSET = 1.5, np.array([0.4, -0.3, 0.2])

@@ -1,6 +1,6 @@
 """Export SVG, Import/Export PLY and Bake visibility through their operators.
 
-Oracles: ``core.svg.to_svg`` with verdicts from ``core.visibility`` (occluder built here
+Oracles: ``core.vector.svg.to_svg`` with verdicts from ``core.visibility`` (occluder built here
 from Blender's triangles), plyfile reading the exported file, the camera's keyframes.
 """
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dream3dvg_testing import addon_module
 from test_driver import (OFFSET, expected, occluder_sphere, place_camera, random_gaussians,
                          sphere_strokes, transform)
 
-from core.svg import to_svg
+from core.vector.svg import to_svg
 from core.gaussians import Gaussians, load_ply, save_ply
 
 

@@ -15,7 +15,7 @@ import mathutils
 import numpy as np
 import pytest
 
-from core.paths import MAX_SEGMENTS
+from core.vector.paths import MAX_SEGMENTS
 from dream3dvg_testing import ROOT, addon_module, load_script
 
 TINY = {"n_paths": 6, "steps": 3, "resolution": 32, "seed": 1}
@@ -198,7 +198,7 @@ def test_headless_script_checks_the_output_before_generating(addon, tmp_path, ca
 
 
 def test_headless_script_keeps_the_result_when_the_save_fails(addon, tmp_path, capsys, monkeypatch):
-    from core.artifact import load_artifact
+    from core.training.artifact import load_artifact
 
     def refuse(**_kw):
         raise RuntimeError("Error: cannot open file for writing")

@@ -79,7 +79,7 @@ def test_convert_draws_the_svgs_pieces_in_three_layers(mods, result):
     assert len(strokes(pencil, "Contours")) >= 2
     assert pencil.data.layers["Hidden"].opacity == pytest.approx(result.dream3dvg.hidden_opacity)
     # Each stroke point lies on its Bézier (the pieces are sampled from the curves).
-    from core.pencil import path_points
+    from core.vector.pencil import path_points
 
     ctrl = mods["curves"].read_curves(result)
     for line in strokes(pencil)[:5]:

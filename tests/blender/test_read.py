@@ -108,7 +108,7 @@ def test_splat_source_gives_world_gaussians_to_the_guidance(addon, read):
     guidance = gen.build_guidance(inputs)
     assert type(guidance).__name__ == "SplatGuidance"
     # The guidance's normalised frame maps back onto the world-space splat (the Gaussians it
-    # keeps: a capture's strays are left out, core.capture).
+    # keeps: a capture's strays are left out, core.gaussians.capture).
     from scipy.spatial import cKDTree
 
     normalised = guidance.gaussians.means.detach().double().numpy()
@@ -150,7 +150,7 @@ def test_a_bounds_box_crops_the_splat_to_what_blender_says_is_inside(addon, read
         inputs = gen.gather_inputs(bpy.context, settings)
         inverse = bounds.matrix_world.inverted()
         inside = np.array([max(abs(c) for c in inverse @ Vector(p)) <= half for p in means])
-        from core.capture import object_mask
+        from core.gaussians.capture import object_mask
 
         keep = object_mask(means, np.full(len(means), 0.9), inputs.data["crop"], floaters=False, ground=False)
         assert inside.sum() > 10 and np.array_equal(keep, inside)

@@ -22,7 +22,7 @@ from test_contours_blender import child, distance_to_line, mods, projected_point
 from test_driver import sphere_strokes, transform
 
 from core.camera import Camera, fov_from_lens
-from core.contours import layer_extractor
+from core.visibility.contours import layer_extractor
 
 HANDLER_ERROR = "Error in bpy.app.handlers"
 CASES = settings(max_examples=15, deadline=None, derandomize=True, database=None,

@@ -20,7 +20,7 @@ from mathutils.bvhtree import BVHTree
 from dream3dvg_testing import addon_module
 from test_driver import place_camera
 
-from core.paths import VectorArt
+from core.vector.paths import VectorArt
 
 EYE = np.array([0.0, -9.0, 1.5])
 

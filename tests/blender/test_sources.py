@@ -152,7 +152,7 @@ def test_a_registered_source_is_offered_checked_built_and_recorded(with_cloud):
     np.testing.assert_allclose(np.array(result.matrix_world)[:3, 3], centre, atol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(np.array(result.matrix_world)[:3, 0]), scale, rtol=1e-5)
     assert result.dream3dvg.occluder == cloud
-    config = addon_module(with_cloud, "core.trainer").GenerateConfig.from_dict(
+    config = addon_module(with_cloud, "core.training.trainer").GenerateConfig.from_dict(
         json.loads(result.dream3dvg.config_data)["config"])
     assert (config.n_paths, config.steps, config.resolution) == (4, 3, 32)
 

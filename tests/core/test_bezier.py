@@ -1,11 +1,11 @@
-"""core.bezier: Blender's handle layout round-trips the control points; an icon's Coons
-fill is bounded by its loop's own cubics (evaluated by core.paths.bezier, the trainer's)."""
+"""core.vector.bezier: Blender's handle layout round-trips the control points; an icon's Coons
+fill is bounded by its loop's own cubics (evaluated by core.vector.paths.bezier, the trainer's)."""
 import numpy as np
 import pytest
 import torch
 
-from core.bezier import COONS_GRID, bezier_arrays, coons_patches, from_bezier
-from core.paths import bezier
+from core.vector.bezier import COONS_GRID, bezier_arrays, coons_patches, from_bezier
+from core.vector.paths import bezier
 
 
 @pytest.mark.parametrize("closed, m", [(False, 4), (False, 10), (True, 12), (True, 6)])

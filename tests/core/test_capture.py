@@ -12,13 +12,13 @@ import trimesh
 from plyfile import PlyData, PlyElement
 
 from core.camera import Camera
-from core.capture import crop_box, object_mask
-from core.contours import depth_contours, sample_cubics
+from core.gaussians.capture import crop_box, object_mask
+from core.visibility.contours import depth_contours, sample_cubics
 from core.guidance.detail import OBJECT_SIZE, detail_depth, detail_px
 from core.guidance.base import fit_unit_sphere
 from core.guidance.splat import SplatGuidance
-from core.ply import load_ply
-from core.synthetic_capture import capture_like
+from core.gaussians.ply import load_ply
+from core.gaussians.synthetic_capture import capture_like
 
 
 def _parts(n, bumps, floaters):
@@ -155,7 +155,7 @@ def test_detail_scale_follows_the_camera():
 
 
 def test_strokes_through_empty_space_are_dropped(torus):
-    from core.paths import VectorArt
+    from core.vector.paths import VectorArt
 
     guidance = SplatGuidance(capture_like(torus, n=6000, bumps=0, floaters=50), style="sketch")
     to_normalised = np.linalg.inv(guidance.transform)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.capture import crop_box
+from core.gaussians.capture import crop_box
 from core.gaussians import save_ply
-from core.synthetic_capture import capture_like
+from core.gaussians.synthetic_capture import capture_like
 from scripts import batch
 from scripts.batch_items import ItemError, Settings, check_settings, flags_of, parse_items
 from scripts.batch_work import guidance_of

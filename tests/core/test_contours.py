@@ -1,4 +1,4 @@
-"""core.contours: the visible occluding contours against closed forms and exact ray casts."""
+"""core.visibility.contours: the visible occluding contours against closed forms and exact ray casts."""
 import math
 import xml.etree.ElementTree as ET
 
@@ -8,12 +8,12 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from core.camera import Camera
-from core.contours import ContourExtractor, depth_contours, fit_cubics, fit_paths, layer_extractor, sample_cubics
-from core.svg import to_svg, to_svg_sequence
+from core.visibility.contours import ContourExtractor, depth_contours, fit_cubics, fit_paths, layer_extractor, sample_cubics
+from core.vector.svg import to_svg, to_svg_sequence
 from core.guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from core.guidance.raycast import raycast
-from core.metrics import contour_pixels, object_diameter
-from core.paths import random_init
+from core.training.metrics import contour_pixels, object_diameter
+from core.vector.paths import random_init
 
 SIZE = 256
 FOV = 0.6
@@ -192,7 +192,7 @@ def test_bumpy_mesh_curves_fit_their_polylines_and_match_ray_cast():
 
 def test_the_layer_also_draws_the_measures_depth_steps():
     """``layer_extractor`` marks a contour where the pixel pair across it steps in depth by
-    2% of the object's size (the legibility measure's contour pixels, ``core.metrics``) as
+    2% of the object's size (the legibility measure's contour pixels, ``core.training.metrics``) as
     well as by the tangent-plane rule: on folds seen nearly edge-on it recalls more of the
     measure's pixels, and each drawn point stays within 1 px of a pixel one rule marks."""
     mesh = trimesh.creation.icosphere(5, radius=1.0)
@@ -333,11 +333,11 @@ def test_the_contour_layer_of_each_guidance_draws_its_training_silhouettes():
     (``contour_ink``), and paper mode or icons get none."""
     import torch
 
-    from core.contours import contour_layer
+    from core.visibility.contours import contour_layer
     from core.gaussians import from_mesh
     from core.guidance.mesh import MeshGuidance
     from core.guidance.splat import SplatGuidance
-    from core.trainer import GenerateConfig
+    from core.training.trainer import GenerateConfig
 
     ball = trimesh.creation.icosphere(subdivisions=4)
     cam = Camera.look_at((0.0, -5.0, 1.0), (0, 0, 0), (0, 0, 1), 0.55, 96, 96)

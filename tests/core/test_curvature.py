@@ -5,8 +5,8 @@ or groove (one ridge / valley ring at its crest, of radius r(0))."""
 import numpy as np
 import trimesh
 
-from core.curvature import principal_curvatures
-from core.ridges import ridge_polylines
+from core.guidance.curvature import principal_curvatures
+from core.guidance.ridges import ridge_polylines
 
 
 def _grid(f, nu, nv, closed_v):
@@ -87,12 +87,12 @@ def test_a_mesh_guidance_draws_the_ridge_ring_of_a_bump_and_nothing_on_a_cylinde
 
 
 def test_a_bump_as_wide_as_the_drawings_scale_has_its_crest_and_the_valleys_at_its_feet():
-    """``core.features.ridge_lines`` at scale 0.05 on a Gaussian bump of width w = 0.05 (an
+    """``core.guidance.features.ridge_lines`` at scale 0.05 on a Gaussian bump of width w = 0.05 (an
     eyeball, a lip): the crest ring (z = 0) and the two valley rings at its feet, where the
     profile's concave curvature r'' = h / w^2 (z^2 / w^2 - 1) exp(-z^2 / 2 w^2) peaks
     (|z| = sqrt(3) w; there r'' = 2 e^-1.5 h / w^2 = 5.4, over the 20 degrees per two
     scales, 3.5). A fit over the whole scale flattens the bump and misses both feet."""
-    from core.features import ridge_lines
+    from core.guidance.features import ridge_lines
 
     w, h = 0.05, 0.03
     mesh = _revolution(lambda z: 1 + h * np.exp(-z ** 2 / (2 * w ** 2)), nu=160, nz=241)

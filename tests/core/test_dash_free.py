@@ -10,9 +10,9 @@ import trimesh
 from core.camera import Camera, orbit_camera
 from core.camera import test_views as make_test_views
 from core.guidance.raycast import caster_for, point_visibility
-from core.metrics import visibility_agreement
-from core.paths import VectorArt
-from core.surface_lift import SurfaceSample, lift_off_surface, oriented_normals
+from core.training.metrics import visibility_agreement
+from core.vector.paths import VectorArt
+from core.vector.surface_lift import SurfaceSample, lift_off_surface, oriented_normals
 from core.visibility import RayOccluder, VisibilityEvaluator, merge_short_runs, screen_weights
 
 from visibility_scenes import surface_strokes, suzanne

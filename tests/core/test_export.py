@@ -1,4 +1,4 @@
-"""core.svg: SVG checked against resvg renders and the exact projection; core.artifact files."""
+"""core.vector.svg: SVG checked against resvg renders and the exact projection; core.training.artifact files."""
 import io
 import json
 import re
@@ -11,10 +11,10 @@ import torch
 from PIL import Image
 
 from core.camera import Camera, orbit_camera
-from core.artifact import ARTIFACT_VERSION, Artifact, ArtifactError, load_artifact, save_artifact
-from core.paths import VectorArt, random_init
-from core.raster import render
-from core.svg import to_svg, to_svg_sequence
+from core.training.artifact import ARTIFACT_VERSION, Artifact, ArtifactError, load_artifact, save_artifact
+from core.vector.paths import VectorArt, random_init
+from core.vector.raster import render
+from core.vector.svg import to_svg, to_svg_sequence
 
 resvg_py = pytest.importorskip("resvg_py")
 NS = "{http://www.w3.org/2000/svg}"

@@ -2,7 +2,7 @@
 import numpy as np
 import trimesh
 
-from core.features import _fit_cubic, _split_by_length, crease_polylines, line_strokes
+from core.guidance.features import _fit_cubic, _split_by_length, crease_polylines, line_strokes
 
 
 def _on_segments(points, a, b):
@@ -91,7 +91,7 @@ def test_strokes_of_several_cubics_follow_a_box_edge_whole_and_a_rim_closely():
 
 
 def test_a_chain_goes_straight_through_a_crossing_and_stops_at_a_corner():
-    from core.edge_chains import chain_edges
+    from core.guidance.edge_chains import chain_edges
 
     # Two lines crossing at vertex 0 (a plus sign); at vertex 7 three edges 90, 45 and 135
     # degrees apart.
@@ -115,7 +115,7 @@ def test_pieces_of_one_line_join_and_a_line_turning_away_does_not():
     """Two pieces of a straight line 0.05 apart become one line (turn averaged by length);
     a piece starting at the gap but at right angles stays apart; nothing joins across more
     than the gap."""
-    from core.features import join_lines
+    from core.guidance.features import join_lines
 
     x = np.linspace(0.0, 1.0, 11)[:, None] * [1.0, 0.0, 0.0]
     first, second = x, x + [1.05, 0.0, 0.0]
@@ -129,7 +129,7 @@ def test_pieces_of_one_line_join_and_a_line_turning_away_does_not():
 
 def test_two_arcs_of_a_ring_close_into_one_ring():
     """Two halves of a circle with small gaps at both ends: one closed line through both."""
-    from core.features import join_lines
+    from core.guidance.features import join_lines
 
     joined = join_lines([(_arc(0.03, np.pi - 0.03), 20.0), (_arc(np.pi + 0.03, 2 * np.pi - 0.03), 20.0)], gap=0.1)
     assert len(joined) == 1

@@ -19,14 +19,14 @@ import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core.artifact import Artifact, ArtifactError, load_artifact, save_artifact
+from core.training.artifact import Artifact, ArtifactError, load_artifact, save_artifact
 from core.gaussians import Gaussians
 from core.guidance.mesh import MeshGuidance
 from core.meshfile import MeshFileError, MeshFileWarning, load_mesh_file
-from core.paths import random_init
-from core.ply import PlyFormatError, load_ply, save_ply
-from core.losses import build_loss
-from core.trainer import GenerateConfig, _Run, generate
+from core.vector.paths import random_init
+from core.gaussians.ply import PlyFormatError, load_ply, save_ply
+from core.vector.losses import build_loss
+from core.training.trainer import GenerateConfig, _Run, generate
 from core.visibility import ImportanceField
 
 torch.set_num_threads(2)
@@ -97,7 +97,7 @@ def test_fuzz_config_from_dict(d):
         assert GenerateConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
 
 
-# -- core.ply.load_ply ----------------------------------------------------------------------
+# -- core.gaussians.ply.load_ply ----------------------------------------------------------------------
 
 SPLAT_NAMES = ["x", "y", "z", "nx", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1",
                "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
@@ -151,7 +151,7 @@ def ply_files(draw) -> bytes:
 def test_fuzz_load_ply(tmp_path, data):
     path = tmp_path / "splat.ply"
     path.write_bytes(data)
-    g = loads_or_refuses("core.ply.load_ply", PlyFormatError, lambda: load_ply(path), names=[str(path)])
+    g = loads_or_refuses("core.gaussians.ply.load_ply", PlyFormatError, lambda: load_ply(path), names=[str(path)])
     if g is not None:
         g.check_finite()
 
@@ -172,7 +172,7 @@ def splat_file(tmp_path_factory) -> bytes:
 def test_fuzz_load_ply_byte_damage(tmp_path, splat_file, data):
     path = tmp_path / "damaged.ply"
     path.write_bytes(damage(data, splat_file))
-    loads_or_refuses("core.ply.load_ply (damaged file)", PlyFormatError, lambda: load_ply(path), names=[str(path)])
+    loads_or_refuses("core.gaussians.ply.load_ply (damaged file)", PlyFormatError, lambda: load_ply(path), names=[str(path)])
 
 
 def damage(data, blob: bytes) -> bytes:
@@ -185,7 +185,7 @@ def damage(data, blob: bytes) -> bytes:
     return bytes(blob)
 
 
-# -- core.artifact.load_artifact --------------------------------------------------------------
+# -- core.training.artifact.load_artifact --------------------------------------------------------------
 
 def good_artifact() -> Artifact:
     art = random_init(3, "icon", torch.Generator().manual_seed(0))
@@ -232,7 +232,7 @@ def test_fuzz_load_artifact(tmp_path, artifact_arrays, data):
     path = tmp_path / "fuzzed.npz"
     with open(path, "wb") as fh:
         np.savez(fh, **arrays_now)
-    loads_or_refuses("core.artifact.load_artifact", ArtifactError, lambda: load_artifact(path), names=[str(path)])
+    loads_or_refuses("core.training.artifact.load_artifact", ArtifactError, lambda: load_artifact(path), names=[str(path)])
 
 
 @FUZZ
@@ -247,7 +247,7 @@ def test_fuzz_load_artifact_byte_damage(tmp_path, artifact_arrays, data):
         blob = compressed.getvalue()
     path = tmp_path / "damaged.npz"
     path.write_bytes(damage(data, blob))
-    loads_or_refuses("core.artifact.load_artifact (damaged file)", ArtifactError, lambda: load_artifact(path),
+    loads_or_refuses("core.training.artifact.load_artifact (damaged file)", ArtifactError, lambda: load_artifact(path),
                      names=[str(path)])
 
 
@@ -287,7 +287,7 @@ def test_fuzz_artifact_fields(tmp_path, artifact_arrays, data):
     path = tmp_path / "fields.npz"
     with open(path, "wb") as fh:
         np.savez(fh, **arrays_now)
-    loaded = loads_or_refuses("core.artifact.load_artifact (fields)", ArtifactError, lambda: load_artifact(path),
+    loaded = loads_or_refuses("core.training.artifact.load_artifact (fields)", ArtifactError, lambda: load_artifact(path),
                               names=[str(path)])
     assert (loaded is not None) == intact
 

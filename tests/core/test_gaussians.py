@@ -13,7 +13,7 @@ import trimesh
 from scipy.ndimage import binary_erosion
 from scipy.spatial.transform import Rotation
 
-from core import splatting
+from core.gaussians import splatting
 from core.camera import Camera
 from core.camera import test_views as sixteen_views
 from core.gaussians import (SH_C0, GradientStats, Gaussians, densify_and_prune, fit_to_mesh,
@@ -402,7 +402,7 @@ def test_tiled_renderer_matches_dense_compositing():
 def test_flatten_round_squashes_round_gaussians_onto_their_plane():
     """Isotropic Gaussians on a tilted plane become discs in that plane: covariance
     sigma^2 (I - n n^T) + (0.1 sigma)^2 n n^T in closed form; flat ones are untouched."""
-    from core.surface_gaussians import flatten_round
+    from core.gaussians.surface_gaussians import flatten_round
 
     rng = np.random.default_rng(0)
     normal = np.array([0.3, -0.2, 0.9])
@@ -442,7 +442,7 @@ def test_render_edge_cases():
 
 
 def test_fit_to_mesh_reduces_the_loss():
-    from core.mesh_gaussians import mesh_views
+    from core.gaussians.mesh_gaussians import mesh_views
     mesh = trimesh.creation.box(extents=(1.2, 0.8, 1.0))
     mesh.visual.face_colors = np.tile([40, 160, 220, 255], (len(mesh.faces), 1))
     # The ray-cast target: silhouette and depth agree with the oracle ray cast above.
@@ -462,7 +462,7 @@ def test_sh_colours_match_scipy_real_harmonics():
     # 3DGS's basis is the real SH built from the Condon-Shortley complex ones without the
     # (-1)^m factor: sqrt2 Im Y_l^|m| (m < 0), Y_l^0, sqrt2 Re Y_l^m (m > 0), m = -l..l.
     from scipy.special import sph_harm_y
-    from core.splatting import sh_colors
+    from core.gaussians.splatting import sh_colors
     means = torch.tensor([[0.3, -0.2, 0.5], [-1.0, 0.4, -0.3]], dtype=torch.float64)
     eye = np.array([0.1, -3.0, 0.7])
     d = means.numpy() - eye

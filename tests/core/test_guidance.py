@@ -523,7 +523,7 @@ def test_splat_surface_sample_normals_point_out_of_a_torus():
     torus's own outward face normals (the mesh they were sampled from) at the nearest face,
     the hole's inner side and the faces no axis view sees head-on included."""
     from core.gaussians import from_mesh
-    from core.surface_lift import SurfaceSample
+    from core.vector.surface_lift import SurfaceSample
 
     torus = trimesh.creation.torus(1.0, 0.4, major_sections=64, minor_sections=24)
     splat = SplatGuidance(from_mesh(torus, n=6000, generator=torch.Generator().manual_seed(0)))

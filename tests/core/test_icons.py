@@ -10,14 +10,14 @@ import torch
 import trimesh
 
 from core.camera import orbit_camera
-from core.svg import to_svg
+from core.vector.svg import to_svg
 from core.guidance.mesh import MeshGuidance
 from core.guidance.targets import ViewBuffers
-from core.icons import regions_init, sliver_penalty
-from core.metrics import icon_legibility, isoperimetric_quotients, srgb_to_lab
-from core.paths import VectorArt, random_init
-from core.raster import render_batch
-from core.trainer import GenerateConfig, _line_views, generate
+from core.vector.icons import regions_init, sliver_penalty
+from core.training.metrics import icon_legibility, isoperimetric_quotients, srgb_to_lab
+from core.vector.paths import VectorArt, random_init
+from core.vector.raster import render_batch
+from core.training.trainer import GenerateConfig, _line_views, generate
 
 pytest.importorskip("resvg_py")
 SIZE = 96

@@ -12,9 +12,9 @@ import math
 import torch
 from scipy.ndimage import gaussian_filter
 
-from core.losses import (ClipLoss, StructureLoss, VGGLoss, augment_pairs, build_loss, gaussian_blur,
+from core.vector.losses import (ClipLoss, StructureLoss, VGGLoss, augment_pairs, build_loss, gaussian_blur,
                          scale_weights)
-from core.networks import ModifiedResNet, VGG16Features, load_clip, load_vgg16
+from core.vector.networks import ModifiedResNet, VGG16Features, load_clip, load_vgg16
 from core.weights import WeightsMissing
 
 H = W = 96
@@ -217,7 +217,7 @@ def test_sunk_penalty_pushes_only_samples_just_under_the_surface():
     0.01 + margin and its gradient points to the camera; one in front and one far behind
     (genuinely occluded) cost nothing; outside the covered pixels nothing either."""
     from core.camera import Camera
-    from core.losses import sunk_penalty
+    from core.vector.losses import sunk_penalty
 
     cam = Camera.look_at((0.0, 0.0, 3.5), (0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0), width=32, height=32)
     covered = torch.zeros(32, 32)
@@ -242,7 +242,7 @@ def test_sunk_penalty_pushes_only_samples_just_under_the_surface():
 
 
 def test_bend_penalty_is_zero_for_straight_strokes_and_grows_with_curling():
-    from core.losses import bend_penalty
+    from core.vector.losses import bend_penalty
 
     straight = torch.tensor([[[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0]]])
     # A symmetric arc: second differences (1, .3) - 0 ... closed form 2 * 0.09 / L^2.

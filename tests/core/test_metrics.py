@@ -9,9 +9,9 @@ import torch
 
 from core.camera import test_views as make_test_views
 from core.guidance.raycast import point_visibility
-from core.metrics import (STYLE_SUFFIX, AlexLPIPS, adjacent_pairs, chamfer_px, drawn_pieces, evaluate,
+from core.training.metrics import (STYLE_SUFFIX, AlexLPIPS, adjacent_pairs, chamfer_px, drawn_pieces, evaluate,
                           ink_mask, load_alex_lpips)
-from core.paths import VectorArt, bezier
+from core.vector.paths import VectorArt, bezier
 from core.visibility import VisibilityEvaluator
 
 from visibility_scenes import arc_strokes, sphere, surface_strokes, suzanne
@@ -189,7 +189,7 @@ def test_clip_text_score_is_the_models_own_cosine(tmp_path):
     """Against CLIPModel's forward: logits_per_image / logit_scale is the same cosine."""
     import torch.nn.functional as F
 
-    from core.metrics import ClipTextScore
+    from core.training.metrics import ClipTextScore
 
     scorer = ClipTextScore.load(_tiny_clip(tmp_path / "clip"))
     images = torch.rand(3, 3, 64, 64, generator=torch.Generator().manual_seed(0))

@@ -1,9 +1,9 @@
-"""core.paths: layout, sampling (closed forms) and initialisation."""
+"""core.vector.paths: layout, sampling (closed forms) and initialisation."""
 import numpy as np
 import pytest
 import torch
 
-from core.paths import VectorArt, bezier, init_from_points, random_init
+from core.vector.paths import VectorArt, bezier, init_from_points, random_init
 
 
 def test_segments_share_end_points_and_close_loops():

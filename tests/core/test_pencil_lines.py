@@ -1,6 +1,6 @@
-"""core.pencil: the SVG's pieces as polylines within a pixel tolerance of the projected
+"""core.vector.pencil: the SVG's pieces as polylines within a pixel tolerance of the projected
 curves. Oracles: ``VectorArt.sample`` (torch's own Bézier evaluation) densely along each
-path, and ``core.svg.visibility_pieces`` for the split."""
+path, and ``core.vector.svg.visibility_pieces`` for the split."""
 from __future__ import annotations
 
 import numpy as np
@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from core.camera import Camera
-from core.paths import VectorArt
-from core.pencil import path_points, piece_polylines
-from core.svg import visibility_pieces
+from core.vector.paths import VectorArt
+from core.vector.pencil import path_points, piece_polylines
+from core.vector.svg import visibility_pieces
 
 
 def camera(width=256):

@@ -150,7 +150,7 @@ def test_an_element_without_properties_is_refused_not_a_crash(tmp_path):
     and 10^12 rows without properties read for ever without one. Both are refused."""
     path = tmp_path / "empty_rows.ply"
     path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex -1\nend_header\n")
-    code = f"from core.ply import load_ply, PlyFormatError\ntry:\n    load_ply({str(path)!r})\nexcept PlyFormatError as e:\n    print(e)"
+    code = f"from core.gaussians.ply import load_ply, PlyFormatError\ntry:\n    load_ply({str(path)!r})\nexcept PlyFormatError as e:\n    print(e)"
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert proc.returncode == 0 and "has count '-1'" in proc.stdout, proc.stderr
     path.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 1000000000000\nend_header\n")

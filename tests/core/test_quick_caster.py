@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from core import quick_caster as qc
+from core.guidance import quick_caster as qc
 from core.guidance.raycast import MeshCaster, check_mesh
 
 

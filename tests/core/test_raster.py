@@ -1,4 +1,4 @@
-"""core.raster against closed forms (widths, areas, even-odd, compositing), gradcheck and
+"""core.vector.raster against closed forms (widths, areas, even-odd, compositing), gradcheck and
 clipping. SVG fidelity against resvg lives in test_export.py."""
 import math
 
@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from core.camera import Camera, orbit_camera
-from core.paths import VectorArt, random_init
-from core.raster import render, render_batch
+from core.vector.paths import VectorArt, random_init
+from core.vector.raster import render, render_batch
 
 # A camera on +Y looking at the origin: world x maps to image x, world z to image -y.
 CAM = Camera.look_at((0.0, -4.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.5, 64, 64)
@@ -200,7 +200,7 @@ def plain_render(art, cameras, opacity, background=1.0):
     against every edge (nearest distance; for fills +x ray crossings with centres in [ymin,
     ymax)), over-composited path by path (fills far to near). No tiles, blocks, search or
     culling."""
-    from core.raster import NEAR_CLIP, _clip_view, _subdivisions, path_depths, sample_polylines
+    from core.vector.raster import NEAR_CLIP, _clip_view, _subdivisions, path_depths, sample_polylines
     points, edges, e_path = sample_polylines(art, _subdivisions(art, cameras, NEAR_CLIP))
     order = path_depths(art, cameras).argsort(dim=1, descending=True) if art.closed else \
         torch.arange(art.n_paths).expand(len(cameras), -1)

@@ -17,7 +17,7 @@ from trimesh import transformations as tf
 from trimesh.ray.ray_triangle import ray_triangle_id
 
 from core.guidance.raycast import MeshCaster
-from core.scene_occlusion import (CasterCache, FramedOccluder, Instance, SceneOccluder,
+from core.visibility.scene_occlusion import (CasterCache, FramedOccluder, Instance, SceneOccluder,
                                   segments_meet_box)
 
 GRAZE = 1e-6

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from core.camera import Camera
-from core.paths import VectorArt, bezier, init_from_points, random_init
+from core.vector.paths import VectorArt, bezier, init_from_points, random_init
 from core.visibility import VisibilityResult, split_by_verdict
 
 CAM = Camera.look_at((0.0, -4.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 1.0), 0.5, 128, 96)
@@ -53,8 +53,8 @@ def test_split_pieces_of_a_three_cubic_path_trace_it_exactly():
 
 
 def test_svg_of_a_two_cubic_stroke_has_two_cubic_commands_and_resvg_draws_it():
-    from core.metrics import visible_ink
-    from core.svg import to_svg
+    from core.training.metrics import visible_ink
+    from core.vector.svg import to_svg
 
     # In the plane y = 0, parallel to the image: the projection of each cubic is a cubic.
     pts = torch.tensor([[[-1.2, 0.0, -0.6], [-0.9, 0.0, 0.5], [-0.3, 0.0, 0.6], [0.0, 0.0, 0.0],

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from plyfile import PlyData, PlyElement
 
-from core.ply import PlyFormatError
-from core.splat_file import load_capture, load_splat
+from core.gaussians.ply import PlyFormatError
+from core.gaussians.splat_file import load_capture, load_splat
 
 
 def _records(n: int, seed: int = 0):

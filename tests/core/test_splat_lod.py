@@ -1,4 +1,4 @@
-"""Small Gaussians merged per cell for a capture of millions (``core.splat_lod``): the merged
+"""Small Gaussians merged per cell for a capture of millions (``core.gaussians.splat_lod``): the merged
 Gaussian has the moments of those it replaces (closed form), larger and lone ones stay as
 they were, and a render of the merged splat matches the original's."""
 from __future__ import annotations
@@ -11,7 +11,7 @@ from core.camera import Camera
 from core.gaussians import Gaussians, matrix_to_quat, render
 from core.guidance import splat as splat_module
 from core.guidance.splat import SplatGuidance
-from core.splat_lod import merge_small
+from core.gaussians.splat_lod import merge_small
 
 torch.set_num_threads(2)
 

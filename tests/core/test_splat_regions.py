@@ -13,8 +13,8 @@ from core.camera import test_views as views16
 from core.gaussians import SH_C0, Gaussians, from_mesh
 from core.guidance import MeshGuidance, SplatGuidance, raycast
 from core.guidance.lines import luminance_lines
-from core.metrics import feature_pixels, object_diameter
-from core.trainer import GenerateConfig, generate
+from core.training.metrics import feature_pixels, object_diameter
+from core.training.trainer import GenerateConfig, generate
 from test_guidance import ink_near, sphere_gaussians
 from visibility_scenes import suzanne
 

@@ -1,4 +1,4 @@
-"""core.surface_binding: strokes re-posed from a deformed mesh, against closed-form oracles."""
+"""core.vector.surface_binding: strokes re-posed from a deformed mesh, against closed-form oracles."""
 import time
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from core.surface_binding import BindingError, StrokeBinding
+from core.vector.surface_binding import BindingError, StrokeBinding
 
 LAYOUTS = [(False, 1), (False, 3), (True, 4)]  # (closed, segments)
 

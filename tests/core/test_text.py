@@ -174,7 +174,7 @@ def test_mesh_init(tiny_weights):
 
 
 def test_joint_run_with_the_trainer_uses_x0_star(tiny_weights, monkeypatch):
-    trainer = pytest.importorskip("core.trainer")
+    trainer = pytest.importorskip("core.training.trainer")
     g = make(tiny_weights, bg_augment=0.0)
     returned, x0_stars, loss_targets = [], [], []
     real_targets, real_x0 = g.targets, dm.scheduled_x0

@@ -11,10 +11,10 @@ import torch
 import trimesh
 
 from core.camera import orbit_camera
-from core.artifact import Artifact, load_artifact, save_artifact
+from core.training.artifact import Artifact, load_artifact, save_artifact
 from core.guidance.mesh import MeshGuidance
-from core.paths import VectorArt
-from core.trainer import Event, GenerateConfig, TrainingDiverged, generate
+from core.vector.paths import VectorArt
+from core.training.trainer import Event, GenerateConfig, TrainingDiverged, generate
 from core.weights import WeightsMissing
 
 torch.set_num_threads(2)
@@ -138,7 +138,7 @@ def test_with_the_contour_layer_strokes_leave_the_silhouettes_to_it():
 
 
 def test_line_init_lays_strokes_on_the_target_lines(cube):
-    from core.trainer import initial_art, line_points
+    from core.training.trainer import initial_art, line_points
 
     edges = cube_edges(cube.mesh)
     diag = float(np.linalg.norm(cube.mesh.bounds[1] - cube.mesh.bounds[0]))
@@ -156,7 +156,7 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     assert torch.equal(art.points, again.points) and art.points.shape == (16, 4, 3)
     # Half start on the cube's creases (its 12 edges, exactly), the rest straight along the
     # line cloud where it has no stroke yet.
-    from core.trainer import CREASE_SHARE
+    from core.training.trainer import CREASE_SHARE
 
     on_creases = int(CREASE_SHARE[False] * 16)
     samples = art.sample(16).double().numpy()
@@ -175,7 +175,7 @@ def test_strokes_of_several_cubics_start_on_the_creases_and_straight_along_the_l
     """``segments=3``: crease strokes of three cubics lie on the cube's edges (each edge is
     one stroke: up to 3 x 3 x init_length may be); the others are straight, of
     ``init_length``, with their 10 control points evenly along the line."""
-    from core.trainer import CREASE_SHARE, initial_art, strokes_along_lines
+    from core.training.trainer import CREASE_SHARE, initial_art, strokes_along_lines
 
     edges = cube_edges(cube.mesh)
     cfg = GenerateConfig(n_paths=16, resolution=96, init="lines", init_length=0.2, segments=3,
@@ -316,7 +316,7 @@ def test_cancel_returns_the_last_good_state(cube):
 def test_handed_out_strokes_are_lifted_off_the_surface():
     """Events and the artifact carry the same lifted strokes: every sample that lay within
     the band of the sphere now lies at least about the lift above it (radius, closed form)."""
-    from core.surface_lift import LIFT
+    from core.vector.surface_lift import LIFT
 
     sphere = MeshGuidance(trimesh.creation.icosphere(subdivisions=4))
     events = []
@@ -340,7 +340,7 @@ def test_strokes_of_a_splat_are_lifted_off_its_gaussians():
     that lay near the sphere end about the lift outside it (radius, closed form)."""
     from core.gaussians import from_mesh
     from core.guidance.splat import SplatGuidance
-    from core.surface_lift import LIFT
+    from core.vector.surface_lift import LIFT
 
     ball = trimesh.creation.icosphere(subdivisions=4)
     splat = SplatGuidance(from_mesh(ball, n=4000, generator=torch.Generator().manual_seed(0)))
@@ -514,7 +514,7 @@ def test_strokes_on_feature_lines_move_at_their_rate(cube, monkeypatch):
     """Strokes laid on the cube's creases move at ``FEATURE_RATE`` of the others' steps: at
     rate 0 they come out exactly where they were laid (on the edges), while the strokes
     laid on the line cloud move."""
-    import core.trainer as trainer
+    import core.training.trainer as trainer
 
     monkeypatch.setattr(trainer, "FEATURE_RATE", 0.0)
     cfg = GenerateConfig(n_paths=16, steps=8, batch=2, resolution=64, init="lines", init_length=0.2,
@@ -532,7 +532,7 @@ def test_training_stops_once_the_loss_settles_on_the_trajectory_of_the_full_run(
     the start, so the loss can settle): at the step it stopped, the mean loss of the last
     window (a tenth of the steps) is within ``STOP_CHANGE`` of the window before's; without
     the rule the same run goes on past that step along the same trajectory."""
-    import core.trainer as trainer
+    import core.training.trainer as trainer
     from core.guidance.targets import CoarseToFine
 
     guidance = MeshGuidance(trimesh.creation.box(), style="sketch",

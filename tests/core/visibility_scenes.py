@@ -17,7 +17,7 @@ import torch
 import trimesh
 
 from core.guidance.base import fit_unit_sphere
-from core.paths import VectorArt
+from core.vector.paths import VectorArt
 
 _SUZANNE_SCRIPT = """
 import sys, bpy, numpy as np

@@ -22,8 +22,8 @@ from typing import Callable, Iterable, NamedTuple, Sequence
 import numpy as np
 import trimesh
 
-from .guidance.raycast import MeshCaster
-from .quick_caster import check_quickly, quick_caster
+from ..guidance.raycast import MeshCaster
+from ..guidance.quick_caster import check_quickly, quick_caster
 
 __all__ = ["CasterCache", "LazyCaster", "Instance", "SceneOccluder", "FramedOccluder"]
 

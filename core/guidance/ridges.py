@@ -7,7 +7,7 @@ changes are found on mesh edges (principal directions are unsigned, so the far e
 turned to agree with the near end's), joined across each face that has two, and chained.
 Only lines where the curvature is at least ``threshold`` are kept: the creases, folds and
 bumps a person draws, not every gentle swell. The curvature comes from
-``core.curvature.principal_curvatures`` at the drawing's scale.
+``core.guidance.curvature.principal_curvatures`` at the drawing's scale.
 """
 from __future__ import annotations
 

@@ -51,12 +51,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .camera import Camera, test_views
-from .guidance.base import object_diameter
-from .guidance.lines import crease_lines, drop_specks, mark_nearer
-from .guidance.raycast import Hits, caster_for, raycast
-from .paths import VectorArt
-from .visibility import MIN_PIECE, ImportanceField, VisibilityEvaluator, VisibilityResult, split_by_verdict
+from ..camera import Camera, test_views
+from ..guidance.base import object_diameter
+from ..guidance.lines import crease_lines, drop_specks, mark_nearer
+from ..guidance.raycast import Hits, caster_for, raycast
+from ..vector.paths import VectorArt
+from ..visibility import MIN_PIECE, ImportanceField, VisibilityEvaluator, VisibilityResult, split_by_verdict
 
 __all__ = [
     "ink_mask", "chamfer_px", "drawn_pieces", "visibility_agreement", "adjacent_pairs", "AlexLPIPS",
@@ -215,7 +215,7 @@ def _load_pickled_state(path) -> dict:
 def load_alex_lpips(alexnet=None, heads=None) -> AlexLPIPS:
     """AlexNet LPIPS from local weights (``core.weights`` kinds 'alexnet' and 'lpips-alex');
     raises ``WeightsMissing`` naming the missing file."""
-    from .weights import resolve_model
+    from ..weights import resolve_model
 
     return AlexLPIPS.from_state_dicts(_load_pickled_state(resolve_model(alexnet, "alexnet")),
                                       _load_pickled_state(resolve_model(heads, "lpips-alex")))
@@ -239,7 +239,7 @@ class ClipTextScore:
     @classmethod
     def load(cls, name_or_path=None) -> "ClipTextScore":
         """ViT-B/32 by default, found through ``core.weights`` (raises ``WeightsMissing``)."""
-        from .weights import resolve_model
+        from ..weights import resolve_model
 
         return cls(resolve_model(name_or_path, "clip-vit"))
 
@@ -269,7 +269,7 @@ def drawn_pieces(art: VectorArt, result: VisibilityResult) -> VectorArt:
 
 
 def _mesh_depth_fn(mesh):
-    from .guidance.raycast import caster_for, raycast
+    from ..guidance.raycast import caster_for, raycast
 
     caster = caster_for(mesh)
 
@@ -300,9 +300,9 @@ def evaluate(art: VectorArt, mesh, field: ImportanceField | None = None, cameras
     Returns a json-able dict: ``views`` (per view), ``mean`` (over views), ``adjacent``
     (consistency over neighbouring views), ``clip_text``, ``alpips`` and ``unavailable``.
     """
-    from .guidance.lines import reference_lines
-    from .guidance.raycast import caster_for, point_visibility
-    from .raster import render
+    from ..guidance.lines import reference_lines
+    from ..guidance.raycast import caster_for, point_visibility
+    from ..vector.raster import render
 
     cameras = list(cameras) if cameras is not None else test_views(resolution, resolution)
     if not cameras:
@@ -342,7 +342,7 @@ def evaluate(art: VectorArt, mesh, field: ImportanceField | None = None, cameras
 
 
 def _weighted_metrics(out: dict, batch, pairs, style, prompt, clip_model, lpips_weights) -> None:
-    from .weights import WeightsMissing
+    from ..weights import WeightsMissing
 
     if prompt is None:
         out["unavailable"]["clip_text"] = "no prompt given"
@@ -369,7 +369,7 @@ def _weighted_metrics(out: dict, batch, pairs, style, prompt, clip_model, lpips_
 
 _COMMAND = re.compile(r"([A-Za-z])([^A-Za-z]*)")
 _NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
-_ARITY = {"M": 2, "L": 2, "C": 6, "Z": 0}   # numbers per command (absolute, as core.svg writes)
+_ARITY = {"M": 2, "L": 2, "C": 6, "Z": 0}   # numbers per command (absolute, as core.vector.svg writes)
 _CHORDS = np.linspace(0.0, 1.0, 65)          # a cubic's length: 64 chords, well under 0.1 px off
 
 

@@ -20,7 +20,7 @@ from collections import OrderedDict
 import numpy as np
 import trimesh
 
-from .guidance.raycast import MeshCaster, check_mesh, rtcore_scene
+from .raycast import MeshCaster, check_mesh, rtcore_scene
 
 __all__ = ["quick_caster", "check_quickly"]
 

@@ -58,7 +58,7 @@ def load_splat(path, dtype=torch.float32) -> Gaussians:
 
 
 def load_capture(path, dtype=torch.float32) -> Gaussians:
-    """A splat file as it comes: ``.splat`` (``load_splat``) or 3DGS ``.ply`` (``core.ply.load_ply``)."""
+    """A splat file as it comes: ``.splat`` (``load_splat``) or 3DGS ``.ply`` (``core.gaussians.ply.load_ply``)."""
     ext = os.path.splitext(os.fspath(path))[1].lower()
     if ext not in SPLAT_EXTENSIONS:
         raise PlyFormatError(f"{os.fspath(path)}: a splat file ends in {' or '.join(SPLAT_EXTENSIONS)}, not {ext or 'nothing'!r}")

@@ -16,7 +16,7 @@ scale of the mesh moves every sample by exactly that similarity, and a shear of 
 the in-plane part of the offset with it.
 
 Why a least-squares refit: the posed samples are no longer exactly on one cubic, but the
-strokes must stay cubic Bézier paths (same layout as ``core.paths``: open
+strokes must stay cubic Bézier paths (same layout as ``core.vector.paths``: open
 ``(n_paths, 3 s + 1, 3)``, closed ``(n_paths, 3 s, 3)``). The samples are linear in the
 control points, ``S = B P`` with B the Bernstein matrix of the whole path (joints shared, closed
 paths cyclic); B has full column rank, so ``P = pinv(B) S`` refits them, and for the rest

@@ -34,9 +34,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from .camera import NEAR, Camera
-from .paths import VectorArt
-from .surface_gaussians import (NEIGHBOURS, ROUND_RATIO, THINNESS, flattened_axes, is_round,
+from ..camera import NEAR, Camera
+from ..vector.paths import VectorArt
+from ..gaussians.surface_gaussians import (NEIGHBOURS, ROUND_RATIO, THINNESS, flattened_axes, is_round,
                                 surface_normals)
 
 __all__ = [
@@ -225,7 +225,7 @@ def _gaussian_arrays(gaussians):
     n = len(means)
     if means.shape != (n, 3) or log_scales.shape != (n, 3) or quats.shape != (n, 4) or logits.shape != (n,):
         raise ValueError("gaussians need means (N,3), log_scales (N,3), quats (N,4), opacity_logits (N,)")
-    from .gaussians import quat_to_matrix
+    from ..gaussians import quat_to_matrix
 
     rot = quat_to_matrix(torch.as_tensor(quats)).numpy()
     return means, np.exp(log_scales), rot, 1.0 / (1.0 + np.exp(-logits))
@@ -245,7 +245,7 @@ class RayOccluder:
     """
 
     def __init__(self, mesh, tolerance: float = 0.004, exact: bool = True):
-        from .guidance.raycast import MeshCaster
+        from ..guidance.raycast import MeshCaster
 
         if not (tolerance >= 0.0 and np.isfinite(tolerance)):
             raise ValueError(f"tolerance must be >= 0, got {tolerance}")
@@ -267,7 +267,7 @@ class RayOccluder:
 
         Round Gaussians (smallest axis > ``round_ratio`` x largest) are flattened into
         discs on the surface their ``neighbours`` nearest means span, ``thinness`` x their
-        radius thick (``core.surface_gaussians``): as round ellipsoids they stand out of
+        radius thick (``core.gaussians.surface_gaussians``): as round ellipsoids they stand out of
         the surface, and rays to strokes just above it graze through them.
         """
         import trimesh
@@ -577,7 +577,7 @@ def split_by_verdict(art: VectorArt, result: "VisibilityResult") -> tuple[Vector
     curve cut where its samples' verdict changes (``result.intervals()``), one cubic per
     segment of a piece, colours and width carried over; and ``(m,)`` bools, which pieces are
     visible. Closed curves (fills) stay whole, with their curve verdict."""
-    from .paths import sub_path
+    from ..vector.paths import sub_path
 
     if art.closed:
         return art.detach().to("cpu"), np.asarray(result.visible, dtype=bool)
@@ -686,7 +686,7 @@ class VisibilityEvaluator:
         an important curve may draw (all of them, except where the default rule's depth is
         authoritative: see ``DEFAULT_TOLERANCE["exact"]["override"]``). ``blocker``: other
         geometry in the same space (``occluded(eye, points, margin)``, e.g. the rest of the
-        scene, ``core.scene_occlusion``); a sample it hides fails and cannot be revived."""
+        scene, ``core.visibility.scene_occlusion``); a sample it hides fails and cannot be revived."""
         return self._front(camera, *camera.project(self.samples), blocker)
 
     def _front(self, camera: Camera, xy: np.ndarray, z: np.ndarray, blocker=None):

@@ -18,8 +18,8 @@ import torch
 from scipy import ndimage
 from scipy.cluster.vq import kmeans2
 
-from .camera import Camera, project_many
-from .guidance.targets import palette, snap
+from ..camera import Camera, project_many
+from ..guidance.targets import palette, snap
 from .paths import VectorArt
 
 __all__ = ["target_palette", "regions_init", "sliver_penalty", "PALETTE_SIZE", "SLIVER_QUOTIENT"]

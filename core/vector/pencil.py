@@ -3,7 +3,7 @@ densely enough that their projection stays within a pixel tolerance of the curve
 
 Grease Pencil strokes are polylines of points, where our strokes are cubic Béziers; a
 polyline drawn from evenly spaced parameters either wastes points on straight spans or cuts
-corners on tight bends. Each piece (``core.svg.visibility_pieces``: the same split as the
+corners on tight bends. Each piece (``core.vector.svg.visibility_pieces``: the same split as the
 SVG export) is therefore subdivided where it needs it: a span is halved while the
 projected midpoint of the curve lies farther than ``tolerance_px`` from the projected
 chord. The points are 3D (the result's space), so the drawing stays a 3D object.
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import Camera
+from ..camera import Camera
 from .paths import VectorArt
 from .svg import visibility_pieces
 
@@ -23,7 +23,7 @@ _MAX_LEVELS = 10  # halvings of one span, at most (a 4096th of a segment)
 
 
 def _points_at(ctrl: np.ndarray, closed: bool, path: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Points ``(N, 3)`` of paths ``ctrl[path]`` (``core.paths`` layout, ``(n, m, 3)``) at global
+    """Points ``(N, 3)`` of paths ``ctrl[path]`` (``core.vector.paths`` layout, ``(n, m, 3)``) at global
     parameters ``u`` in [0, n_segments] (segment j covers [j, j + 1])."""
     n_seg = ctrl.shape[1] // 3 if closed else (ctrl.shape[1] - 1) // 3
     ring = np.concatenate([ctrl, ctrl[:, :1]], 1) if closed else ctrl

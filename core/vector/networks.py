@@ -180,7 +180,7 @@ def _read_state_dict(path: Path) -> dict:
 
 
 def _resolve(name_or_path: str | None, kind: str) -> Path:
-    from .weights import resolve_model
+    from ..weights import resolve_model
     return Path(resolve_model(name_or_path, kind))
 
 

@@ -1,7 +1,7 @@
 """The mesh's own 3D feature lines, as the cubic strokes a sketch starts from.
 
 Creases (edges whose faces meet at more than a crease angle) and the ridges and valleys of
-the surface at the drawing's scale (``core.ridges``: brows, lips, eye sockets, the fold
+the surface at the drawing's scale (``core.guidance.ridges``: brows, lips, eye sockets, the fold
 where a leg meets the body, which a smooth or scanned mesh has instead of creases) are
 view-independent lines: drawn from every view where they show, so strokes laid on them
 are right from the first step. A ridge counts as a crease of the angle its normals turn

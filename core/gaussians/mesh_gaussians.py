@@ -164,7 +164,7 @@ def fit_to_mesh(g, mesh, steps: int = 100, size: int = 128, generator=None, colo
     ``depth_weight`` * L1(depth) / radius against the mesh's albedo, silhouette and depth.
     Learning rates follow the 3DGS ratios scaled by ``lr``. Returns the loss per step.
     """
-    from .camera import orbit_camera
+    from ..camera import orbit_camera
     from .splatting import render
     _check_mesh(mesh)
     gen = generator if generator is not None else torch.Generator().manual_seed(0)

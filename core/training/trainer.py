@@ -29,20 +29,20 @@ import numpy as np
 import torch
 
 from .artifact import Artifact
-from .camera import CameraSampler, orbit_camera
-from .device import pick_device
-from .features import feature_polylines, line_strokes
-from .files import check_writable
-from .guidance.base import object_diameter
-from .guidance.detail import DETAIL
-from .guidance.targets import palette, snap
-from .icons import PALETTE_SIZE, regions_init, sliver_penalty, target_palette
-from .losses import LOSS_KINDS, bend_penalty, build_loss, sunk_penalty
-from .paths import (MAX_SEGMENTS, STYLES, VectorArt, farthest_point_seeds, init_from_points, stroke_width_problem,
+from ..camera import CameraSampler, orbit_camera
+from ..device import pick_device
+from ..guidance.features import feature_polylines, line_strokes
+from ..files import check_writable
+from ..guidance.base import object_diameter
+from ..guidance.detail import DETAIL
+from ..guidance.targets import palette, snap
+from ..vector.icons import PALETTE_SIZE, regions_init, sliver_penalty, target_palette
+from ..vector.losses import LOSS_KINDS, bend_penalty, build_loss, sunk_penalty
+from ..vector.paths import (MAX_SEGMENTS, STYLES, VectorArt, farthest_point_seeds, init_from_points, stroke_width_problem,
                     voxel_downsample)
-from .raster import render_batch
-from .surface_lift import BAND, LIFT, lift_off_surface
-from .visibility import (ImportanceField, VisibilityEvaluator, curve_visibility, split_by_verdict,
+from ..vector.raster import render_batch
+from ..vector.surface_lift import BAND, LIFT, lift_off_surface
+from ..visibility import (ImportanceField, VisibilityEvaluator, curve_visibility, split_by_verdict,
                          training_opacity)
 
 __all__ = ["GenerateConfig", "Event", "TrainingDiverged", "generate", "initial_art", "line_points",
@@ -67,7 +67,7 @@ CREASE_SHARE = {True: 0.9, False: 0.5}
 CANDIDATES = 3
 # A finished stroke whose visible samples lie on the silhouettes (within 3 px at 256 px) in
 # more than this share of the views repeats the contour layer: it goes. Below it, the
-# export hides its pieces where the layer draws them (``core.layer_overlap``): a nose's
+# export hides its pieces where the layer draws them (``core.visibility.layer_overlap``): a nose's
 # crest is the outline from the side and an inner line from the front.
 MAX_ON_CONTOUR = 0.8
 # A stroke laid on a feature line (a crease, ridge or valley: an exact 3D line) moves at
@@ -149,15 +149,15 @@ class GenerateConfig:
     ``camera`` overrides fields of ``CameraSampler``; ``camera_every`` (None: a quarter of
     the steps, the authors' 500 of 2000) is how often its ranges shrink. ``init`` chooses
     the initial paths (see ``initial_art``); ``init_scale`` enlarges the fresh strokes/loops
-    of the authors' rule (``core.paths.init_from_points``), ``init_length`` is the length of
+    of the authors' rule (``core.vector.paths.init_from_points``), ``init_length`` is the length of
     the strokes laid along the target lines; with ``respawn`` strokes that collapse are
     laid again where the lines have no stroke (every tenth of the run, until 70%). ``lr_decay`` is the
     factor the learning rates reach at the last step (exponential decay). ``surface_weight``
     weighs ``losses.sunk_penalty`` (0 turns it off), which keeps strokes from settling just
     under the guidance's surface, where exact ray casting hides them; ``surface_lift``
-    lifts the handed-out strokes that far off the guidance mesh (``core.surface_lift``).
+    lifts the handed-out strokes that far off the guidance mesh (``core.vector.surface_lift``).
     ``contour_layer`` (sketches, guidances that know their silhouettes): the exact
-    view-dependent contours (``core.contours``) are drawn beside the strokes, so training
+    view-dependent contours (``core.visibility.contours``) are drawn beside the strokes, so training
     composites the targets' silhouettes over the strokes' render and strokes are laid on
     the other lines only: they spend themselves on creases and inner features. False is
     the paper's mode, where strokes alone draw everything. ``min_on_line``: a finished
@@ -177,7 +177,7 @@ class GenerateConfig:
     fresh line and respawned strokes keep ``init_length`` (straight, they would cut across
     a curved line) with their control points evenly along it.
 
-    Icons (``core.icons``): ``opaque_fills`` fixes every fill's alpha at 1 and draws all
+    Icons (``core.vector.icons``): ``opaque_fills`` fixes every fill's alpha at 1 and draws all
     loops opaque in training: the far-to-near order alone hides what lies behind, so the
     field stays untrained and important and every loop is drawn in every view, as
     training drew it (a loop lying behind the surface it paints still fills that part of
@@ -223,7 +223,7 @@ class GenerateConfig:
     checkpoint_path: str | None = None
     max_recoveries: int = 3
     surface_weight: float = 10.0  # losses.sunk_penalty: keeps strokes on the visible side
-    surface_lift: float = LIFT    # core.surface_lift: final strokes just off the surface (0: off)
+    surface_lift: float = LIFT    # core.vector.surface_lift: final strokes just off the surface (0: off)
     opaque_fills: bool = True
     palette_size: int = PALETTE_SIZE
     shape_weight: float = 1.0
@@ -366,7 +366,7 @@ class _Run:
 
     def output_art(self) -> VectorArt:
         """The art handed out (events, artifact) on the CPU: sketch strokes lifted off the
-        guidance's surface when it has one (``core.surface_lift``: whole pieces instead of
+        guidance's surface when it has one (``core.vector.surface_lift``: whole pieces instead of
         dashes under exact ray casting), and once the run is complete without the strokes
         that lie on no line (``_on_line_share``). Training goes on from the raw points."""
         if self._output is not None and self._output[0] == self.step:
@@ -718,7 +718,7 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
     ``init="points"``: the authors' rule, seeds by farthest-point sampling of
     ``guidance.initial_points`` with tiny random strokes / small loops. ``init="lines"``
     (sketches): cubics fitted to the guidance mesh's creases, most salient first
-    (``core.features``, up to ``CREASE_STROKE`` x ``init_length`` long per cubic, for at most
+    (``core.guidance.features``, up to ``CREASE_STROKE`` x ``init_length`` long per cubic, for at most
     ``CREASE_SHARE`` of the strokes), then straight
     strokes along the lines of the guidance's own targets (``line_points``) where those
     have no stroke yet: strokes start where the loss wants them. ``"auto"`` takes "lines" for
@@ -759,7 +759,7 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
 
 def _feature_lines(cfg: GenerateConfig, guidance) -> list:
     """The guidance's 3D feature lines: a mesh's creases, ridges and valleys
-    (``core.features``), else those the guidance finds itself (``feature_lines``: a splat's
+    (``core.guidance.features``), else those the guidance finds itself (``feature_lines``: a splat's
     colour-region boundaries), else none."""
     mesh = getattr(guidance, "surface_mesh", None)
     if mesh is not None:

@@ -14,9 +14,9 @@ import dataclasses
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .camera import Camera
-from .paths import VectorArt
-from .visibility import MIN_PIECE, VisibilityResult, merge_short_runs, screen_weights
+from ..camera import Camera
+from ..vector.paths import VectorArt
+from . import MIN_PIECE, VisibilityResult, merge_short_runs, screen_weights
 
 __all__ = ["off_the_layer", "LAYER_RADIUS"]
 

@@ -50,7 +50,7 @@ import math
 import numpy as np
 import torch
 
-from .camera import Camera, project_many
+from ..camera import Camera, project_many
 from .paths import VectorArt, bezier, stroke_width_problem
 
 __all__ = ["render", "render_batch", "path_depths", "sample_polylines",
@@ -159,7 +159,7 @@ def sample_polylines(art: VectorArt, subdiv: torch.Tensor):
 def path_depths(art: VectorArt, cameras, k: int = 32) -> torch.Tensor:
     """Mean camera depth of each path in each view, ``(B, n_paths)`` (no gradient).
 
-    The far-to-near order of icons in ``render_batch`` and in ``core.svg.to_svg``.
+    The far-to-near order of icons in ``render_batch`` and in ``core.vector.svg.to_svg``.
     """
     with torch.no_grad():
         _, z = project_many(cameras, art.detach().sample(k))

@@ -1,8 +1,8 @@
 """3D Gaussians (the 3DGS model) and their public entry points, in one place.
 
-The parameter set is ``core.gaussian_model.Gaussians`` (its layout is documented there); the
-renderer lives in ``core.splatting``, the .ply I/O in ``core.ply``, densification in
-``core.densify`` and mesh sampling in ``core.mesh_gaussians``. Those modules import the
+The parameter set is ``core.gaussians.gaussian_model.Gaussians`` (its layout is documented there); the
+renderer lives in ``core.gaussians.splatting``, the .ply I/O in ``core.gaussians.ply``, densification in
+``core.gaussians.densify`` and mesh sampling in ``core.gaussians.mesh_gaussians``. Those modules import the
 model, never this one, so gathering them here makes no import cycle.
 """
 from __future__ import annotations

@@ -13,9 +13,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .gaussian_model import Gaussians
-from .paths import VectorArt
-from .visibility import ImportanceField
+from ..gaussians.gaussian_model import Gaussians
+from ..vector.paths import VectorArt
+from ..visibility import ImportanceField
 
 __all__ = ["Artifact", "save_artifact", "load_artifact", "ArtifactError", "ARTIFACT_VERSION"]
 

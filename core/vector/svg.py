@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .camera import Camera
+from ..camera import Camera
 from .paths import VectorArt
 from .raster import NEAR_CLIP, path_depths
 
@@ -167,7 +167,7 @@ def visibility_pieces(visible, art: VectorArt):
 
 def _contour_group(contours, width: float, color: str, prefix: str = "") -> list[str]:
     """SVG lines of the ``<g id="contours">`` group: one stroked path per contour path
-    ``(m, 4, 2)`` of pixel cubics (``core.contours``); a path ending at its start closes."""
+    ``(m, 4, 2)`` of pixel cubics (``core.visibility.contours``); a path ending at its start closes."""
     if not (width > 0 and np.isfinite(width)):
         raise ValueError(f"contour_width must be positive, got {width}")
     lines = [f'<g id="{prefix}contours">']
@@ -211,7 +211,7 @@ def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float =
     each group in far-to-near order (the rasteriser's order). Parts with camera depth below ``near`` are cut off (fills are closed along the
     near plane). ``background``: None (transparent) or a CSS colour for a full-size rect.
     ``contours``: None, or the camera's view-dependent contour paths (``(m, 4, 2)`` pixel
-    cubics each, ``core.contours.ContourExtractor``), drawn as a ``<g id="contours">`` of
+    cubics each, ``core.visibility.contours.ContourExtractor``), drawn as a ``<g id="contours">`` of
     ``contour_width`` px ``contour_color`` strokes under the strokes (written first).
     """
     body = svg_elements(art, camera, visible, hidden_opacity, tolerance_px, near, contours,
@@ -296,7 +296,7 @@ def to_svg_sequence(art: VectorArt, cameras, visibilities, directory, prefix: st
     """One SVG per camera (a camera path) in ``directory`` (created), named
     ``<prefix>_0000.svg`` ...; ``visibilities`` is None or one ``visible`` per camera;
     ``contours`` is None, one contour list per camera, or a function of the camera that
-    gives it (e.g. a ``core.contours.ContourExtractor``). ``options`` go to ``to_svg``.
+    gives it (e.g. a ``core.visibility.contours.ContourExtractor``). ``options`` go to ``to_svg``.
     Returns the written paths."""
     cameras = list(cameras)
     if visibilities is None:

@@ -35,11 +35,11 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from .camera import NEAR, Camera
-from .guidance.detail import detail_depth, detail_px, large_enough
-from .guidance.base import fit_unit_sphere
-from .guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
-from .guidance.raycast import MeshCaster, caster_for
+from ..camera import NEAR, Camera
+from ..guidance.detail import detail_depth, detail_px, large_enough
+from ..guidance.base import fit_unit_sphere
+from ..guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
+from ..guidance.raycast import MeshCaster, caster_for
 
 __all__ = ["CONTOUR_WEIGHT", "ContourExtractor", "depth_contours", "layer_extractor", "contour_layer", "fit_paths",
            "fit_cubics", "sample_cubics"]
@@ -243,7 +243,7 @@ class ContourExtractor:
     def polylines(self, camera: Camera, blocker=None, with_depth: bool = False) -> list[tuple[np.ndarray, bool]]:
         """The visible contours as pixel polylines: ``[(points (n, 2), closed), ...]``;
         ``blocker`` (``occluded(eye, points, margin)`` in the mesh's space, e.g. the rest of
-        the scene, ``core.scene_occlusion``) hides them too, cut where it starts.
+        the scene, ``core.visibility.scene_occlusion``) hides them too, cut where it starts.
         ``with_depth``: points ``(n, 3)``, the third column each point's depth on the mesh
         (a drawing placed on the surface, as Grease Pencil line art is)."""
         if not isinstance(camera, Camera):

@@ -1,7 +1,7 @@
 """Capture-like splats made from a mesh, so that a sketch of a "capture" can be scored
 against the exact lines of the mesh it came from (benchmarks and tests).
 
-``capture_like`` covers the mesh with Gaussians (``core.mesh_gaussians.from_mesh``) and adds
+``capture_like`` covers the mesh with Gaussians (``core.gaussians.mesh_gaussians.from_mesh``) and adds
 what trained captures carry: a texture (random grey per Gaussian, which a sketch must not
 draw), Gaussians at several scales, small bumps on the surface (clusters of tiny
 Gaussians standing off it, a sprinkle's size), floaters in the air around it, a ground

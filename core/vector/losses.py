@@ -17,7 +17,7 @@ Every loss maps ``(render, target, progress)`` to a dict of named scalar tensors
 - ``VGGLoss``: distance of channel-normalised VGG16 features, the outputs of the 5 blocks'
   last convolutions before their ReLU (weight 0.01 in the authors' code).
 
-The perceptual networks (``core.networks``) load a local state dict found by
+The perceptual networks (``core.vector.networks``) load a local state dict found by
 ``core.weights``; nothing is ever downloaded, a missing model raises ``WeightsMissing``.
 """
 from __future__ import annotations

@@ -11,8 +11,8 @@ Parameters are stored the way 3DGS optimises them (and writes them to .ply):
 - ``sh_rest`` (N, M, 3) or None: the higher SH degrees (M = 3, 8 or 15 for degree 1..3),
   coefficient-major with RGB last, as gsplat and the 3DGS code keep them in memory.
 
-The renderer (``core.splatting``), the .ply I/O (``core.ply``), densification
-(``core.densify``) and mesh sampling (``core.mesh_gaussians``) build on this module;
+The renderer (``core.gaussians.splatting``), the .ply I/O (``core.gaussians.ply``), densification
+(``core.gaussians.densify``) and mesh sampling (``core.gaussians.mesh_gaussians``) build on this module;
 ``core.gaussians`` gathers their entry points in one place.
 """
 from __future__ import annotations
