@@ -46,14 +46,14 @@ from scipy import ndimage  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
 from bench.quality import SPOT, spot  # noqa: E402
-from core.training.artifact import save_artifact  # noqa: E402
 from core.camera import test_views  # noqa: E402
-from core.guidance.detail import OBJECT_SIZE  # noqa: E402
 from core.gaussians import SH_C0, Gaussians, render, save_ply  # noqa: E402
-from core.guidance.splat import NEAR, OPAQUE, SplatGuidance  # noqa: E402
-from core.training.metrics import legibility, visible_ink  # noqa: E402
 from core.gaussians.splat_file import load_capture  # noqa: E402
 from core.gaussians.synthetic_capture import capture_like  # noqa: E402
+from core.guidance.detail import OBJECT_SIZE  # noqa: E402
+from core.guidance.splat import NEAR, OPAQUE, SplatGuidance  # noqa: E402
+from core.training.artifact import save_artifact  # noqa: E402
+from core.training.metrics import legibility, visible_ink  # noqa: E402
 from core.training.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
 from scripts.demo import (DEFAULTS, VIEW_SIZE, at_size, layer_counts, preparation_report, view_svgs,  # noqa: E402

@@ -28,10 +28,10 @@ import trimesh  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
 from core.camera import orbit_camera  # noqa: E402
-from core.visibility.contours import ContourExtractor, sample_cubics  # noqa: E402
 from core.guidance.base import fit_unit_sphere  # noqa: E402
 from core.guidance.lines import silhouette_lines  # noqa: E402
 from core.guidance.raycast import raycast  # noqa: E402
+from core.visibility.contours import ContourExtractor, sample_cubics  # noqa: E402
 from scripts.demo import suzanne  # noqa: E402
 
 

@@ -46,10 +46,10 @@ import torch  # noqa: E402
 import trimesh  # noqa: E402
 
 from core.camera import test_views  # noqa: E402
-from core.training.artifact import save_artifact  # noqa: E402
 from core.gaussians import SH_C0, Gaussians, from_mesh  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402
+from core.training.artifact import save_artifact  # noqa: E402
 from core.training.metrics import evaluate, icon_legibility, legibility, stroke_legibility  # noqa: E402
 from core.training.trainer import GenerateConfig, generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402

@@ -17,15 +17,15 @@ import numpy as np
 import torch
 import trimesh
 
-from core.training.artifact import save_artifact
 from core.camera import test_views
 from core.device import pick_device
 from core.gaussians import Gaussians, from_mesh
-from core.guidance import MeshGuidance, SplatGuidance
-from core.meshfile import load_mesh_file
-from core.training.metrics import legibility
 from core.gaussians.capture import crop_box
 from core.gaussians.splat_file import load_capture
+from core.guidance import MeshGuidance, SplatGuidance
+from core.meshfile import load_mesh_file
+from core.training.artifact import save_artifact
+from core.training.metrics import legibility
 from core.training.trainer import GenerateConfig, generate
 from scripts import demo
 from scripts.batch_items import Item

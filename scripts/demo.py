@@ -34,23 +34,23 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import trimesh  # noqa: E402
 
-from core.training.artifact import save_artifact  # noqa: E402
-from core.gaussians.capture import crop_box  # noqa: E402
-from core.files import check_writable  # noqa: E402
 from core.camera import test_views  # noqa: E402
-from core.visibility.contours import CONTOUR_WEIGHT, contour_layer  # noqa: E402
+from core.files import check_writable  # noqa: E402
 from core.gaussians import from_mesh, save_ply  # noqa: E402
-from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
+from core.gaussians.capture import crop_box  # noqa: E402
+from core.gaussians.splat_file import load_capture  # noqa: E402
 from core.guidance.detail import DETAIL  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
-from core.visibility.layer_overlap import off_the_layer  # noqa: E402
 from core.guidance.splat import SplatGuidance  # noqa: E402
+from core.meshfile import UP_AXES, load_mesh_file  # noqa: E402
+from core.training.artifact import save_artifact  # noqa: E402
 from core.training.metrics import evaluate, legibility, piece_lengths  # noqa: E402
-from core.gaussians.splat_file import load_capture  # noqa: E402
+from core.training.trainer import GenerateConfig, generate, prefetch  # noqa: E402
 from core.vector.paths import STYLES, VectorArt  # noqa: E402
 from core.vector.svg import to_svg  # noqa: E402
-from core.training.trainer import GenerateConfig, generate, prefetch  # noqa: E402
 from core.visibility import ImportanceField, curve_visibility  # noqa: E402
+from core.visibility.contours import CONTOUR_WEIGHT, contour_layer  # noqa: E402
+from core.visibility.layer_overlap import off_the_layer  # noqa: E402
 
 # Defaults measured on 2 CPU cores (see README): a sketch, whose strokes start on the
 # mesh's feature lines and only settle, in about a minute; three cubics let one stroke

@@ -39,11 +39,11 @@ for extra in (ROOT, ROOT / "scripts"):
 import numpy as np  # noqa: E402
 
 from core.camera import fov_from_lens, test_views  # noqa: E402
-from core.visibility.contours import CONTOUR_WEIGHT  # noqa: E402
-from core.training.artifact import load_artifact  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.meshfile import UP_AXES  # noqa: E402
+from core.training.artifact import load_artifact  # noqa: E402
 from core.training.trainer import GenerateConfig  # noqa: E402
+from core.visibility.contours import CONTOUR_WEIGHT  # noqa: E402
 from demo import load_mesh, view_svgs  # noqa: E402
 
 SIZE = 512

@@ -15,15 +15,15 @@ import torch
 import trimesh
 
 from ..camera import Camera
-from .features import crease_polylines, ridge_lines
 from ..gaussians.mesh_gaussians import surface_colors
+from ..vector.palette import palette, snap
 from .base import fit_unit_sphere, object_diameter
 from .detail import DETAIL
+from .features import crease_polylines, ridge_lines
 from .lines import DEPTH_TOL, crease_map, luminance_lines, polyline_lines, silhouette_lines
 from .raycast import Hits, MeshCaster, check_mesh, raycast
 from .registry import configure, register
-from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
-                      palette, sample_seed, snap)
+from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade, sample_seed
 
 __all__ = ["MeshGuidance", "MeshConfig", "DEFAULT_COLOR"]
 

@@ -27,22 +27,22 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..camera import Camera
-from ..parallel_views import map_views
-from ..gaussians.capture import MIN_OPACITY, object_mask
 from ..gaussians import Gaussians, render
-from ..vector.paths import VectorArt
+from ..gaussians.capture import MIN_OPACITY, object_mask
 from ..gaussians.splat_lod import merge_small
 from ..gaussians.splatting import project
 from ..gaussians.surface_gaussians import flatten_round, surface_normals
+from ..parallel_views import map_views
+from ..vector.palette import palette, snap
+from ..vector.paths import VectorArt
 from ..vector.surface_lift import SurfaceSample, oriented_normals
-from .features import _runs_away_from
 from .base import fit_unit_sphere
 from .chains import lift_chain, pixel_chains
 from .detail import DETAIL, OBJECT_SIZE, check_detail, detail_depth, detail_px
+from .features import _runs_away_from
 from .lines import DEPTH_TOL, crease_map_central, hits_from_depth, silhouette_lines
 from .registry import configure, register
-from .targets import (BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade,
-                      palette, snap)
+from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade
 
 __all__ = ["SplatGuidance", "SplatConfig", "normalise_gaussians"]
 

@@ -26,7 +26,6 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 from scipy import ndimage
-from scipy.cluster.vq import kmeans2
 
 from ..camera import Camera
 from ..parallel_views import map_views
@@ -36,7 +35,7 @@ from .lines import drop_specks, ink
 __all__ = ["BufferedGuidance", "CoarseToFine", "ViewBuffers", "ViewCache", "sketch_target",
            "line_pixels", "line_coverage",
            "icon_target", "check_progress", "check_cameras", "check_count", "sample_seed",
-           "palette", "snap", "flat_shade", "stack"]
+           "flat_shade", "stack"]
 
 
 @dataclass(frozen=True)
@@ -223,33 +222,6 @@ def icon_target(buf: ViewBuffers, progress: float, schedule: CoarseToFine) -> np
     if sigma > 0:
         dark = ndimage.gaussian_filter(dark, (sigma, sigma, 0), mode="constant")
     return np.clip(1.0 - dark, 0.0, 1.0)
-
-
-def palette(colors: np.ndarray, weights: np.ndarray, k: int) -> np.ndarray:
-    """At most ``k`` colours (k, 3) that stand for ``colors (N, 3)``: weighted k-means.
-
-    Flat vector icons fill with a few colours; textures and splats have many. Deterministic
-    (fixed seed); the distinct colours themselves when there are no more than ``k``.
-    """
-    if k < 1:
-        raise ValueError(f"a palette needs at least one colour, got {k}")
-    colors = np.asarray(colors, dtype=np.float64)
-    unique = np.unique(np.round(colors, 3), axis=0)
-    if len(unique) <= k:
-        return unique
-    rng = np.random.default_rng(0)
-    w = np.clip(np.asarray(weights, dtype=np.float64), 0.0, None)
-    p = w / w.sum() if w.sum() > 0 else None
-    sample = colors[rng.choice(len(colors), size=min(4096, 8 * len(colors)), p=p)]
-    centres, _ = kmeans2(sample, k, minit="++", seed=rng)
-    return centres
-
-
-def snap(colors: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """Each colour of ``colors (..., 3)`` replaced by its nearest palette centre."""
-    flat = colors.reshape(-1, 3)
-    nearest = np.argmin(((flat[:, None] - centres[None]) ** 2).sum(-1), axis=1)
-    return centres[nearest].reshape(colors.shape)
 
 
 # Light direction in the OpenCV camera frame (x right, y down, z forward): from upper left.

@@ -28,22 +28,22 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .artifact import Artifact
 from ..camera import CameraSampler, orbit_camera
 from ..device import pick_device
-from ..guidance.features import feature_polylines, line_strokes
 from ..files import check_writable
 from ..guidance.base import object_diameter
 from ..guidance.detail import DETAIL
-from ..guidance.targets import palette, snap
+from ..guidance.features import feature_polylines, line_strokes
 from ..vector.icons import PALETTE_SIZE, regions_init, sliver_penalty, target_palette
 from ..vector.losses import LOSS_KINDS, bend_penalty, build_loss, sunk_penalty
+from ..vector.palette import palette, snap
 from ..vector.paths import (MAX_SEGMENTS, STYLES, VectorArt, farthest_point_seeds, init_from_points, stroke_width_problem,
                     voxel_downsample)
 from ..vector.raster import render_batch
 from ..vector.surface_lift import BAND, LIFT, lift_off_surface
 from ..visibility import (ImportanceField, VisibilityEvaluator, curve_visibility, split_by_verdict,
                          training_opacity)
+from .artifact import Artifact
 
 __all__ = ["GenerateConfig", "Event", "TrainingDiverged", "generate", "initial_art", "line_points",
            "strokes_along_lines", "CHECKPOINT_VERSION", "INIT_KINDS"]

@@ -19,7 +19,7 @@ from scipy import ndimage
 from scipy.cluster.vq import kmeans2
 
 from ..camera import Camera, project_many
-from ..guidance.targets import palette, snap
+from .palette import palette, snap
 from .paths import VectorArt
 
 __all__ = ["target_palette", "regions_init", "sliver_penalty", "PALETTE_SIZE", "SLIVER_QUOTIENT"]
@@ -47,7 +47,7 @@ def _views(guidance, cameras) -> list[tuple[Camera, np.ndarray, np.ndarray, np.n
 
 def target_palette(guidance, cameras, k: int = PALETTE_SIZE) -> np.ndarray:
     """``(<= k, 3)`` colours of the object's pixels in the guidance's targets (progress 1)
-    seen from ``cameras``: ``targets.palette`` of them, weighted by pixel count."""
+    seen from ``cameras``: ``palette.palette`` of them, weighted by pixel count."""
     return _pixel_palette(_views(guidance, cameras), k)
 
 

@@ -36,8 +36,8 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from ..camera import NEAR, Camera
-from ..guidance.detail import detail_depth, detail_px, large_enough
 from ..guidance.base import fit_unit_sphere
+from ..guidance.detail import detail_depth, detail_px, large_enough
 from ..guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from ..guidance.raycast import MeshCaster, caster_for
 

@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 
 from ..camera import Camera
 from ..vector.paths import VectorArt
-from . import MIN_PIECE, VisibilityResult, merge_short_runs, screen_weights
+from .pieces import MIN_PIECE, VisibilityResult, merge_short_runs, screen_weights
 
 __all__ = ["off_the_layer", "LAYER_RADIUS"]
 

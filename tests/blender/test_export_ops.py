@@ -14,8 +14,8 @@ from dream3dvg_testing import addon_module
 from test_driver import (OFFSET, expected, occluder_sphere, place_camera, random_gaussians,
                          sphere_strokes, transform)
 
-from core.vector.svg import to_svg
 from core.gaussians import Gaussians, load_ply, save_ply
+from core.vector.svg import to_svg
 
 
 @pytest.fixture

@@ -13,12 +13,12 @@ from plyfile import PlyData, PlyElement
 
 from core.camera import Camera
 from core.gaussians.capture import crop_box, object_mask
-from core.visibility.contours import depth_contours, sample_cubics
-from core.guidance.detail import OBJECT_SIZE, detail_depth, detail_px
-from core.guidance.base import fit_unit_sphere
-from core.guidance.splat import SplatGuidance
 from core.gaussians.ply import load_ply
 from core.gaussians.synthetic_capture import capture_like
+from core.guidance.base import fit_unit_sphere
+from core.guidance.detail import OBJECT_SIZE, detail_depth, detail_px
+from core.guidance.splat import SplatGuidance
+from core.visibility.contours import depth_contours, sample_cubics
 
 
 def _parts(n, bumps, floaters):

@@ -8,12 +8,12 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from core.camera import Camera
-from core.visibility.contours import ContourExtractor, depth_contours, fit_cubics, fit_paths, layer_extractor, sample_cubics
-from core.vector.svg import to_svg, to_svg_sequence
 from core.guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from core.guidance.raycast import raycast
 from core.training.metrics import contour_pixels, object_diameter
 from core.vector.paths import random_init
+from core.vector.svg import to_svg, to_svg_sequence
+from core.visibility.contours import ContourExtractor, depth_contours, fit_cubics, fit_paths, layer_extractor, sample_cubics
 
 SIZE = 256
 FOV = 0.6
@@ -333,11 +333,11 @@ def test_the_contour_layer_of_each_guidance_draws_its_training_silhouettes():
     (``contour_ink``), and paper mode or icons get none."""
     import torch
 
-    from core.visibility.contours import contour_layer
     from core.gaussians import from_mesh
     from core.guidance.mesh import MeshGuidance
     from core.guidance.splat import SplatGuidance
     from core.training.trainer import GenerateConfig
+    from core.visibility.contours import contour_layer
 
     ball = trimesh.creation.icosphere(subdivisions=4)
     cam = Camera.look_at((0.0, -5.0, 1.0), (0, 0, 0), (0, 0, 1), 0.55, 96, 96)

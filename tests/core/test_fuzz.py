@@ -19,14 +19,14 @@ import trimesh
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core.training.artifact import Artifact, ArtifactError, load_artifact, save_artifact
 from core.gaussians import Gaussians
+from core.gaussians.ply import PlyFormatError, load_ply, save_ply
 from core.guidance.mesh import MeshGuidance
 from core.meshfile import MeshFileError, MeshFileWarning, load_mesh_file
-from core.vector.paths import random_init
-from core.gaussians.ply import PlyFormatError, load_ply, save_ply
-from core.vector.losses import build_loss
+from core.training.artifact import Artifact, ArtifactError, load_artifact, save_artifact
 from core.training.trainer import GenerateConfig, _Run, generate
+from core.vector.losses import build_loss
+from core.vector.paths import random_init
 from core.visibility import ImportanceField
 
 torch.set_num_threads(2)

@@ -13,9 +13,9 @@ import trimesh
 from scipy.ndimage import binary_erosion
 from scipy.spatial.transform import Rotation
 
-from core.gaussians import splatting
 from core.camera import Camera
 from core.camera import test_views as sixteen_views
+from core.gaussians import splatting
 from core.gaussians import (SH_C0, GradientStats, Gaussians, densify_and_prune, fit_to_mesh,
                             from_mesh, prune, render, reset_opacity)
 

@@ -7,12 +7,12 @@ import pytest
 import torch
 import trimesh
 
-from core.training.artifact import Artifact, ArtifactError, load_artifact, save_artifact
-from core.guidance.features import crease_polylines, line_strokes
 from core.gaussians import Gaussians, from_mesh
 from core.guidance import MeshGuidance, SplatGuidance
-from core.vector.paths import random_init
+from core.guidance.features import crease_polylines, line_strokes
+from core.training.artifact import Artifact, ArtifactError, load_artifact, save_artifact
 from core.training.trainer import GenerateConfig, generate
+from core.vector.paths import random_init
 from core.visibility import ImportanceField
 
 torch.set_num_threads(2)

@@ -10,14 +10,14 @@ import torch
 import trimesh
 
 from core.camera import orbit_camera
-from core.vector.svg import to_svg
 from core.guidance.mesh import MeshGuidance
 from core.guidance.targets import ViewBuffers
-from core.vector.icons import regions_init, sliver_penalty
 from core.training.metrics import icon_legibility, isoperimetric_quotients, srgb_to_lab
+from core.training.trainer import GenerateConfig, _line_views, generate
+from core.vector.icons import regions_init, sliver_penalty
 from core.vector.paths import VectorArt, random_init
 from core.vector.raster import render_batch
-from core.training.trainer import GenerateConfig, _line_views, generate
+from core.vector.svg import to_svg
 
 pytest.importorskip("resvg_py")
 SIZE = 96

@@ -5,9 +5,9 @@ import torch
 
 from core.camera import orbit_camera
 from core.guidance.raycast import camera_rays
-from core.visibility.layer_overlap import off_the_layer
 from core.vector.paths import VectorArt
 from core.visibility import curve_visibility
+from core.visibility.layer_overlap import off_the_layer
 
 CAM = orbit_camera(3.5, 0.0, 90.0, 0.55, 128, 128)
 

@@ -9,11 +9,11 @@ import trimesh
 from scipy import ndimage
 
 from core.camera import orbit_camera
-from core.vector.svg import to_svg
 from core.guidance.raycast import raycast
 from core.training.metrics import (contour_pixels, feature_pixels, legibility, object_diameter,
                           piece_lengths, visible_ink, visible_strokes)
 from core.vector.paths import VectorArt
+from core.vector.svg import to_svg
 
 SIZE = 256
 HEAD = f'<svg xmlns="http://www.w3.org/2000/svg" width="{SIZE}" height="{SIZE}" viewBox="0 0 {SIZE} {SIZE}">'
@@ -194,10 +194,10 @@ def test_stroke_measures_tell_a_stroke_on_an_inner_crease_from_one_on_the_outlin
     """A box seen from above a corner: its vertical front edge is an inner crease, its top
     back edges are outline. A stroke on the inner edge adds to the contour layer (no
     redundancy, its crease recalled, all ink precise); one on the outline only repeats it."""
-    from core.visibility.contours import contour_layer
     from core.guidance.mesh import MeshGuidance
     from core.training.metrics import stroke_legibility
     from core.training.trainer import GenerateConfig
+    from core.visibility.contours import contour_layer
 
     guidance = MeshGuidance(trimesh.creation.box((1.0, 1.0, 1.0)))
     h = 1.0 / math.sqrt(3.0)  # the normalised box's half side

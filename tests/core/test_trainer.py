@@ -11,10 +11,10 @@ import torch
 import trimesh
 
 from core.camera import orbit_camera
-from core.training.artifact import Artifact, load_artifact, save_artifact
 from core.guidance.mesh import MeshGuidance
-from core.vector.paths import VectorArt
+from core.training.artifact import Artifact, load_artifact, save_artifact
 from core.training.trainer import Event, GenerateConfig, TrainingDiverged, generate
+from core.vector.paths import VectorArt
 from core.weights import WeightsMissing
 
 torch.set_num_threads(2)

@@ -15,12 +15,12 @@ import torch
 
 from core.camera import test_views as make_test_views
 from core.guidance.raycast import caster_for, point_visibility, raycast
+from core.training.metrics import visibility_agreement
 from core.vector.paths import VectorArt
 from core.visibility import (DEFAULT_TOLERANCE, ImportanceField, RayOccluder, VisibilityEvaluator,
                              VisibilityResult,
                              curve_visibility,
                              positional_encoding, sample_parameters, training_opacity)
-from core.training.metrics import visibility_agreement
 
 from visibility_scenes import arc_strokes, sphere, surface_strokes, suzanne
 
