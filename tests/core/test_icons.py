@@ -13,7 +13,8 @@ from core.camera import orbit_camera
 from core.guidance.mesh import MeshGuidance
 from core.guidance.targets import ViewBuffers
 from core.training.metrics import icon_legibility, isoperimetric_quotients, srgb_to_lab
-from core.training.trainer import GenerateConfig, _line_views, generate
+from core.training.stroke_lines import _line_views
+from core.training.trainer import GenerateConfig, generate
 from core.vector.icons import regions_init, sliver_penalty
 from core.vector.paths import VectorArt, random_init
 from core.vector.raster import render_batch

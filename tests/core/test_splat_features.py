@@ -11,7 +11,8 @@ import torch
 from core.camera import Camera, orbit_camera
 from core.guidance import SplatGuidance
 from core.guidance.chains import lift_chain, pixel_chains
-from core.training.trainer import GenerateConfig, initial_art
+from core.training.initial import initial_art
+from core.training.trainer import GenerateConfig
 from test_guidance import ink_near, sphere_gaussians
 from test_splat_regions import CENTRE, coloured
 

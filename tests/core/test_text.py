@@ -175,6 +175,7 @@ def test_mesh_init(tiny_weights):
 
 def test_joint_run_with_the_trainer_uses_x0_star(tiny_weights, monkeypatch):
     trainer = pytest.importorskip("core.training.trainer")
+    initial_paths = pytest.importorskip("core.training.initial")
     g = make(tiny_weights, bg_augment=0.0)
     returned, x0_stars, loss_targets = [], [], []
     real_targets, real_x0 = g.targets, dm.scheduled_x0
@@ -200,7 +201,7 @@ def test_joint_run_with_the_trainer_uses_x0_star(tiny_weights, monkeypatch):
         return wrapped
 
     initial = []
-    real_init = trainer.init_from_points
+    real_init = initial_paths.init_from_points
 
     def spy_init(*a, **k):
         art = real_init(*a, **k)
@@ -210,7 +211,7 @@ def test_joint_run_with_the_trainer_uses_x0_star(tiny_weights, monkeypatch):
     monkeypatch.setattr(g, "targets", spy_targets)
     monkeypatch.setattr(dm, "scheduled_x0", spy_x0)
     monkeypatch.setattr(trainer, "build_loss", spy_build)
-    monkeypatch.setattr(trainer, "init_from_points", spy_init)
+    monkeypatch.setattr(initial_paths, "init_from_points", spy_init)
     g_before = g.gaussians.means.detach().clone()
     config = trainer.GenerateConfig(steps=5, batch=2, resolution=RES, n_paths=4, init_points=64,
                                     event_every=5, preview_size=16)

@@ -138,7 +138,8 @@ def test_with_the_contour_layer_strokes_leave_the_silhouettes_to_it():
 
 
 def test_line_init_lays_strokes_on_the_target_lines(cube):
-    from core.training.trainer import initial_art, line_points
+    from core.training.initial import initial_art
+    from core.training.stroke_lines import line_points
 
     edges = cube_edges(cube.mesh)
     diag = float(np.linalg.norm(cube.mesh.bounds[1] - cube.mesh.bounds[0]))
@@ -156,7 +157,7 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     assert torch.equal(art.points, again.points) and art.points.shape == (16, 4, 3)
     # Half start on the cube's creases (its 12 edges, exactly), the rest straight along the
     # line cloud where it has no stroke yet.
-    from core.training.trainer import CREASE_SHARE
+    from core.training.initial import CREASE_SHARE
 
     on_creases = int(CREASE_SHARE[False] * 16)
     samples = art.sample(16).double().numpy()
@@ -175,7 +176,7 @@ def test_strokes_of_several_cubics_start_on_the_creases_and_straight_along_the_l
     """``segments=3``: crease strokes of three cubics lie on the cube's edges (each edge is
     one stroke: up to 3 x 3 x init_length may be); the others are straight, of
     ``init_length``, with their 10 control points evenly along the line."""
-    from core.training.trainer import CREASE_SHARE, initial_art, strokes_along_lines
+    from core.training.initial import CREASE_SHARE, initial_art, strokes_along_lines
 
     edges = cube_edges(cube.mesh)
     cfg = GenerateConfig(n_paths=16, resolution=96, init="lines", init_length=0.2, segments=3,
@@ -514,15 +515,16 @@ def test_strokes_on_feature_lines_move_at_their_rate(cube, monkeypatch):
     """Strokes laid on the cube's creases move at ``FEATURE_RATE`` of the others' steps: at
     rate 0 they come out exactly where they were laid (on the edges), while the strokes
     laid on the line cloud move."""
+    import core.training.initial as initial
     import core.training.trainer as trainer
 
     monkeypatch.setattr(trainer, "FEATURE_RATE", 0.0)
     cfg = GenerateConfig(n_paths=16, steps=8, batch=2, resolution=64, init="lines", init_length=0.2,
                          contour_layer=False, min_on_line=0.0, surface_lift=0.0, respawn=False,
                          stop_early=False, event_every=1000)
-    start = trainer.initial_art(cfg, cube).points
+    start = initial.initial_art(cfg, cube).points
     end = generate(cfg, cube).art.points
-    on_creases = int(trainer.CREASE_SHARE[False] * 16)
+    on_creases = int(initial.CREASE_SHARE[False] * 16)
     assert torch.equal(end[:on_creases], start[:on_creases])
     assert (end[on_creases:] - start[on_creases:]).norm(dim=-1).amax(1).min() > 0
 
