@@ -18,7 +18,6 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, "scripts"))
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
@@ -55,7 +54,7 @@ def keyed_orbit(cam, frames: int) -> None:
 def main():
     pencil = "--pencil" in sys.argv[1:]
     torch.set_num_threads(2)
-    from extension_dev import DevExtension
+    from dev.extension_dev import DevExtension
 
     load_before = os.getloadavg()
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -99,6 +98,6 @@ def main():
 
 if __name__ == "__main__":
     main()
-    from bpy_exit import leave  # scripts/ is on sys.path
+    from dev.bpy_exit import leave
 
     leave(0)

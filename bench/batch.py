@@ -23,9 +23,9 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import ray  # noqa: E402
 import trimesh  # noqa: E402
 
-from scripts import batch  # noqa: E402
-from scripts.batch_items import Settings, parse_items  # noqa: E402
-from scripts.batch_store import Store  # noqa: E402
+from batch import cli  # noqa: E402
+from batch.items import Settings, parse_items  # noqa: E402
+from batch.store import Store  # noqa: E402
 
 SETTINGS = Settings(steps=40, paths=16, resolution=96, blend=False)
 SHAPES = {"ball": lambda: trimesh.creation.icosphere(subdivisions=2), "box": trimesh.creation.box,
@@ -37,11 +37,11 @@ SHAPES = {"ball": lambda: trimesh.creation.icosphere(subdivisions=2), "box": tri
 
 def measure(items, workers: int, out: Path) -> dict:
     started = time.perf_counter()
-    batch.start_ray(None, workers)
+    cli.start_ray(None, workers)
     up = time.perf_counter() - started
     try:
         started = time.perf_counter()
-        counts = batch.run(items, Store(out))
+        counts = cli.run(items, Store(out))
         wall = time.perf_counter() - started
     finally:
         ray.shutdown()

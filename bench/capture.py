@@ -1,8 +1,8 @@
 """Capture benchmark (issue 21): sketches of splats as people capture them. ONE JSON line per case.
 
 Each case loads a .ply as a user would (``core.gaussians.ply.load_ply``), sketches it at the demo's
-defaults (``scripts.demo.DEFAULTS``; ``SplatGuidance`` defaults: Detail 0.025, floaters and
-ground dropped) and exports the 16 test views as the demo does (``scripts.demo.view_svgs``).
+defaults (``dev.cases.DEFAULTS``; ``SplatGuidance`` defaults: Detail 0.025, floaters and
+ground dropped) and exports the 16 test views as the demo does (``core.training.report.view_svgs``).
 Per case: contour paths and visible SVG pieces per view (mean and most), the share of
 visible stroke samples farther than 2% of the object's size from an opaque Gaussian
 (opacity >= 0.5; strokes through empty space) and the farthest (the trainer drops finished
@@ -45,7 +45,6 @@ import torch  # noqa: E402
 from scipy import ndimage  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from bench.quality import SPOT, spot  # noqa: E402
 from core.camera import test_views  # noqa: E402
 from core.gaussians import SH_C0, Gaussians, render, save_ply  # noqa: E402
 from core.gaussians.splat_file import load_capture  # noqa: E402
@@ -53,11 +52,15 @@ from core.gaussians.synthetic_capture import capture_like  # noqa: E402
 from core.guidance.detail import OBJECT_SIZE  # noqa: E402
 from core.guidance.splat import NEAR, OPAQUE, SplatGuidance  # noqa: E402
 from core.training.artifact import save_artifact  # noqa: E402
+from core.training.config import GenerateConfig, ProgressConfig, ScheduleConfig, SketchConfig  # noqa: E402
 from core.training.metrics import legibility, visible_ink  # noqa: E402
-from core.training.trainer import GenerateConfig, generate  # noqa: E402
+from core.training.report import (VIEW_SIZE, at_size, layer_counts, view_svgs, view_verdicts,  # noqa: E402
+                                  write_views)
+from core.training.trainer import generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
-from scripts.demo import (DEFAULTS, VIEW_SIZE, at_size, layer_counts, preparation_report, view_svgs,  # noqa: E402
-                          view_verdicts, write_views)
+from dev.cases import DEFAULTS  # noqa: E402
+from dev.meshes import SPOT, spot  # noqa: E402
+from dev.progress import preparation_report  # noqa: E402
 
 DONUT = ROOT.parent / "shared" / "meshes" / "donut_fused.ply"
 QUICK_STEPS = 5
@@ -136,9 +139,11 @@ def run_case(name: str, steps: int, out: Path | None, folder: Path) -> dict:
         printer(phase, done, total)
     report("load", 0, 1)
     loaded = load_capture(path)
-    config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"], steps=steps,
-                            segments=DEFAULTS["sketch"].get("segments", 1), event_every=10)
-    guidance = SplatGuidance(loaded, style="sketch", detail=config.detail, progress=report)
+    config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"],
+                            schedule=ScheduleConfig(steps=steps),
+                            sketch=SketchConfig(segments=DEFAULTS["sketch"].get("segments", 1)),
+                            progress=ProgressConfig(event_every=10))
+    guidance = SplatGuidance(loaded, style="sketch", detail=config.sketch.detail, progress=report)
     prepared = time.perf_counter() - made
     trained = time.perf_counter()
     artifact = generate(config, guidance, on_event=lambda _event: reports.append(time.perf_counter()))
@@ -197,6 +202,6 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
-    from scripts.bpy_exit import leave
+    from dev.bpy_exit import leave
 
     leave(0)

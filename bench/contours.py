@@ -1,6 +1,6 @@
 """The view-dependent contour layer per camera change: one JSON line.
 
-Mesh: Blender's Suzanne (``scripts.demo.suzanne``, needs the bpy module) Loop-subdivided
+Mesh: Blender's Suzanne (``dev.meshes.suzanne``, needs the bpy module) Loop-subdivided
 twice (15,480 faces) with an icosphere (subdivisions 4, 5,120 faces) in front of its left
 cheek as an occluder: 20,600 faces, normalised into the unit sphere as a guidance does.
 Cameras: 50 moves of an orbit (radius 3.5, polar 60-100 deg), 256 x 256 px, fov 0.55.
@@ -32,7 +32,7 @@ from core.guidance.base import fit_unit_sphere  # noqa: E402
 from core.guidance.lines import silhouette_lines  # noqa: E402
 from core.guidance.raycast import raycast  # noqa: E402
 from core.visibility.contours import ContourExtractor, sample_cubics  # noqa: E402
-from scripts.demo import suzanne  # noqa: E402
+from dev.meshes import suzanne  # noqa: E402
 
 
 def scene_mesh() -> trimesh.Trimesh:

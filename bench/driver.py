@@ -32,14 +32,13 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, "scripts"))
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from mathutils import Matrix  # noqa: E402
 
-from bench.lineart import add_lineart, lineart_strokes  # noqa: E402
+from dev.lineart import add_lineart, lineart_strokes  # noqa: E402
 from core.camera import orbit_camera  # noqa: E402
 from core.vector.paths import VectorArt  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
@@ -211,7 +210,7 @@ def generate_ticks(addon) -> dict:
 
 def main():
     torch.set_num_threads(2)
-    from extension_dev import DevExtension
+    from dev.extension_dev import DevExtension
 
     load_before = os.getloadavg()
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -239,6 +238,6 @@ def main():
 
 if __name__ == "__main__":
     main()
-    from bpy_exit import leave  # scripts/ is on sys.path
+    from dev.bpy_exit import leave
 
     leave(0)

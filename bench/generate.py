@@ -22,14 +22,17 @@ if str(ROOT) not in sys.path:
 import torch  # noqa: E402
 
 from core.guidance.mesh import MeshGuidance  # noqa: E402
-from core.training.trainer import GenerateConfig, generate  # noqa: E402
-from scripts.demo import measure, suzanne  # noqa: E402
+from core.training.config import GenerateConfig, ProgressConfig, ScheduleConfig  # noqa: E402
+from core.training.report import measure  # noqa: E402
+from core.training.trainer import generate  # noqa: E402
+from dev.meshes import suzanne  # noqa: E402
 
 
 def run(style: str, n_paths: int, steps: int, mesh) -> dict:
     guidance = MeshGuidance(mesh, style=style)
-    config = GenerateConfig(style=style, n_paths=n_paths, steps=steps, batch=4, resolution=224,
-                            event_every=steps + 1)
+    config = GenerateConfig(style=style, n_paths=n_paths,
+                            schedule=ScheduleConfig(steps=steps, batch=4, resolution=224),
+                            progress=ProgressConfig(event_every=steps + 1))
     started = time.perf_counter()
     artifact = generate(config, guidance)
     wall = time.perf_counter() - started

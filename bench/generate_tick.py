@@ -24,9 +24,9 @@ N_PATHS, TICKS = 128, 40
 
 
 def main() -> None:
-    sys.path.insert(0, os.path.join(ROOT, "scripts"))
+    sys.path.insert(0, ROOT)
     import bpy
-    from extension_dev import DevExtension
+    from dev.extension_dev import DevExtension
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     ext = DevExtension(repo_module="dream3dvg_bench")
@@ -67,6 +67,6 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
-    from bpy_exit import leave  # scripts/ is on sys.path
+    from dev.bpy_exit import leave
 
     leave(0)

@@ -1,9 +1,9 @@
 """Legibility benchmark of sketches: prints ONE JSON line per case.
 
-Each case is a sketch at the demo's defaults (``scripts.demo.DEFAULTS``: 64 paths of 3
+Each case is a sketch at the demo's defaults (``dev.cases.DEFAULTS``: 64 paths of 3
 cubics, 150 steps or fewer where the stopping rule ends training, ``steps_run``;
 ``GenerateConfig`` otherwise: 224 px, batch 4), its 16 test views exported at 256 px
-exactly as the demo writes them (``scripts.demo.view_svgs``), then measured
+exactly as the demo writes them (``core.training.report.view_svgs``), then measured
 (``core.training.metrics.legibility``: contour recall@3px, precision@3px, dash share; and
 ``core.training.metrics.evaluate``'s visibility accuracy against ray casts), with the strokes used
 and the times. Cases:
@@ -11,7 +11,7 @@ and the times. Cases:
 - ``suzanne``: Blender's monkey; ``spot``: ``../shared/meshes/spot.obj`` (CC0, Y up, turned
   to Blender's Z up; skipped when absent); ``torus_knot``: a tube along a (2, 3) torus knot;
   ``chair``: seat, back and four legs (overlapping boxes); ``sculpted_head`` and ``gourd``:
-  smooth organic shapes made in ``bench/sculpts.py`` (no 40 degree crease; ridges and valleys);
+  smooth organic shapes made in ``dev/sculpts.py`` (no 40 degree crease; ridges and valleys);
 - ``splat``: Gaussians of Suzanne (``core.gaussians.from_mesh``) each coloured black or white
   at random (texture the sketch should not draw), guided by ``SplatGuidance`` and scored
   against the mesh's lines (the mesh mapped into the splat guidance's normalised space).
@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -43,20 +42,18 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import trimesh  # noqa: E402
 
 from core.camera import test_views  # noqa: E402
-from core.gaussians import SH_C0, Gaussians, from_mesh  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
-from core.guidance.splat import SplatGuidance  # noqa: E402
 from core.training.artifact import save_artifact  # noqa: E402
+from core.training.config import GenerateConfig, ProgressConfig, ScheduleConfig, SketchConfig  # noqa: E402
 from core.training.metrics import evaluate, icon_legibility, legibility, stroke_legibility  # noqa: E402
-from core.training.trainer import GenerateConfig, generate  # noqa: E402
+from core.training.report import VIEW_SIZE, at_size, view_svgs, write_views  # noqa: E402
+from core.training.trainer import generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
-from bench.sculpts import gourd, sculpted_head  # noqa: E402
-from scripts.demo import DEFAULTS, VIEW_SIZE, at_size, suzanne, view_svgs, write_views  # noqa: E402
+from dev.cases import CASES, DEFAULTS, ICON_CASES  # noqa: E402
+from dev.meshes import SPOT  # noqa: E402
 
-SPOT = ROOT.parent / "shared" / "meshes" / "spot.obj"
 QUICK_STEPS = 5
 TARGETS = {
     "suzanne": dict(contour_recall=0.90, precision=0.90, dash_share=0.03, visibility_accuracy=0.97, train_s=360),
@@ -69,68 +66,6 @@ LAYER_TARGETS = {**TARGETS,
                  "spot": dict(TARGETS["spot"], contour_recall=0.95, precision=0.93, dash_share=0.02)}
 
 
-def spot() -> trimesh.Trimesh:
-    """Keenan Crane's Spot, turned from Y up to Z up (+90 degrees about X)."""
-    mesh = trimesh.load(SPOT, force="mesh")
-    mesh.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1.0, 0.0, 0.0]))
-    return mesh
-
-
-def torus_knot(p: int = 2, q: int = 3, tube: float = 0.35, n_along: int = 384, n_around: int = 16) -> trimesh.Trimesh:
-    """A tube of radius ``tube`` along the (p, q) torus knot on the torus of radii 2 and 1,
-    the torus's axis along Y."""
-    phi = np.linspace(0.0, 2 * np.pi, n_along, endpoint=False)
-    centre = np.stack([(2 + np.cos(q * phi)) * np.cos(p * phi), (2 + np.cos(q * phi)) * np.sin(p * phi),
-                       -np.sin(q * phi)], axis=1)
-    tangent = np.roll(centre, -1, axis=0) - np.roll(centre, 1, axis=0)
-    # Frames from the position (never along the tangent on this knot): periodic, no seam.
-    binormal = np.cross(tangent, centre)
-    binormal /= np.linalg.norm(binormal, axis=1, keepdims=True)
-    normal = np.cross(binormal, tangent / np.linalg.norm(tangent, axis=1, keepdims=True))
-    theta = np.linspace(0.0, 2 * np.pi, n_around, endpoint=False)
-    ring = np.cos(theta)[None, :, None] * normal[:, None] + np.sin(theta)[None, :, None] * binormal[:, None]
-    vertices = (centre[:, None] + tube * ring).reshape(-1, 3)
-    i, j = np.meshgrid(np.arange(n_along), np.arange(n_around), indexing="ij")
-    a, b = i * n_around + j, ((i + 1) % n_along) * n_around + j
-    c, d = ((i + 1) % n_along) * n_around + (j + 1) % n_around, i * n_around + (j + 1) % n_around
-    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
-    mesh = trimesh.Trimesh(vertices, faces, process=True)
-    mesh.fix_normals()
-    # Its axis along Y: the ring of test views sees it face-on, edge-on and between.
-    return mesh.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [1.0, 0.0, 0.0]))
-
-
-def chair() -> trimesh.Trimesh:
-    """A seat, a back (on +Y) and four legs: overlapping boxes, concatenated."""
-    boxes = [((1.0, 1.0, 0.1), (0.0, 0.0, 0.0)), ((1.0, 0.1, 1.0), (0.0, 0.45, 0.55))]
-    boxes += [((0.1, 0.1, 0.9), (x, y, -0.5)) for x in (-0.45, 0.45) for y in (-0.45, 0.45)]
-    return trimesh.util.concatenate([
-        trimesh.creation.box(extents=size, transform=trimesh.transformations.translation_matrix(at))
-        for size, at in boxes])
-
-
-def textured_splat(mesh: trimesh.Trimesh, seed: int = 0) -> Gaussians:
-    """Gaussians of ``mesh``, each black or white at random: texture edges everywhere."""
-    generator = torch.Generator().manual_seed(seed)
-    gaussians = from_mesh(mesh, generator=generator)
-    rgb = torch.randint(0, 2, (gaussians.n, 1), generator=generator).expand(-1, 3).to(gaussians.sh_dc)
-    return Gaussians(**{**gaussians.tensors(), "sh_dc": (rgb - 0.5) / SH_C0})
-
-
-def mesh_guidance(mesh: trimesh.Trimesh) -> MeshGuidance:
-    return MeshGuidance(mesh, style="sketch")
-
-
-def textured_splat_guidance(mesh: trimesh.Trimesh) -> SplatGuidance:
-    return SplatGuidance(textured_splat(mesh), style="sketch")
-
-
-# name: (the mesh, the guidance made from it)
-CASES = {"suzanne": (suzanne, mesh_guidance), "spot": (spot, mesh_guidance),
-         "sculpted_head": (sculpted_head, mesh_guidance), "gourd": (gourd, mesh_guidance),
-         "torus_knot": (torus_knot, mesh_guidance), "chair": (chair, mesh_guidance),
-         "splat": (suzanne, textured_splat_guidance)}
-ICON_CASES = {"suzanne_icon": suzanne, "spot_icon": spot}
 # What the strokes add to the contour layer (issue 20): redundancy at most, inner recall,
 # strokes-only precision and mean visible piece (px at 256) at least, training s at most.
 _STROKES = dict(redundancy=0.15, inner_recall=0.70, stroke_precision=0.90, mean_piece_px=40, train_s=90)
@@ -159,12 +94,13 @@ def run_icon_case(name: str, steps: int, out: Path | None, paths: int | None = N
                   resolution: int | None = None) -> dict:
     started = time.perf_counter()
     guidance = MeshGuidance(ICON_CASES[name](), style="icon")
-    config = GenerateConfig(style="icon", n_paths=paths or DEFAULTS["icon"]["n_paths"], steps=steps,
-                            resolution=resolution or GenerateConfig.resolution, event_every=steps + 1)
+    config = GenerateConfig(style="icon", n_paths=paths or DEFAULTS["icon"]["n_paths"],
+                            schedule=ScheduleConfig(steps=steps, resolution=resolution or ScheduleConfig.resolution),
+                            progress=ProgressConfig(event_every=steps + 1))
     artifact, train_s, cameras, svgs = exported(config, guidance, out, name)
     measured = icon_legibility(svgs, guidance, cameras)
     return {**{k: v for k, v in measured.items() if k != "views"}, "paths": artifact.art.n_paths,
-            "resolution": config.resolution, "steps": steps, "train_s": train_s,
+            "resolution": config.schedule.resolution, "steps": steps, "train_s": train_s,
             "total_s": time.perf_counter() - started}
 
 
@@ -177,14 +113,16 @@ def run_case(name: str, steps: int, out: Path | None, paper: bool = False,
     # The lines are the mesh's, in the space the guidance (and so the art) lives in.
     scored = mesh.copy()
     scored.apply_transform(np.linalg.inv(guidance.transform))
-    config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"], steps=steps,
-                            event_every=steps + 1, contour_layer=not paper, segments=segments)
+    config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"],
+                            schedule=ScheduleConfig(steps=steps),
+                            progress=ProgressConfig(event_every=steps + 1),
+                            sketch=SketchConfig(contour_layer=not paper, segments=segments))
     artifact, train_s, cameras, svgs = exported(config, guidance, out, name)
     legible = legibility(svgs, scored, cameras)
     added = stroke_legibility(svgs, scored, cameras)
     rays = evaluate(at_size(artifact.art, config, VIEW_SIZE), scored, field=ImportanceField.from_dict(artifact.field),
-                    cameras=cameras, depth_fn=guidance.depth, tau_alpha=config.tau_alpha, a=config.a,
-                    vote_fraction=config.vote_fraction)
+                    cameras=cameras, depth_fn=guidance.depth, tau_alpha=config.visibility.tau_alpha,
+                    a=config.visibility.a, vote_fraction=config.visibility.vote_fraction)
     return {"contour_recall": legible["contour_recall"], "precision": legible["precision"],
             "dash_share": legible["dash_share"], "visibility_accuracy": rays["mean"]["visibility_accuracy"],
             **{k: added[k] for k in ("redundancy", "inner_recall", "stroke_precision", "mean_piece_px")},
@@ -234,6 +172,6 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
-    from scripts.bpy_exit import leave
+    from dev.bpy_exit import leave
 
     leave(0)

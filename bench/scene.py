@@ -39,7 +39,6 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
-sys.path.insert(0, os.path.join(ROOT, "scripts"))
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
@@ -47,7 +46,7 @@ import torch  # noqa: E402
 from mathutils import Matrix, Vector  # noqa: E402
 from mathutils.bvhtree import BVHTree  # noqa: E402
 
-from bench.lineart import add_lineart, lineart_strokes  # noqa: E402
+from dev.lineart import add_lineart, lineart_strokes  # noqa: E402
 from core.camera import Camera  # noqa: E402
 from core.vector.paths import VectorArt  # noqa: E402
 
@@ -318,7 +317,7 @@ def armature_case(mods, scene, orbit) -> dict:
 
 def main():
     torch.set_num_threads(2)
-    from extension_dev import DevExtension
+    from dev.extension_dev import DevExtension
 
     load_start = os.getloadavg()[0]
     t_start = time.perf_counter()
@@ -391,6 +390,6 @@ def main():
 
 if __name__ == "__main__":
     main()
-    from bpy_exit import leave  # scripts/ is on sys.path
+    from dev.bpy_exit import leave
 
     leave(0)

@@ -23,7 +23,7 @@ import tempfile
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-for path in (ROOT, os.path.join(ROOT, "scripts"), os.path.join(ROOT, "tests", "blender")):
+for path in (ROOT, os.path.join(ROOT, "tests", "blender")):
     sys.path.insert(0, path)
 
 import bpy  # noqa: E402
@@ -148,7 +148,7 @@ def soak(addon) -> dict:
 
 def main():
     torch.set_num_threads(2)
-    from extension_dev import DevExtension
+    from dev.extension_dev import DevExtension
 
     load_before = os.getloadavg()
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -178,6 +178,6 @@ def main():
 
 if __name__ == "__main__":
     main()
-    from bpy_exit import leave  # scripts/ is on sys.path
+    from dev.bpy_exit import leave
 
     leave(0)

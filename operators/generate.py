@@ -147,10 +147,11 @@ class Job:
     def _work(self) -> None:
         try:
             from ..core.device import pick_device
-            from ..core.training.trainer import GenerateConfig, generate
+            from ..core.training.config import GenerateConfig
+            from ..core.training.trainer import generate
 
             device = str(pick_device(self.config["device"]))
-            config = GenerateConfig(**dict(self.config, device=device))
+            config = GenerateConfig.from_dict(dict(self.config, device=device))
             guidance = build_guidance(self.inputs, device)
             self.events.put(("matrix", placement(self.inputs, guidance.transform)))
             artifact = generate(config, guidance, on_event=lambda e: self.events.put(("event", e)),

@@ -19,12 +19,12 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT / "scripts") not in sys.path:
-    sys.path.insert(0, str(ROOT / "scripts"))
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
 
 import bpy  # noqa: E402
 
-from extension_dev import DevExtension  # noqa: E402
+from dev.extension_dev import DevExtension  # noqa: E402
 
 
 def _frames(text: str | None, scene) -> range:

@@ -23,7 +23,7 @@ import sys
 import tempfile
 import time
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # The scene setting each numeric flag sets.
 SETTING_OF = {"paths": "n_paths", "steps": "steps", "resolution": "resolution", "seed": "seed"}
 
@@ -56,8 +56,8 @@ def ensure_addon():
 
     if hasattr(bpy.types, "DREAM3DVG_OT_generate"):
         return None
-    sys.path.insert(0, HERE)
-    from extension_dev import DevExtension
+    sys.path.insert(0, ROOT)
+    from dev.extension_dev import DevExtension
 
     ext = DevExtension(repo_module="dream3dvg_headless")
     ext.enable()
@@ -188,7 +188,7 @@ def _installed_name() -> str:
 
 
 if __name__ == "__main__":
-    sys.path.insert(0, HERE)
-    from bpy_exit import leave
+    sys.path.insert(0, ROOT)
+    from dev.bpy_exit import leave
 
     leave(main())

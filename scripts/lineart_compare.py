@@ -7,7 +7,7 @@ Left: the SVG of test view ``--view`` (``core.camera.test_views(512, 512)``; rep
 row per view) exactly as
 ``scripts/demo.py`` exports it (``view_svgs``: strokes split by visibility, hidden pieces
 faint, the contour layer under them), rasterised by resvg. The guidance is rebuilt as the
-demo builds it: Suzanne (``scripts.demo.suzanne``) unless ``--mesh`` names the file the
+demo builds it: Suzanne (``dev.meshes.suzanne``) unless ``--mesh`` names the file the
 artifact was made from, or ``--case`` a mesh of ``bench/quality.py`` (``--out DIR`` there
 keeps each case's artifact).
 
@@ -32,9 +32,8 @@ import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-for extra in (ROOT, ROOT / "scripts"):
-    if str(extra) not in sys.path:
-        sys.path.insert(0, str(extra))
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
@@ -42,9 +41,10 @@ from core.camera import fov_from_lens, test_views  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.meshfile import UP_AXES  # noqa: E402
 from core.training.artifact import load_artifact  # noqa: E402
-from core.training.trainer import GenerateConfig  # noqa: E402
+from core.training.config import GenerateConfig  # noqa: E402
+from core.training.report import view_svgs  # noqa: E402
 from core.visibility.contours import CONTOUR_WEIGHT  # noqa: E402
-from demo import load_mesh, view_svgs  # noqa: E402
+from dev.meshes import load_mesh  # noqa: E402
 
 SIZE = 512
 LABEL_H = 32
@@ -65,7 +65,7 @@ def lineart_tile(mesh, camera, stroke_px: float):
     from mathutils import Matrix
     from PIL import Image
 
-    from bench.lineart import add_lineart
+    from dev.lineart import add_lineart
 
     bpy.ops.wm.read_factory_settings(use_empty=True)  # suzanne() leaves its monkey behind
     scene = bpy.context.scene
@@ -159,7 +159,7 @@ def main(argv=None) -> int:
         artifact = load_artifact(args.artifact)
         config = GenerateConfig.from_dict(artifact.config)
         mesh = _case_mesh(args.case) if args.case is not None else load_mesh(args.mesh, args.up)
-        guidance = MeshGuidance(mesh, style=config.style, detail=config.detail)
+        guidance = MeshGuidance(mesh, style=config.style, detail=config.sketch.detail)
     except ValueError as exc:  # ArtifactError, a bad config, an unreadable mesh, an unknown case
         return _input_error(parser, str(exc))
 
@@ -168,9 +168,9 @@ def main(argv=None) -> int:
         camera = cameras[view]
         # Our contour lines' width at this size (the training renders' stroke width scaled
         # and weighted, as view_svgs draws them).
-        contour_px = CONTOUR_WEIGHT * artifact.art.stroke_width * camera.width / config.resolution
+        contour_px = CONTOUR_WEIGHT * artifact.art.stroke_width * camera.width / config.schedule.resolution
         rows.append((our_tile(artifact, guidance, config, camera), lineart_tile(guidance.mesh, camera, contour_px)))
-    layer = " + contour layer" if config.style == "sketch" and config.contour_layer else ""
+    layer = " + contour layer" if config.style == "sketch" and config.sketch.contour_layer else ""
     sheet = compose(rows, [f"Dream3DVG: {artifact.art.n_paths} strokes{layer}", "Blender Line Art (same camera)"])
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -181,7 +181,7 @@ def main(argv=None) -> int:
 
 def _case_mesh(name: str):
     """The mesh of a ``bench/quality.py`` case; ValueError naming the known ones."""
-    from bench.quality import CASES
+    from dev.cases import CASES
 
     if name not in CASES:
         raise ValueError(f"--case must be one of {sorted(CASES)}, got {name!r}")
@@ -190,6 +190,6 @@ def _case_mesh(name: str):
 
 if __name__ == "__main__":
     code = main()
-    from bpy_exit import leave
+    from dev.bpy_exit import leave
 
     leave(code)

@@ -43,9 +43,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-for extra in (ROOT, ROOT / "scripts"):
-    if str(extra) not in sys.path:
-        sys.path.insert(0, str(extra))
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
@@ -316,7 +315,7 @@ def main(argv=None) -> dict:
     import torch
     from PIL import Image
 
-    from extension_dev import DevExtension
+    from dev.extension_dev import DevExtension
 
     torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
     started = time.perf_counter()
@@ -327,9 +326,9 @@ def main(argv=None) -> dict:
         mod = lambda name: importlib.import_module(f"{addon.__name__}.{name}")  # noqa: E731
         curves, store, deform, read, contours, driver = (
             mod(f"scene.{n}") for n in ("curves", "store", "deform", "read", "contours", "driver"))
-        trainer, mesh_guidance, camera_mod, paths = (mod(n) for n in
-                                                     ("core.training.trainer", "core.guidance.mesh", "core.camera",
-                                                      "core.vector.paths"))
+        trainer, settings, mesh_guidance, camera_mod, paths = (
+            mod(n) for n in ("core.training.trainer", "core.training.config", "core.guidance.mesh", "core.camera",
+                             "core.vector.paths"))
         scene = bpy.context.scene
         worm = worm_mesh()
         rig_worm(worm, args.frames, args.bend)
@@ -338,9 +337,10 @@ def main(argv=None) -> dict:
         # The sketch, trained on the worm at rest as Generate would read it (world space).
         vertices, faces = read.mesh_arrays(worm, bpy.context.evaluated_depsgraph_get())
         guidance = mesh_guidance.MeshGuidance.from_inputs({"vertices": vertices, "faces": faces}, style="sketch")
-        config = trainer.GenerateConfig(style="sketch", n_paths=args.paths, steps=args.steps,
-                                        resolution=args.resolution, batch=args.batch, seed=args.seed,
-                                        event_every=25)
+        config = settings.GenerateConfig(
+            style="sketch", n_paths=args.paths, seed=args.seed,
+            schedule=settings.ScheduleConfig(steps=args.steps, resolution=args.resolution, batch=args.batch),
+            progress=settings.ProgressConfig(event_every=25))
 
         def progress(event):
             print(f"  step {event.step}/{event.total}  loss {event.losses['total']:.4f}", file=sys.stderr)
@@ -375,7 +375,7 @@ def main(argv=None) -> dict:
             for f in range(1, args.frames + 1):
                 scene.frame_set(f)  # the add-on's handler: re-pose, verdicts, contour layer
                 row, distance = frame_checks(scene, obj, worm, slab, checked, 2.0 * scale,
-                                             config.vote_fraction, rest)
+                                             config.visibility.vote_fraction, rest)
                 rest = distance if rest is None else rest
                 checks.append(row)
                 scene.render.filepath = os.path.join(tmp, f"frame_{f:03d}.png")
@@ -414,6 +414,6 @@ def main(argv=None) -> dict:
 
 if __name__ == "__main__":
     main()
-    from bpy_exit import leave
+    from dev.bpy_exit import leave
 
     leave(0)

@@ -24,9 +24,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-for extra in (ROOT, ROOT / "scripts"):
-    if str(extra) not in sys.path:
-        sys.path.insert(0, str(extra))
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
 
 import bpy  # noqa: E402
 import numpy as np  # noqa: E402
@@ -110,7 +109,7 @@ def main(argv=None) -> dict:
     from PIL import Image
 
     from core.training.artifact import load_artifact
-    from extension_dev import DevExtension
+    from dev.extension_dev import DevExtension
 
     started = time.perf_counter()
     artifact = load_artifact(args.artifact)
@@ -165,6 +164,6 @@ def main(argv=None) -> dict:
 
 if __name__ == "__main__":
     main()
-    from bpy_exit import leave
+    from dev.bpy_exit import leave
 
     leave(0)

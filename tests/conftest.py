@@ -35,9 +35,8 @@ def pytest_sessionfinish(session, exitstatus):
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
     """After the report: leave without bpy's C++ teardown, which can hang for ever
-    (see scripts/bpy_exit.py)."""
+    (see dev/bpy_exit.py)."""
     if "bpy" in sys.modules:
-        sys.path.insert(0, os.path.join(ROOT, "scripts"))
-        from bpy_exit import leave
+        from dev.bpy_exit import leave
 
         leave(_EXIT_STATUS[0])

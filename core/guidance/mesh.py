@@ -78,7 +78,7 @@ class MeshGuidance(BufferedGuidance):
     once and served from the cache, which then holds a pool and ``cache_size`` more.
 
     ``detail``: the drawing's scale (share of the object's diameter) at which the ridges and
-    valleys of sketch targets are found (0: none); the trainer's ``GenerateConfig.detail``
+    valleys of sketch targets are found (0: none); the trainer's ``SketchConfig.detail``
     should be the same, as its strokes start on those lines.
     """
 

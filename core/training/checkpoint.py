@@ -50,18 +50,18 @@ def _check_checkpoint(state: dict, path: Path, run) -> None:
         if not isinstance(state.get(key), kind):
             raise ValueError(f"checkpoint {path} has no valid {key!r} (wanted {kind.__name__}, "
                              f"got {type(state.get(key)).__name__})")
-    cfg, saved = run.cfg, state["config"]
+    cfg, saved, flat = run.cfg, state["config"], run.cfg.to_dict()
     for key in ("style", "n_paths", "steps", "batch", "resolution", "seed", "loss", "contour_layer", "opaque_fills"):
-        if saved.get(key) != getattr(cfg, key):
+        if saved.get(key) != flat[key]:
             raise ValueError(f"checkpoint {path} was made with {key}={saved.get(key)!r}, "
-                             f"this run has {key}={getattr(cfg, key)!r}")
+                             f"this run has {key}={flat[key]!r}")
     for key in ("points", "colors"):
         if tuple(state[key].shape) != tuple(getattr(run, key).shape):
             raise ValueError(f"checkpoint {path}: {key} have shape {tuple(state[key].shape)}, this run's "
                              f"paths need {tuple(getattr(run, key).shape)}")
     try:
         VectorArt(state["points"], cfg.style, state["colors"], cfg.stroke_px())
-        _integer("step", state.get("step"), 0, cfg.steps)
+        _integer("step", state.get("step"), 0, cfg.schedule.steps)
         _integer("recoveries", state.get("recoveries"), 0, None)
         _number("lr_scale", state.get("lr_scale"), 0.0, 1.0, low_open=True)
         _number("elapsed", state.get("elapsed"), 0.0, math.inf)

@@ -131,33 +131,33 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
     (``icons.regions_init``).
     """
     generator = torch.Generator().manual_seed(cfg.seed)
-    kind = cfg.init
+    kind = cfg.start.init
     if kind == "auto":
         kind = ("lines" if cfg.style == "sketch" else "regions") if not guidance.state_dict() else "points"
     if kind == "regions":
         if cfg.style != "icon":
             raise ValueError("init='regions' is for icons; sketches start from lines or points")
-        art = regions_init(guidance, _line_views(cfg.resolution), cfg.n_paths, generator,
-                           cfg.palette_size or PALETTE_SIZE, cfg.stroke_px())
+        art = regions_init(guidance, _line_views(cfg.schedule.resolution), cfg.n_paths, generator,
+                           cfg.icon.palette_size or PALETTE_SIZE, cfg.stroke_px())
         if art is not None:
             return art, None, 0
     if kind == "lines":
         if cfg.style != "sketch":
             raise ValueError("init='lines' is for sketches; icons start from points")
-        cloud = line_points(guidance, cfg.resolution, silhouettes=not cfg.contour_layer)
+        cloud = line_points(guidance, cfg.schedule.resolution, silhouettes=not cfg.sketch.contour_layer)
         creases = _feature_strokes(cfg, guidance)
         if len(cloud) >= 3:
-            art = strokes_along_lines(cloud, cfg.n_paths, cfg.init_length, generator, cfg.stroke_px(),
-                                      segments=cfg.segments)
+            art = strokes_along_lines(cloud, cfg.n_paths, cfg.start.init_length, generator, cfg.stroke_px(),
+                                      segments=cfg.sketch.segments)
             if len(creases):  # the creases first, the rest where the line cloud has no stroke
                 p = art.points.double().numpy()
                 p[:len(creases)] = creases
-                p = _Respawner(cloud, cfg.init_length).lay(p, np.arange(len(creases), len(p)))
+                p = _Respawner(cloud, cfg.start.init_length).lay(p, np.arange(len(creases), len(p)))
                 art = VectorArt(torch.as_tensor(p, dtype=torch.float32), "sketch", stroke_width=cfg.stroke_px())
             return art, cloud, len(creases)
-    cloud = np.asarray(guidance.initial_points(cfg.init_points, generator), dtype=np.float64)
-    return init_from_points(cloud, cfg.n_paths, cfg.style, generator=generator, scale=cfg.init_scale,
-                            stroke_width=cfg.stroke_px(), segments=cfg.segments), None, 0
+    cloud = np.asarray(guidance.initial_points(cfg.start.init_points, generator), dtype=np.float64)
+    return init_from_points(cloud, cfg.n_paths, cfg.style, generator=generator, scale=cfg.start.init_scale,
+                            stroke_width=cfg.stroke_px(), segments=cfg.sketch.segments), None, 0
 
 
 def _feature_lines(cfg: GenerateConfig, guidance) -> list:
@@ -166,9 +166,9 @@ def _feature_lines(cfg: GenerateConfig, guidance) -> list:
     colour-region boundaries), else none."""
     mesh = getattr(guidance, "surface_mesh", None)
     if mesh is not None:
-        return feature_polylines(mesh, guidance.crease_angle, cfg.detail * object_diameter(mesh))
+        return feature_polylines(mesh, guidance.crease_angle, cfg.sketch.detail * object_diameter(mesh))
     own = getattr(guidance, "feature_lines", None)  # duck-typed guidances lack it
-    return [] if own is None else own(_line_views(cfg.resolution))
+    return [] if own is None else own(_line_views(cfg.schedule.resolution))
 
 
 def _feature_strokes(cfg: GenerateConfig, guidance) -> np.ndarray:
@@ -176,11 +176,11 @@ def _feature_strokes(cfg: GenerateConfig, guidance) -> np.ndarray:
     at most ``CREASE_SHARE`` of the paths; with the contour layer, only those that lie on
     the silhouettes at most ``MAX_ON_CONTOUR`` of the time (the layer draws the others):
     the next most salient take their place."""
-    layered = cfg.contour_layer and hasattr(guidance, "lines")
+    layered = cfg.sketch.contour_layer and hasattr(guidance, "lines")
     n = int(CREASE_SHARE[layered] * cfg.n_paths)
     lines = _feature_lines(cfg, guidance)
-    strokes = line_strokes(lines, CANDIDATES * n if layered else n, CREASE_STROKE * cfg.init_length,
-                           cfg.init_length / 2, cfg.segments)
+    strokes = line_strokes(lines, CANDIDATES * n if layered else n, CREASE_STROKE * cfg.start.init_length,
+                           cfg.start.init_length / 2, cfg.sketch.segments)
     if layered and len(strokes):
         art = VectorArt(torch.as_tensor(strokes, dtype=torch.float32), "sketch", stroke_width=cfg.stroke_px())
         strokes = strokes[_on_line_share(art, guidance, None, cfg)[1] <= MAX_ON_CONTOUR]

@@ -71,10 +71,10 @@ def _on_line_share(art: VectorArt, guidance, field, cfg: GenerateConfig, k: int 
     from scipy.ndimage import distance_transform_edt
 
     on, contour, seen = np.zeros(art.n_paths), np.zeros(art.n_paths), np.zeros(art.n_paths)
-    radius = 3.0 * cfg.resolution / 256
-    evaluator = VisibilityEvaluator(art, field, depth_fn=guidance.depth, tau_alpha=cfg.tau_alpha, a=cfg.a,
-                                    vote_fraction=cfg.vote_fraction, k=k)
-    views = _line_views(cfg.resolution)
+    radius = 3.0 * cfg.schedule.resolution / 256
+    evaluator = VisibilityEvaluator(art, field, depth_fn=guidance.depth, tau_alpha=cfg.visibility.tau_alpha,
+                                    a=cfg.visibility.a, vote_fraction=cfg.visibility.vote_fraction, k=k)
+    views = _line_views(cfg.schedule.resolution)
     prefetch(guidance, views)
     for cam in views:
         vis = evaluator(cam)

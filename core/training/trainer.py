@@ -94,16 +94,17 @@ class _Run:
     def __init__(self, cfg: GenerateConfig, guidance, loss_fn, device: torch.device):
         self.cfg, self.guidance, self.loss_fn, self.device = cfg, guidance, loss_fn, device
         art, cloud, features = _initial(cfg, guidance)
-        self.respawn = _Respawner(cloud, cfg.init_length) if cloud is not None and cfg.respawn else None
+        self.respawn = _Respawner(cloud, cfg.start.init_length) if cloud is not None and cfg.start.respawn else None
         self.anchored = (torch.arange(art.n_paths) < features).to(device)  # on feature lines: FEATURE_RATE
         self.initial = art.detach()
         self.points = art.points.to(device).clone().requires_grad_(True)
         self.colors = art.colors.to(device).clone().requires_grad_(cfg.style == "icon")
         self.field = ImportanceField(seed=cfg.seed).to(device)
-        groups = [{"params": [self.points], "lr": cfg.lr_points, "base_lr": cfg.lr_points},
-                  {"params": list(self.field.parameters()), "lr": cfg.lr_field, "base_lr": cfg.lr_field}]
+        groups = [{"params": [self.points], "lr": cfg.schedule.lr_points, "base_lr": cfg.schedule.lr_points},
+                  {"params": list(self.field.parameters()), "lr": cfg.schedule.lr_field,
+                   "base_lr": cfg.schedule.lr_field}]
         if cfg.style == "icon":
-            groups.append({"params": [self.colors], "lr": cfg.lr_colors, "base_lr": cfg.lr_colors})
+            groups.append({"params": [self.colors], "lr": cfg.schedule.lr_colors, "base_lr": cfg.schedule.lr_colors})
         self.optimizer = torch.optim.Adam(groups)
         self.camera_gen = torch.Generator().manual_seed(cfg.seed + 1)
         self.step = 0
@@ -117,7 +118,7 @@ class _Run:
 
     @property
     def finished(self) -> bool:
-        return self.step >= self.cfg.steps or self.stopped
+        return self.step >= self.cfg.schedule.steps or self.stopped
 
     def output_art(self) -> VectorArt:
         """The art handed out (events, artifact) on the CPU: sketch strokes lifted off the
@@ -128,32 +129,32 @@ class _Run:
             return self._output[1]
         art = self.art().detach().to("cpu")
         if self.cfg.style == "icon":
-            if self.finished and self.cfg.palette_size > 0:
+            if self.finished and self.cfg.icon.palette_size > 0:
                 art = self._snapped(art)
             self._output = (self.step, art)
             return art
-        if self.cfg.surface_lift > 0:
+        if self.cfg.sketch.surface_lift > 0:
             if self._surface is None:  # built once; False: the guidance knows no surface
                 make = getattr(self.guidance, "surface_sample", None)  # duck-typed guidances lack it
                 self._surface = (make(self.cfg.seed) if make is not None else None) or False
             if self._surface:
-                art = lift_off_surface(art, self._surface, lift=self.cfg.surface_lift)
+                art = lift_off_surface(art, self._surface, lift=self.cfg.sketch.surface_lift)
         # A finished stroke that crosses empty space (a splat's hole) draws nothing of the
         # object from any view: the guidance that can tell drops it (``strokes_on_object``);
         # the paper's mode keeps its strokes, as it keeps those on no line.
         on_object = getattr(self.guidance, "strokes_on_object", None)  # duck-typed guidances lack it
-        if self.finished and self.cfg.contour_layer and on_object is not None:
+        if self.finished and self.cfg.sketch.contour_layer and on_object is not None:
             art = on_object(art)
         # With the contour layer strokes draw view-independent lines, so one that lies on no
         # line in most views is noise; in the paper's mode a stroke on the silhouette of a
         # few views is the best a fixed stroke can do, and stays.
-        if (self.finished and self.cfg.min_on_line > 0 and self.cfg.contour_layer
+        if (self.finished and self.cfg.sketch.min_on_line > 0 and self.cfg.sketch.contour_layer
                 and hasattr(self.guidance, "lines")):
             share, on_contour = _on_line_share(art, self.guidance, copy.deepcopy(self.field).cpu(), self.cfg)
             # A stroke shorter than half a fresh one (~6 px in a 256 px test view) is a dash
             # or a dot from most views, wherever it lies.
-            share[_polygon_length(art.points.numpy()) < 0.5 * self.cfg.init_length] = 0.0
-            keep = (share >= self.cfg.min_on_line) & (on_contour <= MAX_ON_CONTOUR)
+            share[_polygon_length(art.points.numpy()) < 0.5 * self.cfg.start.init_length] = 0.0
+            keep = (share >= self.cfg.sketch.min_on_line) & (on_contour <= MAX_ON_CONTOUR)
             if not keep.any():  # an empty drawing helps nobody: keep the best stroke
                 keep[int(np.argmax(share))] = True
             art = art.subset(torch.as_tensor(np.flatnonzero(keep)))
@@ -165,21 +166,22 @@ class _Run:
         fixed guidance's targets (the flat colours a person sees), else of the fills."""
         rgb = art.colors[:, :3].double().numpy()
         if self.guidance.state_dict():  # targets that move with the guidance: its fills decide
-            centres = palette(rgb, np.ones(len(rgb)), self.cfg.palette_size)
+            centres = palette(rgb, np.ones(len(rgb)), self.cfg.icon.palette_size)
         else:
-            centres = target_palette(self.guidance, _line_views(self.cfg.resolution), self.cfg.palette_size)
+            centres = target_palette(self.guidance, _line_views(self.cfg.schedule.resolution),
+                                     self.cfg.icon.palette_size)
         colors = art.colors.clone()
         colors[:, :3] = torch.as_tensor(snap(rgb, centres), dtype=colors.dtype)
         return VectorArt(art.points, art.style, colors, art.stroke_width)
 
     def art(self) -> VectorArt:
         colors = self.colors
-        if self.cfg.style == "icon" and self.cfg.opaque_fills:
+        if self.cfg.style == "icon" and self.cfg.icon.opaque_fills:
             colors = torch.cat([colors[:, :3], torch.ones_like(colors[:, 3:])], 1)
         return VectorArt(self.points, self.cfg.style, colors, self.cfg.stroke_px())
 
     def set_lr(self) -> None:
-        decay = self.cfg.lr_decay ** (self.step / max(1, self.cfg.steps - 1))
+        decay = self.cfg.schedule.lr_decay ** (self.step / max(1, self.cfg.schedule.steps - 1))
         for g in self.optimizer.param_groups:
             g["lr"] = g["base_lr"] * self.lr_scale * decay
 
@@ -244,9 +246,10 @@ def _preview(run: _Run, camera) -> np.ndarray:
     with torch.no_grad():
         art = run.output_art().to(run.device)
         vis = curve_visibility(art, camera, field=run.field, depth_fn=run.guidance.depth,
-                               tau_alpha=cfg.tau_alpha, a=cfg.a, vote_fraction=cfg.vote_fraction)
+                               tau_alpha=cfg.visibility.tau_alpha, a=cfg.visibility.a,
+                               vote_fraction=cfg.visibility.vote_fraction)
         pieces, shown = split_by_verdict(art, vis)
-        opacity = torch.where(torch.as_tensor(shown), 1.0, cfg.hidden_opacity).to(pieces.points.dtype)
+        opacity = torch.where(torch.as_tensor(shown), 1.0, cfg.visibility.hidden_opacity).to(pieces.points.dtype)
         img = render_batch(pieces, [camera], opacity=opacity[None])[0]
     return (img.clamp(0, 1).permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
 
@@ -284,9 +287,10 @@ def generate(config: GenerateConfig, guidance, on_event: Callable[[Event], None]
     if guidance.style != config.style:
         raise ValueError(f"guidance style {guidance.style!r} differs from config style {config.style!r}")
     device = pick_device(config.device)
-    if config.checkpoint_every:
-        check_writable(config.checkpoint_path, "checkpoint")
-    loss_fn = build_loss(config.loss, config.style, config.clip_model, config.vgg_model, seed=config.seed + 2)
+    if config.progress.checkpoint_every:
+        check_writable(config.progress.checkpoint_path, "checkpoint")
+    loss_fn = build_loss(config.losses.loss, config.style, config.losses.clip_model, config.losses.vgg_model,
+                         seed=config.seed + 2)
     # Our own seeded global RNG for whatever draws from it; the caller's stays as it was.
     with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
         torch.manual_seed(config.seed + 3)
@@ -299,7 +303,7 @@ def generate(config: GenerateConfig, guidance, on_event: Callable[[Event], None]
 def _targets(run: _Run, cameras, p: float) -> tuple[torch.Tensor, torch.Tensor | None]:
     """The step's targets and, with the contour layer, the silhouette ink composited over
     the strokes' render (``BufferedGuidance.layer_targets``; guidances without it: None)."""
-    layered = getattr(run.guidance, "layer_targets", None) if run.cfg.contour_layer else None
+    layered = getattr(run.guidance, "layer_targets", None) if run.cfg.sketch.contour_layer else None
     targets, contours = layered(cameras, p) if layered else (run.guidance.targets(cameras, p), None)
     return targets.to(run.device), None if contours is None else contours.to(run.device)
 
@@ -308,42 +312,43 @@ def _losses(run: _Run, cameras, targets: torch.Tensor, contours: torch.Tensor | 
     """``(total, parts)`` of one step, or None when a value on the way is non-finite: the
     NaN guard treats non-finite opacities (which the rasteriser refuses) like a NaN loss."""
     config, art = run.cfg, run.art()
-    opaque = config.style == "icon" and config.opaque_fills
-    opacity = None if opaque else training_opacity(art, cameras, run.field, tau_alpha=config.tau_alpha)
+    opaque = config.style == "icon" and config.icon.opaque_fills
+    opacity = None if opaque else training_opacity(art, cameras, run.field, tau_alpha=config.visibility.tau_alpha)
     if opacity is not None and not bool(torch.isfinite(opacity).all()):
         return None
     render = render_batch(art, cameras, opacity=opacity)
     if contours is not None:  # black contour ink over the strokes' render (white page)
         render = render * (1.0 - contours.to(render))
     total, parts = run.loss_fn(render, targets, p)
-    if config.surface_weight > 0:
+    if config.sketch.surface_weight > 0:
         # 32 samples per cubic: a stroke of several cubics is held off the surface as densely.
         parts = dict(parts, sunk=sunk_penalty(art.sample(32 * art.n_segments), cameras, run.guidance.depth))
-        total = total + config.surface_weight * parts["sunk"]
-    if config.style == "sketch" and config.bend_weight > 0:
+        total = total + config.sketch.surface_weight * parts["sunk"]
+    if config.style == "sketch" and config.sketch.bend_weight > 0:
         parts = dict(parts, bend=bend_penalty(art.points))
-        total = total + config.bend_weight * parts["bend"]
-    if config.style == "icon" and config.shape_weight > 0:
+        total = total + config.sketch.bend_weight * parts["bend"]
+    if config.style == "icon" and config.icon.shape_weight > 0:
         parts = dict(parts, shape=sliver_penalty(art, cameras))
-        total = total + config.shape_weight * parts["shape"]
+        total = total + config.icon.shape_weight * parts["shape"]
     return (total, parts) if bool(torch.isfinite(total)) else None
 
 
 def _train(run: _Run, on_event, cancel) -> Artifact:
     config, guidance, device = run.cfg, run.guidance, run.device
     sampler = config.sampler(getattr(guidance, "camera_pool", 0))
-    preview_cam = orbit_camera(3.5, 30.0, 65.0, 0.55, config.preview_size, config.preview_size)
+    preview_cam = orbit_camera(3.5, 30.0, 65.0, 0.55, config.progress.preview_size, config.progress.preview_size)
     last_good = run.snapshot()
     started = time.perf_counter() - run.elapsed
 
-    while run.step < config.steps:
+    while run.step < config.schedule.steps:
         if _cancelled(cancel):
             return _artifact(run, cancelled=True)
-        step, p = run.step, run.step / config.steps
+        step, p = run.step, run.step / config.schedule.steps
         run.set_lr()
         if sampler.pool:  # a phase's poses built at once (a no-op once they are held)
-            prefetch(guidance, sampler.poses(step, config.resolution, config.resolution))
-        cameras = sampler.sample(config.batch, step, run.camera_gen, config.resolution, config.resolution)
+            prefetch(guidance, sampler.poses(step, config.schedule.resolution, config.schedule.resolution))
+        cameras = sampler.sample(config.schedule.batch, step, run.camera_gen, config.schedule.resolution,
+                                 config.schedule.resolution)
         targets, contours = _targets(run, cameras, p)
         losses = _losses(run, cameras, targets, contours, p)
         ok = losses is not None
@@ -362,7 +367,7 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
                 with torch.no_grad():
                     run.colors.clamp_(0.0, 1.0)
             ok = run.finite()
-        check = (step + 1) % max(1, config.steps // 10) == 0
+        check = (step + 1) % max(1, config.schedule.steps // 10) == 0
         placing = run.respawn is not None and p < 0.7
         moved = 0
         if ok and check and placing:
@@ -370,32 +375,34 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
             run.anchored[torch.as_tensor(dead, dtype=torch.long)] = False  # laid on the line cloud now
             moved = len(dead)
         elif ok and check and run.respawn is not None:
-            moved = len(_collapsed(run.points.detach().cpu().double().numpy(), config.init_length))
+            moved = len(_collapsed(run.points.detach().cpu().double().numpy(), config.start.init_length))
         if ok:
             last_good = run.snapshot()
         else:
             run.restore(last_good)
             run.recoveries += 1
             run.lr_scale *= 0.5
-            if run.recoveries > config.max_recoveries:
+            if run.recoveries > config.progress.max_recoveries:
                 raise TrainingDiverged(
                     f"loss or parameters became non-finite at step {step} and stayed so after "
-                    f"{config.max_recoveries} restores of the last good state (learning rates x{run.lr_scale:.3g})")
+                    f"{config.progress.max_recoveries} restores of the last good state "
+                    f"(learning rates x{run.lr_scale:.3g})")
         run.step += 1
         run.elapsed = time.perf_counter() - started
         values = {"total": total, **parts} if ok else {"total": None}
         record = {"step": run.step, **{k: None if v is None else float(v.detach()) for k, v in values.items()},
                   "elapsed_s": run.elapsed}
         run.history.append(record)
-        run.stopped = bool(config.stop_early and ok and check and moved == 0 and _settled(run.history, config.steps))
-        if config.checkpoint_every and run.step % config.checkpoint_every == 0:
-            run.save_checkpoint(config.checkpoint_path)
-        if on_event is not None and (run.step % config.event_every == 0 or run.finished):
-            eta = 0.0 if run.finished else run.elapsed / run.step * (config.steps - run.step)
+        run.stopped = bool(config.schedule.stop_early and ok and check and moved == 0
+                           and _settled(run.history, config.schedule.steps))
+        if config.progress.checkpoint_every and run.step % config.progress.checkpoint_every == 0:
+            run.save_checkpoint(config.progress.checkpoint_path)
+        if on_event is not None and (run.step % config.progress.event_every == 0 or run.finished):
+            eta = 0.0 if run.finished else run.elapsed / run.step * (config.schedule.steps - run.step)
             losses = {k: v for k, v in record.items() if k not in ("step", "elapsed_s")}
             phase = "done" if run.finished else "placing" if placing else "settling"
-            on_event(Event(run.step, config.steps, losses, run.output_art().to_numpy(), _preview(run, preview_cam),
-                           run.elapsed, eta, _gaussians(guidance), phase))
+            on_event(Event(run.step, config.schedule.steps, losses, run.output_art().to_numpy(),
+                           _preview(run, preview_cam), run.elapsed, eta, _gaussians(guidance), phase))
         if run.stopped:
             break
     return _artifact(run, cancelled=False)

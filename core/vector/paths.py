@@ -16,7 +16,7 @@ __all__ = ["VectorArt", "bezier", "sub_path", "STYLES", "MAX_SEGMENTS", "voxel_d
            "farthest_point_seeds", "init_from_points", "random_init", "stroke_width_problem"]
 
 # style -> (closed, segments per path). A sketch's 1 is the default, the paper's one cubic
-# (``GenerateConfig.segments`` may ask for more); an icon's loop is always 4.
+# (``SketchConfig.segments`` may ask for more); an icon's loop is always 4.
 STYLES = {"sketch": (False, 1), "icon": (True, 4)}
 MAX_SEGMENTS = 8  # cubics per sketch stroke at most: 25 control points outlast any feature
 

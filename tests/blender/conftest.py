@@ -6,7 +6,7 @@ tests/run_blender.py). Without bpy the whole folder is skipped.
   drops extension repositories added at run time.
 - ``addon``: the add-on enabled from this source tree as the extension
   ``bl_ext.dream3dvg_dev.dream3dvg`` (a temporary user repository linking the tree, see
-  scripts/extension_dev.py); yields the root module, disabled again afterwards.
+  dev/extension_dev.py); yields the root module, disabled again afterwards.
   ``dream3dvg_testing.addon_module(addon, "operators.generate")`` gets a submodule.
 - ``suzanne``: a monkey mesh object named "Suzanne", active and selected.
 """
@@ -38,9 +38,9 @@ def factory_reset():
 
 @pytest.fixture(scope="session")
 def dev_extension():
-    from dream3dvg_testing import load_script
+    from dev.extension_dev import DevExtension
 
-    ext = load_script("extension_dev").DevExtension()
+    ext = DevExtension()
     yield ext
     ext.close()
 

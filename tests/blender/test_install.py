@@ -52,7 +52,7 @@ def test_zip_layout_follows_manifest(built_zip):
     # ... and nothing that only serves development.
     for name in names:
         first = name.split("/")[0]
-        assert first not in {"tests", "bench", ".venv", ".git", "dist", "out"}, name
+        assert first not in {"tests", "bench", "dev", ".venv", ".git", "dist", "out"}, name
         assert "__pycache__" not in name and not name.endswith((".pyc", ".blend", ".zip")), name
 
 
@@ -101,10 +101,10 @@ _NO_TORCH = textwrap.dedent("""
     import sys
     for name in ("torch", "trimesh", "scipy", "plyfile", "fpsample", "embreex"):
         sys.modules[name] = None  # `import name` now raises ImportError
-    sys.path.insert(0, {scripts!r})
+    sys.path.insert(0, {root!r})
     import bpy
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    from extension_dev import DevExtension
+    from dev.extension_dev import DevExtension
     ext = DevExtension(repo_module="dream3dvg_notorch")
     ext.enable()
     assert hasattr(bpy.types, "DREAM3DVG_OT_generate")
@@ -118,7 +118,7 @@ _NO_TORCH = textwrap.dedent("""
     ext.enable()
     ext.close()
     print("CLEAN")
-    from bpy_exit import leave
+    from dev.bpy_exit import leave
     leave(0)
 """)
 
@@ -131,7 +131,7 @@ def _blender_python_command(code: str) -> list[str]:
 
 
 def test_registers_without_torch_and_says_what_is_missing():
-    code = _NO_TORCH.format(scripts=os.path.join(ROOT, "scripts"))
+    code = _NO_TORCH.format(root=ROOT)
     proc = subprocess.run(_blender_python_command(code), capture_output=True, text=True, timeout=120)
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out

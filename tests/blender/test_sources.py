@@ -154,7 +154,7 @@ def test_a_registered_source_is_offered_checked_built_and_recorded(with_cloud):
     assert result.dream3dvg.occluder == cloud
     config = addon_module(with_cloud, "core.training.trainer").GenerateConfig.from_dict(
         json.loads(result.dream3dvg.config_data)["config"])
-    assert (config.n_paths, config.steps, config.resolution) == (4, 3, 32)
+    assert (config.n_paths, config.schedule.steps, config.schedule.resolution) == (4, 3, 32)
 
 
 def test_the_panel_operator_settings_and_store_switch_on_no_source():

@@ -17,10 +17,10 @@ import pytest
 import trimesh
 
 ray = pytest.importorskip("ray")
-from scripts import batch  # noqa: E402
-from scripts.batch_items import Item, Settings, parse_items  # noqa: E402
-from scripts.batch_store import BLEND, DAMAGED, RESULTS  # noqa: E402
-from scripts.batch_work import run_item, spread_warning  # noqa: E402
+from batch import cli  # noqa: E402
+from batch.items import Item, Settings, parse_items  # noqa: E402
+from batch.store import BLEND, DAMAGED, RESULTS  # noqa: E402
+from batch.worker import run_item, spread_warning  # noqa: E402
 
 TINY = ["--steps", "4", "--paths", "4", "--resolution", "64", "--no-blend"]
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -28,7 +28,7 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 @pytest.fixture(scope="module", autouse=True)
 def cluster():
-    batch.start_ray(None, workers=2)
+    cli.start_ray(None, workers=2)
     yield
     ray.shutdown()
 
@@ -56,7 +56,7 @@ def complete(folder: Path) -> bool:
 def first_run(meshes, tmp_path_factory):
     out = tmp_path_factory.mktemp("batch")
     items = [str(meshes / name) for name in ("ball.obj", "box.stl", "can.ply", "bad.obj")]
-    return out, items, batch.main([*items, "--out", str(out), *TINY])
+    return out, items, cli.main([*items, "--out", str(out), *TINY])
 
 
 def test_good_items_are_done_and_a_bad_file_fails_with_its_message(first_run):
@@ -80,7 +80,7 @@ def test_a_rerun_skips_the_done_items_and_retries_the_failed_one(first_run, caps
     stamps = {r["slug"]: (out / r["slug"] / "artifact.npz").stat().st_mtime_ns for r in lines(out) if r["status"] == "done"}
     before = len(lines(out))
     capsys.readouterr()
-    assert batch.main([*items, "--out", str(out), *TINY]) == 1
+    assert cli.main([*items, "--out", str(out), *TINY]) == 1
     printed = capsys.readouterr().out
     assert "3 of 4 items already done, skipped" in printed and "0 done, 1 failed, 3 skipped" in printed
     new = lines(out)[before:]
@@ -110,7 +110,7 @@ def _workers_running_an_item() -> list[int]:
 def test_an_item_whose_worker_is_killed_is_retried_and_done_once(meshes, tmp_path):
     out = tmp_path / "batch"
     result = {}
-    run = threading.Thread(target=lambda: result.setdefault("code", batch.main(
+    run = threading.Thread(target=lambda: result.setdefault("code", cli.main(
         [str(meshes / "ball.obj"), "--out", str(out), *TINY])))
     run.start()
     deadline, killed = time.monotonic() + 60, None
@@ -135,7 +135,7 @@ def test_a_jsonl_list_with_per_item_overrides_is_honoured(meshes, tmp_path):
         {"item": "box.stl", "paths": 5, "seed": 2},
         {"item": "text:a corgi", "steps": 2}]) + "\n")
     out = tmp_path / "batch"
-    assert batch.main([str(listing), "--out", str(out), *TINY]) == 1
+    assert cli.main([str(listing), "--out", str(out), *TINY]) == 1
     by_item = {r["item"]: r for r in lines(out)}
     icon, box = by_item[str(meshes / "ball.obj")], by_item[str(meshes / "box.stl")]
     assert (icon["status"], icon["metrics"]["style"], icon["metrics"]["steps"]) == ("done", "icon", 3)
@@ -149,7 +149,7 @@ def test_a_bad_list_line_stops_before_any_work_with_exit_2(tmp_path):
     listing = tmp_path / "list.jsonl"
     listing.write_text('{"item": "a.obj", "stpes": 3}\n')
     with pytest.raises(SystemExit) as stop:
-        batch.main([str(listing), "--out", str(tmp_path / "out")])
+        cli.main([str(listing), "--out", str(tmp_path / "out")])
     assert stop.value.code == 2
 
 
@@ -181,7 +181,7 @@ def test_the_gallery_loads_its_images_and_sorts_in_headless_chromium(first_run):
 
 
 def test_core_never_imports_ray():
-    core = Path(batch.ROOT) / "core"
+    core = Path(cli.ROOT) / "core"
     assert not [p.name for p in core.rglob("*.py") if "import ray" in p.read_text() or "from ray" in p.read_text()]
 
 
@@ -192,7 +192,7 @@ def no_ray(monkeypatch):
     """A batch that must stop before Ray: starting it fails the test."""
     def started(*_args):
         raise AssertionError("Ray was started for a refused batch")
-    monkeypatch.setattr(batch, "start_ray", started)
+    monkeypatch.setattr(cli, "start_ray", started)
 
 
 @pytest.mark.parametrize("args, message", [
@@ -209,7 +209,7 @@ def no_ray(monkeypatch):
 ])
 def test_bad_flags_stop_before_ray_with_exit_2(meshes, tmp_path, capsys, no_ray, args, message):
     with pytest.raises(SystemExit) as stop:
-        batch.main([str(meshes / "ball.obj"), "--out", str(tmp_path / "out"), *args])
+        cli.main([str(meshes / "ball.obj"), "--out", str(tmp_path / "out"), *args])
     assert stop.value.code == 2 and re.search(message, capsys.readouterr().err)
     assert not (tmp_path / "out").exists()
 
@@ -227,7 +227,7 @@ def test_bad_list_lines_stop_before_ray_naming_the_line(meshes, tmp_path, capsys
     listing = meshes / "bad.jsonl"
     listing.write_text(line + "\n")
     with pytest.raises(SystemExit) as stop:
-        batch.main([str(listing), "--out", str(tmp_path / "out")])
+        cli.main([str(listing), "--out", str(tmp_path / "out")])
     assert stop.value.code == 2 and re.search(re.escape(str(listing)) + message, capsys.readouterr().err)
 
 
@@ -235,7 +235,7 @@ def test_an_out_that_is_a_file_or_unwritable_stops_with_exit_2(meshes, tmp_path,
     (tmp_path / "file").write_text("x")
     for out, message in ((tmp_path / "file", "is a file, not a folder"), ("/proc/batch", "cannot write")):
         with pytest.raises(SystemExit) as stop:
-            batch.main([str(meshes / "ball.obj"), "--out", str(out)])
+            cli.main([str(meshes / "ball.obj"), "--out", str(out)])
         assert stop.value.code == 2 and message in capsys.readouterr().err
 
 
@@ -273,7 +273,7 @@ def test_a_damaged_results_file_is_set_aside_and_the_cut_item_alone_is_redone(fi
     # A crash mid-write: the cut item's line half written, then hand edits.
     (out / RESULTS).write_text("\n".join(lines + junk) + "\n" + json.dumps(cut)[:40])
     capsys.readouterr()
-    assert batch.main([*items, "--out", str(out), *TINY]) == 1
+    assert cli.main([*items, "--out", str(out), *TINY]) == 1
     err = capsys.readouterr().err
     assert "3 damaged line(s)" in err and DAMAGED in err
     records = [json.loads(line) for line in (out / RESULTS).read_text().splitlines()]  # every line valid
@@ -284,9 +284,9 @@ def test_a_damaged_results_file_is_set_aside_and_the_cut_item_alone_is_redone(fi
 
 def test_ctrl_c_ends_with_a_message_and_keeps_what_is_done(meshes, tmp_path):
     out = tmp_path / "batch"
-    proc = subprocess.Popen([sys.executable, str(Path(batch.ROOT) / "scripts" / "batch.py"), str(meshes / "ball.obj"),
+    proc = subprocess.Popen([sys.executable, str(Path(cli.ROOT) / "scripts" / "batch.py"), str(meshes / "ball.obj"),
                              "--out", str(out), "--workers", "1", "--steps", "5000", "--resolution", "32",
-                             "--no-blend"], stderr=subprocess.PIPE, text=True, cwd=batch.ROOT)
+                             "--no-blend"], stderr=subprocess.PIPE, text=True, cwd=cli.ROOT)
     deadline = time.monotonic() + 120
     while not _workers_running_an_item() and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -303,7 +303,7 @@ def test_ctrl_c_ends_with_a_message_and_keeps_what_is_done(meshes, tmp_path):
     (1, 32, 8, [8]), (2, 3.5, 4, [2, 1]), (1, 0, 2, [1]), (0, 4, 4, []),
 ])
 def test_fewer_items_than_free_cpus_share_them(items, free, largest, shares):
-    assert batch.cpu_shares(items, free, largest) == shares
+    assert cli.cpu_shares(items, free, largest) == shares
 
 
 def test_a_lone_item_trains_on_every_cpu_and_shows_each_step(meshes, tmp_path, capsys):
@@ -311,7 +311,7 @@ def test_a_lone_item_trains_on_every_cpu_and_shows_each_step(meshes, tmp_path, c
     command line names its phases in order and its steps, each with an ETA."""
     out, steps = tmp_path / "batch", 80  # training spans several of the command line's 1 s polls
     capsys.readouterr()
-    assert batch.main([str(meshes / "ball.obj"), "--out", str(out), "--steps", str(steps), "--paths", "4",
+    assert cli.main([str(meshes / "ball.obj"), "--out", str(out), "--steps", str(steps), "--paths", "4",
                        "--resolution", "64", "--no-blend"]) == 0
     [record] = lines(out)
     assert record["metrics"]["threads"] == 2
@@ -368,8 +368,8 @@ def test_the_gallery_filters_and_its_rerun_commands_run_just_that_item(first_run
             assert float(train_s) == pytest.approx(record["metrics"]["train_s"], abs=0.05) and 0 < float(train_s)
         # The command names the same item with the same settings: the slug, a hash of both, agrees.
         argv = shlex.split(command)
-        assert argv[:2] == [sys.executable, str(Path(batch.ROOT) / "scripts" / "batch.py")]
-        _, args = batch.parse_args(argv[2:])
+        assert argv[:2] == [sys.executable, str(Path(cli.ROOT) / "scripts" / "batch.py")]
+        _, args = cli.parse_args(argv[2:])
         defaults = Settings(style=args.style, paths=args.paths, steps=args.steps, resolution=args.resolution,
                             seed=args.seed, up=args.up, blend=not args.no_blend)
         [again] = parse_items(args.items, defaults)

@@ -12,8 +12,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from core.training.config import MAX_PATHS, MAX_RESOLUTION, MAX_SEED
-from scripts.batch_items import MAX_STEPS, ItemError, Settings, parse_items
-from scripts.batch_store import DAMAGED, RESULTS, Store
+from batch.items import MAX_STEPS, ItemError, Settings, parse_items
+from batch.store import DAMAGED, RESULTS, Store
 from tests.core.test_fuzz import LOADED, TRIED, damage, loads_or_refuses
 
 PROPERTY = settings(max_examples=200, deadline=None, derandomize=True, database=None,

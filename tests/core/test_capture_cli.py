@@ -43,7 +43,7 @@ def test_batch_capture_settings_reach_the_guidance_and_give_the_same_item_again(
     listing.write_text(json.dumps({"item": str(splat_file), "detail": 0.05, "crop": box, "ground": "keep"}) + "\n")
     [item] = parse_items([str(listing)], Settings())
     guidance, mesh, config = guidance_of(item)
-    assert mesh is None and config.detail == guidance.detail == 0.05
+    assert mesh is None and config.sketch.detail == guidance.detail == 0.05
     assert np.allclose(guidance.config.crop, crop_box(box[:3], box[3:])) and guidance.config.ground is False
     # The command line that names the same item gives the same slug (resume finds it).
     _, args = batch.parse_args([str(splat_file), "--out", str(tmp_path), *flags_of(item.settings)])

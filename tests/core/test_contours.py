@@ -336,12 +336,12 @@ def test_the_contour_layer_of_each_guidance_draws_its_training_silhouettes():
     from core.gaussians import from_mesh
     from core.guidance.mesh import MeshGuidance
     from core.guidance.splat import SplatGuidance
-    from core.training.trainer import GenerateConfig
+    from core.training.config import GenerateConfig, ScheduleConfig, SketchConfig
     from core.visibility.contours import contour_layer
 
     ball = trimesh.creation.icosphere(subdivisions=4)
     cam = Camera.look_at((0.0, -5.0, 1.0), (0, 0, 0), (0, 0, 1), 0.55, 96, 96)
-    sketch = GenerateConfig(resolution=96)
+    sketch = GenerateConfig(schedule=ScheduleConfig(resolution=96))
     for guidance in (MeshGuidance(ball), SplatGuidance(from_mesh(ball, n=6000, generator=torch.Generator().manual_seed(0)))):
         layer = contour_layer(guidance, sketch)
         paths = layer(cam)
@@ -349,5 +349,6 @@ def test_the_contour_layer_of_each_guidance_draws_its_training_silhouettes():
         inked = guidance.contour_ink([cam], 1.0)[0, 0].numpy() > 0.25
         dist = cKDTree(np.argwhere(inked)[:, ::-1] + 0.5).query(points)[0]
         assert len(paths) >= 1 and np.quantile(dist, 0.95) <= 1.5, type(guidance).__name__
-        assert contour_layer(guidance, GenerateConfig(resolution=96, contour_layer=False)) is None
+        assert contour_layer(guidance, GenerateConfig(schedule=ScheduleConfig(resolution=96),
+                                                      sketch=SketchConfig(contour_layer=False))) is None
     assert contour_layer(MeshGuidance(ball, style="icon"), GenerateConfig(style="icon")) is None

@@ -306,15 +306,15 @@ def cube():
 @pytest.fixture(scope="module")
 def checkpoint(cube, tmp_path_factory) -> dict:
     path = tmp_path_factory.mktemp("ckpt") / "good.pt"
-    generate(GenerateConfig(**CONFIG, checkpoint_every=4, checkpoint_path=str(path)), cube)
+    generate(GenerateConfig.from_dict({**CONFIG, "checkpoint_every": 4, "checkpoint_path": str(path)}), cube)
     return torch.load(path, weights_only=True)
 
 
 @pytest.fixture(scope="module")
 def run(cube):
-    config = GenerateConfig(**CONFIG)
+    config = GenerateConfig.from_dict(CONFIG)
     with torch.random.fork_rng():
-        return _Run(config, cube, build_loss(config.loss, config.style, None, None, seed=2), torch.device("cpu"))
+        return _Run(config, cube, build_loss(config.losses.loss, config.style, None, None, seed=2), torch.device("cpu"))
 
 
 tensors = st.one_of(st.sampled_from([torch.zeros(3, 4, 3), torch.zeros(3, 5, 3), torch.zeros(3, 4),
@@ -342,7 +342,7 @@ def test_fuzz_checkpoint(tmp_path, checkpoint, run, data):
     with torch.random.fork_rng():
         loads_or_refuses("trainer checkpoint (resume)", ValueError, lambda: run.load_checkpoint(path),
                          names=[str(path)])
-    assert 0 <= run.step <= run.cfg.steps
+    assert 0 <= run.step <= run.cfg.schedule.steps
 
 
 @FUZZ

@@ -27,7 +27,7 @@ def box():
 def test_no_crease_stroke_asked_for_is_an_empty_set_and_a_one_path_sketch_trains(box):
     assert line_strokes(crease_polylines(box, 40.0), 0, max_length=0.8, min_length=0.3).shape == (0, 4, 3)
     assert len(line_strokes(crease_polylines(box, 40.0), 1, max_length=0.8, min_length=0.3)) == 1  # the box has 12 creases
-    artifact = generate(GenerateConfig(n_paths=1, init="lines", **TINY), MeshGuidance(box, style="sketch"))
+    artifact = generate(GenerateConfig.from_dict({"n_paths": 1, "init": "lines", **TINY}), MeshGuidance(box, style="sketch"))
     assert artifact.art.n_paths == 1 and torch.isfinite(artifact.art.points).all()
 
 
@@ -116,7 +116,7 @@ CKPT = dict(n_paths=3, steps=4, batch=1, resolution=32, event_every=1000, previe
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
     path = tmp_path_factory.mktemp("ckpt") / "good.pt"
-    generate(GenerateConfig(**CKPT, checkpoint_every=4, checkpoint_path=str(path)),
+    generate(GenerateConfig.from_dict({**CKPT, "checkpoint_every": 4, "checkpoint_path": str(path)}),
              MeshGuidance(trimesh.creation.box(), style="sketch"))
     return torch.load(path, weights_only=True)
 
@@ -144,6 +144,6 @@ def test_a_checkpoint_that_would_diverge_or_differ_is_refused_at_load(checkpoint
     change(state)
     torch.save(state, tmp_path / "bad.pt")
     with pytest.raises(ValueError, match=f"checkpoint {tmp_path / 'bad.pt'}.*{message}"):
-        generate(GenerateConfig(**{**CKPT, **config}), MeshGuidance(trimesh.creation.box(), style="sketch"),
+        generate(GenerateConfig.from_dict({**CKPT, **config}), MeshGuidance(trimesh.creation.box(), style="sketch"),
                  resume=tmp_path / "bad.pt")
 

@@ -14,6 +14,7 @@ from core.guidance.mesh import MeshGuidance
 from core.guidance.targets import ViewBuffers
 from core.training.metrics import icon_legibility, isoperimetric_quotients, srgb_to_lab
 from core.training.stroke_lines import _line_views
+from core.training.config import IconConfig, ProgressConfig, ScheduleConfig
 from core.training.trainer import GenerateConfig, generate
 from core.vector.icons import regions_init, sliver_penalty
 from core.vector.paths import VectorArt, random_init
@@ -155,11 +156,12 @@ def test_region_loops_lie_on_the_object_in_its_colours(ball):
 
 
 def test_icons_are_opaque_with_a_small_palette_by_default(ball):
-    cfg = GenerateConfig(style="icon", n_paths=16, steps=6, resolution=48, batch=2, event_every=100, palette_size=3)
+    cfg = GenerateConfig(style="icon", n_paths=16, schedule=ScheduleConfig(steps=6, resolution=48, batch=2),
+                         progress=ProgressConfig(event_every=100), icon=IconConfig(palette_size=3))
     art = generate(cfg, ball).art
     assert np.all(art.colors[:, 3].numpy() == 1.0)
     assert len(np.unique(art.colors[:, :3].numpy(), axis=0)) <= 3
-    translucent = generate(GenerateConfig(**{**cfg.to_dict(), "opaque_fills": False, "lr_colors": 0.2}), ball).art
+    translucent = generate(GenerateConfig.from_dict({**cfg.to_dict(), "opaque_fills": False, "lr_colors": 0.2}), ball).art
     assert not np.all(translucent.colors[:, 3].numpy() == 1.0)
 
 
@@ -177,12 +179,13 @@ def test_hidden_fills_are_drawn_under_the_visible_ones():
 def test_an_opaque_icon_is_exported_as_trained_every_loop_far_to_near(ball):
     """The loops behind the sphere paint its silhouette in training (far-to-near order),
     so the export draws them too, at full opacity; a translucent icon keeps its verdicts."""
-    from scripts.demo import view_svgs
+    from core.training.report import view_svgs
 
-    cfg = GenerateConfig(style="icon", n_paths=12, steps=2, resolution=48, batch=1, event_every=100)
+    cfg = GenerateConfig(style="icon", n_paths=12, schedule=ScheduleConfig(steps=2, resolution=48, batch=1),
+                         progress=ProgressConfig(event_every=100))
     result = generate(cfg, ball)
     cams = [orbit_camera(3.5, 0.0, 90.0, 0.55, 64, 64)]
     opaque = view_svgs(result, ball, cfg, cams)[0]
     assert opaque.count('data-visible="true"') == 12 and 'opacity="0.2"' not in opaque
-    translucent = GenerateConfig(**{**cfg.to_dict(), "opaque_fills": False})
+    translucent = GenerateConfig.from_dict({**cfg.to_dict(), "opaque_fills": False})
     assert 'data-visible="false"' in view_svgs(generate(translucent, ball), ball, translucent, cams)[0]

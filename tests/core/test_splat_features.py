@@ -12,7 +12,7 @@ from core.camera import Camera, orbit_camera
 from core.guidance import SplatGuidance
 from core.guidance.chains import lift_chain, pixel_chains
 from core.training.initial import initial_art
-from core.training.trainer import GenerateConfig
+from core.training.config import GenerateConfig, ScheduleConfig, SketchConfig
 from test_guidance import ink_near, sphere_gaussians
 from test_splat_regions import CENTRE, coloured
 
@@ -83,7 +83,8 @@ def test_the_region_boundaries_become_3d_lines_on_the_icing_edge(donut_like):
 
 
 def test_sketch_strokes_start_on_the_icing_edge(donut_like):
-    cfg = GenerateConfig(style="sketch", n_paths=8, steps=1, resolution=96, segments=2)
+    cfg = GenerateConfig(style="sketch", n_paths=8, schedule=ScheduleConfig(steps=1, resolution=96),
+                         sketch=SketchConfig(segments=2))
     art = initial_art(cfg, donut_like)
     samples = art.sample(16).double().numpy()
     centre = np.linalg.inv(donut_like.transform) @ np.r_[CENTRE, 1.0]

@@ -126,7 +126,7 @@ class Counting(MeshGuidance):
 def tiny(**kw) -> GenerateConfig:
     base = dict(n_paths=4, steps=8, batch=2, resolution=32, event_every=1000, preview_size=16,
                 init_points=256, init="points", camera_every=4)
-    return GenerateConfig(**{**base, **kw})
+    return GenerateConfig.from_dict({**base, **kw})
 
 
 def test_the_trainer_draws_from_the_guidances_pool_and_resumes_on_the_same_poses(tmp_path):

@@ -10,6 +10,7 @@ from core import weights as W
 from core.camera import orbit_camera
 from core.guidance import diffusion as dm
 from core.guidance.text import TextGuidance
+from core.training.config import ProgressConfig, ScheduleConfig, StartConfig
 from diffusion_fixtures import random_models, save_models
 
 RES = 32  # tiny VAE halves, tiny UNet halves once: latents 16 x 16
@@ -213,8 +214,9 @@ def test_joint_run_with_the_trainer_uses_x0_star(tiny_weights, monkeypatch):
     monkeypatch.setattr(trainer, "build_loss", spy_build)
     monkeypatch.setattr(initial_paths, "init_from_points", spy_init)
     g_before = g.gaussians.means.detach().clone()
-    config = trainer.GenerateConfig(steps=5, batch=2, resolution=RES, n_paths=4, init_points=64,
-                                    event_every=5, preview_size=16)
+    config = trainer.GenerateConfig(n_paths=4, schedule=ScheduleConfig(steps=5, batch=2, resolution=RES),
+                                    start=StartConfig(init_points=64),
+                                    progress=ProgressConfig(event_every=5, preview_size=16))
     result = trainer.generate(config, g)
     assert result.step == 5 and len(returned) == 5 and len(loss_targets) == 5
     assert not torch.equal(g_before, g.gaussians.means.detach())  # the Gaussians moved

@@ -13,6 +13,7 @@ import trimesh
 from core.camera import orbit_camera
 from core.guidance.mesh import MeshGuidance
 from core.training.artifact import Artifact, load_artifact, save_artifact
+from core.training.config import ProgressConfig, ScheduleConfig, SketchConfig, StartConfig
 from core.training.trainer import Event, GenerateConfig, TrainingDiverged, generate
 from core.vector.paths import VectorArt
 from core.weights import WeightsMissing
@@ -25,7 +26,7 @@ def tiny(**kw) -> GenerateConfig:
     # the pruning of a finished sketch has its own test.
     base = dict(n_paths=6, steps=6, batch=2, resolution=48, event_every=1000, preview_size=16,
                 init_points=512, init="points", min_on_line=0.0)
-    return GenerateConfig(**{**base, **kw})
+    return GenerateConfig.from_dict({**base, **kw})
 
 
 @pytest.fixture(scope="module")
@@ -103,9 +104,11 @@ def test_cube_strokes_converge_onto_the_edges(cube):
     # Views from below too (polar 30..150): the bottom edges need them. No zoom-in schedule
     # in so short a run.
     # The paper's mode: strokes alone draw every edge (no contour layer draws the outline).
-    cfg = GenerateConfig(n_paths=20, steps=200, batch=2, resolution=128, seed=0, event_every=1000,
-                         init_length=0.3, camera_every=10**6, camera={"polar_range": (30.0, 150.0)},
-                         contour_layer=False, lr_points=0.01)  # a short run: the faster rate
+    cfg = GenerateConfig(n_paths=20, seed=0,
+                         schedule=ScheduleConfig(steps=200, batch=2, resolution=128, camera_every=10**6,
+                                                 camera={"polar_range": (30.0, 150.0)}, lr_points=0.01),
+                         progress=ProgressConfig(event_every=1000), start=StartConfig(init_length=0.3),
+                         sketch=SketchConfig(contour_layer=False))  # a short run: the faster rate
     result = generate(cfg, cube)
     covered, stray = edge_scores(result.art, cube.mesh)
     init_covered, init_stray = edge_scores(VectorArt(torch.as_tensor(result.extra["initial_points"])), cube.mesh)
@@ -132,8 +135,8 @@ def test_with_the_contour_layer_strokes_leave_the_silhouettes_to_it():
     assert ink.shape == (1, 1, 64, 64) and float(ink[0, 0][torch.from_numpy(lines)].min()) > 0.5
     assert not sphere.lines(orbit_camera(3.5, 0.0, 90.0, 0.55, 64, 64), silhouettes=False).any()
     base = dict(n_paths=8, steps=40, batch=2, resolution=64, init_length=0.3, event_every=1000)
-    layered = generate(GenerateConfig(**base), sphere)
-    alone = generate(GenerateConfig(**base, contour_layer=False), sphere)
+    layered = generate(GenerateConfig.from_dict(base), sphere)
+    alone = generate(GenerateConfig.from_dict({**base, "contour_layer": False}), sphere)
     assert layered.art.n_paths == 1 and alone.art.n_paths >= 4
 
 
@@ -151,7 +154,9 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     assert len(cloud) > 500 and float((off < 0.04).mean()) >= 0.85
     assert float((surface_off < 0.04).mean()) < 0.4
     # The paper's mode: no contour layer weeds out creases that are mostly outline.
-    cfg = GenerateConfig(n_paths=16, resolution=96, init="lines", init_length=0.2, contour_layer=False)
+    cfg = GenerateConfig(n_paths=16, schedule=ScheduleConfig(resolution=96),
+                         start=StartConfig(init="lines", init_length=0.2),
+                         sketch=SketchConfig(contour_layer=False))
     art = initial_art(cfg, cube)
     again = initial_art(cfg, cube)
     assert torch.equal(art.points, again.points) and art.points.shape == (16, 4, 3)
@@ -166,10 +171,10 @@ def test_line_init_lays_strokes_on_the_target_lines(cube):
     lengths = (art.points[on_creases:, -1] - art.points[on_creases:, 0]).norm(dim=-1)
     torch.testing.assert_close(lengths, torch.full((16 - on_creases,), 0.2), atol=1e-5, rtol=0)
     _, stray = edge_scores(art, cube.mesh)
-    points = initial_art(dataclasses.replace(cfg, init="points"), cube)
+    points = initial_art(dataclasses.replace(cfg, start=dataclasses.replace(cfg.start, init="points")), cube)
     assert stray < edge_scores(points, cube.mesh)[1]
     with pytest.raises(ValueError, match="init"):
-        GenerateConfig(init="sphere")
+        GenerateConfig(start=StartConfig(init="sphere"))
 
 
 def test_strokes_of_several_cubics_start_on_the_creases_and_straight_along_the_lines(cube):
@@ -179,8 +184,9 @@ def test_strokes_of_several_cubics_start_on_the_creases_and_straight_along_the_l
     from core.training.initial import CREASE_SHARE, initial_art, strokes_along_lines
 
     edges = cube_edges(cube.mesh)
-    cfg = GenerateConfig(n_paths=16, resolution=96, init="lines", init_length=0.2, segments=3,
-                         contour_layer=False)
+    cfg = GenerateConfig(n_paths=16, schedule=ScheduleConfig(resolution=96),
+                         start=StartConfig(init="lines", init_length=0.2),
+                         sketch=SketchConfig(segments=3, contour_layer=False))
     art = initial_art(cfg, cube)
     assert art.points.shape == (16, 10, 3) and art.n_segments == 3
     on_creases = int(CREASE_SHARE[False] * 16)
@@ -210,7 +216,7 @@ def test_a_sketch_of_three_cubic_strokes_trains_saves_and_reloads(cube, tmp_path
     assert moved.abs().max() > 0  # the optimiser moved the points of every cubic's shape
     back = load_artifact(save_artifact(tmp_path / "three.npz", result))
     assert torch.equal(back.art.points, result.art.points) and back.art.n_segments == 3
-    assert GenerateConfig.from_dict(back.config).segments == 3
+    assert GenerateConfig.from_dict(back.config).sketch.segments == 3
 
 
 def test_a_checkpoint_resumes_only_a_run_of_its_segments(cube, tmp_path):
@@ -241,15 +247,16 @@ def test_a_checkpoint_resumes_only_a_run_of_its_segments(cube, tmp_path):
 ])
 def test_config_rejects_bad_values(bad, message):
     with pytest.raises(ValueError, match=message):
-        GenerateConfig(**bad)
+        GenerateConfig.from_dict(bad)
 
 
 def test_config_round_trips_through_json():
-    cfg = GenerateConfig(style="icon", n_paths=12, camera={"radius_start": (4.0, 4.5)}, camera_every=7)
+    cfg = GenerateConfig(style="icon", n_paths=12,
+                         schedule=ScheduleConfig(camera={"radius_start": (4.0, 4.5)}, camera_every=7))
     back = GenerateConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
     assert back == cfg
     assert back.sampler().every == 7 and back.sampler().radius_start == (4.0, 4.5)
-    assert GenerateConfig(steps=2000).sampler().every == 500  # the authors' 500 of 2000
+    assert GenerateConfig(schedule=ScheduleConfig(steps=2000)).sampler().every == 500  # the authors' 500 of 2000
     with pytest.raises(ValueError, match="unknown GenerateConfig"):
         GenerateConfig.from_dict({"n_path": 3})
     # Artifacts written before the guidance kind was dropped from the config still load.
@@ -519,9 +526,10 @@ def test_strokes_on_feature_lines_move_at_their_rate(cube, monkeypatch):
     import core.training.trainer as trainer
 
     monkeypatch.setattr(trainer, "FEATURE_RATE", 0.0)
-    cfg = GenerateConfig(n_paths=16, steps=8, batch=2, resolution=64, init="lines", init_length=0.2,
-                         contour_layer=False, min_on_line=0.0, surface_lift=0.0, respawn=False,
-                         stop_early=False, event_every=1000)
+    cfg = GenerateConfig(n_paths=16, schedule=ScheduleConfig(steps=8, batch=2, resolution=64, stop_early=False),
+                         start=StartConfig(init="lines", init_length=0.2, respawn=False),
+                         sketch=SketchConfig(contour_layer=False, min_on_line=0.0, surface_lift=0.0),
+                         progress=ProgressConfig(event_every=1000))
     start = initial.initial_art(cfg, cube).points
     end = generate(cfg, cube).art.points
     on_creases = int(initial.CREASE_SHARE[False] * 16)
@@ -539,20 +547,22 @@ def test_training_stops_once_the_loss_settles_on_the_trajectory_of_the_full_run(
 
     guidance = MeshGuidance(trimesh.creation.box(), style="sketch",
                             schedule=CoarseToFine(fine_at=0.0, crease_start=0.0, crease_full=0.0))
-    cfg = GenerateConfig(n_paths=8, steps=300, batch=1, resolution=32, init="lines", contour_layer=False,
-                         min_on_line=0.0, event_every=1000)
+    cfg = GenerateConfig(n_paths=8, schedule=ScheduleConfig(steps=300, batch=1, resolution=32),
+                         start=StartConfig(init="lines"),
+                         sketch=SketchConfig(contour_layer=False, min_on_line=0.0),
+                         progress=ProgressConfig(event_every=1000))
     events = []
     stopped = generate(cfg, guidance, on_event=events.append)
-    window = cfg.steps // 10
-    assert stopped.extra["stopped_early"] and stopped.step < cfg.steps and stopped.step % window == 0
+    window = cfg.schedule.steps // 10
+    assert stopped.extra["stopped_early"] and stopped.step < cfg.schedule.steps and stopped.step % window == 0
     calls = []
-    going = generate(dataclasses.replace(cfg, stop_early=False), guidance,
+    going = generate(dataclasses.replace(cfg, schedule=dataclasses.replace(cfg.schedule, stop_early=False)), guidance,
                      cancel=lambda: calls.append(1) or len(calls) > stopped.step + 1)
     assert going.step == stopped.step + 1 and not going.extra["stopped_early"]
     totals = np.array([h["total"] for h in going.history])
     last, before = (totals[stopped.step - k * window:stopped.step - (k - 1) * window].mean() for k in (1, 2))
     assert abs(last - before) <= trainer.STOP_CHANGE * before
     assert [h["total"] for h in stopped.history] == list(totals[:stopped.step])
-    assert events[-1].phase == "done" and events[-1].step == stopped.step and events[-1].total == cfg.steps
+    assert events[-1].phase == "done" and events[-1].step == stopped.step and events[-1].total == cfg.schedule.steps
     save_artifact(tmp_path / "stopped.npz", stopped)  # what it records stays JSON
     assert load_artifact(tmp_path / "stopped.npz").extra["stopped_early"] is True

@@ -28,7 +28,7 @@ me.calc_loop_triangles()
 np.savez(sys.argv[1], vertices=np.array([v.co[:] for v in me.vertices]),
          faces=np.array([t.vertices[:] for t in me.loop_triangles]))
 sys.path.insert(0, sys.argv[2])
-from bpy_exit import leave
+from dev.bpy_exit import leave
 leave(0)
 """
 
@@ -39,8 +39,8 @@ def suzanne(folder) -> trimesh.Trimesh:
     bpy runs in a subprocess: importing it here would load Blender into the test process.
     """
     path = os.path.join(str(folder), "suzanne.npz")
-    scripts = os.path.join(os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))), "scripts")
-    subprocess.run([sys.executable, "-c", _SUZANNE_SCRIPT, path, scripts], check=True, capture_output=True,
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    subprocess.run([sys.executable, "-c", _SUZANNE_SCRIPT, path, root], check=True, capture_output=True,
                    timeout=120)
     data = np.load(path)
     centre, scale = fit_unit_sphere(data["vertices"])

@@ -26,12 +26,12 @@ def layer_extractor(mesh) -> ContourExtractor:
 
 def contour_layer(guidance, config):
     """The contour layer of a result, a function of the camera giving its contour paths, or
-    None: for a sketch made with ``config.contour_layer`` (a ``GenerateConfig`` or its
-    dict), the exact contours of the guidance's surface when it has one (a mesh,
+    None: for a sketch made with ``contour_layer`` (a ``GenerateConfig`` or its flat
+    ``to_dict``), the exact contours of the guidance's surface when it has one (a mesh,
     ``layer_extractor``), else those of its per-view depth buffers (a splat's front layer,
     ``depth_contours``): the silhouettes its training composited over the strokes."""
-    get = config.get if isinstance(config, dict) else lambda name, default=None: getattr(config, name, default)
-    if get("style") != "sketch" or not get("contour_layer", False):
+    settings = config if isinstance(config, dict) else config.to_dict()
+    if settings.get("style") != "sketch" or not settings.get("contour_layer", False):
         return None
     mesh = getattr(guidance, "surface_mesh", None)
     if mesh is not None:

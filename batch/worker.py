@@ -1,8 +1,8 @@
-"""One batch item on a Ray worker: the guidance of the item, ``core.training.trainer.generate`` (the
-call the panel makes) and the outputs ``scripts/demo.py`` writes, made in a private temporary
-folder and handed back as bytes. The worker never writes into ``--out``: the driver alone
-does, so a worker that dies leaves nothing behind there and the cluster needs no shared disk
-for the results.
+"""One batch item on a Ray worker: the guidance of the item, ``core.training.trainer.generate``
+(the call the panel makes) and the test-view report ``scripts/demo.py`` writes too
+(``core.training.report``), made in a private temporary folder and handed back as bytes.
+The worker never writes into ``--out``: the driver alone does, so a worker that dies leaves
+nothing behind there and the cluster needs no shared disk for the results.
 """
 from __future__ import annotations
 
@@ -25,11 +25,15 @@ from core.gaussians.splat_file import load_capture
 from core.guidance import MeshGuidance, SplatGuidance
 from core.meshfile import load_mesh_file
 from core.training.artifact import save_artifact
+from core.training.config import GenerateConfig, ScheduleConfig, SketchConfig
 from core.training.metrics import legibility
-from core.training.trainer import GenerateConfig, generate
-from scripts import demo
-from scripts.batch_items import Item
-from scripts.batch_store import ARTIFACT, BLEND, METRICS
+from core.training.report import VIEW_SIZE, measure, view_svgs, write_views
+from core.training.trainer import generate
+from dev import blend
+from dev.cases import DEFAULTS
+
+from .items import Item
+from .store import ARTIFACT, BLEND, METRICS
 
 # A mesh whose largest connected part spans less than this share of the whole is drawn as
 # dots: it is normalised as one object, so far-apart parts leave each a few pixels.
@@ -56,11 +60,12 @@ def kind_of(item: Item) -> str:
 
 
 def config_of(item: Item, kind: str) -> GenerateConfig:
-    s, defaults = item.settings, demo.DEFAULTS[item.settings.style]
-    return GenerateConfig(style=s.style, resolution=s.resolution, seed=s.seed,
-                          n_paths=defaults["n_paths"] if s.paths is None else s.paths,
-                          steps=defaults["steps"] if s.steps is None else s.steps, detail=s.detail,
-                          device=str(pick_device("auto")) if kind == "text" else "cpu")
+    s, defaults = item.settings, DEFAULTS[item.settings.style]
+    return GenerateConfig(style=s.style, seed=s.seed, n_paths=defaults["n_paths"] if s.paths is None else s.paths,
+                          device=str(pick_device("auto")) if kind == "text" else "cpu",
+                          schedule=ScheduleConfig(resolution=s.resolution,
+                                                  steps=defaults["steps"] if s.steps is None else s.steps),
+                          sketch=SketchConfig(detail=s.detail))
 
 
 def guidance_of(item: Item):
@@ -84,7 +89,7 @@ def guidance_of(item: Item):
 
 def mesh_metrics(artifact, guidance, config, svgs, cameras) -> dict:
     """The demo's measures of a mesh result (they ray-cast the mesh)."""
-    after, before = demo.measure(artifact, guidance, config)
+    after, before = measure(artifact, guidance, config)
     legible = legibility(svgs, guidance.mesh, cameras) if config.style == "sketch" else {}
     return {"chamfer_px_before": before["mean"]["chamfer_px"], "chamfer_px_after": after["mean"]["chamfer_px"],
             "visibility_accuracy": after["mean"]["visibility_accuracy"],
@@ -112,11 +117,11 @@ def spread_warning(mesh: trimesh.Trimesh) -> str | None:
 
 
 def write_blend(path: Path, artifact, mesh: trimesh.Trimesh) -> None:
-    """``demo.write_blend`` for one of many items in this process; BlendError when it fails.
+    """``dev.blend.write_blend`` for one of many items in this process; BlendError when it fails.
     The demo registers the add-on in a fresh bpy session, once per process: its classes are
     unregistered after each file, so the next item registers them again."""
     try:
-        error = demo.write_blend(path, artifact, Gaussians.from_numpy(artifact.gaussians), mesh)
+        error = blend.write_blend(path, artifact, Gaussians.from_numpy(artifact.gaussians), mesh)
     finally:
         addon = sys.modules.get("dream3dvg")
         if addon is not None:
@@ -134,7 +139,7 @@ def run_item(item: Item, report=None) -> dict:
     report("load")
     guidance, mesh, config = guidance_of(item)
     # An event every step: the command line shows each step (an event costs one small preview).
-    config = replace(config, event_every=1)
+    config = replace(config, progress=replace(config.progress, event_every=1))
     artifact = generate(config, guidance, on_event=lambda e: report("train", e.step, e.total, e.eta_s))
     train_s = time.perf_counter() - started
     report("views")
@@ -143,11 +148,11 @@ def run_item(item: Item, report=None) -> dict:
         if mesh is not None:  # the demo stores the mesh's Gaussians with the result too
             artifact.gaussians = from_mesh(guidance.mesh, generator=torch.Generator().manual_seed(config.seed)).to_numpy()
         save_artifact(out / ARTIFACT, artifact)
-        cameras = test_views(demo.VIEW_SIZE, demo.VIEW_SIZE)
-        svgs = demo.view_svgs(artifact, guidance, config, cameras)
-        demo.write_views(out, svgs, cameras)
-        metrics = {"kind": kind_of(item), "style": config.style, "n_paths": config.n_paths, "steps": config.steps,
-                   "paths_kept": artifact.art.n_paths, "train_s": round(train_s, 2), "threads": torch.get_num_threads()}
+        cameras = test_views(VIEW_SIZE, VIEW_SIZE)
+        svgs = view_svgs(artifact, guidance, config, cameras)
+        write_views(out, svgs, cameras)
+        metrics = {"kind": kind_of(item), "style": config.style, "n_paths": config.n_paths,
+                   "steps": config.schedule.steps, "paths_kept": artifact.art.n_paths, "train_s": round(train_s, 2), "threads": torch.get_num_threads()}
         if mesh is not None:
             report("metrics")
             metrics.update(mesh_metrics(artifact, guidance, config, svgs, cameras))

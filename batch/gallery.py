@@ -7,10 +7,10 @@ import shlex
 import sys
 from pathlib import Path
 
-from scripts.batch_items import SETTINGS, Settings, flags_of
-from scripts.batch_store import ARTIFACT, BLEND, CONTACT_SHEET, GALLERY, VIEWS
+from .items import SETTINGS, Settings, flags_of
+from .store import ARTIFACT, BLEND, CONTACT_SHEET, GALLERY, VIEWS
 
-BATCH = Path(__file__).resolve().with_name("batch.py")
+BATCH = Path(__file__).resolve().parents[1] / "scripts" / "batch.py"  # the command a rerun is given
 
 # (header, metrics key, format) of the table's metric columns.
 COLUMNS = [("seconds", None, "{:.1f}"), ("train s", "train_s", "{:.1f}"), ("threads", "threads", "{}"),
@@ -135,7 +135,7 @@ def gallery_html(records: dict[str, dict], out: Path) -> str:
 
 
 def write_gallery(store) -> Path:
-    """Write ``index.html`` of ``store`` (a ``batch_store.Store``), whole, through a rename."""
+    """Write ``index.html`` of ``store`` (a ``batch.store.Store``), whole, through a rename."""
     path = store.out / GALLERY
     partial = path.with_suffix(".html.partial")
     partial.write_text(gallery_html(store.latest(), store.out), encoding="utf-8")

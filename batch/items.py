@@ -20,7 +20,7 @@ import jsonschema
 from core.gaussians.capture import crop_box
 from core.guidance.detail import DETAIL
 from core.meshfile import UP_AXES
-from core.training.trainer import GenerateConfig
+from core.training.config import GenerateConfig
 
 TEXT_PREFIX = "text:"
 LIST_SUFFIX = ".jsonl"
@@ -49,7 +49,7 @@ class ItemError(ValueError):
 @dataclass(frozen=True)
 class Settings:
     style: str = "sketch"
-    paths: int | None = None  # None: the style's default in scripts/demo.py
+    paths: int | None = None  # None: the style's default in dev/cases.py
     steps: int | None = None
     resolution: int = 224
     seed: int = 0
@@ -101,7 +101,7 @@ def check_settings(settings: Settings, name_of) -> Settings:
         if value is None:
             continue
         try:
-            GenerateConfig(style=settings.style, **{config_name: value})
+            GenerateConfig.from_dict({"style": settings.style, config_name: value})
         except ValueError as exc:
             raise ItemError(f"{name_of(name)}: {exc}") from None
     if settings.steps is not None and settings.steps > MAX_STEPS:

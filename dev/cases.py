@@ -1,0 +1,42 @@
+"""The cases the command-line tools and benchmarks share: the demo's defaults per style and
+the benchmark's meshes with the guidance each is sketched from."""
+from __future__ import annotations
+
+import torch
+import trimesh
+
+from core.gaussians import SH_C0, Gaussians, from_mesh
+from core.guidance.mesh import MeshGuidance
+from core.guidance.splat import SplatGuidance
+
+from .meshes import chair, spot, suzanne, torus_knot
+from .sculpts import gourd, sculpted_head
+
+# Defaults measured on 2 CPU cores (see README): a sketch, whose strokes start on the
+# mesh's feature lines and only settle, in about a minute; three cubics let one stroke
+# follow a long feature (a brow, a lip, a groove).
+DEFAULTS = {"sketch": dict(n_paths=64, steps=150, segments=3), "icon": dict(n_paths=64, steps=600)}
+
+
+def textured_splat(mesh: trimesh.Trimesh, seed: int = 0) -> Gaussians:
+    """Gaussians of ``mesh``, each black or white at random: texture edges everywhere."""
+    generator = torch.Generator().manual_seed(seed)
+    gaussians = from_mesh(mesh, generator=generator)
+    rgb = torch.randint(0, 2, (gaussians.n, 1), generator=generator).expand(-1, 3).to(gaussians.sh_dc)
+    return Gaussians(**{**gaussians.tensors(), "sh_dc": (rgb - 0.5) / SH_C0})
+
+
+def mesh_guidance(mesh: trimesh.Trimesh) -> MeshGuidance:
+    return MeshGuidance(mesh, style="sketch")
+
+
+def textured_splat_guidance(mesh: trimesh.Trimesh) -> SplatGuidance:
+    return SplatGuidance(textured_splat(mesh), style="sketch")
+
+
+# name: (the mesh, the guidance made from it)
+CASES = {"suzanne": (suzanne, mesh_guidance), "spot": (spot, mesh_guidance),
+         "sculpted_head": (sculpted_head, mesh_guidance), "gourd": (gourd, mesh_guidance),
+         "torus_knot": (torus_knot, mesh_guidance), "chair": (chair, mesh_guidance),
+         "splat": (suzanne, textured_splat_guidance)}
+ICON_CASES = {"suzanne_icon": suzanne, "spot_icon": spot}
