@@ -72,10 +72,12 @@ def guidance_of(item: Item):
     """(guidance, source mesh or None, config); the readers' errors name the bad input."""
     style, kind = item.settings.style, kind_of(item)
     if kind == "text":
-        from core.guidance.text import TextGuidance  # the diffusion stack, only when asked for
+        from core.guidance.text import TextGuidance, TextRuntimeConfig  # the diffusion stack, only when asked for
 
         config = config_of(item, kind)
-        return TextGuidance(item.prompt, style=style, device=config.device, seed=item.settings.seed), None, config
+        guidance = TextGuidance(item.prompt, style=style, runtime=TextRuntimeConfig(device=config.device),
+                                seed=item.settings.seed)
+        return guidance, None, config
     s = item.settings
     if kind == "splat":
         crop = None if s.crop is None else crop_box(s.crop[:3], s.crop[3:])
@@ -152,7 +154,8 @@ def run_item(item: Item, report=None) -> dict:
         svgs = view_svgs(artifact, guidance, config, cameras)
         write_views(out, svgs, cameras)
         metrics = {"kind": kind_of(item), "style": config.style, "n_paths": config.n_paths,
-                   "steps": config.schedule.steps, "paths_kept": artifact.art.n_paths, "train_s": round(train_s, 2), "threads": torch.get_num_threads()}
+                   "steps": config.schedule.steps, "paths_kept": artifact.art.n_paths, "train_s": round(train_s, 2),
+                   "threads": torch.get_num_threads()}
         if mesh is not None:
             report("metrics")
             metrics.update(mesh_metrics(artifact, guidance, config, svgs, cameras))

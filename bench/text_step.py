@@ -57,7 +57,7 @@ def main() -> None:
 
     from core.camera import CameraSampler
     from core.device import pick_device
-    from core.guidance.text import TextGuidance
+    from core.guidance.text import TextGaussiansConfig, TextGuidance, TextRuntimeConfig
     from diffusion_fixtures import random_models
     from core.vector.losses import build_loss
     from core.vector.paths import init_from_points
@@ -69,8 +69,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         models = random_models(SD21_UNET, SD21_VAE, SD21_TEXT, tmp, device=device, dtype=dtype)
     build_s = time.perf_counter() - t0
-    guidance = TextGuidance("a corgi sneezing", models=models, low_memory=args.low_memory,
-                            resolution=args.res, n_gaussians=args.gaussians, seed=0)
+    guidance = TextGuidance("a corgi sneezing", models=models, runtime=TextRuntimeConfig(low_memory=args.low_memory),
+                            resolution=args.res, gaussians=TextGaussiansConfig(n_gaussians=args.gaussians), seed=0)
     res = guidance.resolution
     gen = torch.Generator().manual_seed(0)
     art = init_from_points(guidance.initial_points(4096, gen), 32, "sketch", generator=gen, scale=4.0)

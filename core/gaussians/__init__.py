@@ -1,9 +1,13 @@
-"""3D Gaussians (the 3DGS model) and their public entry points, in one place.
+"""The 3DGS branch: 3D Gaussians and their public entry points, in one place.
 
-The parameter set is ``core.gaussians.gaussian_model.Gaussians`` (its layout is documented there); the
-renderer lives in ``core.gaussians.splatting``, the .ply I/O in ``core.gaussians.ply``, densification in
-``core.gaussians.densify`` and mesh sampling in ``core.gaussians.mesh_gaussians``. Those modules import the
-model, never this one, so gathering them here makes no import cycle.
+The parameter set is ``gaussian_model.Gaussians`` (its layout is documented there); the
+renderer lives in ``splatting``, the .ply I/O in ``ply``, densification in ``densify`` and
+mesh sampling in ``mesh_gaussians``; ``surface_gaussians`` flattens round Gaussians onto the
+surface, ``capture`` cuts a capture to its object, ``synthetic_capture`` makes capture-like
+splats of a mesh (benchmarks). Those modules import the model, never this package, so
+gathering them here makes no import cycle.
+
+May import: the shared utilities at the top of ``core`` (camera, device, files, weights).
 """
 from __future__ import annotations
 

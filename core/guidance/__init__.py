@@ -4,7 +4,11 @@
 rendered) need no model weights; ``core.guidance.text.TextGuidance`` needs Stable Diffusion
 (the diffusion packages are imported only when it loads a model). Each source registers
 itself by name with its ``Config`` dataclass (``core.guidance.registry``): ``build(name,
-inputs, style, device)`` makes one from the plain data the scene layer reads.
+inputs, style, device)`` makes one from the plain data the scene layer reads. The mesh's
+feature lines the sources draw and the trainer starts strokes on are here too
+(``features``, ``curvature``, ``ridges``, ``edge_chains``).
+
+May import: the shared utilities at the top of ``core``, ``vector`` and ``gaussians``.
 """
 from .base import Guidance, fit_unit_sphere
 from .lines import reference_lines

@@ -34,7 +34,7 @@ import logging
 import math
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -49,8 +49,8 @@ from . import diffusion as dm
 from .base import Guidance, fit_unit_sphere
 from .registry import configure, register
 
-__all__ = ["TextGuidance", "TextConfig", "DiffusionModels", "STYLE_SUFFIX", "DEFAULT_MODEL",
-           "load_diffusion"]
+__all__ = ["TextGuidance", "TextConfig", "TextRuntimeConfig", "IsmConfig", "TextGaussiansConfig", "DensifyConfig",
+           "DiffusionModels", "STYLE_SUFFIX", "DEFAULT_MODEL", "load_diffusion"]
 
 log = logging.getLogger(__name__)
 
@@ -134,72 +134,109 @@ def _tv(x: torch.Tensor) -> torch.Tensor:
 
 
 @dataclass
-class TextConfig:
-    """The settings of a :class:`TextGuidance` (its docstring says what each does)."""
+class TextRuntimeConfig:
+    """Which weights and where they run: ``model`` resolved by ``core.weights.resolve_model``
+    (in ``weights_dir``, with ``online_access`` / ``allow_download`` as it reads them) on
+    ``device`` in ``dtype`` (None: float16 on CUDA, else float32); ``low_memory`` slices
+    attention, checkpoints the VAE and steps at most 2 views at a time."""
 
-    negative_prompt: str = ""
     model: str = DEFAULT_MODEL
-    style: str = "sketch"
-    init: object = "sphere"
     device: str = "auto"
+    dtype: torch.dtype | None = None
     low_memory: bool = False
     weights_dir: object = None
     online_access: bool | None = None
     allow_download: bool = False
-    mode: str = "joint"
-    resolution: int | None = None
+
+
+@dataclass
+class IsmConfig:
+    """The diffusion guidance (ISM): the prompts (``negative_prompt``; ``style_suffix`` adds the
+    style's words; views are named from ``front_azimuth_deg``), classifier-free
+    ``guidance_scale``, the x0* schedule ``l0``/``l1``, ``delta_t`` = t - s of ISM
+    (LucidDreamer's default 80) and ``inversion_stride`` its DDIM inversion stride (200);
+    ``x0_from`` "t" denoises x_t into x0* (the paper's Eq. 3), "s" applies delta* to x_s
+    with abar_s (the authors' code); ``bg_augment`` the probability of another background."""
+
+    negative_prompt: str = ""
+    style_suffix: bool = True
+    front_azimuth_deg: float = -90.0
     guidance_scale: float = 7.5
     l0: float = 1.0
     l1: float = 7.5
     delta_t: int = 80
     inversion_stride: int = 200
-    style_suffix: bool = True
+    x0_from: str = "t"
     bg_augment: float = 0.5
+
+
+@dataclass
+class TextGaussiansConfig:
+    """The Gaussians the guidance owns: ``n_gaussians`` from ``init`` ("sphere": random points
+    in a ball of ``init_radius``; "ellipsoid": of semi-axes ``init_radii`` along x, y, z;
+    "shap-e"; a ``trimesh.Trimesh`` or a ``core.gaussians.Gaussians``), and the weights of
+    their total variation (``lambda_tv``) and scale (``lambda_scale``) terms."""
+
+    init: object = "sphere"
     n_gaussians: int = 4096
     init_radius: float = 0.5
     init_radii: tuple = (0.4, 0.4, 0.6)
-    front_azimuth_deg: float = -90.0
     lambda_tv: float = 1.0
     lambda_scale: float = 1.0
+
+
+@dataclass
+class DensifyConfig:
+    """3DGS densification of the owned Gaussians: every ``densify_every`` steps until
+    ``densify_until`` of the run, where the view-space gradient exceeds ``densify_grad``;
+    pruned under ``prune_opacity``; opacities reset every ``opacity_reset_every`` steps."""
+
     densify_every: int = 100
     densify_until: float = 0.75
     densify_grad: float = 7.5e-4
     prune_opacity: float = 0.005
     opacity_reset_every: int = 300
+
+
+@dataclass
+class TextConfig:
+    """The settings of a :class:`TextGuidance`, grouped (its docstring says what each does)."""
+
+    style: str = "sketch"
+    mode: str = "joint"
     pretrain_steps: int = 1000
-    x0_from: str = "t"
+    resolution: int | None = None
     seed: int = 0
-    dtype: torch.dtype | None = None
+    runtime: TextRuntimeConfig = field(default_factory=TextRuntimeConfig)
+    ism: IsmConfig = field(default_factory=IsmConfig)
+    gaussians: TextGaussiansConfig = field(default_factory=TextGaussiansConfig)
+    densify: DensifyConfig = field(default_factory=DensifyConfig)
 
     def __post_init__(self):
         if self.style not in STYLE_SUFFIX:
             raise ValueError(f"style must be one of {sorted(STYLE_SUFFIX)}, got {self.style!r}")
         if self.mode not in ("joint", "sequential"):
             raise ValueError(f"mode must be 'joint' or 'sequential', got {self.mode!r}")
-        if self.x0_from not in ("t", "s"):
-            raise ValueError(f"x0_from must be 't' (the paper) or 's' (the authors' code), got {self.x0_from!r}")
-        if not 0.0 <= self.bg_augment <= 1.0:
-            raise ValueError(f"bg_augment is a probability in [0, 1], got {self.bg_augment}")
+        if self.ism.x0_from not in ("t", "s"):
+            raise ValueError(f"x0_from must be 't' (the paper) or 's' (the authors' code), got {self.ism.x0_from!r}")
+        if not 0.0 <= self.ism.bg_augment <= 1.0:
+            raise ValueError(f"bg_augment is a probability in [0, 1], got {self.ism.bg_augment}")
 
 
 @register("text")
 class TextGuidance(Guidance):
     """Stable Diffusion ISM guidance that owns and optimises 3D Gaussians (see module doc).
 
-    Settings come as a :class:`TextConfig` (``config``), any of its fields given by keyword
-    replacing the config's. ``init``: "sphere" (default) or "ellipsoid" (random points in a
-    ball of ``init_radius`` / an ellipsoid of semi-axes ``init_radii`` along x, y, z),
-    "shap-e" (diffusers ShapEPipeline from the prompt; needs its weights), a
-    ``trimesh.Trimesh`` or a ``core.gaussians.Gaussians`` (normalised into the unit sphere;
-    ``.transform`` maps back). ``mode``: "joint" (both branches every step) or "sequential"
+    Settings come as a :class:`TextConfig` (``config``), any of its fields (a setting or a
+    group) given by keyword replacing the config's. ``gaussians.init``: "sphere" (default) or
+    "ellipsoid" (random points in a ball of ``init_radius`` / an ellipsoid of semi-axes
+    ``init_radii`` along x, y, z), "shap-e" (diffusers ShapEPipeline from the prompt; needs
+    its weights), a ``trimesh.Trimesh`` or a ``core.gaussians.Gaussians`` (normalised into
+    the unit sphere; ``.transform`` maps back). ``mode``: "joint" (both branches every step) or "sequential"
     (``pretrain(pretrain_steps)`` runs first, then the Gaussians stay fixed). ``models``:
-    prebuilt :class:`DiffusionModels` (benchmarks); otherwise ``model`` is resolved by
-    ``core.weights.resolve_model`` (raises WeightsMissing with instructions). ``x0_from``:
-    "t" denoises x_t into x0* (the paper's Eq. 3), "s" applies delta* to x_s with abar_s (the
-    authors' code). ``delta_t`` = t - s of ISM (LucidDreamer's default 80),
-    ``inversion_stride`` its DDIM inversion stride (200); ``resolution`` defaults to 512 (256
-    with ``low_memory``, which also slices attention, checkpoints the VAE and steps at most 2
-    views at a time).
+    prebuilt :class:`DiffusionModels` (benchmarks); otherwise ``runtime.model`` is resolved
+    by ``core.weights.resolve_model`` (raises WeightsMissing with instructions).
+    ``resolution`` defaults to 512 (256 with ``runtime.low_memory``).
     """
 
     Config = TextConfig
@@ -216,37 +253,38 @@ class TextGuidance(Guidance):
         self._warned_cpu = False
 
         if models is None:
-            dev = pick_device(cfg.device)
-            dtype = cfg.dtype or (torch.float16 if dev.type == "cuda" else torch.float32)
-            path = weights_mod.resolve_model(cfg.model, "stable-diffusion", weights_dir=cfg.weights_dir,
-                                             allow_download=cfg.allow_download, online_access=cfg.online_access)
+            rt = cfg.runtime
+            dev = pick_device(rt.device)
+            dtype = rt.dtype or (torch.float16 if dev.type == "cuda" else torch.float32)
+            path = weights_mod.resolve_model(rt.model, "stable-diffusion", weights_dir=rt.weights_dir,
+                                             allow_download=rt.allow_download, online_access=rt.online_access)
             models = load_diffusion(path, dev, dtype)
         self.models = models
         self.device = models.device
-        if cfg.low_memory:
+        if cfg.runtime.low_memory:
             if hasattr(models.unet, "set_attention_slice"):
                 models.unet.set_attention_slice("auto")
             for name in ("enable_slicing", "enable_gradient_checkpointing"):
                 if hasattr(models.vae, name):
                     getattr(models.vae, name)()
-        self.resolution = int(cfg.resolution or (256 if cfg.low_memory else 512))
+        self.resolution = int(cfg.resolution or (256 if cfg.runtime.low_memory else 512))
         align = models.vae_factor * models.unet_factor  # 8 * 8 for SD
         if self.resolution % align:
             raise ValueError(f"resolution must be a multiple of {align}, got {self.resolution}")
-        self.max_batch = 2 if cfg.low_memory else 4
+        self.max_batch = 2 if cfg.runtime.low_memory else 4
         self.abar = models.abar
         self.n_steps = len(self.abar)
         self._encode_prompts()
 
         self.transform = np.eye(4)
-        self._gaussians = self._initial_gaussians(cfg.init, int(cfg.n_gaussians))
+        self._gaussians = self._initial_gaussians(cfg.gaussians.init, int(cfg.gaussians.n_gaussians))
         self._build_optimizer()
 
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str) -> "TextGuidance":
         """From ``{"prompt", "negative_prompt", "model"}`` (the model's resolved path)."""
-        return cls(inputs["prompt"], negative_prompt=inputs.get("negative_prompt", ""),
-                   model=inputs["model"], style=style, device=device)
+        return cls(inputs["prompt"], style=style, ism=IsmConfig(negative_prompt=inputs.get("negative_prompt", "")),
+                   runtime=TextRuntimeConfig(model=inputs["model"], device=device))
 
     # -- prompts ------------------------------------------------------------------------------
     def _embed(self, texts: list[str]) -> torch.Tensor:
@@ -260,22 +298,23 @@ class TextGuidance(Guidance):
         views = [f"{self.prompt}, {v} view" for v in VIEWS]
         suffix = STYLE_SUFFIX[self.style]
         styled = [f"{self.prompt}, {v} view, {suffix}" for v in VIEWS]
-        emb = self._embed(["", self.config.negative_prompt] + views + (styled if self.config.style_suffix else []))
+        ism = self.config.ism
+        emb = self._embed(["", ism.negative_prompt] + views + (styled if ism.style_suffix else []))
         self.emb_empty, self.emb_negative = emb[0], emb[1]
         self.emb_views = emb[2:5]
-        self.emb_styled = emb[5:8] if self.config.style_suffix else None
-        if self.config.low_memory and self.device.type != "cpu":
+        self.emb_styled = emb[5:8] if self.config.ism.style_suffix else None
+        if self.config.runtime.low_memory and self.device.type != "cpu":
             self.models.text_encoder.to("cpu")  # only needed once; frees ~0.7 GB for SD 2.1
 
     def view_embeddings(self, cameras: list[Camera], table: torch.Tensor) -> torch.Tensor:
         """(B, L, D) prompt embeddings interpolated front/side/back by camera azimuth."""
-        az = [math.degrees(math.atan2(c.eye[1], c.eye[0])) - self.config.front_azimuth_deg for c in cameras]
+        az = [math.degrees(math.atan2(c.eye[1], c.eye[0])) - self.config.ism.front_azimuth_deg for c in cameras]
         w = dm.view_weights(az).to(self.device, table.dtype)
         return torch.einsum("bv,vld->bld", w, table)
 
     # -- Gaussians ----------------------------------------------------------------------------
     def _initial_gaussians(self, init, n):
-        cfg = self.config
+        cfg = self.config.gaussians
         if isinstance(init, gs.Gaussians):
             return self._normalised_gaussians(init)
         if isinstance(init, str) and init in ("sphere", "ellipsoid"):
@@ -327,7 +366,7 @@ class TextGuidance(Guidance):
         from diffusers import ShapEPipeline
         import trimesh
         # Not exercised by the tests (no Shap-E weights offline): diffusers' documented call.
-        cfg = self.config
+        cfg = self.config.runtime
         path = weights_mod.resolve_model("openai/shap-e", "shap-e", weights_dir=cfg.weights_dir,
                                          allow_download=cfg.allow_download, online_access=cfg.online_access)
         pipe = ShapEPipeline.from_pretrained(path, local_files_only=True,
@@ -369,8 +408,8 @@ class TextGuidance(Guidance):
         u = torch.rand(b, generator=self.generator)
         colours = torch.rand(b, 3, generator=self.generator)
         bg = torch.ones(b, 3)
-        bg[u < self.config.bg_augment / 2] = 0.0
-        mixed = (u >= self.config.bg_augment / 2) & (u < self.config.bg_augment)
+        bg[u < self.config.ism.bg_augment / 2] = 0.0
+        mixed = (u >= self.config.ism.bg_augment / 2) & (u < self.config.ism.bg_augment)
         bg[mixed] = colours[mixed]
         return bg.to(self.device)
 
@@ -409,7 +448,7 @@ class TextGuidance(Guidance):
         return ((img + 1) / 2).clamp(0, 1)
 
     def _step(self, cameras: list[Camera], progress: float, optimise: bool, want_targets: bool):
-        b = len(cameras)
+        b, cfg = len(cameras), self.config.ism
         bg = self._backgrounds(b) if optimise else torch.ones(b, 3, device=self.device)
         with torch.set_grad_enabled(optimise):
             rgb, alpha, depth, outs = self._render(cameras, bg)
@@ -417,7 +456,7 @@ class TextGuidance(Guidance):
         t = dm.sample_timestep(progress, self.n_steps, self.generator)
         empty = self.emb_empty.expand(b, -1, -1)
         pts = dm.interval_points(x0.detach(), lambda x, k: self._unet(x, k, empty), self.abar, t,
-                                 self.config.delta_t, self.config.inversion_stride)
+                                 cfg.delta_t, cfg.inversion_stride)
         embs = [self.emb_negative.expand(b, -1, -1), self.view_embeddings(cameras, self.emb_views)]
         if want_targets and self.emb_styled is not None:
             embs.append(self.view_embeddings(cameras, self.emb_styled))
@@ -426,19 +465,19 @@ class TextGuidance(Guidance):
         abar_t = self.abar[t]
         losses = {}
         if optimise:
-            grad = torch.nan_to_num(dm.ism_weight(abar_t) * (dm.cfg(eps_u, eps_c, self.config.guidance_scale) - pts.eps_s))
+            grad = torch.nan_to_num(dm.ism_weight(abar_t) * (dm.cfg(eps_u, eps_c, cfg.guidance_scale) - pts.eps_s))
             ism = 0.5 * F.mse_loss(x0, (x0 - grad).detach(), reduction="sum")
             tv = _tv(rgb) + _tv(depth)
             scale = self._gaussians.scales().mean()
-            total = ism + self.config.lambda_tv * tv + self.config.lambda_scale * scale
+            total = ism + self.config.gaussians.lambda_tv * tv + self.config.gaussians.lambda_scale * scale
             self._optimise(total, outs, progress)
             losses = {"ism": float(ism.detach()) / b, "tv": float(tv.detach()), "scale": float(scale.detach())}
         self.last_step = {"t": t, "s": pts.s, "unet_calls": pts.calls + 1, **losses}
         if not want_targets:
             return None
         # The paper denoises x_t with abar_t; the authors' code applies the same delta* to x_s.
-        x_from, abar_from = (pts.x_t, abar_t) if self.config.x0_from == "t" else (pts.x_s, dm.abar_at(self.abar, pts.s))
-        x0_star = dm.scheduled_x0(x_from, eps_u, eps[-1], pts.eps_s, abar_from, t, self.n_steps, self.config.l0, self.config.l1)
+        x_from, abar_from = (pts.x_t, abar_t) if cfg.x0_from == "t" else (pts.x_s, dm.abar_at(self.abar, pts.s))
+        x0_star = dm.scheduled_x0(x_from, eps_u, eps[-1], pts.eps_s, abar_from, t, self.n_steps, cfg.l0, cfg.l1)
         img = self._decode(x0_star)
         # Undo the background augmentation: img = fg a + c (1 - a)  ->  fg a + (1 - a).
         a = alpha.detach()[:, None]
@@ -452,18 +491,19 @@ class TextGuidance(Guidance):
         self.optimizer.zero_grad(set_to_none=True)
         total.backward()
         self.step_count += 1
-        densify = progress <= self.config.densify_until
+        densify = progress <= self.config.densify.densify_until
         if densify:
             for out, cam in outs:
                 if out.get("viewspace_points") is not None and out["viewspace_points"].grad is not None:
                     self._grad_stats.update(out, cam)
         self.optimizer.step()
-        if densify and self.step_count % self.config.densify_every == 0:
+        if densify and self.step_count % self.config.densify.densify_every == 0:
             # The object lives in the unit sphere: extent 1 (3DGS's percent_dense 0.01 of it).
             self.last_densify = gs.densify_and_prune(
-                self._gaussians, self.optimizer, self._grad_stats, grad_threshold=self.config.densify_grad,
-                min_opacity=self.config.prune_opacity, extent=1.0, max_world_scale=0.1, generator=self.generator)
-        if densify and self.config.opacity_reset_every and self.step_count % self.config.opacity_reset_every == 0:
+                self._gaussians, self.optimizer, self._grad_stats, grad_threshold=self.config.densify.densify_grad,
+                min_opacity=self.config.densify.prune_opacity, extent=1.0, max_world_scale=0.1, generator=self.generator)
+        reset_every = self.config.densify.opacity_reset_every
+        if densify and reset_every and self.step_count % reset_every == 0:
             gs.reset_opacity(self._gaussians, self.optimizer)
 
     def _timed(self, fn):

@@ -9,7 +9,7 @@ import torch
 from core import weights as W
 from core.camera import orbit_camera
 from core.guidance import diffusion as dm
-from core.guidance.text import TextGuidance
+from core.guidance.text import IsmConfig, TextGaussiansConfig, TextGuidance, TextRuntimeConfig
 from core.training.config import ProgressConfig, ScheduleConfig, StartConfig
 from diffusion_fixtures import random_models, save_models
 
@@ -50,8 +50,14 @@ def offline(no_network, monkeypatch):
     monkeypatch.setenv("HF_HUB_OFFLINE", "1")
 
 
+def few(**kw) -> TextGaussiansConfig:
+    """The test's few Gaussians, with ``kw`` of their other settings."""
+    return TextGaussiansConfig(n_gaussians=300, **kw)
+
+
 def make(tiny_weights, **kw):
-    args = dict(weights_dir=tiny_weights, device="cpu", resolution=RES, n_gaussians=300, seed=0)
+    args = dict(runtime=TextRuntimeConfig(weights_dir=tiny_weights, device="cpu"), resolution=RES, gaussians=few(),
+                seed=0)
     args.update(kw)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -84,7 +90,7 @@ def test_loads_through_weights_and_gives_targets(tiny_weights, offline):
 
 
 def test_non_square_cameras_get_the_centre_crop(tiny_weights):
-    g = make(tiny_weights, bg_augment=0.0)
+    g = make(tiny_weights, ism=IsmConfig(bg_augment=0.0))
     wide = [orbit_camera(4.0, 30.0, 75.0, 0.5, 40, 24)]
     assert g.targets(wide, 0.2).shape == (1, 3, 24, 40)
     with pytest.raises(ValueError, match="one image size"):
@@ -94,7 +100,7 @@ def test_non_square_cameras_get_the_centre_crop(tiny_weights):
 def test_bad_input(tiny_weights):
     for prompt in ("", "   "):
         with pytest.raises(ValueError, match="non-empty prompt"):
-            TextGuidance(prompt, weights_dir=tiny_weights, device="cpu")
+            TextGuidance(prompt, runtime=TextRuntimeConfig(weights_dir=tiny_weights, device="cpu"))
     with pytest.raises(ValueError, match="style"):
         make(tiny_weights, style="oil")
     with pytest.raises(ValueError, match="multiple of 4"):
@@ -107,7 +113,7 @@ def test_offline_without_weights_no_network(tmp_path, monkeypatch, offline):
     monkeypatch.setenv("HF_HUB_CACHE", str(tmp_path / "hf"))
     monkeypatch.delenv("DREAM3DVG_WEIGHTS", raising=False)
     with pytest.raises(W.WeightsMissing) as err:
-        TextGuidance("a cat", device="cpu", allow_download=True)
+        TextGuidance("a cat", runtime=TextRuntimeConfig(device="cpu", allow_download=True))
     assert str(err.value).startswith("Stable Diffusion (diffusers format) "
                                      "'stabilityai/stable-diffusion-2-1-base' is not available locally.")
     assert "hf download stabilityai/stable-diffusion-2-1-base" in str(err.value)
@@ -121,18 +127,18 @@ def test_corrupt_real_layout_is_detected(tiny_weights, tmp_path):
     weights = sd / "unet" / "diffusion_pytorch_model.safetensors"
     weights.write_bytes(weights.read_bytes()[:-1000])
     with pytest.raises(W.WeightsCorrupt, match="diffusion_pytorch_model.safetensors is truncated"):
-        TextGuidance("a cat", model=str(sd), device="cpu")
+        TextGuidance("a cat", runtime=TextRuntimeConfig(model=str(sd), device="cpu"))
     shutil.copy(tiny_weights / "stabilityai" / "stable-diffusion-2-1-base" / "unet" / weights.name, weights)
     (sd / "unet" / "config.json").unlink()
     with pytest.raises(W.WeightsCorrupt, match="unet/config.json is missing"):
-        TextGuidance("a cat", model=str(sd), device="cpu")
+        TextGuidance("a cat", runtime=TextRuntimeConfig(model=str(sd), device="cpu"))
 
 
 def test_view_prompts_follow_azimuth(tiny_weights):
     g = make(tiny_weights)
-    front = orbit_camera(4.0, g.config.front_azimuth_deg, 75.0, 0.5, RES, RES)
-    back = orbit_camera(4.0, g.config.front_azimuth_deg + 180.0, 75.0, 0.5, RES, RES)
-    side = orbit_camera(4.0, g.config.front_azimuth_deg + 90.0, 75.0, 0.5, RES, RES)
+    front = orbit_camera(4.0, g.config.ism.front_azimuth_deg, 75.0, 0.5, RES, RES)
+    back = orbit_camera(4.0, g.config.ism.front_azimuth_deg + 180.0, 75.0, 0.5, RES, RES)
+    side = orbit_camera(4.0, g.config.ism.front_azimuth_deg + 90.0, 75.0, 0.5, RES, RES)
     e = g.view_embeddings([front, side, back], g.emb_views)
     for i in range(3):
         assert torch.allclose(e[i], g.emb_views[i], atol=1e-6)
@@ -168,7 +174,7 @@ def test_mesh_init(tiny_weights):
     import trimesh
     mesh = trimesh.creation.box(extents=(2.0, 1.0, 0.5))
     mesh.apply_translation((5.0, 0, 0))
-    g = make(tiny_weights, init=mesh)
+    g = make(tiny_weights, gaussians=few(init=mesh))
     assert np.allclose(g.transform[:3, 3], (5.0, 0, 0))
     assert float(g.gaussians.means.detach().norm(dim=1).max()) <= 1.0
     assert torch.allclose(g.gaussians.opacities(), torch.full((g.gaussians.n,), 0.1), atol=1e-5)
@@ -177,7 +183,7 @@ def test_mesh_init(tiny_weights):
 def test_joint_run_with_the_trainer_uses_x0_star(tiny_weights, monkeypatch):
     trainer = pytest.importorskip("core.training.trainer")
     initial_paths = pytest.importorskip("core.training.initial")
-    g = make(tiny_weights, bg_augment=0.0)
+    g = make(tiny_weights, ism=IsmConfig(bg_augment=0.0))
     returned, x0_stars, loss_targets = [], [], []
     real_targets, real_x0 = g.targets, dm.scheduled_x0
 
@@ -235,24 +241,24 @@ def test_joint_run_with_the_trainer_uses_x0_star(tiny_weights, monkeypatch):
 
 
 def test_sphere_ellipsoid_and_gaussian_inits(tiny_weights):
-    sphere = make(tiny_weights, init="sphere", init_radius=0.5).gaussians.means.detach()
+    sphere = make(tiny_weights, gaussians=few(init="sphere", init_radius=0.5)).gaussians.means.detach()
     assert float(sphere.norm(dim=1).max()) <= 0.5 + 1e-6 and float(sphere.norm(dim=1).max()) > 0.45
-    ell = make(tiny_weights, init="ellipsoid", init_radii=(0.2, 0.3, 0.6)).gaussians.means.detach()
+    ell = make(tiny_weights, gaussians=few(init="ellipsoid", init_radii=(0.2, 0.3, 0.6))).gaussians.means.detach()
     assert float((ell / torch.tensor([0.2, 0.3, 0.6])).norm(dim=1).max()) <= 1 + 1e-6
     assert float(ell[:, 2].abs().max()) > 0.5 and float(ell[:, 0].abs().max()) <= 0.2 + 1e-6
     far = make(tiny_weights).gaussians.clone()
     far.means = far.means * 10 + 3.0
-    g = make(tiny_weights, init=far)
+    g = make(tiny_weights, gaussians=few(init=far))
     assert float(g.gaussians.means.detach().norm(dim=1).max()) == pytest.approx(0.9, abs=1e-4)
     back = g.gaussians.means.detach().double().numpy() @ g.transform[:3, :3].T + g.transform[:3, 3]
     assert np.allclose(back, far.means.double().numpy(), atol=1e-4)
     with pytest.raises(ValueError, match="init must be"):
-        make(tiny_weights, init="cube")
+        make(tiny_weights, gaussians=few(init="cube"))
 
 
 @pytest.mark.parametrize("x0_from", ["t", "s"])
 def test_x0_star_is_taken_from_x_t_or_x_s(tiny_weights, monkeypatch, x0_from):
-    g = make(tiny_weights, x0_from=x0_from, bg_augment=0.0)
+    g = make(tiny_weights, ism=IsmConfig(x0_from=x0_from, bg_augment=0.0))
     seen = {}
     real_points, real_x0 = dm.interval_points, dm.scheduled_x0
     monkeypatch.setattr(dm, "interval_points", lambda *a, **k: seen.setdefault("pts", real_points(*a, **k)))
