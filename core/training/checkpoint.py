@@ -32,7 +32,9 @@ def _read_checkpoint(path: Path) -> dict:
                          "and plain data (loading other objects could run code)") from None
     except Exception as exc:  # torch raises several types for a truncated/corrupt file
         raise ValueError(f"checkpoint {path} cannot be read: {exc}") from None
-    if not isinstance(state, dict) or state.get("version") != CHECKPOINT_VERSION:
+    version = state.get("version") if isinstance(state, dict) else None
+    # a version that is no number (a tensor of several values) cannot be compared: no checkpoint
+    if not isinstance(version, (int, float)) or version != CHECKPOINT_VERSION:
         raise ValueError(f"{path} is not a dream3dvg checkpoint of version {CHECKPOINT_VERSION}")
     return state
 
