@@ -2,5 +2,5 @@
 SVG), ``gaussians`` (the 3DGS branch), ``guidance`` (target images and depth), ``visibility``
 (importance field, depth rules, the contour layer) and ``training`` (the joint optimisation,
 artifacts, measures, the test-view report), over a few shared modules (``camera``,
-``device``, ``files``, ``meshfile``, ``weights``) that import none of them. Plain torch +
+``device``, ``files``, ``meshfile``, ``parallel_views``, ``weights``) that import none of them. Plain torch +
 numpy (+ trimesh); it never imports bpy."""

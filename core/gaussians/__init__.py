@@ -3,9 +3,10 @@
 The parameter set is ``gaussian_model.Gaussians`` (its layout is documented there); the
 renderer lives in ``splatting``, the .ply I/O in ``ply``, densification in ``densify`` and
 mesh sampling in ``mesh_gaussians``; ``surface_gaussians`` flattens round Gaussians onto the
-surface, ``capture`` cuts a capture to its object, ``synthetic_capture`` makes capture-like
-splats of a mesh (benchmarks). Those modules import the model, never this package, so
-gathering them here makes no import cycle.
+surface, ``capture`` cuts a capture to its object, ``splat_file`` reads .splat files (and
+either kind of capture), ``splat_lod`` merges small Gaussians for rendering a capture of
+millions, ``synthetic_capture`` makes capture-like splats of a mesh (benchmarks). Those
+modules import the model, never this package, so gathering them here makes no import cycle.
 
 May import: the shared utilities at the top of ``core`` (camera, device, files, weights).
 """

@@ -314,14 +314,14 @@ class GenerateConfig:
         return CameraSampler(**{"every": every, "pool": pool, "pool_seed": self.seed, **s.camera})
 
 
-# The flat names in the order the one flat dataclass had before the grouping: artifacts,
-# checkpoints and metrics.json are written as they were, byte for byte.
+# The flat names in the order the one flat dataclass had before the grouping (a new setting
+# goes last): artifacts, checkpoints and metrics.json are written as they were, byte for byte.
 SAVED_ORDER = ("style", "n_paths", "steps", "batch", "resolution", "seed", "lr_points", "lr_colors", "lr_field",
                "lr_decay", "tau_alpha", "a", "vote_fraction", "hidden_opacity", "camera", "camera_every", "loss",
                "clip_model", "vgg_model", "device", "stroke_width", "init", "init_scale", "init_length",
                "init_points", "respawn", "contour_layer", "min_on_line", "event_every", "preview_size",
                "checkpoint_every", "checkpoint_path", "max_recoveries", "surface_weight", "surface_lift",
-               "opaque_fills", "palette_size", "shape_weight", "bend_weight", "segments", "detail")
+               "opaque_fills", "palette_size", "shape_weight", "bend_weight", "segments", "detail", "stop_early")
 # The groups by attribute name, and the group (None: the config itself) of each flat name.
 _GROUPS = {f.name: f.default_factory for f in dataclasses.fields(GenerateConfig)
            if f.default_factory is not dataclasses.MISSING}

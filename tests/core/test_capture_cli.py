@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from core.gaussians.capture import crop_box
 from core.gaussians import save_ply
+from core.gaussians.capture import crop_box
 from core.gaussians.synthetic_capture import capture_like
-from scripts import batch
-from scripts.batch_items import ItemError, Settings, check_settings, flags_of, parse_items
-from scripts.batch_work import guidance_of
+from batch import cli
+from batch.items import ItemError, Settings, check_settings, flags_of, parse_items
+from batch.worker import guidance_of
 from test_inputs import demo
 
 
@@ -46,7 +46,7 @@ def test_batch_capture_settings_reach_the_guidance_and_give_the_same_item_again(
     assert mesh is None and config.sketch.detail == guidance.detail == 0.05
     assert np.allclose(guidance.config.crop, crop_box(box[:3], box[3:])) and guidance.config.ground is False
     # The command line that names the same item gives the same slug (resume finds it).
-    _, args = batch.parse_args([str(splat_file), "--out", str(tmp_path), *flags_of(item.settings)])
+    _, args = cli.parse_args([str(splat_file), "--out", str(tmp_path), *flags_of(item.settings)])
     again = check_settings(Settings(detail=args.detail, crop=tuple(args.crop), ground=args.ground), str)
     assert parse_items([str(splat_file)], again)[0].slug == item.slug
 

@@ -32,8 +32,9 @@ def test_an_old_artifact_reads_to_the_same_config_and_writes_the_same_names():
     assert config == EXPECTED
     # The saved form keeps the flat names: what it writes now is what it read.
     assert config.to_dict() == GenerateConfig.from_dict(config.to_dict()).to_dict()
-    assert list(config.to_dict()) == list(saved)  # in the old order too: the same bytes
-    assert config.to_dict() == {**saved, "camera": {"radius_start": (4.0, 4.5)}}
+    # In the old order too (the same bytes), then what came since at its default.
+    assert list(config.to_dict())[:len(saved)] == list(saved)
+    assert config.to_dict() == {**saved, "camera": {"radius_start": (4.0, 4.5)}, "stop_early": True}
 
 
 def test_an_old_checkpoint_resumes_to_the_old_result():
