@@ -26,10 +26,10 @@ sample at or behind the camera's near plane cannot be drawn and counts as hidden
 
 Modules: ``field`` (the importance field), ``depth_rules`` (a sample against a depth map),
 ``occluders`` (the ray-cast fast path), ``pieces`` (verdicts per sample, runs, splits),
-``evaluator`` (a path's visibility from a camera); ``contours`` and its ``contour_*``
-neighbours (the view-dependent contour layer: extraction, chains, fitting, the layer),
-``layer_overlap`` (stroke pieces the layer draws), ``scene_occlusion`` (the other meshes
-of a scene as occluders). This package's names below are the evaluation's public API.
+``evaluator`` (a path's visibility from a camera); ``contours`` (the view-dependent
+contour layer: extraction, chains, fitting, the layer of a result), ``layer_overlap``
+(stroke pieces the layer draws), ``scene_occlusion`` (the other meshes of a scene as
+occluders). This package's names below are the evaluation's public API.
 
 May import: the shared utilities at the top of ``core``, ``vector``, ``gaussians`` and
 ``guidance`` (depth and lines come from the guidance); never ``training``.
