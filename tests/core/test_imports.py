@@ -4,7 +4,8 @@
   still one;
 - layers go down only: core < scene < operators < panels (the root ``__init__`` above all);
 - every import of the package's own modules is relative (Blender imports the package as
-  ``bl_ext.<repo>.<id>``, where ``core`` means nothing);
+  ``bl_ext.<repo>.<id>``, where ``core`` means nothing), and it imports nothing of the
+  repository outside it (``batch/``, ``dev/``, the entry points, the tests: not shipped);
 - inside ``core`` each part imports only the parts below it (``CORE_PARTS``), and the shared
   modules at its top (camera, device, files, meshfile, weights) import no part;
 - the entry points in ``scripts/`` and ``bench/`` never import each other: what they share
@@ -29,6 +30,8 @@ CORE_PARTS = {
     "training": {"vector", "gaussians", "guidance", "visibility"},
 }
 ENTRY_POINTS = ("scripts", "bench")
+# The repository's own top-level names: an absolute import of one inside the package breaks it.
+OWN = LAYERS + ("batch", "dev", "tests") + ENTRY_POINTS
 
 
 def module_name(path: Path, root: Path) -> str:
@@ -58,9 +61,9 @@ def imports(root: Path) -> tuple[dict[str, set[tuple[str, int]]], list[str]]:
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
             if isinstance(node, ast.Import):
                 absolute += [f"{name}:{node.lineno} import {a.name}" for a in node.names
-                             if a.name.split(".")[0] in LAYERS]
+                             if a.name.split(".")[0] in OWN]
             elif isinstance(node, ast.ImportFrom) and node.level == 0:
-                if (node.module or "").split(".")[0] in LAYERS:
+                if (node.module or "").split(".")[0] in OWN:
                     absolute.append(f"{name}:{node.lineno} from {node.module}")
             elif isinstance(node, ast.ImportFrom):
                 base = package[:len(package) - (node.level - 1)]
@@ -172,7 +175,7 @@ def test_the_checker_finds_a_hidden_cycle_a_layer_break_and_an_absolute_import(t
     _write(tmp_path, {
         "core/a.py": "from .b import thing\n",
         "core/b.py": "def thing():\n    from . import a\n    return a\n",
-        "scene/low.py": "def f():\n    from ..operators import high\n",
+        "scene/low.py": "def f():\n    from ..operators import high\n\n\nfrom dev.meshes import suzanne\n",
         "operators/high.py": "from ..scene import low\nfrom core import a\n",
         "panels/top.py": "from ..operators.high import x\nfrom ..core import b\n",
     })
@@ -180,7 +183,7 @@ def test_the_checker_finds_a_hidden_cycle_a_layer_break_and_an_absolute_import(t
     assert graph["core.a"] == {("core.b", 1)}
     assert cycles(graph) == [["core.a", "core.b"], ["operators.high", "scene.low"]]
     assert layer_breaks(graph) == ["scene.low:2 imports operators.high"]
-    assert absolute == ["operators.high:2 from core"]
+    assert absolute == ["operators.high:2 from core", "scene.low:5 from dev.meshes"]
 
 
 def test_the_checker_finds_a_part_importing_one_above_it_and_an_entry_point_importing_another(tmp_path):
