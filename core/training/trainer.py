@@ -1,4 +1,5 @@
-"""The joint optimisation loop of the vector branch: config, events, cancel, NaN guard, checkpoints.
+"""The joint optimisation loop of the vector branch: events, cancel, NaN guard, the stopping
+rule and checkpoints (the settings: ``config``; the initial paths: ``initial``).
 
 ``generate(config, guidance)`` seeds paths on ``guidance.initial_points``, then each step
 samples a batch of training cameras (``core.camera.CameraSampler``), asks the guidance for
