@@ -23,8 +23,11 @@ def two_threads():
 
 def test_map_views_keeps_order_uses_threads_and_restores_the_thread_count(two_threads):
     workers, inner = set(), []
+    both = threading.Barrier(2, timeout=30)  # the first two items meet: two threads, not one fast one
 
     def square(x):
+        if x < 2:
+            both.wait()
         workers.add(threading.get_ident())
         inner.append(torch.get_num_threads())
         return x * x
