@@ -263,7 +263,7 @@ def _occluder(obj, depsgraph):
     shape = (len(occ.data.vertices),) if splat else occluders.fingerprint(occ.evaluated_get(depsgraph), occ.name)
     key = (occ.name, occ.data.name, shape, splat, np.round(relative, 9).tobytes())
     if key not in _occluders:
-        from ..core.guidance.quick_caster import quick_caster
+        from ..core.guidance.raycast import MeshCaster
         from ..core.visibility import RayOccluder
 
         previous = None
@@ -283,7 +283,7 @@ def _occluder(obj, depsgraph):
             mesh = trimesh.Trimesh(local, faces, process=False)
             _share_topology(previous, mesh)
             try:
-                _occluders[key] = RayOccluder(quick_caster(mesh))
+                _occluders[key] = RayOccluder(MeshCaster(mesh))
             except ValueError as exc:  # e.g. every face degenerate: name the mesh
                 raise MeshError(f"occluder {occ.name!r} of {obj.name!r}: {exc}") from None
     return key, _occluders[key]

@@ -189,10 +189,10 @@ def _castable(key, evaluated, name: str) -> bool:
     if ok is None:
         import trimesh
 
-        from ..core.guidance.quick_caster import check_quickly
+        from ..core.guidance.raycast import check_mesh
 
         try:
-            check_quickly(trimesh.Trimesh(*current_arrays(evaluated, name), process=False))
+            check_mesh(trimesh.Trimesh(*current_arrays(evaluated, name), process=False))
             ok = True
         except ValueError as exc:
             ok = False

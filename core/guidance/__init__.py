@@ -7,7 +7,7 @@ itself by name with its ``Config`` dataclass (``core.guidance.registry``): ``bui
 inputs, style, device)`` makes one from the plain data the scene layer reads. The mesh's
 feature lines the sources draw and the trainer starts strokes on are here too
 (``features``, ``curvature``, ``ridges``, ``edge_chains``; a splat's region boundaries:
-``chains``), and ``quick_caster`` (casters shared per topology).
+``chains``).
 
 May import: the shared utilities at the top of ``core``, ``vector`` and ``gaussians``.
 """

@@ -11,9 +11,16 @@ ray), positive in front; misses have depth 0 and face index -1.
 ``MeshCaster`` holds one mesh's embree scene; ``raycast`` and ``point_visibility`` take it
 or a ``trimesh.Trimesh`` (whose caster is cached by the mesh's content hash). Rays are
 cast in chunks on ``torch.get_num_threads()`` threads (embreex releases the GIL).
+
+Casters are rebuilt while the user watches (a guidance deformed every frame, an edited scene
+mesh), so building one is kept cheap: embreex copies the index buffer into embree element by
+element through Python indexing, where every ``faces[i]`` of an ndarray makes a view (~45 ms
+for 20k faces) and the row of an object array of tuples does not (~5 ms); the tuples are
+made once per topology (a deforming mesh keeps its faces) and kept for the last few seen.
 """
 from __future__ import annotations
 
+import hashlib
 import os
 import threading
 from collections import OrderedDict
@@ -66,9 +73,34 @@ def check_mesh(mesh) -> trimesh.Trimesh:
         raise ValueError("the mesh has no faces")
     if not np.all(np.isfinite(mesh.vertices)):
         raise ValueError("the mesh has NaN or Inf vertex coordinates")
+    # The first faces nearly always have area: summing every face's is then not needed.
+    first = np.asarray(mesh.faces)[:_AREA_PROBE]
+    if np.any(trimesh.triangles.area(triangles=np.asarray(mesh.vertices)[first]) > 0):
+        return mesh
     if not np.any(mesh.area_faces > 0):
         raise ValueError("every face of the mesh has zero area")
     return mesh
+
+
+_AREA_PROBE = 1024
+_ROWS: "OrderedDict[tuple, np.ndarray]" = OrderedDict()  # faces digest -> tuples
+_ROWS_LOCK = threading.Lock()  # the trainer's worker and Blender's main thread may both build
+
+
+def _face_rows(faces: np.ndarray) -> np.ndarray:
+    """``faces (F, 3)`` as an object array of F int tuples (what embreex copies fast),
+    cached by content for the last 4 topologies."""
+    flat = np.ascontiguousarray(faces, dtype=np.int32)
+    key = (flat.shape, hashlib.blake2b(flat.tobytes(), digest_size=16).digest())
+    with _ROWS_LOCK:
+        rows = _ROWS.pop(key, None)
+    if rows is None:
+        rows = np.fromiter(map(tuple, flat.tolist()), dtype=object, count=len(flat))
+    with _ROWS_LOCK:
+        _ROWS[key] = rows
+        while len(_ROWS) > 4:
+            _ROWS.popitem(last=False)
+    return rows
 
 
 def camera_rays(camera: Camera) -> np.ndarray:
@@ -109,7 +141,7 @@ class MeshCaster:
             self._scene = rtcore_scene.EmbreeScene()
             TriangleMesh(scene=self._scene,
                          vertices=((vertices - self._origin) * self._scale).astype(np.float32),
-                         indices=faces.astype(np.int32))
+                         indices=_face_rows(faces))
 
     def connected(self, face_a: np.ndarray, face_b: np.ndarray, eye) -> np.ndarray:
         """Bool per pair of hit faces: is the surface between them continuous on screen?

@@ -141,12 +141,15 @@ class ViewCache:
                 while len(self._items) > self._size:
                     self._items.popitem(last=False)
 
-    def prefetch(self, cameras) -> None:
-        """Builds the views of ``cameras`` not held yet, several at once
-        (``core.parallel_views``), no more than the cache holds."""
+    def prefetch(self, cameras, most: int | None = None) -> None:
+        """Builds the views of ``cameras`` not held yet, the first ``most`` of them (all:
+        None), several at once (``core.parallel_views``), no more than the cache holds.
+        Nothing on one thread: a view asked for is then built when asked, and no sooner."""
+        if torch.get_num_threads() < 2:
+            return
         with self._lock:
             missing = {key: cam for cam in cameras if (key := _camera_key(cam)) not in self._items}
-        cams = list(missing.values())[:self._size]
+        cams = list(missing.values())[:min(self._size, len(missing) if most is None else most)]
         for cam, buf in zip(cams, map_views(self._build, cams)):
             self._keep(_camera_key(cam), buf)
 
@@ -280,11 +283,12 @@ class BufferedGuidance(Guidance):
         """The (cached) buffers of one view."""
         return self._views(camera)
 
-    def prefetch(self, cameras) -> None:
-        """Builds the views of ``cameras`` ahead of their use, in threads where the guidance's
-        ``_build`` is thread-safe (``parallel_builds``); otherwise they are built when asked."""
+    def prefetch(self, cameras, most: int | None = None) -> None:
+        """Builds the views of ``cameras`` (the first ``most`` not held yet) ahead of their
+        use, in threads where the guidance's ``_build`` is thread-safe (``parallel_builds``);
+        otherwise they are built when asked."""
         if self.parallel_builds:
-            self._views.prefetch(cameras)
+            self._views.prefetch(cameras, most)
 
     def targets(self, cameras, progress: float, schedule: CoarseToFine | None = None) -> torch.Tensor:
         """(B, 3, H, W) float32 in [0, 1], white background, for ``progress`` in [0, 1]

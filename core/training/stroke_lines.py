@@ -49,12 +49,13 @@ def line_points(guidance, resolution: int, silhouettes: bool = True) -> np.ndarr
     return np.concatenate(pts) if pts else np.zeros((0, 3))
 
 
-def prefetch(guidance, cameras) -> None:
-    """The guidance's views of ``cameras`` built ahead, in threads where it can
-    (``BufferedGuidance.prefetch``); a guidance without views builds nothing."""
+def prefetch(guidance, cameras, most: int | None = None) -> None:
+    """The guidance's views of ``cameras`` (the first ``most`` not built yet) built ahead,
+    in threads where it can (``BufferedGuidance.prefetch``); a guidance without views
+    builds nothing."""
     ahead = getattr(guidance, "prefetch", None)
     if ahead is not None:
-        ahead(cameras)
+        ahead(cameras, most)
 
 
 def _line_views(resolution: int) -> list:

@@ -346,10 +346,13 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
             return _artifact(run, cancelled=True)
         step, p = run.step, run.step / config.schedule.steps
         run.set_lr()
-        if sampler.pool:  # a phase's poses built at once (a no-op once they are held)
-            prefetch(guidance, sampler.poses(step, config.schedule.resolution, config.schedule.resolution))
         cameras = sampler.sample(config.schedule.batch, step, run.camera_gen, config.schedule.resolution,
                                  config.schedule.resolution)
+        if sampler.pool:
+            # This step's views and the phase's next ones, a thread's worth: the pool is built
+            # over the phase's first steps in parallel, never as one long pause between steps.
+            poses = sampler.poses(step, config.schedule.resolution, config.schedule.resolution)
+            prefetch(guidance, cameras + poses, most=max(len(cameras), torch.get_num_threads()))
         targets, contours = _targets(run, cameras, p)
         losses = _losses(run, cameras, targets, contours, p)
         ok = losses is not None

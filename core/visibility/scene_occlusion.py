@@ -22,8 +22,7 @@ from typing import Callable, Iterable, NamedTuple, Sequence
 import numpy as np
 import trimesh
 
-from ..guidance.raycast import MeshCaster
-from ..guidance.quick_caster import check_quickly, quick_caster
+from ..guidance.raycast import MeshCaster, check_mesh
 
 __all__ = ["CasterCache", "LazyCaster", "Instance", "SceneOccluder", "FramedOccluder"]
 
@@ -69,7 +68,7 @@ class CasterCache:
 
     def _build_mesh(self, mesh) -> MeshCaster:
         self.builds += 1
-        return quick_caster(mesh)
+        return MeshCaster(mesh)
 
     def retain(self, keys: Iterable) -> None:
         """Forget every caster whose key is not in ``keys`` (geometry gone or changed)."""
@@ -101,7 +100,7 @@ class LazyCaster:
 
     def __init__(self, cache: CasterCache, vertices, faces):
         self._cache = cache
-        self.mesh = check_quickly(_trimesh(vertices, faces))
+        self.mesh = check_mesh(_trimesh(vertices, faces))
         self._caster = None
 
     def _built_locked(self) -> MeshCaster:

@@ -69,3 +69,17 @@ def test_prefetched_splat_views_equal_views_built_one_at_a_time(two_threads):
         theirs = serial.buffers(cam)
         for name in ("depth", "mask", "silhouette", "crease_cos", "alpha"):
             assert np.array_equal(getattr(ours, name), getattr(theirs, name)), name
+
+
+def test_prefetch_builds_at_most_what_it_is_asked_and_nothing_on_one_thread(two_threads):
+    gaussians = from_mesh(trimesh.creation.icosphere(2), n=500, generator=torch.Generator().manual_seed(0))
+    cameras = [orbit_camera(3.5, 60.0 * i, 70.0, 0.55, 32, 32) for i in range(6)]
+    guidance = SplatGuidance(gaussians, cache_size=8)
+    guidance.prefetch(cameras, most=2)
+    assert len(guidance._views._items) == 2
+    guidance.prefetch(cameras, most=3)  # the held ones do not count
+    assert len(guidance._views._items) == 5
+    torch.set_num_threads(1)
+    lazy = SplatGuidance(gaussians, cache_size=8)
+    lazy.prefetch(cameras)
+    assert len(lazy._views._items) == 0

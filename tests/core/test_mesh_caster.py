@@ -1,17 +1,15 @@
-"""``quick_caster`` against a brute-force ray/triangle test and ``MeshCaster``.
+"""``MeshCaster`` against a brute-force ray/triangle test.
 
 The first face each ray hits comes from Moller-Trumbore against every face (no embree) of
-a deformed mesh; the quick caster must name the same faces (off rays that graze an edge,
-where float32 embree may rightly pick the neighbour), give exactly ``MeshCaster``'s answers
-(the same triangles reach embree), reuse its tuples for a mesh of the same faces, and
-refuse what ``check_mesh`` refuses with the same message.
+a deformed mesh; the caster must name the same faces (off rays that graze an edge, where
+float32 embree may rightly pick the neighbour), reuse its index tuples for a mesh of the
+same faces, and ``check_mesh``'s quick area probe must accept and refuse as the full test.
 """
 import numpy as np
 import pytest
 import trimesh
 
-from core.guidance import quick_caster as qc
-from core.guidance.raycast import MeshCaster, check_mesh
+from core.guidance.raycast import MeshCaster, _face_rows, check_mesh
 
 
 def bent_sphere(k):
@@ -25,20 +23,20 @@ def test_first_hits_equal_a_brute_force_test_and_meshcaster_and_tuples_are_share
     built = []
     for k in (3.0, 5.0):
         mesh = bent_sphere(k)
-        quick, plain = qc.quick_caster(mesh), MeshCaster(mesh)
-        built.append(qc._rows(mesh.faces))
+        caster = MeshCaster(mesh)
+        built.append(_face_rows(mesh.faces))
         eye = np.array([3.0, 0.4, -0.2])
         targets = rng.uniform(-1.0, 1.0, (2000, 3))
         rays = targets - eye
-        face, t = quick.first_hits(eye, rays)
+        face, t = caster.first_hits(eye, rays)
         want, grazing = _first_faces(mesh, eye, rays)
         assert (face >= 0).mean() > 0.3  # rays that hit and rays that miss
         assert not ((face != want) & ~grazing).any()
         assert grazing.mean() < 0.02
-        f2, t2 = plain.first_hits(eye, rays)
-        assert np.array_equal(face, f2) and np.array_equal(t, t2)
-        for margin in (0.0, 0.05):
-            assert np.array_equal(quick.occluded(eye, targets, margin), plain.occluded(eye, targets, margin))
+        hit = face >= 0  # the hit distance: exact on the named face's plane
+        points = eye + t[hit, None] * rays[hit]
+        assert np.allclose(np.einsum("ij,ij->i", points - mesh.triangles[face[hit], 0], mesh.face_normals[face[hit]]),
+                           0.0, atol=1e-12)
     assert built[0] is built[1]  # one topology: its tuples made once
 
 
@@ -65,15 +63,21 @@ def _first_faces(mesh, eye, rays, tol=1e-5):
     return faces, grazing
 
 
-@pytest.mark.parametrize("vertices, faces", [
-    (np.zeros((0, 3)), np.zeros((0, 3), int)),
-    (np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), np.array([[0, 1, 2]])),
-    (np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]]), np.array([[0, 1, 2]])),  # no area
+@pytest.mark.parametrize("vertices, faces, message", [
+    (np.zeros((0, 3)), np.zeros((0, 3), int), "no vertices"),
+    (np.array([[0, 0, 0], [1, 0, 0], [np.nan, 1, 0]]), np.array([[0, 1, 2]]), "NaN"),
+    (np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]]), np.array([[0, 1, 2]]), "zero area"),
 ])
-def test_refuses_what_check_mesh_refuses(vertices, faces):
+def test_refuses_a_mesh_that_cannot_be_cast(vertices, faces, message):
+    with pytest.raises(ValueError, match=message):
+        MeshCaster(trimesh.Trimesh(vertices, faces, process=False))
+
+
+def test_the_area_probe_looks_past_degenerate_first_faces():
+    # 2000 zero-area faces, then one real triangle: the probe's first faces have no area.
+    vertices = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0]], float)
+    faces = np.vstack([np.tile([0, 1, 2], (2000, 1)), [[0, 1, 3]]])
     mesh = trimesh.Trimesh(vertices, faces, process=False)
-    with pytest.raises(ValueError) as want:
-        check_mesh(mesh)
-    with pytest.raises(ValueError) as got:
-        qc.quick_caster(trimesh.Trimesh(vertices, faces, process=False))
-    assert str(got.value) == str(want.value)
+    assert check_mesh(mesh) is mesh
+    face, _ = MeshCaster(mesh).first_hits(np.array([0.2, 0.2, 1.0]), np.array([[0.0, 0.0, -1.0]]))
+    assert face.tolist() == [2000]
