@@ -89,10 +89,10 @@ def config_values(settings, device: str = "AUTO") -> dict:
 
 # -- the worker (no bpy in here) -----------------------------------------------------------
 
-def build_guidance(inputs: Inputs, device: str = "cpu"):
+def build_guidance(inputs: Inputs, device: str = "cpu", progress=None):
     from ..core.guidance.registry import build
 
-    return build(inputs.guidance, inputs.data, inputs.style, device)
+    return build(inputs.guidance, inputs.data, inputs.style, device, progress)
 
 
 def placement(inputs: Inputs, transform: np.ndarray) -> np.ndarray:
@@ -117,6 +117,7 @@ class Job:
         self.state = "starting"  # starting | running | done | cancelled | failed
         self.step, self.total = 0, int(config["steps"])
         self.phase = ""  # the trainer's (Event.phase): placing, settling, done
+        self.preparing = ""  # the guidance's preparation, e.g. "views 12/80"
         self.losses: dict = {}
         self.elapsed_s, self.eta_s = 0.0, None
         self.message = ""
@@ -152,7 +153,8 @@ class Job:
 
             device = str(pick_device(self.config["device"]))
             config = GenerateConfig.from_dict(dict(self.config, device=device))
-            guidance = build_guidance(self.inputs, device)
+            guidance = build_guidance(self.inputs, device,
+                                      lambda phase, done, total: self.events.put(("preparing", (phase, done, total))))
             self.events.put(("matrix", placement(self.inputs, guidance.transform)))
             artifact = generate(config, guidance, on_event=lambda e: self.events.put(("event", e)),
                                 cancel=self.cancel)
@@ -178,6 +180,9 @@ class Job:
             if kind == "matrix":
                 self.matrix = payload
                 self.state = "running" if self.state == "starting" else self.state
+            elif kind == "preparing":
+                phase, done, total = payload
+                self.preparing = f"{phase} {done}/{total}" if total > 1 else str(phase)
             elif kind == "event":
                 latest = payload
             else:

@@ -33,6 +33,8 @@ def _format_duration(seconds) -> str:
 
 def draw_progress(layout, job) -> None:
     text = f"Step {job.step}/{job.total}" if job.state == "running" else "Preparing guidance"
+    if job.state == "starting" and job.preparing:
+        text += f": {job.preparing}"
     if job.state == "running" and job.phase:
         text += f", {job.phase}"
     if hasattr(layout, "progress"):  # Blender 4.0+

@@ -26,9 +26,10 @@ class Guidance(ABC):
     Config: type | None = None
 
     @classmethod
-    def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "Guidance":
+    def from_inputs(cls, inputs: dict, style: str, device: str = "cpu", progress=None) -> "Guidance":
         """A guidance from the plain data the scene layer reads (arrays, strings): what a
-        registered source implements so the worker builds any source the same way."""
+        registered source implements so the worker builds any source the same way.
+        ``progress(phase, done, total)``, when given, hears of a long preparation."""
         raise NotImplementedError(f"{cls.__name__} is not built from plain inputs")
 
     @abstractmethod

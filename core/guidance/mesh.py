@@ -107,9 +107,9 @@ class MeshGuidance(BufferedGuidance):
             self.mesh, crease_polylines(self.mesh, self.crease_angle), self.detail * object_diameter(self.mesh))]
 
     @classmethod
-    def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "MeshGuidance":
+    def from_inputs(cls, inputs: dict, style: str, device: str = "cpu", progress=None) -> "MeshGuidance":
         """From world-space ``{"vertices" (V, 3), "faces" (F, 3)}`` and optionally the
-        ``"detail"`` scale (ray casting: on the CPU)."""
+        ``"detail"`` scale (ray casting: on the CPU; quick to prepare, so no ``progress``)."""
         return cls(trimesh.Trimesh(vertices=inputs["vertices"], faces=inputs["faces"], process=False),
                    style=style, detail=inputs.get("detail", DETAIL))
 

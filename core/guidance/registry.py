@@ -58,10 +58,11 @@ def source(name: str) -> type:
     return _SOURCES[name]
 
 
-def build(name: str, inputs: dict, style: str, device: str = "cpu"):
+def build(name: str, inputs: dict, style: str, device: str = "cpu", progress=None):
     """A guidance of source ``name`` from plain ``inputs`` (arrays, strings), drawing in
-    ``style`` on ``device`` (sources that render on the CPU ignore it)."""
-    return source(name).from_inputs(inputs, style=style, device=device)
+    ``style`` on ``device`` (sources that render on the CPU ignore it); ``progress(phase,
+    done, total)`` hears of its preparation where the source reports one."""
+    return source(name).from_inputs(inputs, style=style, device=device, progress=progress)
 
 
 def configure(config_type: type, config, settings: dict):

@@ -360,12 +360,12 @@ class SplatGuidance(BufferedGuidance):
         return Gaussians(**{k: v.detach()[rows] for k, v in g.tensors().items()})
 
     @classmethod
-    def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "SplatGuidance":
+    def from_inputs(cls, inputs: dict, style: str, device: str = "cpu", progress=None) -> "SplatGuidance":
         """From ``{"gaussians": Gaussians.to_numpy() arrays}`` and optionally the ``"detail"``
         scale, the ``"crop"`` box (4x4, the splat's frame) and ``"ground"`` (drop a ground
-        plane; rendered on the CPU)."""
+        plane; rendered on the CPU); ``progress`` hears of each phase and view built."""
         return cls(Gaussians.from_numpy(inputs["gaussians"]), style=style, detail=inputs.get("detail", DETAIL),
-                   crop=inputs.get("crop"), ground=bool(inputs.get("ground", True)))
+                   crop=inputs.get("crop"), ground=bool(inputs.get("ground", True)), progress=progress)
 
     @property
     def gaussians(self):

@@ -281,8 +281,9 @@ class TextGuidance(Guidance):
         self._build_optimizer()
 
     @classmethod
-    def from_inputs(cls, inputs: dict, style: str, device: str) -> "TextGuidance":
-        """From ``{"prompt", "negative_prompt", "model"}`` (the model's resolved path)."""
+    def from_inputs(cls, inputs: dict, style: str, device: str, progress=None) -> "TextGuidance":
+        """From ``{"prompt", "negative_prompt", "model"}`` (the model's resolved path; its
+        loading reports no ``progress``)."""
         return cls(inputs["prompt"], style=style, ism=IsmConfig(negative_prompt=inputs.get("negative_prompt", "")),
                    runtime=TextRuntimeConfig(model=inputs["model"], device=device))
 

@@ -194,3 +194,23 @@ def test_a_splat_file_imports_as_a_point_cloud(addon, tmp_path):
     path.write_bytes(path.read_bytes()[:-5])
     with pytest.raises(RuntimeError, match="truncated"):
         bpy.ops.dream3dvg.import_ply(filepath=str(path))
+
+
+def test_a_splat_jobs_preparation_reaches_the_panel(addon, read):
+    settings, _ = _splat_scene(addon)
+    gen = addon_module(addon, "operators.generate")
+    inputs = gen.gather_inputs(bpy.context, settings)
+    heard = []
+    gen.build_guidance(inputs, "cpu", lambda *report: heard.append(report))
+    assert [phase for phase, *_ in heard][:4] == ["clean", "normalise", "flatten", "flatten"]
+    # The job turns each report into the progress text the panel draws while it prepares.
+    job = gen.Job(inputs, {"steps": 40}, "Scene", "r")
+    for report in heard:
+        job.events.put(("preparing", report))
+    job.events.put(("preparing", ("views", 3, 80)))
+    job.tick()
+    layout = type("Layout", (), {"progress": lambda self, factor, type, text: calls.append(text),
+                                 "label": lambda self, text, icon="NONE": None})()
+    calls = []
+    addon_module(addon, "panels.main").draw_progress(layout, job)
+    assert calls == ["Preparing guidance: views 3/80"]

@@ -43,7 +43,7 @@ class CloudGuidance(Guidance):
         self.transform[:3, 3] = centre
 
     @classmethod
-    def from_inputs(cls, inputs: dict, style: str, device: str = "cpu") -> "CloudGuidance":
+    def from_inputs(cls, inputs: dict, style: str, device: str = "cpu", progress=None) -> "CloudGuidance":
         return cls(inputs["points"], style=style)
 
     def _dots(self, camera: Camera):
