@@ -54,13 +54,10 @@ def keyed_orbit(cam, frames: int) -> None:
 def main():
     pencil = "--pencil" in sys.argv[1:]
     torch.set_num_threads(2)
-    from dev.extension_dev import DevExtension
+    from dev.extension_dev import fresh_addon
 
     load_before = os.getloadavg()
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    ext = DevExtension()
-    try:
-        addon = ext.enable()
+    with fresh_addon() as addon:
         curves = __import__(f"{addon.__name__}.scene.curves", fromlist=["x"])
         bake = __import__(f"{addon.__name__}.scene.bake", fromlist=["x"])
         convert = __import__(f"{addon.__name__}.operators.pencil", fromlist=["x"]).convert
@@ -92,8 +89,6 @@ def main():
             bpy.data.objects.remove(obj)
         print(json.dumps({"bench": "bake", "pencil": pencil, "ranges": rows, "threads": torch.get_num_threads(),
                           "load_avg": [round(x, 2) for x in load_before[:1] + os.getloadavg()[:1]]}))
-    finally:
-        ext.close()
 
 
 if __name__ == "__main__":

@@ -210,13 +210,10 @@ def generate_ticks(addon) -> dict:
 
 def main():
     torch.set_num_threads(2)
-    from dev.extension_dev import DevExtension
+    from dev.extension_dev import fresh_addon
 
     load_before = os.getloadavg()
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    ext = DevExtension()
-    try:
-        addon = ext.enable()
+    with fresh_addon() as addon:
         mods = {m: sys.modules.get(f"{addon.__name__}.scene.{m}") or
                 __import__(f"{addon.__name__}.scene.{m}", fromlist=["x"])
                 for m in ("curves", "points", "store", "driver", "contours")}
@@ -232,8 +229,6 @@ def main():
                "threads": torch.get_num_threads(), **tick,
                "load_avg": [round(x, 2) for x in load_before[:1] + os.getloadavg()[:1]]}
         print(json.dumps(out))
-    finally:
-        ext.close()
 
 
 if __name__ == "__main__":

@@ -317,14 +317,11 @@ def armature_case(mods, scene, orbit) -> dict:
 
 def main():
     torch.set_num_threads(2)
-    from dev.extension_dev import DevExtension
+    from dev.extension_dev import fresh_addon
 
     load_start = os.getloadavg()[0]
     t_start = time.perf_counter()
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    ext = DevExtension()
-    try:
-        addon = ext.enable()
+    with fresh_addon() as addon:
         mods = mods_of(addon)
         scene = bpy.context.scene
         orbit = Orbit(scene)
@@ -384,8 +381,6 @@ def main():
         out["total_s"] = round(time.perf_counter() - t_start, 1)
         out["load"] = [round(load_start, 2), round(os.getloadavg()[0], 2)]
         print(json.dumps(out))
-    finally:
-        ext.close()
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ import os
 import shutil
 import tempfile
 import tomllib
+from contextlib import contextmanager
 from pathlib import Path
 
 import bpy
@@ -85,3 +86,16 @@ class DevExtension:
         self.disable()
         self.remove_repository()
         shutil.rmtree(self.directory, ignore_errors=True)
+
+
+@contextmanager
+def fresh_addon(root: Path = ROOT):
+    """Blender's factory settings (an empty scene) with the add-on enabled from ``root``;
+    yields its root module, and disables it and removes the temporary repository after."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    extension = DevExtension(root)
+    try:
+        yield extension.enable()
+    finally:
+        extension.close()
+

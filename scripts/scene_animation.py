@@ -315,14 +315,11 @@ def main(argv=None) -> dict:
     import torch
     from PIL import Image
 
-    from dev.extension_dev import DevExtension
+    from dev.extension_dev import fresh_addon
 
     torch.set_num_threads(max(1, min(torch.get_num_threads(), 2)))
     started = time.perf_counter()
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    ext = DevExtension()
-    try:
-        addon = ext.enable()
+    with fresh_addon() as addon:
         mod = lambda name: importlib.import_module(f"{addon.__name__}.{name}")  # noqa: E731
         curves, store, deform, read, contours, driver = (
             mod(f"scene.{n}") for n in ("curves", "store", "deform", "read", "contours", "driver"))
@@ -408,8 +405,6 @@ def main(argv=None) -> dict:
                    "per_frame": checks}
         print(json.dumps(summary))
         return summary
-    finally:
-        ext.close()
 
 
 if __name__ == "__main__":

@@ -109,14 +109,11 @@ def main(argv=None) -> dict:
     from PIL import Image
 
     from core.training.artifact import load_artifact
-    from dev.extension_dev import DevExtension
+    from dev.extension_dev import fresh_addon
 
     started = time.perf_counter()
     artifact = load_artifact(args.artifact)
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    ext = DevExtension()
-    try:
-        addon = ext.enable()
+    with fresh_addon() as addon:
         mods = {m: sys.modules[f"{addon.__name__}.scene.{m}"] for m in ("curves", "points")}
         scene = bpy.context.scene
         obj = mods["curves"].write_curves("turntable", artifact.art, artifact.transform)
@@ -158,8 +155,6 @@ def main(argv=None) -> dict:
                    "total_s": round(time.perf_counter() - started, 1)}
         print(json.dumps(summary))
         return summary
-    finally:
-        ext.close()
 
 
 if __name__ == "__main__":
