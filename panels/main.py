@@ -149,7 +149,9 @@ class VIEW3D_PT_dream3dvg_result(_SubPanel, bpy.types.Panel):
         if settings.style == "icon":
             col.prop(settings, "opaque_fills")
         scene_box = self.layout.box()
-        scene_box.prop(settings, "occluders")
+        row = scene_box.row()
+        row.prop(settings, "occluders")
+        row.prop(settings, "show_intersections")
         if settings.occluders == "COLLECTION":
             scene_box.prop(settings, "occluder_collection")
         if settings.binding_data:

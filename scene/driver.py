@@ -28,6 +28,8 @@ Contours: results with ``show_contours`` and a mesh occluder also get the visibl
 of that mesh for the same camera (``core.visibility.contours``, its ``ContourExtractor`` cached per
 occluder like the BVH, sharing it) written into their ``Contours`` child
 (``scene.contours``) in the same pass, under the same view key: no camera change, no write.
+With ``show_intersections`` the layer also draws where the guidance cuts the other meshes
+that hide it (``scene.intersections``), in every place the contours go.
 A result converted to Grease Pencil has its drawing (``scene.grease_pencil``) rewritten in
 that pass too, from the same verdicts (``write_pencil``).
 
@@ -45,7 +47,7 @@ import numpy as np
 from bpy.app.handlers import persistent
 
 from ..core.vector.bezier import bezier_arrays
-from . import contours, curves, deform, driver_cache, grease_pencil, occluders, points, store
+from . import contours, curves, deform, driver_cache, grease_pencil, intersections, occluders, points, store
 from .objects import attach_child, child, is_result, remove_curve_child
 from .read import camera_from_object
 
@@ -70,6 +72,7 @@ def clear_cache() -> None:
     deform.forget()
     _occluders.clear()
     _extractors.clear()
+    intersections.clear()
     _inverses.clear()
     _frames.clear()
     _self_written.clear()
@@ -351,9 +354,14 @@ def contour_paths(obj, camera, depsgraph=None, polylines: bool = False, blocker=
         return None
     if blocker is False:
         blocker = scene_blocker(obj, depsgraph)
+    key, occluder = _occluder(obj, depsgraph)
+    lines = intersections.curves(obj, key, occluder.caster, blocker, contour_frame(obj))
     blocker = _layer_blocker(obj, blocker)
-    extract = extractor.polylines if polylines else extractor
-    return _single_threaded(lambda c: extract(c, blocker), contour_camera(camera, obj))
+
+    def extract(c):
+        paths = extractor.polylines(c, blocker) + intersections.layer_lines(extractor, lines, c, blocker)
+        return paths if polylines else extractor.fit(paths)
+    return _single_threaded(extract, contour_camera(camera, obj))
 
 
 def _near_depth(obj) -> float:

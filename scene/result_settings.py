@@ -115,6 +115,10 @@ class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
                               description="Mesh or splat that hides strokes behind it")
     occluders: EnumProperty(name="Occluders", default="SCENE", items=OCCLUDER_MODES, update=_changed,
                             description="What hides this result's strokes and contours besides its guidance")
+    show_intersections: BoolProperty(name="Intersections", default=False, update=_changed,
+                                     description="Draw in the contour layer the lines where the "
+                                     "guidance cuts the other meshes that hide it (Occluders), "
+                                     "as Line Art's intersection lines")
     occluder_collection: PointerProperty(name="Occluder Collection", type=bpy.types.Collection,
                                          update=_changed,
                                          description="The meshes that hide strokes when Occluders is Collection")
