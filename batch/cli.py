@@ -234,7 +234,8 @@ def parse_args(argv):
     parser.add_argument("--crop", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
                         help="splats: keep the Gaussians inside this box (corners in the file's frame)")
     parser.add_argument("--ground", choices=GROUNDS, default="drop",
-                        help="splats: a ground plane under the object is dropped (default) or kept")
+                        help="splats: a ground plane under the object is dropped (default), kept, or "
+                             "dropped and drawn as its horizon line")
     parser.add_argument("--item-cpus", type=float,
                         help="CPUs each mesh/splat item asks Ray for (default: fewer items than free CPUs "
                              "share them, else 1 each)")

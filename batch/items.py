@@ -19,6 +19,7 @@ import jsonschema
 
 from core.gaussians.capture import crop_box
 from core.guidance.detail import DETAIL
+from core.guidance.splat import GROUNDS
 from core.meshfile import UP_AXES
 from core.training.config import GenerateConfig
 
@@ -29,8 +30,6 @@ STYLES = ("sketch", "icon")
 MAX_STEPS = 100_000
 # The GenerateConfig setting each item setting is checked as.
 CONFIG_NAMES = {"paths": "n_paths", "steps": "steps", "resolution": "resolution", "seed": "seed", "detail": "detail"}
-# What a splat item does with a ground plane under its object (``SplatConfig.ground``).
-GROUNDS = ("drop", "keep")
 # One line of a .jsonl list: the JSON types; the ranges are GenerateConfig's (``_checked``).
 LINE_SCHEMA = {
     "type": "object", "required": ["item"], "additionalProperties": False,

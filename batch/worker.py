@@ -23,6 +23,7 @@ from core.gaussians import Gaussians, from_mesh
 from core.gaussians.capture import crop_box
 from core.gaussians.splat_file import load_capture
 from core.guidance import MeshGuidance, SplatGuidance
+from core.guidance.splat import ground_settings
 from core.meshfile import load_mesh_file
 from core.training.artifact import save_artifact
 from core.training.config import GenerateConfig, ScheduleConfig, SketchConfig
@@ -81,8 +82,8 @@ def guidance_of(item: Item):
     s = item.settings
     if kind == "splat":
         crop = None if s.crop is None else crop_box(s.crop[:3], s.crop[3:])
-        return (SplatGuidance(load_capture(item.item), style=style, detail=s.detail, crop=crop, ground=s.ground == "drop"),
-                None, config_of(item, "splat"))
+        return (SplatGuidance(load_capture(item.item), style=style, detail=s.detail, crop=crop,
+                              **ground_settings(s.ground)), None, config_of(item, "splat"))
     if s.crop is not None:
         raise ValueError(f"{item.item}: --crop cuts a splat; this is a mesh (crop it in Blender)")
     mesh = load_mesh_file(item.item, s.up)

@@ -6,7 +6,8 @@ contours)`` with the art read back from the curves (edits count), the camera car
 the result's normalised space, the driver's verdicts for that camera (per sample when the
 object splits per segment, else per path; the rest of the scene hides what it covers) and,
 when the result's contour layer is on, the driver's contours of that camera as the
-``<g id="contours">`` group. The whole scene (the default) is one drawing with a
+``<g id="contours">`` group (and a capture's ground horizon as ``<g id="horizon">``). The
+whole scene (the default) is one drawing with a
 ``<g id="<result>">`` of the same elements per result shown in renders, far results first
 (``core.vector.svg.scene_svg``), so nearer icons cover farther ones.
 """
@@ -33,6 +34,7 @@ def _svg_arguments(obj, camera, depsgraph=None) -> tuple:
     visible = result.sample_visible if s.split_segments else result.visible
     options = dict(visible=visible, hidden_opacity=s.hidden_opacity,
                    contours=driver.contour_paths(obj, camera, depsgraph),
+                   horizon=driver.horizon_paths(obj, camera, depsgraph),
                    contour_width=s.contour_width, contour_color=hex_color(s.contour_color))
     return curves.read_art(obj), driver.object_camera(camera, obj), options
 

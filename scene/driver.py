@@ -51,7 +51,7 @@ from . import contours, curves, deform, driver_cache, grease_pencil, intersectio
 from .objects import attach_child, child, is_result, remove_curve_child
 from .read import camera_from_object
 
-__all__ = ["evaluate", "scene_blocker", "write_pencil", "pause", "contour_paths", "contour_problem", "contour_layer", "contour_frame", "world_inverse", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
+__all__ = ["evaluate", "scene_blocker", "write_pencil", "pause", "contour_paths", "horizon_paths", "contour_problem", "contour_layer", "contour_frame", "world_inverse", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
            "viewport_camera", "results", "settings_changed", "clear_cache",
            "split_object", "VIEWPORT_INTERVAL_S", "stats"]
 
@@ -372,15 +372,48 @@ def _near_depth(obj) -> float:
     return contours.NEAR_FACTOR * clip / scale
 
 
+def horizon_paths(obj, camera, depsgraph=None, blocker=False) -> list | None:
+    """The visible pieces ``(2, 2)`` of result ``obj``'s horizon (``core.visibility.horizon``:
+    the ground plane its capture left out) seen by the world ``camera``, in the contour
+    layer's pixels, cut where its occluder or the rest of the scene (``blocker`` as in
+    ``contour_paths``) hides them; None without a plane or with Contours off."""
+    from ..core.visibility.contours import LAYER_MIN_PX
+    from ..core.visibility.horizon import horizon_pieces, sight_hidden
+
+    s = obj.dream3dvg
+    plane = np.array(s.horizon_plane, dtype=np.float64).reshape(2, 3)
+    if not (s.show_contours and plane[1].any()):  # a zero normal: no plane kept (older results too)
+        return None
+    if blocker is False:
+        blocker = scene_blocker(obj, depsgraph)
+    _, occluder = _occluder(obj, depsgraph)
+    frame = contour_frame(obj)  # the layer's space -> the result's, where the occluders are
+    inv = _inverse(frame)
+
+    def occluded(eye, points):
+        eye, points = frame[:3, :3] @ eye + frame[:3, 3], points @ frame[:3, :3].T + frame[:3, 3]
+        hidden = np.zeros(len(points), dtype=bool)
+        for test in (None if occluder is None else occluder.caster, blocker):
+            if test is not None:
+                hidden |= test.occluded(eye, points)
+        return hidden
+    local = contour_camera(camera, obj)
+    point, normal = inv[:3, :3] @ plane[0] + inv[:3, 3], frame[:3, :3].T @ plane[1]
+    return horizon_pieces(local, point, normal, sight_hidden(local, occluded), min_length_px=LAYER_MIN_PX)
+
+
 def contour_layer(obj, camera, depsgraph=None, blocker=False) -> dict | None:
     """What ``contours.write_contours`` needs to draw the contours of the world ``camera``
     into a contour child of ``obj`` (plain data: a bake keeps one per frame), or None when
-    ``obj`` has no layer. ``blocker`` as in ``contour_paths``."""
+    ``obj`` has no layer. ``blocker`` as in ``contour_paths``. A horizon
+    (``horizon_paths``) is one more open polyline of the layer, kept current with it."""
     paths = contour_paths(obj, camera, depsgraph, polylines=True, blocker=blocker)
-    if paths is None:
+    horizon = horizon_paths(obj, camera, depsgraph, blocker)
+    if paths is None and horizon is None:
         return None
     s = obj.dream3dvg
-    return dict(polylines=paths, camera=contour_camera(camera, obj), depth=_near_depth(obj),
+    polylines = (paths or []) + [(piece, False) for piece in horizon or []]
+    return dict(polylines=polylines, camera=contour_camera(camera, obj), depth=_near_depth(obj),
                 width_px=s.contour_width, rgb=tuple(s.contour_color), frame=contour_frame(obj))
 
 

@@ -133,6 +133,9 @@ class Dream3DVGObjectSettings(bpy.types.PropertyGroup):
                         description="Visibility is baked to keyframes (the driver is off)")
     transform: FloatVectorProperty(name="Transform", size=16, default=tuple(np.eye(4).ravel()),
                                    description="Normalised -> world transform at generation")
+    horizon_plane: FloatVectorProperty(name="Horizon Plane", size=6, default=(0.0,) * 6, options={"HIDDEN"},
+                                       description="The ground plane drawn as a horizon line: a point and "
+                                       "the unit normal, normalised space (a zero normal: none)")
     field_data: StringProperty(name="Field", default="", options={"HIDDEN"},
                                description="Importance field: JSON config + base64 npz state")
     art_data: StringProperty(name="Art", default="", options={"HIDDEN"},

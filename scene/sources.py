@@ -157,7 +157,7 @@ def _splat_problem(context, settings) -> str | None:
 def _read_splat(context, settings) -> tuple[str, dict]:
     obj = _picked(context, settings, "splat_object")
     bounds = settings.splat_bounds
-    return obj.name, {"gaussians": read.read_splat(obj), "ground": settings.splat_ground == "DROP",
+    return obj.name, {"gaussians": read.read_splat(obj), "ground": settings.splat_ground.lower(),
                       "crop": None if bounds is None else read.bounds_box(bounds)}
 
 
@@ -198,7 +198,9 @@ register(Source(
                                                             "inside it are drawn (empty: the whole capture)"),
                 "splat_ground": EnumProperty(name="Ground", default="DROP",
                                              items=[("DROP", "Drop", "A ground plane under the object is left out"),
-                                                    ("KEEP", "Keep", "A ground plane is drawn as part of the capture")])},
+                                                    ("KEEP", "Keep", "A ground plane is drawn as part of the capture"),
+                                                    ("HORIZON", "Horizon line", "A ground plane under the object "
+                                                     "is left out and drawn as its horizon line, with the contours")])},
     problem=_splat_problem, read=_read_splat, chosen=lambda settings: settings.splat_object))
 
 register(Source(

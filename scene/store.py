@@ -117,6 +117,8 @@ def store_artifact(obj, artifact, options: dict | None = None) -> None:
     except TypeError as exc:
         raise StoreError(f"artifact config is not JSON-serialisable: {exc}") from None
     s.transform = tuple(np.asarray(artifact.transform, dtype=np.float64).ravel())
+    plane = artifact.extra.get("horizon_plane")
+    s.horizon_plane = (0.0,) * 6 if plane is None else tuple(np.asarray(plane, dtype=np.float64).ravel())
     # Paper mode (``contour_layer=False``) and icons were made without the contour layer.
     config = artifact.config if isinstance(artifact.config, dict) else {}
     s.show_contours = config.get("style", "sketch") == "sketch" and bool(config.get("contour_layer", True))

@@ -38,7 +38,7 @@ from core.gaussians.capture import crop_box  # noqa: E402
 from core.gaussians.splat_file import load_capture  # noqa: E402
 from core.guidance.detail import DETAIL  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
-from core.guidance.splat import SplatGuidance  # noqa: E402
+from core.guidance.splat import GROUNDS, SplatGuidance, ground_settings  # noqa: E402
 from core.meshfile import UP_AXES  # noqa: E402
 from core.training.artifact import save_artifact  # noqa: E402
 from core.training.config import GenerateConfig, ProgressConfig, ScheduleConfig, SketchConfig  # noqa: E402
@@ -76,7 +76,7 @@ def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
         report = preparation_report(not args.quiet)
         report("load", 0, 1)
         return None, SplatGuidance(load_capture(args.splat), style=args.style, detail=config.sketch.detail, crop=crop,
-                                   ground=args.ground == "drop", progress=report), config
+                                   progress=report, **ground_settings(args.ground)), config
     if args.crop is not None:
         raise ValueError("--crop cuts a splat (--splat FILE); crop a mesh before")
     mesh = load_mesh(args.mesh, args.up)
@@ -112,8 +112,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--splat", help="a 3DGS .ply or .splat capture to sketch instead of a mesh")
     parser.add_argument("--crop", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
                         help="--splat: keep the Gaussians inside this box (corners in the file's frame)")
-    parser.add_argument("--ground", choices=("drop", "keep"), default="drop",
-                        help="--splat: a ground plane under the object is dropped (default) or kept")
+    parser.add_argument("--ground", choices=GROUNDS, default="drop",
+                        help="--splat: a ground plane under the object is dropped (default), kept, or "
+                             "dropped and drawn as its horizon line")
     parser.add_argument("--up", choices=UP_AXES, default="Z",
                         help="the mesh file's up axis (OBJ from most tools: Y; Blender: Z)")
     parser.add_argument("--style", choices=("sketch", "icon"), default="sketch")

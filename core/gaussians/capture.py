@@ -11,6 +11,7 @@ object's Gaussians (numpy only; ``core.guidance.splat`` applies it before normal
 3. without a ground: the plane holding the most Gaussians (RANSAC) is a ground when at
    least ``GROUND_SHARE`` of them lie on it, nearly all the others on one side of it, and
    it reaches well beyond the object's footprint (a box's own face does not);
+   ``object_and_ground`` also gives its plane (a result may draw it as a horizon line);
 4. the main cluster: occupied voxels of ``LINK`` of the scene's robust size, joined to
    their 26 neighbours, and the components holding at least ``KEEP_SHARE`` of the largest
    one's opacity mass (an object in several parts keeps them all);
@@ -26,7 +27,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-__all__ = ["object_mask", "crop_box", "in_box", "MIN_OPACITY"]
+__all__ = ["object_mask", "object_and_ground", "crop_box", "in_box", "MIN_OPACITY"]
 
 MIN_OPACITY = 0.02
 LINK = 0.03
@@ -96,8 +97,10 @@ def _dense(points: np.ndarray) -> np.ndarray:
     return far <= SPARSE * np.median(far)
 
 
-def _ground(points: np.ndarray, size: float, rng: np.random.Generator) -> np.ndarray:
-    """(N,) bool: the points on a ground plane (the module doc, step 3), none without one."""
+def _ground(points: np.ndarray, size: float, rng: np.random.Generator):
+    """(N,) bool: the points on a ground plane (the module doc, step 3), and the plane
+    ``(point (3,), unit normal (3,))`` with its normal towards the object; none and None
+    without one."""
     sample = points[rng.choice(len(points), min(SAMPLE, len(points)), replace=False)]
     tol = GROUND_TOL * size
     best, best_count = None, 0
@@ -110,7 +113,7 @@ def _ground(points: np.ndarray, size: float, rng: np.random.Generator) -> np.nda
         count = int((np.abs((sample - a) @ normal) < tol).sum())
         if count > best_count:
             best, best_count = (a, normal), count
-    none = np.zeros(len(points), dtype=bool)
+    none = np.zeros(len(points), dtype=bool), None
     if best is None or best_count < GROUND_SHARE * len(sample):
         return none
     a, normal = best
@@ -131,7 +134,9 @@ def _ground(points: np.ndarray, size: float, rng: np.random.Generator) -> np.nda
     centre = np.median(flat[~on], axis=0)
     footprint = np.percentile(np.linalg.norm(flat[~on] - centre, axis=1), 98.0)
     reach = np.percentile(np.linalg.norm(flat[on] - centre, axis=1), 98.0)
-    return on if reach > GROUND_BEYOND * footprint else none
+    if reach <= GROUND_BEYOND * footprint:
+        return none
+    return on, (a, normal if (off > 0).mean() >= 0.5 else -normal)
 
 
 def object_mask(means: np.ndarray, opacities: np.ndarray, crop: np.ndarray | None = None,
@@ -141,6 +146,15 @@ def object_mask(means: np.ndarray, opacities: np.ndarray, crop: np.ndarray | Non
     module doc); ``floaters`` / ``ground`` False keep what steps 4-5 / 3 would drop. Never
     empty: when nothing passes, every Gaussian of at least ``min_opacity`` stays (or all);
     ValueError when the ``crop`` box holds none of them (or is flat)."""
+    return object_and_ground(means, opacities, crop, min_opacity, floaters, ground, seed)[0]
+
+
+def object_and_ground(means: np.ndarray, opacities: np.ndarray, crop: np.ndarray | None = None,
+                      min_opacity: float = MIN_OPACITY, floaters: bool = True, ground: bool = True,
+                      seed: int = 0) -> tuple[np.ndarray, tuple | None]:
+    """``object_mask`` and the ground plane it dropped: ``(point (3,), unit normal (3,))``
+    in the means' frame, the normal towards the object, or None (no ground, or ``ground``
+    False)."""
     means = np.asarray(means, dtype=np.float64)
     opacities = np.asarray(opacities, dtype=np.float64)
     keep = opacities >= min_opacity
@@ -151,14 +165,15 @@ def object_mask(means: np.ndarray, opacities: np.ndarray, crop: np.ndarray | Non
             raise ValueError(f"the crop box holds none of the splat's {len(means)} Gaussians of opacity >= "
                              f"{min_opacity:g} (they span {np.round(lo, 3).tolist()} to {np.round(hi, 3).tolist()})")
     if keep.sum() < 4:
-        return keep if keep.any() else np.ones(len(means), dtype=bool)
-    rows = np.flatnonzero(keep)
+        return (keep if keep.any() else np.ones(len(means), dtype=bool)), None
+    rows, plane = np.flatnonzero(keep), None
     if ground:  # first: a ground joins floaters that lie on it to the object
-        rows = rows[~_ground(means[rows], _robust_size(means[rows]), np.random.default_rng(seed))]
+        on, plane = _ground(means[rows], _robust_size(means[rows]), np.random.default_rng(seed))
+        rows = rows[~on]
     if floaters and len(rows) >= 4:
         size = _robust_size(means[rows])
         rows = rows[_main_cluster(means[rows], opacities[rows], LINK * size)]
         rows = rows[_dense(means[rows])]
     out = np.zeros(len(means), dtype=bool)
     out[rows] = True
-    return out if out.any() else keep
+    return (out, plane) if out.any() else (keep, None)

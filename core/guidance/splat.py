@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 
 from ..camera import Camera
 from ..gaussians import Gaussians, render
-from ..gaussians.capture import MIN_OPACITY, object_mask
+from ..gaussians.capture import MIN_OPACITY, object_and_ground
 from ..gaussians.splat_lod import merge_small
 from ..gaussians.splatting import project
 from ..gaussians.surface_gaussians import flatten_round, surface_normals
@@ -44,7 +44,7 @@ from .lines import DEPTH_TOL, crease_map_central, hits_from_depth, silhouette_li
 from .registry import configure, register
 from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade
 
-__all__ = ["SplatGuidance", "SplatConfig", "normalise_gaussians"]
+__all__ = ["SplatGuidance", "SplatConfig", "normalise_gaussians", "GROUNDS", "ground_settings"]
 
 log = logging.getLogger(__name__)
 
@@ -101,6 +101,16 @@ VISIBLE_OPACITY = 1.0 / 255.0
 # (the export). With 16 the line views' antipodes were rendered twice (a 45k donut: 16 views
 # of ~0.6 s each), at about 1 MB a view at 256 px.
 EXTRA_VIEWS = 64
+# What a capture's ground plane becomes (the demo's and the batch's --ground, the Splat
+# source's Ground): left out, kept as Gaussians, or left out and drawn as its horizon line.
+GROUNDS = ("drop", "keep", "horizon")
+
+
+def ground_settings(choice: str) -> dict:
+    """The ``SplatConfig`` settings (``ground``, ``horizon``) of a ``GROUNDS`` choice."""
+    if choice not in GROUNDS:
+        raise ValueError(f"ground must be one of {', '.join(GROUNDS)}, got {choice!r}")
+    return {"ground": choice != "keep", "horizon": choice == "horizon"}
 
 
 def _fit_points(g, min_opacity: float, keep_fraction: float) -> np.ndarray:
@@ -141,6 +151,15 @@ def normalise_gaussians(g, min_opacity: float = 0.05, keep_fraction: float = 0.9
     tensors["means"] = (g.means - c) / scale
     tensors["log_scales"] = g.log_scales - math.log(scale)
     return Gaussians(**tensors), transform
+
+
+def _normalised_plane(plane, transform: np.ndarray) -> np.ndarray:
+    """``(2, 3)``: the plane ``(point, normal)`` of the splat's frame in the normalised space
+    that ``transform`` maps to it (points by its inverse, normals by its transpose)."""
+    point, normal = plane
+    inverse = np.linalg.inv(transform)
+    normal = transform[:3, :3].T @ normal
+    return np.stack([inverse[:3, :3] @ point + inverse[:3, 3], normal / np.linalg.norm(normal)])
 
 
 def _own_colour(rgb: np.ndarray, alpha: np.ndarray) -> np.ndarray:
@@ -263,10 +282,13 @@ class SplatConfig:
     crop: tuple | None = None
     floaters: bool = True
     ground: bool = True
+    horizon: bool = False
     min_opacity: float = MIN_OPACITY
 
     def __post_init__(self):
         check_detail(self.detail)
+        if self.horizon and not self.ground:
+            raise ValueError("horizon draws the ground that is left out: it needs ground=True")
         if self.crop is not None and np.shape(self.crop) != (4, 4):
             raise ValueError(f"crop must be None or a 4x4 matrix (the box's), got shape {np.shape(self.crop)}")
         if not 0.0 <= self.min_opacity < 1.0:
@@ -293,8 +315,10 @@ class SplatGuidance(BufferedGuidance):
     contour layer, and smaller line pieces and contours are dropped. A capture is cut to
     its object first (``core.gaussians.capture.object_mask``): ``crop`` (None or a 4x4 matrix mapping
     the cube [-1, 1]^3 onto a box, in the splat's frame), ``min_opacity``, ``floaters``
-    (drop stray Gaussians and clusters apart from the object) and ``ground`` (drop a
-    ground plane the object stands on).
+    (drop stray Gaussians and clusters apart from the object), ``ground`` (drop a
+    ground plane the object stands on) and ``horizon`` (keep that plane, normalised, as
+    ``horizon_plane``: ``(2, 3)``, a point and the unit normal towards the object, or None
+    without a ground; the result draws it as a horizon line, ``core.visibility.horizon``).
 
     The Gaussians never change during a run, so each view is rendered once: ``camera_pool``
     is the number of poses per phase the trainer's sampler draws from
@@ -317,9 +341,10 @@ class SplatGuidance(BufferedGuidance):
         self.depth_tol = float(cfg.depth_tol)
         self.detail = float(cfg.detail)
         self.progress("clean", 0, 1)
-        kept = self._object(gaussians, cfg)
+        kept, plane = self._object(gaussians, cfg)
         self.progress("normalise", 0, 1)
         self._gaussians, self.transform = normalise_gaussians(kept)
+        self.horizon_plane = None if plane is None or not cfg.horizon else _normalised_plane(plane, self.transform)
         # Targets and depth come from the splat with its round Gaussians flattened onto
         # the surface (core.gaussians.surface_gaussians): their blur would widen every occluding edge.
         rendered = self._gaussians
@@ -344,28 +369,28 @@ class SplatGuidance(BufferedGuidance):
 
     @staticmethod
     def _object(g, cfg: SplatConfig):
-        """The Gaussians of the object alone (``core.gaussians.capture.object_mask``: crop, opacity,
-        ground, floaters), ``g`` itself when all are."""
+        """The Gaussians of the object alone (``core.gaussians.capture.object_and_ground``: crop,
+        opacity, ground, floaters), ``g`` itself when all are, and the ground's plane or None."""
         if not isinstance(g, Gaussians):
             raise ValueError(f"expected core.gaussians.Gaussians, got {type(g).__name__}")
         if g.n == 0:
             raise ValueError("the splat has no Gaussians")
         g.check_finite()
-        keep = object_mask(g.means.detach().cpu().numpy(), g.opacities().detach().cpu().numpy(),
-                           cfg.crop, cfg.min_opacity, cfg.floaters, cfg.ground)
+        keep, plane = object_and_ground(g.means.detach().cpu().numpy(), g.opacities().detach().cpu().numpy(),
+                                        cfg.crop, cfg.min_opacity, cfg.floaters, cfg.ground)
         log.info("splat: %d of %d Gaussians are the object", int(keep.sum()), g.n)
         if keep.all():
-            return g
+            return g, plane
         rows = torch.as_tensor(np.flatnonzero(keep), device=g.means.device)
-        return Gaussians(**{k: v.detach()[rows] for k, v in g.tensors().items()})
+        return Gaussians(**{k: v.detach()[rows] for k, v in g.tensors().items()}), plane
 
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str = "cpu", progress=None) -> "SplatGuidance":
         """From ``{"gaussians": Gaussians.to_numpy() arrays}`` and optionally the ``"detail"``
-        scale, the ``"crop"`` box (4x4, the splat's frame) and ``"ground"`` (drop a ground
-        plane; rendered on the CPU); ``progress`` hears of each phase and view built."""
+        scale, the ``"crop"`` box (4x4, the splat's frame) and ``"ground"`` (one of ``GROUNDS``;
+        rendered on the CPU); ``progress`` hears of each phase and view built."""
         return cls(Gaussians.from_numpy(inputs["gaussians"]), style=style, detail=inputs.get("detail", DETAIL),
-                   crop=inputs.get("crop"), ground=bool(inputs.get("ground", True)), progress=progress)
+                   crop=inputs.get("crop"), progress=progress, **ground_settings(inputs.get("ground", "drop")))
 
     @property
     def gaussians(self):

@@ -15,6 +15,7 @@ from ..vector.paths import VectorArt
 from ..vector.svg import to_svg
 from ..visibility import ImportanceField, curve_visibility
 from ..visibility.contours import CONTOUR_WEIGHT, contour_layer
+from ..visibility.horizon import horizon_layer
 from ..visibility.layer_overlap import off_the_layer
 from .config import GenerateConfig
 from .metrics import evaluate, piece_lengths
@@ -56,13 +57,17 @@ def view_svgs(artifact, guidance, config: GenerateConfig, cameras, contour_color
     view's size, split where the product's verdicts change, hidden pieces faint, and with
     ``config.sketch.contour_layer`` the exact visible contours of the guidance's surface under
     them, ``CONTOUR_WEIGHT`` times as wide as the strokes, in ``contour_color``; stroke
-    pieces on the layer's lines hidden in that view (``core.visibility.layer_overlap``)."""
+    pieces on the layer's lines hidden in that view (``core.visibility.layer_overlap``).
+    A result that keeps its ground's plane draws the plane's horizon as the contours are
+    drawn (``core.visibility.horizon``), under the rest."""
     sizes = {(cam.width, cam.height) for cam in cameras}
     if len(sizes) != 1:
         raise ValueError(f"view_svgs needs cameras of one size, got {sorted(sizes)}")
     art = at_size(artifact.art, config, max(sizes.pop()))
+    horizon = horizon_layer(artifact.extra.get("horizon_plane"), guidance)
+    lines = dict(contour_width=CONTOUR_WEIGHT * art.stroke_width, contour_color=contour_color)
     if art.style == "icon" and config.icon.opaque_fills:  # far-to-near order hides what lies behind, as in training
-        return [to_svg(art, cam) for cam in cameras]
+        return [to_svg(art, cam, horizon=None if horizon is None else horizon(cam), **lines) for cam in cameras]
     field = ImportanceField.from_dict(artifact.field)
     layer = contour_layer(guidance, config)
     svgs = []
@@ -71,8 +76,7 @@ def view_svgs(artifact, guidance, config: GenerateConfig, cameras, contour_color
         if contours is not None:
             vis = off_the_layer(art, cam, vis, contours)
         svgs.append(to_svg(art, cam, visible=vis.sample_visible, hidden_opacity=config.visibility.hidden_opacity,
-                           contours=contours, contour_width=CONTOUR_WEIGHT * art.stroke_width,
-                           contour_color=contour_color))
+                           contours=contours, horizon=None if horizon is None else horizon(cam), **lines))
     return svgs
 
 

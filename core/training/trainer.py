@@ -264,12 +264,14 @@ def _artifact(run: _Run, cancelled: bool) -> Artifact:
     art = run.output_art()
     transform = getattr(run.guidance, "transform", None)
     transform = np.eye(4) if transform is None else np.asarray(transform, dtype=np.float64)
+    extra = {"cancelled": cancelled, "stopped_early": run.stopped, "recoveries": run.recoveries,
+             "lr_scale": run.lr_scale, "elapsed_s": run.elapsed, "initial_points": run.initial.points.numpy()}
+    plane = getattr(run.guidance, "horizon_plane", None)
+    if plane is not None:  # a capture's ground, drawn as its horizon (core.visibility.horizon)
+        extra["horizon_plane"] = np.asarray(plane, dtype=np.float64)
     return Artifact(art=art, field=run.field.to_dict(),
                     gaussians=_gaussians(run.guidance), config=run.cfg.to_dict(), step=run.step,
-                    history=list(run.history), transform=transform,
-                    extra={"cancelled": cancelled, "stopped_early": run.stopped, "recoveries": run.recoveries,
-                           "lr_scale": run.lr_scale,
-                           "elapsed_s": run.elapsed, "initial_points": run.initial.points.numpy()})
+                    history=list(run.history), transform=transform, extra=extra)
 
 
 def generate(config: GenerateConfig, guidance, on_event: Callable[[Event], None] | None = None,

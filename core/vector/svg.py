@@ -165,14 +165,33 @@ def visibility_pieces(visible, art: VectorArt):
     return [_pieces(v[i], u, s) for i in range(n)]
 
 
+def _layer_paint(width: float, color: str) -> str:
+    """The stroke of the contour layer's lines (its contours and a horizon)."""
+    if not (width > 0 and np.isfinite(width)):
+        raise ValueError(f"contour_width must be positive, got {width}")
+    return (f'fill="none" stroke="{color}" stroke-width="{_num(width)}" '
+            f'stroke-linecap="round" stroke-linejoin="round"')
+
+
+def _horizon_group(pieces, width: float, color: str, prefix: str = "") -> list[str]:
+    """SVG lines of the ``<g id="horizon">`` group: one ``class="horizon"`` path of the
+    horizon's visible pieces, ``(2, 2)`` pixel segments each (``core.visibility.horizon``)."""
+    ends = [np.asarray(p, dtype=np.float64) for p in pieces]
+    if any(e.shape != (2, 2) or not np.all(np.isfinite(e)) for e in ends):
+        raise ValueError("horizon pieces must be finite pixel segments (2, 2)")
+    lines = [f'<g id="{prefix}horizon">']
+    if ends:
+        d = "".join(f"M{_num(a[0])} {_num(a[1])}L{_num(b[0])} {_num(b[1])}" for a, b in ends)
+        lines.append(f'<path id="{prefix}horizon-line" class="horizon" data-visible="true" d="{d}" '
+                     f'{_layer_paint(width, color)}/>')
+    return lines + ["</g>"]
+
+
 def _contour_group(contours, width: float, color: str, prefix: str = "") -> list[str]:
     """SVG lines of the ``<g id="contours">`` group: one stroked path per contour path
     ``(m, 4, 2)`` of pixel cubics (``core.visibility.contours``); a path ending at its start closes."""
-    if not (width > 0 and np.isfinite(width)):
-        raise ValueError(f"contour_width must be positive, got {width}")
+    paint = _layer_paint(width, color)
     lines = [f'<g id="{prefix}contours">']
-    paint = (f'fill="none" stroke="{color}" stroke-width="{_num(width)}" '
-             f'stroke-linecap="round" stroke-linejoin="round"')
     for i, path in enumerate(contours):
         ctrl = np.asarray(path, dtype=np.float64)
         if ctrl.ndim != 3 or ctrl.shape[1:] != (4, 2) or not np.all(np.isfinite(ctrl)):
@@ -198,7 +217,7 @@ def _header(width: int, height: int, background) -> list[str]:
 
 def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float = 0.2,
            tolerance_px: float = 0.25, background=None, near: float = NEAR_CLIP,
-           contours=None, contour_width: float = 1.0, contour_color: str = "#000000") -> str:
+           contours=None, contour_width: float = 1.0, contour_color: str = "#000000", horizon=None) -> str:
     """SVG (a string) of ``art`` seen by ``camera``, ``viewBox="0 0 W H"`` at the image size.
 
     One ``<path id="path-<i>" data-path="<i>">`` per path i; with per-sample visibility
@@ -213,16 +232,19 @@ def to_svg(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float =
     ``contours``: None, or the camera's view-dependent contour paths (``(m, 4, 2)`` pixel
     cubics each, ``core.visibility.contours.ContourExtractor``), drawn as a ``<g id="contours">`` of
     ``contour_width`` px ``contour_color`` strokes under the strokes (written first).
+    ``horizon``: None, or the visible pieces of a ground's horizon (``(2, 2)`` pixel
+    segments, ``core.visibility.horizon``), a ``<g id="horizon">`` drawn as the contours
+    are, under everything (a horizon lies behind all).
     """
     body = svg_elements(art, camera, visible, hidden_opacity, tolerance_px, near, contours,
-                        contour_width, contour_color)
+                        contour_width, contour_color, horizon=horizon)
     return "\n".join(_header(camera.width, camera.height, background) + body + ["</svg>"]) + "\n"
 
 
 def svg_elements(art: VectorArt, camera: Camera, visible=None, hidden_opacity: float = 0.2,
                  tolerance_px: float = 0.25, near: float = NEAR_CLIP, contours=None,
                  contour_width: float = 1.0, contour_color: str = "#000000",
-                 prefix: str = "") -> list[str]:
+                 prefix: str = "", horizon=None) -> list[str]:
     """The SVG lines ``to_svg`` draws between its header and its end (same arguments), with
     every ``id`` starting with ``prefix`` (several results in one drawing, ``scene_svg``)."""
     if not isinstance(art, VectorArt):
@@ -247,7 +269,7 @@ def svg_elements(art: VectorArt, camera: Camera, visible=None, hidden_opacity: f
         order = np.argsort(-path_depths(art, [camera])[0].cpu().numpy(), kind="stable")
         # Hidden fills go under every visible one, so a faint loop never veils the front.
         order = sorted(order, key=lambda i: pieces[i][0][2])
-    lines = []
+    lines = [] if horizon is None else _horizon_group(horizon, contour_width, contour_color, prefix)
     if contours is not None:
         lines += _contour_group(contours, contour_width, contour_color, prefix)
     for i in order:

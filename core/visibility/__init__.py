@@ -29,8 +29,9 @@ Modules: ``field`` (the importance field), ``depth_rules`` (a sample against a d
 ``evaluator`` (a path's visibility from a camera); ``contours`` (the view-dependent
 contour layer: extraction, chains, fitting, the layer of a result), ``layer_overlap``
 (stroke pieces the layer draws), ``scene_occlusion`` (the other meshes of a scene as
-occluders), ``intersections`` (the lines where a guidance cuts them). This package's
-names below are the evaluation's public API.
+occluders), ``intersections`` (the lines where a guidance cuts them), ``horizon`` (a
+capture's ground drawn as its horizon line). This package's names below are the
+evaluation's public API.
 
 May import: the shared utilities at the top of ``core``, ``vector``, ``gaussians`` and
 ``guidance`` (depth and lines come from the guidance); never ``training``.

@@ -248,7 +248,7 @@ def test_cycles_renders_the_contours_where_the_core_puts_them(mods, scene, resul
 def test_a_stored_generation_keeps_its_layer_choice(mods, scene, result, config, shown):
     from types import SimpleNamespace
 
-    artifact = SimpleNamespace(field=None, config=config, step=1, transform=transform())
+    artifact = SimpleNamespace(field=None, config=config, step=1, transform=transform(), extra={})
     mods["store"].store_artifact(result, artifact, {"source_name": "Suzanne"})
     assert result.dream3dvg.show_contours is shown
     assert (child(mods, result) is not None) is shown
@@ -260,6 +260,6 @@ def test_a_stored_generation_keeps_its_layer_choice(mods, scene, result, config,
 def test_a_stored_icon_keeps_its_opaque_fills(mods, result, config, opaque):
     from types import SimpleNamespace
 
-    artifact = SimpleNamespace(field=None, config=config, step=1, transform=transform())
+    artifact = SimpleNamespace(field=None, config=config, step=1, transform=transform(), extra={})
     mods["store"].store_artifact(result, artifact, {"source_name": "Suzanne"})
     assert result.dream3dvg.opaque_fills is opaque

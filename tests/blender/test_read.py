@@ -174,6 +174,9 @@ def test_the_ground_setting_reaches_the_guidance(addon):
     assert gen.build_guidance(gen.gather_inputs(bpy.context, settings)).config.ground is True
     settings.splat_ground = "KEEP"
     assert gen.build_guidance(gen.gather_inputs(bpy.context, settings)).config.ground is False
+    settings.splat_ground = "HORIZON"
+    config = gen.build_guidance(gen.gather_inputs(bpy.context, settings)).config
+    assert config.ground is True and config.horizon is True
     settings.splat_ground = "DROP"
 
 
