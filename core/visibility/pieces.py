@@ -95,15 +95,18 @@ class VisibilityResult:
         return out
 
 
-def _runs(row: np.ndarray, closed: bool) -> list[tuple[int, int, bool]]:
-    """(start, length, value) runs of equal values; on a closed curve the wrap joins runs."""
-    change = np.nonzero(row[1:] != row[:-1])[0] + 1
-    starts = np.concatenate([[0], change])
-    lengths = np.diff(np.concatenate([starts, [len(row)]]))
-    runs = [(int(s), int(n), bool(row[s])) for s, n in zip(starts, lengths)]
+def _runs(row: list, weights: list, closed: bool) -> list[list]:
+    """``[start, count, value, weight]`` runs of equal values of ``row`` (plain lists: a row
+    is 32 samples, where numpy's per-call cost is most of the work); on a closed curve the
+    wrap joins the last run to the first."""
+    runs, start = [], 0
+    for i in range(1, len(row) + 1):
+        if i == len(row) or row[i] != row[start]:
+            runs.append([start, i - start, row[start], sum(weights[start:i])])
+            start = i
     if closed and len(runs) > 1 and runs[0][2] == runs[-1][2]:
         last = runs.pop()
-        runs[0] = (last[0], last[1] + runs[0][1], last[2])
+        runs[0] = [last[0], last[1] + runs[0][1], last[2], last[3] + runs[0][3]]
     return runs
 
 
@@ -119,23 +122,23 @@ def merge_short_runs(verdicts: np.ndarray, weights: np.ndarray, min_length,
     out = np.array(verdicts, dtype=bool, copy=True)
     limits = np.broadcast_to(np.asarray(min_length, dtype=np.float64), (len(out),))
     weights = np.asarray(weights, dtype=np.float64)
+    k = out.shape[1] if out.ndim == 2 else 0
     # rows of one run (the common case) or no merging: nothing to do
-    for i in np.flatnonzero(out.any(1) & ~out.all(1) & (limits > 0)):
-        row, w, min_length = out[i], weights[i], limits[i]  # row: a view, written in place
-        # [start, count, value, weight] per run, merged in the list (not re-read per flip)
-        runs = [[start, count, value, w[(start + np.arange(count)) % len(row)].sum()]
-                for start, count, value in _runs(row, closed)]
+    for i in np.flatnonzero(out.any(1) & ~out.all(1) & (limits > 0)).tolist():
+        runs, limit = _runs(out[i].tolist(), weights[i].tolist(), closed), float(limits[i])
         flipped = False
         while len(runs) > 1:
-            lengths = [r[3] / (1.0 if r[2] else hidden_scale) for r in runs]
-            shortest = int(np.argmin(lengths))
-            if lengths[shortest] >= min_length:
+            lengths = [r[3] if r[2] else r[3] / hidden_scale for r in runs]
+            shortest = min(range(len(runs)), key=lengths.__getitem__)  # the first, as argmin
+            if lengths[shortest] >= limit:
                 break
             runs[shortest][2] = not runs[shortest][2]
             runs, flipped = _joined(runs, closed), True
         if flipped:
+            row = []
             for start, count, value, _ in runs:
-                row[(start + np.arange(count)) % len(row)] = value
+                row += [(start + j) % k for j in range(count)]
+            out[i, row] = [value for _, count, value, _ in runs for _ in range(count)]
     return out
 
 

@@ -18,7 +18,7 @@ Method (one ``ContourExtractor`` per mesh, called per camera):
    it. A visible sample is drawn where the exact ray cast would mark a contour: the pixel
    pair straddling it is cast and judged by ``silhouette_lines``' rule (a depth step of
    ``depth_tol``), so where a contour fades out into a fold, its line stops as the
-   reference's does. Runs end where the verdict flips, located by bisection.
+   reference's does. Runs end where the verdict flips, located to a quarter of the sample spacing.
 4. Projection and joining: the runs' pixel polylines are joined end to end where their
    ends meet on screen (a contour that dips behind a fold and comes out again, or a loop
    cut at its start), and fitted to cubic Béziers within ``tolerance_px`` (Schneider's
@@ -28,8 +28,6 @@ Pixels are ``core.camera``'s (x right, y down, centres at +0.5). The mesh lives 
 space of the cameras (the guidance's normalised space).
 """
 from __future__ import annotations
-
-import math
 
 import numpy as np
 from scipy import ndimage
@@ -44,7 +42,7 @@ from .polylines import _chains, _join, _lengths, _norms, _smooth3, _unit
 
 __all__ = ["ContourExtractor", "depth_contours"]
 
-_BISECTIONS = 2         # halvings of the interval where a chain's visibility flips
+_SPLITS = 4             # parts of the gap where a chain's visibility flips, tried at once
 _MAX_SAMPLES = 256      # samples per contour edge, at most (edges crossing the near plane)
 _GRAZE_PX = 0.05       # a contour this close to a pixel centre may graze its ray
 # A splat's depth contour continues over steps of this share of its threshold (hysteresis).
@@ -244,18 +242,17 @@ class ContourExtractor:
         if len(edge_ids) == 0:
             return []
         chains = _chains(self._edges[edge_ids])
-        runs = self._visible_runs(camera, edge_ids, chains, blocker)
-        sizes = np.cumsum([len(r) for r in runs])[:-1]
-        if runs:
-            xy, depth = camera.project(np.concatenate(runs))
-            pieces = np.split(np.column_stack([xy, depth]) if with_depth else xy, sizes)
-        else:
-            pieces = []
+        points, sizes = self._visible_runs(camera, edge_ids, chains, blocker)
+        if len(sizes) == 0:
+            return []
+        xy, depth = camera.project(points)
+        pieces = np.split(np.column_stack([xy, depth]) if with_depth else xy, np.cumsum(sizes)[:-1])
         paths = _join(pieces, self.join_px)
         return [path for path, length in zip(paths, _lengths(paths)) if length >= self.min_length_px]
 
-    def _visible_runs(self, camera: Camera, edge_ids, chains, blocker=None) -> list[np.ndarray]:
-        """3D polylines of the visible parts of ``chains`` (lists of (vertices, slots))."""
+    def _visible_runs(self, camera: Camera, edge_ids, chains, blocker=None) -> tuple[np.ndarray, np.ndarray]:
+        """3D polylines of the visible parts of ``chains`` (lists of (vertices, slots)), one
+        after the other: their points ``(n, 3)`` and each one's point count."""
         verts = np.concatenate([v for v, _ in chains])
         n_edges = np.array([len(v) - 1 for v, _ in chains])
         vert_start = np.concatenate([[0], np.cumsum(n_edges + 1)[:-1]])
@@ -296,30 +293,34 @@ class ContourExtractor:
         u_end = np.r_[np.zeros(k), n_edges[s_chain[ends]]]
         u = self._flip(visible, s_chain[np.r_[starts, ends]], s_u[np.r_[starts, ends]], outside,
                        at_end, u_end)
-        u0, u1 = u[:k], u[k:]
-        runs = []
-        for c, lo, hi in zip(s_chain[starts], u0, u1):
-            inner = verts[vert_start[c] + np.arange(math.floor(lo) + 1, math.ceil(hi))]
-            g, f = point(np.array([c, c]), np.array([lo, hi]))
-            ends_3d = a[g] + f[:, None] * (b[g] - a[g])
-            runs.append(np.vstack([ends_3d[:1], self._vertices[inner], ends_3d[1:]]))
-        return runs
+        # Each run: its two cut points with the chain's vertices between them, all at once.
+        chain = s_chain[starts]
+        g, f = point(np.r_[chain, chain], u)
+        cut = a[g] + f[:, None] * (b[g] - a[g])
+        after = np.floor(u[:k]).astype(np.int64) + 1  # the first chain vertex past the start
+        inner = np.maximum(np.ceil(u[k:]).astype(np.int64) - after, 0)
+        sizes = inner + 2
+        row = np.cumsum(sizes) - sizes
+        points = np.empty((int(sizes.sum()), 3))
+        points[row], points[row + sizes - 1] = cut[:k], cut[k:]
+        rank = np.arange(int(inner.sum())) - np.repeat(np.cumsum(inner) - inner, inner)
+        points[np.repeat(row + 1, inner) + rank] = self._vertices[verts[np.repeat(vert_start[chain] + after, inner) + rank]]
+        return points, sizes
 
     @staticmethod
     def _flip(visible, chain, u_in, u_out, at_end, u_end) -> np.ndarray:
-        """Where visibility flips between a visible sample ``u_in`` and a hidden ``u_out``
-        (bisection, the last visible parameter); a run reaching the chain's end (``at_end``)
-        stops at ``u_end``."""
+        """Where visibility flips between a visible sample ``u_in`` and a hidden ``u_out``:
+        the last of the ``_SPLITS - 1`` points between them seen before the first hidden one
+        (the answer of bisection, to the same ``1 / _SPLITS`` of the gap, in one call instead
+        of one per halving); a run reaching the chain's end (``at_end``) stops at ``u_end``."""
         lo, hi = u_in.astype(np.float64), np.where(at_end, u_end, u_out)
-        flip = ~at_end
-        for _ in range(_BISECTIONS):
-            if not flip.any():
-                break
-            mid = 0.5 * (lo[flip] + hi[flip])
-            seen = visible(chain[flip], mid)
-            lo[flip] = np.where(seen, mid, lo[flip])
-            hi[flip] = np.where(seen, hi[flip], mid)
-        # The last parameter seen: an end cut by another object stays on the seen side.
+        flip = np.flatnonzero(~at_end)
+        if len(flip):
+            step = (hi[flip] - lo[flip]) / _SPLITS
+            u = lo[flip, None] + step[:, None] * np.arange(1, _SPLITS)
+            seen = visible(np.repeat(chain[flip], _SPLITS - 1), u.ravel()).reshape(len(flip), -1)
+            # An end cut by another object stays on the seen side.
+            lo[flip] += step * np.cumprod(seen, axis=1).sum(1)
         return np.where(at_end, u_end, lo)
 
     # -- 4. fitting -------------------------------------------------------------------------
