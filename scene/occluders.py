@@ -27,6 +27,7 @@ import numpy as np
 
 from .objects import CHILD_ROLES, is_result
 from .points import is_splat
+from .read import mesh_flat
 
 __all__ = ["scene_occluder", "blocker_for", "fingerprint", "local_arrays", "current_arrays",
            "mark_geometry", "mark_frame", "note_updates", "clear", "stats"]
@@ -128,12 +129,7 @@ def mark_frame(scene, depsgraph=None) -> None:
 def _raw_arrays(evaluated) -> tuple[np.ndarray, np.ndarray]:
     """The evaluated mesh of ``evaluated`` in its own space, flat: float32 vertex
     coordinates and int32 triangle corners (n-gons as Blender triangulates them)."""
-    mesh = evaluated.data
-    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
-    mesh.vertices.foreach_get("co", co)
-    tris = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
-    mesh.loop_triangles.foreach_get("vertices", tris)
-    return co, tris
+    return mesh_flat(evaluated.data)
 
 
 def local_arrays(evaluated) -> tuple[np.ndarray, np.ndarray]:

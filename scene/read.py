@@ -10,7 +10,7 @@ import numpy as np
 
 from .points import PointsError, read_points
 
-__all__ = ["MeshError", "mesh_arrays", "read_splat", "bounds_box", "cursor_location",
+__all__ = ["MeshError", "mesh_flat", "mesh_arrays", "read_splat", "bounds_box", "cursor_location",
            "camera_from_object"]
 
 
@@ -23,6 +23,27 @@ def _world(matrix, points: np.ndarray) -> np.ndarray:
     return points @ m[:3, :3].T + m[:3, 3]
 
 
+def mesh_flat(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """A Blender mesh's vertex coordinates (float32, flat) and triangle corners (int32, flat;
+    n-gons as Blender triangulates them, its ``loop_triangles``). Through the attribute
+    arrays where they exist: ``position`` and ``.corner_vert`` are read whole (a few µs for
+    20k faces), where the per-item ``co`` and ``loop_triangles.vertices`` take milliseconds."""
+    co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+    corner_vert = np.empty(len(mesh.loops), dtype=np.int32)
+    loops = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
+    position, corners = mesh.attributes.get("position"), mesh.attributes.get(".corner_vert")
+    if position is not None and position.data_type == "FLOAT_VECTOR" and position.domain == "POINT":
+        position.data.foreach_get("vector", co)
+    else:
+        mesh.vertices.foreach_get("co", co)
+    if corners is not None and corners.data_type == "INT" and corners.domain == "CORNER":
+        corners.data.foreach_get("value", corner_vert)
+    else:
+        mesh.loops.foreach_get("vertex_index", corner_vert)
+    mesh.loop_triangles.foreach_get("loops", loops)
+    return co, corner_vert[loops]
+
+
 def mesh_arrays(obj, depsgraph) -> tuple[np.ndarray, np.ndarray]:
     """The evaluated mesh (modifiers applied) as world-space ``vertices (V, 3)`` float64 and
     triangle ``faces (F, 3)`` int64 (n-gons triangulated the way Blender draws them)."""
@@ -32,13 +53,9 @@ def mesh_arrays(obj, depsgraph) -> tuple[np.ndarray, np.ndarray]:
     mesh = evaluated.to_mesh()
     try:
         mesh.calc_loop_triangles()
-        n_vert, n_tri = len(mesh.vertices), len(mesh.loop_triangles)
-        if n_tri == 0:
+        if len(mesh.loop_triangles) == 0:
             raise MeshError(f"mesh {obj.name!r} has no faces to draw")
-        co = np.empty(n_vert * 3, dtype=np.float32)
-        mesh.vertices.foreach_get("co", co)
-        tris = np.empty(n_tri * 3, dtype=np.int32)
-        mesh.loop_triangles.foreach_get("vertices", tris)
+        co, tris = mesh_flat(mesh)
         vertices = _world(evaluated.matrix_world, co.reshape(-1, 3).astype(np.float64))
     finally:
         evaluated.to_mesh_clear()

@@ -48,6 +48,26 @@ def test_mesh_arrays_are_the_evaluated_mesh_in_world_space(read):
     assert world_area == pytest.approx(area, rel=1e-5)
 
 
+def test_mesh_flat_reads_what_blender_triangulates(read):
+    """The attribute arrays (position, .corner_vert) give the vertices and the triangles of
+    Blender's own per-item ``co`` and ``loop_triangles.vertices``: quads, n-gons (a cylinder's
+    caps), under a shape key and a modifier, as evaluated."""
+    bpy.ops.mesh.primitive_cylinder_add(vertices=24)      # two 24-gons
+    obj = bpy.context.active_object
+    obj.shape_key_add(name="basis")
+    key = obj.shape_key_add(name="bend")
+    for i, point in enumerate(key.data):
+        point.co = point.co + Vector((0.1 * math.sin(i), 0.0, 0.05 * i))
+    key.value = 0.7
+    obj.modifiers.new("bevel", "BEVEL")
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    mesh = obj.evaluated_get(depsgraph).data
+    co, tris = read.mesh_flat(mesh)
+    assert len(mesh.polygons) > 24 and max(len(p.vertices) for p in mesh.polygons) == 24
+    np.testing.assert_array_equal(co.reshape(-1, 3), np.array([tuple(v.co) for v in mesh.vertices], dtype=np.float32))
+    np.testing.assert_array_equal(tris.reshape(-1, 3), np.array([tuple(t.vertices) for t in mesh.loop_triangles]))
+
+
 def test_mesh_errors_name_the_problem(read):
     depsgraph = bpy.context.evaluated_depsgraph_get()
     empty = bpy.data.objects.new("Lonely", bpy.data.meshes.new("nothing"))
