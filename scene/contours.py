@@ -128,9 +128,13 @@ def write_contours(obj, polylines, camera, depth: float, width_px: float, rgb, f
         co = np.ones((len(points), 4), dtype=np.float32)  # POLY points are (x, y, z, w)
         co[:, :3] = points
         spline.points.foreach_set("co", co.ravel())
-    cu.bevel_depth = 0.5 * width_px * depth / camera.focal
-    cu.bevel_resolution = 2
-    cu.use_fill_caps = False  # as the strokes: one flat colour, open ends look the same
+    # as the strokes: one flat colour, open ends look the same (set only when they differ:
+    # each assignment runs its update, and the layer is rewritten on every camera move)
+    bevel = float(np.float32(0.5 * width_px * depth / camera.focal))  # as Blender stores it
+    for key, value in (("bevel_depth", bevel), ("bevel_resolution", 2),
+                       ("use_fill_caps", False)):
+        if getattr(cu, key) != value:
+            setattr(cu, key, value)
     rgba = [*[float(c) for c in rgb[:3]], 1.0]
     mat = bpy.data.materials.get(f"{obj.name} contour")
     if mat is None or list(mat.get("dream3dvg_rgba", ())) != rgba:  # unchanged: no shading update
