@@ -14,6 +14,7 @@ from core.training.metrics import contour_pixels, object_diameter
 from core.vector.paths import random_init
 from core.vector.svg import to_svg, to_svg_sequence
 from core.visibility.contours import ContourExtractor, depth_contours, fit_cubics, fit_paths, layer_extractor, sample_cubics
+from core.visibility.contours.polylines import _join, _smooth_along
 
 SIZE = 256
 FOV = 0.6
@@ -325,6 +326,41 @@ def test_depth_map_contour_whose_step_hovers_at_the_threshold_is_one_line():
     assert len(dashes) >= 3
     xy = points_of([line])
     assert xy[:, 1].min() < 4 and xy[:, 1].max() > 60 and np.abs(xy[:, 0] - 31.5).max() < 1.0
+
+
+def _line(start, end, n=12):
+    return np.linspace(start, end, n)
+
+
+def test_dashes_of_one_line_join_across_the_reach_and_nothing_else_does():
+    """Two collinear dashes 4 px apart join with a reach of 6 px (not without it); a corner's
+    two arms 4 px apart and two parallel lines side by side (a double edge) never do."""
+    dashes = [_line((0.0, 0.0), (10.0, 0.0)), _line((14.0, 0.0), (24.0, 0.0))]
+    assert len(_join(dashes, 1.5)) == 2
+    (joined, closed), = _join(dashes, 1.5, reach_px=6.0)
+    assert not closed and np.ptp(joined[:, 0]) == 24.0
+    corner = [_line((0.0, 0.0), (10.0, 0.0)), _line((12.0, 4.0), (12.0, 14.0))]
+    assert len(_join(corner, 1.5, reach_px=6.0)) == 2
+    side_by_side = [_line((0.0, 0.0), (10.0, 0.0)), _line((0.0, 3.0), (10.0, 3.0))]
+    assert len(_join(side_by_side, 1.5, reach_px=6.0)) == 2
+
+
+def test_smoothing_along_a_line_takes_out_its_wobble_and_keeps_its_ends():
+    """A circle of radius 40 wobbling 1.5 px 31 times round (a period of 8.1 px): a Gaussian
+    of 2 points (~2 px) along it leaves exp(-(2 pi / 8.1)^2 * 2^2 / 2) ~ 0.30 of the wobble;
+    a closed loop stays closed, an open arc keeps its end points, a straight line stays on
+    itself."""
+    t = np.linspace(0.0, 2.0 * np.pi, 252)   # ~1 px apart
+    r = 40.0 + 1.5 * np.sin(31.0 * t)
+    loop = np.column_stack([r * np.cos(t), r * np.sin(t)])
+    smooth = _smooth_along(loop, True, 2.0)
+    wobble = np.abs(np.hypot(*smooth.T) - 40.0).max()
+    assert wobble < 0.35 * 1.5 and np.allclose(smooth[0], smooth[-1])
+    arc = loop[:100]
+    out = _smooth_along(arc, False, 2.0)
+    assert np.allclose(out[[0, -1]], arc[[0, -1]]) and np.abs(np.hypot(*out[8:-8].T) - 40.0).max() < 0.35 * 1.5
+    straight = _line((0.0, 0.0), (30.0, 10.0), 40)
+    np.testing.assert_allclose(_smooth_along(straight, False, 2.0), straight, atol=1e-9)
 
 
 def test_the_contour_layer_of_each_guidance_draws_its_training_silhouettes():

@@ -38,7 +38,7 @@ from ...guidance.detail import detail_depth, detail_px, large_enough
 from ...guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from ...guidance.raycast import MeshCaster, caster_for
 from .fit import fit_paths
-from .polylines import _chains, _join, _lengths, _norms, _smooth3, _unit
+from .polylines import _chains, _join, _lengths, _norms, _smooth3, _smooth_along, _unit
 
 __all__ = ["ContourExtractor", "depth_contours"]
 
@@ -47,6 +47,9 @@ _MAX_SAMPLES = 256      # samples per contour edge, at most (edges crossing the 
 _GRAZE_PX = 0.05       # a contour this close to a pixel centre may graze its ray
 # A splat's depth contour continues over steps of this share of its threshold (hysteresis).
 HYSTERESIS = 0.5
+# A splat's depth contours: dashes of one line up to this share of the Detail (in pixels)
+# apart are joined, and lines are smoothed along themselves over this share of it.
+LINK_SHARE, SMOOTH_SHARE = 1.5, 0.4
 
 
 _last_edge_faces: tuple = (None, None, None)  # inverse array, valid mask, what they gave
@@ -351,7 +354,9 @@ def depth_contours(depth, mask, camera: Camera, depth_tol: float = DEPTH_TOL,
     pixels whose step only passes ``hysteresis * depth_tol`` when they join it, so a
     contour whose step hovers near the threshold is one line, not dashes. With ``detail``
     (a share of the object's size, ``core.guidance.detail``) depth and mask are smoothed at that
-    scale first and paths spanning less than it are dropped: a sprinkle is no contour.
+    scale first, dashes of one line up to ``LINK_SHARE`` of it apart are joined, lines are
+    smoothed along themselves over ``SMOOTH_SHARE`` of it, and paths spanning less than it
+    are dropped: a sprinkle is no contour, a rim broken by the fuzz is one line.
     Same return as ``ContourExtractor.__call__``.
     """
     depth, mask = (np.asarray(a.detach().cpu() if hasattr(a, "detach") else a) for a in (depth, mask))
@@ -369,8 +374,11 @@ def depth_contours(depth, mask, camera: Camera, depth_tol: float = DEPTH_TOL,
         return []
     centres = np.argwhere(lines)[:, ::-1] + 0.5
     pieces = [_smooth3(_smooth3(centres[verts])) for verts, _ in _chains(edges)]
-    paths = _join(pieces, 1.5)
     least = detail_px(camera, detail)
+    # At the Detail's scale a line the splat's fuzz broke into dashes is one line again,
+    # and its wobble smaller than the Detail is smoothed out.
+    paths = _join(pieces, 1.5, LINK_SHARE * least)
+    paths = [(_smooth_along(p, closed, SMOOTH_SHARE * least), closed) for p, closed in paths]
     kept = [path for path, length in zip(paths, _lengths(paths))
             if length >= min_length_px and large_enough(path[0], least)]
     return fit_paths(kept, tolerance_px, corner_deg)

@@ -3,6 +3,7 @@ end where their ends meet on screen."""
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 
@@ -17,6 +18,23 @@ def _smooth3(points: np.ndarray) -> np.ndarray:
         return np.vstack([mid, mid[:1]])
     mid[[0, -1]] = p[[0, -1]]
     return mid
+
+
+def _smooth_along(points: np.ndarray, closed: bool, sigma: float) -> np.ndarray:
+    """A polyline of about one point per pixel smoothed along itself by a Gaussian of
+    ``sigma`` points; a closed one wraps (its closing point kept), an open one is extended
+    past each end by its point reflection there, so its ends stay put (lines joined there
+    still meet) and a straight line stays on itself."""
+    if sigma <= 0 or len(points) < 3:
+        return points
+    loop = closed and np.allclose(points[0], points[-1])
+    p = points[:-1] if loop else points
+    if closed:
+        out = ndimage.gaussian_filter1d(p, sigma, axis=0, mode="wrap")
+        return np.vstack([out, out[:1]]) if loop else out
+    m = min(int(4.0 * sigma) + 1, len(p) - 1)
+    padded = np.vstack([2.0 * p[0] - p[m:0:-1], p, 2.0 * p[-1] - p[-2:-m - 2:-1]])
+    return ndimage.gaussian_filter1d(padded, sigma, axis=0, mode="nearest")[m:m + len(p)]
 
 
 def _unit(v):
@@ -81,8 +99,14 @@ def _end_directions(pieces: list[np.ndarray]) -> np.ndarray:
     return _unit(np.array(chords).reshape(-1, 2))
 
 
-def _join(pieces: list[np.ndarray], join_px: float) -> list[tuple[np.ndarray, bool]]:
-    """Pieces whose ends meet within ``join_px`` joined into paths: ``[(points, closed)]``.
+# Ends farther apart than the join distance are joined only when each leaves towards the
+# other within about 45 degrees: a line broken into dashes, not two lines meeting.
+CONTINUE_COS = 0.7
+
+
+def _join(pieces: list[np.ndarray], join_px: float, reach_px: float = 0.0) -> list[tuple[np.ndarray, bool]]:
+    """Pieces whose ends meet within ``join_px`` joined into paths: ``[(points, closed)]``;
+    ends up to ``reach_px`` apart too where they continue each other (``CONTINUE_COS``).
 
     Pairs of ends are taken closest first, ties broken towards straight continuation (at a
     junction several ends meet); a piece whose two ends meet closes into a loop. Only the
@@ -93,9 +117,14 @@ def _join(pieces: list[np.ndarray], join_px: float) -> list[tuple[np.ndarray, bo
     ends = np.array([[p[0, :2], p[-1, :2]] for p in pieces]).reshape(-1, 2)
     directions = _end_directions(pieces)
     long_enough = _lengths([(p, False) for p in pieces]) > 3.0 * join_px
-    pairs = np.array(sorted(cKDTree(ends).query_pairs(join_px)), dtype=np.int64).reshape(-1, 2)
+    pairs = np.array(sorted(cKDTree(ends).query_pairs(max(join_px, reach_px))), dtype=np.int64).reshape(-1, 2)
     i, j = pairs[:, 0], pairs[:, 1]
     keep = (i >> 1 != j >> 1) | long_enough[i >> 1]
+    if reach_px > join_px:  # the far pairs: two pieces, each end leaving towards the other
+        chord = _unit(ends[j] - ends[i])
+        continues = (np.einsum("ij,ij->i", directions[i], chord) > CONTINUE_COS) & \
+            (np.einsum("ij,ij->i", directions[j], -chord) > CONTINUE_COS) & (i >> 1 != j >> 1)
+        keep &= (_norms(ends[j] - ends[i]) <= join_px) | continues
     i, j = i[keep], j[keep]
     # Two ends continue each other straight when their leaving directions are opposite.
     cost = np.linalg.norm(ends[i] - ends[j], axis=1) + 0.5 * (1.0 + np.einsum(
