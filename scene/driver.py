@@ -602,7 +602,11 @@ def write_pencil(obj, camera, depsgraph=None, frame: int | None = None, result=N
     if contours_enabled(obj) and (extractor := _extractor(obj, depsgraph)) is not None:
         if blocker is False:
             blocker = scene_blocker(obj, depsgraph)
-        contour_lines = _single_threaded(lambda c: extractor.polylines(c, blocker, with_depth=True), local)
+        key, occluder = _occluder(obj, depsgraph)
+        crossings = intersections.curves(obj, key, occluder.caster, blocker, _IDENTITY)  # a uniform scale here
+        contour_lines = _single_threaded(
+            lambda c: extractor.polylines(c, blocker, with_depth=True)
+            + intersections.layer_lines(extractor, crossings, c, blocker, with_depth=True), local)
     grease_pencil.write_frame(pencil, obj, lines, local, art.stroke_width, contour_lines,
                               s.contour_width, s.contour_color, s.hidden_opacity, art.colors.numpy(), frame)
 

@@ -42,13 +42,14 @@ def curves(obj, key, guidance, blocker, frame) -> list[np.ndarray]:
     return [line @ inv[:3, :3].T + inv[:3, 3] for line in lines]
 
 
-def layer_lines(extractor, lines, camera, blocker) -> list[tuple[np.ndarray, bool]]:
+def layer_lines(extractor, lines, camera, blocker, with_depth: bool = False) -> list[tuple[np.ndarray, bool]]:
     """What ``camera`` sees of the intersection ``lines`` as pixel polylines, hidden by the
     guidance (``extractor``'s own BVH) and by ``blocker`` (both in the layer's space) and
-    joined and dropped by the contour ``extractor``'s rules."""
+    joined and dropped by the contour ``extractor``'s rules (``with_depth``: each point's
+    depth third, for Grease Pencil)."""
     if not lines:
         return []
     from ..core.visibility.intersections import visible_lines
 
     return visible_lines(lines, camera, (extractor.caster, blocker), extractor.margin,
-                         join_px=extractor.join_px, min_length_px=extractor.min_length_px)
+                         join_px=extractor.join_px, min_length_px=extractor.min_length_px, with_depth=with_depth)

@@ -193,7 +193,8 @@ def _resampled(curve: np.ndarray, camera: Camera, spacing_px: float) -> np.ndarr
 
 
 def visible_lines(curves, camera: Camera, occluders, margin: float = 1e-4, spacing_px: float = 0.5,
-                  join_px: float = 1.0, min_length_px: float = 1.0) -> list[tuple[np.ndarray, bool]]:
+                  join_px: float = 1.0, min_length_px: float = 1.0,
+                  with_depth: bool = False) -> list[tuple[np.ndarray, bool]]:
     """What ``camera`` sees of ``curves`` (polylines in the camera's space) as pixel
     polylines ``[(points (n, 2), closed)]``, as ``ContourExtractor.polylines`` gives them.
 
@@ -202,7 +203,8 @@ def visible_lines(curves, camera: Camera, occluders, margin: float = 1e-4, spaci
     left out) meets its ray more than ``margin`` x its distance before it: both meshes meet
     on the line, so the test stops a hair towards the camera. Runs of seen samples are
     joined where their ends meet within ``join_px`` (a loop cut at its start), and paths
-    shorter than ``min_length_px`` dropped."""
+    shorter than ``min_length_px`` dropped. ``with_depth``: points ``(n, 3)``, each one's
+    depth third, as ``ContourExtractor.polylines`` gives them for Grease Pencil."""
     if not curves:
         return []
     dense = [_resampled(c, camera, spacing_px) for c in curves]
@@ -215,6 +217,7 @@ def visible_lines(curves, camera: Camera, occluders, margin: float = 1e-4, spaci
             seen[seen] = ~occluder.occluded(camera.eye, points[seen], margins[seen])
     curve = np.repeat(np.arange(len(dense)), [len(d) for d in dense])
     cuts = np.flatnonzero((seen[1:] != seen[:-1]) | (curve[1:] != curve[:-1])) + 1
-    pieces = [xy[run] for run in np.split(np.arange(len(points)), cuts) if seen[run[0]] and len(run) > 1]
+    drawn = np.column_stack([xy, depth]) if with_depth else xy
+    pieces = [drawn[run] for run in np.split(np.arange(len(points)), cuts) if seen[run[0]] and len(run) > 1]
     paths = _join(pieces, join_px)
     return [path for path, length in zip(paths, _lengths(paths)) if length >= min_length_px]

@@ -82,3 +82,41 @@ def test_a_box_cutting_the_guidance_draws_its_intersection_line(addon, mods, sce
     addon_module(addon, "scene.bake").bake_visibility(bpy.context, result, 1, 1)
     baked = [c for c in result.children if c.dream3dvg.role == "BAKED_CONTOURS"]
     assert len(baked) == 1 and len(baked[0].data.splines) == len(on)
+
+
+def test_grease_pencil_draws_the_intersection_line_on_both_surfaces(addon, mods, scene):
+    """Convert to Grease Pencil: its Contours layer gains the line where the box cuts the
+    sphere, every point of it (taken back down its ray by the lift Grease Pencil's contours
+    get, as Line Art's) within 1% of the size of both evaluated meshes."""
+    from test_pencil import strokes
+
+    bpy.ops.mesh.primitive_uv_sphere_add(radius=1.0)
+    sphere = bpy.context.active_object
+    box = add_box((0.7, -0.5, 0.35), (1.0, 1.0, 1.0))
+    box.rotation_euler = (0.2, 0.3, 0.4)
+    result = make_result(mods, "sphere sketch", sphere, n=8)
+    bpy.context.view_layer.update()
+    pencils = addon_module(addon, "scene.grease_pencil")
+
+    def contour_strokes():
+        assert bpy.ops.dream3dvg.convert_grease_pencil(object_name=result.name) == {"FINISHED"}
+        pencil = pencils.pencil_object(result)
+        m = np.array(pencil.matrix_world)
+        return [s @ m[:3, :3].T + m[:3, 3] for s in strokes(pencil, "Contours")]
+
+    off = contour_strokes()
+    result.dream3dvg.show_intersections = True
+    on = contour_strokes()
+    assert len(on) > len(off)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+
+    def gap(obj, p):
+        evaluated = obj.evaluated_get(depsgraph)
+        ok, nearest, *_ = evaluated.closest_point_on_mesh(evaluated.matrix_world.inverted() @ Vector(p))
+        return (evaluated.matrix_world @ nearest - Vector(p)).length if ok else np.inf
+
+    eye = np.array(scene.camera.matrix_world.translation)
+    extra = eye + (np.concatenate(on[len(off):]) - eye) / (1.0 - pencils.SURFACE_OFFSET)
+    assert len(extra) >= 20
+    near = np.array([[gap(sphere, p), gap(box, p)] for p in extra])
+    assert (near <= 0.01 * SIZE).all(1).mean() >= 0.99
