@@ -49,13 +49,19 @@ def surface_distances(scene, points, meshes) -> np.ndarray:
     return out
 
 
-def test_a_box_cutting_the_guidance_draws_its_intersection_line(addon, mods, scene):
+def sphere_cut_by_box(mods):
+    """A unit sphere, a turned box cutting it, and a small sketch of the sphere."""
     bpy.ops.mesh.primitive_uv_sphere_add(radius=1.0)
     sphere = bpy.context.active_object
     box = add_box((0.7, -0.5, 0.35), (1.0, 1.0, 1.0))
     box.rotation_euler = (0.2, 0.3, 0.4)
     result = make_result(mods, "sphere sketch", sphere, n=8)
     bpy.context.view_layer.update()
+    return sphere, box, result
+
+
+def test_a_box_cutting_the_guidance_draws_its_intersection_line(addon, mods, scene):
+    sphere, box, result = sphere_cut_by_box(mods)
     off = layer_splines(mods, result)
     assert off, "the sphere's own contours"
     result.dream3dvg.show_intersections = True
@@ -90,12 +96,7 @@ def test_grease_pencil_draws_the_intersection_line_on_both_surfaces(addon, mods,
     get, as Line Art's) within 1% of the size of both evaluated meshes."""
     from test_pencil import strokes
 
-    bpy.ops.mesh.primitive_uv_sphere_add(radius=1.0)
-    sphere = bpy.context.active_object
-    box = add_box((0.7, -0.5, 0.35), (1.0, 1.0, 1.0))
-    box.rotation_euler = (0.2, 0.3, 0.4)
-    result = make_result(mods, "sphere sketch", sphere, n=8)
-    bpy.context.view_layer.update()
+    sphere, box, result = sphere_cut_by_box(mods)
     pencils = addon_module(addon, "scene.grease_pencil")
 
     def contour_strokes():
