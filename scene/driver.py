@@ -264,9 +264,22 @@ def _mesh_arrays(occ, depsgraph):
     return vertices, faces
 
 
+_pass: dict | None = None  # while update_scene runs: result -> its (key, occluder) of this pass
+
+
 def _occluder(obj, depsgraph):
     """(key, RayOccluder or None) for ``obj``: its guidance mesh or Gaussians proxy, in the
-    object's normalised space, cached by what it was built from."""
+    object's normalised space, cached by what it was built from (and, during one
+    ``update_scene`` pass, in which nothing changes, looked up once per result)."""
+    if _pass is not None and obj.session_uid in _pass:
+        return _pass[obj.session_uid]
+    found = _find_occluder(obj, depsgraph)
+    if _pass is not None:
+        _pass[obj.session_uid] = found
+    return found
+
+
+def _find_occluder(obj, depsgraph):
     from .read import MeshError
 
     occ = _occluder_object(obj)
@@ -641,14 +654,19 @@ def update_scene(scene, depsgraph=None, force: bool = False, camera_moved: bool 
     camera = _driving_camera(scene)
     if camera is None:
         return 0
+    global _pass
     t0 = time.perf_counter()
     wrote = 0
     occluder = occluders.scene_occluder(scene, depsgraph, camera_moved)
-    for obj in objs:
-        try:
-            wrote += update_object(obj, camera, depsgraph, force, occluder)
-        except ValueError as exc:  # a damaged or hand-edited result: say so once, keep going
-            _failed(obj, exc)
+    _pass = {}
+    try:
+        for obj in objs:
+            try:
+                wrote += update_object(obj, camera, depsgraph, force, occluder)
+            except ValueError as exc:  # a damaged or hand-edited result: say so once, keep going
+                _failed(obj, exc)
+    finally:
+        _pass = None
     stats["updates"] += 1
     stats["last_ms"] = 1e3 * (time.perf_counter() - t0)
     return wrote
