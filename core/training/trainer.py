@@ -28,17 +28,18 @@ import torch
 from ..camera import orbit_camera
 from ..device import pick_device
 from ..files import check_writable
-from ..vector.icons import sliver_penalty, target_palette
-from ..vector.losses import bend_penalty, build_loss, sunk_penalty
+from ..vector.icons import target_palette
+from ..vector.losses import build_loss
 from ..vector.palette import palette, snap
 from ..vector.paths import VectorArt
 from ..vector.raster import render_batch
 from ..vector.surface_lift import lift_off_surface
-from ..visibility import ImportanceField, curve_visibility, split_by_verdict, training_opacity
+from ..visibility import ImportanceField, curve_visibility, split_by_verdict
 from .artifact import Artifact
 from .checkpoint import CHECKPOINT_VERSION, _check_checkpoint, _read_checkpoint
 from .config import GenerateConfig
 from .initial import _collapsed, _initial, _Respawner
+from .step import step_gradients
 from .stroke_lines import MAX_ON_CONTOUR, _line_views, _on_line_share, _polygon_length, prefetch
 
 __all__ = ["GenerateConfig", "Event", "TrainingDiverged", "generate"]
@@ -303,39 +304,6 @@ def generate(config: GenerateConfig, guidance, on_event: Callable[[Event], None]
         return _train(run, on_event, cancel)
 
 
-def _targets(run: _Run, cameras, p: float) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """The step's targets and, with the contour layer, the silhouette ink composited over
-    the strokes' render (``BufferedGuidance.layer_targets``; guidances without it: None)."""
-    layered = getattr(run.guidance, "layer_targets", None) if run.cfg.sketch.contour_layer else None
-    targets, contours = layered(cameras, p) if layered else (run.guidance.targets(cameras, p), None)
-    return targets.to(run.device), None if contours is None else contours.to(run.device)
-
-
-def _losses(run: _Run, cameras, targets: torch.Tensor, contours: torch.Tensor | None, p: float):
-    """``(total, parts)`` of one step, or None when a value on the way is non-finite: the
-    NaN guard treats non-finite opacities (which the rasteriser refuses) like a NaN loss."""
-    config, art = run.cfg, run.art()
-    opaque = config.style == "icon" and config.icon.opaque_fills
-    opacity = None if opaque else training_opacity(art, cameras, run.field, tau_alpha=config.visibility.tau_alpha)
-    if opacity is not None and not bool(torch.isfinite(opacity).all()):
-        return None
-    render = render_batch(art, cameras, opacity=opacity)
-    if contours is not None:  # black contour ink over the strokes' render (white page)
-        render = render * (1.0 - contours.to(render))
-    total, parts = run.loss_fn(render, targets, p)
-    if config.sketch.surface_weight > 0:
-        # 32 samples per cubic: a stroke of several cubics is held off the surface as densely.
-        parts = dict(parts, sunk=sunk_penalty(art.sample(32 * art.n_segments), cameras, run.guidance.depth))
-        total = total + config.sketch.surface_weight * parts["sunk"]
-    if config.style == "sketch" and config.sketch.bend_weight > 0:
-        parts = dict(parts, bend=bend_penalty(art.points))
-        total = total + config.sketch.bend_weight * parts["bend"]
-    if config.style == "icon" and config.icon.shape_weight > 0:
-        parts = dict(parts, shape=sliver_penalty(art, cameras))
-        total = total + config.icon.shape_weight * parts["shape"]
-    return (total, parts) if bool(torch.isfinite(total)) else None
-
-
 def _train(run: _Run, on_event, cancel) -> Artifact:
     config, guidance, device = run.cfg, run.guidance, run.device
     sampler = config.sampler(getattr(guidance, "camera_pool", 0))
@@ -355,13 +323,10 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
             # over the phase's first steps in parallel, never as one long pause between steps.
             poses = sampler.poses(step, config.schedule.resolution, config.schedule.resolution)
             prefetch(guidance, cameras + poses, most=max(len(cameras), torch.get_num_threads()))
-        targets, contours = _targets(run, cameras, p)
-        losses = _losses(run, cameras, targets, contours, p)
+        losses = step_gradients(run, cameras, p)
         ok = losses is not None
         if ok:
             total, parts = losses
-            run.optimizer.zero_grad(set_to_none=True)
-            total.backward()
             grads = [t.grad for g in run.optimizer.param_groups for t in g["params"] if t.grad is not None]
             ok = all(bool(torch.isfinite(gr).all()) for gr in grads)
         if ok:

@@ -128,17 +128,23 @@ class StructureLoss(nn.Module):
             out.append(gaussian_blur(x, self.sigma))
         return out
 
-    def forward(self, render: torch.Tensor, target: torch.Tensor, progress: float = 0.0) -> dict:
+    def normalisers(self, target: torch.Tensor) -> list[torch.Tensor]:
+        """Per pyramid level the batch's target energy, the divisor of that level's error.
+        One per batch: a close-up that shows hardly any line would make a per-image
+        normaliser blow up the error of a stray stroke. Given to ``forward`` for a part of
+        the batch, the part's loss times its share of the views sums to the whole's."""
+        return [(b * b).mean() + 1e-4 for b in self.pyramid(ink(target.detach(), self.colour))]
+
+    def forward(self, render: torch.Tensor, target: torch.Tensor, progress: float = 0.0,
+                normalisers: list[torch.Tensor] | None = None) -> dict:
         _check_pair(render, target)
         r_ink, t_ink = ink(render, self.colour), ink(target.detach(), self.colour)
         pr, pt = self.pyramid(r_ink), self.pyramid(t_ink)
         w = scale_weights(len(pr), progress, self.spread, self.floor).to(render.device)
+        energies = normalisers if normalisers is not None else [(b * b).mean() + 1e-4 for b in pt]
         total = render.new_zeros(())
-        for lv, (a, b) in enumerate(zip(pr, pt)):
-            # One normaliser per batch: a close-up that shows hardly any line would make a
-            # per-image normaliser blow up the error of a stray stroke.
-            energy = (b * b).mean() + 1e-4
-            total = total + w[lv] * ((a - b) ** 2).mean() / energy
+        for lv, (a, energy) in enumerate(zip(pr, energies)):
+            total = total + w[lv] * ((a - pt[lv]) ** 2).mean() / energy
         parts = {"multiscale": total}
         if self.distance_weight > 0 and not self.colour:
             dist = _line_distance(t_ink)
@@ -260,12 +266,26 @@ class CompositeLoss(nn.Module):
         super().__init__()
         self.losses = nn.ModuleList(losses)
 
-    def forward(self, render, target, progress: float = 0.0):
+    def forward(self, render, target, progress: float = 0.0, normalisers: list | None = None):
+        """``normalisers``: ``self.normalisers`` of the whole batch, when ``render`` and
+        ``target`` are a part of it."""
         parts = {}
-        for loss in self.losses:
-            parts.update(loss(render, target, progress))
+        for i, loss in enumerate(self.losses):
+            parts.update(loss(render, target, progress) if normalisers is None
+                         else loss(render, target, progress, normalisers[i]))
         total = sum(parts.values())
         return total, parts
+
+    @property
+    def splits(self) -> bool:
+        """Can a batch be scored in parts (``normalisers``) whose shares sum to the whole's
+        loss? Every part's loss is then a mean over its views with batch-wide divisors;
+        the perceptual losses draw random augmentations per call, so they cannot."""
+        return all(hasattr(loss, "normalisers") for loss in self.losses)
+
+    def normalisers(self, target) -> list:
+        """Per loss, its batch-wide divisors of ``target`` (``StructureLoss.normalisers``)."""
+        return [loss.normalisers(target) for loss in self.losses]
 
 
 def build_loss(kind: str = "structure", style: str = "sketch", clip_model: str | None = None,

@@ -53,7 +53,7 @@ import torch
 from ..camera import Camera, project_many
 from .paths import VectorArt, bezier, stroke_width_problem
 
-__all__ = ["render", "render_batch", "path_depths", "sample_polylines",
+__all__ = ["render", "render_batch", "subdivisions", "path_depths", "sample_polylines",
            "NEAR_CLIP", "CHORD_TOL_PX", "TILE"]
 
 NEAR_CLIP = 1e-2          # camera units; edges closer than this to the camera are clipped
@@ -109,12 +109,14 @@ def _check_art(art: VectorArt, cameras) -> None:
 
 # -- sampling --------------------------------------------------------------------------------
 
-def _subdivisions(art: VectorArt, cameras, near: float) -> torch.Tensor:
+def subdivisions(art: VectorArt, cameras, near: float = NEAR_CLIP) -> torch.Tensor:
     """Polyline edges per cubic for each path, ``(n_paths,)`` long, from the projected bend.
 
     A chord over a parameter step h deviates from the curve by about h^2 |C''| / 8, with C''
     the second derivative of the projected curve (estimated by second differences of 9
     projected samples); paths reaching behind the near plane in any view get the maximum.
+    The most any of ``cameras`` needs: a batch rendered in parts draws the same polylines
+    when each part is given the whole batch's (``render_batch``'s ``subdiv``).
     """
     with torch.no_grad():
         segs = art.segments().detach()
@@ -548,13 +550,15 @@ def _render_views(a, b, e_path, rgb, alpha_scale, n_views: int, H: int, W: int, 
 
 # -- public API -----------------------------------------------------------------------------
 
-def render_batch(art: VectorArt, cameras, opacity=None, background=1.0, near: float = NEAR_CLIP) -> torch.Tensor:
+def render_batch(art: VectorArt, cameras, opacity=None, background=1.0, near: float = NEAR_CLIP,
+                 subdiv: torch.Tensor | None = None) -> torch.Tensor:
     """Render ``art`` from every camera: ``(B, 3, H, W)`` (all cameras share one size), laid
     out channels-last in memory (``(B, H, W, 3)`` permuted), which the losses' depthwise
     convolutions take about twice as fast on the CPU as a contiguous tensor.
 
     ``opacity`` is None (all 1), ``(n_paths,)`` or ``(B, n_paths)``; ``background`` a grey
-    level or an RGB triple. Differentiable in ``art.points``, ``art.colors`` and ``opacity``.
+    level or an RGB triple; ``subdiv``: the polylines' edges per cubic (``subdivisions``; None:
+    what these cameras need). Differentiable in ``art.points``, ``art.colors`` and ``opacity``.
     See the module docstring for widths, anti-aliasing, order and clipping.
     """
     cameras = list(cameras)
@@ -569,7 +573,7 @@ def render_batch(art: VectorArt, cameras, opacity=None, background=1.0, near: fl
     if art.n_paths == 0:
         return bg[None, :, None, None].expand(len(cameras), 3, H, W).clone()
     colors = art.colors.to(dtype)
-    points, edges, e_path = sample_polylines(art, _subdivisions(art, cameras, near))
+    points, edges, e_path = sample_polylines(art, subdivisions(art, cameras, near) if subdiv is None else subdiv)
     xy, z = project_many(cameras, points)
     arange = torch.arange(art.n_paths, device=device)
     if art.closed:  # stacking order: far to near
