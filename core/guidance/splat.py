@@ -484,7 +484,9 @@ class SplatGuidance(BufferedGuidance):
 
     def _build(self, camera: Camera) -> ViewBuffers:
         self._built += 1
-        self.progress("views", self._built, self.camera_pool + EXTRA_VIEWS)
+        # The pool and the extra views are what a run expects; the line and test views (and
+        # their antipodes) can come on top: the total then grows with them, never "111/96".
+        self.progress("views", self._built, max(self._built, self.camera_pool + EXTRA_VIEWS))
         out = self.render(camera)
         rgb = out["rgb"].permute(1, 2, 0).double().cpu().numpy().clip(0.0, 1.0)
         alpha = out["alpha"].double().cpu().numpy()

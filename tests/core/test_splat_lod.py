@@ -88,3 +88,20 @@ def test_a_large_capture_is_rendered_merged_and_kept_whole(monkeypatch):
     assert guidance.gaussians.n == g.n            # the result keeps every Gaussian
     assert guidance.render(Camera.look_at((0, 0, 3.5), (0, 0, 0), (0, 1, 0), 0.55, 32, 32))["alpha"].max() > 0.9
     assert guidance._surface.n < 0.5 * g.n        # what is rendered is merged
+
+
+def test_view_progress_never_counts_past_its_total(monkeypatch):
+    """Views built beyond the pool and the extra ones (line and test views) grow the total:
+    the panel never shows '5/4'."""
+    from test_guidance import sphere_gaussians
+
+    monkeypatch.setattr(splat_module, "EXTRA_VIEWS", 1)
+    reports = []
+    guidance = SplatGuidance(sphere_gaussians(2_000), camera_pool=3,
+                             progress=lambda phase, done, total: reports.append((phase, done, total)))
+    for azimuth in range(0, 360, 60):  # 6 views: 2 more than the pool and the extra one
+        guidance.buffers(Camera.look_at((3.5 * np.cos(np.radians(azimuth)), 3.5 * np.sin(np.radians(azimuth)), 1.0),
+                                        (0, 0, 0), (0, 0, 1), 0.55, 32, 32))
+    views = [(done, total) for phase, done, total in reports if phase == "views"]
+    assert max(done for done, _ in views) >= 6
+    assert all(done <= total for done, total in views) and views[0][1] == 4
