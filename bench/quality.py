@@ -1,6 +1,6 @@
 """Legibility benchmark of sketches: prints ONE JSON line per case.
 
-Each case is a sketch at the demo's defaults (``dev.cases.DEFAULTS``: 64 paths of 3
+Each case is a sketch at the demo's defaults (``dev.cases.DEFAULTS``: 64 paths of 6
 cubics, 150 steps or fewer where the stopping rule ends training, ``steps_run``;
 ``GenerateConfig`` otherwise: 224 px, batch 4), its 16 test views exported at 256 px
 exactly as the demo writes them (``core.training.report.view_svgs``), then measured
@@ -22,7 +22,7 @@ defaults, measured by ``core.training.metrics.icon_legibility`` on the 16 export
 posterised shaded target). ``--paths`` and ``--resolution`` shrink a run for development.
 
 ``--paper`` runs the paper's mode (strokes alone, no contour layer); ``--segments N``
-gives sketch strokes N cubics (the demo's 3 by default; 1 is the paper's). ``--case NAME``
+gives sketch strokes N cubics (the demo's 6 by default; 1 is the paper's). ``--case NAME``
 (repeatable) picks cases, ``--steps N`` overrides the steps, ``--quick`` runs
 a few steps (checks the benchmark runs), ``--out DIR`` keeps each case's SVGs and contact
 sheet in ``DIR/<case>/``. Targets are issue 10's, where it sets them.

@@ -10,12 +10,15 @@ ridges that run along a crease (the ball fit sees a crease as a narrow ridge) ar
 the crease; the curvature is fitted over half the scale (``RESOLVE``), so a feature as wide
 as the scale keeps its rims. Pieces of one feature (a ridge cut where it meets a crease, a
 ring found as arcs) are joined end to end where one runs on into the other (``join_lines``).
-Creases are chained into polylines (split where three or more meet and at sharp turns),
-cut into pieces no longer than a stroke should be, each fitted with one cubic by least
-squares (chord-length parameters, end points fixed) and ranked by salience (length times
-the mean turn of the faces), most salient first. A path of several cubics covers a piece
-that many times longer: the piece is cut into equal spans of arc length, one cubic fitted
-per span, the cubics meeting (C0) at points of the crease.
+Creases are chained into polylines (going on through a junction along the edge that turns
+least, up to ``THROUGH_TURN``; cut only at hairpins, ``SPLIT_TURN``), so an eye socket's
+ring or a brow is one line, not a handful; lines are cut into pieces no longer than a
+stroke should be, each fitted by least squares (chord-length parameters, end points
+fixed) and ranked by salience (length times the mean turn of the faces), most salient
+first. A path of several cubics covers a piece that many times longer: its corners
+(turns over ``CORNER_TURN``, the sharpest first) are joints of the path, the spans between
+them share the other cubics by arc length, one cubic fitted per part, the cubics meeting
+(C0) at points of the line.
 """
 from __future__ import annotations
 
@@ -28,21 +31,32 @@ from .curvature import principal_curvatures
 from .edge_chains import chain_edges
 from .ridges import ridge_polylines
 
-__all__ = ["crease_polylines", "ridge_lines", "feature_polylines", "line_strokes", "RIDGE_TURN"]
+__all__ = ["crease_polylines", "ridge_lines", "feature_polylines", "line_pieces", "fit_strokes", "line_strokes",
+           "RIDGE_TURN"]
 # Degrees a ridge's normals must turn across its width (two scales) to be drawn: about
 # half the crease angle, since a ridge's turn is spread where a crease's is on one edge.
 RIDGE_TURN = 20.0
 # A crease goes on through a junction along the edge that turns least, up to this (degrees).
-THROUGH_TURN = 30.0
+THROUGH_TURN = 90.0
+# Lines are cut where they turn by more than this at a vertex (degrees); gentler corners are
+# joints of the path fitted to them (``CORNER_TURN``).
+SPLIT_TURN = 120.0
+# Pieces of one feature join where both run on within this (degrees, ``join_lines``).
+JOIN_TURN = 75.0
 # The curvature behind the ridges is fitted over this share of the drawing's scale: a fit
 # over the whole scale (a ball of two scales) flattens a feature as wide as the scale (an
 # eyeball, a lip's edge, a nostril), so its rim is never found; at half the scale such a
 # rim is resolved, and the threshold (a turn per two scales) still decides what is drawn.
 RESOLVE = 0.5
+# A feature turning by more than this (degrees) at a vertex turns at a joint of its path
+# (``_fit_path``): a cubic fitted across the corner would cut it.
+CORNER_TURN = 35.0
 
 
-def _split_at_turns(points: np.ndarray, max_turn_deg: float) -> list[np.ndarray]:
-    """Pieces of a polyline cut at vertices where it turns by more than ``max_turn_deg``."""
+def _split_at_turns(points: np.ndarray, max_turn_deg: float | None = None) -> list[np.ndarray]:
+    """Pieces of a polyline cut at vertices where it turns by more than ``max_turn_deg``
+    (None: ``SPLIT_TURN``)."""
+    max_turn_deg = SPLIT_TURN if max_turn_deg is None else max_turn_deg
     if len(points) < 3:
         return [points]
     d = np.diff(points, axis=0)
@@ -74,7 +88,7 @@ def _split_even(points: np.ndarray, count: int) -> list[np.ndarray]:
 
 
 def crease_polylines(mesh: trimesh.Trimesh, crease_angle: float = 40.0,
-                     max_turn_deg: float = 50.0) -> list[tuple[np.ndarray, float]]:
+                     max_turn_deg: float | None = None) -> list[tuple[np.ndarray, float]]:
     """``[(points (m, 3), mean turn in degrees), ...]``: the mesh's crease edges (faces
     meeting at more than ``crease_angle``) chained and cut at turns sharper than
     ``max_turn_deg``."""
@@ -106,9 +120,32 @@ def _fit_cubic(points: np.ndarray) -> np.ndarray:
     return np.stack([p0, inner[0], inner[1], p3])
 
 
+def _corners(points: np.ndarray, most: int, min_turn_deg: float = CORNER_TURN) -> list[int]:
+    """Indices of the inner vertices of a polyline where it turns by more than
+    ``min_turn_deg``, the sharpest ``most`` of them, in order along it."""
+    if most <= 0 or len(points) < 3:
+        return []
+    d = np.diff(points, axis=0)
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    turn = np.degrees(np.arccos(np.clip((d[:-1] * d[1:]).sum(1), -1.0, 1.0)))
+    sharp = np.flatnonzero(turn > min_turn_deg)
+    return sorted((sharp[np.argsort(-turn[sharp], kind="stable")][:most] + 1).tolist())
+
+
 def _fit_path(points: np.ndarray, segments: int) -> np.ndarray:
-    """(3 segments + 1, 3) open path: one ``_fit_cubic`` per span of equal arc length."""
-    cubics = [_fit_cubic(span) for span in _split_even(points, segments)]
+    """(3 segments + 1, 3) open path of ``segments`` cubics fitted to a polyline: its
+    corners (turns over ``CORNER_TURN``, the sharpest ``segments - 1``) are joints of the
+    path, so a feature that turns (an eye socket's corner, a brow's V) is followed, not cut
+    across; the spans between them share the other cubics by arc length (the longest
+    span first), each span cut into equal parts, one ``_fit_cubic`` per part. A closed
+    polyline gives a path whose ends meet."""
+    cuts = _corners(points, segments - 1)
+    spans = [points[a:b + 1] for a, b in zip([0, *cuts], [*cuts, len(points) - 1])]
+    length = np.array([np.linalg.norm(np.diff(s, axis=0), axis=1).sum() for s in spans])
+    count = np.ones(len(spans), dtype=int)
+    for _ in range(segments - len(spans)):
+        count[int(np.argmax(length / count))] += 1
+    cubics = [_fit_cubic(part) for span, k in zip(spans, count) for part in _split_even(span, int(k))]
     return np.concatenate([cubics[0], *(c[1:] for c in cubics[1:])])
 
 
@@ -132,7 +169,7 @@ def _runs_away_from(points: np.ndarray, tree: cKDTree | None, radius: float) -> 
 
 
 def ridge_lines(mesh: trimesh.Trimesh, creases: list[tuple[np.ndarray, float]], scale: float,
-                ridge_turn: float = RIDGE_TURN, max_turn_deg: float = 50.0) -> list[tuple[np.ndarray, float]]:
+                ridge_turn: float = RIDGE_TURN, max_turn_deg: float | None = None) -> list[tuple[np.ndarray, float]]:
     """``[(points (m, 3), turn in degrees), ...]``: the ridges and valleys at ``scale`` (a
     length: ``core.guidance.detail.DETAIL`` x the object's diameter by default) whose normals turn by at least
     ``ridge_turn`` across two scales, away from the ``creases`` (``crease_polylines``), cut
@@ -158,7 +195,7 @@ def _end_direction(points: np.ndarray, at_start: bool, reach: float) -> np.ndarr
     return out / max(np.linalg.norm(out), 1e-12)
 
 
-def join_lines(lines: list[tuple[np.ndarray, float]], gap: float, max_turn_deg: float = 45.0
+def join_lines(lines: list[tuple[np.ndarray, float]], gap: float, max_turn_deg: float | None = None
                ) -> list[tuple[np.ndarray, float]]:
     """``lines`` with ends less than ``gap`` apart joined where one line runs on into the
     other (both ends' directions within ``max_turn_deg`` of the step across the gap), the
@@ -171,7 +208,7 @@ def join_lines(lines: list[tuple[np.ndarray, float]], gap: float, max_turn_deg: 
     # End 2 i is line i's first point, 2 i + 1 its last; ``out`` the direction it leaves in.
     ends = np.array([p[k] for p, _ in lines for k in (0, -1)])
     out = np.array([_end_direction(p, first, gap) for p, _ in lines for first in (True, False)])
-    limit = np.cos(np.radians(max_turn_deg))
+    limit = np.cos(np.radians(JOIN_TURN if max_turn_deg is None else max_turn_deg))
     pairs = sorted(((float(np.linalg.norm(ends[i] - ends[j])), i, j)
                     for i, j in cKDTree(ends).query_pairs(gap)), key=lambda item: item[0])
     link = {}
@@ -212,19 +249,33 @@ def feature_polylines(mesh: trimesh.Trimesh, crease_angle: float, scale: float
     return join_lines(creases + ridge_lines(mesh, creases, scale), 2.0 * scale)
 
 
+def line_pieces(lines: list[tuple[np.ndarray, float]], max_length: float, min_length: float
+                ) -> list[tuple[np.ndarray, float]]:
+    """``[(points, salience), ...]``: feature ``lines`` (``feature_polylines``) cut into
+    pieces of at most ``max_length`` of arc (equal ones), none shorter than ``min_length``,
+    most salient (length x turn) first."""
+    pieces = []
+    for points, turn in lines:
+        for piece in _split_by_length(points, max_length):
+            length = float(np.linalg.norm(np.diff(piece, axis=0), axis=1).sum())
+            if length >= min_length:
+                pieces.append((piece, length * turn))
+    pieces.sort(key=lambda item: -item[1])
+    return pieces
+
+
+def fit_strokes(pieces: list[np.ndarray], segments: int) -> np.ndarray:
+    """``(len(pieces), 3 segments + 1, 3)``: a path of ``segments`` cubics on each polyline."""
+    if not len(pieces):
+        return np.zeros((0, 3 * segments + 1, 3))
+    return np.stack([_fit_path(piece, segments) for piece in pieces])
+
+
 def line_strokes(lines: list[tuple[np.ndarray, float]], n: int, max_length: float, min_length: float,
                  segments: int = 1) -> np.ndarray:
     """``(k <= n, 3 segments + 1, 3)`` strokes of ``segments`` cubics along feature ``lines``
     (``feature_polylines``), most salient first: pieces of at most ``segments`` x
     ``max_length`` (arc length), none shorter than ``min_length``."""
-    pieces = []
-    for points, turn in lines:
-        for piece in _split_by_length(points, segments * max_length):
-            length = float(np.linalg.norm(np.diff(piece, axis=0), axis=1).sum())
-            if length >= min_length:
-                pieces.append((length * turn, piece))
-    pieces.sort(key=lambda item: -item[0])
-    kept = pieces[:max(n, 0)]
-    if not kept:  # no feature, or none asked for (the feature share of a one-path sketch is 0)
-        return np.zeros((0, 3 * segments + 1, 3))
-    return np.stack([_fit_path(piece, segments) for _, piece in kept])
+    kept = line_pieces(lines, segments * max_length, min_length)[:max(n, 0)]
+    # none: no feature, or none asked for (the feature share of a one-path sketch is 0)
+    return fit_strokes([piece for piece, _ in kept], segments)

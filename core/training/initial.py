@@ -7,11 +7,11 @@ import numpy as np
 import torch
 
 from ..guidance.base import object_diameter
-from ..guidance.features import feature_polylines, line_strokes
+from ..guidance.features import feature_polylines, fit_strokes, line_pieces
 from ..vector.icons import PALETTE_SIZE, regions_init
 from ..vector.paths import VectorArt, farthest_point_seeds, init_from_points, voxel_downsample
 from .config import GenerateConfig
-from .stroke_lines import MAX_ON_CONTOUR, _line_views, _on_line_share, _polygon_length, line_points
+from .stroke_lines import MAX_ON_CONTOUR, _line_views, _polygon_length, feature_cover, line_points
 
 __all__ = ["initial_art", "strokes_along_lines", "CREASE_SHARE", "CREASE_STROKE"]
 
@@ -24,8 +24,14 @@ CREASE_STROKE = 3.0
 # the features are what is left to draw; in the paper's mode strokes draw the silhouettes
 # too, and half start on the line drawing of 16 views.
 CREASE_SHARE = {True: 0.9, False: 0.5}
-# Feature strokes weighed for each one kept: those on the silhouettes make way for the next.
-CANDIDATES = 3
+# A feature piece is worth a stroke when it shows at least this many cells (``feature_cover``,
+# 3 px at 256 px, summed over the 16 line views) that the pieces chosen before it do not.
+MIN_CELLS = 4
+# No feature piece shorter than this many ``init_length`` (a fresh line stroke, ~12 px at
+# 256 px) gets a stroke: at half of it the sculpted head's eyeballs and nostrils got fans
+# of short crossed ticks (its visible pieces 33 px, strokes-only precision 0.931; at one:
+# 41 px, 0.957, inner recall 0.754 -> 0.719; the other cases alike to 0.003).
+MIN_FEATURE = 1.0
 
 
 def _line_direction(down: np.ndarray, tree, seed: np.ndarray, radius: float, fallback: np.ndarray) -> np.ndarray:
@@ -120,9 +126,9 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
 
     ``init="points"``: the authors' rule, seeds by farthest-point sampling of
     ``guidance.initial_points`` with tiny random strokes / small loops. ``init="lines"``
-    (sketches): cubics fitted to the guidance mesh's creases, most salient first
-    (``core.guidance.features``, up to ``CREASE_STROKE`` x ``init_length`` long per cubic, for at most
-    ``CREASE_SHARE`` of the strokes), then straight
+    (sketches): paths fitted to the guidance mesh's feature lines (``core.guidance.features``,
+    up to ``CREASE_STROKE`` x ``init_length`` long per cubic, for at most ``CREASE_SHARE``
+    of the strokes; ``_feature_strokes``), then straight
     strokes along the lines of the guidance's own targets (``line_points``) where those
     have no stroke yet: strokes start where the loss wants them. ``"auto"`` takes "lines" for
     sketches with a fixed guidance (one without optimised state, whose targets are pure
@@ -172,16 +178,50 @@ def _feature_lines(cfg: GenerateConfig, guidance) -> list:
 
 
 def _feature_strokes(cfg: GenerateConfig, guidance) -> np.ndarray:
-    """Strokes on the guidance's feature lines (``_feature_lines``), the most salient first, for
-    at most ``CREASE_SHARE`` of the paths; with the contour layer, only those that lie on
-    the silhouettes at most ``MAX_ON_CONTOUR`` of the time (the layer draws the others):
-    the next most salient take their place."""
+    """Strokes on the guidance's feature lines (``_feature_lines``) for at most
+    ``CREASE_SHARE`` of the paths, each on a piece of ``MIN_FEATURE`` to ``segments`` x
+    ``CREASE_STROKE`` x ``init_length`` of one line. With the contour layer, greedily the
+    piece that shows the most that the pieces chosen before it do not, times its feature's
+    turn (``_most_shown`` of ``feature_cover``'s cells: visible off the silhouettes, over
+    the 16 line views), none that lies on the silhouettes more than ``MAX_ON_CONTOUR`` of
+    the time (the layer draws it); else the most salient (length x turn)."""
     layered = cfg.sketch.contour_layer and hasattr(guidance, "lines")
     n = int(CREASE_SHARE[layered] * cfg.n_paths)
-    lines = _feature_lines(cfg, guidance)
-    strokes = line_strokes(lines, CANDIDATES * n if layered else n, CREASE_STROKE * cfg.start.init_length,
-                           cfg.start.init_length / 2, cfg.sketch.segments)
-    if layered and len(strokes):
-        art = VectorArt(torch.as_tensor(strokes, dtype=torch.float32), "sketch", stroke_width=cfg.stroke_px())
-        strokes = strokes[_on_line_share(art, guidance, None, cfg)[1] <= MAX_ON_CONTOUR]
-    return strokes[:n]
+    segments = cfg.sketch.segments
+    pieces = line_pieces(_feature_lines(cfg, guidance), segments * CREASE_STROKE * cfg.start.init_length,
+                         MIN_FEATURE * cfg.start.init_length)
+    if not layered or n <= 0:
+        return fit_strokes([p for p, _ in pieces[:max(n, 0)]], segments)
+    cells, on_contour = feature_cover([p for p, _ in pieces], guidance, cfg.schedule.resolution)
+    turn = np.array([salience / max(_length(p), 1e-12) for p, salience in pieces])
+    chosen = _most_shown(cells, on_contour <= MAX_ON_CONTOUR, n, turn)
+    return fit_strokes([pieces[i][0] for i in chosen], segments)
+
+
+def _length(points: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+
+
+def _most_shown(cells: list[np.ndarray], allowed: np.ndarray, n: int, weight: np.ndarray | None = None,
+                least: int = MIN_CELLS) -> list[int]:
+    """Up to ``n`` indices, greedily the one whose ``cells`` add the most not yet covered
+    times its ``weight`` (a feature's turn: the strong ones first; ties: the lower index),
+    among the ``allowed``, while it adds at least ``least`` cells."""
+    import heapq
+
+    weight = np.ones(len(cells)) if weight is None else np.asarray(weight, dtype=np.float64)
+    covered = np.zeros(max((int(c.max()) + 1 for c in cells if len(c)), default=0), dtype=bool)
+    heap = [(-len(c) * weight[i], i) for i, c in enumerate(cells) if allowed[i] and len(c) >= least]
+    heapq.heapify(heap)
+    chosen = []
+    while heap and len(chosen) < n:
+        _, i = heapq.heappop(heap)
+        gain = int((~covered[cells[i]]).sum())
+        if gain < least:
+            continue
+        if heap and gain * weight[i] < -heap[0][0]:  # others may add more now: look again later
+            heapq.heappush(heap, (-gain * weight[i], i))
+            continue
+        chosen.append(i)
+        covered[cells[i]] = True
+    return chosen

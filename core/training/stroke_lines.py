@@ -1,23 +1,28 @@
 """The lines strokes should draw, seen from 16 fixed views: where strokes start on them
-(``line_points``) and how much of a finished stroke lies on them (``_on_line_share``); the
-guidance's views built ahead (``prefetch``)."""
+(``line_points``), what of itself each 3D feature line shows there off the silhouettes
+(``feature_cover``, which the feature strokes are chosen by), how much of a finished stroke
+lies on them (``_on_line_share``); the guidance's views built ahead (``prefetch``)."""
 from __future__ import annotations
 
 import numpy as np
 import torch
 
 from ..camera import orbit_camera
+from ..guidance.lines import _densify
 from ..vector.paths import VectorArt
 from ..visibility import VisibilityEvaluator
 from .config import GenerateConfig
 
-__all__ = ["line_points", "prefetch", "MAX_ON_CONTOUR"]
+__all__ = ["line_points", "prefetch", "feature_cover", "MAX_ON_CONTOUR", "CELL_PX"]
 
 # A finished stroke whose visible samples lie on the silhouettes (within 3 px at 256 px) in
 # more than this share of the views repeats the contour layer: it goes. Below it, the
 # export hides its pieces where the layer draws them (``core.visibility.layer_overlap``): a nose's
 # crest is the outline from the side and an inner line from the front.
 MAX_ON_CONTOUR = 0.8
+# The cells (px at 256 px) in which ``feature_cover`` counts what a line shows: about the
+# 3 px within which a stroke recalls a line pixel.
+CELL_PX = 3.0
 
 
 def _stroke_lines(guidance, camera, silhouettes: bool) -> np.ndarray:
@@ -90,6 +95,49 @@ def _on_line_share(art: VectorArt, guidance, field, cfg: GenerateConfig, k: int 
             total += hit.sum(1)
         seen += shown.sum(1)
     return tuple(np.where(seen > 0, t / np.maximum(seen, 1), 0.0) for t in (on, contour))
+
+
+def feature_cover(lines, guidance, resolution: int, spacing: float = 0.004, depth_tol: float = 0.01
+                  ) -> tuple[list[np.ndarray], np.ndarray]:
+    """What each 3D polyline of ``lines`` shows of itself in the 16 line views: ``(cells,
+    on_contour)``, per line the distinct ids of the ``CELL_PX`` cells (at 256 px) of each
+    view where a point of it is visible (its camera depth within ``depth_tol`` of the
+    guidance's) and farther than 3 px from the silhouettes (the contour layer draws
+    those), and the share of its visible points that lie on them (0 where none shows).
+    Points are taken every ``spacing`` along each line."""
+    from scipy.ndimage import distance_transform_edt
+
+    samples = [_densify(np.asarray(p, dtype=np.float64), spacing) for p in lines]
+    owner = np.repeat(np.arange(len(samples)), [len(s) for s in samples])
+    if not len(owner):
+        return [np.zeros(0, np.int64) for _ in lines], np.zeros(len(lines))
+    points = np.concatenate(samples)
+    views = _line_views(resolution)
+    prefetch(guidance, views)
+    cell = CELL_PX * resolution / 256
+    width = int(np.ceil(resolution / cell)) + 1
+    ids, shown, on = [], np.zeros(len(lines)), np.zeros(len(lines))
+    for v, cam in enumerate(views):
+        depth, alpha = (np.asarray(t.detach().cpu() if torch.is_tensor(t) else t, dtype=np.float64)
+                        for t in guidance.depth(cam))
+        xy, z = cam.project(points)
+        col, row = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)
+        inside = (z > 0) & (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
+        seen = np.zeros(len(points), dtype=bool)
+        seen[inside] = (alpha[row[inside], col[inside]] > 0.5) & (
+            z[inside] <= depth[row[inside], col[inside]] * (1.0 + depth_tol))
+        contour = guidance.lines(cam) & ~guidance.lines(cam, silhouettes=False)
+        near = np.zeros(len(points), dtype=bool)
+        near[seen] = (distance_transform_edt(~contour) <= 3.0 * resolution / 256)[row[seen], col[seen]]
+        shown += np.bincount(owner[seen], minlength=len(lines))
+        on += np.bincount(owner[near], minlength=len(lines))
+        keep = seen & ~near
+        ids.append(np.stack([owner[keep], (v * width + (row[keep] / cell).astype(np.int64)) * width
+                             + (col[keep] / cell).astype(np.int64)], 1))
+    pairs = np.unique(np.concatenate(ids), axis=0)
+    split = np.searchsorted(pairs[:, 0], np.arange(len(lines) + 1))
+    cells = [pairs[a:b, 1] for a, b in zip(split[:-1], split[1:])]
+    return cells, np.where(shown > 0, on / np.maximum(shown, 1), 0.0)
 
 
 def _polygon_length(points: np.ndarray) -> np.ndarray:

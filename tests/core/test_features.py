@@ -136,3 +136,51 @@ def test_two_arcs_of_a_ring_close_into_one_ring():
     ring = joined[0][0]
     assert np.allclose(ring[0], ring[-1]) and len(ring) == 41
     assert np.allclose(np.linalg.norm(ring[:, :2], axis=1), 1.0)
+
+
+def _path_samples(path, k=33):
+    t = np.linspace(0, 1, k)[:, None]
+    basis = np.hstack([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t ** 2 * (1 - t), t ** 3])
+    return np.concatenate([basis @ path[i:i + 4] for i in range(0, len(path) - 1, 3)])
+
+
+def _dense(*corners, n=40):
+    corners = np.asarray(corners, dtype=float)
+    return np.vstack([a + np.linspace(0, 1, n, endpoint=False)[:, None] * (b - a)
+                      for a, b in zip(corners[:-1], corners[1:])] + [corners[-1:]])
+
+
+def test_a_path_turns_at_the_corners_of_its_feature():
+    """An L (legs of 1 and 2, a right angle) fitted with 3 cubics: the joint of the first two
+    is the corner, the longer leg takes the two others (joined at its middle), and every
+    cubic lies on its leg; a square ring of 4 cubics has its joints on its 4 corners and its
+    ends meet."""
+    from core.guidance.features import _fit_path
+
+    corner, end = np.array([1.0, 0.0, 0.0]), np.array([1.0, 2.0, 0.0])
+    path = _fit_path(_dense([0, 0, 0], corner, end), 3)
+    assert path.shape == (10, 3)
+    np.testing.assert_allclose(path[[0, 3, 6, 9]], [[0, 0, 0], corner, [1, 1, 0], end], atol=1e-12)
+    starts, ends = np.array([[0.0, 0.0, 0.0], corner]), np.array([corner, end])
+    assert _on_segments(_path_samples(path), starts, ends).max() < 1e-9
+    square = _dense([0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 0])
+    ring = _fit_path(square, 4)
+    np.testing.assert_allclose(ring[[0, 3, 6, 9, 12]], [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 0]],
+                               atol=1e-12)
+    sides = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], float)
+    assert _on_segments(_path_samples(ring), sides, np.roll(sides, -1, axis=0)).max() < 1e-9
+
+
+def test_a_path_with_fewer_cubics_than_corners_keeps_the_sharpest():
+    """A polyline turning by 30 (gentle, under ``CORNER_TURN``), 90 and 60 degrees, fitted
+    with 2 cubics: the one joint is at the right angle."""
+    from core.guidance.features import _corners, _fit_path
+
+    a = np.array([0.0, 0.0, 0.0])
+    b = a + [1.0, 0.0, 0.0]
+    c = b + [np.cos(np.radians(30)), np.sin(np.radians(30)), 0.0]
+    d = c + [np.cos(np.radians(120)), np.sin(np.radians(120)), 0.0]
+    e = d + [np.cos(np.radians(180)), np.sin(np.radians(180)), 0.0]
+    points = np.stack([a, b, c, d, e])
+    assert _corners(points, 3) == [2, 3] and _corners(points, 1) == [2]
+    np.testing.assert_allclose(_fit_path(_dense(a, b, c, d, e), 2)[3], c, atol=1e-12)

@@ -566,3 +566,46 @@ def test_training_stops_once_the_loss_settles_on_the_trajectory_of_the_full_run(
     assert events[-1].phase == "done" and events[-1].step == stopped.step and events[-1].total == cfg.schedule.steps
     save_artifact(tmp_path / "stopped.npz", stopped)  # what it records stays JSON
     assert load_artifact(tmp_path / "stopped.npz").extra["stopped_early"] is True
+
+
+def test_feature_cover_counts_what_a_line_shows_off_the_silhouettes(cube):
+    """A segment across the middle of the cube's top face shows in the 8 line views from
+    above (polar 60) and in none from below, never on a silhouette, in about as many 3 px
+    cells as its projected length spans (between its length and its length times
+    |cos| + |sin| of its angle on screen, a cell each way for the ends); one inside the
+    cube shows nowhere; an edge of the top face lies on the outline in some views."""
+    from core.training.stroke_lines import CELL_PX, _line_views, feature_cover
+
+    top = float(cube.mesh.vertices[:, 2].max())
+    half = 0.3 * top
+    across = np.array([[-half, 0.0, top], [half, 0.0, top]])
+    inside = across * [1.0, 1.0, 0.0]
+    corner = cube.mesh.vertices[np.argmax(cube.mesh.vertices @ [1.0, 1.0, 1.0])]
+    edge = np.array([corner, corner * [-1.0, 1.0, 1.0]])
+    resolution = 128
+    cells, on_contour = feature_cover([across, inside, edge], cube, resolution)
+    assert len(cells[1]) == 0 and on_contour[1] == 0.0 and on_contour[0] == 0.0
+    assert 0.0 < on_contour[2] < 1.0
+    low = high = 0.0
+    cell = CELL_PX * resolution / 256
+    for cam in _line_views(resolution):
+        if cam.eye[2] <= top:  # from below the top face's plane: not seen
+            continue
+        step = np.diff(cam.project(across)[0], axis=0)[0]
+        low += np.linalg.norm(step) / cell - 1
+        high += np.abs(step).sum() / cell + 2
+    assert low > 20 and low <= len(cells[0]) <= high
+
+
+def test_the_most_shown_features_are_chosen_greedily():
+    """Each pick adds the most cells not yet covered (times its weight), ties to the lower
+    index; a piece that adds fewer than ``least`` new cells, or is not allowed, is not picked."""
+    from core.training.initial import _most_shown
+
+    cells = [np.arange(10), np.arange(1, 10), np.arange(20, 26), np.arange(8, 14), np.arange(30, 50)]
+    allowed = np.array([True, True, True, True, False])
+    assert _most_shown(cells, allowed, 5, least=4) == [0, 2, 3]
+    assert _most_shown(cells, allowed, 1, least=4) == [0]
+    assert _most_shown(cells, allowed, 5, least=5) == [0, 2]
+    # Weighed by turn: the piece of 6 cells at twice the turn comes before the one of 10.
+    assert _most_shown(cells, allowed, 2, weight=np.array([1.0, 1.0, 2.0, 1.0, 9.0]), least=4) == [2, 0]
