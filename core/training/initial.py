@@ -30,7 +30,7 @@ MIN_CELLS = 4
 # No feature piece shorter than this many ``init_length`` (a fresh line stroke, ~12 px at
 # 256 px) gets a stroke: at half of it the sculpted head's eyeballs and nostrils got fans
 # of short crossed ticks (its visible pieces 33 px, strokes-only precision 0.931; at one:
-# 41 px, 0.957, inner recall 0.754 -> 0.719; the other cases alike to 0.003).
+# 41 px, 0.957, inner recall 0.754 -> 0.719; the other cases alike within 0.004).
 MIN_FEATURE = 1.0
 
 
