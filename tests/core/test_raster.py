@@ -200,8 +200,8 @@ def plain_render(art, cameras, opacity, background=1.0):
     against every edge (nearest distance; for fills +x ray crossings with centres in [ymin,
     ymax)), over-composited path by path (fills far to near). No tiles, blocks, search or
     culling."""
-    from core.vector.raster import NEAR_CLIP, _clip_view, _subdivisions, path_depths, sample_polylines
-    points, edges, e_path = sample_polylines(art, _subdivisions(art, cameras, NEAR_CLIP))
+    from core.vector.raster import NEAR_CLIP, _clip_view, path_depths, subdivisions, sample_polylines
+    points, edges, e_path = sample_polylines(art, subdivisions(art, cameras, NEAR_CLIP))
     order = path_depths(art, cameras).argsort(dim=1, descending=True) if art.closed else \
         torch.arange(art.n_paths).expand(len(cameras), -1)
     half = 0.5 * art.stroke_width
