@@ -381,14 +381,21 @@ def contour_paths(obj, camera, depsgraph=None, polylines: bool = False, blocker=
         return None
     if blocker is False:
         blocker = scene_blocker(obj, depsgraph)
-    key, occluder = _occluder(obj, depsgraph)
-    lines = intersections.curves(obj, key, occluder.caster, blocker, contour_frame(obj))
-    blocker = _layer_blocker(obj, blocker)
+    lines = _layer_lines(obj, extractor, depsgraph, blocker)
+    return _single_threaded(lambda c: lines(c) if polylines else extractor.fit(lines(c)), contour_camera(camera, obj))
 
-    def extract(c):
-        paths = extractor.polylines(c, blocker) + intersections.layer_lines(extractor, lines, c, blocker)
-        return paths if polylines else extractor.fit(paths)
-    return _single_threaded(extract, contour_camera(camera, obj))
+
+def _layer_lines(obj, extractor, depsgraph, blocker, with_depth: bool = False):
+    """``camera -> [(points, closed)]``: what the contour layer of ``obj`` draws for a camera of
+    its layer's space, as pixel polylines: the ``extractor``'s contours and, with
+    *Intersections*, where the guidance cuts the rest of the scene (``scene.intersections``),
+    both cut by ``blocker`` (the scene in the result's space); ``with_depth`` as in
+    ``ContourExtractor.polylines``."""
+    key, occluder = _occluder(obj, depsgraph)
+    crossings = intersections.curves(obj, key, occluder.caster, blocker, contour_frame(obj))
+    blocker = _layer_blocker(obj, blocker)
+    return lambda c: (extractor.polylines(c, blocker, with_depth=with_depth)
+                      + intersections.layer_lines(extractor, crossings, c, blocker, with_depth=with_depth))
 
 
 def _near_depth(obj) -> float:
@@ -615,11 +622,7 @@ def write_pencil(obj, camera, depsgraph=None, frame: int | None = None, result=N
     if contours_enabled(obj) and (extractor := _extractor(obj, depsgraph)) is not None:
         if blocker is False:
             blocker = scene_blocker(obj, depsgraph)
-        key, occluder = _occluder(obj, depsgraph)
-        crossings = intersections.curves(obj, key, occluder.caster, blocker, _IDENTITY)  # a uniform scale here
-        contour_lines = _single_threaded(
-            lambda c: extractor.polylines(c, blocker, with_depth=True)
-            + intersections.layer_lines(extractor, crossings, c, blocker, with_depth=True), local)
+        contour_lines = _single_threaded(_layer_lines(obj, extractor, depsgraph, blocker, with_depth=True), local)
     grease_pencil.write_frame(pencil, obj, lines, local, art.stroke_width, contour_lines,
                               s.contour_width, s.contour_color, s.hidden_opacity, art.colors.numpy(), frame)
 

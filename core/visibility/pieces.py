@@ -122,7 +122,7 @@ def merge_short_runs(verdicts: np.ndarray, weights: np.ndarray, min_length,
     out = np.array(verdicts, dtype=bool, copy=True)
     limits = np.broadcast_to(np.asarray(min_length, dtype=np.float64), (len(out),))
     weights = np.asarray(weights, dtype=np.float64)
-    k = out.shape[1] if out.ndim == 2 else 0
+    k = out.shape[1]
     # rows of one run (the common case) or no merging: nothing to do
     for i in np.flatnonzero(out.any(1) & ~out.all(1) & (limits > 0)).tolist():
         runs, limit = _runs(out[i].tolist(), weights[i].tolist(), closed), float(limits[i])
