@@ -3,7 +3,8 @@
 Each case loads a .ply as a user would (``core.gaussians.ply.load_ply``), sketches it at the demo's
 defaults (``dev.cases.DEFAULTS``; ``SplatGuidance`` defaults: Detail 0.025, floaters and
 ground dropped) and exports the 16 test views as the demo does (``core.training.report.view_svgs``).
-Per case: contour paths and visible SVG pieces per view (mean and most), the share of
+Per case: contour paths and visible SVG pieces per view (mean and most), how much the
+contour layer's lines wobble (``layer_turn_deg_per_100px``, ``layer_turning``), the share of
 visible stroke samples farther than 2% of the object's size from an opaque Gaussian
 (opacity >= 0.5; strokes through empty space) and the farthest (the trainer drops finished
 strokes across empty space: ``SplatGuidance.strokes_on_object``), the times (load and
@@ -58,6 +59,7 @@ from core.training.report import (VIEW_SIZE, at_size, layer_counts, view_svgs, v
                                   write_views)
 from core.training.trainer import generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
+from core.visibility.contours import contour_layer, sample_cubics  # noqa: E402
 from dev.cases import DEFAULTS  # noqa: E402
 from dev.meshes import SPOT, spot  # noqa: E402
 from dev.progress import preparation_report  # noqa: E402
@@ -101,6 +103,24 @@ def off_object(art, cameras, field, guidance, config, k: int = 32) -> tuple[floa
     if not len(far):
         return 0.0, 0.0
     return float((far > NEAR).mean()), float(far.max())
+
+
+def layer_turning(guidance, config, cameras) -> float:
+    """Degrees the contour layer's paths turn per 100 px of their length over ``cameras``
+    (each cubic sampled at 8 points): how much its lines wobble (a straight line 0, a
+    circle of radius r 5730 / r)."""
+    layer = contour_layer(guidance, config)
+    turn = length = 0.0
+    for camera in cameras:
+        for path in layer(camera) if layer is not None else []:
+            points = sample_cubics(path, 8).reshape(-1, 2)
+            step = np.diff(points, axis=0)
+            size = np.linalg.norm(step, axis=1)
+            step = step[size > 1e-6]
+            angle = np.arctan2(step[:, 1], step[:, 0])
+            turn += float(np.abs((np.diff(angle) + np.pi) % (2 * np.pi) - np.pi).sum())
+            length += float(size.sum())
+    return float(np.degrees(turn) * 100.0 / max(length, 1e-9))
 
 
 def icing_recall(guidance, cameras, svgs) -> list[float]:
@@ -157,7 +177,8 @@ def run_case(name: str, steps: int, out: Path | None, folder: Path) -> dict:
         save_artifact(out / name / "artifact.npz", artifact)
     off, farthest = off_object(at_size(artifact.art, config, VIEW_SIZE), cameras, field, guidance, config)
     line = {"gaussians": loaded.n, "object_gaussians": guidance.gaussians.n, "paths": artifact.art.n_paths,
-            **layer_counts(guidance, config, cameras, svgs), "off_object_share": off, "off_object_farthest": farthest}
+            **layer_counts(guidance, config, cameras, svgs), "off_object_share": off, "off_object_farthest": farthest,
+            "layer_turn_deg_per_100px": round(layer_turning(guidance, config, cameras), 1)}
     if mesh is not None:
         scored = mesh.copy()
         scored.apply_transform(np.linalg.inv(guidance.transform))
