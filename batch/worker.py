@@ -10,7 +10,6 @@ import json
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +27,7 @@ from core.meshfile import load_mesh_file
 from core.training.artifact import save_artifact
 from core.training.config import GenerateConfig, ScheduleConfig, SketchConfig
 from core.training.metrics import legibility
-from core.training.report import VIEW_SIZE, measure, view_svgs, write_views
+from core.training.report import VIEW_SIZE, measure, view_svgs, views_asked, write_views
 from core.training.trainer import generate
 from dev import blend
 from dev.cases import DEFAULTS
@@ -141,9 +140,10 @@ def run_item(item: Item, report=None) -> dict:
     started = time.perf_counter()
     report("load")
     guidance, mesh, config = guidance_of(item)
-    # An event every step: the command line shows each step (an event costs one small preview).
-    config = replace(config, progress=replace(config.progress, event_every=1))
-    artifact = generate(config, guidance, on_event=lambda e: report("train", e.step, e.total, e.eta_s))
+    # The command line shows each step; it needs no art or preview (``on_step``, not events).
+    # The test views are built behind while training runs, where a CPU is free.
+    artifact = generate(config, guidance, on_step=lambda step, steps, eta, _phase: report("train", step, steps, eta),
+                        then=views_asked(test_views(VIEW_SIZE, VIEW_SIZE)))
     train_s = time.perf_counter() - started
     report("views")
     with tempfile.TemporaryDirectory(prefix="dream3dvg-item-") as tmp:

@@ -44,7 +44,7 @@ from core.training.artifact import save_artifact  # noqa: E402
 from core.training.config import GenerateConfig, ProgressConfig, ScheduleConfig, SketchConfig  # noqa: E402
 from core.training.metrics import legibility  # noqa: E402
 from core.training.report import (LAYER_COLOR, VIEW_SIZE, contact_sheet, layer_counts, measure, view_label,  # noqa: E402
-                                  view_svgs, write_views)
+                                  view_svgs, views_asked, write_views)
 from core.training.trainer import generate  # noqa: E402
 from core.vector.paths import STYLES  # noqa: E402
 from core.visibility.contours import contour_layer  # noqa: E402
@@ -100,8 +100,8 @@ def train(config: GenerateConfig, guidance, progress: bool = True):
     def on_event(event):
         bar.update(event.step - bar.n)
         bar.set_postfix(loss=f"{event.losses['total']:.4f}", eta=f"{event.eta_s:.0f}s")
-    try:
-        return generate(config, guidance, on_event=on_event)
+    try:  # the test views are built behind while training runs, where a CPU is free
+        return generate(config, guidance, on_event=on_event, then=views_asked(test_views(VIEW_SIZE, VIEW_SIZE)))
     finally:
         bar.close()
 

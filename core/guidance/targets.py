@@ -21,6 +21,7 @@ from __future__ import annotations
 import threading
 from abc import abstractmethod
 from collections import OrderedDict
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -117,20 +118,31 @@ def _camera_key(camera: Camera) -> tuple:
 
 class ViewCache:
     """Least-recently-used buffers per camera (same pose, fov and size = same key); views
-    may be built in threads (``prefetch``), so the table is locked, the builds are not."""
+    may be built in threads (``prefetch``) or on a thread of their own while the caller goes
+    on (``build_behind``), so the table is locked, the builds are not. Views built behind for
+    a later use are held apart, out of the least-recently-used order, until first asked for."""
 
     def __init__(self, build, size: int = 16):
         self._build = build
         self._size = int(size)
         self._items: OrderedDict = OrderedDict()
+        self._pending: dict = {}  # key -> Future of a view being built behind
+        self._held: dict = {}  # key -> buffers built behind for later, until asked for
+        self._behind: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
 
     def __call__(self, camera: Camera) -> ViewBuffers:
         key = _camera_key(camera)
         with self._lock:
             buf = self._items.pop(key, None)
-        if buf is None:
-            buf = self._build(camera)
+            if buf is None:
+                buf = self._held.pop(key, None)
+            pending = self._pending.get(key) if buf is None else None
+            if pending is not None and pending.cancel():  # queued, not started: built here, now
+                del self._pending[key]
+                pending = None
+        if buf is None:  # being built behind: waited for rather than built twice
+            buf = pending.result() if pending is not None else self._build(camera)
         self._keep(key, buf)
         return buf
 
@@ -148,10 +160,59 @@ class ViewCache:
         if torch.get_num_threads() < 2:
             return
         with self._lock:
-            missing = {key: cam for cam in cameras if (key := _camera_key(cam)) not in self._items}
+            missing = {key: cam for cam in cameras if not self._known(key := _camera_key(cam))}
         cams = list(missing.values())[:min(self._size, len(missing) if most is None else most)]
         for cam, buf in zip(cams, map_views(self._build, cams)):
             self._keep(_camera_key(cam), buf)
+
+    def _known(self, key) -> bool:
+        """Whether the view of ``key`` is held or being built (call with the lock held)."""
+        return key in self._items or key in self._held or key in self._pending
+
+    def forget(self, cameras) -> None:
+        """The views of ``cameras`` dropped (those being built behind are kept when done)."""
+        with self._lock:
+            for cam in cameras:
+                self._items.pop(_camera_key(cam), None)
+                self._held.pop(_camera_key(cam), None)
+
+    def build_behind(self, cameras, most: int = 1, hold: bool = False) -> None:
+        """Queues the views of ``cameras`` neither held nor queued on one thread of the
+        cache's own, in order, so that at most ``most`` wait or are being built: the caller
+        goes on (a training step on the other CPU); a view it asks for is waited for while
+        being built, taken out of the queue and built at once while waiting. ``hold``: views
+        for a later use (after training), held apart until asked for, so that the views in
+        use push none of them out. A build that fails raises where its view is asked for."""
+        cap = most if hold else min(most, self._size)  # held views take no room in the cache
+        with self._lock:
+            waiting = sum(not f.done() for f in self._pending.values())
+            for cam in cameras:
+                key = _camera_key(cam)
+                if waiting >= cap or self._known(key):
+                    continue
+                if self._behind is None:
+                    self._behind = ThreadPoolExecutor(1, thread_name_prefix="dream3dvg-behind")
+                self._pending[key] = self._behind.submit(self._built_behind, key, cam, hold)
+                waiting += 1
+
+    def stop_behind(self) -> None:
+        """The views queued behind and not started yet are not built (one being built ends)."""
+        with self._lock:
+            for key in [k for k, f in self._pending.items() if f.cancel()]:
+                del self._pending[key]
+
+    def _built_behind(self, key, camera: Camera, hold: bool) -> ViewBuffers:
+        try:
+            buf = self._build(camera)
+            if hold:
+                with self._lock:
+                    self._held[key] = buf
+            else:
+                self._keep(key, buf)
+            return buf
+        finally:
+            with self._lock:
+                self._pending.pop(key, None)
 
 
 def check_cameras(cameras) -> list[Camera]:
@@ -289,6 +350,21 @@ class BufferedGuidance(Guidance):
         otherwise they are built when asked."""
         if self.parallel_builds:
             self._views.prefetch(cameras, most)
+
+    def forget(self, cameras) -> None:
+        """The cached views of ``cameras`` dropped: views no one will ask for again make room."""
+        self._views.forget(cameras)
+
+    def build_behind(self, cameras, most: int = 1, hold: bool = False) -> None:
+        """Queues the views of ``cameras`` to be built on a thread of their own while the
+        caller goes on (``ViewCache.build_behind``; ``hold``: for a use after training), where
+        ``_build`` is thread-safe; otherwise they are built when asked."""
+        if self.parallel_builds:
+            self._views.build_behind(cameras, most, hold)
+
+    def stop_behind(self) -> None:
+        """The views queued by ``build_behind`` and not started yet are not built."""
+        self._views.stop_behind()
 
     def targets(self, cameras, progress: float, schedule: CoarseToFine | None = None) -> torch.Tensor:
         """(B, 3, H, W) float32 in [0, 1], white background, for ``progress`` in [0, 1]

@@ -21,7 +21,7 @@ from .config import GenerateConfig
 from .metrics import evaluate, piece_lengths
 from .stroke_lines import prefetch
 
-__all__ = ["VIEW_SIZE", "LAYER_COLOR", "at_size", "measure", "view_verdicts", "view_svgs", "layer_counts",
+__all__ = ["VIEW_SIZE", "LAYER_COLOR", "at_size", "measure", "view_verdicts", "views_asked", "view_svgs", "layer_counts",
            "view_label", "contact_sheet", "write_views"]
 
 VIEW_SIZE = 256
@@ -44,9 +44,15 @@ def measure(artifact, guidance, config: GenerateConfig, size: int = VIEW_SIZE) -
             evaluate(initial, guidance.mesh, resolution=size))
 
 
+def views_asked(cameras) -> list:
+    """The guidance views ``view_svgs`` asks for: each camera's and its antipode's (the
+    visibility rule's two depth maps), to be built ahead (``generate``'s ``then``)."""
+    return [c for cam in cameras for c in (cam, cam.antipodal())]
+
+
 def view_verdicts(art: VectorArt, field: ImportanceField, guidance, config: GenerateConfig, cameras):
     """Per test view the visibility result of the product's rule (field + guidance depth)."""
-    prefetch(guidance, [c for cam in cameras for c in (cam, cam.antipodal())])  # the rule's two depth maps
+    prefetch(guidance, views_asked(cameras))
     return [curve_visibility(art, cam, field=field, depth_fn=guidance.depth, tau_alpha=config.visibility.tau_alpha,
                              a=config.visibility.a, vote_fraction=config.visibility.vote_fraction) for cam in cameras]
 

@@ -13,7 +13,7 @@ from ..vector.paths import VectorArt
 from ..visibility import VisibilityEvaluator
 from .config import GenerateConfig
 
-__all__ = ["line_points", "prefetch", "feature_cover", "MAX_ON_CONTOUR", "CELL_PX"]
+__all__ = ["line_points", "prefetch", "forget", "feature_cover", "MAX_ON_CONTOUR", "CELL_PX"]
 
 # A finished stroke whose visible samples lie on the silhouettes (within 3 px at 256 px) in
 # more than this share of the views repeats the contour layer: it goes. Below it, the
@@ -63,6 +63,14 @@ def prefetch(guidance, cameras, most: int | None = None) -> None:
         ahead(cameras, most)
 
 
+def forget(guidance, cameras) -> None:
+    """The guidance's views of ``cameras`` dropped from its cache (views no step asks for
+    again); a guidance without views keeps nothing."""
+    drop = getattr(guidance, "forget", None)
+    if drop is not None:
+        drop(cameras)
+
+
 def _line_views(resolution: int) -> list:
     """The 16 fixed views strokes are laid and judged from (8 azimuths at polar 60 and 100)."""
     return [orbit_camera(4.0, azimuth + (22.5 if polar > 90 else 0.0), polar, 0.6, resolution, resolution)
@@ -81,7 +89,7 @@ def _on_line_share(art: VectorArt, guidance, field, cfg: GenerateConfig, k: int 
     evaluator = VisibilityEvaluator(art, field, depth_fn=guidance.depth, tau_alpha=cfg.visibility.tau_alpha,
                                     a=cfg.visibility.a, vote_fraction=cfg.visibility.vote_fraction, k=k)
     views = _line_views(cfg.schedule.resolution)
-    prefetch(guidance, views)
+    prefetch(guidance, views + [cam.antipodal() for cam in views])  # the visibility rule's two depth maps
     for cam in views:
         vis = evaluator(cam)
         lines, inner = guidance.lines(cam), guidance.lines(cam, silhouettes=False)

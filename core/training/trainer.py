@@ -40,7 +40,7 @@ from .checkpoint import CHECKPOINT_VERSION, _check_checkpoint, _read_checkpoint
 from .config import GenerateConfig
 from .initial import _collapsed, _initial, _Respawner
 from .step import step_gradients
-from .stroke_lines import MAX_ON_CONTOUR, _line_views, _on_line_share, _polygon_length, prefetch
+from .stroke_lines import MAX_ON_CONTOUR, _line_views, _on_line_share, _polygon_length, forget, prefetch
 
 __all__ = ["GenerateConfig", "Event", "TrainingDiverged", "generate"]
 
@@ -54,6 +54,10 @@ FEATURE_RATE = 0.1
 # this share of the tenth before's (the coarse-to-fine targets are part of it: while they
 # sharpen the loss moves).
 STOP_CHANGE = 0.01
+# Views queued on the builder thread at once while the steps run (``_train``): the phase's
+# whole pool (32 poses for a splat, each asked for in its phase's first steps), so that CPU
+# never waits for the next step to ask.
+BEHIND = 64
 STOP_WINDOW = 10  # steps at least in each mean: a step's loss depends on its random cameras
 
 
@@ -276,8 +280,15 @@ def _artifact(run: _Run, cancelled: bool) -> Artifact:
 
 
 def generate(config: GenerateConfig, guidance, on_event: Callable[[Event], None] | None = None,
-             cancel=None, resume=None) -> "Artifact":
+             cancel=None, resume=None, on_step: Callable[[int, int, float, str], None] | None = None,
+             then=()) -> "Artifact":
     """Optimise ``config.n_paths`` paths against ``guidance``; returns an ``Artifact``.
+
+    ``on_event`` hears an ``Event`` (the art, a preview) every ``event_every`` steps and at the
+    end; ``on_step`` hears ``(step, steps, eta_s, phase)`` after every step, at no cost (a
+    progress line that needs no art). ``then``: cameras whose guidance views the caller asks
+    for after training (``core.training.report.views_asked``): with a CPU to spare they are
+    built behind while the steps run.
 
     ``cancel``: a ``threading.Event`` or a callable, checked before every step; when set the
     last good state comes back with ``extra["cancelled"] = True`` and ``step < steps``.
@@ -301,12 +312,33 @@ def generate(config: GenerateConfig, guidance, on_event: Callable[[Event], None]
         run = _Run(config, guidance, loss_fn, device)
         if resume is not None:
             run.load_checkpoint(resume)
-        return _train(run, on_event, cancel)
+        return _train(run, on_event, cancel, on_step, then)
 
 
-def _train(run: _Run, on_event, cancel) -> Artifact:
+def _train(run: _Run, on_event, cancel, on_step=None, then=()) -> Artifact:
+    """The training loop. With a camera pool, two CPUs or more and a guidance that can build
+    views on a thread of its own, views are built there while the steps run, torch keeping a
+    CPU less for the steps: the phase's pool, then the views asked for once training ends
+    (the line views' antipodes the finished sketch is judged by, ``then``), then the next
+    phase's pool. Else each is built as it is needed."""
+    sampler = run.cfg.sampler(getattr(run.guidance, "camera_pool", 0))
+    threads = torch.get_num_threads()
+    behind = bool(sampler.pool) and threads >= 2 and getattr(run.guidance, "parallel_builds", False)
+    if not behind:
+        return _steps(run, sampler, on_event, cancel, on_step)
+    torch.set_num_threads(threads - 1)
+    try:
+        return _steps(run, sampler, on_event, cancel, on_step, threads, _asked_after(run) + list(then))
+    finally:
+        run.guidance.stop_behind()  # a stopped run leaves the next phase's views unbuilt
+        torch.set_num_threads(threads)
+
+
+def _steps(run: _Run, sampler, on_event, cancel, on_step, behind: int = 0, later=()) -> Artifact:
+    """The steps; ``behind``: the caller's torch threads, one of which builds views behind
+    (``_train``: the pools and ``later``), given back to the finished art's judgement (its
+    views in threads)."""
     config, guidance, device = run.cfg, run.guidance, run.device
-    sampler = config.sampler(getattr(guidance, "camera_pool", 0))
     preview_cam = orbit_camera(3.5, 30.0, 65.0, 0.55, config.progress.preview_size, config.progress.preview_size)
     last_good = run.snapshot()
     started = time.perf_counter() - run.elapsed
@@ -322,7 +354,20 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
             # This step's views and the phase's next ones, a thread's worth: the pool is built
             # over the phase's first steps in parallel, never as one long pause between steps.
             poses = sampler.poses(step, config.schedule.resolution, config.schedule.resolution)
-            prefetch(guidance, cameras + poses, most=max(len(cameras), torch.get_num_threads()))
+            if step > 0 and sampler.phase(step) != sampler.phase(step - 1):
+                # A phase never comes back: its views go, before they push out the line views.
+                forget(guidance, sampler.poses(step - 1, config.schedule.resolution, config.schedule.resolution))
+            if behind:  # this step builds what it lacks itself; the phase's other poses and
+                # then the next phase's are built behind, so that CPU works through the steps
+                now = {id(c) for c in cameras}  # the pool's own objects
+                guidance.build_behind([c for c in poses if id(c) not in now], BEHIND)
+                guidance.build_behind(later, BEHIND, hold=True)
+                following = (sampler.phase(step) + 1) * max(1, sampler.every)
+                if following < config.schedule.steps:
+                    guidance.build_behind(sampler.poses(following, config.schedule.resolution,
+                                                        config.schedule.resolution), BEHIND)
+            else:
+                prefetch(guidance, cameras + poses, most=max(len(cameras), torch.get_num_threads()))
         losses = step_gradients(run, cameras, p)
         ok = losses is not None
         if ok:
@@ -366,17 +411,32 @@ def _train(run: _Run, on_event, cancel) -> Artifact:
         run.history.append(record)
         run.stopped = bool(config.schedule.stop_early and ok and check and moved == 0
                            and _settled(run.history, config.schedule.steps))
+        if behind and run.finished:  # the finished art is judged over views built in threads
+            guidance.stop_behind()
+            torch.set_num_threads(behind)
         if config.progress.checkpoint_every and run.step % config.progress.checkpoint_every == 0:
             run.save_checkpoint(config.progress.checkpoint_path)
+        eta = 0.0 if run.finished else run.elapsed / run.step * (config.schedule.steps - run.step)
+        phase = "done" if run.finished else "placing" if placing else "settling"
+        if on_step is not None:
+            on_step(run.step, config.schedule.steps, eta, phase)
         if on_event is not None and (run.step % config.progress.event_every == 0 or run.finished):
-            eta = 0.0 if run.finished else run.elapsed / run.step * (config.schedule.steps - run.step)
             losses = {k: v for k, v in record.items() if k not in ("step", "elapsed_s")}
-            phase = "done" if run.finished else "placing" if placing else "settling"
             on_event(Event(run.step, config.schedule.steps, losses, run.output_art().to_numpy(),
                            _preview(run, preview_cam), run.elapsed, eta, _gaussians(guidance), phase))
         if run.stopped:
             break
     return _artifact(run, cancelled=False)
+
+
+def _asked_after(run: _Run) -> list:
+    """The views the finished sketch is judged by that training never asked for: the line
+    views' antipodes (``_on_line_share``'s visibility rule); none for icons or unjudged runs."""
+    cfg = run.cfg
+    if cfg.style != "sketch" or not (cfg.sketch.min_on_line > 0 and cfg.sketch.contour_layer
+                                     and hasattr(run.guidance, "lines")):
+        return []
+    return [cam.antipodal() for cam in _line_views(cfg.schedule.resolution)]
 
 
 def _settled(history: list[dict], steps: int) -> bool:

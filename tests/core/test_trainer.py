@@ -286,9 +286,13 @@ def test_style_mismatch_and_missing_weights_fail_before_training(cube, monkeypat
 # -- events, cancel, artifact --------------------------------------------------------------
 
 def test_events_and_artifact(cube, tmp_path):
-    events = []
-    result = generate(tiny(steps=7, event_every=3), cube, on_event=events.append)
+    events, steps = [], []
+    result = generate(tiny(steps=7, event_every=3), cube, on_event=events.append,
+                      on_step=lambda *heard: steps.append(heard))
     assert [e.step for e in events] == [3, 6, 7]
+    # Every step is heard, with the ETA and phase its event (if any) has.
+    assert [s[:2] for s in steps] == [(k, 7) for k in range(1, 8)]
+    assert [s[2:] for s in steps if s[0] in (3, 6, 7)] == [(e.eta_s, e.phase) for e in events]
     for e in events:
         assert isinstance(e, Event) and e.total == 7
         assert e.preview.shape == (16, 16, 3) and e.preview.dtype == np.uint8
