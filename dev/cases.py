@@ -8,16 +8,12 @@ import trimesh
 from core.gaussians import SH_C0, Gaussians, from_mesh
 from core.guidance.mesh import MeshGuidance
 from core.guidance.splat import SplatGuidance
+from core.training.defaults import STYLE_DEFAULTS
 
 from .meshes import chair, spot, suzanne, torus_knot
 from .sculpts import gourd, sculpted_head
 
-# Defaults measured on 2 CPU cores (see README): a sketch, whose strokes start on the
-# mesh's feature lines and only settle, in about a minute; six cubics let one stroke
-# follow a long feature round its corners (an eye socket, a brow's V, a groove from pole
-# to pole): inner recall 0.42 -> 0.58 on Suzanne, 0.41 -> 0.70 on the gourd (3 -> 6; at 8
-# Suzanne's fell to 0.57 and its contour precision under 0.95).
-DEFAULTS = {"sketch": dict(n_paths=64, steps=150, segments=6), "icon": dict(n_paths=64, steps=600)}
+DEFAULTS = STYLE_DEFAULTS  # the demo's, the batch's and the benchmarks' (the panel's too)
 
 
 def textured_splat(mesh: trimesh.Trimesh, seed: int = 0) -> Gaussians:

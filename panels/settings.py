@@ -11,7 +11,19 @@ import bpy
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
                        StringProperty)
 
+from ..core.training.defaults import STYLE_DEFAULTS
 from ..scene import sources
+
+_SKETCH = STYLE_DEFAULTS["sketch"]
+
+
+def _style_defaults(settings, _context) -> None:
+    """A style chosen brings its measured defaults (Paths, Steps; a sketch's Segments) while
+    the settings still hold the other style's: values a user or a script set stay."""
+    other = STYLE_DEFAULTS["icon" if settings.style == "sketch" else "sketch"]
+    if all(getattr(settings, name) == other[name] for name in ("n_paths", "steps")):
+        for name, value in STYLE_DEFAULTS[settings.style].items():
+            setattr(settings, name, value)
 
 
 class Dream3DVGSettings(bpy.types.PropertyGroup):
@@ -19,10 +31,13 @@ class Dream3DVGSettings(bpy.types.PropertyGroup):
         name="Style",
         items=[("sketch", "Sketch", "Open 3D Bézier strokes, black lines"),
                ("icon", "Icon", "Closed, filled 3D Bézier loops in colour")],
-        default="sketch")
-    n_paths: IntProperty(name="Paths", description="Number of curves", default=32, min=1, soft_max=512,
-                         max=4096)
-    steps: IntProperty(name="Steps", description="Optimisation steps", default=500, min=1, soft_max=4000)
+        default="sketch", update=_style_defaults,
+        description="Sketch or icon; choosing one sets Paths, Steps (and Segments) to its defaults "
+                    "unless they were changed")
+    n_paths: IntProperty(name="Paths", description="Number of curves", default=_SKETCH["n_paths"], min=1,
+                         soft_max=512, max=4096)
+    steps: IntProperty(name="Steps", description="Optimisation steps (a sketch may stop sooner, once its "
+                       "strokes have settled)", default=_SKETCH["steps"], min=1, soft_max=4000)
     resolution: IntProperty(name="Resolution", description="Training image size in pixels",
                             default=224, min=32, max=1024, subtype="PIXEL")
     seed: IntProperty(name="Seed", description="The same seed gives the same result", default=0, min=0)
@@ -32,7 +47,7 @@ class Dream3DVGSettings(bpy.types.PropertyGroup):
                                 default=True)
     segments: IntProperty(name="Segments", description="Sketches: cubic Bézier segments per stroke; "
                           "1 is the paper's one-cubic stroke, more let a stroke follow a long feature",
-                          default=1, min=1, max=8)
+                          default=_SKETCH["segments"], min=1, max=8)
     detail: FloatProperty(name="Detail", description="Sketches: the smallest feature worth a line, "
                           "as a share of the object's size (ridges and valleys are found, and a "
                           "splat's depth and outlines smoothed, at this scale; 0: creases only)",

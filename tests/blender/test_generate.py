@@ -15,6 +15,7 @@ import mathutils
 import numpy as np
 import pytest
 
+from core.training.defaults import STYLE_DEFAULTS
 from core.vector.paths import MAX_SEGMENTS
 from dream3dvg_testing import ROOT, addon_module, load_script
 
@@ -68,7 +69,7 @@ def test_generate_on_suzanne(gen, suzanne):
     assert result.type == "CURVE"
     # A finished sketch keeps the strokes that lie on lines (GenerateConfig.min_on_line).
     assert len(result.data.splines) == job.artifact.art.n_paths <= TINY["n_paths"]
-    assert all(s.type == "BEZIER" and len(s.bezier_points) == 2 for s in result.data.splines)
+    assert all(s.type == "BEZIER" and len(s.bezier_points) == STYLE_DEFAULTS["sketch"]["segments"] + 1 for s in result.data.splines)
     # Placed over the mesh: the artifact's normalised -> world map is the object's matrix.
     np.testing.assert_allclose(np.array(result.matrix_world), job.artifact.transform, atol=1e-5)
     lo, hi = _bbox(suzanne)
@@ -232,7 +233,9 @@ def test_the_contour_layer_setting_reaches_the_config(gen, suzanne):
 
 def test_the_segments_setting_reaches_the_config(gen, suzanne):
     settings = _configure(suzanne)
-    assert gen.config_values(settings)["segments"] == 1  # the paper's one cubic per stroke
+    assert gen.config_values(settings)["segments"] == STYLE_DEFAULTS["sketch"]["segments"]  # the demo's
+    settings.segments = 1                                # the paper's one cubic per stroke
+    assert gen.config_values(settings)["segments"] == 1
     settings.segments = 3
     assert gen.config_values(settings)["segments"] == 3
     settings.segments = 99                               # the property clamps to the core's range
@@ -246,3 +249,19 @@ def test_the_detail_setting_reaches_the_config_and_the_guidance(gen, suzanne):
     assert gen.config_values(settings)["detail"] == pytest.approx(0.05)
     guidance = gen.build_guidance(gen.gather_inputs(bpy.context, settings))
     assert guidance.detail == pytest.approx(0.05)
+
+
+def test_a_style_chosen_brings_its_defaults_and_keeps_values_that_were_set(gen, suzanne):
+    settings = _configure(suzanne)
+    for name, value in STYLE_DEFAULTS["sketch"].items():  # the panel starts at the sketch's
+        setattr(settings, name, value)
+    settings.style = "icon"
+    values = gen.config_values(settings)
+    assert (values["steps"], values["n_paths"]) == (STYLE_DEFAULTS["icon"]["steps"], STYLE_DEFAULTS["icon"]["n_paths"])
+    settings.segments = 2
+    settings.style = "sketch"
+    values = gen.config_values(settings)
+    assert {k: values[k] for k in ("steps", "n_paths", "segments")} == STYLE_DEFAULTS["sketch"]
+    settings.steps = 7                                   # set by hand (or a script): it stays
+    settings.style = "icon"
+    assert (gen.config_values(settings)["steps"], settings.style) == (7, "icon")
