@@ -4,7 +4,8 @@ A guidance without a mesh (a splat) knows its lines only per view; strokes laid 
 start on the line instead of settling onto it. Each 8-connected piece of a line image
 gives its longest pixel path (the piece's diameter in the pixel graph: branches and spurs
 are left to the other views), and the path is lifted with the depth of its pixels, cut
-where the depth jumps (a line passing behind an occluder is two lines in 3D).
+where the depth jumps (a line passing behind an occluder is two lines in 3D), and moved
+along its rays onto the lines other views draw of it (``settle_on_views``).
 """
 from __future__ import annotations
 
@@ -15,7 +16,7 @@ from scipy.sparse.csgraph import shortest_path
 
 from ..camera import Camera
 
-__all__ = ["pixel_chains", "lift_chain"]
+__all__ = ["pixel_chains", "lift_chain", "settle_on_views"]
 
 
 def _longest_path(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -67,3 +68,45 @@ def lift_chain(chain: np.ndarray, depth: np.ndarray, camera: Camera, jump: float
     cuts = np.flatnonzero((np.linalg.norm(np.diff(points, axis=0), axis=1) > jump) | (z[1:] <= 0) | (z[:-1] <= 0)) + 1
     runs = [run for run in np.split(points, cuts) if len(run) > 1]
     return [ndimage.gaussian_filter1d(run, smooth, axis=0, mode="nearest") if smooth > 0 else run for run in runs]
+
+
+def settle_on_views(points: np.ndarray, eye: np.ndarray, views, reach: float, steps: int = 41,
+                    px: float = 1.5, smooth: float = 4.0) -> np.ndarray:
+    """``points (m, 3)`` (one lifted chain, in order) moved along their rays from ``eye`` by
+    the offset within ``reach`` that puts them on the lines of the other ``views`` (``[(camera,
+    distance (H, W) px to its lines, depth, mask), ...]``) that see them.
+
+    A splat's rendered depth is its Gaussians' blended depth: on a trained donut's icing edge
+    (a colour and a height step) it lay behind the edge, and the chain lifted with it was on
+    its line from the view that found it and a few pixels below it in the others. The offset is the
+    one most views agree with, their votes (``px``-wide) pooled over ``smooth`` points along
+    the chain; where no other view sees a point's neighbourhood, none."""
+    ray = points - eye
+    ray /= np.maximum(np.linalg.norm(ray, axis=1, keepdims=True), 1e-12)
+    offsets = np.linspace(-reach, reach, steps)
+    moved = points[:, None] + offsets[None, :, None] * ray[:, None]
+    votes = np.zeros((len(points), steps))
+    for camera, distance, depth, mask in views:
+        z, (front, on) = _at_pixels(camera, points, (depth, mask), (-np.inf, False))
+        seen = on & (z <= front + reach)
+        if seen.any():
+            near = _at_pixels(camera, moved[seen].reshape(-1, 3), (distance,), (np.inf,))[1][0]
+            votes[seen] += np.exp(-0.5 * (near / px) ** 2).reshape(-1, steps)
+    votes = ndimage.gaussian_filter1d(votes, smooth, axis=0, mode="nearest")
+    # A view that sees every offset alike (the finding one, one along the line) tells nothing.
+    best = np.where(votes.max(1) - votes.min(1) > 0.5, offsets[np.argmax(votes, 1)], 0.0)
+    return points + ndimage.gaussian_filter1d(best, smooth, mode="nearest")[:, None] * ray
+
+
+def _at_pixels(camera: Camera, points: np.ndarray, images, fills) -> tuple[np.ndarray, list]:
+    """(camera-axis depth of ``points (m, 3)``, per (H, W) image of ``images`` its values at
+    their pixels, its ``fills`` value where a point falls outside the image or behind the camera)."""
+    xy, z = camera.project(points)
+    col, row = np.floor(xy[:, 0]).astype(int), np.floor(xy[:, 1]).astype(int)
+    inside = (z > 0) & (col >= 0) & (col < camera.width) & (row >= 0) & (row < camera.height)
+    values = []
+    for image, fill in zip(images, fills):
+        value = np.full(len(z), fill, dtype=np.asarray(image).dtype)
+        value[inside] = image[row[inside], col[inside]]
+        values.append(value)
+    return z, values

@@ -37,10 +37,10 @@ from ..vector.palette import palette, snap
 from ..vector.paths import VectorArt
 from ..vector.surface_lift import SurfaceSample, oriented_normals
 from .base import fit_unit_sphere
-from .chains import lift_chain, pixel_chains
+from .chains import lift_chain, pixel_chains, settle_on_views
 from .detail import DETAIL, OBJECT_SIZE, check_detail, detail_depth, detail_px
 from .features import _runs_away_from
-from .lines import DEPTH_TOL, crease_map_central, hits_from_depth, silhouette_lines
+from .lines import DEPTH_TOL, _densify, crease_map_central, hits_from_depth, silhouette_lines
 from .registry import configure, register
 from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade
 
@@ -216,12 +216,16 @@ def _regions(labels: np.ndarray):
 
 def merge_small_regions(labels: np.ndarray, core_px: int, min_pixels: float) -> np.ndarray:
     """``labels`` (-1 off the object) with every connected region whose core (the region
-    eroded by ``core_px``) has fewer than ``min_pixels`` pixels relabelled as its nearest
-    kept region; all one region when none is kept."""
+    eroded by ``core_px`` from its other regions, not from the object's outline) has fewer
+    than ``min_pixels`` pixels relabelled as its nearest kept region; all one region when
+    none is kept. A part seen edge-on (a donut's icing from below: a band under the
+    outline) is thin but no fringe between two colours: the outline does not wear it away."""
     kept = np.zeros(labels.shape, dtype=bool)
     for value in np.unique(labels[labels >= 0]):
         regions, count = ndimage.label(labels == value)
-        cores = ndimage.binary_erosion(regions > 0, iterations=core_px) if core_px > 0 else regions > 0
+        cores = regions > 0
+        if core_px > 0:
+            cores &= ndimage.binary_erosion(cores | (labels < 0), iterations=core_px)
         sizes = ndimage.sum(cores, regions, np.arange(1, count + 1))
         kept |= np.isin(regions, 1 + np.flatnonzero(sizes >= min_pixels))
     if not kept.any():
@@ -528,21 +532,23 @@ class SplatGuidance(BufferedGuidance):
     def feature_lines(self, cameras) -> list[tuple[np.ndarray, float]]:
         """``[(points (m, 3), salience), ...]``: the colour-region boundaries (``region_lines``)
         of ``cameras`` as 3D polylines (``core.guidance.chains``: each piece's longest pixel
-        path lifted with the front-layer depth, cut where the depth jumps by the Detail),
-        the parts a view shares with an earlier one left out; salience 1 (length alone
+        path lifted with the front-layer depth, cut where the depth jumps by the Detail, moved
+        along its rays within the Detail onto the other views' boundaries), the parts a view
+        shares with an earlier one left out; salience 1 (length alone
         ranks them). The strokes a splat's sketch starts from (a donut's icing edge)."""
         size = self.detail * OBJECT_SIZE
+        found = [(camera, buf) for camera in cameras if (buf := self.buffers(camera)).detail is not None]
+        views = [(camera, ndimage.distance_transform_edt(~buf.detail), buf.depth, buf.mask) for camera, buf in found]
         lines, kept = [], []
-        for camera in cameras:
-            buf = self.buffers(camera)
-            if buf.detail is None:
-                continue
+        for camera, buf in found:
             tree = cKDTree(np.concatenate(kept)) if kept else None
             for chain in pixel_chains(buf.detail, max(2, buf.speck)):
                 for run in lift_chain(chain, buf.depth, camera, size):
-                    for piece in _runs_away_from(run, tree, size):
+                    for piece in _runs_away_from(settle_on_views(run, camera.eye, views, size), tree, size):
                         if np.linalg.norm(np.diff(piece, axis=0), axis=1).sum() >= 2.0 * size:
-                            lines.append((piece, 1.0))
+                            # Points a tenth of the Detail apart: a stroke of several cubics fitted
+                            # to a chain of a dozen pixels overshot it (a 0.2-long arc, a 2.5-long stroke).
+                            lines.append((_densify(piece, 0.1 * size), 1.0))
                             kept.append(piece)
         return lines
 
