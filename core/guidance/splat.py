@@ -39,7 +39,7 @@ from ..vector.surface_lift import SurfaceSample, oriented_normals
 from .base import fit_unit_sphere
 from .chains import lift_chain, pixel_chains, settle_on_views
 from .detail import DETAIL, OBJECT_SIZE, check_detail, detail_depth, detail_px
-from .features import _runs_away_from
+from .features import _runs_away_from, join_lines
 from .lines import DEPTH_TOL, _densify, crease_map_central, hits_from_depth, silhouette_lines
 from .registry import configure, register
 from .targets import BufferedGuidance, CoarseToFine, ViewBuffers, check_count, flat_shade
@@ -534,7 +534,8 @@ class SplatGuidance(BufferedGuidance):
         of ``cameras`` as 3D polylines (``core.guidance.chains``: each piece's longest pixel
         path lifted with the front-layer depth, cut where the depth jumps by the Detail, moved
         along its rays within the Detail onto the other views' boundaries), the parts a view
-        shares with an earlier one left out; salience 1 (length alone
+        shares with an earlier one left out and the rest joined where one runs on into another
+        (``core.guidance.features.join_lines``); salience 1 (length alone
         ranks them). The strokes a splat's sketch starts from (a donut's icing edge)."""
         size = self.detail * OBJECT_SIZE
         found = [(camera, buf) for camera in cameras if (buf := self.buffers(camera)).detail is not None]
@@ -550,7 +551,9 @@ class SplatGuidance(BufferedGuidance):
                             # to a chain of a dozen pixels overshot it (a 0.2-long arc, a 2.5-long stroke).
                             lines.append((_densify(piece, 0.1 * size), 1.0))
                             kept.append(piece)
-        return lines
+        # A view's piece stops a Detail short of an earlier view's piece of the same line: one
+        # line again (the donut's icing edge: 17 arcs, 6 lines; at 3 Details some joined wrongly).
+        return join_lines(lines, 1.5 * size)
 
     def initial_points(self, n: int, generator: torch.Generator) -> np.ndarray:
         """(n, 3) Gaussian means drawn with probability proportional to opacity."""

@@ -200,7 +200,7 @@ def _iced_torus(n=8000, seed=0) -> Gaussians:
         "opacity_logits": np.full(n, 4.0), "sh_dc": (np.where(iced[:, None], PINK, TAN) - 0.5) / SH_C0})
 
 
-def test_an_iced_torus_gives_its_icing_edge_once_all_round_and_strokes_on_it():
+def test_an_iced_torus_gives_its_icing_edge_as_one_line_all_round_and_strokes_on_it():
     g = SplatGuidance(_iced_torus())
     cfg = GenerateConfig(style="sketch", n_paths=16, schedule=ScheduleConfig(steps=1, resolution=96),
                          sketch=SketchConfig(segments=6))
@@ -213,9 +213,10 @@ def test_an_iced_torus_gives_its_icing_edge_once_all_round_and_strokes_on_it():
     # step over the dough, and the colours' boundary on it is blurred by the region window)...
     assert np.abs(np.hypot(points[:, 0], points[:, 1]) - LIP).max() < 0.05
     assert np.percentile(np.abs(points[:, 2] - LIP_Z), 95) < 0.06
-    # ... all the way round, and once: about one circumference of line.
-    around = np.arctan2(points[:, 1], points[:, 0])
-    assert len(np.unique(np.floor((around + np.pi) / (np.pi / 8)))) == 16
+    # ... all the way round as one line (the views' arcs joined), and once: about one
+    # circumference of line.
+    around = [np.unwrap(np.arctan2(p[:, 1], p[:, 0])) for p in lines]
+    assert len(lines) <= 2 and max(np.ptp(a) for a in around) > np.radians(330.0)
     length = sum(np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in lines)
     assert 0.85 < length / (2 * np.pi * LIP) < 1.2
     # The sketch's first strokes lie on it.
