@@ -154,8 +154,7 @@ class _Run:
         # With the contour layer strokes draw view-independent lines, so one that lies on no
         # line in most views is noise; in the paper's mode a stroke on the silhouette of a
         # few views is the best a fixed stroke can do, and stays.
-        if (self.finished and self.cfg.sketch.min_on_line > 0 and self.cfg.sketch.contour_layer
-                and hasattr(self.guidance, "lines")):
+        if self.finished and self.judged_on_lines:
             share, on_contour = _on_line_share(art, self.guidance, copy.deepcopy(self.field).cpu(), self.cfg)
             # A stroke shorter than half a fresh one (~6 px in a 256 px test view) is a dash
             # or a dot from most views, wherever it lies.
@@ -166,6 +165,14 @@ class _Run:
             art = art.subset(torch.as_tensor(np.flatnonzero(keep)))
         self._output = (self.step, art)
         return art
+
+    @property
+    def judged_on_lines(self) -> bool:
+        """Whether the finished sketch keeps only the strokes that lie on the guidance's lines
+        (``_on_line_share`` over the 16 line views)."""
+        cfg = self.cfg
+        return (cfg.style == "sketch" and cfg.sketch.min_on_line > 0 and cfg.sketch.contour_layer
+                and hasattr(self.guidance, "lines"))
 
     def _snapped(self, art: VectorArt) -> VectorArt:
         """The finished icon with its fills snapped to ``palette_size`` colours: those of a
@@ -351,23 +358,17 @@ def _steps(run: _Run, sampler, on_event, cancel, on_step, behind: int = 0, later
         cameras = sampler.sample(config.schedule.batch, step, run.camera_gen, config.schedule.resolution,
                                  config.schedule.resolution)
         if sampler.pool:
-            # This step's views and the phase's next ones, a thread's worth: the pool is built
-            # over the phase's first steps in parallel, never as one long pause between steps.
-            poses = sampler.poses(step, config.schedule.resolution, config.schedule.resolution)
+            size = config.schedule.resolution
             if step > 0 and sampler.phase(step) != sampler.phase(step - 1):
                 # A phase never comes back: its views go, before they push out the line views.
-                forget(guidance, sampler.poses(step - 1, config.schedule.resolution, config.schedule.resolution))
-            if behind:  # this step builds what it lacks itself; the phase's other poses and
-                # then the next phase's are built behind, so that CPU works through the steps
-                now = {id(c) for c in cameras}  # the pool's own objects
-                guidance.build_behind([c for c in poses if id(c) not in now], BEHIND)
-                guidance.build_behind(later, BEHIND, hold=True)
-                following = (sampler.phase(step) + 1) * max(1, sampler.every)
-                if following < config.schedule.steps:
-                    guidance.build_behind(sampler.poses(following, config.schedule.resolution,
-                                                        config.schedule.resolution), BEHIND)
+                forget(guidance, sampler.poses(step - 1, size, size))
+            if behind:  # this step builds what it lacks itself, the other CPU the rest
+                _queue_behind(guidance, sampler, step, cameras, later, config.schedule.steps, size)
             else:
-                prefetch(guidance, cameras + poses, most=max(len(cameras), torch.get_num_threads()))
+                # This step's views and the phase's next ones, a thread's worth: the pool is built
+                # over the phase's first steps in parallel, never as one long pause between steps.
+                prefetch(guidance, cameras + sampler.poses(step, size, size),
+                         most=max(len(cameras), torch.get_num_threads()))
         losses = step_gradients(run, cameras, p)
         ok = losses is not None
         if ok:
@@ -432,11 +433,20 @@ def _steps(run: _Run, sampler, on_event, cancel, on_step, behind: int = 0, later
 def _asked_after(run: _Run) -> list:
     """The views the finished sketch is judged by that training never asked for: the line
     views' antipodes (``_on_line_share``'s visibility rule); none for icons or unjudged runs."""
-    cfg = run.cfg
-    if cfg.style != "sketch" or not (cfg.sketch.min_on_line > 0 and cfg.sketch.contour_layer
-                                     and hasattr(run.guidance, "lines")):
+    if not run.judged_on_lines:
         return []
-    return [cam.antipodal() for cam in _line_views(cfg.schedule.resolution)]
+    return [cam.antipodal() for cam in _line_views(run.cfg.schedule.resolution)]
+
+
+def _queue_behind(guidance, sampler, step: int, cameras, later, steps: int, size: int) -> None:
+    """Views for the builder thread (``_train``), in order: the phase's poses this step does
+    not build itself, ``later`` (held for after training), the next phase's poses."""
+    now = {id(c) for c in cameras}  # the sampler hands out its pool's own objects
+    guidance.build_behind([c for c in sampler.poses(step, size, size) if id(c) not in now], BEHIND)
+    guidance.build_behind(later, BEHIND, hold=True)
+    following = (sampler.phase(step) + 1) * max(1, sampler.every)
+    if following < steps:
+        guidance.build_behind(sampler.poses(following, size, size), BEHIND)
 
 
 def _settled(history: list[dict], steps: int) -> bool:

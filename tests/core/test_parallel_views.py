@@ -208,3 +208,27 @@ def test_views_held_for_later_outlast_the_cache_and_are_not_built_again(two_thre
     views = [guidance.buffers(cam) for cam in later]
     assert len(built) == len(later) + len(traffic)
     _same_as_one_thread(gaussians, views, later)
+
+
+@pytest.mark.parametrize("cpus, room", [(1, 20), (2, 24)])
+def test_a_finished_phases_views_make_room_so_no_view_is_built_twice(cpus, room):
+    """The line views (built first, asked again when the finished strokes are judged) stay
+    in a cache with room for them, a phase's pool (two with views built behind) and the
+    preview, not for every phase's pool: each view is built once."""
+    from core.training.config import GenerateConfig
+    from core.training.trainer import generate
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(cpus)
+    try:
+        gaussians = from_mesh(trimesh.creation.icosphere(2), n=800, generator=torch.Generator().manual_seed(0))
+        guidance = SplatGuidance(gaussians, camera_pool=3, cache_size=room)
+        built = []
+        build = guidance._views._build
+        guidance._views._build = lambda cam: built.append(tuple(cam.c2w.round(9).ravel())) or build(cam)
+        config = GenerateConfig.from_dict(dict(n_paths=4, steps=8, batch=2, resolution=32, camera_every=1,
+                                               stop_early=False, event_every=1000, preview_size=16))
+        generate(config, guidance)
+    finally:
+        torch.set_num_threads(before)
+    assert len(built) >= 16 + 8 * 2 and len(built) == len(set(built))  # line views, 8 phases' poses
