@@ -28,6 +28,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from .curvature import principal_curvatures
+from .lines import _densify
 from .edge_chains import chain_edges
 from .ridges import ridge_polylines
 
@@ -51,6 +52,8 @@ RESOLVE = 0.5
 # A feature turning by more than this (degrees) at a vertex turns at a joint of its path
 # (``_fit_path``): a cubic fitted across the corner would cut it.
 CORNER_TURN = 35.0
+# Points a cubic is fitted to at least (``_dense``).
+FIT_POINTS = 8
 
 
 def _split_at_turns(points: np.ndarray, max_turn_deg: float | None = None) -> list[np.ndarray]:
@@ -145,8 +148,16 @@ def _fit_path(points: np.ndarray, segments: int) -> np.ndarray:
     count = np.ones(len(spans), dtype=int)
     for _ in range(segments - len(spans)):
         count[int(np.argmax(length / count))] += 1
-    cubics = [_fit_cubic(part) for span, k in zip(spans, count) for part in _split_even(span, int(k))]
+    cubics = [_fit_cubic(_dense(part)) for span, k in zip(spans, count) for part in _split_even(span, int(k))]
     return np.concatenate([cubics[0], *(c[1:] for c in cubics[1:])])
+
+
+def _dense(points: np.ndarray, per_cubic: int = FIT_POINTS) -> np.ndarray:
+    """The polyline with points added along its edges, ``per_cubic`` of them at least, its
+    vertices kept: a cubic fitted to a few vertices (a low-poly crease, three per cubic) is
+    free between them and overshoots; fitted to the edges it follows them."""
+    arc = np.linalg.norm(np.diff(points, axis=0), axis=1).sum()
+    return _densify(points, arc / per_cubic) if arc > 0 and len(points) < per_cubic else points
 
 
 def _resample(points: np.ndarray, spacing: float) -> np.ndarray:

@@ -138,12 +138,6 @@ def test_two_arcs_of_a_ring_close_into_one_ring():
     assert np.allclose(np.linalg.norm(ring[:, :2], axis=1), 1.0)
 
 
-def _path_samples(path, k=33):
-    t = np.linspace(0, 1, k)[:, None]
-    basis = np.hstack([(1 - t) ** 3, 3 * t * (1 - t) ** 2, 3 * t ** 2 * (1 - t), t ** 3])
-    return np.concatenate([basis @ path[i:i + 4] for i in range(0, len(path) - 1, 3)])
-
-
 def _dense(*corners, n=40):
     corners = np.asarray(corners, dtype=float)
     return np.vstack([a + np.linspace(0, 1, n, endpoint=False)[:, None] * (b - a)
@@ -184,3 +178,19 @@ def test_a_path_with_fewer_cubics_than_corners_keeps_the_sharpest():
     points = np.stack([a, b, c, d, e])
     assert _corners(points, 3) == [2, 3] and _corners(points, 1) == [2]
     np.testing.assert_allclose(_fit_path(_dense(a, b, c, d, e), 2)[3], c, atol=1e-12)
+
+
+def test_a_coarse_polyline_is_followed_by_its_cubics_not_overshot():
+    """A low-poly crease: a quarter of a 16-gon (five vertices, turns of 22.5 degrees, under
+    ``CORNER_TURN``) fitted with 6 cubics, so each cubic has a vertex or none between its
+    ends: every cubic stays on the edges (within 2% of an edge's length) and the path is
+    the polyline's length, where a cubic fitted to its few vertices is free between them."""
+    from core.guidance.features import _fit_path
+
+    angles = np.radians(np.arange(0, 91, 22.5))
+    points = np.stack([np.cos(angles), np.sin(angles), np.zeros_like(angles)], 1)
+    edge = np.linalg.norm(points[1] - points[0])
+    samples = _path_samples(_fit_path(points, 6))
+    assert _on_segments(samples, points[:-1], points[1:]).max() < 0.02 * edge  # a vertex rounded off
+    length = np.linalg.norm(np.diff(samples, axis=0), axis=1).sum()
+    assert abs(length / (4 * edge) - 1.0) < 0.01
