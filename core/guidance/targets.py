@@ -128,6 +128,7 @@ class ViewCache:
         self._items: OrderedDict = OrderedDict()
         self._pending: dict = {}  # key -> Future of a view being built behind
         self._held: dict = {}  # key -> buffers built behind for later, until asked for
+        self._dropped: set = set()  # keys forgotten while being built behind
         self._behind: ThreadPoolExecutor | None = None
         self._lock = threading.Lock()
 
@@ -170,11 +171,18 @@ class ViewCache:
         return key in self._items or key in self._held or key in self._pending
 
     def forget(self, cameras) -> None:
-        """The views of ``cameras`` dropped (those being built behind are kept when done)."""
+        """The views of ``cameras`` dropped; those queued behind are not built, and one being
+        built is not kept (a builder behind the steps builds no view of a phase gone by)."""
         with self._lock:
             for cam in cameras:
-                self._items.pop(_camera_key(cam), None)
-                self._held.pop(_camera_key(cam), None)
+                key = _camera_key(cam)
+                self._items.pop(key, None)
+                self._held.pop(key, None)
+                pending = self._pending.get(key)
+                if pending is not None and not pending.cancel():
+                    self._dropped.add(key)
+                elif pending is not None:
+                    del self._pending[key]
 
     def build_behind(self, cameras, most: int = 1, hold: bool = False) -> None:
         """Queues the views of ``cameras`` neither held nor queued on one thread of the
@@ -204,10 +212,12 @@ class ViewCache:
     def _built_behind(self, key, camera: Camera, hold: bool) -> ViewBuffers:
         try:
             buf = self._build(camera)
-            if hold:
-                with self._lock:
+            with self._lock:
+                dropped = key in self._dropped
+                self._dropped.discard(key)
+                if hold and not dropped:
                     self._held[key] = buf
-            else:
+            if not (hold or dropped):
                 self._keep(key, buf)
             return buf
         finally:

@@ -140,20 +140,38 @@ def test_views_built_behind_are_the_same_built_once_and_waited_for(two_threads):
     _same_as_one_thread(gaussians, behind + [mine], cameras[:3])
 
 
-def test_stop_behind_drops_the_queue_and_forget_the_views(two_threads):
+def _queue_held(count: int):
+    """A splat guidance with ``count`` views queued behind, the first being built (held)."""
     gaussians = from_mesh(trimesh.creation.icosphere(2), n=500, generator=torch.Generator().manual_seed(0))
-    cameras = [orbit_camera(3.5, 60.0 * i, 70.0, 0.55, 32, 32) for i in range(6)]
+    cameras = [orbit_camera(3.5, 60.0 * i, 70.0, 0.55, 32, 32) for i in range(count)]
     guidance = SplatGuidance(gaussians, cache_size=8)
     release, built = _held_behind(guidance)
-    guidance.build_behind(cameras, most=6)
+    guidance.build_behind(cameras, most=count)
     _first_running(guidance)
-    guidance.stop_behind()  # the one being built ends; the five waiting never start
+    return guidance, cameras, release, built
+
+
+def _drain(guidance, release) -> None:
     release.set()
     guidance._views._behind.shutdown(wait=True)
+
+
+def test_stop_behind_drops_the_queue_and_forget_the_views(two_threads):
+    guidance, cameras, release, built = _queue_held(6)
+    guidance.stop_behind()  # the one being built ends; the five waiting never start
+    _drain(guidance, release)
     assert len(built) == 1 and len(guidance._views._items) == 1 and not guidance._views._pending
     guidance.prefetch(cameras[1:3])
     guidance.forget(cameras[:2])
     assert len(guidance._views._items) == 1
+
+
+def test_views_forgotten_while_queued_or_being_built_behind_are_not_kept(two_threads):
+    guidance, cameras, release, built = _queue_held(5)
+    guidance.forget(cameras[:3])  # camera 0 being built, 1 and 2 queued: a phase gone by
+    _drain(guidance, release)
+    assert len(built) == 3 and not guidance._views._pending  # 0, 3 and 4 built
+    assert len(guidance._views._items) == 2  # 3 and 4 kept, 0 not
 
 
 def test_a_build_that_fails_behind_fails_where_its_view_is_asked_for(two_threads):
