@@ -38,6 +38,10 @@ from .store import ARTIFACT, BLEND, METRICS
 # A mesh whose largest connected part spans less than this share of the whole is drawn as
 # dots: it is normalised as one object, so far-apart parts leave each a few pixels.
 SPREAD_SHARE = 0.1
+# Seconds between two training-step reports at most: each is a call to the driver's progress
+# actor, which refreshes the command line once a second; a step of a small item takes
+# milliseconds, and a report per step floods the actor (a Ctrl-C then waited behind them).
+REPORT_EVERY_S = 0.5
 
 
 class BlendError(RuntimeError):
@@ -132,17 +136,31 @@ def write_blend(path: Path, artifact, mesh: trimesh.Trimesh) -> None:
         raise BlendError(f"{BLEND} not written: {error} (--no-blend skips the .blend files)")
 
 
+def _every(seconds: float, on_step, clock=time.monotonic):
+    """``on_step`` for the first and last steps and at most once per ``seconds`` between."""
+    last = [-float("inf")]
+
+    def heard(step, steps, eta, phase):
+        now = clock()
+        if step in (1, steps) or now - last[0] >= seconds:
+            last[0] = now
+            on_step(step, steps, eta, phase)
+    return heard
+
+
 def run_item(item: Item, report=None) -> dict:
     """``{"files": {relative path: bytes}, "metrics": {...}}`` of one finished item.
     ``report(phase, step=None, steps=None, eta_s=None)``, when given, hears of each phase
-    (load, train, views, metrics, blend) and of each training step."""
+    (load, train, views, metrics, blend) and of the training steps: the first, the last and
+    one per ``REPORT_EVERY_S`` between."""
     report = report or (lambda *_args, **_kw: None)
     started = time.perf_counter()
     report("load")
     guidance, mesh, config = guidance_of(item)
-    # The command line shows each step; it needs no art or preview (``on_step``, not events).
+    # The command line shows the steps; it needs no art or preview (``on_step``, not events).
     # The test views are built behind while training runs, where a CPU is free.
-    artifact = generate(config, guidance, on_step=lambda step, steps, eta, _phase: report("train", step, steps, eta),
+    artifact = generate(config, guidance, on_step=_every(REPORT_EVERY_S, lambda step, steps, eta, _phase:
+                                                         report("train", step, steps, eta)),
                         then=views_asked(test_views(VIEW_SIZE, VIEW_SIZE)))
     train_s = time.perf_counter() - started
     report("views")

@@ -377,3 +377,17 @@ def test_the_gallery_filters_and_its_rerun_commands_run_just_that_item(first_run
     done_command = next(c for item, c, _, _ in found["commands"] if records[item]["status"] == "done")
     run = subprocess.run(shlex.split(done_command), capture_output=True, text=True, timeout=300, cwd="/")
     assert run.returncode == 0 and "1 of 1 items already done, skipped" in run.stdout, run.stderr
+
+
+def test_step_reports_are_the_first_the_last_and_one_per_interval_between():
+    """A small item's steps take milliseconds: a report per step would flood the driver's
+    progress actor, so the worker passes on one per ``REPORT_EVERY_S`` (steps 0.2 s apart,
+    0.5 s: every third) and always the first and the last."""
+    from batch import worker
+
+    clock = iter(0.2 * k for k in range(1, 11))
+    heard = []
+    step = worker._every(0.5, lambda *state: heard.append(state[0]), clock=lambda: next(clock))
+    for k in range(1, 11):
+        step(k, 10, 0.0, "settling")
+    assert heard == [1, 4, 7, 10]
