@@ -284,9 +284,12 @@ def test_a_damaged_results_file_is_set_aside_and_the_cut_item_alone_is_redone(fi
 
 def test_ctrl_c_ends_with_a_message_and_keeps_what_is_done(meshes, tmp_path):
     out = tmp_path / "batch"
+    # Ctrl-C as in a terminal: a suite started in the background (``cmd &``) ignores SIGINT,
+    # and its children would inherit that.
     proc = subprocess.Popen([sys.executable, str(Path(cli.ROOT) / "scripts" / "batch.py"), str(meshes / "ball.obj"),
                              "--out", str(out), "--workers", "1", "--steps", "5000", "--resolution", "32",
-                             "--no-blend"], stderr=subprocess.PIPE, text=True, cwd=cli.ROOT)
+                             "--no-blend"], stderr=subprocess.PIPE, text=True, cwd=cli.ROOT,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 120
     while not _workers_running_an_item() and time.monotonic() < deadline:
         time.sleep(0.2)
