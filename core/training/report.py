@@ -19,7 +19,7 @@ from ..visibility.horizon import horizon_layer
 from ..visibility.layer_overlap import off_the_layer
 from .config import GenerateConfig
 from .metrics import evaluate, piece_lengths
-from .stroke_lines import prefetch
+from .stroke_lines import prefetch, views_asked
 
 __all__ = ["VIEW_SIZE", "LAYER_COLOR", "at_size", "measure", "view_verdicts", "views_asked", "view_svgs", "layer_counts",
            "view_label", "contact_sheet", "write_views"]
@@ -42,12 +42,6 @@ def measure(artifact, guidance, config: GenerateConfig, size: int = VIEW_SIZE) -
     field = ImportanceField.from_dict(artifact.field)
     return (evaluate(art, guidance.mesh, field=field, resolution=size),
             evaluate(initial, guidance.mesh, resolution=size))
-
-
-def views_asked(cameras) -> list:
-    """The guidance views ``view_svgs`` asks for: each camera's and its antipode's (the
-    visibility rule's two depth maps), to be built ahead (``generate``'s ``then``)."""
-    return [c for cam in cameras for c in (cam, cam.antipodal())]
 
 
 def view_verdicts(art: VectorArt, field: ImportanceField, guidance, config: GenerateConfig, cameras):

@@ -13,7 +13,7 @@ from ..vector.paths import VectorArt
 from ..visibility import VisibilityEvaluator
 from .config import GenerateConfig
 
-__all__ = ["line_points", "prefetch", "forget", "feature_cover", "MAX_ON_CONTOUR", "CELL_PX"]
+__all__ = ["line_points", "prefetch", "forget", "views_asked", "feature_cover", "MAX_ON_CONTOUR", "CELL_PX"]
 
 # A finished stroke whose visible samples lie on the silhouettes (within 3 px at 256 px) in
 # more than this share of the views repeats the contour layer: it goes. Below it, the
@@ -63,6 +63,12 @@ def prefetch(guidance, cameras, most: int | None = None) -> None:
         ahead(cameras, most)
 
 
+def views_asked(cameras) -> list:
+    """The guidance views the visibility rule asks for to judge ``cameras``: each camera's and
+    its antipode's (its two depth maps), to be built ahead."""
+    return [c for cam in cameras for c in (cam, cam.antipodal())]
+
+
 def forget(guidance, cameras) -> None:
     """The guidance's views of ``cameras`` dropped from its cache (views no step asks for
     again); a guidance without views keeps nothing."""
@@ -89,7 +95,7 @@ def _on_line_share(art: VectorArt, guidance, field, cfg: GenerateConfig, k: int 
     evaluator = VisibilityEvaluator(art, field, depth_fn=guidance.depth, tau_alpha=cfg.visibility.tau_alpha,
                                     a=cfg.visibility.a, vote_fraction=cfg.visibility.vote_fraction, k=k)
     views = _line_views(cfg.schedule.resolution)
-    prefetch(guidance, views + [cam.antipodal() for cam in views])  # the visibility rule's two depth maps
+    prefetch(guidance, views_asked(views))
     for cam in views:
         vis = evaluator(cam)
         lines, inner = guidance.lines(cam), guidance.lines(cam, silhouettes=False)
