@@ -12,6 +12,8 @@ and the times. Cases:
   to Blender's Z up; skipped when absent); ``torus_knot``: a tube along a (2, 3) torus knot;
   ``chair``: seat, back and four legs (overlapping boxes); ``sculpted_head`` and ``gourd``:
   smooth organic shapes made in ``dev/sculpts.py`` (no 40 degree crease; ridges and valleys);
+  ``painted_head``: the head with irises, lips and brows painted on as materials (their borders
+  count as inner features: ``stroke_legibility(groups=)``);
 - ``splat``: Gaussians of Suzanne (``core.gaussians.from_mesh``) each coloured black or white
   at random (texture the sketch should not draw), guided by ``SplatGuidance`` and scored
   against the mesh's lines (the mesh mapped into the splat guidance's normalised space).
@@ -72,7 +74,7 @@ _STROKES = dict(redundancy=0.15, inner_recall=0.70, stroke_precision=0.90, mean_
 _ORGANIC = dict(redundancy=0.20, inner_recall=0.60, stroke_precision=0.85, mean_piece_px=35, train_s=90,
                 contour_recall=0.95, precision=0.93, dash_share=0.02)
 STROKE_TARGETS = {"suzanne": dict(_STROKES, inner_recall=0.85), "spot": _STROKES,
-                  "sculpted_head": _ORGANIC, "gourd": _ORGANIC}
+                  "sculpted_head": _ORGANIC, "gourd": _ORGANIC, "painted_head": _ORGANIC}
 ICON_TARGETS = dict(iou=0.95, sliver_share=0.05, fill_opacity=0.95, delta_e=12.0)
 
 
@@ -119,7 +121,7 @@ def run_case(name: str, steps: int, out: Path | None, paper: bool = False,
                             sketch=SketchConfig(contour_layer=not paper, segments=segments))
     artifact, train_s, cameras, svgs = exported(config, guidance, out, name)
     legible = legibility(svgs, scored, cameras)
-    added = stroke_legibility(svgs, scored, cameras)
+    added = stroke_legibility(svgs, scored, cameras, groups=getattr(guidance, "face_groups", None))
     rays = evaluate(at_size(artifact.art, config, VIEW_SIZE), scored, field=ImportanceField.from_dict(artifact.field),
                     cameras=cameras, depth_fn=guidance.depth, tau_alpha=config.visibility.tau_alpha,
                     a=config.visibility.a, vote_fraction=config.visibility.vote_fraction)

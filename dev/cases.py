@@ -11,7 +11,7 @@ from core.guidance.splat import SplatGuidance
 from core.training.defaults import STYLE_DEFAULTS
 
 from .meshes import chair, spot, suzanne, torus_knot
-from .sculpts import gourd, sculpted_head
+from .sculpts import gourd, painted_head, sculpted_head
 
 DEFAULTS = STYLE_DEFAULTS  # the demo's, the batch's and the benchmarks' (the panel's too)
 
@@ -28,6 +28,11 @@ def mesh_guidance(mesh: trimesh.Trimesh) -> MeshGuidance:
     return MeshGuidance(mesh, style="sketch")
 
 
+def painted_guidance(mesh: trimesh.Trimesh) -> MeshGuidance:
+    """A sketch guidance that draws the borders of the mesh's materials (``face_attributes``)."""
+    return MeshGuidance(mesh, style="sketch", groups=mesh.face_attributes["material"])
+
+
 def textured_splat_guidance(mesh: trimesh.Trimesh) -> SplatGuidance:
     return SplatGuidance(textured_splat(mesh), style="sketch")
 
@@ -35,6 +40,7 @@ def textured_splat_guidance(mesh: trimesh.Trimesh) -> SplatGuidance:
 # name: (the mesh, the guidance made from it)
 CASES = {"suzanne": (suzanne, mesh_guidance), "spot": (spot, mesh_guidance),
          "sculpted_head": (sculpted_head, mesh_guidance), "gourd": (gourd, mesh_guidance),
+         "painted_head": (painted_head, painted_guidance),
          "torus_knot": (torus_knot, mesh_guidance), "chair": (chair, mesh_guidance),
          "splat": (suzanne, textured_splat_guidance)}
 ICON_CASES = {"suzanne_icon": suzanne, "spot_icon": spot}

@@ -1,9 +1,11 @@
-"""Two organic test shapes made here, smooth meshes with no crease a 40 degree rule sees:
+"""Organic test shapes made here, smooth meshes with no crease a 40 degree rule sees:
 what a sculpt or a scan gives the sketch to draw (``bench/quality.py`` cases).
 
 - ``sculpted_head``: an egg-shaped head (Z up, facing -Y like Suzanne) displaced along its
   normals by Gaussian bumps and grooves: eye sockets with eyeballs in them, a brow ridge,
   a nose, lips parted by a mouth groove, a chin, ears.
+- ``painted_head``: the same head with paint the shape does not show (irises, lips, brows,
+  each a material): what a multi-material character gives the sketch to draw.
 - ``gourd``: a squashed sphere with ten sharp grooves from pole to pole between broad
   lobes, a dimple and a stem on top (the stem meets the body in a valley).
 
@@ -14,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-__all__ = ["sculpted_head", "gourd"]
+__all__ = ["sculpted_head", "painted_head", "gourd"]
 
 
 def _bump(x, z, cx, cz, sx, sz, height):
@@ -22,6 +24,26 @@ def _bump(x, z, cx, cz, sx, sz, height):
 
 
 def sculpted_head() -> trimesh.Trimesh:
+    return _head()[0]
+
+
+def painted_head() -> trimesh.Trimesh:
+    """``sculpted_head`` with paint no shape shows: irises on the eyeballs, the lips and two
+    brows, each a material of its own (``face_attributes["material"]``, 0 for the skin)."""
+    mesh, unit = _head()
+    centre = unit[mesh.faces].mean(1)
+    x, z, front = centre[:, 0], centre[:, 2], centre[:, 1] < 0
+    material = np.zeros(len(mesh.faces), dtype=np.int64)
+    for side in (-1, 1):
+        material[front & (((x - side * 0.32) / 0.16) ** 2 + ((z - 0.42) / 0.035) ** 2 < 1)] = 3  # brow
+        material[front & ((x - side * 0.32) ** 2 + (z - 0.11) ** 2 < 0.05 ** 2)] = 1          # iris
+    material[front & ((x / 0.2) ** 2 + ((z + 0.415) / 0.09) ** 2 < 1)] = 2                     # lips
+    mesh.face_attributes["material"] = material
+    return mesh
+
+
+def _head() -> tuple[trimesh.Trimesh, np.ndarray]:
+    """The sculpted head and the unit sphere's points it was displaced from."""
     sphere = trimesh.creation.icosphere(subdivisions=5)
     v = sphere.vertices
     x, z, front = v[:, 0], v[:, 2], np.clip(-v[:, 1], 0.0, 1.0)
@@ -36,7 +58,7 @@ def sculpted_head() -> trimesh.Trimesh:
     ears = _bump(v[:, 1], z, 0.05, 0.05, 0.12, 0.2, 0.16) * side ** 4
     radius = 1.0 + 1.8 * face * front + ears
     out = v * radius[:, None] * np.array([0.82, 0.92, 1.08])
-    return trimesh.Trimesh(out, sphere.faces, process=False)
+    return trimesh.Trimesh(out, sphere.faces, process=False), np.asarray(v)
 
 
 def gourd() -> trimesh.Trimesh:

@@ -10,7 +10,7 @@ import numpy as np
 
 from .points import PointsError, read_points
 
-__all__ = ["MeshError", "mesh_flat", "mesh_arrays", "read_splat", "bounds_box", "cursor_location",
+__all__ = ["MeshError", "mesh_flat", "mesh_arrays", "material_groups", "read_splat", "bounds_box", "cursor_location",
            "camera_from_object"]
 
 
@@ -42,6 +42,28 @@ def mesh_flat(mesh) -> tuple[np.ndarray, np.ndarray]:
         mesh.loops.foreach_get("vertex_index", corner_vert)
     mesh.loop_triangles.foreach_get("loops", loops)
     return co, corner_vert[loops]
+
+
+def material_groups(obj, depsgraph) -> np.ndarray | None:
+    """The material of each triangle of ``mesh_arrays(obj, depsgraph)`` as (F,) int64 labels
+    (slots holding one material share a label, as do the empty slots: Blender's default), or
+    None where the triangles show fewer than two: the borders a sketch draws there."""
+    evaluated = obj.evaluated_get(depsgraph)
+    mesh = evaluated.to_mesh()
+    try:
+        mesh.calc_loop_triangles()
+        slot = np.empty(len(mesh.loop_triangles), dtype=np.int32)
+        mesh.loop_triangles.foreach_get("material_index", slot)
+        names = [None if s.material is None else s.material.name for s in evaluated.material_slots]
+    finally:
+        evaluated.to_mesh_clear()
+    if not names:
+        return None
+    first = {}  # a material's label: the first slot that holds it
+    label = np.array([first.setdefault(name, len(first)) for name in names], dtype=np.int64)
+    # An index past the slots draws with the last slot's material, as Blender does.
+    groups = label[np.clip(slot, 0, len(names) - 1)]
+    return groups if len(np.unique(groups)) > 1 else None
 
 
 def mesh_arrays(obj, depsgraph) -> tuple[np.ndarray, np.ndarray]:

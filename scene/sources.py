@@ -132,8 +132,13 @@ def _mesh_problem(context, settings) -> str | None:
 
 def _read_mesh(context, settings) -> tuple[str, dict]:
     obj = _picked(context, settings, "mesh_object")
-    vertices, faces = read.mesh_arrays(obj, context.evaluated_depsgraph_get())
-    return obj.name, {"vertices": vertices, "faces": faces}
+    depsgraph = context.evaluated_depsgraph_get()
+    vertices, faces = read.mesh_arrays(obj, depsgraph)
+    inputs = {"vertices": vertices, "faces": faces}
+    groups = read.material_groups(obj, depsgraph)
+    if groups is not None:  # a multi-material mesh: the sketch draws its materials' borders
+        inputs["groups"] = groups
+    return obj.name, inputs
 
 
 def _is_bounds(_self, obj) -> bool:

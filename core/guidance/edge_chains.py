@@ -1,9 +1,11 @@
-"""Chains of an edge graph: the polylines a set of mesh edges (or edge crossings) forms."""
+"""Chains of an edge graph: the polylines a set of mesh edges (or edge crossings) forms, and
+their smoothing along themselves."""
 from __future__ import annotations
 
 import numpy as np
+from scipy import ndimage
 
-__all__ = ["chain_edges"]
+__all__ = ["chain_edges", "smooth_along"]
 
 
 def chain_edges(edges: np.ndarray, points: np.ndarray | None = None, through_deg: float = 0.0
@@ -56,3 +58,20 @@ def _straightest(points, prev: int, cur: int, step: list[int], through_deg: floa
     cos = ahead @ heading / np.maximum(np.linalg.norm(ahead, axis=1) * np.linalg.norm(heading), 1e-300)
     best = int(np.argmax(cos))
     return [step[best]] if cos[best] >= np.cos(np.radians(through_deg)) else []
+
+
+def smooth_along(points: np.ndarray, closed: bool, sigma: float) -> np.ndarray:
+    """A polyline of about one point per pixel smoothed along itself by a Gaussian of
+    ``sigma`` points; a closed one wraps (its closing point kept), an open one is extended
+    past each end by its point reflection there, so its ends stay put (lines joined there
+    still meet) and a straight line stays on itself."""
+    if sigma <= 0 or len(points) < 3:
+        return points
+    loop = closed and np.allclose(points[0], points[-1])
+    p = points[:-1] if loop else points
+    if closed:
+        out = ndimage.gaussian_filter1d(p, sigma, axis=0, mode="wrap")
+        return np.vstack([out, out[:1]]) if loop else out
+    m = min(int(4.0 * sigma) + 1, len(p) - 1)
+    padded = np.vstack([2.0 * p[0] - p[m:0:-1], p, 2.0 * p[-1] - p[-2:-m - 2:-1]])
+    return ndimage.gaussian_filter1d(padded, sigma, axis=0, mode="nearest")[m:m + len(p)]

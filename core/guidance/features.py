@@ -10,7 +10,9 @@ ridges that run along a crease (the ball fit sees a crease as a narrow ridge) ar
 the crease; the curvature is fitted over half the scale (``RESOLVE``), so a feature as wide
 as the scale keeps its rims. Pieces of one feature (a ridge cut where it meets a crease, a
 ring found as arcs) are joined end to end where one runs on into the other (``join_lines``).
-Creases are chained into polylines (going on through a junction along the edge that turns
+Where the faces carry groups (material slots, colours), the borders between groups are lines
+too (``boundary_polylines``), ranked with a crease of ``BOUNDARY_TURN``; a border along a crease
+is left to the crease, a ridge along a border to the border. Creases are chained into polylines (going on through a junction along the edge that turns
 least, up to ``THROUGH_TURN``; cut only at hairpins, ``SPLIT_TURN``), so an eye socket's
 ring or a brow is one line, not a handful; lines are cut into pieces no longer than a
 stroke should be, each fitted by least squares (chord-length parameters, end points
@@ -29,11 +31,11 @@ from scipy.spatial import cKDTree
 
 from .curvature import principal_curvatures
 from .lines import _densify
-from .edge_chains import chain_edges
+from .edge_chains import chain_edges, smooth_along
 from .ridges import ridge_polylines
 
-__all__ = ["crease_polylines", "ridge_lines", "feature_polylines", "line_pieces", "fit_strokes", "line_strokes",
-           "RIDGE_TURN"]
+__all__ = ["crease_polylines", "boundary_polylines", "boundary_lines", "ridge_lines", "feature_polylines", "line_pieces", "fit_strokes", "line_strokes",
+           "RIDGE_TURN", "BOUNDARY_TURN"]
 # Degrees a ridge's normals must turn across its width (two scales) to be drawn: about
 # half the crease angle, since a ridge's turn is spread where a crease's is on one edge.
 RIDGE_TURN = 20.0
@@ -54,6 +56,9 @@ RESOLVE = 0.5
 CORNER_TURN = 35.0
 # Points a cubic is fitted to at least (``_dense``).
 FIT_POINTS = 8
+# A border between face groups (a material's edge) ranks with a crease of this many degrees:
+# a person draws where the paint changes as surely as a sharp fold.
+BOUNDARY_TURN = 60.0
 
 
 def _split_at_turns(points: np.ndarray, max_turn_deg: float | None = None) -> list[np.ndarray]:
@@ -106,6 +111,28 @@ def crease_polylines(mesh: trimesh.Trimesh, crease_angle: float = 40.0,
         turns = [turn_of[(min(a, b), max(a, b))] for a, b in zip(chain[:-1], chain[1:])]
         for piece in _split_at_turns(mesh.vertices[chain], max_turn_deg):
             out.append((piece, float(np.mean(turns))))
+    return out
+
+
+def boundary_polylines(mesh: trimesh.Trimesh, groups: np.ndarray, smooth: float,
+                       max_turn_deg: float | None = None) -> list[tuple[np.ndarray, float]]:
+    """``[(points (m, 3), BOUNDARY_TURN), ...]``: the edges between faces of different
+    ``groups`` (a label per face: a material slot, a colour) chained, smoothed along
+    themselves over ``smooth`` (a length, 0: not smoothed; a border painted across a
+    triangulated surface is a staircase of its edges) and cut at turns sharper than ``max_turn_deg``: a painted
+    iris, a lip's edge, a seam between two materials, lines the shape alone does not have."""
+    groups = np.asarray(groups)
+    if groups.shape != (len(mesh.faces),):
+        raise ValueError(f"groups must hold one label per face ({len(mesh.faces)}), got shape {groups.shape}")
+    pairs = mesh.face_adjacency
+    edges = mesh.face_adjacency_edges[groups[pairs[:, 0]] != groups[pairs[:, 1]]]
+    out = []
+    for chain in chain_edges(edges, mesh.vertices, THROUGH_TURN) if len(edges) else []:
+        line = mesh.vertices[chain]
+        if smooth > 0:
+            spacing = min(0.5 * np.linalg.norm(np.diff(line, axis=0), axis=1).mean(), 0.5 * smooth)
+            line = smooth_along(_densify(line, spacing), chain[0] == chain[-1], smooth / spacing)
+        out += [(piece, BOUNDARY_TURN) for piece in _split_at_turns(line, max_turn_deg)]
     return out
 
 
@@ -188,13 +215,22 @@ def ridge_lines(mesh: trimesh.Trimesh, creases: list[tuple[np.ndarray, float]], 
     if scale <= 0:
         return []
     fit = RESOLVE * scale  # lengths of the fit: a ridge's width, its shortest piece, its spacing
-    tree = cKDTree(np.concatenate([_resample(p, 0.5 * fit) for p, _ in creases])) if creases else None
-    lines = []
-    for points, k, _kind in ridge_polylines(mesh, principal_curvatures(mesh, fit),
-                                            np.radians(ridge_turn) / (2 * scale), 2 * fit):
+    ridges = [(points, float(np.degrees(k * 2 * scale))) for points, k, _kind in ridge_polylines(
+        mesh, principal_curvatures(mesh, fit), np.radians(ridge_turn) / (2 * scale), 2 * fit)]
+    return _away_from(ridges, creases, fit, max_turn_deg)
+
+
+def _away_from(lines: list[tuple[np.ndarray, float]], taken: list[tuple[np.ndarray, float]], fit: float,
+               max_turn_deg: float | None = None) -> list[tuple[np.ndarray, float]]:
+    """The runs of ``lines`` (resampled every half ``fit``, lightly smoothed) farther than 1.5
+    ``fit`` from the ``taken`` lines, cut at turns sharper than ``max_turn_deg``: a line that
+    runs along one already drawn is left to it."""
+    tree = cKDTree(np.concatenate([_resample(p, 0.5 * fit) for p, _ in taken])) if taken else None
+    out = []
+    for points, turn in lines:
         for run in _runs_away_from(_resample(points, 0.5 * fit), tree, 1.5 * fit):
-            lines += [(piece, float(np.degrees(k * 2 * scale))) for piece in _split_at_turns(run, max_turn_deg)]
-    return lines
+            out += [(piece, turn) for piece in _split_at_turns(run, max_turn_deg)]
+    return out
 
 
 def _end_direction(points: np.ndarray, at_start: bool, reach: float) -> np.ndarray:
@@ -251,13 +287,27 @@ def join_lines(lines: list[tuple[np.ndarray, float]], gap: float, max_turn_deg: 
     return joined
 
 
-def feature_polylines(mesh: trimesh.Trimesh, crease_angle: float, scale: float
+def feature_polylines(mesh: trimesh.Trimesh, crease_angle: float, scale: float, groups: np.ndarray | None = None
                       ) -> list[tuple[np.ndarray, float]]:
-    """``[(points (m, 3), turn in degrees), ...]``: the creases and the ridges and valleys
+    """``[(points (m, 3), turn in degrees), ...]``: the creases, the borders between face
+    ``groups`` (``boundary_lines``; none without groups) and the ridges and valleys
     (``ridge_lines``) of ``mesh``, pieces of one feature joined (``join_lines`` across two
     ``scale``)."""
     creases = crease_polylines(mesh, crease_angle)
-    return join_lines(creases + ridge_lines(mesh, creases, scale), 2.0 * scale)
+    borders = boundary_lines(mesh, groups, creases, scale)
+    return join_lines(creases + borders + ridge_lines(mesh, creases + borders, scale), 2.0 * scale)
+
+
+def boundary_lines(mesh: trimesh.Trimesh, groups: np.ndarray | None, creases: list[tuple[np.ndarray, float]],
+                   scale: float) -> list[tuple[np.ndarray, float]]:
+    """The borders between face ``groups`` (``boundary_polylines``; none for None) smoothed
+    over the ridges' fit (``RESOLVE`` x ``scale``) and away from the ``creases``, resampled
+    as ridges are (``scale`` 0: as their edges run)."""
+    if groups is None:
+        return []
+    if scale <= 0:  # no drawing scale: the borders as their edges run
+        return boundary_polylines(mesh, groups, 0.0)
+    return _away_from(boundary_polylines(mesh, groups, RESOLVE * scale), creases, RESOLVE * scale)
 
 
 def line_pieces(lines: list[tuple[np.ndarray, float]], max_length: float, min_length: float

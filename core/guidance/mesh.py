@@ -19,7 +19,7 @@ from ..gaussians.mesh_gaussians import surface_colors
 from ..vector.palette import palette, snap
 from .base import fit_unit_sphere, object_diameter
 from .detail import DETAIL
-from .features import crease_polylines, ridge_lines
+from .features import boundary_lines, crease_polylines, ridge_lines
 from .lines import DEPTH_TOL, crease_map, luminance_lines, polyline_lines, silhouette_lines
 from .raycast import Hits, MeshCaster, check_mesh, raycast
 from .registry import configure, register
@@ -39,6 +39,16 @@ def _face_colors(mesh: trimesh.Trimesh) -> np.ndarray:
         return np.tile(np.asarray(DEFAULT_COLOR), (len(mesh.faces), 1))
     n = len(mesh.faces)
     return surface_colors(mesh, np.arange(n), np.full((n, 3), 1.0 / 3.0))
+
+
+def _check_groups(groups, n_faces: int) -> np.ndarray | None:
+    """``groups`` as (n_faces,) int64 labels, None when absent or all one label."""
+    if groups is None:
+        return None
+    labels = np.asarray(groups)
+    if labels.shape != (n_faces,) or not np.issubdtype(labels.dtype, np.integer):
+        raise ValueError(f"groups must be one integer label per face ({n_faces}), got {labels.dtype} {labels.shape}")
+    return labels.astype(np.int64) if len(np.unique(labels)) > 1 else None
 
 
 @dataclass
@@ -80,13 +90,19 @@ class MeshGuidance(BufferedGuidance):
     ``detail``: the drawing's scale (share of the object's diameter) at which the ridges and
     valleys of sketch targets are found (0: none); the trainer's ``SketchConfig.detail``
     should be the same, as its strokes start on those lines.
+
+    ``groups``: one integer label per face of ``mesh`` (its material slots, as Blender's
+    reader passes them), or None. A sketch draws where the label changes (``.face_groups``;
+    ``core.guidance.features.boundary_polylines``): a painted iris or a lip's edge is a line
+    from every view, though the shape has none there.
     """
 
     Config = MeshConfig
 
-    def __init__(self, mesh: trimesh.Trimesh, config: MeshConfig | None = None, **settings):
+    def __init__(self, mesh: trimesh.Trimesh, config: MeshConfig | None = None, groups=None, **settings):
         cfg = self.config = configure(MeshConfig, config, settings)
         check_mesh(mesh)
+        self.face_groups = _check_groups(groups, len(mesh.faces))
         pool = cfg.camera_pool
         self._camera_pool = int((ICON_POOL if cfg.style == "icon" else 0) if pool is None else pool)
         self._setup(cfg.style, cfg.crease_angle, cfg.schedule, cfg.cache_size + self._camera_pool, cfg.levels)
@@ -103,15 +119,22 @@ class MeshGuidance(BufferedGuidance):
         colors = _face_colors(mesh)
         self._face_color = snap(colors, palette(colors, self.mesh.area_faces, cfg.palette_size))
         self.detail = float(cfg.detail)
-        self.ridges = [] if cfg.style == "icon" else [p for p, _ in ridge_lines(
-            self.mesh, crease_polylines(self.mesh, self.crease_angle), self.detail * object_diameter(self.mesh))]
+        # Lines the sketch targets draw besides silhouettes and creases (the crease map's):
+        # the groups' borders, ridges and valleys.
+        self.ridges = []
+        if cfg.style != "icon":
+            scale = self.detail * object_diameter(self.mesh)
+            creases = crease_polylines(self.mesh, self.crease_angle)
+            borders = boundary_lines(self.mesh, self.face_groups, creases, scale)
+            self.ridges = [p for p, _ in borders + ridge_lines(self.mesh, creases + borders, scale)]
 
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str = "cpu", progress=None) -> "MeshGuidance":
         """From world-space ``{"vertices" (V, 3), "faces" (F, 3)}`` and optionally the
-        ``"detail"`` scale (ray casting: on the CPU; quick to prepare, so no ``progress``)."""
+        ``"detail"`` scale and ``"groups"`` (F,) (ray casting: on the CPU; quick to prepare,
+        so no ``progress``)."""
         return cls(trimesh.Trimesh(vertices=inputs["vertices"], faces=inputs["faces"], process=False),
-                   style=style, detail=inputs.get("detail", DETAIL))
+                   style=style, detail=inputs.get("detail", DETAIL), groups=inputs.get("groups"))
 
     @property
     def camera_pool(self) -> int:

@@ -167,12 +167,13 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
 
 
 def _feature_lines(cfg: GenerateConfig, guidance) -> list:
-    """The guidance's 3D feature lines: a mesh's creases, ridges and valleys
-    (``core.guidance.features``), else those the guidance finds itself (``feature_lines``: a splat's
+    """The guidance's 3D feature lines: a mesh's creases, ridges and valleys and its face
+    groups' borders (``core.guidance.features``), else those the guidance finds itself (``feature_lines``: a splat's
     colour-region boundaries), else none."""
     mesh = getattr(guidance, "surface_mesh", None)
     if mesh is not None:
-        return feature_polylines(mesh, guidance.crease_angle, cfg.sketch.detail * object_diameter(mesh))
+        return feature_polylines(mesh, guidance.crease_angle, cfg.sketch.detail * object_diameter(mesh),
+                                 getattr(guidance, "face_groups", None))
     own = getattr(guidance, "feature_lines", None)  # duck-typed guidances lack it
     return [] if own is None else own(_line_views(cfg.schedule.resolution))
 

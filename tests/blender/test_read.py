@@ -68,6 +68,35 @@ def test_mesh_flat_reads_what_blender_triangulates(read):
     np.testing.assert_array_equal(tris.reshape(-1, 3), np.array([tuple(t.vertices) for t in mesh.loop_triangles]))
 
 
+def test_material_groups_label_each_triangle_by_its_polygons_material(read):
+    """Per triangle of ``mesh_arrays`` the material Blender gives its polygon: slots that hold
+    one material share a label, a mesh showing one material has no groups."""
+    bpy.ops.mesh.primitive_cube_add(size=2.0)
+    obj = bpy.context.active_object
+    red, blue = bpy.data.materials.new("red"), bpy.data.materials.new("blue")
+    for material in (red, blue, red):  # slot 2 holds slot 0's material again
+        obj.data.materials.append(material)
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    assert read.material_groups(obj, depsgraph) is None  # every face still in slot 0
+    for polygon in obj.data.polygons:
+        polygon.material_index = polygon.index % 3
+    obj.modifiers.new("subd", "SUBSURF").levels = 1  # the evaluated mesh: 24 quads, 48 triangles
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    groups = read.material_groups(obj, depsgraph)
+    evaluated = obj.evaluated_get(depsgraph).to_mesh()
+    try:
+        evaluated.calc_loop_triangles()
+        names = [evaluated.materials[evaluated.polygons[t.polygon_index].material_index].name
+                 for t in evaluated.loop_triangles]
+    finally:
+        obj.evaluated_get(depsgraph).to_mesh_clear()
+    assert len(groups) == len(read.mesh_arrays(obj, depsgraph)[1]) == 48
+    assert sorted(set(names)) == ["blue", "red"]
+    for name in ("red", "blue"):  # one label per material, whichever slot it sits in
+        assert len({int(g) for g, n in zip(groups, names) if n == name}) == 1
+    assert len(set(groups.tolist())) == 2
+
+
 def test_mesh_errors_name_the_problem(read):
     depsgraph = bpy.context.evaluated_depsgraph_get()
     empty = bpy.data.objects.new("Lonely", bpy.data.meshes.new("nothing"))

@@ -157,6 +157,33 @@ def test_a_registered_source_is_offered_checked_built_and_recorded(with_cloud):
     assert (config.n_paths, config.schedule.steps, config.schedule.resolution) == (4, 3, 32)
 
 
+def test_the_mesh_source_hands_its_materials_to_the_guidance(addon):
+    """A two-material mesh reaches the mesh guidance with its triangles' materials, whose
+    border the sketch then draws; a one-material mesh brings none."""
+    sources = addon_module(addon, "scene.sources")
+    registry = addon_module(addon, "core.guidance.registry")
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=32, ring_count=16)
+    obj = bpy.context.active_object
+    for name in ("skin", "paint"):
+        obj.data.materials.append(bpy.data.materials.new(name))
+    settings = bpy.context.scene.dream3dvg
+    settings.source, settings.mesh_object = "MESH", obj
+    _, _, inputs = sources.read_source(bpy.context, settings)
+    assert "groups" not in inputs
+    for polygon in obj.data.polygons:  # a painted cap: the polygons above z = 0.5
+        polygon.material_index = int(polygon.center.z > 0.5)
+    _, _, inputs = sources.read_source(bpy.context, settings)
+    guidance = registry.build("mesh", inputs, style="sketch")
+    corners = inputs["vertices"][inputs["faces"]]  # (F, 3 corners, xyz), world space
+    painted = corners[:, :, 2].mean(1) > 0.5
+    assert len(set(guidance.face_groups[painted])) == len(set(guidance.face_groups[~painted])) == 1
+    assert guidance.face_groups[painted][0] != guidance.face_groups[~painted][0]
+    # The border is the only line of the sketch's targets (a sphere has no ridge): the cap's
+    # rim, the ring of its lowest vertices.
+    ring = np.concatenate(guidance.ridges) @ guidance.transform[:3, :3].T + guidance.transform[:3, 3]
+    np.testing.assert_allclose(ring[:, 2], corners[painted, :, 2].min(), atol=0.01)
+
+
 def test_the_panel_operator_settings_and_store_switch_on_no_source():
     """No string switch on a source key is left where the sources are looked up."""
     for rel in ("panels/main.py", "panels/settings.py", "operators/generate.py", "scene/store.py"):

@@ -14,7 +14,8 @@ from core.training.metrics import contour_pixels, object_diameter
 from core.vector.paths import random_init
 from core.vector.svg import to_svg, to_svg_sequence
 from core.visibility.contours import ContourExtractor, depth_contours, fit_cubics, fit_paths, layer_extractor, sample_cubics
-from core.visibility.contours.polylines import _join, _smooth_along
+from core.guidance.edge_chains import smooth_along
+from core.visibility.contours.polylines import _join
 
 SIZE = 256
 FOV = 0.6
@@ -353,14 +354,14 @@ def test_smoothing_along_a_line_takes_out_its_wobble_and_keeps_its_ends():
     t = np.linspace(0.0, 2.0 * np.pi, 252)   # ~1 px apart
     r = 40.0 + 1.5 * np.sin(31.0 * t)
     loop = np.column_stack([r * np.cos(t), r * np.sin(t)])
-    smooth = _smooth_along(loop, True, 2.0)
+    smooth = smooth_along(loop, True, 2.0)
     wobble = np.abs(np.hypot(*smooth.T) - 40.0).max()
     assert wobble < 0.35 * 1.5 and np.allclose(smooth[0], smooth[-1])
     arc = loop[:100]
-    out = _smooth_along(arc, False, 2.0)
+    out = smooth_along(arc, False, 2.0)
     assert np.allclose(out[[0, -1]], arc[[0, -1]]) and np.abs(np.hypot(*out[8:-8].T) - 40.0).max() < 0.35 * 1.5
     straight = _line((0.0, 0.0), (30.0, 10.0), 40)
-    np.testing.assert_allclose(_smooth_along(straight, False, 2.0), straight, atol=1e-9)
+    np.testing.assert_allclose(smooth_along(straight, False, 2.0), straight, atol=1e-9)
 
 
 def test_the_contour_layer_of_each_guidance_draws_its_training_silhouettes():

@@ -1,5 +1,7 @@
-"""The mesh's feature lines as strokes: closed-form cases (a box, a cylinder, a cubic)."""
+"""The mesh's feature lines as strokes: closed-form cases (a box, a cylinder, a cubic, a
+painted sphere)."""
 import numpy as np
+import pytest
 import trimesh
 
 from core.guidance.features import _fit_cubic, _split_by_length, crease_polylines, line_strokes
@@ -194,3 +196,54 @@ def test_a_coarse_polyline_is_followed_by_its_cubics_not_overshot():
     assert _on_segments(samples, points[:-1], points[1:]).max() < 0.02 * edge  # a vertex rounded off
     length = np.linalg.norm(np.diff(samples, axis=0), axis=1).sum()
     assert abs(length / (4 * edge) - 1.0) < 0.01
+
+
+def _painted_sphere(z_cut: float = 0.5, subdivisions: int = 4):
+    sphere = trimesh.creation.icosphere(subdivisions=subdivisions)
+    return sphere, (sphere.triangles_center[:, 2] > z_cut).astype(int)
+
+
+def test_a_painted_cap_has_its_border_as_one_closed_ring_on_the_closed_form_circle():
+    """The border between a sphere's cap (faces above z = 0.5) and the rest: one closed line,
+    the staircase of triangle edges smoothed onto the circle z = 0.5, r = sqrt(0.75)."""
+    from core.guidance.features import BOUNDARY_TURN, boundary_polylines
+
+    sphere, groups = _painted_sphere()
+    edge = sphere.edges_unique_length.mean()
+    (ring, turn), = boundary_polylines(sphere, groups, edge)
+    assert turn == BOUNDARY_TURN and np.allclose(ring[0], ring[-1])
+    radius = np.linalg.norm(ring[:, :2], axis=1)
+    # The raw border zig-zags by up to an edge about the circle; smoothed, within half an edge.
+    assert np.abs(ring[:, 2] - 0.5).max() < 0.5 * edge and np.abs(radius - np.sqrt(0.75)).max() < 0.5 * edge
+    length = np.linalg.norm(np.diff(ring, axis=0), axis=1).sum()
+    assert abs(length - 2 * np.pi * np.sqrt(0.75)) < 0.03 * length
+    assert boundary_polylines(sphere, np.zeros(len(sphere.faces), int), edge) == []
+
+
+def test_a_border_along_a_crease_is_left_to_the_crease_and_one_elsewhere_is_a_feature():
+    """A box whose top face is painted: its border is the top's four edges, creases already,
+    so the features are the box's own. A painted sphere's ring is a feature of its own."""
+    from core.guidance.features import feature_polylines
+
+    box = trimesh.creation.box((1.0, 1.0, 1.0))
+    top = (box.triangles_center[:, 2] > 0.49).astype(int)
+    plain = feature_polylines(box, 40.0, 0.05)
+    painted = feature_polylines(box, 40.0, 0.05, top)
+    assert len(painted) == len(plain) and all(np.allclose(a, b) for (a, _), (b, _) in zip(painted, plain))
+    sphere, groups = _painted_sphere()
+    assert feature_polylines(sphere, 40.0, 0.05) == []
+    (ring, _), = feature_polylines(sphere, 40.0, 0.05, groups)
+    assert np.abs(ring[:, 2] - 0.5).max() < 0.05
+
+
+def test_groups_must_be_one_integer_per_face():
+    from core.guidance.features import boundary_polylines
+    from core.guidance.mesh import MeshGuidance
+
+    sphere, groups = _painted_sphere(subdivisions=2)
+    with pytest.raises(ValueError, match="one label per face"):
+        boundary_polylines(sphere, groups[:-1], 0.1)
+    with pytest.raises(ValueError, match="one integer label per face"):
+        MeshGuidance(sphere, groups=groups.astype(float))
+    assert MeshGuidance(sphere, groups=np.zeros(len(sphere.faces), int)).face_groups is None  # one group: none
+    assert MeshGuidance(sphere).face_groups is None

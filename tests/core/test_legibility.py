@@ -214,3 +214,27 @@ def test_stroke_measures_tell_a_stroke_on_an_inner_crease_from_one_on_the_outlin
     assert inner["redundancy"] < 0.05 and inner["stroke_precision"] > 0.95
     assert 0.0 < inner["inner_recall"] < 1.0  # one of the three inner edges
     assert outline["redundancy"] > 0.95 and outline["inner_recall"] == 0.0
+
+
+def test_a_materials_border_is_an_inner_feature_where_it_projects():
+    """A sphere painted on one side of a great circle whose plane holds the eye (a UV
+    sphere's meridians at longitudes 0 and 180, the camera on +X): the border projects to
+    the image's middle column, so its pixels are that column down the disc; unpainted, the
+    sphere has no inner feature at all."""
+    from core.training.metrics.legibility import group_pixels, inner_pixels
+
+    sphere = trimesh.creation.uv_sphere(count=[64, 64])
+    groups = (sphere.triangles_center[:, 1] > 0).astype(int)
+    cam = front_camera()
+    hits = raycast(sphere, cam)
+    border = group_pixels(hits, groups)
+    x0 = float(cam.project(np.zeros((1, 3)))[0][0, 0])  # the centre's column (pixel centres at + 0.5)
+    rows, cols = np.nonzero(border)
+    assert np.all(np.abs(cols + 0.5 - x0) <= 1.0)
+    height = hits.mask[:, int(x0)].sum()
+    assert 0.9 * height <= len(np.unique(rows)) <= height
+    diameter = object_diameter(sphere)
+    smooth = raycast(sphere, cam, smooth_angle=40.0)
+    assert not inner_pixels(hits, smooth, diameter).any()
+    inner = inner_pixels(hits, smooth, diameter, groups=groups)
+    assert inner.any() and not (inner & ~border).any()  # the border away from the outline

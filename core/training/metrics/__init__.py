@@ -38,7 +38,8 @@ and ``mean_piece_px`` (mean length of the strokes' visible pieces). Inner-featur
 (``inner_pixels``) are defined here on the ray-cast image, not from the mesh's ridge
 lines the strokes start on: creases, plus pixels where the interpolated normals turn by
 at least ``ridge_deg`` per two ``scale`` of surface (a directional curvature from the hit
-points three pixels either side) and most in that direction, away from the contours.
+points three pixels either side) and most in that direction, away from the contours; for
+a mesh with a label per face (material slots) also where the label changes (``group_pixels``).
 """
 from .evaluate import (STYLE_SUFFIX, adjacent_pairs, chamfer_px, drawn_pieces, evaluate, ink_mask, object_diameter,
                        visibility_agreement)

@@ -16,7 +16,7 @@ from ...guidance.raycast import Hits, caster_for, raycast
 from .evaluate import _mean
 
 __all__ = ["contour_pixels", "feature_pixels", "visible_ink", "visible_rgba", "piece_lengths", "visible_strokes",
-           "legibility", "inner_pixels", "stroke_legibility", "isoperimetric_quotients", "srgb_to_lab",
+           "legibility", "inner_pixels", "group_pixels", "stroke_legibility", "isoperimetric_quotients", "srgb_to_lab",
            "icon_legibility"]
 
 _COMMAND = re.compile(r"([A-Za-z])([^A-Za-z]*)")
@@ -211,15 +211,27 @@ def _turn_rate(hits: Hits, offset: int, max_gap: float) -> list[np.ndarray]:
     return out
 
 
+def group_pixels(hits: Hits, groups: np.ndarray) -> np.ndarray:
+    """(H, W) bool: where the hit faces' ``groups`` (one label per face: a material slot, a
+    colour) differ between 4-neighbours, on the nearer pixel of each pair."""
+    label = np.where(hits.mask, np.asarray(groups)[np.maximum(hits.face, 0)], -1)
+    both = hits.mask[:, 1:] & hits.mask[:, :-1], hits.mask[1:, :] & hits.mask[:-1, :]
+    horizontal = both[0] & (label[:, 1:] != label[:, :-1])
+    vertical = both[1] & (label[1:, :] != label[:-1, :])
+    return mark_nearer(horizontal, vertical, hits.depth, hits.mask)
+
+
 def inner_pixels(hits: Hits, smooth: Hits, diameter: float, crease_deg: float = 40.0, ridge_deg: float = 20.0,
-                 scale: float = 0.025, radius_px: float = 3.0, jump_fraction: float = 0.02) -> np.ndarray:
+                 scale: float = 0.025, radius_px: float = 3.0, jump_fraction: float = 0.02,
+                 groups: np.ndarray | None = None) -> np.ndarray:
     """(H, W) bool: the inner features a line drawing adds to its contours, farther than
     ``radius_px`` from every contour pixel: creases of ``hits`` (face normals) and the
     ridges and valleys of ``smooth`` (the same view cast with normals smoothed across
     edges flatter than ``crease_deg``): pixels whose normal curvature reaches
     ``ridge_deg`` per two ``scale`` x ``diameter`` in some direction, kept where it is
     largest across that direction (non-maximum suppression, a 1-px line), in pieces of
-    10 px or more."""
+    10 px or more; with ``groups`` (a label per face) also where they change
+    (``group_pixels``: a material's or a colour's border)."""
     threshold = math.radians(ridge_deg) / (2 * scale * diameter)
     rates = _turn_rate(smooth, 3, 4 * scale * diameter)
     ridge = np.zeros(hits.mask.shape, dtype=bool)
@@ -232,16 +244,19 @@ def inner_pixels(hits: Hits, smooth: Hits, diameter: float, crease_deg: float = 
         ridge |= (best == k) & (rate >= threshold) & (rate >= ahead) & (rate > behind)
     contour = contour_pixels(hits, diameter, jump_fraction)
     # Pieces under 10 px are the tessellation's ripples in the interpolated normals.
-    return (crease_lines(hits, crease_deg) | drop_specks(ridge, 10)) & hits.mask & ~_within(contour, radius_px)
+    lines = crease_lines(hits, crease_deg) | drop_specks(ridge, 10)
+    if groups is not None:
+        lines |= group_pixels(hits, groups)
+    return lines & hits.mask & ~_within(contour, radius_px)
 
 
 def stroke_legibility(svgs, mesh, cameras, radius_px: float = 3.0, ink_threshold: float = 0.25,
                       crease_deg: float = 40.0, ridge_deg: float = 20.0, scale: float = 0.025,
-                      jump_fraction: float = 0.02) -> dict:
+                      jump_fraction: float = 0.02, groups: np.ndarray | None = None) -> dict:
     """What the strokes of one SVG per camera add to the contour layer, against ``mesh``
     (as ``legibility``): ``inner_recall``, ``redundancy``, ``stroke_precision`` (pooled over
     views) and ``mean_piece_px`` (see the module's docstring; ``inner_pixels`` with
-    ``ridge_deg`` and ``scale``)."""
+    ``ridge_deg``, ``scale`` and ``groups``, a label per face of ``mesh``)."""
     svgs, cameras = list(svgs), list(cameras)
     if len(svgs) != len(cameras) or not cameras:
         raise ValueError(f"stroke_legibility needs one SVG per camera, got {len(svgs)} and {len(cameras)}")
@@ -252,7 +267,7 @@ def stroke_legibility(svgs, mesh, cameras, radius_px: float = 3.0, ink_threshold
     for svg, camera in zip(svgs, cameras):
         hits = raycast(caster, camera)
         inner = inner_pixels(hits, raycast(caster, camera, smooth_angle=crease_deg), diameter, crease_deg,
-                             ridge_deg, scale, radius_px, jump_fraction)
+                             ridge_deg, scale, radius_px, jump_fraction, groups)
         features = inner | contour_pixels(hits, diameter, jump_fraction)
         strokes = visible_ink(svg, ink_threshold, "strokes")
         contours = visible_ink(svg, ink_threshold, "contours")

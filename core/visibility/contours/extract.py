@@ -35,10 +35,11 @@ from scipy import ndimage
 from ...camera import NEAR, Camera
 from ...guidance.base import fit_unit_sphere
 from ...guidance.detail import detail_depth, detail_px, large_enough
+from ...guidance.edge_chains import smooth_along
 from ...guidance.lines import DEPTH_TOL, hits_from_depth, silhouette_lines
 from ...guidance.raycast import MeshCaster, caster_for
 from .fit import fit_paths
-from .polylines import _chains, _join, _lengths, _norms, _smooth3, _smooth_along, _unit
+from .polylines import _chains, _join, _lengths, _norms, _smooth3, _unit
 
 __all__ = ["ContourExtractor", "depth_contours"]
 
@@ -378,7 +379,7 @@ def depth_contours(depth, mask, camera: Camera, depth_tol: float = DEPTH_TOL,
     # At the Detail's scale a line the splat's fuzz broke into dashes is one line again,
     # and its wobble smaller than the Detail is smoothed out.
     paths = _join(pieces, 1.5, LINK_SHARE * least)
-    paths = [(_smooth_along(p, closed, SMOOTH_SHARE * least), closed) for p, closed in paths]
+    paths = [(smooth_along(p, closed, SMOOTH_SHARE * least), closed) for p, closed in paths]
     kept = [path for path, length in zip(paths, _lengths(paths))
             if length >= min_length_px and large_enough(path[0], least)]
     return fit_paths(kept, tolerance_px, corner_deg)

@@ -3,8 +3,8 @@ end where their ends meet on screen."""
 from __future__ import annotations
 
 import numpy as np
-from scipy import ndimage
 from scipy.spatial import cKDTree
+
 
 
 def _smooth3(points: np.ndarray) -> np.ndarray:
@@ -18,23 +18,6 @@ def _smooth3(points: np.ndarray) -> np.ndarray:
         return np.vstack([mid, mid[:1]])
     mid[[0, -1]] = p[[0, -1]]
     return mid
-
-
-def _smooth_along(points: np.ndarray, closed: bool, sigma: float) -> np.ndarray:
-    """A polyline of about one point per pixel smoothed along itself by a Gaussian of
-    ``sigma`` points; a closed one wraps (its closing point kept), an open one is extended
-    past each end by its point reflection there, so its ends stay put (lines joined there
-    still meet) and a straight line stays on itself."""
-    if sigma <= 0 or len(points) < 3:
-        return points
-    loop = closed and np.allclose(points[0], points[-1])
-    p = points[:-1] if loop else points
-    if closed:
-        out = ndimage.gaussian_filter1d(p, sigma, axis=0, mode="wrap")
-        return np.vstack([out, out[:1]]) if loop else out
-    m = min(int(4.0 * sigma) + 1, len(p) - 1)
-    padded = np.vstack([2.0 * p[0] - p[m:0:-1], p, 2.0 * p[-1] - p[-2:-m - 2:-1]])
-    return ndimage.gaussian_filter1d(padded, sigma, axis=0, mode="nearest")[m:m + len(p)]
 
 
 def _unit(v):
