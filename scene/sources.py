@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import bpy
-from bpy.props import EnumProperty, PointerProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, PointerProperty, StringProperty
 
 from . import read
 from .packages import REQUIRED, TEXT, missing, missing_message
@@ -135,7 +135,7 @@ def _read_mesh(context, settings) -> tuple[str, dict]:
     depsgraph = context.evaluated_depsgraph_get()
     vertices, faces = read.mesh_arrays(obj, depsgraph)
     inputs = {"vertices": vertices, "faces": faces}
-    groups = read.material_groups(obj, depsgraph)
+    groups = read.material_groups(obj, depsgraph) if settings.mesh_material_borders else None
     if groups is not None:  # a multi-material mesh: the sketch draws its materials' borders
         inputs["groups"] = groups
     return obj.name, inputs
@@ -190,7 +190,11 @@ register(Source(
     key="MESH", guidance="mesh", label="Mesh", icon="MESH_DATA",
     description="Draw a mesh object (evaluated with its modifiers)",
     properties={"mesh_object": PointerProperty(name="Mesh", type=bpy.types.Object, poll=_is_mesh,
-                                               description="Mesh to draw (empty: the active object)")},
+                                               description="Mesh to draw (empty: the active object)"),
+                "mesh_material_borders": BoolProperty(
+                    name="Material Borders", default=True,
+                    description="Sketches draw where the mesh's material changes (painted eyes, lips), "
+                                "as Line Art's Material Borders do")},
     problem=_mesh_problem, read=_read_mesh, chosen=lambda settings: settings.mesh_object))
 
 register(Source(

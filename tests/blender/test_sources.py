@@ -172,6 +172,9 @@ def test_the_mesh_source_hands_its_materials_to_the_guidance(addon):
     assert "groups" not in inputs
     for polygon in obj.data.polygons:  # a painted cap: the polygons above z = 0.5
         polygon.material_index = int(polygon.center.z > 0.5)
+    settings.mesh_material_borders = False  # the panel's switch: no borders asked for
+    assert "groups" not in sources.read_source(bpy.context, settings)[2]
+    settings.mesh_material_borders = True
     _, _, inputs = sources.read_source(bpy.context, settings)
     guidance = registry.build("mesh", inputs, style="sketch")
     corners = inputs["vertices"][inputs["faces"]]  # (F, 3 corners, xyz), world space

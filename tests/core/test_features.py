@@ -247,3 +247,27 @@ def test_groups_must_be_one_integer_per_face():
         MeshGuidance(sphere, groups=groups.astype(float))
     assert MeshGuidance(sphere, groups=np.zeros(len(sphere.faces), int)).face_groups is None  # one group: none
     assert MeshGuidance(sphere).face_groups is None
+
+
+def test_a_painted_spheres_sketch_draws_its_border_and_keeps_it():
+    """A plain sphere has no feature to start a stroke on; painted, its sketch starts strokes
+    on the cap's border ring and the finished sketch keeps them (the ring is a line of the
+    guidance's own targets, so the judge of the finished strokes finds them on a line)."""
+    from core.guidance.mesh import MeshGuidance
+    from core.training.config import GenerateConfig, ScheduleConfig, SketchConfig
+    from core.training.initial import _initial
+    from core.training.trainer import generate
+
+    sphere, groups = _painted_sphere()
+    guidance = MeshGuidance(sphere, groups=groups)
+    cfg = GenerateConfig(n_paths=6, schedule=ScheduleConfig(steps=3, resolution=64), sketch=SketchConfig(segments=4))
+    art, _, on_features = _initial(cfg, guidance)
+    assert on_features >= 1 and _initial(cfg, MeshGuidance(sphere))[2] == 0
+
+    def on_ring(points):
+        radius = np.linalg.norm(points[..., :2], axis=-1)
+        return np.maximum(np.abs(points[..., 2] - 0.5), np.abs(radius - np.sqrt(0.75))).max(-1) < 0.03
+
+    assert on_ring(art.sample(16)[:on_features].double().numpy()).all()
+    finished = generate(cfg, guidance).art
+    assert on_ring(finished.sample(16).double().numpy()).any()
