@@ -60,6 +60,28 @@ def gen(addon):
         job.wait()
 
 
+def test_generate_draws_a_painted_border_in_blender(gen):
+    """A UV sphere with a second material on its cap: Generate, through the panel's settings
+    and the background worker, returns strokes on the cap's border ring (the only line
+    inside a sphere's outline), in world space."""
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=48, ring_count=24, location=(1.0, -2.0, 0.5))
+    sphere = bpy.context.active_object
+    for name in ("skin", "paint"):
+        sphere.data.materials.append(bpy.data.materials.new(name))
+    for polygon in sphere.data.polygons:
+        polygon.material_index = int(polygon.center.z > 0.5)
+    settings = _configure(sphere, resolution=64, segments=4)
+    assert bpy.ops.dream3dvg.generate() == {"FINISHED"}
+    job = gen.current_job()
+    assert job.state == "done", job.message
+    points = _world_points(bpy.data.objects[settings.result_name]) - np.array([1.0, -2.0, 0.5])
+    rim = min(sphere.data.vertices[v].co.z for p in sphere.data.polygons if p.material_index == 1
+              for v in p.vertices)  # the border's height: the painted cap's lowest vertices
+    on_ring = np.abs(points[:, 2] - rim) < 0.05
+    assert on_ring.mean() > 0.5 and np.abs(np.linalg.norm(points[on_ring, :2], axis=1)
+                                            - np.sqrt(1 - rim ** 2)).max() < 0.05
+
+
 def test_generate_on_suzanne(gen, suzanne):
     settings = _configure(suzanne)
     assert bpy.ops.dream3dvg.generate() == {"FINISHED"}
