@@ -28,6 +28,16 @@ gives sketch strokes N cubics (the demo's 6 by default; 1 is the paper's). ``--c
 (repeatable) picks cases, ``--steps N`` overrides the steps, ``--quick`` runs
 a few steps (checks the benchmark runs), ``--out DIR`` keeps each case's SVGs and contact
 sheet in ``DIR/<case>/``. Targets are issue 10's, where it sets them.
+
+``--lineart`` adds an independent reference: after each sketch case's line, one line per
+crease angle of ``LINEART_CREASES`` (``"mode": "lineart"``, ``crease_deg``) scoring
+Blender's own Line Art of the same mesh on the same 16 test views by the same measure
+(``ink_legibility``: ``inner_recall``, ``stroke_precision``). Line Art draws contour and
+crease lines (faces meeting at more than ``crease_deg``; 40 is its default) and, for a
+case whose guidance has ``face_groups`` (``painted_head``), the borders of one material per
+label (``"materials": true``); ``dev.lineart.lineart_ink``: its Workbench render at 256 px,
+lines ``LINEART_STROKE_PX`` wide, ink where grey < 0.8. Its lines do not depend on
+training (nor on ``--quick`` or ``--steps``).
 """
 from __future__ import annotations
 
@@ -50,6 +60,7 @@ from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.training.artifact import save_artifact  # noqa: E402
 from core.training.config import GenerateConfig, ProgressConfig, ScheduleConfig, SketchConfig  # noqa: E402
 from core.training.metrics import evaluate, icon_legibility, legibility, stroke_legibility  # noqa: E402
+from core.training.metrics.legibility import ink_legibility  # noqa: E402
 from core.training.report import VIEW_SIZE, at_size, view_svgs, write_views  # noqa: E402
 from core.training.trainer import generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402
@@ -76,6 +87,8 @@ _ORGANIC = dict(redundancy=0.20, inner_recall=0.60, stroke_precision=0.85, mean_
 STROKE_TARGETS = {"suzanne": dict(_STROKES, inner_recall=0.85), "spot": _STROKES,
                   "sculpted_head": _ORGANIC, "gourd": _ORGANIC, "painted_head": _ORGANIC}
 ICON_TARGETS = dict(iou=0.95, sliver_share=0.05, fill_opacity=0.95, delta_e=12.0)
+LINEART_CREASES = (40, 20)  # Line Art's default crease, and one that draws the facets of curved parts
+LINEART_STROKE_PX = 2.0     # Line Art's line width at 256 px (ours: strokes 1.5 px, contour layer 2.25 px)
 
 
 def exported(config: GenerateConfig, guidance, out: Path | None, name: str):
@@ -106,15 +119,21 @@ def run_icon_case(name: str, steps: int, out: Path | None, paths: int | None = N
             "total_s": time.perf_counter() - started}
 
 
-def run_case(name: str, steps: int, out: Path | None, paper: bool = False,
-             segments: int = DEFAULTS["sketch"]["segments"]) -> dict:
-    started = time.perf_counter()
+def case_meshes(name: str):
+    """``(guidance, scored mesh)`` of a sketch case: the lines are the mesh's, in the space
+    the guidance (and so the art) lives in."""
     make_mesh, make_guidance = CASES[name]
     mesh = make_mesh()
     guidance = make_guidance(mesh)
-    # The lines are the mesh's, in the space the guidance (and so the art) lives in.
     scored = mesh.copy()
     scored.apply_transform(np.linalg.inv(guidance.transform))
+    return guidance, scored
+
+
+def run_case(name: str, steps: int, out: Path | None, paper: bool = False,
+             segments: int = DEFAULTS["sketch"]["segments"]) -> dict:
+    started = time.perf_counter()
+    guidance, scored = case_meshes(name)
     config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"],
                             schedule=ScheduleConfig(steps=steps),
                             progress=ProgressConfig(event_every=steps + 1),
@@ -131,6 +150,25 @@ def run_case(name: str, steps: int, out: Path | None, paper: bool = False,
             "paths": artifact.art.n_paths, "visible_strokes_per_view": legible["visible_strokes_per_view"],
             "visible_pieces": legible["pieces"], "steps": steps, "steps_run": artifact.step, "train_s": train_s,
             "total_s": time.perf_counter() - started}
+
+
+def run_lineart(name: str) -> list[dict]:
+    """Blender's Line Art of a sketch case's mesh on the 16 test views, scored as our
+    strokes are (``ink_legibility``), at each crease of ``LINEART_CREASES``."""
+    from dev.lineart import lineart_ink  # imports bpy: only with --lineart
+
+    guidance, scored = case_meshes(name)
+    groups = getattr(guidance, "face_groups", None)
+    cameras = test_views(VIEW_SIZE, VIEW_SIZE)
+    lines = []
+    for crease in LINEART_CREASES:
+        started = time.perf_counter()
+        inks = [lineart_ink(scored, camera, LINEART_STROKE_PX, crease, groups) for camera in cameras]
+        render_s = time.perf_counter() - started
+        measured = ink_legibility(inks, scored, cameras, groups=groups)
+        lines.append({"crease_deg": crease, "materials": groups is not None, "stroke_px": LINEART_STROKE_PX,
+                      **measured, "render_s": render_s, "total_s": time.perf_counter() - started})
+    return lines
 
 
 def _rounded(values: dict) -> dict:
@@ -150,6 +188,8 @@ def main() -> None:
                         help="the paper's mode: strokes alone, without the view-dependent contour layer")
     parser.add_argument("--segments", type=int, default=DEFAULTS["sketch"]["segments"],
                         help=f"cubics per sketch stroke ({DEFAULTS['sketch']['segments']}; 1: the paper's)")
+    parser.add_argument("--lineart", action="store_true",
+                        help="after each sketch case, Blender's Line Art of its mesh scored the same way")
     args = parser.parse_args()
     if args.steps is not None and args.steps < 1:
         parser.error("--steps must be at least 1")
@@ -170,6 +210,10 @@ def main() -> None:
             line["targets"] = {**(line["targets"] or {}), **STROKE_TARGETS[name]}
         line["load"] = round(os.getloadavg()[0], 2)
         print(json.dumps(line), flush=True)
+        if args.lineart and not icon and "skipped" not in line:
+            for measured in run_lineart(name):
+                print(json.dumps({"bench": "quality", "case": name, "mode": "lineart", **_rounded(measured),
+                                  "load": round(os.getloadavg()[0], 2)}), flush=True)
 
 
 if __name__ == "__main__":

@@ -12,14 +12,10 @@ artifact was made from, or ``--case`` a mesh of ``bench/quality.py`` (``--out DI
 keeps each case's artifact).
 
 Right: Blender's Line Art of the guidance's normalised mesh (``guidance.mesh``) from a
-Blender camera with ``matrix_world = camera.c2w`` and the same FoV (sensor fit AUTO, as
-``core.camera``), rendered by Workbench at 512 x 512 on white. A Grease Pencil object with
-a LINEART modifier on that mesh (as ``bench/driver.py`` makes it), drawing contour and
-crease lines only (loose, edge-mark and intersection lines, which Line Art also draws by
-default, off); everything else at Line Art's defaults: crease threshold 140 degrees between
-faces, visible lines only (occlusion level 0), stroke depth offset 0.05; the line radius is
-set so Line Art's lines are as wide as our strokes at the object's distance. The
-mesh itself renders flat white, invisible on the white background.
+Blender camera with ``matrix_world = camera.c2w`` and the same FoV, rendered by Workbench at
+512 x 512 on white (``dev.lineart.render_lineart``: contour and crease lines at Line Art's
+defaults, crease threshold 140 degrees between faces, visible lines only), its lines as
+wide as our contour lines at the object's distance.
 
 A missing or unreadable artifact prints the message alone and exits 2.
 """
@@ -28,22 +24,20 @@ from __future__ import annotations
 import argparse
 import io
 import sys
-import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
-
-from core.camera import fov_from_lens, test_views  # noqa: E402
+from core.camera import test_views  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.meshfile import UP_AXES  # noqa: E402
 from core.training.artifact import load_artifact  # noqa: E402
 from core.training.config import GenerateConfig  # noqa: E402
 from core.training.report import view_svgs  # noqa: E402
 from core.visibility.contours import CONTOUR_WEIGHT  # noqa: E402
+from dev.lineart import render_lineart  # noqa: E402
 from dev.meshes import load_mesh  # noqa: E402
 
 SIZE = 512
@@ -57,63 +51,6 @@ def our_tile(artifact, guidance, config: GenerateConfig, camera):
     svg = view_svgs(artifact, guidance, config, [camera])[0]
     png = bytes(resvg_py.svg_to_bytes(svg_string=svg, background="#ffffff"))
     return Image.open(io.BytesIO(png)).convert("RGB")
-
-
-def lineart_tile(mesh, camera, stroke_px: float):
-    """Workbench render of Line Art (contour + crease) of ``mesh`` seen by ``camera``."""
-    import bpy
-    from mathutils import Matrix
-    from PIL import Image
-
-    from dev.lineart import add_lineart
-
-    bpy.ops.wm.read_factory_settings(use_empty=True)  # suzanne() leaves its monkey behind
-    scene = bpy.context.scene
-    data = bpy.data.meshes.new("guidance mesh")
-    data.from_pydata(np.asarray(mesh.vertices).tolist(), [], np.asarray(mesh.faces).tolist())
-    source = bpy.data.objects.new("guidance mesh", data)
-    scene.collection.objects.link(source)
-
-    cam_data = bpy.data.cameras.new("Camera")
-    cam_data.sensor_fit = "AUTO"
-    cam_data.angle = camera.fov  # AUTO fit: the angle along the larger side, as core.camera
-    cam_obj = bpy.data.objects.new("Camera", cam_data)
-    scene.collection.objects.link(cam_obj)
-    cam_obj.matrix_world = Matrix(camera.c2w.tolist())
-    scene.camera = cam_obj
-    scene.render.resolution_x, scene.render.resolution_y = camera.width, camera.height
-    scene.render.resolution_percentage = 100
-    fov = fov_from_lens(cam_data.lens, cam_data.sensor_width, cam_data.sensor_height, cam_data.sensor_fit,
-                        camera.width, camera.height)
-    if abs(fov - camera.fov) > 1e-5:
-        raise RuntimeError(f"Blender camera FoV {fov} differs from the view's {camera.fov}")
-
-    lineart = add_lineart(scene, source)
-    mod = lineart.modifiers["Line Art"]
-    mod.use_loose = mod.use_edge_mark = mod.use_intersection = False
-    # Lines as wide as our strokes at the object's distance (Line Art's default 0.0025 is
-    # under a pixel here and reads as dotted): a fair comparison of the drawings.
-    mod.radius = 0.5 * stroke_px * float(np.linalg.norm(camera.eye)) / float(camera.intrinsics()[0, 0])
-    lineart.show_in_front = True  # Line Art did the occlusion itself: no depth test against the mesh
-
-    scene.render.engine = "BLENDER_WORKBENCH"
-    # The mesh stays renderable (Line Art skips objects hidden from render) but is drawn flat
-    # white on white, so the lines are all that shows.
-    scene.display.shading.light = "FLAT"
-    scene.display.shading.color_type = "SINGLE"
-    scene.display.shading.single_color = (1.0, 1.0, 1.0)
-    scene.display.render_aa = "8"
-    scene.view_settings.view_transform = "Standard"
-    scene.render.film_transparent = True  # composited on white below: no world colour to tune
-    scene.render.image_settings.file_format = "PNG"
-    scene.render.image_settings.color_mode = "RGBA"
-    with tempfile.TemporaryDirectory() as tmp:
-        scene.render.filepath = str(Path(tmp) / "lineart.png")
-        bpy.ops.render.render(write_still=True)
-        rgba = Image.open(scene.render.filepath).convert("RGBA")
-    tile = Image.new("RGBA", rgba.size, "white")
-    tile.alpha_composite(rgba)
-    return tile.convert("RGB")
 
 
 def compose(rows, labels):
@@ -169,7 +106,7 @@ def main(argv=None) -> int:
         # Our contour lines' width at this size (the training renders' stroke width scaled
         # and weighted, as view_svgs draws them).
         contour_px = CONTOUR_WEIGHT * artifact.art.stroke_width * camera.width / config.schedule.resolution
-        rows.append((our_tile(artifact, guidance, config, camera), lineart_tile(guidance.mesh, camera, contour_px)))
+        rows.append((our_tile(artifact, guidance, config, camera), render_lineart(guidance.mesh, camera, contour_px)))
     layer = " + contour layer" if config.style == "sketch" and config.sketch.contour_layer else ""
     sheet = compose(rows, [f"Dream3DVG: {artifact.art.n_paths} strokes{layer}", "Blender Line Art (same camera)"])
     out = Path(args.out)

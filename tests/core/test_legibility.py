@@ -238,3 +238,68 @@ def test_a_materials_border_is_an_inner_feature_where_it_projects():
     assert not inner_pixels(hits, smooth, diameter).any()
     inner = inner_pixels(hits, smooth, diameter, groups=groups)
     assert inner.any() and not (inner & ~border).any()  # the border away from the outline
+
+
+def segment_ink(shape, segments, half_width: float = 1.0) -> np.ndarray:
+    """(H, W) bool: pixels whose centres lie within ``half_width`` of one of ``segments``."""
+    h, w = shape
+    y, x = np.mgrid[0:h, 0:w]
+    centres = np.stack([x.ravel() + 0.5, y.ravel() + 0.5], axis=1)
+    near = np.min([segment_distance(centres, a, b) for a, b in segments], axis=0) <= half_width
+    return near.reshape(shape)
+
+
+@pytest.fixture(scope="module")
+def corner_box():
+    """A unit box seen from above its corner (0.5, 0.5, 0.5) and the projections of that
+    corner's three edges, its inner creases."""
+    cube = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    cam = orbit_camera(3.5, 45.0, 60.0, 0.55, 128, 128)
+    corner = np.array([0.5, 0.5, 0.5])
+    ends = [corner * s for s in (np.array([-1, 1, 1]), np.array([1, -1, 1]), np.array([1, 1, -1]))]
+    xy, _ = cam.project(np.stack([corner, *ends]))
+    return cube, cam, [(xy[0], xy[k]) for k in (1, 2, 3)]
+
+
+def test_ink_on_a_boxs_inner_creases_recalls_them(corner_box):
+    """Ink drawn on the three projected inner edges recalls all of the box's inner pixels
+    (a box has no ridge and no other crease) and is all precise; ink on one edge recalls
+    that edge's part of them: the two edges mirrored by the view's symmetry plane (x = y)
+    recall the same share, and the three shares add up to the whole (a little more: the
+    pixels near the corner are within 3 px of two edges); no ink recalls nothing."""
+    from core.training.metrics.legibility import ink_legibility
+
+    cube, cam, edges = corner_box
+    shape = (cam.height, cam.width)
+    every = ink_legibility([segment_ink(shape, edges)], cube, [cam])
+    assert every["inner_recall"] > 0.97 and every["stroke_precision"] == 1.0
+    shares = [ink_legibility([segment_ink(shape, [edge])], cube, [cam])["inner_recall"] for edge in edges]
+    assert shares[0] == pytest.approx(shares[1], abs=0.02)
+    assert min(shares) > 0.25 and 1.0 <= sum(shares) <= 1.2
+    empty = ink_legibility([np.zeros(shape, dtype=bool)], cube, [cam])
+    assert empty["inner_recall"] == 0.0 and empty["stroke_precision"] is None
+    with pytest.raises(ValueError, match="one ink mask per camera"):
+        ink_legibility([], cube, [cam])
+    with pytest.raises(ValueError, match="ink mask of"):
+        ink_legibility([np.zeros((64, 64), dtype=bool)], cube, [cam])
+
+
+def test_stroke_measures_are_the_ink_measures_of_the_strokes_visible_ink():
+    """``stroke_legibility`` of an SVG with strokes and a contour layer scores, for inner
+    recall and precision, exactly the strokes' visible ink as ``ink_legibility`` does, over
+    two views pooled."""
+    from core.guidance.mesh import MeshGuidance
+    from core.training.metrics.legibility import ink_legibility, stroke_legibility
+    from core.training.trainer import GenerateConfig
+    from core.visibility.contours import contour_layer
+
+    guidance = MeshGuidance(trimesh.creation.box((1.0, 1.0, 1.0)))
+    cams = [orbit_camera(3.5, 45.0, 60.0, 0.55, 128, 128), orbit_camera(3.5, 135.0, 60.0, 0.55, 128, 128)]
+    layer = contour_layer(guidance, GenerateConfig())
+    line = torch.tensor(np.linspace([1.0, 1.0, -0.9], [1.0, 1.0, 0.9], 4)[None], dtype=torch.float32) / math.sqrt(3)
+    art = VectorArt(line, "sketch", stroke_width=1.5)
+    svgs = [to_svg(art, cam, contours=layer(cam), contour_width=2.25) for cam in cams]
+    strokes = stroke_legibility(svgs, guidance.mesh, cams)
+    inks = ink_legibility([visible_ink(s, 0.25, "strokes") for s in svgs], guidance.mesh, cams)
+    assert strokes["stroke_ink"] > 0 and 0.0 < strokes["inner_recall"] < 1.0
+    assert {k: strokes[k] for k in inks} == inks

@@ -1,6 +1,7 @@
 """Legibility of the SVGs the product exports, on their visible pieces: how well a sketch
 reads as a line drawing of the mesh (``legibility``), what its strokes add to the contour
-layer (``stroke_legibility``) and how an icon's fills read as flat parts (``icon_legibility``)."""
+layer (``stroke_legibility``; ``ink_legibility`` scores any drawing's ink mask, Blender's Line
+Art's too, the same way) and how an icon's fills read as flat parts (``icon_legibility``)."""
 from __future__ import annotations
 
 import io
@@ -16,8 +17,8 @@ from ...guidance.raycast import Hits, caster_for, raycast
 from .evaluate import _mean
 
 __all__ = ["contour_pixels", "feature_pixels", "visible_ink", "visible_rgba", "piece_lengths", "visible_strokes",
-           "legibility", "inner_pixels", "group_pixels", "stroke_legibility", "isoperimetric_quotients", "srgb_to_lab",
-           "icon_legibility"]
+           "legibility", "inner_pixels", "group_pixels", "ink_legibility", "stroke_legibility",
+           "isoperimetric_quotients", "srgb_to_lab", "icon_legibility"]
 
 _COMMAND = re.compile(r"([A-Za-z])([^A-Za-z]*)")
 _NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
@@ -250,39 +251,53 @@ def inner_pixels(hits: Hits, smooth: Hits, diameter: float, crease_deg: float = 
     return lines & hits.mask & ~_within(contour, radius_px)
 
 
+def ink_legibility(inks, mesh, cameras, radius_px: float = 3.0, crease_deg: float = 40.0, ridge_deg: float = 20.0,
+                   scale: float = 0.025, jump_fraction: float = 0.02, groups: np.ndarray | None = None) -> dict:
+    """How one ink mask per camera (``(H, W)`` bool at the camera's size: any drawing's
+    lines, the strokes of ours or Blender's Line Art) draws the inner features of ``mesh``
+    (as ``legibility``): ``inner_recall`` (share of ``inner_pixels``, with ``crease_deg``,
+    ``ridge_deg``, ``scale`` and ``groups``, a label per face of ``mesh``, that have ink
+    within ``radius_px``) and ``stroke_precision`` (share of ink within ``radius_px`` of a
+    contour or inner-feature pixel), both pooled over the views."""
+    inks, cameras = list(inks), list(cameras)
+    if len(inks) != len(cameras) or not cameras:
+        raise ValueError(f"ink_legibility needs one ink mask per camera, got {len(inks)} and {len(cameras)}")
+    caster = caster_for(mesh)
+    diameter = object_diameter(caster.mesh)
+    total = dict(inner=0, recalled=0, ink=0, precise=0)
+    for ink, camera in zip(inks, cameras):
+        hits = raycast(caster, camera)
+        if np.shape(ink) != hits.mask.shape:
+            raise ValueError(f"ink mask of {np.shape(ink)[::-1]} px for a camera of {hits.mask.shape[::-1]} px")
+        inner = inner_pixels(hits, raycast(caster, camera, smooth_angle=crease_deg), diameter, crease_deg,
+                             ridge_deg, scale, radius_px, jump_fraction, groups)
+        features = inner | contour_pixels(hits, diameter, jump_fraction)
+        total["inner"] += int(inner.sum())
+        total["recalled"] += int((inner & _within(ink, radius_px)).sum())
+        total["ink"] += int(ink.sum())
+        total["precise"] += int((ink & _within(features, radius_px)).sum())
+    return {"inner_recall": _share(total["recalled"], total["inner"]),
+            "stroke_precision": _share(total["precise"], total["ink"]),
+            "inner_pixels": total["inner"], "stroke_ink": total["ink"]}
+
+
 def stroke_legibility(svgs, mesh, cameras, radius_px: float = 3.0, ink_threshold: float = 0.25,
                       crease_deg: float = 40.0, ridge_deg: float = 20.0, scale: float = 0.025,
                       jump_fraction: float = 0.02, groups: np.ndarray | None = None) -> dict:
     """What the strokes of one SVG per camera add to the contour layer, against ``mesh``
-    (as ``legibility``): ``inner_recall``, ``redundancy``, ``stroke_precision`` (pooled over
-    views) and ``mean_piece_px`` (see the module's docstring; ``inner_pixels`` with
-    ``ridge_deg``, ``scale`` and ``groups``, a label per face of ``mesh``)."""
+    (as ``legibility``): ``inner_recall`` and ``stroke_precision`` (``ink_legibility`` of
+    the strokes' visible ink), ``redundancy`` (pooled over views) and ``mean_piece_px``
+    (see the module's docstring)."""
     svgs, cameras = list(svgs), list(cameras)
     if len(svgs) != len(cameras) or not cameras:
         raise ValueError(f"stroke_legibility needs one SVG per camera, got {len(svgs)} and {len(cameras)}")
-    caster = caster_for(mesh)
-    diameter = object_diameter(caster.mesh)
-    total = dict(inner=0, recalled=0, ink=0, redundant=0, precise=0)
-    pieces = []
-    for svg, camera in zip(svgs, cameras):
-        hits = raycast(caster, camera)
-        inner = inner_pixels(hits, raycast(caster, camera, smooth_angle=crease_deg), diameter, crease_deg,
-                             ridge_deg, scale, radius_px, jump_fraction, groups)
-        features = inner | contour_pixels(hits, diameter, jump_fraction)
-        strokes = visible_ink(svg, ink_threshold, "strokes")
-        contours = visible_ink(svg, ink_threshold, "contours")
-        total["inner"] += int(inner.sum())
-        total["recalled"] += int((inner & _within(strokes, radius_px)).sum())
-        total["ink"] += int(strokes.sum())
-        total["redundant"] += int((strokes & _within(contours, radius_px)).sum())
-        total["precise"] += int((strokes & _within(features, radius_px)).sum())
-        pieces.append(piece_lengths(svg, "strokes"))
-    lengths = np.concatenate(pieces)
-    return {"inner_recall": _share(total["recalled"], total["inner"]),
-            "redundancy": _share(total["redundant"], total["ink"]),
-            "stroke_precision": _share(total["precise"], total["ink"]),
-            "mean_piece_px": float(lengths.mean()) if len(lengths) else None,
-            "inner_pixels": total["inner"], "stroke_ink": total["ink"]}
+    strokes = [visible_ink(svg, ink_threshold, "strokes") for svg in svgs]
+    drawn = ink_legibility(strokes, mesh, cameras, radius_px, crease_deg, ridge_deg, scale, jump_fraction, groups)
+    redundant = sum(int((ink & _within(visible_ink(svg, ink_threshold, "contours"), radius_px)).sum())
+                    for ink, svg in zip(strokes, svgs))
+    lengths = np.concatenate([piece_lengths(svg, "strokes") for svg in svgs])
+    return {**drawn, "redundancy": _share(redundant, drawn["stroke_ink"]),
+            "mean_piece_px": float(lengths.mean()) if len(lengths) else None}
 
 
 def isoperimetric_quotients(svg: str) -> np.ndarray:
