@@ -25,27 +25,47 @@ class MeshFileWarning(UserWarning):
 
 def load_mesh_file(path, up: str = "Z") -> trimesh.Trimesh:
     """The triangle mesh of ``path`` in Blender's frame. ``up="Y"`` turns a Y-up file (what
-    most tools write to OBJ) to Z up. Vertices with NaN or Inf are dropped with the faces
-    that use them, and a ``MeshFileWarning`` says how many; ``MeshFileError`` otherwise."""
+    most tools write to OBJ) to Z up. A file of parts in two or more materials (a glTF's
+    meshes, an OBJ's ``usemtl`` groups) keeps each face's material as a label in
+    ``face_attributes["material"]`` (``MeshGuidance(groups=)`` draws their borders).
+    Vertices with NaN or Inf are dropped with the faces that use them, and a
+    ``MeshFileWarning`` says how many; ``MeshFileError`` otherwise."""
     if up not in UP_AXES:
         raise MeshFileError(f"up axis must be one of {list(UP_AXES)}, got {up!r}")
     path = Path(path)
     if not path.is_file():
         raise MeshFileError(f"mesh file {path} does not exist")
     try:  # unprocessed, so the non-finite vertices are still there to count
-        loaded = trimesh.load(str(path), force="mesh", process=False)
+        loaded = trimesh.load(str(path), process=False)
+        parts = loaded.dump(concatenate=False) if isinstance(loaded, trimesh.Scene) else [loaded]
     except Exception as exc:  # trimesh's loaders raise many types for a damaged file
         raise MeshFileError(f"{path} is not a mesh file trimesh can read ({type(exc).__name__}: {exc})") from None
-    if not isinstance(loaded, trimesh.Trimesh) or len(loaded.faces) == 0:
+    parts = [m for m in parts if isinstance(m, trimesh.Trimesh) and len(m.faces)]
+    if not parts:
         raise MeshFileError(f"{path} holds no triangle mesh")
-    vertices, faces = np.asarray(loaded.vertices, np.float64), np.asarray(loaded.faces, np.int64)
-    faces = faces[_finite_faces(path, vertices, faces)]
+    offsets = np.cumsum([0] + [len(m.vertices) for m in parts[:-1]])
+    vertices = np.concatenate([np.asarray(m.vertices, np.float64) for m in parts])
+    faces = np.concatenate([np.asarray(m.faces, np.int64) + o for m, o in zip(parts, offsets)])
+    first = {}  # a material's label: the first part that has it (a part without one: its own)
+    labels = [first.setdefault(_material_name(m, i), len(first)) for i, m in enumerate(parts)]
+    material = np.repeat(np.array(labels, dtype=np.int64), [len(m.faces) for m in parts])
+    keep = _finite_faces(path, vertices, faces)
+    faces, material = faces[keep], material[keep]
     if len(faces) == 0:
         raise MeshFileError(f"{path}: no face has only finite vertices")
     vertices = np.where(np.isfinite(vertices), vertices, 0.0)  # unused now: processing drops them
     if up == "Y":
         vertices = vertices @ _Y_UP_TO_Z_UP.T
-    return trimesh.Trimesh(vertices, faces, process=True)
+    mesh = trimesh.Trimesh(vertices, faces, process=True)  # merges vertices; faces keep their order
+    if len(first) > 1 and len(np.unique(material)) > 1:
+        mesh.face_attributes["material"] = material
+    return mesh
+
+
+def _material_name(part: trimesh.Trimesh, index: int):
+    material = getattr(part.visual, "material", None)
+    name = getattr(material, "name", None)
+    return name if name else ("part", index)
 
 
 def _finite_faces(path: Path, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

@@ -80,7 +80,8 @@ def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
     if args.crop is not None:
         raise ValueError("--crop cuts a splat (--splat FILE); crop a mesh before")
     mesh = load_mesh(args.mesh, args.up)
-    return mesh, MeshGuidance(mesh, style=args.style, detail=config.sketch.detail), config
+    return mesh, MeshGuidance(mesh, style=args.style, detail=config.sketch.detail,
+                              groups=mesh.face_attributes.get("material")), config
 
 
 def check_out(out: Path) -> Path:

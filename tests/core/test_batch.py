@@ -13,6 +13,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import trimesh
 
@@ -394,3 +395,24 @@ def test_step_reports_are_the_first_the_last_and_one_per_interval_between():
     for k in range(1, 11):
         step(k, 10, 0.0, "settling")
     assert heard == [1, 4, 7, 10]
+
+
+def test_a_mesh_items_materials_reach_its_guidance(tmp_path):
+    """A glTF of two parts in two materials: the batch's guidance labels the faces by part and
+    draws the border between them."""
+    from batch.worker import guidance_of
+    from trimesh.visual.material import PBRMaterial
+
+    cap, body = (trimesh.creation.icosphere(3) for _ in range(2))
+    up = cap.triangles_center[:, 2] > 0.5
+    cap.update_faces(up), body.update_faces(~up)
+    for part, name in ((cap, "paint"), (body, "skin")):
+        part.remove_unreferenced_vertices()
+        part.visual = trimesh.visual.TextureVisuals(material=PBRMaterial(name=name, baseColorFactor=[200, 90, 40, 255]))
+    path = tmp_path / "painted.glb"
+    trimesh.Scene([cap, body]).export(path)
+    guidance, mesh, _ = guidance_of(Item(str(path), Settings()))
+    assert sorted(np.bincount(guidance.face_groups).tolist()) == sorted([len(cap.faces), len(body.faces)])
+    ring = np.concatenate(guidance.ridges) @ guidance.transform[:3, :3].T + guidance.transform[:3, 3]
+    # The cap's rim, where the parts meet, within the staircase of the triangles it follows.
+    assert len(ring) and np.abs(ring[:, 2] - 0.5).max() < 0.5 * cap.edges_unique_length.mean()

@@ -36,6 +36,21 @@ def test_a_y_up_file_is_turned_to_blender_z_up(tmp_path):
     assert y_up.is_volume and y_up.volume == pytest.approx(z_up.volume)
 
 
+def test_a_files_materials_reach_its_faces_as_labels(tmp_path):
+    """An OBJ whose faces ``usemtl`` two materials (one of them twice, apart): each face keeps
+    its material's label; one material, or none, gives no labels."""
+    (tmp_path / "two.mtl").write_text("newmtl skin\nKd 1 0.8 0.6\nnewmtl paint\nKd 0 0 1\n")
+    faces = ["f 1 3 2", "f 1 2 4", "f 2 3 4", "f 1 4 3"]
+    text = "mtllib two.mtl\n" + TETRA.split("f ")[0] + "usemtl skin\n" + "\n".join(faces[:2]) + \
+        "\nusemtl paint\n" + faces[2] + "\nusemtl skin\n" + faces[3] + "\n"
+    mesh = load_mesh_file(write(tmp_path / "two.obj", text))
+    labels = mesh.face_attributes["material"]
+    centres = mesh.triangles_center
+    paint = labels == labels[np.argmax(centres.sum(1))]  # face 2 3 4: the one off the axes' planes
+    assert paint.sum() == 1 and len(set(labels[~paint].tolist())) == 1
+    assert "material" not in load_mesh_file(write(tmp_path / "plain.obj", TETRA)).face_attributes
+
+
 @pytest.mark.parametrize("text, message", [
     ("hello", "holds no triangle mesh|not a mesh file"), ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", "not a mesh file"),
     ("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "no face has only finite vertices"),
