@@ -59,8 +59,7 @@ from core.camera import test_views  # noqa: E402
 from core.guidance.mesh import MeshGuidance  # noqa: E402
 from core.training.artifact import save_artifact  # noqa: E402
 from core.training.config import GenerateConfig, ProgressConfig, ScheduleConfig, SketchConfig  # noqa: E402
-from core.training.metrics import evaluate, icon_legibility, legibility, stroke_legibility  # noqa: E402
-from core.training.metrics.legibility import ink_legibility  # noqa: E402
+from core.training.metrics import evaluate, icon_legibility, ink_legibility, legibility, stroke_legibility  # noqa: E402
 from core.training.report import VIEW_SIZE, at_size, view_svgs, write_views  # noqa: E402
 from core.training.trainer import generate  # noqa: E402
 from core.visibility import ImportanceField  # noqa: E402

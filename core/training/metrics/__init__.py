@@ -43,14 +43,15 @@ a mesh with a label per face (material slots) also where the label changes (``gr
 """
 from .evaluate import (STYLE_SUFFIX, adjacent_pairs, chamfer_px, drawn_pieces, evaluate, ink_mask, object_diameter,
                        visibility_agreement)
-from .legibility import (contour_pixels, feature_pixels, icon_legibility, inner_pixels, isoperimetric_quotients,
-                         legibility, piece_lengths, srgb_to_lab, stroke_legibility, visible_ink, visible_rgba,
-                         visible_strokes)
+from .legibility import (contour_pixels, feature_pixels, icon_legibility, ink_legibility, inner_pixels,
+                         isoperimetric_quotients, legibility, piece_lengths, srgb_to_lab, stroke_legibility,
+                         visible_ink, visible_rgba, visible_strokes)
 from .perceptual import AlexLPIPS, ClipTextScore, load_alex_lpips
 
 __all__ = [
     "ink_mask", "chamfer_px", "drawn_pieces", "visibility_agreement", "adjacent_pairs", "AlexLPIPS",
     "load_alex_lpips", "ClipTextScore", "STYLE_SUFFIX", "evaluate", "object_diameter",
     "contour_pixels", "feature_pixels", "visible_ink", "visible_rgba", "piece_lengths", "visible_strokes",
-    "legibility", "inner_pixels", "stroke_legibility", "isoperimetric_quotients", "srgb_to_lab", "icon_legibility",
+    "legibility", "inner_pixels", "ink_legibility", "stroke_legibility", "isoperimetric_quotients", "srgb_to_lab",
+    "icon_legibility",
 ]
