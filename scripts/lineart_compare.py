@@ -96,7 +96,8 @@ def main(argv=None) -> int:
         artifact = load_artifact(args.artifact)
         config = GenerateConfig.from_dict(artifact.config)
         mesh = _case_mesh(args.case) if args.case is not None else load_mesh(args.mesh, args.up)
-        guidance = MeshGuidance(mesh, style=config.style, detail=config.sketch.detail)
+        guidance = MeshGuidance(mesh, style=config.style, detail=config.sketch.detail,
+                                groups=mesh.face_attributes.get("material"))
     except ValueError as exc:  # ArtifactError, a bad config, an unreadable mesh, an unknown case
         return _input_error(parser, str(exc))
 
@@ -106,7 +107,8 @@ def main(argv=None) -> int:
         # Our contour lines' width at this size (the training renders' stroke width scaled
         # and weighted, as view_svgs draws them).
         contour_px = CONTOUR_WEIGHT * artifact.art.stroke_width * camera.width / config.schedule.resolution
-        rows.append((our_tile(artifact, guidance, config, camera), render_lineart(guidance.mesh, camera, contour_px)))
+        rows.append((our_tile(artifact, guidance, config, camera), render_lineart(guidance.mesh, camera, contour_px,
+                                                                                   groups=guidance.face_groups)))
     layer = " + contour layer" if config.style == "sketch" and config.sketch.contour_layer else ""
     sheet = compose(rows, [f"Dream3DVG: {artifact.art.n_paths} strokes{layer}", "Blender Line Art (same camera)"])
     out = Path(args.out)
