@@ -135,9 +135,12 @@ def _read_mesh(context, settings) -> tuple[str, dict]:
     depsgraph = context.evaluated_depsgraph_get()
     vertices, faces = read.mesh_arrays(obj, depsgraph)
     inputs = {"vertices": vertices, "faces": faces}
-    groups = read.material_groups(obj, depsgraph) if settings.mesh_material_borders else None
-    if groups is not None:  # a multi-material mesh: the sketch draws its materials' borders
-        inputs["groups"] = groups
+    # An icon fills with the mesh's paint or its materials' colours; a sketch draws their
+    # borders where Material Borders is on.
+    borders = settings.mesh_material_borders
+    colors = read.triangle_colors(obj, depsgraph) if borders or settings.style == "icon" else None
+    groups = read.material_groups(obj, depsgraph) if borders else None
+    inputs.update({k: v for k, v in (("colors", colors), ("groups", groups)) if v is not None})
     return obj.name, inputs
 
 
@@ -193,8 +196,8 @@ register(Source(
                                                description="Mesh to draw (empty: the active object)"),
                 "mesh_material_borders": BoolProperty(
                     name="Material Borders", default=True,
-                    description="Sketches draw where the mesh's material changes (painted eyes, lips), "
-                                "as Line Art's Material Borders do")},
+                    description="Sketches draw where the mesh's material or flat vertex paint changes "
+                                "(painted eyes, lips), as Line Art's Material Borders do")},
     problem=_mesh_problem, read=_read_mesh, chosen=lambda settings: settings.mesh_object))
 
 register(Source(

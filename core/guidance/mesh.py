@@ -16,7 +16,7 @@ import trimesh
 
 from ..camera import Camera
 from ..gaussians.mesh_gaussians import surface_colors
-from ..vector.palette import palette, snap
+from ..vector.palette import paint_classes, palette, snap
 from .base import fit_unit_sphere, object_diameter
 from .detail import DETAIL
 from .features import boundary_lines, crease_polylines, ridge_lines
@@ -32,13 +32,48 @@ DEFAULT_COLOR = (0.30, 0.55, 0.85)
 ICON_POOL = 32  # training poses per phase of an icon (the splat guidance's pool)
 
 
-def _face_colors(mesh: trimesh.Trimesh) -> np.ndarray:
-    """(F, 3) colours in [0, 1] at face centres: vertex/face colours or the texture (read as
-    ``core.gaussians.from_mesh`` reads them), ``DEFAULT_COLOR`` for a mesh without any."""
-    if getattr(mesh.visual, "kind", None) not in ("vertex", "face", "texture"):
-        return np.tile(np.asarray(DEFAULT_COLOR), (len(mesh.faces), 1))
+def _face_colors(mesh: trimesh.Trimesh, colors=None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``(face (F, 3), corner (F, 3, 3) or None)`` colours in [0, 1]: from ``colors``, one RGB per
+    face (F, 3) or per face corner (F, 3, 3), else the mesh's vertex colours (per corner),
+    face colours or texture (at face centres, read as ``core.gaussians.from_mesh`` reads
+    them); ``(None, None)`` for a mesh without any."""
     n = len(mesh.faces)
-    return surface_colors(mesh, np.arange(n), np.full((n, 3), 1.0 / 3.0))
+    corner = None
+    if colors is not None:
+        colors = np.asarray(colors, dtype=np.float64)
+        if colors.shape not in ((n, 3), (n, 3, 3)) or not np.isfinite(colors).all():
+            raise ValueError(f"colors must be finite RGB per face ({n}, 3) or per corner ({n}, 3, 3), "
+                             f"got {colors.shape}")
+        colors = np.clip(colors, 0.0, 1.0)
+        corner = colors if colors.ndim == 3 else None
+        return (colors.mean(1) if corner is not None else colors), corner
+    kind = getattr(mesh.visual, "kind", None)
+    if kind == "vertex":
+        corner = np.asarray(mesh.visual.vertex_colors, dtype=np.float64)[:, :3][mesh.faces] / 255.0
+        return corner.mean(1), corner
+    if kind not in ("face", "texture"):
+        return None, None
+    return surface_colors(mesh, np.arange(n), np.full((n, 3), 1.0 / 3.0)), None
+
+
+def _with_paint(groups: np.ndarray | None, face: np.ndarray | None, corner: np.ndarray | None,
+                areas: np.ndarray) -> np.ndarray | None:
+    """The face ``groups`` (materials) split further by the flat paint of the colours
+    (``paint_classes``; a gradient or a photograph splits nothing). Per-corner colours are
+    classed per corner and a face takes its corners' majority: the faces a vertex-painted
+    border blends across go to one side, not to a class of their own."""
+    if corner is not None:
+        classes = paint_classes(corner.reshape(-1, 3), np.repeat(areas / 3.0, 3))
+        if classes is not None:
+            c = classes.reshape(-1, 3)
+            classes = np.where(c[:, 1] == c[:, 2], c[:, 1], c[:, 0])  # two of three agree, else the first
+    else:
+        classes = None if face is None else paint_classes(face, areas)
+    if classes is None:
+        return groups
+    if groups is None:
+        return classes
+    return np.unique(np.stack([groups, classes], 1), axis=0, return_inverse=True)[1].reshape(-1).astype(np.int64)
 
 
 def _check_groups(groups, n_faces: int) -> np.ndarray | None:
@@ -92,14 +127,19 @@ class MeshGuidance(BufferedGuidance):
     should be the same, as its strokes start on those lines.
 
     ``groups``: one integer label per face of ``mesh`` (its material slots, as Blender's
-    reader passes them), or None. A sketch draws where the label changes (``.face_groups``;
-    ``core.guidance.features.boundary_polylines``): a painted iris or a lip's edge is a line
-    from every view, though the shape has none there.
+    reader passes them), or None. ``colors``: RGB in [0, 1] per face (F, 3) or per face
+    corner (F, 3, 3) (Blender's colour attribute or materials' colours), None: the mesh's own
+    vertex colours, face colours or texture. Icons
+    fill with those colours (``DEFAULT_COLOR`` without any). A sketch draws where the label
+    changes and where flat paint changes colour (``.face_groups``; ``paint_classes``: a
+    gradient or a photographic texture is no paint; ``boundary_polylines``): a painted iris
+    or a lip's edge is a line from every view, though the shape has none there.
     """
 
     Config = MeshConfig
 
-    def __init__(self, mesh: trimesh.Trimesh, config: MeshConfig | None = None, groups=None, **settings):
+    def __init__(self, mesh: trimesh.Trimesh, config: MeshConfig | None = None, groups=None, colors=None,
+                 **settings):
         cfg = self.config = configure(MeshConfig, config, settings)
         check_mesh(mesh)
         self.face_groups = _check_groups(groups, len(mesh.faces))
@@ -116,13 +156,16 @@ class MeshGuidance(BufferedGuidance):
         self.mesh = mesh.copy()
         self.mesh.apply_transform(np.linalg.inv(self.transform))
         self._caster = MeshCaster(self.mesh)
-        colors = _face_colors(mesh)
-        self._face_color = snap(colors, palette(colors, self.mesh.area_faces, cfg.palette_size))
+        painted, corners = _face_colors(mesh, colors)
+        shades = np.tile(np.asarray(DEFAULT_COLOR), (len(mesh.faces), 1)) if painted is None else painted
+        self._face_color = snap(shades, palette(shades, self.mesh.area_faces, cfg.palette_size))
         self.detail = float(cfg.detail)
         # Lines the sketch targets draw besides silhouettes and creases (the crease map's):
-        # the groups' borders, ridges and valleys.
+        # the borders of the materials and of the flat paint, ridges and valleys.
         self.ridges = []
         if cfg.style != "icon":
+            self.face_groups = _check_groups(_with_paint(self.face_groups, painted, corners, self.mesh.area_faces),
+                                             len(mesh.faces))
             scale = self.detail * object_diameter(self.mesh)
             creases = crease_polylines(self.mesh, self.crease_angle)
             borders = boundary_lines(self.mesh, self.face_groups, creases, scale)
@@ -131,10 +174,11 @@ class MeshGuidance(BufferedGuidance):
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str = "cpu", progress=None) -> "MeshGuidance":
         """From world-space ``{"vertices" (V, 3), "faces" (F, 3)}`` and optionally the
-        ``"detail"`` scale and ``"groups"`` (F,) (ray casting: on the CPU; quick to prepare,
-        so no ``progress``)."""
+        ``"detail"`` scale, ``"groups"`` (F,) and ``"colors"`` (F, 3) (ray casting: on the CPU;
+        quick to prepare, so no ``progress``)."""
         return cls(trimesh.Trimesh(vertices=inputs["vertices"], faces=inputs["faces"], process=False),
-                   style=style, detail=inputs.get("detail", DETAIL), groups=inputs.get("groups"))
+                   style=style, detail=inputs.get("detail", DETAIL), groups=inputs.get("groups"),
+                   colors=inputs.get("colors"))
 
     @property
     def camera_pool(self) -> int:

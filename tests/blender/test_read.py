@@ -8,7 +8,7 @@ import bpy
 import numpy as np
 import pytest
 from bpy_extras.object_utils import world_to_camera_view
-from mathutils import Matrix, Vector
+from mathutils import Color, Matrix, Vector
 
 from dream3dvg_testing import addon_module
 
@@ -266,3 +266,33 @@ def test_a_splat_jobs_preparation_reaches_the_panel(addon, read):
     calls = []
     addon_module(addon, "panels.main").draw_progress(layout, job)
     assert calls == ["Preparing guidance: views 3/80"]
+
+
+def test_triangle_colors_are_blenders_paint_and_material_colours_in_srgb(read):
+    """Per triangle corner the active colour attribute (sRGB, as Blender converts it), else
+    per triangle its material's Base Color; a mesh with neither has none."""
+    bpy.ops.mesh.primitive_cube_add(size=2.0)
+    obj = bpy.context.active_object
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    assert read.triangle_colors(obj, depsgraph) is None
+    obj.data.materials.append(bpy.data.materials.new("untouched"))  # a new material's grey: no colour chosen
+    assert read.triangle_colors(obj, bpy.context.evaluated_depsgraph_get()) is None
+    obj.data.materials.clear()
+    red = bpy.data.materials.new("red")
+    red.use_nodes = True
+    red.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (0.2, 0.0, 0.0, 1.0)
+    obj.data.materials.append(red)
+    colors = read.triangle_colors(obj, bpy.context.evaluated_depsgraph_get())
+    srgb = Color((0.2, 0.0, 0.0)).from_scene_linear_to_srgb()
+    assert colors.shape == (12, 3)
+    np.testing.assert_allclose(colors, np.tile(tuple(srgb), (12, 1)), atol=1e-6)
+    paint = obj.data.color_attributes.new("paint", "BYTE_COLOR", "POINT")
+    for i, value in enumerate(paint.data):
+        value.color_srgb = (i / 8, 1.0 - i / 8, 0.5, 1.0)
+    obj.data.color_attributes.active_color = paint
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    colors = read.triangle_colors(obj, depsgraph)
+    _, faces = read.mesh_arrays(obj, depsgraph)
+    expected = np.array([tuple(v.color_srgb)[:3] for v in paint.data])[faces]
+    assert colors.shape == (12, 3, 3)
+    np.testing.assert_allclose(colors, expected, atol=1.5 / 255)  # bytes: within a step of 8 bits

@@ -165,7 +165,9 @@ def test_the_mesh_source_hands_its_materials_to_the_guidance(addon):
     bpy.ops.mesh.primitive_uv_sphere_add(segments=32, ring_count=16)
     obj = bpy.context.active_object
     for name in ("skin", "paint"):
-        obj.data.materials.append(bpy.data.materials.new(name))
+        material = bpy.data.materials.new(name)
+        material.use_nodes = True
+        obj.data.materials.append(material)
     settings = bpy.context.scene.dream3dvg
     settings.source, settings.mesh_object = "MESH", obj
     _, _, inputs = sources.read_source(bpy.context, settings)
@@ -185,6 +187,13 @@ def test_the_mesh_source_hands_its_materials_to_the_guidance(addon):
     # rim, the ring of its lowest vertices.
     ring = np.concatenate(guidance.ridges) @ guidance.transform[:3, :3].T + guidance.transform[:3, 3]
     np.testing.assert_allclose(ring[:, 2], corners[painted, :, 2].min(), atol=0.01)
+    # An icon fills with the materials' colours (sRGB of their Base Color), not a default blue.
+    obj.data.materials[1].diffuse_color = (0.0, 0.0, 0.0, 1.0)  # the viewport colour: not what the node shows
+    obj.data.materials[1].node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (1, 0, 0, 1)
+    settings.style = "icon"
+    icon = registry.build("mesh", sources.read_source(bpy.context, settings)[2], style="icon")
+    np.testing.assert_allclose(np.unique(icon._face_color[painted], axis=0), [[1.0, 0.0, 0.0]], atol=1e-6)
+    settings.style = "sketch"
 
 
 def test_the_panel_operator_settings_and_store_switch_on_no_source():

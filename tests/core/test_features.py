@@ -271,3 +271,26 @@ def test_a_painted_spheres_sketch_draws_its_border_and_keeps_it():
     assert on_ring(art.sample(16)[:on_features].double().numpy()).all()
     finished = generate(cfg, guidance).art
     assert on_ring(finished.sample(16).double().numpy()).any()
+
+
+def test_flat_paint_has_borders_and_a_gradient_none():
+    """Vertex paint in two flat colours (a red cap) is a border on the cap's ring, the faces it
+    blends across sent to one side; the same given per face corner, as Blender's reader
+    passes it, gives the same groups; a gradient from pole to pole is no paint."""
+    from core.guidance.mesh import MeshGuidance
+    from core.vector.palette import paint_classes
+
+    sphere, _ = _painted_sphere()
+    red = np.where((sphere.vertices[:, 2] > 0.5)[:, None], [[255, 0, 0, 255]], [[255, 255, 255, 255]])
+    painted = sphere.copy()
+    painted.visual = trimesh.visual.ColorVisuals(painted, vertex_colors=red.astype(np.uint8))
+    guidance = MeshGuidance(painted)
+    assert len(np.unique(guidance.face_groups)) == 2
+    (ring,) = guidance.ridges  # faces go to their corners' majority: within an edge of z = 0.5
+    assert np.abs(ring[:, 2] - 0.5).max() < sphere.edges_unique_length.mean()
+    corners = red[:, :3][sphere.faces] / 255.0
+    np.testing.assert_array_equal(MeshGuidance(sphere, colors=corners).face_groups, guidance.face_groups)
+    grey = np.repeat((sphere.vertices[:, 2:3] + 1.0) / 2.0, 3, axis=1)
+    assert MeshGuidance(sphere, colors=grey[sphere.faces]).face_groups is None
+    assert paint_classes(grey, np.ones(len(grey))) is None
+    assert MeshGuidance(sphere, colors=corners, style="icon").face_groups is None  # icons fill, draw no borders

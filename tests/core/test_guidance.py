@@ -568,9 +568,10 @@ def test_luminance_option_draws_colour_boundaries():
     g = MeshGuidance(quad, luminance=True)
     diagonal = np.stack([np.linspace(-0.5, 0.5, 9)] * 2 + [np.zeros(9)], 1) / np.sqrt(2)
     xy, _ = cam.project(diagonal)
-    plain = 1.0 - MeshGuidance(quad).targets([cam], 1.0)[0, 0].numpy()
     assert ink_near(1.0 - g.targets([cam], 1.0)[0, 0].numpy(), xy).all()
-    assert not ink_near(plain, xy).any()
+    # Two flat colours are paint: their border is a line without the option too (a gradient
+    # is no paint: test_features).
+    assert ink_near(1.0 - MeshGuidance(quad).targets([cam], 1.0)[0, 0].numpy(), xy).all()
 
 
 def test_every_large_depth_jump_is_drawn_and_smooth_surfaces_draw_nothing_inside():
