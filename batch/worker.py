@@ -90,8 +90,8 @@ def guidance_of(item: Item):
     if s.crop is not None:
         raise ValueError(f"{item.item}: --crop cuts a splat; this is a mesh (crop it in Blender)")
     mesh = load_mesh_file(item.item, s.up)
-    return (MeshGuidance(mesh, style=style, detail=s.detail, groups=mesh.face_attributes.get("material")), mesh,
-            config_of(item, "mesh"))
+    return (MeshGuidance(mesh, style=style, detail=s.detail, groups=mesh.face_attributes.get("material"),
+                         colors=mesh.face_attributes.get("colors")), mesh, config_of(item, "mesh"))
 
 
 def mesh_metrics(artifact, guidance, config, svgs, cameras) -> dict:

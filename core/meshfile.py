@@ -27,7 +27,9 @@ def load_mesh_file(path, up: str = "Z") -> trimesh.Trimesh:
     """The triangle mesh of ``path`` in Blender's frame. ``up="Y"`` turns a Y-up file (what
     most tools write to OBJ) to Z up. A file of parts in two or more materials (a glTF's
     meshes, an OBJ's ``usemtl`` groups) keeps each face's material as a label in
-    ``face_attributes["material"]`` (``MeshGuidance(groups=)`` draws their borders).
+    ``face_attributes["material"]`` (``MeshGuidance(groups=)`` draws their borders), and
+    vertex colours become ``face_attributes["colors"]`` (F, 3, 3), RGB per face corner
+    (``MeshGuidance(colors=)``).
     Vertices with NaN or Inf are dropped with the faces that use them, and a
     ``MeshFileWarning`` says how many; ``MeshFileError`` otherwise."""
     if up not in UP_AXES:
@@ -49,6 +51,7 @@ def load_mesh_file(path, up: str = "Z") -> trimesh.Trimesh:
     first = {}  # a material's label: the first part that has it (a part without one: its own)
     labels = [first.setdefault(_material_name(m, i), len(first)) for i, m in enumerate(parts)]
     material = np.repeat(np.array(labels, dtype=np.int64), [len(m.faces) for m in parts])
+    colors = _corner_colors(parts)
     keep = _finite_faces(path, vertices, faces)
     faces, material = faces[keep], material[keep]
     if len(faces) == 0:
@@ -59,7 +62,17 @@ def load_mesh_file(path, up: str = "Z") -> trimesh.Trimesh:
     mesh = trimesh.Trimesh(vertices, faces, process=True)  # merges vertices; faces keep their order
     if len(first) > 1 and len(np.unique(material)) > 1:
         mesh.face_attributes["material"] = material
+    if colors is not None:
+        mesh.face_attributes["colors"] = colors[keep]
     return mesh
+
+
+def _corner_colors(parts: list) -> np.ndarray | None:
+    """(F, 3, 3) RGB in [0, 1] at each face corner when every part has vertex colours, None
+    otherwise (merging vertices would blend a colour attribute; a face keeps its corners')."""
+    if not all(getattr(m.visual, "kind", None) == "vertex" for m in parts):
+        return None
+    return np.concatenate([np.asarray(m.visual.vertex_colors, np.float64)[:, :3][m.faces] / 255.0 for m in parts])
 
 
 def _material_name(part: trimesh.Trimesh, index: int):

@@ -81,7 +81,8 @@ def read_inputs(args) -> tuple[trimesh.Trimesh, MeshGuidance, GenerateConfig]:
         raise ValueError("--crop cuts a splat (--splat FILE); crop a mesh before")
     mesh = load_mesh(args.mesh, args.up)
     return mesh, MeshGuidance(mesh, style=args.style, detail=config.sketch.detail,
-                              groups=mesh.face_attributes.get("material")), config
+                              groups=mesh.face_attributes.get("material"),
+                              colors=mesh.face_attributes.get("colors")), config
 
 
 def check_out(out: Path) -> Path:

@@ -51,6 +51,23 @@ def test_a_files_materials_reach_its_faces_as_labels(tmp_path):
     assert "material" not in load_mesh_file(write(tmp_path / "plain.obj", TETRA)).face_attributes
 
 
+def test_a_files_vertex_colours_reach_each_face_corner(tmp_path):
+    """A PLY with vertex colours: each face corner keeps the colour of the vertex it sits on."""
+    import trimesh
+
+    box = trimesh.creation.box()
+    colours = (np.arange(len(box.vertices))[:, None] * [30, 7, 11] % 256).astype(np.uint8)
+    box.visual = trimesh.visual.ColorVisuals(box, vertex_colors=np.hstack([colours, np.full((8, 1), 255, np.uint8)]))
+    box.export(tmp_path / "box.ply")
+    mesh = load_mesh_file(tmp_path / "box.ply")
+    expected = {tuple(np.round(box.vertices[v], 6)): colours[v] / 255.0 for v in range(8)}
+    got = mesh.face_attributes["colors"]
+    for face, corners in zip(mesh.faces, got):
+        for v, rgb in zip(face, corners):
+            np.testing.assert_allclose(rgb, expected[tuple(np.round(mesh.vertices[v], 6))], atol=1e-9)
+    assert "colors" not in load_mesh_file(write(tmp_path / "plain.obj", TETRA)).face_attributes
+
+
 @pytest.mark.parametrize("text, message", [
     ("hello", "holds no triangle mesh|not a mesh file"), ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n", "not a mesh file"),
     ("v nan 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n", "no face has only finite vertices"),
