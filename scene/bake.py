@@ -104,13 +104,13 @@ class Bake:
             camera = driver.scene_camera(self.scene)
             if camera is None:
                 raise ValueError("the scene needs a perspective camera to bake visibility")
-            result = driver.evaluate(self.obj, camera)
+            result, layer = driver.evaluate_with_layer(self.obj, camera)
             self.verdicts.append(result.visible)
             self.points.append(read_curves(self.obj))
             if self.pencil is not None:  # one keyframe per frame in its layers, not an object per frame
                 driver.write_pencil(self.obj, camera, frame=frame, result=result)
             elif self.layered:
-                self.layers.append((frame, driver.contour_layer(self.obj, camera)))
+                self.layers.append((frame, layer))
         except ValueError as exc:
             self.rollback()
             raise ValueError(f"bake of {self.obj.name!r} failed at frame {frame}: {exc}") from None

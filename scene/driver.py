@@ -51,7 +51,7 @@ from . import contours, curves, deform, driver_cache, grease_pencil, intersectio
 from .objects import attach_child, child, is_result, remove_curve_child
 from .read import camera_from_object
 
-__all__ = ["evaluate", "scene_blocker", "write_pencil", "pause", "contour_paths", "horizon_paths", "contour_problem", "contour_layer", "contour_frame", "world_inverse", "write_contour_layer", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
+__all__ = ["evaluate", "evaluate_with_layer", "scene_blocker", "write_pencil", "pause", "contour_paths", "horizon_paths", "contour_problem", "contour_layer", "contour_frame", "world_inverse", "contour_camera", "contours_enabled", "update_object", "update_scene", "object_camera", "scene_camera",
            "viewport_camera", "results", "settings_changed", "clear_cache",
            "split_object", "VIEWPORT_INTERVAL_S", "stats"]
 
@@ -451,21 +451,26 @@ def contour_layer(obj, camera, depsgraph=None, blocker=False) -> dict | None:
                 width_px=s.contour_width, rgb=tuple(s.contour_color), frame=contour_frame(obj))
 
 
-def write_contour_layer(obj, camera, depsgraph=None, blocker=False):
-    """Write the contours of the world ``camera`` into the live contour child of ``obj``;
-    returns it, or None when ``obj`` has no layer."""
-    layer = contour_layer(obj, camera, depsgraph, blocker)
-    return None if layer is None else contours.write_contours(obj, **layer)
-
-
-def _write_contours(obj, camera, depsgraph, blocker) -> bool:
-    """Rewrite (or remove) the live contour child of ``obj`` for the world ``camera``."""
-    t0 = time.perf_counter()
-    if write_contour_layer(obj, camera, depsgraph, blocker) is None:
+def _write_contours(obj, layer, started: float) -> bool:
+    """Rewrite the live contour child of ``obj`` with ``layer`` (``contour_layer``, begun at
+    ``started``), or remove it when None."""
+    if layer is None:
         return contours.remove_contours(obj) > 0
+    contours.write_contours(obj, **layer)
     stats["contour_writes"] += 1
-    stats["contour_ms"] = 1e3 * (time.perf_counter() - t0)
+    stats["contour_ms"] = 1e3 * (time.perf_counter() - started)
     return True
+
+
+def _off_the_layer(obj, evaluator, camera, result, layer):
+    """``result`` with the stroke samples on ``layer``'s lines hidden (``core.visibility.
+    layer_overlap``): where the contour layer draws a fold's outline, the stroke on that
+    fold does not draw it twice. Icons and results without a layer keep theirs."""
+    from ..core.visibility.layer_overlap import off_the_lines
+
+    if layer is None or result.closed:
+        return result
+    return off_the_lines(evaluator.samples, object_camera(camera, obj), result, layer["polylines"])
 
 
 def _nothing_occludes(camera):
@@ -545,13 +550,21 @@ def _follow(obj, depsgraph) -> None:
 
 def evaluate(obj, camera, depsgraph=None):
     """``core.visibility`` verdicts (a ``VisibilityResult``) of result ``obj`` seen by the
-    world ``camera``, with the rest of the scene hiding what it covers: exactly what the
-    driver writes and the exporters use. The strokes follow their deformed guidance and
-    the splines are read again first (edits made since the last depsgraph update count)."""
+    world ``camera``, with the rest of the scene hiding what it covers and the stroke pieces
+    on its contour layer hidden (``_off_the_layer``): exactly what the driver writes and the
+    exporters use. The strokes follow their deformed guidance and the splines are read
+    again first (edits made since the last depsgraph update count)."""
+    return evaluate_with_layer(obj, camera, depsgraph)[0]
+
+
+def evaluate_with_layer(obj, camera, depsgraph=None):
+    """``(evaluate(...), contour_layer(...))`` of one view, the layer found once."""
     _follow(obj, depsgraph)
     driver_cache.entry(obj).dirty = True
-    return _verdicts(obj, _evaluator(obj, depsgraph), object_camera(camera, obj),
-                     scene_blocker(obj, depsgraph))
+    evaluator, blocker = _evaluator(obj, depsgraph), scene_blocker(obj, depsgraph)
+    result = _verdicts(obj, evaluator, object_camera(camera, obj), blocker)
+    layer = contour_layer(obj, camera, depsgraph, blocker)
+    return _off_the_layer(obj, evaluator, camera, result, layer), layer
 
 
 def _view_key(obj, camera) -> tuple:
@@ -573,6 +586,9 @@ def update_object(obj, camera, depsgraph=None, force: bool = False, occluder=Non
     if not force and key == entry.view_key:
         return False
     result = _verdicts(obj, evaluator, object_camera(camera, obj), blocker)
+    started = time.perf_counter()
+    layer = contour_layer(obj, camera, depsgraph, blocker)
+    result = _off_the_layer(obj, evaluator, camera, result, layer)
     if (problem := contour_problem(obj)) is not None:
         _say_once(problem)
     _busy = True
@@ -580,7 +596,7 @@ def update_object(obj, camera, depsgraph=None, force: bool = False, occluder=Non
         curves.ensure_materials_of(obj)
         wrote_curve = curves.set_path_visibility(obj, result.visible)
         wrote_split = obj.dream3dvg.split_segments and not result.closed and _write_split(obj, entry, result)
-        wrote_contours = _write_contours(obj, camera, depsgraph, blocker)
+        wrote_contours = _write_contours(obj, layer, started)
         if grease_pencil.pencil_object(obj) is not None:
             write_pencil(obj, camera, depsgraph, result=result, blocker=blocker)
     finally:

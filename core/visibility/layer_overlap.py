@@ -15,10 +15,11 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..camera import Camera
+from ..guidance.lines import _densify
 from ..vector.paths import VectorArt
 from .pieces import MIN_PIECE, VisibilityResult, merge_short_runs, screen_weights
 
-__all__ = ["off_the_layer", "LAYER_RADIUS"]
+__all__ = ["off_the_layer", "off_the_lines", "LAYER_RADIUS"]
 
 # Of the image side: a stroke whose centre lies within 3 px of the layer's ink reads as the
 # same line; the layer's ink reaches about 1 px from its centre at 256 px (2.25 px wide).
@@ -47,12 +48,33 @@ def _contour_points(contours) -> np.ndarray:
 def off_the_layer(art: VectorArt, camera: Camera, result: VisibilityResult, contours,
                   radius: float = LAYER_RADIUS, min_piece: float = MIN_PIECE) -> VisibilityResult:
     """``result`` (the verdicts of ``art`` from ``camera``) with the samples within
-    ``radius`` x the image side of the ``contours`` (that view's layer) hidden."""
-    points = _contour_points(contours)
+    ``radius`` x the image side of the ``contours`` (that view's layer: pixel cubics
+    ``(m, 4, 2)`` per path) hidden."""
+    k = result.sample_visible.shape[1]
+    return _off(art.sample(k).detach().double().cpu().numpy().reshape(-1, 3), camera, result,
+                _contour_points(contours), radius, min_piece)
+
+
+def off_the_lines(samples: np.ndarray, camera: Camera, result: VisibilityResult, polylines,
+                  radius: float = LAYER_RADIUS, min_piece: float = MIN_PIECE) -> VisibilityResult:
+    """``off_the_layer`` for the layer's pixel polylines ``[(points (n, 2+), closed), ...]``
+    (what the layer is fitted to, within 0.4 px of it) and the verdicts' own ``samples``
+    ``(n k, 3)`` (``VisibilityEvaluator.samples``): the Blender driver's form."""
+    points = [_densify(_closed(np.asarray(p, dtype=np.float64)[:, :2], closed), _STEP_PX) for p, closed in polylines
+              if len(p) > 1]
+    return _off(samples, camera, result, np.concatenate(points) if points else np.zeros((0, 2)), radius, min_piece)
+
+
+def _closed(points: np.ndarray, closed: bool) -> np.ndarray:
+    return np.vstack([points, points[:1]]) if closed else points
+
+
+def _off(samples: np.ndarray, camera: Camera, result: VisibilityResult, points: np.ndarray, radius: float,
+         min_piece: float) -> VisibilityResult:
     if len(points) == 0:
         return result
     n, k = result.sample_visible.shape
-    xy, z = camera.project(art.sample(k).detach().double().cpu().numpy().reshape(-1, 3))
+    xy, z = camera.project(samples)
     side = max(camera.width, camera.height)
     near = (cKDTree(points).query(xy)[0] <= radius * side).reshape(n, k)
     shown = result.sample_visible & ~near

@@ -65,7 +65,7 @@ def test_ctrl_c_and_cancel_keep_nothing(bake, mods, scene, result, monkeypatch):
     orbit(scene)
     before = state(result)
     calls = []
-    evaluate = bake.driver.evaluate
+    evaluate = bake.driver.evaluate_with_layer
 
     def interrupted(*args, **kwargs):
         calls.append(1)
@@ -73,7 +73,7 @@ def test_ctrl_c_and_cancel_keep_nothing(bake, mods, scene, result, monkeypatch):
             raise KeyboardInterrupt
         return evaluate(*args, **kwargs)
 
-    monkeypatch.setattr(bake.driver, "evaluate", interrupted)
+    monkeypatch.setattr(bake.driver, "evaluate_with_layer", interrupted)
     with pytest.raises(KeyboardInterrupt):
         bake.bake_visibility(bpy.context, result, 1, 4)
     assert state(result) == before

@@ -187,6 +187,7 @@ def test_camera_moves_and_frames_set_the_slots_core_visibility_predicts(mods, sc
     obj.dream3dvg.tau_alpha = 0.9  # the fresh field scores about 0.9: some curves pass
     sphere = occluder_sphere()
     obj.dream3dvg.occluder = sphere
+    obj.dream3dvg.show_contours = False  # occlusion alone: test_layer_overlap_blender.py has the layer's part
     seen_hidden = 0
     for eye in ([6.0, 0.5, 1.0], [-5.0, 3.0, 2.0], [0.5, 0.2, 7.0]):
         place_camera(scene.camera, OFFSET + np.array(eye))
@@ -214,6 +215,7 @@ def test_driver_survives_save_and_open_and_can_be_switched_off(mods, scene_with_
     mods["store"].store_field(obj, field.to_dict())
     obj.dream3dvg.tau_alpha = 0.9
     obj.dream3dvg.occluder = occluder_sphere()
+    obj.dream3dvg.show_contours = False  # occlusion alone: test_layer_overlap_blender.py has the layer's part
     path = str(tmp_path / "scene.blend")
     bpy.ops.wm.save_as_mainfile(filepath=path)
     bpy.ops.wm.open_mainfile(filepath=path)
@@ -245,6 +247,7 @@ def test_user_edits_to_the_splines_are_honoured(mods, scene_with_camera):
     obj = mods["curves"].write_curves("result", art, transform())
     sphere = occluder_sphere()
     obj.dream3dvg.occluder = sphere
+    obj.dream3dvg.show_contours = False  # occlusion alone: test_layer_overlap_blender.py has the layer's part
     bpy.context.view_layer.update()
     # Drag every curve to the far side of the sphere (a user edit), then look again.
     for s in obj.data.splines:
@@ -264,6 +267,7 @@ def test_split_per_segment_pieces_follow_the_sample_verdicts(mods, scene_with_ca
     obj = mods["curves"].write_curves("result", art, transform())
     sphere = occluder_sphere()
     obj.dream3dvg.occluder = sphere
+    obj.dream3dvg.show_contours = False  # occlusion alone: test_layer_overlap_blender.py has the layer's part
     obj.dream3dvg.split_segments = True
     place_camera(bpy.context.scene.camera, OFFSET + np.array([0.0, 6.0, 0.5]))
     bpy.context.view_layer.update()

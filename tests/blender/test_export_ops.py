@@ -30,6 +30,7 @@ def result(addon):
     obj = curves.write_curves("result", art, transform())
     sphere = occluder_sphere()
     obj.dream3dvg.occluder = sphere
+    obj.dream3dvg.show_contours = False  # occlusion alone: test_layer_overlap_blender.py has the layer's part
     obj.dream3dvg.hidden_opacity = 0.3
     # An animated camera half way round the object over frames 1..5.
     for frame, angle in ((1, 0.0), (5, 0.5 * np.pi)):
@@ -54,7 +55,6 @@ def scene_camera_in(obj):
 def test_export_svg_is_core_to_svg_for_each_frame(result, tmp_path, split):
     obj, art, sphere = result
     obj.dream3dvg.split_segments = split
-    obj.dream3dvg.show_contours = False  # the strokes alone here; test_contours_blender checks the layer
     path = tmp_path / "view.svg"
     assert bpy.ops.dream3dvg.export_svg(filepath=str(path), object_name="result", scope="RESULT", use_range=True,
                                         frame_start=1, frame_end=3) == {"FINISHED"}

@@ -122,8 +122,14 @@ def _restore(shown):
     bpy.context.view_layer.update()
 
 
-def oracle_slots(scene, obj, margin=0.02, vote=0.75):
-    """Per spline: 0 when >= ``vote`` of its in-frame samples are seen by scene ray casts."""
+def oracle_slots(scene, obj, mods, margin=0.02, vote=0.75, layer_px=4.0 / 256):
+    """Per spline: 0 when >= ``vote`` of its in-frame samples are seen by scene ray casts and
+    not all of those lie on the drawn contour layer (within ``layer_px`` of the image side of
+    its child's lines, both projected by Blender's ``world_to_camera_view``: the layer
+    draws that line, core.visibility.layer_overlap)."""
+    from bpy_extras.object_utils import world_to_camera_view
+    from scipy.spatial import cKDTree
+
     samples = world_samples(obj)
     eye = np.array(scene.camera.matrix_world.translation)
     shown = _curves_hidden(scene)
@@ -131,7 +137,18 @@ def oracle_slots(scene, obj, margin=0.02, vote=0.75):
         hidden = _ray_hidden(scene, eye, samples.reshape(-1, 3), margin).reshape(samples.shape[:2])
     finally:
         _restore(shown)
-    return np.where((~hidden).mean(1) >= vote - 1e-9, 0, 1)
+    out = np.where((~hidden).mean(1) >= vote - 1e-9, 0, 1)
+    layer = contour_world_points(mods, obj)
+    if len(layer):
+        size = np.array([scene.render.resolution_x, scene.render.resolution_y]) * scene.render.resolution_percentage / 100
+
+        def pixels(points):
+            return np.array([tuple(world_to_camera_view(scene, scene.camera, Vector(p)))[:2] for p in points]) * size
+
+        near = (cKDTree(pixels(layer)).query(pixels(samples.reshape(-1, 3)))[0] <= layer_px * size.max())
+        on_layer = (near.reshape(hidden.shape) | hidden).all(1)
+        out[on_layer] = 1
+    return out
 
 
 def slots(obj):
@@ -211,14 +228,14 @@ def add_box(location, scale):
 def test_another_object_hides_strokes_and_contours(mods, scene, torus_and_sphere):
     torus, sphere, (torus_result, sphere_result) = torus_and_sphere
     for obj in (torus_result, sphere_result):  # alone: the slots already agree
-        assert (slots(obj) == oracle_slots(scene, obj)).mean() >= 0.95
+        assert (slots(obj) == oracle_slots(scene, obj, mods)).mean() >= 0.95
     before = slots(torus_result).copy()
     box = add_box((-0.6, -3.0, 0.2), (0.9, 0.1, 1.6))  # between the camera and the left of the torus
     bpy.context.view_layer.update()
-    want = oracle_slots(scene, torus_result)
+    want = oracle_slots(scene, torus_result, mods)
     assert (want != before).sum() >= 5, "the box must really hide strokes that were visible"
     assert (slots(torus_result) == want).mean() >= 0.95
-    assert (slots(sphere_result) == oracle_slots(scene, sphere_result)).mean() >= 0.95
+    assert (slots(sphere_result) == oracle_slots(scene, sphere_result, mods)).mean() >= 0.95
     share, count = contours_behind_others(mods, scene, torus_result, torus)
     assert count > 20 and share <= 0.01
     # The sphere sketch's guidance stands in front of part of the torus too: the torus's
@@ -249,7 +266,7 @@ def test_occluder_modes_and_a_collection_instance(mods, scene, torus_and_sphere)
     instance.location = (-0.6, -3.0, 0.2)
     scene.collection.objects.link(instance)
     bpy.context.view_layer.update()
-    want = oracle_slots(scene, torus_result)
+    want = oracle_slots(scene, torus_result, mods)
     alone = slots(torus_result).copy()
     torus_result.dream3dvg.occluders = "GUIDANCE"
     guidance_only = slots(torus_result).copy()
@@ -278,10 +295,10 @@ def test_a_guidance_hidden_from_render_still_hides(mods, scene, torus_and_sphere
     sphere.location = (-0.6, -3.0, 0.3)
     sphere.hide_render = torus.hide_render = True
     bpy.context.view_layer.update()
-    want = oracle_slots(scene, torus_result)
+    want = oracle_slots(scene, torus_result, mods)
     assert (want == 1).sum() >= 10
     assert (slots(torus_result) == want).mean() >= 0.95
-    assert (slots(sphere_result) == oracle_slots(scene, sphere_result)).mean() >= 0.95
+    assert (slots(sphere_result) == oracle_slots(scene, sphere_result, mods)).mean() >= 0.95
 
 
 def test_scene_svg_has_a_group_per_result_cut_by_the_scene(mods, scene, torus_and_sphere, tmp_path):
@@ -301,7 +318,7 @@ def test_scene_svg_has_a_group_per_result_cut_by_the_scene(mods, scene, torus_an
     assert bpy.ops.dream3dvg.export_svg(filepath=str(path)) == {"FINISHED"}
     text = path.read_text()
     visible_after = len(re.findall(r'id="torus_sketch-path-\d+"[^>]*data-visible="true"', text))
-    want = oracle_slots(scene, torus_result)
+    want = oracle_slots(scene, torus_result, mods)
     assert visible_after < visible_before and abs(visible_after - (want == 0).sum()) <= 0.05 * len(want)
     png = bytes(resvg_py.svg_to_bytes(svg_string=text))
     assert png[:8] == b"\x89PNG\r\n\x1a\n"  # resvg reads the one drawing
@@ -373,7 +390,7 @@ def test_strokes_follow_an_armature_bend(mods, scene):
     moved = np.linalg.norm(world_samples(obj) - rest, axis=-1).max()
     assert moved > 0.3  # the upper half really swung round
     assert near_surface_share(obj, cyl, 0.01 * size) >= 0.95
-    assert (slots(obj) == oracle_slots(scene, obj)).mean() >= 0.95
+    assert (slots(obj) == oracle_slots(scene, obj, mods)).mean() >= 0.95
     # Off: the strokes stay where they were; back on: they follow again.
     obj.dream3dvg.follow_deformation = False
     scene.frame_set(1)

@@ -44,3 +44,26 @@ def test_a_stroke_whose_ink_touches_the_layers_ink_within_3_px_is_hidden():
     result = curve_visibility(art, CAM, depth_fn=lambda camera: nothing)
     assert result.sample_visible.all()
     assert not off_the_layer(art, CAM, result, layer).sample_visible.any()
+
+
+def test_the_layers_polylines_hide_what_its_cubics_hide():
+    """The driver's form (``off_the_lines``: the pixel polylines the layer is fitted to, a
+    closed one back to its start, and the evaluator's own samples) gives the verdicts of the
+    cubics' form: a square outline, a stroke along its closing side, one across the square."""
+    from core.visibility import VisibilityEvaluator
+    from core.visibility.layer_overlap import off_the_lines
+
+    corners = np.array([[20.5, 20.5], [100.5, 20.5], [100.5, 100.5], [20.5, 100.5]])
+    sides = [np.linspace(a, b, 4) for a, b in zip(corners, np.roll(corners, -1, 0))]
+    strokes = np.stack([_stroke((20, 30), (20, 90)),     # along the closing side (x = 20.5)
+                        _stroke((30, 60), (90, 60))])    # across the inside
+    art = VectorArt(torch.as_tensor(strokes, dtype=torch.float32), "sketch", stroke_width=1.5)
+    nothing = (np.zeros((128, 128)), np.zeros((128, 128)))
+    evaluator = VisibilityEvaluator(art, depth_fn=lambda camera: nothing)
+    result = evaluator(CAM)
+    cubics = off_the_layer(art, CAM, result, [np.stack(sides)])
+    lines = off_the_lines(evaluator.samples, CAM, result, [(corners, True)])
+    np.testing.assert_array_equal(lines.sample_visible, cubics.sample_visible)
+    assert not lines.visible[0] and lines.sample_visible[1].all()
+    open_square = off_the_lines(evaluator.samples, CAM, result, [(corners, False)])  # no closing side
+    assert open_square.sample_visible.all()
