@@ -163,8 +163,8 @@ def _densify(points: np.ndarray, spacing: float) -> np.ndarray:
     """Points along a polyline no farther than ``spacing`` apart."""
     seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
     steps = np.maximum(1, np.ceil(seg / spacing)).astype(int)
-    t = np.concatenate([np.arange(n) / n for n in steps])
     start = np.repeat(np.arange(len(seg)), steps)
+    t = (np.arange(len(start)) - np.repeat(np.cumsum(steps) - steps, steps)) / steps[start]
     return np.vstack([points[start] + t[:, None] * (points[start + 1] - points[start]), points[-1:]])
 
 

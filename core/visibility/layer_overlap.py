@@ -60,7 +60,10 @@ def off_the_lines(samples: np.ndarray, camera: Camera, result: VisibilityResult,
     """``off_the_layer`` for the layer's pixel polylines ``[(points (n, 2+), closed), ...]``
     (what the layer is fitted to, within 0.4 px of it) and the verdicts' own ``samples``
     ``(n k, 3)`` (``VisibilityEvaluator.samples``): the Blender driver's form."""
-    points = [_densify(_closed(np.asarray(p, dtype=np.float64)[:, :2], closed), _STEP_PX) for p, closed in polylines
+    # A quarter of the radius apart: a sample's distance to the line is then off by at most
+    # an eighth of it, and a large view's layer is not thousands of points (the driver's time).
+    step = max(_STEP_PX, 0.25 * radius * max(camera.width, camera.height))
+    points = [_densify(_closed(np.asarray(p, dtype=np.float64)[:, :2], closed), step) for p, closed in polylines
               if len(p) > 1]
     return _off(samples, camera, result, np.concatenate(points) if points else np.zeros((0, 2)), radius, min_piece)
 
@@ -76,8 +79,10 @@ def _off(samples: np.ndarray, camera: Camera, result: VisibilityResult, points: 
     n, k = result.sample_visible.shape
     xy, z = camera.project(samples)
     side = max(camera.width, camera.height)
-    near = (cKDTree(points).query(xy)[0] <= radius * side).reshape(n, k)
-    shown = result.sample_visible & ~near
+    seen = np.flatnonzero(result.sample_visible)  # only what is drawn can lie on the layer (a view hides half)
+    near = np.isfinite(cKDTree(points).query(xy[seen], distance_upper_bound=radius * side * (1 + 1e-9))[0])
+    shown = result.sample_visible.copy()
+    shown.reshape(-1)[seen[near]] = False
     weights = screen_weights(xy.reshape(n, k, 2), z.reshape(n, k), result.closed)
     # A hidden run as short as where a stroke crosses the layer square (two radii) merges back:
     # the crossing does not cut the stroke in two.
