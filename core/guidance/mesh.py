@@ -2,7 +2,8 @@
 
 Everything comes from an exact ray cast (embree) of the mesh after normalising it into the
 unit sphere. Sketch targets are black line drawings on white (silhouettes + creases + the
-ridges and valleys at the drawing's scale, ``core.guidance.features.ridge_lines``, coarse to fine,
+borders of materials and flat paint + the ridges and valleys at the drawing's scale,
+``core.guidance.features.ridge_lines``, coarse to fine,
 see ``core.guidance.targets``); icon targets are flat-shaded colour images with a
 few posterised shade levels, as a flat vector icon would be filled.
 """
@@ -128,12 +129,12 @@ class MeshGuidance(BufferedGuidance):
 
     ``groups``: one integer label per face of ``mesh`` (its material slots, as Blender's
     reader passes them), or None. ``colors``: RGB in [0, 1] per face (F, 3) or per face
-    corner (F, 3, 3) (Blender's colour attribute or materials' colours), None: the mesh's own
-    vertex colours, face colours or texture. Icons
-    fill with those colours (``DEFAULT_COLOR`` without any). A sketch draws where the label
-    changes and where flat paint changes colour (``.face_groups``; ``paint_classes``: a
-    gradient or a photographic texture is no paint; ``boundary_polylines``): a painted iris
-    or a lip's edge is a line from every view, though the shape has none there.
+    corner (F, 3, 3) (Blender's colour attribute or materials' colours), None: the mesh's
+    own vertex colours, face colours or texture. Icons fill with those colours
+    (``DEFAULT_COLOR`` without any). A sketch draws where the label changes and where flat
+    paint changes colour (``.face_groups``; ``paint_classes``: a gradient or a photographic
+    texture is no paint; ``boundary_polylines``): a painted iris or a lip's edge is a line
+    from every view, though the shape has none there.
     """
 
     Config = MeshConfig
@@ -174,8 +175,8 @@ class MeshGuidance(BufferedGuidance):
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str = "cpu", progress=None) -> "MeshGuidance":
         """From world-space ``{"vertices" (V, 3), "faces" (F, 3)}`` and optionally the
-        ``"detail"`` scale, ``"groups"`` (F,) and ``"colors"`` (F, 3) (ray casting: on the CPU;
-        quick to prepare, so no ``progress``)."""
+        ``"detail"`` scale, ``"groups"`` (F,) and ``"colors"`` (F, 3) or (F, 3, 3) (ray casting:
+        on the CPU; quick to prepare, so no ``progress``)."""
         return cls(trimesh.Trimesh(vertices=inputs["vertices"], faces=inputs["faces"], process=False),
                    style=style, detail=inputs.get("detail", DETAIL), groups=inputs.get("groups"),
                    colors=inputs.get("colors"))
