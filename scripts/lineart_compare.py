@@ -83,6 +83,8 @@ def main(argv=None) -> int:
     parser.add_argument("--mesh", help="the mesh file the artifact was made from; default Suzanne")
     parser.add_argument("--case", help="a bench/quality.py case the artifact was made from (instead of --mesh)")
     parser.add_argument("--up", choices=UP_AXES, default="Z", help="the mesh file's up axis")
+    parser.add_argument("--crease", type=float, default=40.0,
+                        help="Line Art draws faces meeting at more than this many degrees as creases (40: its default)")
     args = parser.parse_args(argv)
     cameras = test_views(SIZE, SIZE)
     views = args.view or [14]
@@ -108,9 +110,11 @@ def main(argv=None) -> int:
         # and weighted, as view_svgs draws them).
         contour_px = CONTOUR_WEIGHT * artifact.art.stroke_width * camera.width / config.schedule.resolution
         rows.append((our_tile(artifact, guidance, config, camera), render_lineart(guidance.mesh, camera, contour_px,
+                                                                                   crease_deg=args.crease,
                                                                                    groups=guidance.face_groups)))
     layer = " + contour layer" if config.style == "sketch" and config.sketch.contour_layer else ""
-    sheet = compose(rows, [f"Dream3DVG: {artifact.art.n_paths} strokes{layer}", "Blender Line Art (same camera)"])
+    crease = "" if args.crease == 40.0 else f", creases over {args.crease:g} degrees"
+    sheet = compose(rows, [f"Dream3DVG: {artifact.art.n_paths} strokes{layer}", f"Blender Line Art (same camera{crease})"])
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     sheet.save(out)
