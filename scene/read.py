@@ -9,11 +9,10 @@ from __future__ import annotations
 from contextlib import contextmanager
 
 import numpy as np
-from mathutils import Color
 
 from .points import PointsError, read_points
 
-__all__ = ["MeshError", "mesh_flat", "mesh_arrays", "material_groups", "triangle_colors", "read_splat", "bounds_box",
+__all__ = ["MeshError", "mesh_flat", "mesh_arrays", "evaluated_mesh", "read_splat", "bounds_box",
            "cursor_location", "camera_from_object"]
 
 
@@ -48,7 +47,7 @@ def mesh_flat(mesh) -> tuple[np.ndarray, np.ndarray]:
 
 
 @contextmanager
-def _evaluated(obj, depsgraph):
+def evaluated_mesh(obj, depsgraph):
     """``(evaluated object, its mesh with loop triangles)``, freed on leaving."""
     evaluated = obj.evaluated_get(depsgraph)
     mesh = evaluated.to_mesh()
@@ -59,74 +58,12 @@ def _evaluated(obj, depsgraph):
         evaluated.to_mesh_clear()
 
 
-def _triangle_slots(evaluated, mesh) -> np.ndarray:
-    """Per loop triangle its material slot (an index past the slots draws with the last
-    slot's material, as Blender does)."""
-    slot = np.empty(len(mesh.loop_triangles), dtype=np.int32)
-    mesh.loop_triangles.foreach_get("material_index", slot)
-    return np.clip(slot, 0, max(len(evaluated.material_slots) - 1, 0))
-
-
-def material_groups(obj, depsgraph) -> np.ndarray | None:
-    """The material of each triangle of ``mesh_arrays(obj, depsgraph)`` as (F,) int64 labels
-    (slots holding one material share a label, as do the empty slots: Blender's default), or
-    None where the triangles show fewer than two: the borders a sketch draws there."""
-    with _evaluated(obj, depsgraph) as (evaluated, mesh):
-        slot = _triangle_slots(evaluated, mesh)
-        names = [None if s.material is None else s.material.name for s in evaluated.material_slots]
-    if not names:
-        return None
-    first = {}  # a material's label: the first slot that holds it
-    groups = np.array([first.setdefault(name, len(first)) for name in names], dtype=np.int64)[slot]
-    return groups if len(np.unique(groups)) > 1 else None
-
-
-# A new material's colour (scene linear): a mesh whose materials all keep it chose no colour.
-_DEFAULT_LINEAR = (0.8, 0.8, 0.8)
-
-
-def _material_linear(material) -> tuple:
-    """The scene-linear colour a material shows flat: its Principled BSDF's unlinked Base
-    Color, else its viewport display colour (Blender's Solid mode); an empty slot Blender's
-    default."""
-    if material is None:
-        return _DEFAULT_LINEAR
-    color = material.diffuse_color
-    if material.use_nodes and material.node_tree is not None:
-        for node in material.node_tree.nodes:
-            base = node.inputs.get("Base Color") if node.type == "BSDF_PRINCIPLED" else None
-            if base is not None and not base.is_linked:
-                color = base.default_value
-                break
-    return tuple(color[:3])
-
-
-def triangle_colors(obj, depsgraph) -> np.ndarray | None:
-    """sRGB in [0, 1] of the triangles of ``mesh_arrays(obj, depsgraph)``: per corner (F, 3, 3)
-    from the mesh's active colour attribute (vertex paint), else per triangle (F, 3) from its
-    materials' colours (``_material_linear``); None for a mesh with neither, or whose
-    materials all keep a new material's grey."""
-    with _evaluated(obj, depsgraph) as (evaluated, mesh):
-        attribute = mesh.color_attributes.active_color
-        if attribute is not None and attribute.domain in ("POINT", "CORNER"):
-            rgba = np.empty(len(attribute.data) * 4, dtype=np.float32)
-            attribute.data.foreach_get("color_srgb", rgba)
-            loops = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
-            mesh.loop_triangles.foreach_get("loops" if attribute.domain == "CORNER" else "vertices", loops)
-            return np.clip(rgba.reshape(-1, 4)[loops, :3].reshape(-1, 3, 3).astype(np.float64), 0.0, 1.0)
-        linear = [_material_linear(s.material) for s in evaluated.material_slots]
-        if all(np.allclose(c, _DEFAULT_LINEAR, atol=1e-4) for c in linear):
-            return None
-        table = np.array([tuple(Color(c).from_scene_linear_to_srgb()) for c in linear], dtype=np.float64)
-        return np.clip(table[_triangle_slots(evaluated, mesh)], 0.0, 1.0)
-
-
 def mesh_arrays(obj, depsgraph) -> tuple[np.ndarray, np.ndarray]:
     """The evaluated mesh (modifiers applied) as world-space ``vertices (V, 3)`` float64 and
     triangle ``faces (F, 3)`` int64 (n-gons triangulated the way Blender draws them)."""
     if obj is None or obj.type != "MESH":
         raise MeshError(f"{getattr(obj, 'name', obj)!r} is not a mesh object")
-    with _evaluated(obj, depsgraph) as (evaluated, mesh):
+    with evaluated_mesh(obj, depsgraph) as (evaluated, mesh):
         if len(mesh.loop_triangles) == 0:
             raise MeshError(f"mesh {obj.name!r} has no faces to draw")
         co, tris = mesh_flat(mesh)

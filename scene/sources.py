@@ -16,7 +16,7 @@ from typing import Callable
 import bpy
 from bpy.props import BoolProperty, EnumProperty, PointerProperty, StringProperty
 
-from . import read
+from . import paint, read
 from .packages import REQUIRED, TEXT, missing, missing_message
 from .points import is_splat
 from .preferences import get_preferences
@@ -138,8 +138,8 @@ def _read_mesh(context, settings) -> tuple[str, dict]:
     # An icon fills with the mesh's paint or its materials' colours; a sketch draws their
     # borders where Material Borders is on.
     borders = settings.mesh_material_borders
-    colors = read.triangle_colors(obj, depsgraph) if borders or settings.style == "icon" else None
-    groups = read.material_groups(obj, depsgraph) if borders else None
+    colors = paint.triangle_colors(obj, depsgraph) if borders or settings.style == "icon" else None
+    groups = paint.material_groups(obj, depsgraph) if borders else None
     inputs.update({k: v for k, v in (("colors", colors), ("groups", groups)) if v is not None})
     return obj.name, inputs
 

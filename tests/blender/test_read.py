@@ -8,7 +8,7 @@ import bpy
 import numpy as np
 import pytest
 from bpy_extras.object_utils import world_to_camera_view
-from mathutils import Color, Matrix, Vector
+from mathutils import Matrix, Vector
 
 from dream3dvg_testing import addon_module
 
@@ -66,35 +66,6 @@ def test_mesh_flat_reads_what_blender_triangulates(read):
     assert len(mesh.polygons) > 24 and max(len(p.vertices) for p in mesh.polygons) == 24
     np.testing.assert_array_equal(co.reshape(-1, 3), np.array([tuple(v.co) for v in mesh.vertices], dtype=np.float32))
     np.testing.assert_array_equal(tris.reshape(-1, 3), np.array([tuple(t.vertices) for t in mesh.loop_triangles]))
-
-
-def test_material_groups_label_each_triangle_by_its_polygons_material(read):
-    """Per triangle of ``mesh_arrays`` the material Blender gives its polygon: slots that hold
-    one material share a label, a mesh showing one material has no groups."""
-    bpy.ops.mesh.primitive_cube_add(size=2.0)
-    obj = bpy.context.active_object
-    red, blue = bpy.data.materials.new("red"), bpy.data.materials.new("blue")
-    for material in (red, blue, red):  # slot 2 holds slot 0's material again
-        obj.data.materials.append(material)
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    assert read.material_groups(obj, depsgraph) is None  # every face still in slot 0
-    for polygon in obj.data.polygons:
-        polygon.material_index = polygon.index % 3
-    obj.modifiers.new("subd", "SUBSURF").levels = 1  # the evaluated mesh: 24 quads, 48 triangles
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    groups = read.material_groups(obj, depsgraph)
-    evaluated = obj.evaluated_get(depsgraph).to_mesh()
-    try:
-        evaluated.calc_loop_triangles()
-        names = [evaluated.materials[evaluated.polygons[t.polygon_index].material_index].name
-                 for t in evaluated.loop_triangles]
-    finally:
-        obj.evaluated_get(depsgraph).to_mesh_clear()
-    assert len(groups) == len(read.mesh_arrays(obj, depsgraph)[1]) == 48
-    assert sorted(set(names)) == ["blue", "red"]
-    for name in ("red", "blue"):  # one label per material, whichever slot it sits in
-        assert len({int(g) for g, n in zip(groups, names) if n == name}) == 1
-    assert len(set(groups.tolist())) == 2
 
 
 def test_mesh_errors_name_the_problem(read):
@@ -266,33 +237,3 @@ def test_a_splat_jobs_preparation_reaches_the_panel(addon, read):
     calls = []
     addon_module(addon, "panels.main").draw_progress(layout, job)
     assert calls == ["Preparing guidance: views 3/80"]
-
-
-def test_triangle_colors_are_blenders_paint_and_material_colours_in_srgb(read):
-    """Per triangle corner the active colour attribute (sRGB, as Blender converts it), else
-    per triangle its material's Base Color; a mesh with neither has none."""
-    bpy.ops.mesh.primitive_cube_add(size=2.0)
-    obj = bpy.context.active_object
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    assert read.triangle_colors(obj, depsgraph) is None
-    obj.data.materials.append(bpy.data.materials.new("untouched"))  # a new material's grey: no colour chosen
-    assert read.triangle_colors(obj, bpy.context.evaluated_depsgraph_get()) is None
-    obj.data.materials.clear()
-    red = bpy.data.materials.new("red")
-    red.use_nodes = True
-    red.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (0.2, 0.0, 0.0, 1.0)
-    obj.data.materials.append(red)
-    colors = read.triangle_colors(obj, bpy.context.evaluated_depsgraph_get())
-    srgb = Color((0.2, 0.0, 0.0)).from_scene_linear_to_srgb()
-    assert colors.shape == (12, 3)
-    np.testing.assert_allclose(colors, np.tile(tuple(srgb), (12, 1)), atol=1e-6)
-    paint = obj.data.color_attributes.new("paint", "BYTE_COLOR", "POINT")
-    for i, value in enumerate(paint.data):
-        value.color_srgb = (i / 8, 1.0 - i / 8, 0.5, 1.0)
-    obj.data.color_attributes.active_color = paint
-    depsgraph = bpy.context.evaluated_depsgraph_get()
-    colors = read.triangle_colors(obj, depsgraph)
-    _, faces = read.mesh_arrays(obj, depsgraph)
-    expected = np.array([tuple(v.color_srgb)[:3] for v in paint.data])[faces]
-    assert colors.shape == (12, 3, 3)
-    np.testing.assert_allclose(colors, expected, atol=1.5 / 255)  # bytes: within a step of 8 bits
