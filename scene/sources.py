@@ -196,8 +196,9 @@ register(Source(
                                                description="Mesh to draw (empty: the active object)"),
                 "mesh_material_borders": BoolProperty(
                     name="Material Borders", default=True,
-                    description="Sketches draw where the mesh's material or flat vertex paint changes "
-                                "(painted eyes, lips), as Line Art's Material Borders do")},
+                    description="Sketches draw where the mesh's material or its flat paint (colour "
+                                "attribute or texture) changes: painted eyes, lips; as Line Art's "
+                                "Material Borders do")},
     problem=_mesh_problem, read=_read_mesh, chosen=lambda settings: settings.mesh_object))
 
 register(Source(
