@@ -10,11 +10,12 @@ which the core source registered under ``guidance`` builds itself from
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Callable
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, PointerProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, PointerProperty, StringProperty
 
 from . import paint, read
 from .packages import REQUIRED, TEXT, missing, missing_message
@@ -134,7 +135,7 @@ def _read_mesh(context, settings) -> tuple[str, dict]:
     obj = _picked(context, settings, "mesh_object")
     depsgraph = context.evaluated_depsgraph_get()
     vertices, faces = read.mesh_arrays(obj, depsgraph)
-    inputs = {"vertices": vertices, "faces": faces}
+    inputs = {"vertices": vertices, "faces": faces, "crease_angle": math.degrees(settings.mesh_crease_angle)}
     # An icon fills with the mesh's paint or its materials' colours; a sketch draws their
     # borders where Material Borders is on.
     borders = settings.mesh_material_borders
@@ -194,6 +195,11 @@ register(Source(
     description="Draw a mesh object (evaluated with its modifiers)",
     properties={"mesh_object": PointerProperty(name="Mesh", type=bpy.types.Object, poll=_is_mesh,
                                                description="Mesh to draw (empty: the active object)"),
+                "mesh_crease_angle": FloatProperty(
+                    name="Crease Angle", subtype="ANGLE", default=math.radians(40.0), min=math.radians(1.0),
+                    max=math.radians(80.0),  # the coarse-to-fine targets start at 80 and sharpen to it
+                    description="Faces meeting at more than this angle make a crease: a line sketches draw and "
+                                "icons shade sharp (Line Art's Crease Threshold is 180 degrees minus this)"),
                 "mesh_material_borders": BoolProperty(
                     name="Material Borders", default=True,
                     description="Sketches draw where the mesh's material or its flat paint (colour "

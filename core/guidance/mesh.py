@@ -175,11 +175,11 @@ class MeshGuidance(BufferedGuidance):
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str = "cpu", progress=None) -> "MeshGuidance":
         """From world-space ``{"vertices" (V, 3), "faces" (F, 3)}`` and optionally the
-        ``"detail"`` scale, ``"groups"`` (F,) and ``"colors"`` (F, 3) or (F, 3, 3) (ray casting:
-        on the CPU; quick to prepare, so no ``progress``)."""
+        ``"detail"`` scale, ``"crease_angle"`` (degrees), ``"groups"`` (F,) and ``"colors"`` (F, 3)
+        or (F, 3, 3) (ray casting: on the CPU; quick to prepare, so no ``progress``)."""
         return cls(trimesh.Trimesh(vertices=inputs["vertices"], faces=inputs["faces"], process=False),
                    style=style, detail=inputs.get("detail", DETAIL), groups=inputs.get("groups"),
-                   colors=inputs.get("colors"))
+                   colors=inputs.get("colors"), crease_angle=float(inputs.get("crease_angle", MeshConfig.crease_angle)))
 
     @property
     def camera_pool(self) -> int:

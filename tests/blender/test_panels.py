@@ -48,7 +48,7 @@ def test_missing_mesh_message_and_disabled_generate(addon):
 def test_ready_with_a_mesh(addon, suzanne):
     layout = _draw_main(addon, active=suzanne)
     assert ("dream3dvg.generate", True) in layout.operators
-    assert {"style", "source", "mesh_object", "mesh_material_borders", "n_paths", "steps", "resolution",
+    assert {"style", "source", "mesh_object", "mesh_material_borders", "mesh_crease_angle", "n_paths", "steps", "resolution",
             "seed"} <= set(layout.props)
     assert "Select" not in _text(layout) and "Missing" not in _text(layout)
 

@@ -5,6 +5,7 @@ it and records it without a change of its own."""
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -174,6 +175,11 @@ def test_the_mesh_source_hands_its_materials_to_the_guidance(addon):
     assert "groups" not in inputs
     for polygon in obj.data.polygons:  # a painted cap: the polygons above z = 0.5
         polygon.material_index = int(polygon.center.z > 0.5)
+    assert registry.build("mesh", inputs, style="sketch").crease_angle == pytest.approx(40.0)  # Line Art's 140
+    settings.mesh_crease_angle = math.radians(20.0)  # facets over 20 degrees become creases
+    assert registry.build("mesh", sources.read_source(bpy.context, settings)[2], style="sketch").crease_angle \
+        == pytest.approx(20.0)
+    settings.mesh_crease_angle = math.radians(40.0)
     settings.mesh_material_borders = False  # the panel's switch: no borders asked for
     assert "groups" not in sources.read_source(bpy.context, settings)[2]
     settings.mesh_material_borders = True
