@@ -23,7 +23,8 @@ defaults, measured by ``core.training.metrics.icon_legibility`` on the 16 export
 (silhouette IoU, sliver share, mean fill opacity, colours used, mean Delta E against the
 posterised shaded target). ``--paths`` and ``--resolution`` shrink a run for development.
 
-``--paper`` runs the paper's mode (strokes alone, no contour layer); ``--segments N``
+``--crease DEG`` sets the guidance's crease angle (the panel's *Crease Angle*, 40 by
+default; the measure's creases stay at 40). ``--paper`` runs the paper's mode (strokes alone, no contour layer); ``--segments N``
 gives sketch strokes N cubics (the demo's 6 by default; 1 is the paper's). ``--case NAME``
 (repeatable) picks cases, ``--steps N`` overrides the steps, ``--quick`` runs
 a few steps (checks the benchmark runs), ``--out DIR`` keeps each case's SVGs and contact
@@ -118,21 +119,22 @@ def run_icon_case(name: str, steps: int, out: Path | None, paths: int | None = N
             "total_s": time.perf_counter() - started}
 
 
-def case_meshes(name: str):
-    """``(guidance, scored mesh)`` of a sketch case: the lines are the mesh's, in the space
-    the guidance (and so the art) lives in."""
+def case_meshes(name: str, **settings):
+    """``(guidance, scored mesh)`` of a sketch case (``settings``: the guidance's, e.g. its
+    ``crease_angle``): the lines are the mesh's, in the space the guidance (and so the art)
+    lives in."""
     make_mesh, make_guidance = CASES[name]
     mesh = make_mesh()
-    guidance = make_guidance(mesh)
+    guidance = make_guidance(mesh, **settings)
     scored = mesh.copy()
     scored.apply_transform(np.linalg.inv(guidance.transform))
     return guidance, scored
 
 
 def run_case(name: str, steps: int, out: Path | None, paper: bool = False,
-             segments: int = DEFAULTS["sketch"]["segments"]) -> dict:
+             segments: int = DEFAULTS["sketch"]["segments"], crease: float | None = None) -> dict:
     started = time.perf_counter()
-    guidance, scored = case_meshes(name)
+    guidance, scored = case_meshes(name, **({} if crease is None else {"crease_angle": crease}))
     config = GenerateConfig(style="sketch", n_paths=DEFAULTS["sketch"]["n_paths"],
                             schedule=ScheduleConfig(steps=steps),
                             progress=ProgressConfig(event_every=steps + 1),
@@ -183,6 +185,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, help=f"optimisation steps ({DEFAULTS['sketch']['steps']})")
     parser.add_argument("--quick", action="store_true", help=f"{QUICK_STEPS} steps (checks the benchmark runs)")
     parser.add_argument("--out", type=Path, help="keep each case's SVGs and contact sheet in OUT/<case>/")
+    parser.add_argument("--crease", type=float,
+                        help="the guidance's crease angle in degrees (40; the panel's Crease Angle); the measure's "
+                             "creases stay at 40")
     parser.add_argument("--paper", action="store_true",
                         help="the paper's mode: strokes alone, without the view-dependent contour layer")
     parser.add_argument("--segments", type=int, default=DEFAULTS["sketch"]["segments"],
@@ -203,7 +208,8 @@ def main() -> None:
         elif icon:
             line.update(_rounded(run_icon_case(name, steps, args.out, args.paths, args.resolution)))
         else:
-            line.update(_rounded(run_case(name, steps, args.out, args.paper, args.segments)), segments=args.segments)
+            line.update(_rounded(run_case(name, steps, args.out, args.paper, args.segments, args.crease)),
+                        segments=args.segments, **({} if args.crease is None else {"crease_angle": args.crease}))
         line["targets"] = ICON_TARGETS if icon else (TARGETS if args.paper else LAYER_TARGETS).get(name)
         if not icon and not args.paper and name in STROKE_TARGETS:
             line["targets"] = {**(line["targets"] or {}), **STROKE_TARGETS[name]}

@@ -24,17 +24,17 @@ def textured_splat(mesh: trimesh.Trimesh, seed: int = 0) -> Gaussians:
     return Gaussians(**{**gaussians.tensors(), "sh_dc": (rgb - 0.5) / SH_C0})
 
 
-def mesh_guidance(mesh: trimesh.Trimesh) -> MeshGuidance:
-    return MeshGuidance(mesh, style="sketch")
+def mesh_guidance(mesh: trimesh.Trimesh, **settings) -> MeshGuidance:
+    return MeshGuidance(mesh, style="sketch", **settings)
 
 
-def painted_guidance(mesh: trimesh.Trimesh) -> MeshGuidance:
+def painted_guidance(mesh: trimesh.Trimesh, **settings) -> MeshGuidance:
     """A sketch guidance that draws the borders of the mesh's materials (``face_attributes``)."""
-    return MeshGuidance(mesh, style="sketch", groups=mesh.face_attributes["material"])
+    return MeshGuidance(mesh, style="sketch", groups=mesh.face_attributes["material"], **settings)
 
 
-def textured_splat_guidance(mesh: trimesh.Trimesh) -> SplatGuidance:
-    return SplatGuidance(textured_splat(mesh), style="sketch")
+def textured_splat_guidance(mesh: trimesh.Trimesh, **settings) -> SplatGuidance:
+    return SplatGuidance(textured_splat(mesh), style="sketch", **settings)
 
 
 # name: (the mesh, the guidance made from it)
