@@ -27,9 +27,9 @@ def load_mesh_file(path, up: str = "Z") -> trimesh.Trimesh:
     """The triangle mesh of ``path`` in Blender's frame. ``up="Y"`` turns a Y-up file (what
     most tools write to OBJ) to Z up. A file of parts in two or more materials (a glTF's
     meshes, an OBJ's ``usemtl`` groups) keeps each face's material as a label in
-    ``face_attributes["material"]`` (``MeshGuidance(groups=)`` draws their borders), and
+    ``face_attributes["material"]`` (``MeshGuidance(groups=)`` draws their borders),
     vertex colours become ``face_attributes["colors"]`` (F, 3, 3), RGB per face corner
-    (``MeshGuidance(colors=)``).
+    (``MeshGuidance(colors=)``), and a file of one textured part keeps its texture.
     Vertices with NaN or Inf are dropped with the faces that use them, and a
     ``MeshFileWarning`` says how many; ``MeshFileError`` otherwise."""
     if up not in UP_AXES:
@@ -59,7 +59,11 @@ def load_mesh_file(path, up: str = "Z") -> trimesh.Trimesh:
     vertices = np.where(np.isfinite(vertices), vertices, 0.0)  # unused now: processing drops them
     if up == "Y":
         vertices = vertices @ _Y_UP_TO_Z_UP.T
-    mesh = trimesh.Trimesh(vertices, faces, process=True)  # merges vertices; faces keep their order
+    # One textured part keeps its texture (its UVs are per vertex, whose count is kept; merging
+    # keeps vertices of different UVs apart), for the guidance to sample.
+    textured = len(parts) == 1 and getattr(parts[0].visual, "kind", None) == "texture"
+    mesh = trimesh.Trimesh(vertices, faces, visual=parts[0].visual if textured else None,
+                           process=True)  # merges vertices; faces keep their order
     if len(first) > 1 and len(np.unique(material)) > 1:
         mesh.face_attributes["material"] = material
     if colors is not None:

@@ -58,18 +58,20 @@ def _face_colors(mesh: trimesh.Trimesh, colors=None) -> tuple[np.ndarray | None,
 
 
 def _with_paint(groups: np.ndarray | None, face: np.ndarray | None, corner: np.ndarray | None,
-                areas: np.ndarray) -> np.ndarray | None:
+                areas: np.ndarray, pairs: np.ndarray) -> np.ndarray | None:
     """The face ``groups`` (materials) split further by the flat paint of the colours
     (``paint_classes``; a gradient or a photograph splits nothing). Per-corner colours are
     classed per corner and a face takes its corners' majority: the faces a vertex-painted
-    border blends across go to one side, not to a class of their own."""
+    border blends across go to one side, not to a class of their own; per-face colours
+    blended across a border (a texture's antialiased edge) join a side the same way
+    (``pairs``: the mesh's adjacent faces)."""
     if corner is not None:
         classes = paint_classes(corner.reshape(-1, 3), np.repeat(areas / 3.0, 3))
         if classes is not None:
             c = classes.reshape(-1, 3)
             classes = np.where(c[:, 1] == c[:, 2], c[:, 1], c[:, 0])  # two of three agree, else the first
     else:
-        classes = None if face is None else paint_classes(face, areas)
+        classes = None if face is None else paint_classes(face, areas, pairs=pairs)
     if classes is None:
         return groups
     if groups is None:
@@ -165,7 +167,8 @@ class MeshGuidance(BufferedGuidance):
         # the borders of the materials and of the flat paint, ridges and valleys.
         self.ridges = []
         if cfg.style != "icon":
-            self.face_groups = _check_groups(_with_paint(self.face_groups, painted, corners, self.mesh.area_faces),
+            self.face_groups = _check_groups(_with_paint(self.face_groups, painted, corners, self.mesh.area_faces,
+                                                         self.mesh.face_adjacency),
                                              len(mesh.faces))
             scale = self.detail * object_diameter(self.mesh)
             creases = crease_polylines(self.mesh, self.crease_angle)

@@ -39,11 +39,15 @@ def snap(colors: np.ndarray, centres: np.ndarray) -> np.ndarray:
     return centres[nearest].reshape(colors.shape)
 
 
-def paint_classes(colors: np.ndarray, weights: np.ndarray, k: int = 8) -> np.ndarray | None:
+def paint_classes(colors: np.ndarray, weights: np.ndarray, k: int = 8, pairs: np.ndarray | None = None
+                  ) -> np.ndarray | None:
     """(N,) int64: which of at most ``k`` flat colours each of ``colors (N, 3)`` is painted in,
     or None where they are not flat paint (a share over 5% of the ``weights`` farther than
     ``PAINT_TOLERANCE`` from its palette colour: a gradient, a texture, a scan's photograph)
-    or one colour."""
+    or one colour. With ``pairs`` (P, 2) of neighbouring items (a mesh's adjacent faces), a
+    colour that is a blend of two others (within the tolerance of the line between them)
+    where it lies between them (touching both, smaller than each: the faces a texture's
+    antialiased edge blends across) joins the nearer of the two."""
     colors = np.asarray(colors, dtype=np.float64)
     centres = palette(colors, weights, k)
     distance = np.sqrt(((colors[:, None] - centres[None]) ** 2).sum(-1))
@@ -52,4 +56,31 @@ def paint_classes(colors: np.ndarray, weights: np.ndarray, k: int = 8) -> np.nda
     w = np.asarray(weights, dtype=np.float64)
     if len(centres) < 2 or (w * off).sum() > 0.05 * max(w.sum(), 1e-300):
         return None
-    return nearest.astype(np.int64)
+    if pairs is not None:
+        nearest = _blends_joined(nearest, centres, w, np.asarray(pairs))
+    return nearest.astype(np.int64) if len(np.unique(nearest)) > 1 else None
+
+
+def _blends_joined(labels: np.ndarray, centres: np.ndarray, weights: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """``labels`` with each blend class (``paint_classes``) merged into the nearer of the two
+    it blends, the smallest blends first."""
+    labels = labels.copy()
+    area = np.bincount(labels, weights, minlength=len(centres))
+    for c in np.argsort(area):
+        touching = set(labels[pairs[labels[pairs[:, 0]] == c, 1]]) | set(labels[pairs[labels[pairs[:, 1]] == c, 0]])
+        touching = [t for t in touching - {c} if area[t] > area[c]]
+        best = None
+        for i, a in enumerate(touching):
+            for b in touching[i + 1:]:
+                ab = centres[b] - centres[a]
+                t = np.clip((centres[c] - centres[a]) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
+                if np.linalg.norm(centres[a] + t * ab - centres[c]) <= PAINT_TOLERANCE:
+                    best = a if t < 0.5 else b
+                    break
+            if best is not None:
+                break
+        if best is not None:
+            labels[labels == c] = best
+            area[best] += area[c]
+            area[c] = 0.0
+    return labels

@@ -294,3 +294,22 @@ def test_flat_paint_has_borders_and_a_gradient_none():
     assert MeshGuidance(sphere, colors=grey[sphere.faces]).face_groups is None
     assert paint_classes(grey, np.ones(len(grey))) is None
     assert MeshGuidance(sphere, colors=corners, style="icon").face_groups is None  # icons fill, draw no borders
+
+
+def test_a_blend_between_two_paints_joins_a_side_and_a_paint_of_its_own_stays():
+    """Faces in a row: red, then one face of their blend (a texture's antialiased edge), then
+    white; the blend joins the nearer side. A pink region touching only white is paint of
+    its own, though its colour lies on the red-white line too."""
+    from core.vector.palette import paint_classes
+
+    red, white = [1.0, 0.0, 0.0], [1.0, 1.0, 1.0]
+    pink = [1.0, 0.8, 0.8]  # nearer white
+    colors = np.array([red] * 5 + [pink] + [white] * 5)
+    row = np.stack([np.arange(10), np.arange(1, 11)], 1)  # face i touches face i + 1
+    classes = paint_classes(colors, np.ones(11), pairs=row)
+    assert len(set(classes[:5])) == 1 and len(set(classes[5:])) == 1 and classes[0] != classes[6]
+    lips = np.array([red] * 5 + [white] * 3 + [pink] * 3)
+    strip = np.stack([np.arange(10), np.arange(1, 11)], 1)  # red | white | pink: pink touches white only
+    kept = paint_classes(lips, np.ones(11), pairs=strip)
+    assert len(set(kept.tolist())) == 3
+    assert len(set(paint_classes(colors, np.ones(11)).tolist())) == 3  # without neighbours nothing joins

@@ -130,3 +130,27 @@ def test_the_headless_script_refuses_what_blender_would_clamp(tmp_path, args, me
     report = json.loads([line for line in proc.stdout.splitlines() if line.startswith("{")][-1])
     assert proc.returncode == 2 and not report["ok"] and re.search(message, report["error"]), proc.stdout
     assert not (tmp_path / "x.blend").exists()
+
+
+def test_a_textured_file_keeps_its_texture_for_the_guidance(tmp_path):
+    """A glTF sphere whose texture is red on one half and white on the other: the loaded mesh
+    keeps the texture, an icon fills with both colours and a sketch draws their border."""
+    import trimesh
+    from PIL import Image
+
+    from core.guidance.mesh import MeshGuidance
+
+    sphere = trimesh.creation.uv_sphere(count=[32, 32])
+    lon = np.arctan2(sphere.vertices[:, 1], sphere.vertices[:, 0])
+    lat = np.arcsin(np.clip(sphere.vertices[:, 2], -1.0, 1.0))
+    uv = np.stack([(lon + np.pi) / (2 * np.pi), (lat + np.pi / 2) / np.pi], 1)
+    image = np.full((32, 64, 3), 255, np.uint8)
+    image[:, :32] = [255, 0, 0]
+    sphere.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(image))
+    sphere.export(tmp_path / "half.glb")
+    mesh = load_mesh_file(tmp_path / "half.glb")
+    assert mesh.visual.kind == "texture"
+    fills = np.unique(MeshGuidance(mesh, style="icon")._face_color.round(2), axis=0)
+    assert [1.0, 0.0, 0.0] in fills.tolist() and [1.0, 1.0, 1.0] in fills.tolist()
+    sketch = MeshGuidance(mesh)
+    assert len(np.unique(sketch.face_groups)) == 2 and len(sketch.ridges) >= 1
