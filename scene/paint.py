@@ -1,7 +1,8 @@
-"""A Blender mesh's paint -> plain arrays for the mesh guidance: which material each triangle
-shows (``material_groups``: a sketch draws their borders) and its colour (``triangle_colors``:
-vertex paint, the materials' image textures or Base Color; icons fill with it, a sketch
-draws where flat paint changes). Triangles are ``scene.read.mesh_arrays``', in its order."""
+"""A Blender mesh's paint -> plain arrays for the mesh guidance (``mesh_paint``, one evaluation
+of the mesh): which material each triangle shows (``_material_groups``: a sketch draws their
+borders) and its colour (``_triangle_colors``: vertex paint, the materials' image textures
+or Base Color; icons fill with it, a sketch draws where flat paint changes). Triangles are
+``scene.read.mesh_arrays``', in its order."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,19 +10,26 @@ from mathutils import Color
 
 from .read import evaluated_mesh
 
-__all__ = ["material_groups", "triangle_colors"]
+__all__ = ["mesh_paint"]
 
 # A new material's colour (scene linear): a mesh whose materials all keep it chose no colour.
 _DEFAULT_LINEAR = (0.8, 0.8, 0.8)
 
 
-def material_groups(obj, depsgraph) -> np.ndarray | None:
+def mesh_paint(obj, depsgraph, colors: bool = True, groups: bool = True) -> tuple:
+    """``(triangle colours or None, material groups or None)`` of ``obj``'s evaluated mesh,
+    each only when asked for (``_triangle_colors``, ``_material_groups``)."""
+    with evaluated_mesh(obj, depsgraph) as (evaluated, mesh):
+        return (_triangle_colors(evaluated, mesh) if colors else None,
+                _material_groups(evaluated, mesh) if groups else None)
+
+
+def _material_groups(evaluated, mesh) -> np.ndarray | None:
     """The material of each triangle as (F,) int64 labels (slots holding one material share
     a label, as do the empty slots: Blender's default), or None where the triangles show
     fewer than two."""
-    with evaluated_mesh(obj, depsgraph) as (evaluated, mesh):
-        slot = _triangle_slots(evaluated, mesh)
-        names = [None if s.material is None else s.material.name for s in evaluated.material_slots]
+    slot = _triangle_slots(evaluated, mesh)
+    names = [None if s.material is None else s.material.name for s in evaluated.material_slots]
     if not names:
         return None
     first = {}  # a material's label: the first slot that holds it
@@ -29,33 +37,32 @@ def material_groups(obj, depsgraph) -> np.ndarray | None:
     return groups if len(np.unique(groups)) > 1 else None
 
 
-def triangle_colors(obj, depsgraph) -> np.ndarray | None:
+def _triangle_colors(evaluated, mesh) -> np.ndarray | None:
     """sRGB in [0, 1] of each triangle: per corner (F, 3, 3) from the mesh's active colour
     attribute (vertex paint), else per triangle (F, 3) from its material, the image texture
     on its Base Color sampled at the triangle's UV centre, else its flat colour
     (``_material_paint``); None for a mesh with neither, whose materials all keep a new
     material's grey, or whose paint is not finite."""
-    with evaluated_mesh(obj, depsgraph) as (evaluated, mesh):
-        attribute = mesh.color_attributes.active_color
-        if attribute is not None and attribute.domain in ("POINT", "CORNER"):
-            rgba = np.empty(len(attribute.data) * 4, dtype=np.float32)
-            attribute.data.foreach_get("color_srgb", rgba)
-            loops = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
-            mesh.loop_triangles.foreach_get("loops" if attribute.domain == "CORNER" else "vertices", loops)
-            colors = rgba.reshape(-1, 4)[loops, :3].reshape(-1, 3, 3).astype(np.float64)
-        else:
-            paints = [_material_paint(s.material) for s in evaluated.material_slots]
-            if all(image is None and np.allclose(c, _DEFAULT_LINEAR, atol=1e-4) for c, image in paints):
-                return None
-            slot = _triangle_slots(evaluated, mesh)
-            uv = _uv_centres(mesh)
-            colors = np.empty((len(slot), 3))
-            for i, (linear, image) in enumerate(paints):
-                faces = slot == i
-                if image is not None and uv is not None:
-                    colors[faces] = _sampled(image, uv[faces])
-                else:
-                    colors[faces] = tuple(Color(linear).from_scene_linear_to_srgb())
+    attribute = mesh.color_attributes.active_color
+    if attribute is not None and attribute.domain in ("POINT", "CORNER"):
+        rgba = np.empty(len(attribute.data) * 4, dtype=np.float32)
+        attribute.data.foreach_get("color_srgb", rgba)
+        loops = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("loops" if attribute.domain == "CORNER" else "vertices", loops)
+        colors = rgba.reshape(-1, 4)[loops, :3].reshape(-1, 3, 3).astype(np.float64)
+    else:
+        paints = [_material_paint(s.material) for s in evaluated.material_slots]
+        if all(image is None and np.allclose(c, _DEFAULT_LINEAR, atol=1e-4) for c, image in paints):
+            return None
+        slot = _triangle_slots(evaluated, mesh)
+        uv = _uv_centres(mesh)
+        colors = np.empty((len(slot), 3))
+        for i, (linear, image) in enumerate(paints):
+            faces = slot == i
+            if image is not None and uv is not None:
+                colors[faces] = _sampled(image, uv[faces])
+            else:
+                colors[faces] = tuple(Color(linear).from_scene_linear_to_srgb())
     return np.clip(colors, 0.0, 1.0) if np.isfinite(colors).all() else None
 
 

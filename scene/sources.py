@@ -139,8 +139,7 @@ def _read_mesh(context, settings) -> tuple[str, dict]:
     # An icon fills with the mesh's paint or its materials' colours; a sketch draws their
     # borders where Material Borders is on.
     borders = settings.mesh_material_borders
-    colors = paint.triangle_colors(obj, depsgraph) if borders or settings.style == "icon" else None
-    groups = paint.material_groups(obj, depsgraph) if borders else None
+    colors, groups = paint.mesh_paint(obj, depsgraph, colors=borders or settings.style == "icon", groups=borders)
     inputs.update({k: v for k, v in (("colors", colors), ("groups", groups)) if v is not None})
     return obj.name, inputs
 

@@ -10,10 +10,11 @@ ridges that run along a crease (the ball fit sees a crease as a narrow ridge) ar
 the crease; the curvature is fitted over half the scale (``RESOLVE``), so a feature as wide
 as the scale keeps its rims. Pieces of one feature (a ridge cut where it meets a crease, a
 ring found as arcs) are joined end to end where one runs on into the other (``join_lines``).
-Where the faces carry groups (material slots, colours), the borders between groups are lines
-too (``boundary_polylines``), ranked with a crease of ``BOUNDARY_TURN``; a border along a crease
-is left to the crease, a ridge along a border to the border. Creases are chained into polylines (going on through a junction along the edge that turns
-least, up to ``THROUGH_TURN``; cut only at hairpins, ``SPLIT_TURN``), so an eye socket's
+Where the faces carry groups (material slots, colours), the borders between groups are
+lines too (``boundary_polylines``), ranked with a crease of ``BOUNDARY_TURN``; a border
+along a crease is left to the crease, a ridge along a border to the border. Creases are
+chained into polylines (going on through a junction along the edge that turns least, up
+to ``THROUGH_TURN``; cut only at hairpins, ``SPLIT_TURN``), so an eye socket's
 ring or a brow is one line, not a handful; lines are cut into pieces no longer than a
 stroke should be, each fitted by least squares (chord-length parameters, end points
 fixed) and ranked by salience (length times the mean turn of the faces), most salient
@@ -34,8 +35,8 @@ from .lines import _densify
 from .edge_chains import chain_edges, smooth_along
 from .ridges import ridge_polylines
 
-__all__ = ["crease_polylines", "boundary_polylines", "boundary_lines", "ridge_lines", "feature_polylines", "line_pieces", "fit_strokes", "line_strokes",
-           "RIDGE_TURN", "BOUNDARY_TURN"]
+__all__ = ["crease_polylines", "boundary_polylines", "boundary_lines", "ridge_lines", "feature_polylines",
+           "line_pieces", "fit_strokes", "line_strokes", "RIDGE_TURN", "BOUNDARY_TURN"]
 # Degrees a ridge's normals must turn across its width (two scales) to be drawn: about
 # half the crease angle, since a ridge's turn is spread where a crease's is on one edge.
 RIDGE_TURN = 20.0
@@ -119,8 +120,9 @@ def boundary_polylines(mesh: trimesh.Trimesh, groups: np.ndarray, smooth: float,
     """``[(points (m, 3), BOUNDARY_TURN), ...]``: the edges between faces of different
     ``groups`` (a label per face: a material slot, a colour) chained, smoothed along
     themselves over ``smooth`` (a length, 0: not smoothed; a border painted across a
-    triangulated surface is a staircase of its edges) and cut at turns sharper than ``max_turn_deg``: a painted
-    iris, a lip's edge, a seam between two materials, lines the shape alone does not have."""
+    triangulated surface is a staircase of its edges) and cut at turns sharper than
+    ``max_turn_deg``: a painted iris, a lip's edge, a seam between two materials, lines the
+    shape alone does not have."""
     groups = np.asarray(groups)
     if groups.shape != (len(mesh.faces),):
         raise ValueError(f"groups must hold one label per face ({len(mesh.faces)}), got shape {groups.shape}")

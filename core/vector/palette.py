@@ -68,19 +68,21 @@ def _blends_joined(labels: np.ndarray, centres: np.ndarray, weights: np.ndarray,
     area = np.bincount(labels, weights, minlength=len(centres))
     for c in np.argsort(area):
         touching = set(labels[pairs[labels[pairs[:, 0]] == c, 1]]) | set(labels[pairs[labels[pairs[:, 1]] == c, 0]])
-        touching = [t for t in touching - {c} if area[t] > area[c]]
-        best = None
-        for i, a in enumerate(touching):
-            for b in touching[i + 1:]:
-                ab = centres[b] - centres[a]
-                t = np.clip((centres[c] - centres[a]) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
-                if np.linalg.norm(centres[a] + t * ab - centres[c]) <= PAINT_TOLERANCE:
-                    best = a if t < 0.5 else b
-                    break
-            if best is not None:
-                break
-        if best is not None:
-            labels[labels == c] = best
-            area[best] += area[c]
+        side = _blended_side(centres, c, [t for t in touching - {c} if area[t] > area[c]])
+        if side is not None:
+            labels[labels == c] = side
+            area[side] += area[c]
             area[c] = 0.0
     return labels
+
+
+def _blended_side(centres: np.ndarray, c: int, sides: list) -> int | None:
+    """The nearer of the first two of ``sides`` whose colours ``centres[c]`` blends (lies
+    within ``PAINT_TOLERANCE`` of the line between them), or None."""
+    for i, a in enumerate(sides):
+        for b in sides[i + 1:]:
+            ab = centres[b] - centres[a]
+            t = np.clip((centres[c] - centres[a]) @ ab / max(ab @ ab, 1e-12), 0.0, 1.0)
+            if np.linalg.norm(centres[a] + t * ab - centres[c]) <= PAINT_TOLERANCE:
+                return a if t < 0.5 else b
+    return None

@@ -1,4 +1,4 @@
-"""scene.paint against Blender's own answers: the material of each triangle Blender draws,
+"""scene.paint (``mesh_paint``) against Blender's own answers: the material of each triangle Blender draws,
 the colour attribute and the materials' colours in sRGB as Blender converts them, an image
 texture's pixels under each triangle's UV centre."""
 from __future__ import annotations
@@ -30,12 +30,12 @@ def test_material_groups_label_each_triangle_by_its_polygons_material(read, pain
     for material in (red, blue, red):  # slot 2 holds slot 0's material again
         obj.data.materials.append(material)
     depsgraph = bpy.context.evaluated_depsgraph_get()
-    assert paint.material_groups(obj, depsgraph) is None  # every face still in slot 0
+    assert paint.mesh_paint(obj, depsgraph)[1] is None  # every face still in slot 0
     for polygon in obj.data.polygons:
         polygon.material_index = polygon.index % 3
     obj.modifiers.new("subd", "SUBSURF").levels = 1  # the evaluated mesh: 24 quads, 48 triangles
     depsgraph = bpy.context.evaluated_depsgraph_get()
-    groups = paint.material_groups(obj, depsgraph)
+    groups = paint.mesh_paint(obj, depsgraph)[1]
     evaluated = obj.evaluated_get(depsgraph).to_mesh()
     try:
         evaluated.calc_loop_triangles()
@@ -56,15 +56,15 @@ def test_triangle_colors_are_blenders_paint_and_material_colours_in_srgb(read, p
     bpy.ops.mesh.primitive_cube_add(size=2.0)
     obj = bpy.context.active_object
     depsgraph = bpy.context.evaluated_depsgraph_get()
-    assert paint.triangle_colors(obj, depsgraph) is None
+    assert paint.mesh_paint(obj, depsgraph)[0] is None
     obj.data.materials.append(bpy.data.materials.new("untouched"))  # a new material's grey: no colour chosen
-    assert paint.triangle_colors(obj, bpy.context.evaluated_depsgraph_get()) is None
+    assert paint.mesh_paint(obj, bpy.context.evaluated_depsgraph_get())[0] is None
     obj.data.materials.clear()
     red = bpy.data.materials.new("red")
     red.use_nodes = True
     red.node_tree.nodes["Principled BSDF"].inputs["Base Color"].default_value = (0.2, 0.0, 0.0, 1.0)
     obj.data.materials.append(red)
-    colors = paint.triangle_colors(obj, bpy.context.evaluated_depsgraph_get())
+    colors = paint.mesh_paint(obj, bpy.context.evaluated_depsgraph_get())[0]
     srgb = Color((0.2, 0.0, 0.0)).from_scene_linear_to_srgb()
     assert colors.shape == (12, 3)
     np.testing.assert_allclose(colors, np.tile(tuple(srgb), (12, 1)), atol=1e-6)
@@ -73,7 +73,7 @@ def test_triangle_colors_are_blenders_paint_and_material_colours_in_srgb(read, p
         value.color_srgb = (i / 8, 1.0 - i / 8, 0.5, 1.0)
     obj.data.color_attributes.active_color = attribute
     depsgraph = bpy.context.evaluated_depsgraph_get()
-    colors = paint.triangle_colors(obj, depsgraph)
+    colors = paint.mesh_paint(obj, depsgraph)[0]
     _, faces = read.mesh_arrays(obj, depsgraph)
     expected = np.array([tuple(v.color_srgb)[:3] for v in attribute.data])[faces]
     assert colors.shape == (12, 3, 3)
@@ -97,7 +97,7 @@ def test_an_image_texture_on_the_base_color_is_sampled_under_each_triangle(read,
     links.new(texture.outputs["Color"], nodes["Principled BSDF"].inputs["Base Color"])
     obj.data.materials.append(material)
     depsgraph = bpy.context.evaluated_depsgraph_get()
-    colors = paint.triangle_colors(obj, depsgraph)
+    colors = paint.mesh_paint(obj, depsgraph)[0]
     mesh = obj.evaluated_get(depsgraph).to_mesh()
     try:
         mesh.calc_loop_triangles()
