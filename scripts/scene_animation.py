@@ -22,8 +22,9 @@ and the contour layer for that camera, the slab included) and a render. Writes t
 line: timings and per frame the share of stroke samples within 1% of the object's size of
 the evaluated (bent) surface (Blender's ``closest_point_on_mesh``), the share whose
 distance to it stays within that tolerance of its distance at rest, the share of strokes
-whose visible/hidden verdict matches ray casts against the worm and the slab, the strokes
-the slab hides, and the contour-layer points drawn over the slab (should be none).
+whose visible/hidden verdict matches ray casts against the worm and the slab (the driver
+also hides a stroke that lies wholly on the contour layer, which draws its line:
+``hidden_on_layer`` counts the hidden strokes the rays see), the strokes the slab hides, and the contour-layer points drawn over the slab (should be none).
 The object's size is its bounding-sphere diameter (the guidance's normalisation).
 
 Each render holds the add-on's handlers off (``render_frame``): ``bpy.ops.render.render``
@@ -261,6 +262,7 @@ def frame_checks(scene, obj, worm, slab, mods: dict, size: float, vote: float,
            "offset_kept": None if rest_distance is None else
            round(float(np.mean(np.abs(distance - rest_distance) <= tol)), 4),
            "verdicts_agree": round(float(np.mean((slots == 1) == want_hidden)), 4),
+           "hidden_on_layer": int(((slots == 1) & ~want_hidden).sum()),
            "visible": int((slots == 0).sum()), "slab_hides": int(slab_hides.sum()),
            "slab_hides_marked": int((slab_hides & (slots == 1)).sum()),
            "contour_points": n_contour, "contour_over_slab": int(over_slab)}
