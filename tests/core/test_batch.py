@@ -369,7 +369,7 @@ def test_the_gallery_filters_and_its_rerun_commands_run_just_that_item(first_run
         record = records[item]
         assert "steps=4" in settings and "blend=False" in settings
         if record["status"] == "done":
-            assert float(train_s) == pytest.approx(record["metrics"]["train_s"], abs=0.05) and 0 < float(train_s)
+            assert train_s == f'{record["metrics"]["train_s"]:.1f}' and 0 < float(train_s)
         # The command names the same item with the same settings: the slug, a hash of both, agrees.
         argv = shlex.split(command)
         assert argv[:2] == [sys.executable, str(Path(cli.ROOT) / "scripts" / "batch.py")]
