@@ -5,8 +5,11 @@ cubics, 150 steps or fewer where the stopping rule ends training, ``steps_run``;
 ``GenerateConfig`` otherwise: 224 px, batch 4), its 16 test views exported at 256 px
 exactly as the demo writes them (``core.training.report.view_svgs``), then measured
 (``core.training.metrics.legibility``: contour recall@3px, precision@3px, dash share; and
-``core.training.metrics.evaluate``'s visibility accuracy against ray casts), with the strokes used
-and the times. Cases:
+``core.training.metrics.evaluate``'s visibility accuracy against ray casts; what the strokes add,
+``stroke_legibility``: redundancy, inner recall, strokes-only precision, mean visible piece, and
+``drawing_inner_recall`` / ``drawing_precision``, the same of strokes and layer together, which
+compare with Line Art's lines and, unlike ``precision``, count a stroke on a ridge as drawn
+right), with the strokes used and the times. Cases:
 
 - ``suzanne``: Blender's monkey; ``spot``: ``../shared/meshes/spot.obj`` (CC0, Y up, turned
   to Blender's Z up; skipped when absent); ``torus_knot``: a tube along a (2, 3) torus knot;
@@ -147,7 +150,8 @@ def run_case(name: str, steps: int, out: Path | None, paper: bool = False,
                     a=config.visibility.a, vote_fraction=config.visibility.vote_fraction)
     return {"contour_recall": legible["contour_recall"], "precision": legible["precision"],
             "dash_share": legible["dash_share"], "visibility_accuracy": rays["mean"]["visibility_accuracy"],
-            **{k: added[k] for k in ("redundancy", "inner_recall", "stroke_precision", "mean_piece_px")},
+            **{k: added[k] for k in ("redundancy", "inner_recall", "stroke_precision", "mean_piece_px",
+                                       "drawing_inner_recall", "drawing_precision")},
             "paths": artifact.art.n_paths, "visible_strokes_per_view": legible["visible_strokes_per_view"],
             "visible_pieces": legible["pieces"], "steps": steps, "steps_run": artifact.step, "train_s": train_s,
             "total_s": time.perf_counter() - started}

@@ -7,7 +7,8 @@ view-independent lines: drawn from every view where they show, so strokes laid o
 are right from the first step. A ridge counts as a crease of the angle its normals turn
 by across two ``scale`` (its width in the drawing), so the two kinds rank together, and
 ridges that run along a crease (the ball fit sees a crease as a narrow ridge) are left to
-the crease; the curvature is fitted over half the scale (``RESOLVE``), so a feature as wide
+the crease, and a ridge's points (edge crossings, which zig-zag across the triangles) are
+smoothed along it; the curvature is fitted over half the scale (``RESOLVE``), so a feature as wide
 as the scale keeps its rims. Pieces of one feature (a ridge cut where it meets a crease, a
 ring found as arcs) are joined end to end where one runs on into the other (``join_lines``).
 Where the faces carry groups (material slots, colours), the borders between groups are
@@ -60,6 +61,9 @@ FIT_POINTS = 8
 # A border between face groups (a material's edge) ranks with a crease of this many degrees:
 # a person draws where the paint changes as surely as a sharp fold.
 BOUNDARY_TURN = 60.0
+# Ridge lines are smoothed along themselves by a Gaussian of this many points (taken every
+# half fit): their points are edge crossings that zig-zag across the triangles.
+RIDGE_SMOOTH = 2.0
 
 
 def _split_at_turns(points: np.ndarray, max_turn_deg: float | None = None) -> list[np.ndarray]:
@@ -217,7 +221,8 @@ def ridge_lines(mesh: trimesh.Trimesh, creases: list[tuple[np.ndarray, float]], 
     if scale <= 0:
         return []
     fit = RESOLVE * scale  # lengths of the fit: a ridge's width, its shortest piece, its spacing
-    ridges = [(points, float(np.degrees(k * 2 * scale))) for points, k, _kind in ridge_polylines(
+    ridges = [(smooth_along(_resample(points, 0.5 * fit), bool(np.allclose(points[0], points[-1])), RIDGE_SMOOTH),
+               float(np.degrees(k * 2 * scale))) for points, k, _kind in ridge_polylines(
         mesh, principal_curvatures(mesh, fit), np.radians(ridge_turn) / (2 * scale), 2 * fit)]
     return _away_from(ridges, creases, fit, max_turn_deg)
 

@@ -102,3 +102,40 @@ def test_a_bump_as_wide_as_the_drawings_scale_has_its_crest_and_the_valleys_at_i
     assert height[0] < 0.005 and all(abs(z - np.sqrt(3) * w) < 0.015 for z in height[1:])
     for points, _ in rings:  # whole rings
         assert np.linalg.norm(np.diff(points, axis=0), axis=1).sum() > 0.95 * 2 * np.pi
+
+
+def _ridge_sheet(seed: int, step: float = 0.03, w: float = 0.05, h: float = 0.03) -> trimesh.Trimesh:
+    """A sheet z = h exp(-x^2 / 2 w^2) (a straight ridge along y, crest x = 0) on a grid of
+    ``step`` whose vertices are jittered by up to 0.4 ``step`` and whose quads are split
+    along a random diagonal: a scan's or a sculpt's irregular triangles."""
+    rng = np.random.default_rng(seed)
+    x, y = np.meshgrid(np.arange(-0.4, 0.4 + 1e-9, step), np.arange(-1.0, 1.0 + 1e-9, step), indexing="ij")
+    x, y = (v + rng.uniform(-0.4, 0.4, v.shape) * step for v in (x, y))
+    ny = x.shape[1]
+    i, j = np.meshgrid(np.arange(x.shape[0] - 1), np.arange(ny - 1), indexing="ij")
+    a, b, c, d = i * ny + j, (i + 1) * ny + j, (i + 1) * ny + j + 1, i * ny + j + 1
+    flip = (rng.random(a.shape) < 0.5)[..., None]
+    faces = np.concatenate([np.where(flip, np.stack([a, b, c], -1), np.stack([a, b, d], -1)).reshape(-1, 3),
+                            np.where(flip, np.stack([a, c, d], -1), np.stack([b, c, d], -1)).reshape(-1, 3)])
+    mesh = trimesh.Trimesh(np.stack([x, y, h * np.exp(-x ** 2 / (2 * w ** 2))], -1).reshape(-1, 3), faces,
+                           process=False)
+    mesh.fix_normals()
+    return mesh
+
+
+def test_a_ridge_on_irregular_triangles_runs_straight_along_its_crest():
+    """The crest of a straight ridge on jittered, randomly split triangles: its lines lie on
+    x = 0 (within the jitter) and are longer than the stretch of crest they span by under
+    1% each run and 0.6% on average (the crossings' zig-zag across the triangles; without
+    the smoothing along the line, 1.7% and 1.1%)."""
+    from core.guidance.features import ridge_lines
+
+    excess = []
+    for seed in range(4):
+        crest = [p for p, _ in ridge_lines(_ridge_sheet(seed), [], 0.05) if np.abs(p[:, 0]).mean() < 0.02]
+        assert crest and max(np.abs(p[:, 0]).max() for p in crest) < 0.035
+        length = sum(np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in crest)
+        spanned = sum(np.ptp(p[:, 1]) for p in crest)
+        assert spanned > 1.7  # most of the 2-unit crest
+        excess.append(length / spanned - 1.0)
+    assert max(excess) < 0.01 and np.mean(excess) < 0.006

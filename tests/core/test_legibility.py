@@ -287,7 +287,7 @@ def test_ink_on_a_boxs_inner_creases_recalls_them(corner_box):
 def test_stroke_measures_are_the_ink_measures_of_the_strokes_visible_ink():
     """``stroke_legibility`` of an SVG with strokes and a contour layer scores, for inner
     recall and precision, exactly the strokes' visible ink as ``ink_legibility`` does, over
-    two views pooled."""
+    two views pooled, and for the drawing's two the ink of strokes and layer together."""
     from core.guidance.mesh import MeshGuidance
     from core.training.metrics.legibility import ink_legibility, stroke_legibility
     from core.training.trainer import GenerateConfig
@@ -303,3 +303,8 @@ def test_stroke_measures_are_the_ink_measures_of_the_strokes_visible_ink():
     inks = ink_legibility([visible_ink(s, 0.25, "strokes") for s in svgs], guidance.mesh, cams)
     assert strokes["stroke_ink"] > 0 and 0.0 < strokes["inner_recall"] < 1.0
     assert {k: strokes[k] for k in inks} == inks
+    # The whole drawing's two (strokes and layer) are the ink measures of all its visible ink.
+    drawing = ink_legibility([visible_ink(s, 0.25) for s in svgs], guidance.mesh, cams)
+    assert (strokes["drawing_inner_recall"], strokes["drawing_precision"]) == (
+        drawing["inner_recall"], drawing["stroke_precision"])
+    assert strokes["drawing_inner_recall"] >= strokes["inner_recall"] and drawing["stroke_ink"] > inks["stroke_ink"]

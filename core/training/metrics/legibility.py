@@ -259,26 +259,38 @@ def ink_legibility(inks, mesh, cameras, radius_px: float = 3.0, crease_deg: floa
     ``ridge_deg``, ``scale`` and ``groups``, a label per face of ``mesh``, that have ink
     within ``radius_px``) and ``stroke_precision`` (share of ink within ``radius_px`` of a
     contour or inner-feature pixel), both pooled over the views."""
-    inks, cameras = list(inks), list(cameras)
-    if len(inks) != len(cameras) or not cameras:
-        raise ValueError(f"ink_legibility needs one ink mask per camera, got {len(inks)} and {len(cameras)}")
+    return _ink_scores({"ink": inks}, mesh, cameras, radius_px, crease_deg, ridge_deg, scale, jump_fraction,
+                       groups)["ink"]
+
+
+def _ink_scores(ink_sets: dict, mesh, cameras, radius_px: float, crease_deg: float, ridge_deg: float,
+                scale: float, jump_fraction: float, groups: np.ndarray | None) -> dict:
+    """``ink_legibility`` of each list of ink masks in ``ink_sets`` (name: one mask per
+    camera), the views cast once for all of them."""
+    ink_sets = {name: list(inks) for name, inks in ink_sets.items()}
+    cameras = list(cameras)
+    if not cameras or any(len(inks) != len(cameras) for inks in ink_sets.values()):
+        raise ValueError(f"ink_legibility needs one ink mask per camera, got "
+                         f"{[len(inks) for inks in ink_sets.values()]} and {len(cameras)}")
     caster = caster_for(mesh)
     diameter = object_diameter(caster.mesh)
-    total = dict(inner=0, recalled=0, ink=0, precise=0)
-    for ink, camera in zip(inks, cameras):
+    totals = {name: dict(inner=0, recalled=0, ink=0, precise=0) for name in ink_sets}
+    for v, camera in enumerate(cameras):
         hits = raycast(caster, camera)
-        if np.shape(ink) != hits.mask.shape:
-            raise ValueError(f"ink mask of {np.shape(ink)[::-1]} px for a camera of {hits.mask.shape[::-1]} px")
         inner = inner_pixels(hits, raycast(caster, camera, smooth_angle=crease_deg), diameter, crease_deg,
                              ridge_deg, scale, radius_px, jump_fraction, groups)
-        features = inner | contour_pixels(hits, diameter, jump_fraction)
-        total["inner"] += int(inner.sum())
-        total["recalled"] += int((inner & _within(ink, radius_px)).sum())
-        total["ink"] += int(ink.sum())
-        total["precise"] += int((ink & _within(features, radius_px)).sum())
-    return {"inner_recall": _share(total["recalled"], total["inner"]),
-            "stroke_precision": _share(total["precise"], total["ink"]),
-            "inner_pixels": total["inner"], "stroke_ink": total["ink"]}
+        near_features = _within(inner | contour_pixels(hits, diameter, jump_fraction), radius_px)
+        for name, inks in ink_sets.items():
+            ink, total = inks[v], totals[name]
+            if np.shape(ink) != hits.mask.shape:
+                raise ValueError(f"ink mask of {np.shape(ink)[::-1]} px for a camera of {hits.mask.shape[::-1]} px")
+            total["inner"] += int(inner.sum())
+            total["recalled"] += int((inner & _within(ink, radius_px)).sum())
+            total["ink"] += int(ink.sum())
+            total["precise"] += int((ink & near_features).sum())
+    return {name: {"inner_recall": _share(t["recalled"], t["inner"]),
+                   "stroke_precision": _share(t["precise"], t["ink"]),
+                   "inner_pixels": t["inner"], "stroke_ink": t["ink"]} for name, t in totals.items()}
 
 
 def stroke_legibility(svgs, mesh, cameras, radius_px: float = 3.0, ink_threshold: float = 0.25,
@@ -287,17 +299,23 @@ def stroke_legibility(svgs, mesh, cameras, radius_px: float = 3.0, ink_threshold
     """What the strokes of one SVG per camera add to the contour layer, against ``mesh``
     (as ``legibility``): ``inner_recall`` and ``stroke_precision`` (``ink_legibility`` of
     the strokes' visible ink), ``redundancy`` (pooled over views) and ``mean_piece_px``
-    (see the module's docstring)."""
+    (see the module's docstring); ``drawing_inner_recall`` and ``drawing_precision``, the
+    same two of the whole drawing's ink (strokes and layer), are what compares with another
+    drawing's lines (Line Art's contours recall the inner features that are fold outlines
+    too, and its precision counts them)."""
     svgs, cameras = list(svgs), list(cameras)
     if len(svgs) != len(cameras) or not cameras:
         raise ValueError(f"stroke_legibility needs one SVG per camera, got {len(svgs)} and {len(cameras)}")
     strokes = [visible_ink(svg, ink_threshold, "strokes") for svg in svgs]
-    drawn = ink_legibility(strokes, mesh, cameras, radius_px, crease_deg, ridge_deg, scale, jump_fraction, groups)
+    scores = _ink_scores({"strokes": strokes, "drawing": [visible_ink(svg, ink_threshold) for svg in svgs]},
+                         mesh, cameras, radius_px, crease_deg, ridge_deg, scale, jump_fraction, groups)
+    drawn, drawing = scores["strokes"], scores["drawing"]
     redundant = sum(int((ink & _within(visible_ink(svg, ink_threshold, "contours"), radius_px)).sum())
                     for ink, svg in zip(strokes, svgs))
     lengths = np.concatenate([piece_lengths(svg, "strokes") for svg in svgs])
     return {**drawn, "redundancy": _share(redundant, drawn["stroke_ink"]),
-            "mean_piece_px": float(lengths.mean()) if len(lengths) else None}
+            "mean_piece_px": float(lengths.mean()) if len(lengths) else None,
+            "drawing_inner_recall": drawing["inner_recall"], "drawing_precision": drawing["stroke_precision"]}
 
 
 def isoperimetric_quotients(svg: str) -> np.ndarray:
