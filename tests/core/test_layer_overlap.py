@@ -67,3 +67,48 @@ def test_the_layers_polylines_hide_what_its_cubics_hide():
     assert not lines.visible[0] and lines.sample_visible[1].all()
     open_square = off_the_lines(evaluator.samples, CAM, result, [(corners, False)])  # no closing side
     assert open_square.sample_visible.all()
+
+
+def _verdicts(strokes, layer, k=161):
+    """``off_the_layer`` of straight strokes (pixel ends) in front of nothing, and the
+    pixel x of each stroke's samples."""
+    art = VectorArt(torch.as_tensor(np.stack([_stroke(a, b) for a, b in strokes]), dtype=torch.float32),
+                    "sketch", stroke_width=1.5)
+    nothing = (np.zeros((128, 128)), np.zeros((128, 128)))
+    result = curve_visibility(art, CAM, depth_fn=lambda camera: nothing, k=k)
+    assert result.sample_visible.all()
+    x = CAM.project(art.sample(k).detach().double().numpy().reshape(-1, 3))[0][:, 0].reshape(len(strokes), k)
+    return off_the_layer(art, CAM, result, layer).sample_visible, x
+
+
+def test_a_stroke_going_on_past_the_layers_end_is_drawn_from_where_the_layer_stops():
+    """A layer line from x = 10.5 to 60.5 (an outline fading into a fold) and strokes on it
+    and 1 px beside it (in the radius, 2 px here), running on to x = 100.5: hidden along
+    the line, drawn from its end on. Past the end a sample is hidden only within
+    ``END_RADIUS`` (1 px at 128 px) of the end point, where the stroke's ink meets the
+    layer's cap: no gap opens between the layer's end and the stroke (the full radius hid
+    up to 2 px past it)."""
+    from core.visibility.layer_overlap import END_RADIUS, LAYER_RADIUS
+
+    layer = [np.array([[[10.5, 64.5], [27.2, 64.5], [43.8, 64.5], [60.5, 64.5]]])]
+    shown, x = _verdicts([((20, 64), (100, 64)), ((20, 65), (100, 65))], layer)
+    for row, offset in zip(range(2), (0.0, 1.0)):
+        hidden, drawn = x[row][~shown[row]], x[row][shown[row]]
+        assert hidden.min() < 21 and drawn.max() > 100  # hidden from the start, drawn to the end
+        assert hidden.max() < drawn.min()  # one hidden run, then one drawn
+        reach = np.sqrt(max((END_RADIUS * 128) ** 2 - offset ** 2, 0.0))
+        assert 60.5 <= drawn.min() <= 60.5 + reach + 0.51  # sample spacing 0.5 px
+        assert drawn.min() < 60.5 + np.sqrt((LAYER_RADIUS * 128) ** 2 - offset ** 2)
+
+
+def test_past_a_layers_end_another_path_of_the_layer_still_hides():
+    """A T: one layer line ends at x = 60.5 where a second, vertical one (x = 62.5) passes:
+    a stroke along the first goes on past the end, but it is within the radius of the
+    second there and stays hidden up to x = 64.5; then it is drawn."""
+    from core.visibility.layer_overlap import LAYER_RADIUS
+
+    layer = [np.array([[[10.5, 64.5], [27.2, 64.5], [43.8, 64.5], [60.5, 64.5]]]),
+             np.array([[[62.5, 20.5], [62.5, 50.5], [62.5, 80.5], [62.5, 110.5]]])]
+    shown, x = _verdicts([((20, 64), (100, 64))], layer)
+    drawn = x[0][shown[0]]
+    assert abs(drawn.min() - (62.5 + LAYER_RADIUS * 128)) <= 0.51 and (x[0][~shown[0]] < drawn.min()).all()
