@@ -240,6 +240,14 @@ def _away_from(lines: list[tuple[np.ndarray, float]], taken: list[tuple[np.ndarr
     return out
 
 
+def _without_repeats(points: np.ndarray) -> np.ndarray:
+    """The polyline without a vertex equal to the one before it: a repeated vertex is a
+    zero-length edge, which ``_corners`` takes for a corner (a path's cubic then spans
+    nothing)."""
+    step = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    return points[np.r_[True, step > 1e-12 * max(1.0, float(np.abs(points).max()))]]
+
+
 def _end_direction(points: np.ndarray, at_start: bool, reach: float) -> np.ndarray:
     """Unit direction in which the polyline leaves through one end (over ``reach`` of arc)."""
     run = points if at_start else points[::-1]
@@ -286,9 +294,9 @@ def join_lines(lines: list[tuple[np.ndarray, float]], gap: float, max_turn_deg: 
             end = link.get(end ^ 1, -1)  # the other end of this line, and what it links to
             if end < 0:
                 break
-        points = np.vstack([p for p, _ in parts])
-        if end >= 0 and end == start:  # round to the start: closed
-            points = np.vstack([points, points[:1]])
+        points = _without_repeats(np.vstack([p for p, _ in parts]))  # pieces that meet share their point
+        if end >= 0 and end == start and len(points) > 1:  # round to the start: closed
+            points = _without_repeats(np.vstack([points, points[:1]]))
         length = np.array([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p, _ in parts])
         joined.append((points, float((length * [t for _, t in parts]).sum() / max(length.sum(), 1e-12))))
     return joined

@@ -140,6 +140,24 @@ def test_two_arcs_of_a_ring_close_into_one_ring():
     assert np.allclose(np.linalg.norm(ring[:, :2], axis=1), 1.0)
 
 
+def test_pieces_that_share_their_end_join_without_a_zero_length_edge():
+    """A ridge's two halves that meet at one vertex, and two arcs of a ring that meet at
+    both ends: joined, the shared vertex is there once (a ring ends where it starts), and
+    the 6-cubic path fitted to the line has no cubic of zero length (a repeated vertex is a
+    zero-length edge that the fit took for a corner, its cubic spanning nothing)."""
+    from core.guidance.features import _fit_path, join_lines
+
+    x = np.linspace(0.0, 1.0, 11)[:, None] * [1.0, 0.0, 0.0]
+    arcs = [(_arc(0.0, np.pi, 21), 20.0), (_arc(np.pi, 2 * np.pi, 21), 20.0)]
+    for lines, count in (([(x, 10.0), (x[::-1] + [1.0, 0.0, 0.0], 10.0)], 21), (arcs, 41)):
+        [(line, _)] = join_lines(lines, gap=0.1)
+        assert len(line) == count and (np.linalg.norm(np.diff(line, axis=0), axis=1) > 1e-9).all()
+        cubics = _fit_path(line, 6).reshape(-1, 3)
+        spans = np.linalg.norm(cubics[3::3] - cubics[:-1:3], axis=1)
+        assert (spans > 0.05).all()
+    assert np.allclose(line[0], line[-1])
+
+
 def _dense(*corners, n=40):
     corners = np.asarray(corners, dtype=float)
     return np.vstack([a + np.linspace(0, 1, n, endpoint=False)[:, None] * (b - a)
