@@ -20,7 +20,6 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..camera import Camera
-from ..guidance.lines import _densify
 from ..vector.paths import VectorArt
 from .pieces import MIN_PIECE, VisibilityResult, merge_short_runs, screen_weights
 
@@ -51,24 +50,27 @@ def _cubic_points(path) -> np.ndarray:
 
 
 class _Layer:
-    """A view's layer as points along its paths (``[(points (m, 2), closed), ...]``, at most
-    ``step`` px apart), with each open path's two ends: where it stops and the direction it
-    leaves in."""
+    """A view's layer as points along its paths (``points (N, 2)``, the paths one after the
+    other, ``sizes`` points each, at most ``step`` px apart; ``closed`` per path), with each
+    open path's two ends: where it stops and the direction it leaves in."""
 
-    def __init__(self, paths, step: float):
+    def __init__(self, points: np.ndarray, sizes: np.ndarray, closed: np.ndarray, step: float):
         self.step = float(step)
-        paths = [(np.asarray(p, dtype=np.float64), closed) for p, closed in paths if len(p) > 1]
-        self.points = np.concatenate([p for p, _ in paths]) if paths else np.zeros((0, 2))
-        arcs = [np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))] for p, _ in paths]
-        self.path = np.repeat(np.arange(len(paths)), [len(p) for p, _ in paths])
-        self.arc = np.concatenate(arcs) if arcs else np.zeros(0)
-        ends = [(p[i], p[i] - p[j], k, arc[i]) for k, ((p, closed), arc) in enumerate(zip(paths, arcs))
-                if not closed for i, j in ((0, 1), (-1, -2))]
-        self.end_at = np.array([e[0] for e in ends]).reshape(-1, 2)
-        out = np.array([e[1] for e in ends]).reshape(-1, 2)
+        self.points = points
+        self.path = np.repeat(np.arange(len(sizes)), sizes)
+        first = np.cumsum(sizes) - sizes
+        # Arc length along each path, all paths at once (a path's first point at 0).
+        step_len = np.r_[0.0, np.linalg.norm(np.diff(self.points, axis=0), axis=1)]
+        step_len[first] = 0.0
+        total = np.cumsum(step_len)
+        self.arc = total - np.repeat(total[first], sizes) if len(sizes) else np.zeros(0)
+        open_ = np.flatnonzero(~np.asarray(closed, dtype=bool))
+        at = np.stack([first[open_], first[open_] + sizes[open_] - 1], 1).ravel()     # each open path's two ends
+        inward = np.stack([first[open_] + 1, first[open_] + sizes[open_] - 2], 1).ravel()
+        self.end_at = self.points[at]
+        out = self.end_at - self.points[inward]
         self.end_out = out / np.maximum(np.linalg.norm(out, axis=1, keepdims=True), 1e-12)
-        self.end_path = np.array([e[2] for e in ends], dtype=np.int64)
-        self.end_arc = np.array([e[3] for e in ends])
+        self.end_path, self.end_arc = self.path[at], self.arc[at]
         self.tree = cKDTree(self.points) if len(self.points) else None
 
     def near(self, xy: np.ndarray, radius: float, end_radius: float) -> np.ndarray:
@@ -83,7 +85,11 @@ class _Layer:
         if not len(self.end_at) or not near.any():
             return near
         dist, end = cKDTree(self.end_at).query(xy[near])
-        past = (np.einsum("ij,ij->i", xy[near] - self.end_at[end], self.end_out[end]) > 0) & (dist > end_radius)
+        # Past an end: beyond it, out of its cap, and within the radius of it (where the layer
+        # near a sample is that end's stretch; a sample farther from its nearest end is
+        # near another part of the layer).
+        past = (np.einsum("ij,ij->i", xy[near] - self.end_at[end], self.end_out[end]) > 0) & (
+            dist > end_radius) & (dist <= bound)
         if past.any():
             which, end = np.flatnonzero(near)[past], end[past]
             # The layer's points round each: more than a path's own within the radius
@@ -103,12 +109,12 @@ def off_the_layer(art: VectorArt, camera: Camera, result: VisibilityResult, cont
     ``radius`` x the image side of the ``contours`` (that view's layer: pixel cubics
     ``(m, 4, 2)`` per path) hidden."""
     k = result.sample_visible.shape[1]
-    paths = []
-    for path in contours:
-        points = _cubic_points(path)
-        paths.append((points, bool(np.allclose(points[0], points[-1]))))
-    return _off(art.sample(k).detach().double().cpu().numpy().reshape(-1, 3), camera, result,
-                _Layer(paths, _STEP_PX), radius, min_piece)
+    paths = [_cubic_points(path) for path in contours]
+    layer = _Layer(np.concatenate(paths) if paths else np.zeros((0, 2)),
+                   np.array([len(p) for p in paths], dtype=np.int64),
+                   np.array([np.allclose(p[0], p[-1]) for p in paths], dtype=bool), _STEP_PX)
+    return _off(art.sample(k).detach().double().cpu().numpy().reshape(-1, 3), camera, result, layer,
+                radius, min_piece)
 
 
 def off_the_lines(samples: np.ndarray, camera: Camera, result: VisibilityResult, polylines,
@@ -119,13 +125,35 @@ def off_the_lines(samples: np.ndarray, camera: Camera, result: VisibilityResult,
     # A quarter of the radius apart: a sample's distance to the line is then off by at most
     # an eighth of it, and a large view's layer is not thousands of points (the driver's time).
     step = max(_STEP_PX, 0.25 * radius * max(camera.width, camera.height))
-    paths = [(_densify(_closed(np.asarray(p, dtype=np.float64)[:, :2], closed), step), closed)
-             for p, closed in polylines if len(p) > 1]
-    return _off(samples, camera, result, _Layer(paths, step), radius, min_piece)
+    polylines = [(np.asarray(p, dtype=np.float64)[:, :2], bool(closed)) for p, closed in polylines if len(p) > 1]
+    points, sizes = _densify_all([np.vstack([p, p[:1]]) if closed else p for p, closed in polylines], step)
+    return _off(samples, camera, result, _Layer(points, sizes, np.array([c for _, c in polylines], dtype=bool), step),
+                radius, min_piece)
 
 
-def _closed(points: np.ndarray, closed: bool) -> np.ndarray:
-    return np.vstack([points, points[:1]]) if closed else points
+def _densify_all(paths: list[np.ndarray], step: float) -> tuple[np.ndarray, np.ndarray]:
+    """``core.guidance.lines._densify`` of every polyline of ``paths`` at once (a view's layer
+    is tens of them, the driver's time): their points one after the other and each one's
+    count."""
+    if not paths:
+        return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+    sizes = np.array([len(p) for p in paths], dtype=np.int64)
+    points = np.concatenate(paths)
+    last = np.cumsum(sizes) - 1
+    inside = np.ones(len(points) - 1, dtype=bool)
+    inside[last[:-1]] = False  # no edge from one path's last point to the next one's first
+    a, b = points[:-1][inside], points[1:][inside]
+    count = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / step)).astype(np.int64)
+    t = (np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)) / np.repeat(count, count)
+    along = np.repeat(a, count, axis=0) + t[:, None] * np.repeat(b - a, count, axis=0)
+    per_path = np.bincount(np.repeat(np.arange(len(paths)), sizes - 1), weights=count, minlength=len(paths))
+    out_sizes = per_path.astype(np.int64) + 1
+    ends = np.cumsum(out_sizes) - 1
+    out = np.empty((int(out_sizes.sum()), 2))
+    mask = np.ones(len(out), dtype=bool)
+    mask[ends] = False
+    out[mask], out[ends] = along, points[last]
+    return out, out_sizes
 
 
 def _off(samples: np.ndarray, camera: Camera, result: VisibilityResult, layer: _Layer, radius: float,

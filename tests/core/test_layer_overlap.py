@@ -112,3 +112,18 @@ def test_past_a_layers_end_another_path_of_the_layer_still_hides():
     shown, x = _verdicts([((20, 64), (100, 64))], layer)
     drawn = x[0][shown[0]]
     assert abs(drawn.min() - (62.5 + LAYER_RADIUS * 128)) <= 0.51 and (x[0][~shown[0]] < drawn.min()).all()
+
+
+def test_the_layers_paths_are_densified_at_once_as_one_by_one():
+    """``_densify_all`` (every path of a view's layer in one pass) gives each path's points
+    as ``core.guidance.lines._densify`` gives them one path at a time."""
+    from core.guidance.lines import _densify
+    from core.visibility.layer_overlap import _densify_all
+
+    rng = np.random.default_rng(3)
+    paths = [rng.uniform(0, 100, (n, 2)) for n in (2, 5, 3, 9)]
+    points, sizes = _densify_all(paths, 2.5)
+    one_by_one = [_densify(p, 2.5) for p in paths]
+    assert sizes.tolist() == [len(p) for p in one_by_one]
+    np.testing.assert_allclose(points, np.concatenate(one_by_one), atol=1e-12)
+    assert len(_densify_all([], 2.5)[0]) == 0
