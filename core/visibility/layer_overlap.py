@@ -65,7 +65,7 @@ class _Layer:
         total = np.cumsum(step_len)
         self.arc = total - np.repeat(total[first], sizes) if len(sizes) else np.zeros(0)
         open_ = np.flatnonzero(~np.asarray(closed, dtype=bool))
-        at = np.stack([first[open_], first[open_] + sizes[open_] - 1], 1).ravel()     # each open path's two ends
+        at = np.stack([first[open_], first[open_] + sizes[open_] - 1], 1).ravel()  # each open path's two ends
         inward = np.stack([first[open_] + 1, first[open_] + sizes[open_] - 2], 1).ravel()
         self.end_at = self.points[at]
         out = self.end_at - self.points[inward]
