@@ -36,8 +36,8 @@ from .lines import _densify
 from .edge_chains import chain_edges, smooth_along
 from .ridges import ridge_polylines
 
-__all__ = ["crease_polylines", "boundary_polylines", "boundary_lines", "ridge_lines", "feature_polylines",
-           "line_pieces", "fit_strokes", "line_strokes", "RIDGE_TURN", "BOUNDARY_TURN"]
+__all__ = ["crease_polylines", "boundary_polylines", "boundary_lines", "ridge_lines", "feature_pieces",
+           "feature_polylines", "join_features", "line_pieces", "fit_strokes", "line_strokes", "RIDGE_TURN", "BOUNDARY_TURN"]
 # Degrees a ridge's normals must turn across its width (two scales) to be drawn: about
 # half the crease angle, since a ridge's turn is spread where a crease's is on one edge.
 RIDGE_TURN = 20.0
@@ -302,15 +302,26 @@ def join_lines(lines: list[tuple[np.ndarray, float]], gap: float, max_turn_deg: 
     return joined
 
 
-def feature_polylines(mesh: trimesh.Trimesh, crease_angle: float, scale: float, groups: np.ndarray | None = None
-                      ) -> list[tuple[np.ndarray, float]]:
-    """``[(points (m, 3), turn in degrees), ...]``: the creases, the borders between face
-    ``groups`` (``boundary_lines``; none without groups) and the ridges and valleys
-    (``ridge_lines``) of ``mesh``, pieces of one feature joined (``join_lines`` across two
-    ``scale``)."""
+def feature_pieces(mesh: trimesh.Trimesh, crease_angle: float, scale: float, groups: np.ndarray | None = None
+                   ) -> tuple[list[tuple[np.ndarray, float]], list[tuple[np.ndarray, float]]]:
+    """``(creases, others)``, each ``[(points (m, 3), turn in degrees), ...]``: the creases of
+    ``mesh``, and the borders between face ``groups`` (``boundary_lines``; none without
+    groups) with the ridges and valleys (``ridge_lines``), in pieces as found."""
     creases = crease_polylines(mesh, crease_angle)
     borders = boundary_lines(mesh, groups, creases, scale)
-    return join_lines(creases + borders + ridge_lines(mesh, creases + borders, scale), 2.0 * scale)
+    return creases, borders + ridge_lines(mesh, creases + borders, scale)
+
+
+def feature_polylines(mesh: trimesh.Trimesh, crease_angle: float, scale: float, groups: np.ndarray | None = None
+                      ) -> list[tuple[np.ndarray, float]]:
+    """``[(points (m, 3), turn in degrees), ...]``: the ``feature_pieces`` of ``mesh``,
+    pieces of one feature joined (``join_lines`` across two ``scale``)."""
+    return join_features(sum(feature_pieces(mesh, crease_angle, scale, groups), []), scale)
+
+
+def join_features(pieces: list[tuple[np.ndarray, float]], scale: float) -> list[tuple[np.ndarray, float]]:
+    """``feature_polylines`` of the ``feature_pieces`` found at ``scale``."""
+    return join_lines(pieces, 2.0 * scale)
 
 
 def boundary_lines(mesh: trimesh.Trimesh, groups: np.ndarray | None, creases: list[tuple[np.ndarray, float]],

@@ -20,7 +20,7 @@ from ..gaussians.mesh_gaussians import surface_colors
 from ..vector.palette import paint_classes, palette, snap
 from .base import fit_unit_sphere, object_diameter
 from .detail import DETAIL
-from .features import boundary_lines, crease_polylines, ridge_lines
+from .features import feature_pieces, feature_polylines, join_features
 from .lines import DEPTH_TOL, crease_map, luminance_lines, polyline_lines, silhouette_lines
 from .raycast import Hits, MeshCaster, check_mesh, raycast
 from .registry import configure, register
@@ -165,15 +165,15 @@ class MeshGuidance(BufferedGuidance):
         self.detail = float(cfg.detail)
         # Lines the sketch targets draw besides silhouettes and creases (the crease map's):
         # the borders of the materials and of the flat paint, ridges and valleys.
-        self.ridges = []
+        self.ridges, self._features = [], None
         if cfg.style != "icon":
             self.face_groups = _check_groups(_with_paint(self.face_groups, painted, corners, self.mesh.area_faces,
                                                          self.mesh.face_adjacency),
                                              len(mesh.faces))
             scale = self.detail * object_diameter(self.mesh)
-            creases = crease_polylines(self.mesh, self.crease_angle)
-            borders = boundary_lines(self.mesh, self.face_groups, creases, scale)
-            self.ridges = [p for p, _ in borders + ridge_lines(self.mesh, creases + borders, scale)]
+            creases, others = feature_pieces(self.mesh, self.crease_angle, scale, self.face_groups)
+            self.ridges = [p for p, _ in others]
+            self._features = (scale, creases + others)  # the strokes start on them (``feature_lines_at``)
 
     @classmethod
     def from_inputs(cls, inputs: dict, style: str, device: str = "cpu", progress=None) -> "MeshGuidance":
@@ -192,6 +192,14 @@ class MeshGuidance(BufferedGuidance):
     @property
     def surface_mesh(self) -> trimesh.Trimesh:
         return self.mesh
+
+    def feature_lines_at(self, scale: float) -> list[tuple[np.ndarray, float]]:
+        """``core.guidance.features.feature_polylines`` of ``.mesh`` at ``scale`` (a length)
+        with this guidance's crease angle and face groups; at the targets' own scale, from
+        the pieces the targets were drawn from (found once)."""
+        if self._features is not None and scale == self._features[0]:
+            return join_features(self._features[1], scale)
+        return feature_polylines(self.mesh, self.crease_angle, scale, self.face_groups)
 
     @property
     def caster(self) -> MeshCaster:

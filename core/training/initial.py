@@ -7,7 +7,7 @@ import numpy as np
 import torch
 
 from ..guidance.base import object_diameter
-from ..guidance.features import feature_polylines, fit_strokes, line_pieces
+from ..guidance.features import fit_strokes, line_pieces
 from ..vector.icons import PALETTE_SIZE, regions_init
 from ..vector.paths import VectorArt, farthest_point_seeds, init_from_points, voxel_downsample
 from .config import GenerateConfig
@@ -168,12 +168,12 @@ def _initial(cfg: GenerateConfig, guidance) -> tuple[VectorArt, np.ndarray | Non
 
 def _feature_lines(cfg: GenerateConfig, guidance) -> list:
     """The guidance's 3D feature lines: a mesh's creases, ridges and valleys and its face
-    groups' borders (``core.guidance.features``), else those the guidance finds itself (``feature_lines``: a splat's
+    groups' borders at the sketch's Detail (``MeshGuidance.feature_lines_at``, found once with
+    its targets' lines), else those the guidance finds itself (``feature_lines``: a splat's
     colour-region boundaries), else none."""
     mesh = getattr(guidance, "surface_mesh", None)
     if mesh is not None:
-        return feature_polylines(mesh, guidance.crease_angle, cfg.sketch.detail * object_diameter(mesh),
-                                 getattr(guidance, "face_groups", None))
+        return guidance.feature_lines_at(cfg.sketch.detail * object_diameter(mesh))
     own = getattr(guidance, "feature_lines", None)  # duck-typed guidances lack it
     return [] if own is None else own(_line_views(cfg.schedule.resolution))
 

@@ -331,3 +331,23 @@ def test_a_blend_between_two_paints_joins_a_side_and_a_paint_of_its_own_stays():
     kept = paint_classes(lips, np.ones(11), pairs=strip)
     assert len(set(kept.tolist())) == 3
     assert len(set(paint_classes(colors, np.ones(11)).tolist())) == 3  # without neighbours nothing joins
+
+
+def test_a_mesh_guidance_hands_out_the_feature_lines_its_targets_were_drawn_from():
+    """``MeshGuidance.feature_lines_at`` at the guidance's own Detail gives exactly
+    ``feature_polylines`` of its mesh (creases, paint borders, ridges, joined), from the pieces
+    found once for the targets; at another scale it finds them afresh."""
+    from core.guidance.base import object_diameter
+    from core.guidance.features import feature_polylines
+    from core.guidance.mesh import MeshGuidance
+
+    mesh, groups = _painted_sphere()
+    guidance = MeshGuidance(mesh, groups=groups)
+    for detail in (guidance.detail, 2 * guidance.detail):
+        scale = detail * object_diameter(guidance.mesh)
+        handed = guidance.feature_lines_at(scale)
+        fresh = feature_polylines(guidance.mesh, guidance.crease_angle, scale, guidance.face_groups)
+        assert len(handed) == len(fresh) > 0
+        for (a, turn_a), (b, turn_b) in zip(handed, fresh):
+            np.testing.assert_array_equal(a, b)
+            assert turn_a == turn_b

@@ -6,7 +6,6 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-
 def _smooth3(points: np.ndarray) -> np.ndarray:
     """A polyline averaged over three points (its ends kept; a closed loop wraps)."""
     if len(points) < 3:
